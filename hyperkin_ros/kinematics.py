@@ -87,6 +87,12 @@ def _rpy_matrix(xyz, rpy) -> np.ndarray:
     return out
 
 
+def _series_weight(m: int, exact: bool):
+    """Weight of x̂^m in sin x̂ (m odd) or 1 − cos x̂ (m even): ±1/m!."""
+    sign = (-1) ** ((m - 1) // 2) if m % 2 else -((-1) ** (m // 2))
+    return md._rational(sign, factorial(m)) if exact else sign / factorial(m)
+
+
 def _inverse_transform(g: np.ndarray) -> np.ndarray:
     out = np.zeros_like(g)
     rt = np.swapaxes(g[..., :3, :3], -1, -2)
@@ -197,10 +203,13 @@ class KinematicModel:
         self._mk = self._frozen(self.origin @ k_hat)
         self._mk2 = self._frozen(self.origin @ k_hat @ k_hat)
         self._revolute = self.kind == REVOLUTE
-        self._prismatic = self.kind == PRISMATIC
+        self._prismatic = (self.kind == PRISMATIC).astype(float)  # 0/1 weights
         self._moving = self._frozen(np.flatnonzero(self.kind != FIXED))
         self._local_screw = self._frozen(self.twist.reshape(nl, 2, 3).transpose(0, 2, 1).copy())
         self._schedules = {"depth": self._depth_schedule(), "jump": self._jump_schedule()}
+        self._k_hat12 = self._frozen(np.stack([k_hat, k_hat @ k_hat], axis=1))  # (L, 2, 4, 4)
+        self._sin_w = (1.0,)
+        self._toeplitz_cache: dict[int, tuple] = {}
 
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
@@ -346,6 +355,12 @@ class KinematicModel:
             steps.append((dst, anc[dst].copy()))
             anc[dst] = anc[anc[dst]]
 
+    def field_bounds(self, fields: MotionFields, orders=None, **kwargs):
+        """Per-link maxima of |a_j + Φ_j r| over each link's geometry: see :mod:`hyperkin_ros.bounds`."""
+        from .bounds import field_bounds
+
+        return field_bounds(self, fields, orders=orders, **kwargs)
+
     # ------------------------------------------------------------------ evaluation
     def _check_inputs(self, q, derivatives):
         dtype = object if (np.asarray(q).dtype == object or np.asarray(derivatives).dtype == object) else float
@@ -390,42 +405,91 @@ class KinematicModel:
             phi, a, pose = phi[0], a[0], pose[0]
         return MotionFields(self.link_names, n, phi, a, pose)
 
-    def _evaluate(self, q, dq, n):
-        batch = q.shape[0]
-        schedule = self._schedules["jump" if batch <= _JUMP_SCAN_MAX_BATCH else "depth"]
-        nl = len(self.link_names)
-        # Joint values and jets per link (fixed links: multiplier 0 → θ = 0, Δθ̂ = 0).
-        theta = q[:, self.q_index] * self.multiplier + self.offset  # (B, L)
-        rates = dq[:, :, self.q_index] * self.multiplier  # (B, n, L)
-        delta = md.jet(None, np.swapaxes(rates, 1, 2))  # (B, L, n+1), eq. (46)
+    def _toeplitz_index(self, n: int):
+        """Gather indices that turn multidual 4×4 blocks into block-Toeplitz matrices (cached per n).
 
-        # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²).
+        A multidual matrix B̂ is stored "horizontally" as the 4 × 4(n+1) matrix
+        [B_0 B_1 … B_n] (flattened, plus one trailing zero).  Then the Cauchy
+        product is one matmul: [C_0 … C_n] = [A_0 … A_n] · T(B̂), with block
+        (i, k) of T(B̂) equal to B_{k−i} (zero for k < i).
+        """
+        cached = self._toeplitz_cache.get(n)
+        if cached is not None:
+            return cached
+        width = 4 * (n + 1)
+        flat = 4 * width  # entries of one horizontal block row, then one zero pad
+        i, b, k, c = np.meshgrid(np.arange(n + 1), np.arange(4), np.arange(n + 1), np.arange(4),
+                                 indexing="ij")
+        idx = np.where(k >= i, b * width + 4 * (k - i) + c, flat).reshape(width, width)
+        levels = {}
+        for name, schedule in self._schedules.items():
+            levels[name] = tuple(dst[:, None, None] * (flat + 1) + idx for dst, _ in schedule)
+        scalar = np.arange(n + 1)
+        scalar_idx = np.where(scalar[:, None] >= scalar[None, :], scalar[:, None] - scalar[None, :], n + 1)
+        cached = (idx, levels, scalar_idx)
+        self._toeplitz_cache[n] = cached
+        return cached
+
+    def _evaluate(self, q, dq, n):
+        batch, nl = q.shape[0], len(self.link_names)
+        name = "jump" if batch <= _JUMP_SCAN_MAX_BATCH else "depth"
+        schedule = self._schedules[name]
+        _, level_index, scalar_idx = self._toeplitz_index(n)
+        obj = q.dtype == object
+        width = 4 * (n + 1)
+        flat = 4 * width
+
+        # Joint values and jets per link (fixed links: multiplier 0 → θ = 0, Δθ̂ = 0), eq. (46).
+        theta = q[:, self.q_index] * self.multiplier + self.offset  # (B, L)
+        rates = np.swapaxes(dq[:, :, self.q_index] * self.multiplier, 1, 2)  # (B, L, n)
+        inv_fact = np.array([md._rational(1, factorial(j)) if obj else 1.0 / factorial(j)
+                             for j in range(1, n + 1)], dtype=q.dtype)
+        delta = np.zeros((batch, nl, n + 2), dtype=q.dtype)  # coefficients 0..n, then a zero pad
+        delta[..., 1:n + 1] = rates * inv_fact
+
+        # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²), α, β = sin θ, 1 − cos θ (revolute) or θ, 0.
         s, c = md._real_sin_cos(theta)
-        alpha = np.where(self._revolute, s, np.where(self._prismatic, theta, 0 * theta))
-        beta = np.where(self._revolute, 1 - c, 0 * theta)
+        alpha = np.where(self._revolute, s, theta * self._prismatic)
+        beta = (1 - c) * self._revolute.astype(float)
         g = self._m + alpha[..., None, None] * self._mk + beta[..., None, None] * self._mk2
         for dst, src in schedule:
             g[:, dst] = g[:, src] @ g[:, dst]
 
-        # 2. Screws transported to the fixed frame, eq. (43)–(45): (w, v) = Ad_g (w', v').
-        rot, pos = g[..., :3, :3], g[..., :3, 3]
-        wv = rot @ self._local_screw  # (B, L, 3, 2)
-        w, v = wv[..., 0], wv[..., 1] + _cross(pos, wv[..., 0])
-        x = _twist_matrix(w, v)  # J^ (B, L, 4, 4)
-        x2 = x @ x
+        # 2. Screws transported to the fixed frame, eq. (43)–(45): J^ = g K̂ g⁻¹ (and J^²).
+        x = (g[:, :, None] @ self._k_hat12) @ _inverse_transform(g)[:, :, None]  # (B, L, 2, 4, 4)
 
-        # 3. Factors exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² and their ordered product, eq. (48).
-        sin_d, vers_d = md.sin_cos_nilpotent(delta)
-        rev, pri = self._revolute[:, None], self._prismatic[:, None]
-        alpha_d = np.where(rev, sin_d, np.where(pri, delta, 0 * delta))
-        beta_d = np.where(rev, vers_d, 0 * delta)
-        h = alpha_d[..., None, None] * x[:, :, None] + beta_d[..., None, None] * x2[:, :, None]
-        h[:, :, 0] = np.eye(4, dtype=h.dtype)
-        for dst, src in schedule:
-            h[:, dst] = md.matmul(h[:, src], h[:, dst])
+        # 3. exp(J^ Δq̂) = I + α̂ J^ + β̂ J^², α̂, β̂ = sin Δq̂, 1 − cos Δq̂ as finite series (exact),
+        #    powers of Δq̂ by its lower-triangular Toeplitz matrix.
+        toe = np.take(delta, scalar_idx, axis=-1)  # (B, L, n+1, n+1)
+        power = delta[..., :n + 1, None]
+        sin_d = power * self._sin_w[0]
+        vers_d = np.zeros_like(sin_d)
+        for m in range(2, n + 1):
+            power = toe @ power
+            if m % 2:
+                sin_d = sin_d + power * _series_weight(m, obj)
+            else:
+                vers_d = vers_d + power * _series_weight(m, obj)
+        alpha_d = np.where(self._revolute[:, None, None], sin_d, delta[..., :n + 1, None] * self._prismatic[:, None, None])
+        beta_d = vers_d * self._revolute[:, None, None].astype(float)
+        # Horizontal layout [E_0 … E_n] (B, L, 4, n+1, 4), flattened with a trailing zero.
+        e = alpha_d[:, :, None] * x[:, :, 0, :, None, :] + beta_d[:, :, None] * x[:, :, 1, :, None, :]
+        e[:, :, :, 0, :] = np.eye(4, dtype=e.dtype)
+        h = np.zeros((batch, nl, flat + 1), dtype=e.dtype)
+        h[..., :flat] = e.reshape(batch, nl, flat)
+        h_rows = h[..., :flat].reshape(batch, nl, 4, width)
+        h_all = h.reshape(batch, nl * (flat + 1))
+        for (dst, src), index in zip(schedule, level_index[name]):
+            product = h_rows[:, src] @ np.take(h_all, index, axis=-1)
+            h[:, dst, :flat] = product.reshape(batch, len(dst), flat)
 
-        # 4. Coefficient extraction, eq. (56)–(57).
-        scale = np.array([factorial(j) for j in range(1, n + 1)],
-                         dtype=object if h.dtype == object else float)[:, None, None]
-        blocks = h[:, :, 1:, :3, :] * scale  # (B, L, n, 3, 4)
-        return blocks[..., :3], blocks[..., 3], g
+        # 4. Coefficient extraction, eq. (56)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â.
+        blocks = h[..., :flat].reshape(batch, nl, 4, n + 1, 4)[:, :, :3, 1:, :]
+        fact = self._factorials(n, obj)
+        phi = np.multiply(np.moveaxis(blocks[..., :3], 3, 2), fact[:, None, None], order="C")
+        a = np.multiply(np.swapaxes(blocks[..., 3], 2, 3), fact[:, None], order="C")
+        return phi, a, g
+
+    @staticmethod
+    def _factorials(n: int, obj: bool) -> np.ndarray:
+        return np.array([factorial(j) for j in range(1, n + 1)], dtype=object if obj else float)
