@@ -33,9 +33,9 @@ def _higher(text: str) -> tuple[int, np.ndarray]:
 
 
 def _default_urdf() -> str:
-    from .resources import default_urdf_path
+    from .resources import bundled_urdf
 
-    return str(default_urdf_path())
+    return str(bundled_urdf())
 
 
 def _derivative_rows(args, dof: int) -> np.ndarray:
