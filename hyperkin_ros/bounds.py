@@ -1,0 +1,381 @@
+"""Rigorous per-link bounds of the motion fields over the link geometry ("jerk bounds").
+
+For every link and order j the bound is max |a_j + Φ_j r| over all points r of
+the link's body at the current pose, and the world point where it is reached.
+Orders 1, 2, 3 are the peak speed (m/s), acceleration (m/s²) and jerk (m/s³).
+
+The field is affine in r and its norm convex, so the maximum over a convex
+polytope is at a vertex.  Each link is represented by a vertex set (link
+frame) whose convex hull contains the body, built once per model by
+:func:`hyperkin_ros.geometry.link_shapes` (boxes and meshes exact, cylinders
+and spheres by circumscribed polytopes):
+
+=========  ==============================================  ======================
+shape      polytope                                        worst-case overshoot
+=========  ==============================================  ======================
+box        its 8 corners                                   0 (exact)
+mesh       convex hull of its (scaled) vertices            0 (exact)
+cylinder   prism over the circumscribed regular 24-gon     1/cos(π/24) − 1 = 0.863 %
+sphere     geodesic polytope (icosahedron, frequency 5)    1/d_min − 1 = 1.160 %
+capsule    hull of two such geodesic polytopes             1.160 %
+=========  ==============================================  ======================
+
+The bound is never below the true maximum and never above (1 + overshoot) ×
+the true maximum (proof in :mod:`hyperkin_ros.geometry`); ``b.overshoot``
+gives the figure of each link.  The vertices are transformed by the real pose
+of the link (``fields.pose``, the real part of the same POE), so bounds and
+points are world quantities consistent with the fields.
+
+Per sample the work is a few vectorised numpy calls over all links at once:
+world vertices W = g V (homogeneous, padded to one count per link by
+repeating a vertex), values [Φ_j | a_j] W for the requested orders, squared
+norms, argmax.  Vertex sets are cached per model (module-level
+``WeakKeyDictionary``; the model stays immutable).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSHOOT, LinkShapes,
+                       link_shapes)
+
+__all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "field_bounds", "prepare_geometry",
+           "check_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
+
+_CHUNK_ELEMENTS = 1 << 21  # floats per batch chunk of the (B, L, 3m, K) value array (16 MiB)
+
+
+@dataclass(frozen=True, eq=False)
+class LinkGeometry:
+    """Precomputed vertex sets of one model (built by :func:`prepare_geometry`).
+
+    ``vertices_h`` is (L, 4, K): homogeneous link-frame vertices, every link padded
+    to K columns by repeating one of its vertices (lossless for a maximum); links
+    without geometry hold their frame origin and are masked to 0.
+    """
+
+    shapes: LinkShapes
+    vertices_h: np.ndarray  # (L, 4, K)
+    has_geometry: np.ndarray  # (L,) bool
+    no_geometry: tuple[str, ...]
+    count: np.ndarray  # (L,) real vertex count per link
+
+    @property
+    def link_names(self) -> tuple[str, ...]:
+        return self.shapes.link_names
+
+    @property
+    def overshoot(self) -> np.ndarray:
+        return self.shapes.overshoot
+
+
+@dataclass(frozen=True, eq=False)
+class FieldBounds:
+    """Per-link maxima of the motion fields over the link geometry.
+
+    ``max_norm[..., l, i]`` is max |a_j + Φ_j r| (m/s^j) over link
+    ``link_names[l]`` for order ``j = orders[i]`` and ``argmax[..., l, i]`` the
+    world point (m) where it is reached.  With the default ``orders=None``,
+    ``orders = (1, …, n)`` so index i is order i + 1; with a subset (e.g.
+    ``orders=[3]``) only those are computed and stored, in the given order — use
+    :meth:`norm` / :meth:`point` to index by order.  Leading axis N for batches.
+    Links in ``no_geometry`` have bound 0 and their frame origin as argmax.
+    ``overshoot[l]`` is the worst-case relative overshoot of link l's bound;
+    ``source[l]`` is "collision", "visual", "capsule" or "none".
+    """
+
+    link_names: tuple[str, ...]
+    orders: tuple[int, ...]
+    max_norm: np.ndarray  # (L, m) or (N, L, m)
+    argmax: np.ndarray  # (L, m, 3) or (N, L, m, 3)
+    no_geometry: tuple[str, ...]
+    overshoot: np.ndarray  # (L,)
+    source: tuple[str, ...]
+
+    @property
+    def batched(self) -> bool:
+        return self.max_norm.ndim == 3
+
+    def _col(self, order: int) -> int:
+        try:
+            return self.orders.index(int(order))
+        except ValueError:
+            raise ValueError(f"order {order} was not computed (orders {self.orders}); "
+                             f"pass orders=[..., {order}] to field_bounds") from None
+
+    def norm(self, order: int) -> np.ndarray:
+        """Bounds of one order for every link: (L,) or (N, L)."""
+        return self.max_norm[..., self._col(order)]
+
+    def point(self, order: int) -> np.ndarray:
+        """World points of the maxima of one order: (L, 3) or (N, L, 3)."""
+        return self.argmax[..., self._col(order), :]
+
+    @property
+    def jerk(self) -> np.ndarray:
+        """Order-3 bounds (m/s³), (L,) or (N, L)."""
+        return self.norm(3)
+
+    def as_dict(self, order: int = 3) -> dict[str, float]:
+        """{link: bound} of one order for a single sample."""
+        if self.batched:
+            raise ValueError("as_dict needs a single sample")
+        return dict(zip(self.link_names, self.norm(order).tolist()))
+
+
+# ------------------------------------------------------------------------------ geometry cache
+_CACHE: "weakref.WeakKeyDictionary[object, dict]" = weakref.WeakKeyDictionary()
+
+
+def _resolver_key(resolver):
+    if resolver is None:
+        return None
+    if isinstance(resolver, Mapping):
+        return ("map", tuple(sorted((str(k), str(v)) for k, v in resolver.items())))
+    return ("call", id(resolver))
+
+
+def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
+                     missing_mesh: str = "error") -> LinkGeometry:
+    """Vertex sets of ``model``'s links, built once and cached per model and options.
+
+    ``capsule_radius`` (m): radius of the fallback capsule; ``resolver``: dict
+    package → directory or callable uri → path for ``package://`` meshes (then
+    ``AMENT_PREFIX_PATH`` share dirs and ``ROS_PACKAGE_PATH``);
+    ``missing_mesh``: "error" (``ValueError``) or "warn" (warning, fallback
+    capsule).  Raises ``ValueError`` naming the link and element for malformed
+    geometry.
+    """
+    key = (float(capsule_radius), _resolver_key(resolver), missing_mesh)
+    try:
+        per_model = _CACHE.setdefault(model, {})
+    except TypeError:  # not weak-referenceable: no caching
+        per_model = {}
+    geom = per_model.get(key)
+    if geom is not None:
+        return geom
+    shapes = link_shapes(model, capsule_radius=capsule_radius, resolver=resolver, missing_mesh=missing_mesh)
+    nl = len(shapes.link_names)
+    count = np.array([0 if v is None else len(v) for v in shapes.vertices], dtype=np.intp)
+    k = max(1, int(count.max()) if nl else 1)
+    vh = np.zeros((nl, 4, k))
+    vh[:, 3, :] = 1.0
+    for i, v in enumerate(shapes.vertices):
+        if v is None:
+            continue
+        vh[i, :3, :len(v)] = v.T
+        vh[i, :3, len(v):] = v[0][:, None]
+    has = count > 0
+    for arr in (vh, has, count):
+        arr.setflags(write=False)
+    geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count)
+    per_model[key] = geom
+    return geom
+
+
+# ------------------------------------------------------------------------------ bounds
+def _normalise_orders(orders, n: int) -> tuple[int, ...]:
+    if orders is None:
+        return tuple(range(1, n + 1))
+    if isinstance(orders, (int, np.integer)):
+        orders = (orders,)
+    out = tuple(int(j) for j in orders)
+    if not out:
+        raise ValueError("orders must not be empty")
+    for j in out:
+        if not 1 <= j <= n:
+            raise ValueError(f"order {j} not available: the fields have orders 1..{n}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"orders {out} has duplicates")
+    return out
+
+
+def _bounds_block(phi, a, pose, vh, mask):
+    """Core evaluation for a block: phi (B, L, m, 3, 3), a (B, L, m, 3), pose (B, L, 4, 4)."""
+    b, nl, m = a.shape[:3]
+    w = pose @ vh  # (B, L, 4, K) world vertices
+    f = np.concatenate([phi, a[..., None]], axis=-1).reshape(b, nl, 3 * m, 4)
+    val = f @ w  # (B, L, 3m, K)
+    val *= val
+    sq = val.reshape(b, nl, m, 3, -1).sum(axis=-2)  # (B, L, m, K)
+    idx = sq.argmax(axis=-1)  # (B, L, m)
+    best = np.take_along_axis(sq, idx[..., None], axis=-1)[..., 0]
+    norm = np.sqrt(best)
+    point = np.take_along_axis(w[:, :, None, :3, :], idx[..., None, None], axis=-1)[..., 0]
+    if mask is not None:
+        norm *= mask
+    return norm, point
+
+
+def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, geometry: LinkGeometry | None = None,
+                 capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
+                 missing_mesh: str = "error") -> FieldBounds:
+    """Bounds of every link's motion fields over its geometry (see the module docstring).
+
+    ``fields``: :class:`~hyperkin_ros.kinematics.MotionFields` of ``model`` (single
+    sample or batch).  ``orders``: which orders j to compute (default all
+    1..n); ``orders=[3]`` is the cheap jerk-only path.  Geometry options as in
+    :func:`prepare_geometry` (or pass a prepared ``geometry``).
+    """
+    if geometry is None:
+        geometry = prepare_geometry(model, capsule_radius=capsule_radius, resolver=resolver,
+                                    missing_mesh=missing_mesh)
+    if tuple(fields.link_names) != geometry.link_names:
+        raise ValueError("fields and model have different links: "
+                         f"{len(fields.link_names)} vs {len(geometry.link_names)}")
+    n = fields.order
+    ords = _normalise_orders(orders, n)
+    phi, a, pose = fields.phi, fields.a, fields.pose
+    single = a.ndim == 3
+    if single:
+        phi, a, pose = phi[None], a[None], pose[None]
+    if ords != tuple(range(1, n + 1)):
+        sel = np.asarray(ords) - 1
+        if len(sel) == 1:
+            s = int(sel[0])
+            phi, a = phi[:, :, s:s + 1], a[:, :, s:s + 1]
+        else:
+            phi, a = phi[:, :, sel], a[:, :, sel]
+    vh = geometry.vertices_h
+    mask = None if not geometry.no_geometry else geometry.has_geometry[:, None].astype(float)
+    batch, nl, m = a.shape[:3]
+    per_sample = nl * 3 * m * vh.shape[-1]
+    step = max(1, _CHUNK_ELEMENTS // max(per_sample, 1))
+    if batch <= step:
+        norm, point = _bounds_block(phi, a, pose, vh, mask)
+    else:
+        norm = np.empty((batch, nl, m))
+        point = np.empty((batch, nl, m, 3))
+        for s in range(0, batch, step):
+            norm[s:s + step], point[s:s + step] = _bounds_block(phi[s:s + step], a[s:s + step],
+                                                                pose[s:s + step], vh, mask)
+    if single:
+        norm, point = norm[0], point[0]
+    return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
+                       geometry.overshoot, geometry.shapes.source)
+
+
+# ------------------------------------------------------------------------------ limits
+_ORDER_NAMES = {1: "speed", 2: "acceleration", 3: "jerk"}
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Limits on the per-link bounds (SI units; ``inf`` = unlimited).
+
+    ``jerk`` (m/s³) applies to every link unless ``link_jerk`` (dict link → m/s³)
+    overrides it; likewise ``speed`` (m/s) / ``link_speed`` and
+    ``acceleration`` (m/s²) / ``link_acceleration``.
+    """
+
+    jerk: float = math.inf
+    link_jerk: Mapping[str, float] = field(default_factory=dict)
+    speed: float = math.inf
+    link_speed: Mapping[str, float] = field(default_factory=dict)
+    acceleration: float = math.inf
+    link_acceleration: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class LimitCheck:
+    """Result of :func:`check_limits`.
+
+    ``exceeded`` (…, L) bool: some limited order of the link is above its limit.
+    ``margin`` (…, L): jerk limit − jerk bound (m/s³; inf where unlimited).
+    ``margins[j]`` / ``exceeded_by_order[j]``: the same for each order j checked
+    (1 speed, 2 acceleration, 3 jerk).  ``limit[j]`` (L,): the limit applied.
+    ``any_exceeded``: bool (single sample) or (N,) bool.
+    """
+
+    link_names: tuple[str, ...]
+    exceeded: np.ndarray
+    margin: np.ndarray
+    margins: dict[int, np.ndarray]
+    exceeded_by_order: dict[int, np.ndarray]
+    limit: dict[int, np.ndarray]
+    any_exceeded: bool | np.ndarray
+
+    def exceeded_links(self) -> list[str]:
+        """Names of the links over a limit (single sample)."""
+        if self.exceeded.ndim != 1:
+            raise ValueError("exceeded_links needs a single sample")
+        return [n for n, e in zip(self.link_names, self.exceeded) if e]
+
+
+def _limit_value(value, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {value!r}") from None
+    if math.isnan(v) or v < 0:
+        raise ValueError(f"{what} must be >= 0 (inf = unlimited), got {value!r}")
+    return v
+
+
+def _as_limits(limits) -> Limits:
+    if isinstance(limits, Limits):
+        return limits
+    if isinstance(limits, (int, float)):
+        return Limits(jerk=limits)
+    if isinstance(limits, Mapping):
+        aliases = {"per_link_jerk": "link_jerk", "max_jerk": "jerk", "velocity": "speed",
+                   "link_velocity": "link_speed"}
+        kw = {}
+        for k, v in limits.items():
+            k2 = aliases.get(k, k)
+            if k2 not in Limits.__dataclass_fields__:
+                raise ValueError(f"unknown limit {k!r}; known: {', '.join(Limits.__dataclass_fields__)}")
+            kw[k2] = v if v is not None else (math.inf if not k2.startswith("link_") else {})
+        return Limits(**kw)
+    raise ValueError(f"limits must be a Limits, a mapping or a number, got {type(limits).__name__}")
+
+
+def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
+    """Compare per-link bounds with limits.
+
+    ``limits``: a :class:`Limits`, a mapping with the same keys (``jerk``,
+    ``link_jerk``, ``speed``, ``link_speed``, ``acceleration``,
+    ``link_acceleration``), or a number (a global jerk limit).  Orders whose
+    limits are all infinite are not checked; a finite limit for an order that
+    ``bounds`` does not contain raises ``ValueError``, as do unknown link names
+    and negative or NaN limits.  A bound equal to its limit is not exceeded.
+    """
+    lim = _as_limits(limits)
+    names = bounds.link_names
+    known = set(names)
+    margins, exceeded_by, applied = {}, {}, {}
+    for j, (glob, per) in {1: (lim.speed, lim.link_speed), 2: (lim.acceleration, lim.link_acceleration),
+                           3: (lim.jerk, lim.link_jerk)}.items():
+        word = _ORDER_NAMES[j]
+        g = _limit_value(glob, f"{word} limit")
+        per = dict(per or {})
+        unknown = sorted(set(per) - known)
+        if unknown:
+            raise ValueError(f"per-link {word} limits for unknown links {unknown}; known: {', '.join(names)}")
+        vec = np.array([_limit_value(per[n], f"{word} limit of link {n!r}") if n in per else g for n in names])
+        if not np.any(np.isfinite(vec)):
+            continue
+        if j not in bounds.orders:
+            raise ValueError(f"a {word} limit is set but the bounds have no order {j} "
+                             f"(orders {bounds.orders}); compute them with orders including {j}")
+        value = bounds.norm(j)
+        with np.errstate(invalid="ignore"):
+            margin = vec - value
+        margins[j] = margin
+        exceeded_by[j] = value > vec
+        applied[j] = vec
+    shape = bounds.max_norm.shape[:-1]
+    exceeded = np.zeros(shape, dtype=bool)
+    for e in exceeded_by.values():
+        exceeded |= e
+    margin = margins.get(3, np.full(shape, math.inf))
+    any_ex = exceeded.any(axis=-1)
+    if not bounds.batched:
+        any_ex = bool(any_ex)
+    return LimitCheck(names, exceeded, margin, margins, exceeded_by, applied, any_ex)
