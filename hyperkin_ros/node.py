@@ -1,0 +1,821 @@
+"""ROS 2 node ``hyperkin``: live per-link motion fields and jerk bounds.
+
+Two layers:
+
+* :class:`InputHandler` — pure Python + numpy, no rclpy: validates one
+  JointJet / JointState message (duck-typed: any object with the message's
+  attributes), matches joints by name, estimates missing derivatives for
+  JointState, computes the fields and bounds, and returns either an
+  :class:`Output` (numpy arrays, all finite) or a :class:`Rejection` with a
+  named reason.  Unit tests and fuzzers call it directly.
+* :class:`HyperkinNode` — the rclpy plumbing: parameters (declared with
+  descriptors, run-time validation), subscriptions, publishers, diagnostics,
+  robot model sources.  :func:`main` is the ``hyperkin_node`` console script.
+
+See ``config/hyperkin.yaml`` for every parameter.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .estimator import CausalPolyEstimator
+from .kinematics import MAX_ORDER, KinematicModel
+
+__all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "HyperkinNode", "main"]
+
+MAX_JOINT_NAMES = 10_000
+"""Messages with more names than this are rejected outright (bounded work per message)."""
+
+REASONS = {
+    "empty": "message has no joint names",
+    "no_model": "no robot model loaded yet (waiting for robot_description_topic)",
+    "too_many_joints": f"more than {MAX_JOINT_NAMES} joint names",
+    "length_mismatch": "array lengths do not match the joint names",
+    "missing_derivatives": "the JointJet carries fewer derivatives than the configured order",
+    "non_finite": "NaN or infinite value in the input",
+    "missing_joint": "a model joint is missing from the message",
+    "duplicate_joint": "a joint name appears more than once",
+    "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
+    "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",
+    "estimator_warmup": "JointState estimator window not filled yet (not an error)",
+    "non_finite_output": "the fields or bounds overflowed (inputs too large)",
+    "compute_error": "the kinematics or bounds computation raised",
+}
+
+
+@dataclass(frozen=True)
+class HandlerConfig:
+    """Settings of :class:`InputHandler` (mirrors the node parameters)."""
+
+    order: int = 3
+    links: tuple[str, ...] = ()  # () = every link except the root
+    jerk_limit: float = 0.0  # global, m/s^3; <= 0 or inf: none
+    jerk_limits: dict = field(default_factory=dict)  # link -> m/s^3; 0: use jerk_limit; inf: none
+    estimator_window: int = 15
+    estimator_degree: int = 0  # 0: same as order
+    estimator_timeout: float = 0.1  # s
+    estimator_use_velocity: bool = True
+    capsule_radius: float = 0.05  # m, bounds fallback geometry
+
+
+@dataclass
+class Output:
+    """Everything published for one accepted sample (numpy, selected links only)."""
+
+    stamp_sec: int
+    stamp_nanosec: int
+    frame_id: str
+    order: int
+    estimated: bool
+    link_names: tuple[str, ...]
+    phi: np.ndarray  # (L, n, 3, 3)
+    a: np.ndarray  # (L, n, 3)
+    origin: np.ndarray  # (L, n, 3) fields at the link-frame origins
+    pose_origin: np.ndarray  # (L, 3) link-frame origins (world)
+    angular_velocity: np.ndarray  # (L, 3)
+    angular_acceleration: np.ndarray | None  # (L, 3) or None for n < 2
+    max_jerk: np.ndarray  # (L,)  (0 when n < 3)
+    point: np.ndarray  # (L, 3)
+    limit: np.ndarray  # (L,)  (0: no limit)
+    exceeded: np.ndarray  # (L,) bool
+    margin: np.ndarray  # (L,)  (inf: no limit; the message layer publishes DBL_MAX)
+    max_speed: np.ndarray  # (L,)
+    max_acceleration: np.ndarray  # (L,)  (0 when n < 2)
+    any_exceeded: bool
+    q: np.ndarray  # (dof,) model order
+    derivatives: np.ndarray  # (n, dof) model order (estimated or given)
+
+
+@dataclass(frozen=True)
+class Rejection:
+    reason: str  # a key of REASONS
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.reason}: {self.detail}"
+
+
+def _as_float_array(field_value) -> np.ndarray:
+    try:
+        if hasattr(field_value, "typecode") and field_value.typecode == "d":
+            return np.frombuffer(field_value, dtype=np.float64) if len(field_value) else np.zeros(0)
+        return np.asarray(field_value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return np.full(1, np.nan)
+
+
+class _ModelState:
+    """A loaded model with everything derived from it (swapped as one object: atomic)."""
+
+    def __init__(self, model: KinematicModel, source: str, config: HandlerConfig):
+        from . import bounds
+
+        self.model = model
+        self.source = source
+        self.geometry = bounds.prepare_geometry(model, capsule_radius=config.capsule_radius,
+                                                missing_mesh="warn")
+        self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
+        self.link_index = {n: i for i, n in enumerate(model.link_names)}
+        self.match_cache: dict[tuple, object] = {}
+
+
+class InputHandler:
+    """Validate + compute, without ROS.  ``handle_joint_jet(msg)`` / ``handle_joint_state(msg)``
+    return an :class:`Output` or a :class:`Rejection`; counters in ``accepted``,
+    ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name)."""
+
+    def __init__(self, model: KinematicModel | None = None, config: HandlerConfig | None = None,
+                 source: str = "model"):
+        self.config = config or HandlerConfig()
+        self.validate_config(self.config, None)
+        self._state: _ModelState | None = None
+        self.accepted = 0
+        self.accepted_by_input = Counter()
+        self.rejected: Counter = Counter()
+        self.unknown_joints: Counter = Counter()
+        self._last_stamp = {"joint_jet": None, "joint_states": None}
+        self._estimator: CausalPolyEstimator | None = None
+        self._selection = None  # (indices, names) of the published links
+        if model is not None:
+            self.set_model(model, source)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def model(self) -> KinematicModel | None:
+        return None if self._state is None else self._state.model
+
+    @property
+    def model_source(self) -> str:
+        return "none" if self._state is None else self._state.source
+
+    @property
+    def estimator_resets(self) -> int:
+        return 0 if self._estimator is None else self._estimator.resets
+
+    @staticmethod
+    def validate_config(config: HandlerConfig, model: KinematicModel | None) -> None:
+        """Raise ``ValueError`` with a reason if ``config`` is invalid (for ``model``, if given)."""
+        if not 1 <= int(config.order) <= MAX_ORDER:
+            raise ValueError(f"order must be between 1 and {MAX_ORDER}, got {config.order}")
+        jl = float(config.jerk_limit)
+        if math.isnan(jl) or jl < 0:
+            raise ValueError(f"jerk_limit must be >= 0 (0 or inf: no limit), got {jl}")
+        for link, v in config.jerk_limits.items():
+            v = float(v)
+            if math.isnan(v) or v < 0:
+                raise ValueError(f"jerk_limits.{link} must be >= 0 (0: use jerk_limit; inf: none), got {v}")
+        if len(set(config.links)) != len(config.links):
+            raise ValueError(f"links has duplicates: {list(config.links)}")
+        if any(not isinstance(x, str) or not x for x in config.links):
+            raise ValueError("links entries must be non-empty link names")
+        degree = config.estimator_degree or config.order
+        if config.estimator_degree < 0:
+            raise ValueError(f"estimator.degree must be >= 0 (0: same as order), got {config.estimator_degree}")
+        if config.estimator_window < degree + 1:
+            raise ValueError(f"estimator.window ({config.estimator_window}) must be >= degree + 1 ({degree + 1})")
+        if not config.estimator_timeout > 0:
+            raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
+        if not config.capsule_radius > 0:
+            raise ValueError(f"capsule radius must be > 0, got {config.capsule_radius}")
+        if model is not None:
+            known = set(model.link_names)
+            unknown = [x for x in config.links if x not in known]
+            if unknown:
+                raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+            unknown = [x for x in config.jerk_limits if x not in known]
+            if unknown:
+                raise ValueError(f"jerk_limits for links {unknown} not in the robot model")
+
+    def set_config(self, config: HandlerConfig) -> None:
+        """Apply new settings (``ValueError`` if invalid; then nothing changes)."""
+        self.validate_config(config, self.model)
+        old = self.config
+        self.config = config
+        self._selection = None
+        estimator_keys = ("order", "estimator_window", "estimator_degree", "estimator_timeout",
+                          "estimator_use_velocity")
+        if any(getattr(old, k) != getattr(config, k) for k in estimator_keys):
+            self._estimator = None
+        if old.capsule_radius != config.capsule_radius and self._state is not None:
+            self._state = _ModelState(self._state.model, self._state.source, config)
+
+    def set_model(self, model: KinematicModel, source: str = "model") -> None:
+        """Swap the robot model atomically (``ValueError`` if the config does not fit it)."""
+        self.validate_config(self.config, model)
+        state = _ModelState(model, source, self.config)  # may raise: old model kept
+        self._state = state
+        self._selection = None
+        self._estimator = None
+
+    def _links(self):
+        if self._selection is None:
+            st = self._state
+            names = self.config.links or st.model.link_names[1:]
+            idx = np.array([st.link_index[n] for n in names], dtype=np.intp)
+            self._selection = (idx, tuple(names), self._limits_for(st.model))
+        return self._selection
+
+    def _limits_for(self, model):
+        from .bounds import Limits
+
+        g = float(self.config.jerk_limit)
+        g = math.inf if g <= 0 else g
+        per = {k: float(v) for k, v in self.config.jerk_limits.items() if float(v) > 0}
+        return Limits(jerk=g, link_jerk=per)
+
+    # ------------------------------------------------------------------ inputs
+    def _reject(self, reason: str, detail: str) -> Rejection:
+        self.rejected[reason] += 1
+        return Rejection(reason, detail)
+
+    def _stamp(self, msg):
+        try:
+            st = msg.header.stamp
+            sec, nsec = int(st.sec), int(st.nanosec)
+        except (AttributeError, TypeError, ValueError):
+            return None
+        if not 0 <= nsec < 1_000_000_000:
+            return None
+        return sec, nsec
+
+    def _match(self, names):
+        """Column of every model joint in the message, or a Rejection (cached per name tuple)."""
+        st = self._state
+        key = tuple(names)
+        hit = st.match_cache.get(key)
+        if hit is not None:
+            return hit
+        if len(set(key)) != len(key):
+            seen, dup = set(), []
+            for n in key:
+                if n in seen and n not in dup:
+                    dup.append(n)
+                seen.add(n)
+            res = ("duplicate_joint", f"duplicated joint names {dup[:5]}")
+        else:
+            pos = {n: i for i, n in enumerate(key)}
+            missing = [n for n in st.model.joint_names if n not in pos]
+            if missing:
+                res = ("missing_joint", f"model joints {missing[:5]} missing from the message "
+                                        f"(it names {list(key)[:8]})")
+            else:
+                cols = np.array([pos[n] for n in st.model.joint_names], dtype=np.intp)
+                unknown = tuple(n for n in key if n not in st.joint_index)
+                res = (cols, unknown)
+        if len(st.match_cache) > 256:
+            st.match_cache.clear()
+        st.match_cache[key] = res
+        return res
+
+    def _common(self, msg, stream: str):
+        """Shared checks: names, stamp. Returns (cols, stamp, n_names) or a Rejection."""
+        if self._state is None:
+            return self._reject("no_model", REASONS["no_model"])
+        try:
+            names = list(msg.name)
+        except TypeError:
+            return self._reject("empty", "name is not a list")
+        if not names:
+            return self._reject("empty", "message has no joint names")
+        if len(names) > MAX_JOINT_NAMES:
+            return self._reject("too_many_joints", f"{len(names)} names (max {MAX_JOINT_NAMES})")
+        stamp = self._stamp(msg)
+        if stamp is None:
+            return self._reject("bad_stamp", "header.stamp is not a valid time")
+        m = self._match(names)
+        if isinstance(m[0], str):
+            return self._reject(m[0], m[1])
+        cols, unknown = m
+        for n in unknown:
+            self.unknown_joints[n] += 1
+        return cols, stamp, len(names)
+
+    def _check_stamp(self, stream: str, stamp, strict: bool):
+        last = self._last_stamp[stream]
+        if last is not None and (stamp < last or (strict and stamp == last)):
+            word = "does not increase" if stamp == last else "goes backwards"
+            return self._reject("stamp_backwards", f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
+                                                   f"(last accepted {last[0]}.{last[1]:09d})")
+        return None
+
+    def handle_joint_jet(self, msg) -> Output | Rejection:
+        """One ``hyperkin_msgs/JointJet`` (exact derivatives)."""
+        c = self._common(msg, "joint_jet")
+        if isinstance(c, Rejection):
+            return c
+        cols, stamp, k = c
+        n = self.config.order
+        try:
+            pos = _as_float_array(msg.position)
+            rows = [_as_float_array(msg.velocity), _as_float_array(msg.acceleration),
+                    _as_float_array(msg.jerk)]
+            higher = _as_float_array(msg.higher)
+        except AttributeError as exc:
+            return self._reject("length_mismatch", f"not a JointJet: {exc}")
+        if pos.size != k:
+            return self._reject("length_mismatch", f"position has {pos.size} entries for {k} names")
+        given = 0
+        for name, r in zip(("velocity", "acceleration", "jerk"), rows):
+            if r.size == 0:
+                break
+            if r.size != k:
+                return self._reject("length_mismatch", f"{name} has {r.size} entries for {k} names")
+            given += 1
+        if any(r.size for r in rows[given:]) or (higher.size and given < 3):
+            return self._reject("length_mismatch", "derivative arrays must be filled in order "
+                                "(velocity, acceleration, jerk, higher) without gaps")
+        if higher.size % k:
+            return self._reject("length_mismatch", f"higher has {higher.size} entries, not a multiple "
+                                                   f"of {k} names")
+        given += higher.size // k
+        if given < n:
+            return self._reject("missing_derivatives", f"JointJet has derivatives up to order {given}, "
+                                                       f"order is {n}")
+        jet = np.empty((n, k))
+        for j in range(min(n, 3)):
+            jet[j] = rows[j]
+        if n > 3:
+            jet[3:] = higher[:(n - 3) * k].reshape(n - 3, k)
+        if not (np.isfinite(pos).all() and np.isfinite(jet).all()):
+            return self._reject("non_finite", "position or derivatives contain NaN/inf")
+        bad = self._check_stamp("joint_jet", stamp, strict=False)
+        if bad is not None:
+            return bad
+        out = self._compute(pos[cols], jet[:, cols], stamp, estimated=False)
+        if isinstance(out, Output):
+            self._last_stamp["joint_jet"] = stamp
+            self.accepted_by_input["joint_jet"] += 1
+        return out
+
+    def handle_joint_state(self, msg) -> Output | Rejection:
+        """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set)."""
+        c = self._common(msg, "joint_states")
+        if isinstance(c, Rejection):
+            return c
+        cols, stamp, k = c
+        try:
+            pos = _as_float_array(msg.position)
+            vel = _as_float_array(msg.velocity)
+        except AttributeError as exc:
+            return self._reject("length_mismatch", f"not a JointState: {exc}")
+        if pos.size != k:
+            return self._reject("length_mismatch", f"position has {pos.size} entries for {k} names")
+        if vel.size not in (0, k):
+            return self._reject("length_mismatch", f"velocity has {vel.size} entries for {k} names")
+        q = pos[cols]
+        dq = vel[cols] if vel.size else None
+        if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
+            return self._reject("non_finite", "position or velocity contains NaN/inf")
+        bad = self._check_stamp("joint_states", stamp, strict=True)
+        if bad is not None:
+            return bad
+        cfg = self.config
+        if self._estimator is None:
+            self._estimator = CausalPolyEstimator(
+                self._state.model.dof, cfg.order, window=cfg.estimator_window,
+                degree=cfg.estimator_degree or None, timeout=cfg.estimator_timeout,
+                use_velocity=cfg.estimator_use_velocity)
+        est = self._estimator
+        derivs = est.update(stamp[0] * 1_000_000_000 + stamp[1], q, dq)
+        self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
+        if derivs is None:
+            return self._reject("estimator_warmup", f"{est.count} of the samples needed in the "
+                                                    f"estimator window")
+        if not np.isfinite(derivs).all():
+            est.reset()
+            return self._reject("non_finite_output", "estimated derivatives overflowed")
+        out = self._compute(q, derivs, stamp, estimated=True)
+        if isinstance(out, Output):
+            self.accepted_by_input["joint_states"] += 1
+        return out
+
+    # ------------------------------------------------------------------ compute
+    def _compute(self, q, derivs, stamp, estimated: bool):
+        st = self._state
+        model = st.model
+        idx, names, limits = self._links()
+        n = derivs.shape[0]
+        from . import bounds
+
+        try:
+            with np.errstate(all="ignore"):
+                f = model.motion_fields(q, derivs)
+                orders = tuple(range(1, min(n, 3) + 1))
+                b = bounds.field_bounds(model, f, orders=orders, geometry=st.geometry)
+                if n >= 3:
+                    chk = bounds.check_limits(b, limits)
+                phi, a = f.phi[idx], f.a[idx]
+                t = f.pose[idx, :3, 3]
+                origin = np.einsum("ljab,lb->lja", phi, t) + a
+                w = f.angular_velocity()[idx]
+                dw = f.angular_acceleration()[idx] if n >= 2 else None
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            return self._reject("compute_error", str(exc)[:300])
+        norm = b.max_norm[idx]
+        zeros = np.zeros(len(idx))
+        if n >= 3:
+            jerk_col = b.orders.index(3)
+            max_jerk, point = norm[:, jerk_col], b.argmax[idx, jerk_col]
+            lim = chk.limit.get(3)
+            lim = zeros if lim is None else lim[idx]
+            margin = chk.margin[idx]
+            exceeded = chk.exceeded[idx]
+        else:  # no jerk field: nothing to bound or check
+            max_jerk, point = zeros, f.pose[idx, :3, 3]
+            lim = zeros
+            margin = np.full(len(idx), math.inf)
+            exceeded = np.zeros(len(idx), dtype=bool)
+        lim = np.where(np.isfinite(lim), lim, 0.0)
+        max_speed = norm[:, 0]
+        max_acc = norm[:, 1] if n >= 2 else zeros
+        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc)
+        if not all(np.isfinite(x).all() for x in arrays) or (dw is not None and not np.isfinite(dw).all()):
+            return self._reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
+        self.accepted += 1
+        return Output(stamp[0], stamp[1], model.root, n, estimated, names, phi, a, origin, t, w, dw,
+                      max_jerk, point, lim, exceeded, margin, max_speed, max_acc, bool(exceeded.any()),
+                      q, derivs)
+
+
+# ====================================================================== rclpy plumbing
+try:  # the handler above works without ROS; the node needs rclpy
+    import rclpy
+    from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                    ParameterType, SetParametersResult)
+    from rclpy.node import Node
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+except ImportError:  # pragma: no cover
+    rclpy = None
+    Node = object
+
+_RELIABILITY = {"reliable": "RELIABLE", "best_effort": "BEST_EFFORT"}
+RUNTIME_PARAMS = ("jerk_limit", "links", "publish_markers", "marker_time_scale", "warn_throttle",
+                  "robot_description", "urdf_path")
+
+
+def _qos(reliability: str, depth: int):
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=getattr(ReliabilityPolicy, _RELIABILITY[reliability]))
+
+
+class HyperkinNode(Node):
+    """The ``hyperkin`` node (see the module docstring and config/hyperkin.yaml)."""
+
+    def __init__(self, node_name: str = "hyperkin", **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        p = self._p
+        self._warn_last: dict[str, float] = {}
+        self._proc_times = deque(maxlen=20_000)
+        self._inputs_in_period = 0
+        self._period_start = time.monotonic()
+        self._published = 0
+        self._models_refused = 0
+        self._last_over: list[str] = []
+        cfg = HandlerConfig(
+            order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
+            estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
+            estimator_timeout=p("estimator.timeout"), estimator_use_velocity=p("estimator.use_velocity"),
+            capsule_radius=p("bounds.capsule_radius"))
+        self.handler = InputHandler(None, cfg)  # validates cfg (ValueError → refuse to start)
+        self._builder = None
+        # robot model: robot_description > urdf_path > robot_description_topic > bundled iiwa
+        desc, path, topic = p("robot_description"), p("urdf_path"), p("robot_description_topic")
+        if desc.strip():
+            self._load_model(desc, "robot_description parameter")
+        elif path.strip():
+            self._load_model(path, f"urdf_path {path}")
+        elif not topic.strip():
+            from .resources import bundled_urdf
+
+            self._load_model(str(bundled_urdf()), "bundled iiwa7")
+        in_qos = _qos(p("qos.input_reliability"), p("qos.input_depth"))
+        out_qos = _qos(p("qos.output_reliability"), p("qos.output_depth"))
+        from diagnostic_msgs.msg import DiagnosticArray
+        from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+        from visualization_msgs.msg import MarkerArray
+
+        self.pub_fields = self.create_publisher(MotionFieldArray, "~/motion_fields", out_qos)
+        self.pub_bounds = self.create_publisher(JerkBoundArray, "~/jerk_bounds", out_qos)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/markers", out_qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.subs = []
+        if p("joint_jet_topic"):
+            self.subs.append(self.create_subscription(JointJet, p("joint_jet_topic"),
+                                                      self._on_joint_jet, in_qos))
+        if p("joint_states_topic"):
+            self.subs.append(self.create_subscription(JointState, p("joint_states_topic"),
+                                                      self._on_joint_state, in_qos))
+        if topic.strip() and not desc.strip() and not path.strip():
+            latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.subs.append(self.create_subscription(String, topic, self._on_robot_description, latched))
+            self.get_logger().info(f"waiting for the robot model on {topic}")
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(p("diagnostics_period"), self._publish_diagnostics)
+
+    # ------------------------------------------------------------------ parameters
+    def _p(self, name):
+        return self.get_parameter(name).value
+
+    def _declare_parameters(self):
+        def d(name, default, desc, ptype, read_only=False, **extra):
+            self.declare_parameter(name, default, ParameterDescriptor(
+                name=name, type=ptype, description=desc, read_only=read_only, **extra))
+
+        S, I, D, B, SA = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
+                          ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL,
+                          ParameterType.PARAMETER_STRING_ARRAY)
+        d("robot_description", "", "URDF XML string (highest precedence); changing it at run time "
+          "swaps the model (a URDF that does not parse is refused)", S)
+        d("urdf_path", "", "path of a URDF file (used when robot_description is empty)", S)
+        d("robot_description_topic", "", "std_msgs/String topic (transient local) with the URDF, e.g. "
+          "/robot_description; used when robot_description and urdf_path are empty; later "
+          "messages replace the model between samples", S, read_only=True)
+        d("order", 3, "derivative order n of the fields (1 velocity, 2 +acceleration, 3 +jerk, ...)", I,
+          read_only=True, integer_range=[IntegerRange(from_value=1, to_value=MAX_ORDER, step=1)])
+        d("joint_jet_topic", "/joint_jet", "hyperkin_msgs/JointJet input ('' disables)", S, read_only=True)
+        d("joint_states_topic", "/joint_states", "sensor_msgs/JointState input, derivatives estimated "
+          "('' disables)", S, read_only=True)
+        self._declare_links()
+        d("jerk_limit", 0.0, "global jerk limit of every link, m/s^3 (0 or inf: no limit)", D)
+        d("publish_markers", True, "publish ~/markers (visualization_msgs/MarkerArray arrows)", B)
+        d("marker_time_scale", 0.1, "marker arrow length = |d^j o/dt^j| * scale^j (s)", D)
+        d("qos.input_reliability", "reliable", "inputs: reliable | best_effort", S, read_only=True)
+        d("qos.input_depth", 100, "inputs: keep-last depth", I, read_only=True)
+        d("qos.output_reliability", "reliable", "outputs: reliable | best_effort", S, read_only=True)
+        d("qos.output_depth", 10, "outputs: keep-last depth", I, read_only=True)
+        d("estimator.window", 15, "JointState estimator: samples in the causal polynomial fit", I,
+          read_only=True)
+        d("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)", I,
+          read_only=True)
+        d("estimator.timeout", 0.1, "JointState estimator: a gap longer than this (s) restarts the window",
+          D, read_only=True)
+        d("estimator.use_velocity", True, "JointState estimator: fit the message velocities too", B,
+          read_only=True)
+        d("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry", D,
+          read_only=True)
+        d("diagnostics_period", 1.0, "period of /diagnostics (s)", D, read_only=True)
+        d("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", D)
+        d("executor", "events", "events (rclpy.experimental.EventsExecutor) | single "
+          "(SingleThreadedExecutor); read by main()", S, read_only=True)
+        for k in ("qos.input_reliability", "qos.output_reliability"):
+            if self._p(k) not in _RELIABILITY:
+                raise ValueError(f"{k} must be one of {sorted(_RELIABILITY)}, got {self._p(k)!r}")
+        for k in ("qos.input_depth", "qos.output_depth"):
+            if self._p(k) < 1:
+                raise ValueError(f"{k} must be >= 1, got {self._p(k)}")
+
+    def _declare_links(self):
+        """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
+        from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+        from rclpy.parameter import Parameter
+
+        desc = ParameterDescriptor(name="links", type=ParameterType.PARAMETER_STRING_ARRAY,
+                                   description="links to publish (empty: every URDF link except the root)")
+        override = self._parameter_overrides.get("links")
+        if override is not None and override.type_ != Parameter.Type.STRING_ARRAY and not override.value:
+            del self._parameter_overrides["links"]  # e.g. `links: []` in YAML: an empty list of any type
+        try:
+            self.declare_parameter("links", Parameter.Type.STRING_ARRAY, desc)
+        except InvalidParameterTypeException as exc:
+            raise ValueError(f"parameter links must be a list of link names: {exc}") from None
+        try:
+            self.get_parameter("links").value
+        except ParameterUninitializedException:
+            self.set_parameters([Parameter("links", Parameter.Type.STRING_ARRAY, [])])
+
+    def _declare_link_limits(self, model):
+        from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+
+        for link in model.link_names:
+            name = f"jerk_limits.{link}"
+            if not self.has_parameter(name):
+                self.declare_parameter(name, 0.0, ParameterDescriptor(
+                    name=name, type=ParameterType.PARAMETER_DOUBLE,
+                    description=f"jerk limit of link {link}, m/s^3 (0: use jerk_limit; inf: no limit)"))
+
+    def _link_limits(self, model, overrides=None):
+        out = {}
+        for link in model.link_names:
+            name = f"jerk_limits.{link}"
+            v = overrides[name] if overrides and name in overrides else self._p(name)
+            if float(v) != 0.0:
+                out[link] = float(v)
+        return out
+
+    def _load_model(self, source: str, label: str) -> None:
+        """Load a URDF (path or XML) and swap it in; ValueError if refused (old model kept)."""
+        model = KinematicModel.from_urdf(source)
+        if model.dof == 0:
+            raise ValueError("the URDF has no movable joints")
+        self._declare_link_limits(model)
+        cfg = replace(self.handler.config, jerk_limits=self._link_limits(model))
+        self.handler.validate_config(cfg, model)
+        self.handler.config = cfg
+        self.handler.set_model(model, label)
+        self._builder = None
+        self.get_logger().info(f"robot model from {label}: {len(model.link_names)} links, "
+                               f"{model.dof} joints, root {model.root!r}")
+
+    def _on_robot_description(self, msg):
+        try:
+            self._load_model(msg.data, f"topic {self._p('robot_description_topic')}")
+        except Exception as exc:  # never let a published string take the node down
+            self._models_refused += 1
+            self.get_logger().error(f"robot_description refused, keeping the previous model: {exc}")
+
+    def _on_set_parameters(self, params):
+        changes = {p.name: p.value for p in params}
+        cfg = self.handler.config
+        try:
+            for name, v in changes.items():
+                if name in ("jerk_limit",) or name.startswith("jerk_limits."):
+                    if v is None or math.isnan(float(v)) or float(v) < 0:
+                        raise ValueError(f"{name} must be >= 0, got {v}")
+                if name == "marker_time_scale" and not float(v) > 0:
+                    raise ValueError(f"marker_time_scale must be > 0, got {v}")
+                if name == "warn_throttle" and not float(v) >= 0:
+                    raise ValueError(f"warn_throttle must be >= 0, got {v}")
+            if "jerk_limit" in changes:
+                cfg = replace(cfg, jerk_limit=float(changes["jerk_limit"]))
+            if "links" in changes:
+                cfg = replace(cfg, links=tuple(changes["links"] or ()))
+            if any(n.startswith("jerk_limits.") for n in changes) and self.handler.model is not None:
+                cfg = replace(cfg, jerk_limits=self._link_limits(self.handler.model, changes))
+            if "robot_description" in changes or "urdf_path" in changes:
+                desc = changes.get("robot_description", self._p("robot_description"))
+                path = changes.get("urdf_path", self._p("urdf_path"))
+                src, label = (desc, "robot_description parameter") if desc.strip() else (path, f"urdf_path {path}")
+                if src.strip():
+                    model = KinematicModel.from_urdf(src)
+                    if model.dof == 0:
+                        raise ValueError("the URDF has no movable joints")
+                    probe = replace(cfg, jerk_limits={})
+                    self.handler.validate_config(probe, model)
+                    InputHandler(model, probe)  # builds geometry: refuse before swapping
+                    self._declare_link_limits(model)
+                    self.handler.set_model(model, label)
+                    self.handler.config = replace(cfg, jerk_limits=self._link_limits(model))
+                    self._builder = None
+                    return SetParametersResult(successful=True)
+            if cfg is not self.handler.config:
+                self.handler.set_config(cfg)
+                self._builder = None
+        except Exception as exc:
+            return SetParametersResult(successful=False, reason=str(exc)[:500])
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ callbacks
+    def _warn(self, rej: Rejection):
+        now = time.monotonic()
+        last = self._warn_last.get(rej.reason, -math.inf)
+        if now - last >= self._p("warn_throttle"):
+            self._warn_last[rej.reason] = now
+            total = self.handler.rejected[rej.reason]
+            log = self.get_logger().info if rej.reason == "estimator_warmup" else self.get_logger().warn
+            log(f"rejected sample ({rej.reason}, {total} so far): {rej.detail}")
+
+    def _on_joint_jet(self, msg):
+        self._process(self.handler.handle_joint_jet, msg)
+
+    def _on_joint_state(self, msg):
+        self._process(self.handler.handle_joint_state, msg)
+
+    def _process(self, fn, msg):
+        t0 = time.perf_counter()
+        self._inputs_in_period += 1
+        try:
+            out = fn(msg)
+        except Exception as exc:  # defensive: a handler bug must not kill the node
+            out = self.handler._reject("compute_error", f"{type(exc).__name__}: {exc}")
+        if isinstance(out, Rejection):
+            self._warn(out)
+            return
+        from .messages import OutputBuilder
+
+        b = self._builder
+        if b is None or not b.matches(out.link_names, out.frame_id):
+            b = self._builder = OutputBuilder(out.link_names, out.frame_id)
+        fm, bm = b.fill(out)
+        self.pub_fields.publish(fm)
+        self.pub_bounds.publish(bm)
+        if self._p_markers():
+            self.pub_markers.publish(b.markers(out, self._p("marker_time_scale")))
+        self._published += 1
+        if out.any_exceeded:
+            self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]
+        self._proc_times.append(time.perf_counter() - t0)
+
+    def _p_markers(self):
+        return self.get_parameter("publish_markers").value
+
+    def _publish_diagnostics(self):
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        from .messages import diagnostic_array
+
+        now = time.monotonic()
+        dt = max(now - self._period_start, 1e-9)
+        rate = self._inputs_in_period / dt
+        self._inputs_in_period, self._period_start = 0, now
+        times = np.array(self._proc_times) * 1e3
+        self._proc_times.clear()
+        p50, p99 = (np.percentile(times, [50, 99]) if times.size else (0.0, 0.0))
+        h = self.handler
+        over, self._last_over = self._last_over, []
+        values = {"input_rate_hz": f"{rate:.1f}", "processing_p50_ms": f"{p50:.3f}",
+                  "processing_p99_ms": f"{p99:.3f}", "accepted": h.accepted, "published": self._published,
+                  "rejected": sum(h.rejected.values())}
+        for reason in REASONS:
+            values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
+        values["links_over_limit"] = ",".join(over)
+        values["unknown_joints"] = ",".join(f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20])
+        values["model"] = h.model_source
+        values["models_refused"] = self._models_refused
+        values["order"] = h.config.order
+        values["estimator_resets"] = h.estimator_resets
+        bad = sum(v for k, v in h.rejected.items() if k != "estimator_warmup")
+        if h.model is None:
+            level, message = DiagnosticStatus.WARN, "no robot model yet"
+        elif over:
+            level, message = DiagnosticStatus.WARN, f"links over their jerk limit: {', '.join(over)}"
+        else:
+            level, message = DiagnosticStatus.OK, f"ok ({bad} samples rejected in total)"
+        self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), "hyperkin: motion fields",
+                                               h.model_source, int.from_bytes(level, "little")
+                                               if isinstance(level, bytes) else int(level),
+                                               message, values))
+
+
+# ====================================================================== main
+def make_executor(kind: str, context=None):
+    """``events`` → rclpy.experimental.EventsExecutor, ``single`` → SingleThreadedExecutor."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"executor must be 'events' or 'single', got {kind!r}")
+
+
+def spin_until(executor, stop: threading.Event, timeout: float = 0.1) -> None:
+    """``spin_once`` loop (EventsExecutor's ``spin()`` runs no callbacks in these wheels)."""
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=timeout)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=_no_signals())
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # our own handler: the EventsExecutor ignores SIGINT/SIGTERM
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = None
+    code = 0
+    try:
+        try:
+            node = HyperkinNode()
+        except Exception as exc:
+            print(f"hyperkin_node: refusing to start: {exc}", file=sys.stderr)
+            return 1
+        executor = make_executor(node.get_parameter("executor").value)
+        executor.add_node(node)
+        node.get_logger().info(f"ready: order {node.handler.config.order}, model {node.handler.model_source}, "
+                               f"executor {node.get_parameter('executor').value}")
+        spin_until(executor, stop)
+        executor.shutdown(timeout_sec=0.5) if hasattr(executor, "shutdown") else None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+    return code
+
+
+def _no_signals():
+    from rclpy.signals import SignalHandlerOptions
+
+    return SignalHandlerOptions.NO
+
+
+if __name__ == "__main__":
+    sys.exit(main())
