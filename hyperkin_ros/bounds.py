@@ -48,7 +48,7 @@ from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSH
 __all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "field_bounds", "prepare_geometry",
            "check_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
 
-_CHUNK_ELEMENTS = 1 << 21  # floats per batch chunk of the (B, L, 3m, K) value array (16 MiB)
+_CHUNK_ELEMENTS = 1 << 19  # floats per batch chunk of the (B, L, 3m, K) value array (4 MiB, cache-friendly)
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +65,7 @@ class LinkGeometry:
     has_geometry: np.ndarray  # (L,) bool
     no_geometry: tuple[str, ...]
     count: np.ndarray  # (L,) real vertex count per link
+    mask: np.ndarray | None  # (L, 1) 1.0 / 0.0 for links with / without geometry; None if all have
 
     @property
     def link_names(self) -> tuple[str, ...]:
@@ -172,9 +173,11 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
         vh[i, :3, :len(v)] = v.T
         vh[i, :3, len(v):] = v[0][:, None]
     has = count > 0
-    for arr in (vh, has, count):
+    mask = has[:, None].astype(float)
+    for arr in (vh, has, count, mask):
         arr.setflags(write=False)
-    geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count)
+    geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count,
+                        None if has.all() else mask)
     per_model[key] = geom
     return geom
 
@@ -196,18 +199,39 @@ def _normalise_orders(orders, n: int) -> tuple[int, ...]:
     return out
 
 
+_INDEX_CACHE: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _gather_index(rows: int, m: int):
+    """Cached flat indices for the gathers, and the (m, 3m) block-sum matrix."""
+    key = (rows, m)
+    hit = _INDEX_CACHE.get(key)
+    if hit is None:
+        if len(_INDEX_CACHE) > 64:
+            _INDEX_CACHE.clear()
+        hit = (np.arange(rows * m), np.repeat(np.arange(rows), m), np.kron(np.eye(m), np.ones((1, 3))))
+        _INDEX_CACHE[key] = hit
+    return hit
+
+
 def _bounds_block(phi, a, pose, vh, mask):
-    """Core evaluation for a block: phi (B, L, m, 3, 3), a (B, L, m, 3), pose (B, L, 4, 4)."""
+    """Core evaluation for a block: phi (B, L, m, 3, 3), a (B, L, m, 3), pose (B, L, 4, 4).
+
+    One matmul places every vertex in the world (W = g V), one evaluates all
+    orders on all vertices ([Φ_j | a_j] W), one sums the squared components
+    (a 0/1 block matrix), then argmax and two gathers.
+    """
     b, nl, m = a.shape[:3]
-    w = pose @ vh  # (B, L, 4, K) world vertices
+    k = vh.shape[-1]
+    flat, rows, blocksum = _gather_index(b * nl, m)
+    w = pose @ vh  # (B, L, 4, K) world vertices (homogeneous)
     f = np.concatenate([phi, a[..., None]], axis=-1).reshape(b, nl, 3 * m, 4)
-    val = f @ w  # (B, L, 3m, K)
+    val = f @ w  # (B, L, 3m, K): field values at the vertices
     val *= val
-    sq = val.reshape(b, nl, m, 3, -1).sum(axis=-2)  # (B, L, m, K)
-    idx = sq.argmax(axis=-1)  # (B, L, m)
-    best = np.take_along_axis(sq, idx[..., None], axis=-1)[..., 0]
-    norm = np.sqrt(best)
-    point = np.take_along_axis(w[:, :, None, :3, :], idx[..., None, None], axis=-1)[..., 0]
+    sq = (blocksum @ val).reshape(-1, k)  # (B*L*m, K) squared norms
+    idx = sq.argmax(axis=-1)
+    norm = np.sqrt(sq[flat, idx]).reshape(b, nl, m)
+    point = w.reshape(b * nl, 4, k)[rows, :3, idx].reshape(b, nl, m, 3)
     if mask is not None:
         norm *= mask
     return norm, point
@@ -243,7 +267,7 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
         else:
             phi, a = phi[:, :, sel], a[:, :, sel]
     vh = geometry.vertices_h
-    mask = None if not geometry.no_geometry else geometry.has_geometry[:, None].astype(float)
+    mask = geometry.mask
     batch, nl, m = a.shape[:3]
     per_sample = nl * 3 * m * vh.shape[-1]
     step = max(1, _CHUNK_ELEMENTS // max(per_sample, 1))
