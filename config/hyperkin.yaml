@@ -1,0 +1,52 @@
+# Parameters of the hyperkin node (hyperkin_ros/node.py), with their defaults.
+#   hyperkin_node --ros-args --params-file config/hyperkin.yaml
+#   ros2 run hyperkin_ros hyperkin_node --ros-args --params-file $(ros2 pkg prefix hyperkin_ros)/share/hyperkin_ros/config/hyperkin.yaml
+# "run time" = can be changed with `ros2 param set` / set_parameters while running
+# (invalid values are refused with a reason); the others are read at start-up.
+hyperkin:
+  ros__parameters:
+    # --- robot model, in this order of precedence (run time: robot_description, urdf_path)
+    robot_description: ""          # URDF XML string (as robot_state_publisher takes it)
+    urdf_path: ""                  # URDF file path
+    robot_description_topic: ""    # e.g. /robot_description (std_msgs/String, transient local)
+    #                                empty everything: the bundled iiwa 7 (config/urdf/iiwa7.urdf)
+    # --- fields
+    order: 3                       # derivative order n >= 1 (1 velocity, 2 +acceleration, 3 +jerk, ...)
+    links: []                      # run time; links to publish; [] = every URDF link except the root
+    # --- inputs (remapping with --ros-args -r also works)
+    joint_jet_topic: /joint_jet          # hyperkin_msgs/JointJet; "" disables
+    joint_states_topic: /joint_states    # sensor_msgs/JointState (derivatives estimated); "" disables
+    # --- jerk limits [m/s^3], run time
+    jerk_limit: 0.0                # global limit for every link; 0 or .inf = no limit
+    jerk_limits:                   # per link; 0 = use jerk_limit, .inf = no limit for this link
+      iiwa_link_0: 0.0             # (declared for every link of the loaded model; entries for
+      iiwa_link_1: 0.0             #  links of another robot are simply unused)
+      iiwa_link_2: 0.0
+      iiwa_link_3: 0.0
+      iiwa_link_4: 0.0
+      iiwa_link_5: 0.0
+      iiwa_link_6: 0.0
+      iiwa_link_7: 0.0
+      iiwa_link_ee: 0.0
+    # --- RViz markers (run time)
+    publish_markers: true          # ~/markers: arrows of velocity/acceleration/jerk at each link origin
+    marker_time_scale: 0.1         # arrow length = |d^j o/dt^j| * scale^j  [s]
+    # --- QoS (keep-last)
+    qos:
+      input_reliability: reliable  # reliable | best_effort
+      input_depth: 100
+      output_reliability: reliable
+      output_depth: 10
+    # --- JointState derivative estimator (causal local polynomial fit on the real stamps)
+    estimator:
+      window: 15                   # samples in the fit (>= degree + 1)
+      degree: 0                    # polynomial degree; 0 = same as order (exact for degree <= it)
+      timeout: 0.1                 # [s] a longer gap between stamps restarts the window
+      use_velocity: true           # fit JointState.velocity too (and publish it as the 1st derivative)
+    # --- jerk bounds
+    bounds:
+      capsule_radius: 0.05         # [m] fallback capsule of links without collision/visual geometry
+    # --- misc
+    diagnostics_period: 1.0        # [s] /diagnostics period
+    warn_throttle: 1.0             # [s] min time between two warnings of the same rejection reason (run time)
+    executor: events               # events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor)
