@@ -24,7 +24,7 @@ exp(J_s^ Δq̂_s)) through a scan over the tree.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import factorial
+from math import factorial, isfinite
 from typing import Sequence
 
 import numpy as np
@@ -40,9 +40,63 @@ _JOINT_KIND = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "pr
 MAX_ORDER = 32
 """Highest derivative order accepted (coefficients are scaled by j!; 32! is still finite)."""
 
-# Single samples use the log-depth scan (fewer numpy calls); large batches walk
-# the tree depth by depth (fewer flops).  Both give identical results.
-_JUMP_SCAN_MAX_BATCH = 16
+# Few samples: _evaluate_small (log-depth scan, fewest numpy calls); more: _evaluate_wide
+# (batch-last, depth by depth, fewest flops), in chunks that stay in cache.  Same results.
+_SMALL_BATCH_MAX = 16
+_WIDE_CHUNK = 1024
+
+
+def _as_index(idx: np.ndarray):
+    """A contiguous increasing index array as a slice (a view instead of a gather copy)."""
+    idx = np.asarray(idx, dtype=np.intp)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
+def _affine_mul_linear(p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Top rows of P·R for 4×4 matrices given by their top 3×4 rows, P's bottom row zero.
+
+    Batch-last layout: p, r of shape (k, 3, 4, B); 36 multiply-adds per sample, each one
+    numpy call over k·B contiguous values.
+    """
+    out = p[:, :, 0, None] * r[:, None, 0]
+    out += p[:, :, 1, None] * r[:, None, 1]
+    out += p[:, :, 2, None] * r[:, None, 2]
+    return out
+
+
+def _affine_mul(p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Top rows of P·R for rigid transforms (bottom rows [0 0 0 1]), batch-last (k, 3, 4, B)."""
+    out = _affine_mul_linear(p, r)
+    out[:, :, 3] += p[:, :, 3]
+    return out
+
+
+def _cross_first(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b on axis 1 of (k, 3, B) arrays."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _multidual_mul(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """Truncated Cauchy product (eq. 12) of multidual 4×4 matrices with zeroth coefficient I.
+
+    a, b: coefficients 1..n, top 3×4 rows, batch-last (k, n, 3, 4, B) (bottom rows of the
+    coefficients j ≥ 1 are zero).  C_k = A_k + B_k + Σ_{i=1}^{k−1} A_i B_{k−i}: n(n−1)/2 block
+    products, O(n²).
+    """
+    out = a + b
+    for i in range(1, n):
+        ai = a[:, i - 1]  # A_i, multiplies B_1..B_{n−i} into C_{i+1}..C_n
+        bj = b[:, :n - i]
+        out[:, i:] += ai[:, None, :, 0, None] * bj[:, :, None, 0]
+        out[:, i:] += ai[:, None, :, 1, None] * bj[:, :, None, 1]
+        out[:, i:] += ai[:, None, :, 2, None] * bj[:, :, None, 2]
+    return out
 
 
 def _skew(w: np.ndarray) -> np.ndarray:
@@ -199,17 +253,51 @@ class KinematicModel:
             raise ValueError("links must be in topological order, root first")
         # Local factor A(θ) = M (I + α K̂ + β K̂²): α, β = sin θ, 1 − cos θ (revolute) or θ, 0.
         k_hat = _twist_matrix(self.twist[:, :3], self.twist[:, 3:])
+        mk, mk2 = self.origin @ k_hat, self.origin @ k_hat @ k_hat
         self._m = self.origin
-        self._mk = self._frozen(self.origin @ k_hat)
-        self._mk2 = self._frozen(self.origin @ k_hat @ k_hat)
         self._revolute = self.kind == REVOLUTE
-        self._prismatic = (self.kind == PRISMATIC).astype(float)  # 0/1 weights
-        self._moving = self._frozen(np.flatnonzero(self.kind != FIXED))
-        self._local_screw = self._frozen(self.twist.reshape(nl, 2, 3).transpose(0, 2, 1).copy())
         self._schedules = {"depth": self._depth_schedule(), "jump": self._jump_schedule()}
-        self._k_hat12 = self._frozen(np.stack([k_hat, k_hat @ k_hat], axis=1))  # (L, 2, 4, 4)
-        self._sin_w = (1.0,)
-        self._toeplitz_cache: dict[int, tuple] = {}
+        # --- precomputed data of the evaluation paths (see _evaluate) ---
+        self._k_hat = self._frozen(k_hat)
+        self._mk12 = self._frozen(np.stack([mk, mk2], axis=1).reshape(nl, 2, 16))
+        self._eye16 = self._frozen(np.eye(4).reshape(16))
+        self._jump_slices = tuple((_as_index(d), _as_index(s)) for d, s in self._schedules["jump"])
+        self._small_cache: dict[int, tuple] = {}
+        sel = np.zeros((nl, dof))
+        moving = np.flatnonzero(self.kind != FIXED)
+        sel[moving, self.q_index[moving]] = self.multiplier[moving]
+        self._sel_t = self._frozen(sel)  # θ_l = Σ_k sel[l, k] q_k (exact: one non-zero per row)
+        # Top 3×4 rows of [M, MK̂, MK̂²] as columns: A_top = basis @ [1, α, β].
+        self._local_basis = self._frozen(np.stack([self.origin[:, :3].reshape(nl, 12), mk[:, :3].reshape(nl, 12),
+                                                   mk2[:, :3].reshape(nl, 12)], axis=-1))
+        # [u; R v] = screw_map @ g_top (flattened row-major 3×4): u = R w (eq. 43–44).
+        screw_map = np.zeros((nl, 6, 12))
+        for r in range(3):
+            screw_map[:, r, 4 * r:4 * r + 3] = self.twist[:, :3]
+            screw_map[:, 3 + r, 4 * r:4 * r + 3] = self.twist[:, 3:]
+        self._screw_map = self._frozen(screw_map)
+        hat_map = np.zeros((12, 6))  # J^ top rows [ũ | u₀] (eq. 45) from (u, u₀)
+        for r, cc, comp, sign in ((0, 1, 2, -1), (0, 2, 1, 1), (1, 0, 2, 1), (1, 2, 0, -1),
+                                  (2, 0, 1, -1), (2, 1, 0, 1)):
+            hat_map[4 * r + cc, comp] = sign
+        for r in range(3):
+            hat_map[4 * r + 3, 3 + r] = 1.0
+        self._hat_map = self._frozen(hat_map)
+        # Depth-by-depth schedules of the wide path.  The root's own factor is the identity
+        # in practice (then its level is skipped: I · A = A exactly), and the root's ĥ is I
+        # (a fixed root), so multidual products with it are skipped too.
+        root_identity = bool(np.array_equal(self.origin[0], np.eye(4)))
+        fixed = self.kind == FIXED
+        fk, mdd = [], []
+        for dst, src in self._schedules["depth"]:
+            if not (root_identity and np.all(src == 0)):
+                fk.append((_as_index(dst), _as_index(src)))
+            keep = src != 0 if fixed[0] else np.ones(len(dst), bool)
+            mov, fix = keep & ~fixed[dst], keep & fixed[dst]
+            if mov.any() or fix.any():
+                mdd.append((_as_index(dst[mov]) if mov.any() else None, _as_index(src[mov]) if mov.any() else None,
+                            _as_index(dst[fix]) if fix.any() else None, _as_index(src[fix]) if fix.any() else None))
+        self._depth_fk, self._depth_md = tuple(fk), tuple(mdd)
 
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
@@ -363,10 +451,11 @@ class KinematicModel:
 
     # ------------------------------------------------------------------ evaluation
     def _check_inputs(self, q, derivatives):
-        dtype = object if (np.asarray(q).dtype == object or np.asarray(derivatives).dtype == object) else float
+        q_in, d_in = np.asarray(q), np.asarray(derivatives)
+        dtype = object if (q_in.dtype == object or d_in.dtype == object) else float
         try:
-            q = np.asarray(q, dtype=dtype)
-            dq = np.asarray(derivatives, dtype=dtype)
+            q = np.asarray(q_in, dtype=dtype)
+            dq = np.asarray(d_in, dtype=dtype)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"q and derivatives must be numeric arrays: {exc}") from None
         dof = self.dof
@@ -380,7 +469,10 @@ class KinematicModel:
         n = dq.shape[-2]
         if not 1 <= n <= MAX_ORDER:
             raise ValueError(f"order n = {n} (rows of derivatives) must be between 1 and {MAX_ORDER}")
-        if dtype is float:
+        # One reduction decides "all finite" (a NaN/inf anywhere makes the sum non-finite); only
+        # a non-finite sum (or a finite-overflowing one) pays for the element-wise search.
+        if dtype is float and not (isfinite(np.add.reduce(q, axis=None))
+                                   and isfinite(np.add.reduce(dq, axis=None))):
             for name, arr in (("q", q), ("derivatives", dq)):
                 if not np.all(np.isfinite(arr)):
                     bad = np.argwhere(~np.isfinite(arr))[0]
@@ -405,91 +497,202 @@ class KinematicModel:
             phi, a, pose = phi[0], a[0], pose[0]
         return MotionFields(self.link_names, n, phi, a, pose)
 
-    def _toeplitz_index(self, n: int):
-        """Gather indices that turn multidual 4×4 blocks into block-Toeplitz matrices (cached per n).
+    # Three evaluation paths give the same numbers (test/test_core_paths.py checks 1e-12):
+    #  * _evaluate_small  (float, few samples): minimal numpy call count; log-depth "jump" scan,
+    #    multidual 4×4 matrices as block-Toeplitz 4(n+1) square matrices (products = matmuls);
+    #  * _evaluate_wide   (float, large batches): batch-last layout (..., B), only the top 3×4
+    #    rows, explicit O(n²) truncated Cauchy products, depth-by-depth scan (fewest flops);
+    #  * _evaluate_reference (any dtype, incl. sympy objects): the literal eq. (43)–(57) with the
+    #    generic ops of hyperkin_ros.multidual, one link path at a time.
+    def _evaluate(self, q, dq, n):
+        if q.dtype == object:
+            return self._evaluate_reference(q, dq, n)
+        if q.shape[0] <= _SMALL_BATCH_MAX:
+            return self._evaluate_small(q, dq, n)
+        return self._evaluate_wide(q, dq, n)
 
-        A multidual matrix B̂ is stored "horizontally" as the 4 × 4(n+1) matrix
-        [B_0 B_1 … B_n] (flattened, plus one trailing zero).  Then the Cauchy
-        product is one matmul: [C_0 … C_n] = [A_0 … A_n] · T(B̂), with block
-        (i, k) of T(B̂) equal to B_{k−i} (zero for k < i).
-        """
-        cached = self._toeplitz_cache.get(n)
+    # ---------------------------------------------------------------- small batches
+    def _small_constants(self, n: int):
+        """Per-order constants of :meth:`_evaluate_small` (cached; built once per n)."""
+        cached = self._small_cache.get(n)
         if cached is not None:
             return cached
-        width = 4 * (n + 1)
-        flat = 4 * width  # entries of one horizontal block row, then one zero pad
-        i, b, k, c = np.meshgrid(np.arange(n + 1), np.arange(4), np.arange(n + 1), np.arange(4),
-                                 indexing="ij")
-        idx = np.where(k >= i, b * width + 4 * (k - i) + c, flat).reshape(width, width)
-        levels = {}
-        for name, schedule in self._schedules.items():
-            levels[name] = tuple(dst[:, None, None] * (flat + 1) + idx for dst, _ in schedule)
-        scalar = np.arange(n + 1)
-        scalar_idx = np.where(scalar[:, None] >= scalar[None, :], scalar[:, None] - scalar[None, :], n + 1)
-        cached = (idx, levels, scalar_idx)
-        self._toeplitz_cache[n] = cached
+        nl, dof, w = len(self.link_names), self.dof, n + 1
+        moving = self.kind != FIXED
+        # Joint map, eq. (46): y = [q, q', …, q^(n)] (flattened) @ gmap gives θ_l (L values)
+        # and the upper Toeplitz matrix U_l of Δq̂_l, U_l[i, k] = q_l^(k−i)/(k−i)! (k > i).
+        gmap = np.zeros((w, dof, nl + nl * w * w))
+        for l in np.flatnonzero(moving):
+            col, mult = self.q_index[l], self.multiplier[l]
+            gmap[0, col, l] = mult
+            for i in range(w):
+                for k in range(i + 1, w):
+                    gmap[k - i, col, nl + (l * w + i) * w + k] = mult / factorial(k - i)
+        # α̂, β̂ = Σ_m w_m (Δq̂)^m: sin / 1 − cos weights (revolute), Δq̂ itself (prismatic).
+        weights = np.zeros((nl, 2, n))
+        for m in range(1, n + 1):
+            weights[self._revolute, (m + 1) % 2, m - 1] = _series_weight(m, False)
+        weights[self.kind == PRISMATIC, 0, 0] = 1.0
+        # Toeplitz gather: E (…, n+1, 16) flattened → T(Ê), block (i, k) = E_{k−i}; the zero blocks
+        # (k < i) read E_0[0, 1], which is exactly zero (E_0 = I).
+        i, b, k, c = np.meshgrid(np.arange(w), np.arange(4), np.arange(w), np.arange(4), indexing="ij")
+        toe = np.where(k >= i, 16 * (k - i) + 4 * b + c, 1).reshape(4 * w, 4 * w)
+        fact = np.array([factorial(j) for j in range(1, n + 1)], dtype=float)
+        cached = (gmap.reshape(w * dof, -1), weights, toe, fact)
+        self._small_cache[n] = cached
         return cached
 
-    def _evaluate(self, q, dq, n):
-        batch, nl = q.shape[0], len(self.link_names)
-        name = "jump" if batch <= _JUMP_SCAN_MAX_BATCH else "depth"
-        schedule = self._schedules[name]
-        _, level_index, scalar_idx = self._toeplitz_index(n)
-        obj = q.dtype == object
-        width = 4 * (n + 1)
-        flat = 4 * width
+    def _evaluate_small(self, q, dq, n):
+        batch, nl, w = q.shape[0], len(self.link_names), n + 1
+        gmap, weights, toe, fact = self._small_constants(n)
 
-        # Joint values and jets per link (fixed links: multiplier 0 → θ = 0, Δθ̂ = 0), eq. (46).
-        theta = q[:, self.q_index] * self.multiplier + self.offset  # (B, L)
-        rates = np.swapaxes(dq[:, :, self.q_index] * self.multiplier, 1, 2)  # (B, L, n)
-        inv_fact = np.array([md._rational(1, factorial(j)) if obj else 1.0 / factorial(j)
-                             for j in range(1, n + 1)], dtype=q.dtype)
-        delta = np.zeros((batch, nl, n + 2), dtype=q.dtype)  # coefficients 0..n, then a zero pad
-        delta[..., 1:n + 1] = rates * inv_fact
+        # Joint values and the Toeplitz matrices of the jets Δq̂ (eq. 46) in one product.
+        y = np.concatenate((q[:, None, :], dq), axis=1).reshape(batch, -1) @ gmap
+        theta = y[:, :nl] + self.offset  # (B, L)
+        up = y[:, nl:].reshape(batch, nl, w, w)
 
-        # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²), α, β = sin θ, 1 − cos θ (revolute) or θ, 0.
-        s, c = md._real_sin_cos(theta)
-        alpha = np.where(self._revolute, s, theta * self._prismatic)
-        beta = (1 - c) * self._revolute.astype(float)
-        g = self._m + alpha[..., None, None] * self._mk + beta[..., None, None] * self._mk2
-        for dst, src in schedule:
+        # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²), α, β = sin θ, 1 − cos θ (revolute)
+        #    or θ, 0 (prismatic; K̂² = 0 there, so β is irrelevant), then a log-depth scan.
+        ab = np.stack((np.where(self._revolute, np.sin(theta), theta), 1.0 - np.cos(theta)), axis=-1)
+        g = (ab[:, :, None, :] @ self._mk12).reshape(batch, nl, 4, 4) + self._m
+        for dst, src in self._jump_slices:
             g[:, dst] = g[:, src] @ g[:, dst]
 
-        # 2. Screws transported to the fixed frame, eq. (43)–(45): J^ = g K̂ g⁻¹ (and J^²).
-        x = (g[:, :, None] @ self._k_hat12) @ _inverse_transform(g)[:, :, None]  # (B, L, 2, 4, 4)
+        # 2. Screws transported to the fixed frame, eq. (43)–(45):
+        #    J^ = g K̂ g⁻¹ = [R ŵ Rᵀ | R v − (R ŵ Rᵀ) t] (top rows), J^² = J^ · J^.
+        gk = g[:, :, :3, :] @ self._k_hat  # [R ŵ | R v]
+        x = np.zeros((batch, nl, 2, 4, 4))
+        x1, rot, t = x[:, :, 0, :3], g[:, :, :3, :3], g[:, :, :3, 3:]
+        np.matmul(gk[..., :3], np.swapaxes(rot, -1, -2), out=x1[..., :3])
+        x1[..., 3:] = gk[..., 3:] - x1[..., :3] @ t
+        np.matmul(x1[..., :3], x1, out=x[:, :, 1, :3])
 
-        # 3. exp(J^ Δq̂) = I + α̂ J^ + β̂ J^², α̂, β̂ = sin Δq̂, 1 − cos Δq̂ as finite series (exact),
-        #    powers of Δq̂ by its lower-triangular Toeplitz matrix.
-        toe = np.take(delta, scalar_idx, axis=-1)  # (B, L, n+1, n+1)
-        power = delta[..., :n + 1, None]
-        sin_d = power * self._sin_w[0]
-        vers_d = np.zeros_like(sin_d)
-        for m in range(2, n + 1):
-            power = toe @ power
-            if m % 2:
-                sin_d = sin_d + power * _series_weight(m, obj)
-            else:
-                vers_d = vers_d + power * _series_weight(m, obj)
-        alpha_d = np.where(self._revolute[:, None, None], sin_d, delta[..., :n + 1, None] * self._prismatic[:, None, None])
-        beta_d = vers_d * self._revolute[:, None, None].astype(float)
-        # Horizontal layout [E_0 … E_n] (B, L, 4, n+1, 4), flattened with a trailing zero.
-        e = alpha_d[:, :, None] * x[:, :, 0, :, None, :] + beta_d[:, :, None] * x[:, :, 1, :, None, :]
-        e[:, :, :, 0, :] = np.eye(4, dtype=e.dtype)
-        h = np.zeros((batch, nl, flat + 1), dtype=e.dtype)
-        h[..., :flat] = e.reshape(batch, nl, flat)
-        h_rows = h[..., :flat].reshape(batch, nl, 4, width)
-        h_all = h.reshape(batch, nl * (flat + 1))
-        for (dst, src), index in zip(schedule, level_index[name]):
-            product = h_rows[:, src] @ np.take(h_all, index, axis=-1)
-            h[:, dst, :flat] = product.reshape(batch, len(dst), flat)
+        # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
+        #    E = exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² (eq. 48 factors), coefficients 0..n.
+        powers = np.empty((batch, nl, n, w))
+        powers[:, :, 0] = up[:, :, 0]
+        for m in range(1, n):
+            np.matmul(powers[:, :, m - 1:m], up, out=powers[:, :, m:m + 1])
+        ab_hat = weights @ powers  # (B, L, 2, n+1)
+        e = np.swapaxes(ab_hat, -1, -2) @ x.reshape(batch, nl, 2, 16)  # (B, L, n+1, 16)
+        e[:, :, 0] += self._eye16
 
-        # 4. Coefficient extraction, eq. (56)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â.
-        blocks = h[..., :flat].reshape(batch, nl, 4, n + 1, 4)[:, :, :3, 1:, :]
-        fact = self._factorials(n, obj)
-        phi = np.multiply(np.moveaxis(blocks[..., :3], 3, 2), fact[:, None, None], order="C")
+        # 4. ĥ_s = Π exp(J_k^ Δq̂_k) (eq. 48) as block-Toeplitz products, same log-depth scan.
+        h = np.take(e.reshape(batch, nl, 16 * w), toe, axis=-1)  # (B, L, 4(n+1), 4(n+1))
+        for dst, src in self._jump_slices:
+            h[:, dst] = h[:, src] @ h[:, dst]
+
+        # 5. Coefficient extraction, eq. (53)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â
+        #    (first block row of T(ĥ) = [ĥ_0 … ĥ_n]).
+        blocks = h[:, :, :3, 4:].reshape(batch, nl, 3, n, 4)
+        phi = np.multiply(np.swapaxes(blocks[..., :3], 2, 3), fact[:, None, None], order="C")
         a = np.multiply(np.swapaxes(blocks[..., 3], 2, 3), fact[:, None], order="C")
         return phi, a, g
 
-    @staticmethod
-    def _factorials(n: int, obj: bool) -> np.ndarray:
-        return np.array([factorial(j) for j in range(1, n + 1)], dtype=object if obj else float)
+    # ---------------------------------------------------------------- large batches
+    def _evaluate_wide(self, q, dq, n):
+        """Batch-last evaluation in chunks of _WIDE_CHUNK samples (inner loops run over samples)."""
+        batch, nl = q.shape[0], len(self.link_names)
+        phi = np.empty((batch, nl, n, 3, 3))
+        a = np.empty((batch, nl, n, 3))
+        pose = np.zeros((batch, nl, 4, 4))
+        pose[..., 3, 3] = 1.0
+        fact = np.array([factorial(j) for j in range(1, n + 1)], dtype=float)
+        for lo in range(0, batch, _WIDE_CHUNK):
+            hi = min(batch, lo + _WIDE_CHUNK)
+            h, g = self._wide_chunk(q[lo:hi], dq[lo:hi], n)
+            # (L, n, 3, 4, B) → (B, L, n, 3, ·), times j! (eq. 56–57)
+            ht = h.transpose(4, 0, 1, 2, 3)
+            np.multiply(ht[..., :3], fact[:, None, None], out=phi[lo:hi])
+            np.multiply(ht[..., 3], fact[:, None], out=a[lo:hi])
+            pose[lo:hi, :, :3, :] = g.transpose(3, 0, 1, 2)
+        return phi, a, pose
+
+    def _wide_chunk(self, q, dq, n):
+        nl = len(self.link_names)
+        sel = self._sel_t  # (L, dof): θ_l = multiplier_l q_{index_l}
+        inv_fact = np.array([1.0 / factorial(j) for j in range(1, n + 1)])
+        theta = sel @ q.T + self.offset[:, None]  # (L, B)
+        delta = (sel @ dq.transpose(1, 2, 0)) * inv_fact[:, None, None]  # (n, L, B): Δq̂ coefficients
+
+        # 1. Real POE, top 3×4 rows g (L, 3, 4, B): local factors M + α MK̂ + β MK̂² as one
+        #    stacked matmul, then g_s = g_parent · A_s depth by depth.
+        feat = np.stack((np.ones_like(theta), np.where(self._revolute[:, None], np.sin(theta), theta),
+                         1.0 - np.cos(theta)), axis=1)  # (L, 3, B)
+        g = (self._local_basis @ feat).reshape(nl, 3, 4, -1)
+        for dst, src in self._depth_fk:
+            g[dst] = _affine_mul(g[src], g[dst])
+
+        # 2. Transported screws (eq. 43–45): [u; R v] = W g (linear in g), u₀ = R v + t × u,
+        #    J^ (top 3×4) = hat(u, u₀) (a constant linear map), J^² = J^ · J^.
+        uv = self._screw_map @ g.reshape(nl, 12, -1)  # (L, 6, B)
+        u, t = uv[:, :3], g[:, :, 3]
+        u0 = uv[:, 3:] + _cross_first(t, u)
+        x1 = (self._hat_map @ np.concatenate((u, u0), axis=1)).reshape(nl, 3, 4, -1)
+        x2 = _affine_mul_linear(x1, x1)
+
+        # 3. α̂ = sin Δq̂, β̂ = 1 − cos Δq̂ by the Taylor recurrences k s_k = Σ j δ_j c_{k−j},
+        #    k c_k = −Σ j δ_j s_{k−j} (O(n²), the same finite series); prismatic: α̂ = Δq̂.
+        jd = delta * np.arange(1, n + 1)[:, None, None]
+        s = np.zeros((n + 1,) + theta.shape)
+        c = np.zeros_like(s)
+        c[0] = 1.0
+        for k in range(1, n + 1):
+            s[k] = np.einsum("jlb,jlb->lb", jd[:k], c[k - 1::-1]) / k
+            c[k] = np.einsum("jlb,jlb->lb", jd[:k], s[k - 1::-1]) / -k
+        alpha = np.where(self._revolute[None, :, None], s[1:], delta)  # (n, L, B)
+        # E_j = α_j J^ + β_j J^² for j = 1..n (E_0 = I is implicit), layout (L, n, 3, 4, B).
+        h = (alpha.transpose(1, 0, 2)[:, :, None, None] * x1[:, None]
+             - c[1:].transpose(1, 0, 2)[:, :, None, None] * x2[:, None])
+
+        # 4. ĥ_s = ĥ_parent(s) · E_s (eq. 48), truncated Cauchy product with Ĥ_0 = Ê_0 = I:
+        #    C_k = A_k + B_k + Σ_{i=1}^{k−1} A_i B_{k−i}; fixed links copy their parent.
+        for dst, src, dst_fixed, src_fixed in self._depth_md:
+            if dst is not None:
+                h[dst] = _multidual_mul(h[src], h[dst], n)
+            if dst_fixed is not None:
+                h[dst_fixed] = h[src_fixed]
+        return h, g
+
+    # ---------------------------------------------------------------- reference
+    def _evaluate_reference(self, q, dq, n):
+        """The literal eq. (43)–(57) with the generic multidual ops (slow; any dtype).
+
+        Per link s (topological order): g_s = g_parent · M_s exp(K̂_s θ_s), the screw
+        J_s^ = g_s K̂_s g_s⁻¹ (eq. 43–45), Δq̂_s by eq. (46), E_s = exp(J_s^ Δq̂_s) =
+        I + sin(Δq̂) J^ + (1 − cos Δq̂) J^² (revolute) or I + Δq̂ J^ (prismatic), and
+        ĥ_s = ĥ_parent · E_s (eq. 48); Φ_j, a_j by eq. (56)–(57).
+        """
+        obj = q.dtype == object
+        dtype = q.dtype
+        batch, nl = q.shape[0], len(self.link_names)
+        eye = np.eye(4, dtype=dtype)
+        k_hat = _twist_matrix(self.twist[:, :3], self.twist[:, 3:]).astype(dtype)
+        g = np.empty((batch, nl, 4, 4), dtype=dtype)
+        h = np.empty((batch, nl, n + 1, 4, 4), dtype=dtype)
+        for s in range(nl):
+            m = self.origin[s].astype(dtype)
+            theta = q[:, self.q_index[s]] * self.multiplier[s] + self.offset[s]
+            rates = dq[:, :, self.q_index[s]] * self.multiplier[s]  # (B, n)
+            delta = md.jet(None, rates)  # Δq̂ (B, n+1), eq. (46)
+            if self.kind[s] == REVOLUTE:
+                sin0, cos0 = md._real_sin_cos(theta)
+                local = m + sin0[:, None, None] * (m @ k_hat[s]) + (1 - cos0)[:, None, None] * (m @ k_hat[s] @ k_hat[s])
+                alpha, beta = md.sin_cos_nilpotent(delta)
+            elif self.kind[s] == PRISMATIC:
+                local = m + theta[:, None, None] * (m @ k_hat[s])
+                alpha, beta = delta, np.zeros_like(delta)
+            else:
+                local = np.broadcast_to(m, (batch, 4, 4))
+                alpha = beta = np.zeros_like(delta)
+            g[:, s] = local if s == 0 else g[:, self.parent[s]] @ local
+            j_hat = g[:, s] @ k_hat[s] @ _inverse_transform(g[:, s])  # eq. (43)-(45)
+            factor = (alpha[:, :, None, None] * j_hat[:, None] + beta[:, :, None, None] * (j_hat @ j_hat)[:, None])
+            factor[:, 0] = factor[:, 0] + eye
+            h[:, s] = factor if s == 0 else md.matmul(h[:, self.parent[s]], factor)
+        deriv = md.derivatives(h, elem_ndim=2)  # (B, L, n, 4, 4): j! [ε^j] ĥ
+        phi = np.ascontiguousarray(deriv[..., :3, :3])
+        a = np.ascontiguousarray(deriv[..., :3, 3])
+        if not obj:
+            phi, a = phi.astype(float), a.astype(float)
+        return phi, a, g
