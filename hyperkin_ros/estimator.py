@@ -143,15 +143,19 @@ class CausalPolyEstimator:
         dt = (self._t[-m:] - stamp_ns).astype(float) * 1e-9  # ≤ 0, newest last
         h = float(-dt[0])
         # x = 1 + 2 dt / h ∈ [-1, 1] (newest at x = 1): a centred Vandermonde is far better
-        # conditioned than one on [-1, 0], which lets the fast normal equations keep ~1e-9
+        # conditioned than one on [-1, 0]
         x = 1.0 + 2.0 * dt / h
         a = _design(x, self.degree, self._has_dq)
         rhs = self._q[-m:]
         if self._has_dq:
             rhs = np.concatenate([rhs, self._dq[-m:] * (0.5 * h)], axis=0)
-        try:
-            coef = np.linalg.solve(a.T @ a, a.T @ rhs)
-        except np.linalg.LinAlgError:
+        coef = None
+        if self.degree <= 3:  # normal equations (4x faster); lstsq (SVD) above, where cond² hurts
+            try:
+                coef = np.linalg.solve(a.T @ a, a.T @ rhs)
+            except np.linalg.LinAlgError:
+                pass
+        if coef is None:
             coef = np.linalg.lstsq(a, rhs, rcond=None)[0]
         top = min(self.order, self.degree)
         out = np.zeros((self.order, self.dof))
