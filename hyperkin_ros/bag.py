@@ -1,0 +1,1067 @@
+"""Recorded robot runs: motion fields and jerk bounds from ROS 2 bags, without a ROS install.
+
+Reads ``sensor_msgs/msg/JointState`` or ``hyperkin_msgs/msg/JointJet`` from a
+rosbag2 bag (MCAP or sqlite3 storage) with the pure-Python ``rosbags`` library,
+estimates the missing joint derivatives (offline centred fit by default, or the
+node's causal estimator), evaluates the motion fields and per-link bounds in
+vectorised chunks (memory stays bounded however long the bag is) and writes
+
+* a rosbag2 bag (MCAP by default) with ``MotionFieldArray`` and
+  ``JerkBoundArray`` topics, stamped like the input (header stamp copied,
+  bag time = the input message's bag time);
+* optionally a CSV (one row per sample and link) and a PNG plot;
+* a summary (:class:`AnalysisSummary`, printed by the CLI).
+
+The ``hyperkin_msgs`` types are registered in the ``rosbags`` typestore from
+the package's ``.msg`` files (share directory when installed, else the source
+checkout): one source of truth.
+
+Speed: CDR decoding and encoding are vectorised.  All messages of one byte
+layout (same joint names, array lengths, frame id — the normal case in a bag)
+are decoded with numpy views into one stacked buffer; output messages are built
+from a template serialised once by ``rosbags`` (self-checked against a full
+``rosbags`` serialisation of the first message of every chunk) with the values
+scattered into place by numpy.  Messages with an unusual layout take a
+per-message path.  Nothing here imports rclpy.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+__all__ = ["JOINT_STATE", "JOINT_JET", "FIELDS_TOPIC", "BOUNDS_TOPIC", "typestore", "msg_dir",
+           "open_reader", "joint_connection", "read_joint_samples", "analyze_bag", "AnalysisSummary",
+           "AnalyzeOptions", "JointChunk", "encode_joint_jet", "encode_joint_state"]
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+JOINT_JET = "hyperkin_msgs/msg/JointJet"
+JOINT_TYPES = (JOINT_STATE, JOINT_JET)
+FIELDS_TYPE = "hyperkin_msgs/msg/MotionFieldArray"
+BOUNDS_TYPE = "hyperkin_msgs/msg/JerkBoundArray"
+FIELDS_TOPIC = "/hyperkin/motion_fields"
+BOUNDS_TOPIC = "/hyperkin/jerk_bounds"
+_SOURCE_ROOT = Path(__file__).resolve().parent.parent
+
+
+# ------------------------------------------------------------------------------ types
+def msg_dir() -> Path:
+    """Directory with the ``hyperkin_msgs`` ``.msg`` files: share dir when installed, else the checkout."""
+    tried = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        d = Path(get_package_share_directory("hyperkin_msgs")) / "msg"
+        tried.append(str(d))
+        if any(d.glob("*.msg")):
+            return d
+    except Exception:  # not installed / no ament index
+        pass
+    d = _SOURCE_ROOT / "hyperkin_msgs" / "msg"
+    tried.append(str(d))
+    if any(d.glob("*.msg")):
+        return d
+    raise FileNotFoundError(f"hyperkin_msgs .msg files not found (tried {', '.join(tried)})")
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """A ROS 2 Jazzy ``rosbags`` typestore with the ``hyperkin_msgs`` types registered from their .msg files."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for f in sorted(msg_dir().glob("*.msg")):
+        types.update(get_types_from_msg(f.read_text(), f"hyperkin_msgs/msg/{f.stem}"))
+    ts.register(types)
+    return ts
+
+
+# ------------------------------------------------------------------------------ reading
+def _bag_error(path, exc) -> ValueError:
+    text = str(exc).strip() or type(exc).__name__
+    return ValueError(f"cannot read bag {str(path)!r}: {text}")
+
+
+def open_reader(path):
+    """An opened ``rosbags.rosbag2.Reader`` (caller closes); clear ``ValueError`` for non-bags."""
+    from rosbags.rosbag2 import Reader
+
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"bag {str(path)!r} does not exist")
+    if p.is_file():
+        if (p.parent / "metadata.yaml").is_file():
+            p = p.parent
+        else:
+            raise ValueError(f"{str(path)!r} is a file, not a rosbag2 bag directory (no metadata.yaml next to it)")
+    if not (p / "metadata.yaml").is_file():
+        raise ValueError(f"{str(path)!r} is not a rosbag2 bag directory (no metadata.yaml)")
+    try:
+        reader = Reader(p)
+        reader.open()
+    except Exception as exc:  # rosbags raises several types for broken bags
+        raise _bag_error(path, exc) from None
+    return reader
+
+
+def joint_connection(reader, topic: str | None = None, types=JOINT_TYPES):
+    """The connections of the joint topic (``topic`` or the single/first topic of a joint type)."""
+    conns = list(reader.connections)
+    listing = ", ".join(sorted({f"{c.topic} [{c.msgtype}]" for c in conns})) or "none"
+    if topic is not None:
+        sel = [c for c in conns if c.topic == topic]
+        if not sel:
+            raise ValueError(f"topic {topic!r} is not in the bag; topics: {listing}")
+        bad = sorted({c.msgtype for c in sel if c.msgtype not in types})
+        if bad:
+            raise ValueError(f"topic {topic!r} has type {bad[0]}, expected one of {', '.join(types)}")
+        if len({c.msgtype for c in sel}) > 1:
+            raise ValueError(f"topic {topic!r} mixes message types {sorted({c.msgtype for c in sel})}")
+        return sel
+    cands = sorted({c.topic for c in conns if c.msgtype in types})
+    if not cands:
+        raise ValueError(f"the bag has no {' or '.join(types)} topic; topics: {listing}")
+    for pref in ("/joint_states", "/joint_jet"):
+        if pref in cands:
+            return [c for c in conns if c.topic == pref]
+    if len(cands) > 1:
+        raise ValueError(f"the bag has several joint topics ({', '.join(cands)}); choose one with --topic")
+    return [c for c in conns if c.topic == cands[0]]
+
+
+def _iter_raw(reader, conns, path) -> Iterator[tuple[int, bytes]]:
+    it = reader.messages(connections=conns)
+    while True:
+        try:
+            conn, t, raw = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # truncated / corrupt storage
+            raise _bag_error(path, exc) from None
+        yield t, raw
+
+
+# --- CDR (little endian, XCDR1 plain) layout of JointState / JointJet
+class _Cursor:
+    __slots__ = ("b", "o")
+
+    def __init__(self, b: bytes):
+        self.b, self.o = b, 4
+
+    def align(self, n: int) -> None:
+        self.o += (-(self.o - 4)) % n
+
+    def u32(self) -> int:
+        self.align(4)
+        v = struct.unpack_from("<I", self.b, self.o)[0]
+        self.o += 4
+        return v
+
+    def i32(self) -> int:
+        self.align(4)
+        v = struct.unpack_from("<i", self.b, self.o)[0]
+        self.o += 4
+        return v
+
+    def string(self) -> str:
+        n = self.u32()
+        if n == 0 or self.o + n > len(self.b):
+            raise ValueError("bad CDR string")
+        s = self.b[self.o:self.o + n - 1].decode("utf-8", "replace")
+        self.o += n
+        return s
+
+    def f64_array(self) -> tuple[int, int]:
+        n = self.u32()
+        if n:
+            self.align(8)
+        off = self.o
+        self.o += 8 * n
+        if self.o > len(self.b):
+            raise ValueError("CDR array runs past the message end")
+        return off, n
+
+
+def _parse_layout(raw: bytes, n_arrays: int):
+    """(sec, nsec, names, [(offset, count)] * n_arrays) of a JointState (3 arrays) / JointJet (5)."""
+    if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
+        raise ValueError("not little-endian CDR")
+    c = _Cursor(raw)
+    sec, nsec = c.i32(), c.u32()
+    c.string()  # frame_id
+    n = c.u32()
+    if n > 100000:
+        raise ValueError("implausible name count")
+    names = tuple(c.string() for _ in range(n))
+    arrays = [c.f64_array() for _ in range(n_arrays)]
+    return sec, nsec, names, arrays
+
+
+@dataclass
+class _Layout:
+    names: tuple[str, ...]
+    arrays: list  # [(offset, count)]
+    static: np.ndarray  # byte positions that must equal the template's
+    template: np.ndarray  # the template message's bytes
+
+
+def _make_layout(raw: bytes, n_arrays: int) -> _Layout:
+    _, _, names, arrays = _parse_layout(raw, n_arrays)
+    mask = np.ones(len(raw), dtype=bool)
+    mask[4:12] = False
+    for off, cnt in arrays:
+        mask[off:off + 8 * cnt] = False
+    return _Layout(names, arrays, np.flatnonzero(mask), np.frombuffer(raw, np.uint8))
+
+
+OK, MISSING, MALFORMED = 0, 1, 2
+
+
+@dataclass
+class JointChunk:
+    """Decoded joint samples of one chunk, columns in the model's joint order.
+
+    ``q`` (M, dof); ``velocity`` (M, dof) (NaN rows where the message had none);
+    ``derivs`` (M, n, dof) for JointJet (rows of missing derivatives are zero,
+    ``given_order`` (M,) the order each message carried); ``ok`` (M,) False
+    where model joints were missing from the message or it was malformed.
+    """
+
+    stamps: np.ndarray
+    log_times: np.ndarray
+    q: np.ndarray
+    velocity: np.ndarray | None
+    derivs: np.ndarray | None
+    status: np.ndarray  # int8: OK, MISSING (model joints missing), MALFORMED
+    unknown_names: dict  # name -> messages of this chunk that carried it
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.status == OK
+
+
+class _Decoder:
+    """Vectorised JointState / JointJet decoding into the model's joint order."""
+
+    def __init__(self, msgtype: str, joint_names, order: int):
+        self.jet = msgtype == JOINT_JET
+        self.n_arrays = 5 if self.jet else 3
+        self.joints = tuple(joint_names)
+        self.dof = len(self.joints)
+        self.order = order
+        self.layouts: dict[int, list[_Layout]] = {}
+        self._plans: dict[tuple, tuple] = {}
+
+    def plan(self, names):
+        """(msg index per model joint or -1, unknown names)."""
+        p = self._plans.get(names)
+        if p is None:
+            pos = {n: i for i, n in enumerate(names)}
+            idx = np.array([pos.get(j, -1) for j in self.joints], dtype=np.intp)
+            unknown = {n for n in names if n not in set(self.joints)}
+            p = self._plans[names] = (idx, unknown)
+        return p
+
+    def _fill(self, rows, names, arrays, get, out_q, out_v, out_d, ok, unknown):
+        """Fill output rows from arrays [(offset,count)] read through get(offset, count) -> (k, count)."""
+        idx, unk = self.plan(names)
+        for name in unk:
+            unknown[name] = unknown.get(name, 0) + len(rows)
+        n = len(names)
+        if arrays[0][1] != n:
+            ok[rows] = MALFORMED
+            return
+        if np.any(idx < 0):
+            ok[rows] = MISSING
+            return
+        sel = idx
+        out_q[rows] = get(*arrays[0])[:, sel]
+        if not self.jet:
+            off, cnt = arrays[1]
+            if cnt == n:
+                out_v[rows] = get(off, cnt)[:, sel]
+            return
+        # JointJet: velocity, acceleration, jerk, higher (orders 4..)
+        for j in range(1, min(3, self.order) + 1):
+            off, cnt = arrays[j]
+            if cnt == n:
+                out_d[rows, j - 1] = get(off, cnt)[:, sel]
+            elif cnt != 0:
+                ok[rows] = MALFORMED
+                return
+        off, cnt = arrays[4]
+        if cnt % max(n, 1):
+            ok[rows] = MALFORMED
+            return
+        extra = min(cnt // max(n, 1), max(self.order - 3, 0))
+        if extra:
+            h = get(off, extra * n)
+            out_d[rows, 3:3 + extra] = h.reshape(h.shape[0], extra, n)[:, :, sel]
+
+    def decode(self, log_times, raws) -> JointChunk:
+        m = len(raws)
+        dof = self.dof
+        out_q = np.full((m, dof), np.nan)
+        out_v = None if self.jet else np.full((m, dof), np.nan)
+        out_d = np.zeros((m, self.order, dof)) if self.jet else None
+        ok = np.zeros(m, dtype=np.int8)  # status: OK, MISSING, MALFORMED
+        sec = np.zeros(m, dtype=np.int64)
+        nsec = np.zeros(m, dtype=np.int64)
+        unknown: dict = {}
+        lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
+        for size in np.unique(lens):
+            rows = np.flatnonzero(lens == size)
+            buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(len(rows), int(size))
+            pending = np.ones(len(rows), dtype=bool)
+            for _ in range(4):  # a few layouts per size are tried in bulk, the rest one by one
+                if not pending.any():
+                    break
+                first = int(np.flatnonzero(pending)[0])
+                try:
+                    lay = _make_layout(raws[rows[first]], self.n_arrays)
+                except (ValueError, struct.error, UnicodeError):
+                    ok[rows[first]] = MALFORMED
+                    pending[first] = False
+                    continue
+                sub = np.flatnonzero(pending)
+                match = np.all(buf[np.ix_(sub, lay.static)] == lay.template[lay.static], axis=1)
+                sub = sub[match]
+                pending[sub] = False
+                block = buf[sub]
+                r = rows[sub]
+                sec[r] = block[:, 4:8].copy().view("<i4")[:, 0]
+                nsec[r] = block[:, 8:12].copy().view("<u4")[:, 0]
+
+                def get(off, cnt, block=block):
+                    return block[:, off:off + 8 * cnt].copy().view("<f8")
+
+                self._fill(r, lay.names, lay.arrays, get, out_q, out_v, out_d, ok, unknown)
+            for k in np.flatnonzero(pending):  # leftovers: one by one
+                i = int(rows[k])
+                raw = raws[i]
+                try:
+                    s, ns, names, arrays = _parse_layout(raw, self.n_arrays)
+                except (ValueError, struct.error, UnicodeError):
+                    ok[i] = MALFORMED
+                    continue
+                sec[i], nsec[i] = s, ns
+
+                def get(off, cnt, raw=raw):
+                    return np.frombuffer(raw, "<f8", count=cnt, offset=off)[None]
+
+                self._fill(np.array([i]), names, arrays, get, out_q, out_v, out_d, ok, unknown)
+        stamps = sec * 1_000_000_000 + nsec
+        return JointChunk(stamps, np.asarray(log_times, dtype=np.int64), out_q, out_v, out_d, ok, unknown)
+
+
+def read_joint_samples(reader, conns, joint_names, *, order: int = 3, chunk: int = 20000,
+                       path="bag") -> Iterator[JointChunk]:
+    """Decoded chunks of the joint topic in bag order."""
+    dec = _Decoder(conns[0].msgtype, joint_names, order)
+    times: list[int] = []
+    raws: list[bytes] = []
+    for t, raw in _iter_raw(reader, conns, path):
+        times.append(t)
+        raws.append(raw)
+        if len(raws) >= chunk:
+            yield dec.decode(times, raws)
+            times, raws = [], []
+    if raws:
+        yield dec.decode(times, raws)
+
+
+# ------------------------------------------------------------------------------ encoding
+class _Template:
+    """Batch CDR encoder: a message serialised once by rosbags, doubles/bools located, then scattered."""
+
+    def __init__(self, build, n_f64: int, n_bool: int, msgtype: str):
+        ts = typestore()
+        self.build, self.msgtype = build, msgtype
+        rng = np.random.default_rng(12345)
+        sentinel = rng.uniform(1.0, 2.0, n_f64) * 1e-200
+        base = ts.serialize_cdr(build(1, 2, sentinel, np.zeros(n_bool, bool)), msgtype)
+        self.size = len(base)
+        raw = bytes(base)
+        offs = np.empty(n_f64, dtype=np.intp)
+        for k, v in enumerate(sentinel):
+            pos = raw.find(struct.pack("<d", v))
+            if pos < 0 or (pos - 4) % 8 or raw.find(struct.pack("<d", v), pos + 1) >= 0:
+                raise RuntimeError(f"template for {msgtype}: cannot locate double {k}")
+            offs[k] = pos
+        boffs = np.empty(n_bool, dtype=np.intp)
+        for k in range(n_bool):
+            flags = np.zeros(n_bool, bool)
+            flags[k] = True
+            other = bytes(ts.serialize_cdr(build(1, 2, sentinel, flags), msgtype))
+            diff = [i for i in range(len(raw)) if raw[i] != other[i]]
+            if len(other) != len(raw) or len(diff) != 1:
+                raise RuntimeError(f"template for {msgtype}: cannot locate bool {k}")
+            boffs[k] = diff[0]
+        # rows of R bytes, the message at column 4, so CDR-aligned doubles are 8-aligned in the row
+        self.row = -(-(self.size + 4) // 8) * 8
+        self.f64_cols = (offs + 4) // 8
+        self.bool_cols = boffs + 4
+        self.template = np.zeros(self.row, np.uint8)
+        self.template[4:4 + self.size] = np.frombuffer(raw, np.uint8)
+
+    def encode(self, stamps_ns, values, flags) -> tuple[np.ndarray, list]:
+        """Messages for stamps (M,), doubles (M, n_f64), bools (M, n_bool): (buffer, [memoryview per message])."""
+        m = len(stamps_ns)
+        buf = np.empty((m, self.row), np.uint8)
+        buf[:] = self.template
+        sec = (stamps_ns // 1_000_000_000).astype("<i4")
+        nsec = (stamps_ns % 1_000_000_000).astype("<u4")
+        buf[:, 8:12] = sec.view(np.uint8).reshape(m, 4)
+        buf[:, 12:16] = nsec.view(np.uint8).reshape(m, 4)
+        buf.view("<f8")[:, self.f64_cols] = values
+        if len(self.bool_cols):
+            buf[:, self.bool_cols] = flags.astype(np.uint8)
+        flat = memoryview(buf.reshape(-1))
+        start = 4
+        views = [flat[start + i * self.row: start + i * self.row + self.size] for i in range(m)]
+        return buf, views
+
+    def check(self, stamp_ns, values, flags, encoded) -> None:
+        """Compare one encoded message with a full rosbags serialisation (guards the template)."""
+        ref = typestore().serialize_cdr(self.build(int(stamp_ns) // 1_000_000_000, int(stamp_ns) % 1_000_000_000,
+                                                   values, flags), self.msgtype)
+        if bytes(ref) != bytes(encoded):
+            raise RuntimeError(f"batch encoder of {self.msgtype} disagrees with rosbags")
+
+
+def _vec(ts, xyz):
+    return ts.types["geometry_msgs/msg/Vector3"](x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
+
+
+def _header(ts, sec, nsec, frame):
+    return ts.types["std_msgs/msg/Header"](stamp=ts.types["builtin_interfaces/msg/Time"](sec=int(sec),
+                                                                                         nanosec=int(nsec)),
+                                           frame_id=frame)
+
+
+def fields_values(fields_phi, fields_a, origin, n: int) -> np.ndarray:
+    """Doubles of MotionFieldArray in template order: per link phi (9n), a (3n), 5 Vector3 → (M, L·(12n+15))."""
+    m, nl = fields_a.shape[:2]
+    zero = np.zeros((m, nl, 3))
+    lin = [origin[:, :, j] if j < n else zero for j in range(3)]
+    w = np.stack([fields_phi[:, :, 0, 2, 1], fields_phi[:, :, 0, 0, 2], fields_phi[:, :, 0, 1, 0]], axis=-1)
+    if n >= 2:
+        wd = np.stack([fields_phi[:, :, 1, 2, 1] - fields_phi[:, :, 1, 1, 2],
+                       fields_phi[:, :, 1, 0, 2] - fields_phi[:, :, 1, 2, 0],
+                       fields_phi[:, :, 1, 1, 0] - fields_phi[:, :, 1, 0, 1]], axis=-1) * 0.5
+    else:
+        wd = zero
+    parts = [fields_phi.reshape(m, nl, 9 * n), fields_a.reshape(m, nl, 3 * n)] + lin + [w, wd]
+    return np.concatenate(parts, axis=-1).reshape(m, -1)
+
+
+def _fields_template(link_names, n: int, frame: str, estimated: bool) -> _Template:
+    ts = typestore()
+    per = 12 * n + 15
+    nl = len(link_names)
+
+    def build(sec, nsec, v, flags):
+        v = np.asarray(v).reshape(nl, per)
+        links = []
+        for i, name in enumerate(link_names):
+            r = v[i]
+            o = 12 * n
+            links.append(ts.types["hyperkin_msgs/msg/LinkMotionField"](
+                link=name, phi=r[:9 * n].copy(), a=r[9 * n:12 * n].copy(),
+                linear_velocity=_vec(ts, r[o:o + 3]), linear_acceleration=_vec(ts, r[o + 3:o + 6]),
+                linear_jerk=_vec(ts, r[o + 6:o + 9]), angular_velocity=_vec(ts, r[o + 9:o + 12]),
+                angular_acceleration=_vec(ts, r[o + 12:o + 15])))
+        return ts.types[FIELDS_TYPE](header=_header(ts, sec, nsec, frame), order=n, estimated=estimated, links=links)
+
+    return _Template(build, nl * per, 0, FIELDS_TYPE)
+
+
+def _bounds_template(link_names, frame: str) -> _Template:
+    ts = typestore()
+    nl = len(link_names)
+
+    def build(sec, nsec, v, flags):
+        v = np.asarray(v).reshape(nl, 8)
+        links = [ts.types["hyperkin_msgs/msg/JerkBound"](
+            link=name, max_jerk=float(r[0]),
+            point=ts.types["geometry_msgs/msg/Point"](x=float(r[1]), y=float(r[2]), z=float(r[3])),
+            limit=float(r[4]), exceeded=bool(flags[i]), margin=float(r[5]), max_speed=float(r[6]),
+            max_acceleration=float(r[7])) for i, (name, r) in enumerate(zip(link_names, v))]
+        return ts.types[BOUNDS_TYPE](header=_header(ts, sec, nsec, frame), links=links,
+                                     any_exceeded=bool(flags[nl]))
+
+    return _Template(build, nl * 8, nl + 1, BOUNDS_TYPE)
+
+
+def encode_joint_state(stamp_ns: int, names, position, velocity=(), effort=(), frame_id: str = "") -> bytes:
+    """CDR bytes of a sensor_msgs/JointState (for tests, benchmarks and tools)."""
+    ts = typestore()
+    msg = ts.types[JOINT_STATE](header=_header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
+                                position=np.asarray(position, float), velocity=np.asarray(velocity, float),
+                                effort=np.asarray(effort, float))
+    return bytes(ts.serialize_cdr(msg, JOINT_STATE))
+
+
+def encode_joint_jet(stamp_ns: int, names, position, derivs, frame_id: str = "") -> bytes:
+    """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof)."""
+    ts = typestore()
+    d = np.asarray(derivs, float).reshape(-1, len(names))
+    rows = [d[j] if j < len(d) else np.zeros(0) for j in range(3)]
+    higher = d[3:].reshape(-1) if len(d) > 3 else np.zeros(0)
+    msg = ts.types[JOINT_JET](header=_header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
+                              position=np.asarray(position, float), velocity=rows[0], acceleration=rows[1],
+                              jerk=rows[2], higher=higher)
+    return bytes(ts.serialize_cdr(msg, JOINT_JET))
+
+
+# ------------------------------------------------------------------------------ analysis
+@dataclass
+class AnalyzeOptions:
+    topic: str | None = None
+    order: int = 3
+    urdf: str | None = None
+    out: str | None = None
+    storage: str = "mcap"
+    csv: str | None = None
+    plot: str | None = None
+    causal: bool = False
+    window: int = 15
+    degree: int | None = None
+    timeout: float = 0.1
+    use_velocity: bool = True
+    jerk_limit: float = math.inf
+    link_jerk: dict = field(default_factory=dict)
+    write_fields: bool = True
+    chunk: int = 20000
+    progress: bool | None = None  # None: when stderr is a terminal and the bag is long
+    overwrite: bool = False
+
+
+@dataclass
+class LinkStats:
+    max_speed: float = 0.0
+    t_speed: int | None = None  # stamp (ns) of the maximum; None while all values are 0
+    max_acceleration: float = 0.0
+    t_acceleration: int | None = None
+    max_jerk: float = 0.0
+    t_jerk: int | None = None
+    geometry: bool = True
+    violations: list = field(default_factory=list)  # [(start_ns, end_ns, samples, peak)]
+    open: list | None = None
+    exceeded_samples: int = 0
+
+
+@dataclass
+class AnalysisSummary:
+    """What :func:`analyze_bag` did: counts, per-link maxima and violation ranges, stage timings."""
+
+    topic: str = ""
+    msgtype: str = ""
+    order: int = 3
+    estimator: str = ""
+    messages: int = 0
+    analysed: int = 0
+    skipped: dict = field(default_factory=dict)  # reason -> count
+    unknown_joints: dict = field(default_factory=dict)  # name -> messages that carried it
+    links: dict = field(default_factory=dict)  # link -> LinkStats
+    limits: dict = field(default_factory=dict)  # link -> jerk limit (inf: none)
+    first_stamp: int | None = None
+    last_stamp: int | None = None
+    timings: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+
+    def skip(self, reason: str, count: int) -> None:
+        if count:
+            self.skipped[reason] = self.skipped.get(reason, 0) + int(count)
+
+    @property
+    def violations(self) -> dict:
+        return {k: v.violations for k, v in self.links.items() if v.violations}
+
+    def table(self) -> str:
+        """The human summary printed by ``hyperkin analyze``."""
+        t0 = self.first_stamp or 0
+
+        def rel(t):
+            return (t - t0) * 1e-9
+
+        def at(t):
+            return f"{'-':>9}" if t is None else f"{rel(t):9.3f}"
+
+        def stamp(t):
+            return f"{t // 10**9}.{t % 10**9:09d}"
+
+        lines = [f"topic {self.topic} [{self.msgtype}], order {self.order}, derivatives: {self.estimator}",
+                 f"messages {self.messages}, analysed {self.analysed}, skipped "
+                 + (", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items())) or "0")]
+        if self.unknown_joints:
+            lines.append("ignored joints not in the URDF: "
+                         + ", ".join(f"{k} ({v} msgs)" for k, v in sorted(self.unknown_joints.items())))
+        if self.first_stamp is not None:
+            lines.append(f"stamps {stamp(self.first_stamp)} .. {stamp(self.last_stamp)} s "
+                         f"(times below relative to the first, s)")
+        head = f"{'link':<22}{'max speed':>11}{'@t':>9}{'max acc':>11}{'@t':>9}{'max jerk':>12}{'@t':>9}" \
+               f"{'limit':>10}  violations"
+        lines += [head, "-" * len(head)]
+        for name, s in self.links.items():
+            lim = self.limits.get(name, math.inf)
+            viol = "-" if not s.violations else f"{len(s.violations)} ranges, {s.exceeded_samples} samples"
+            if not s.geometry:
+                viol = "(no geometry: bounds are 0)"
+            lines.append(f"{name:<22}{s.max_speed:11.4g}{at(s.t_speed)}{s.max_acceleration:11.4g}"
+                         f"{at(s.t_acceleration)}{s.max_jerk:12.4g}{at(s.t_jerk)}"
+                         f"{(f'{lim:.4g}' if math.isfinite(lim) else 'none'):>10}  {viol}")
+        for name, s in self.links.items():
+            for a, b, k, peak in s.violations[:20]:
+                lines.append(f"  {name}: jerk over {self.limits[name]:.4g} m/s^3 from {rel(a):.4f} to {rel(b):.4f} s"
+                             f" ({k} samples, peak {peak:.4g})")
+            if len(s.violations) > 20:
+                lines.append(f"  {name}: ... {len(s.violations) - 20} more ranges")
+        if self.timings:
+            total = sum(self.timings.values())
+            lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
+                         + f" (total {total:.2f} s, {self.analysed / max(total, 1e-9):,.0f} samples/s)")
+        return "\n".join(lines)
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled, self.last = max(total, 1), enabled, 0.0
+
+    def update(self, done: int, force=False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and now - self.last < 0.2:
+            return
+        self.last = now
+        frac = min(done / self.total, 1.0)
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\ranalyze [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total}")
+        sys.stderr.flush()
+
+    def close(self, done: int) -> None:
+        if self.enabled:
+            self.update(done, force=True)
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+class _Timer:
+    def __init__(self, timings: dict):
+        self.t = timings
+
+    def __call__(self, name):
+        timer = self
+
+        class _C:
+            def __enter__(self):
+                self.s = time.perf_counter()
+
+            def __exit__(self, *a):
+                timer.t[name] = timer.t.get(name, 0.0) + time.perf_counter() - self.s
+
+        return _C()
+
+
+class _Centred:
+    """Streams :func:`centered_derivatives` over chunks with a context of ``window`` samples on each side.
+
+    Results equal a single call over the whole recording: the centred window of
+    a sample (and its segment clipping) only sees ``window // 2`` neighbours, and
+    segments split at gaps are local.
+    """
+
+    def __init__(self, order, window, degree, timeout):
+        self.order, self.window, self.degree, self.timeout = order, window, degree, timeout
+        self.ctx = None  # (t, q, v) of the last `window` emitted samples
+        self.pend = []  # list of (t, q, v, extra) arrays
+
+    def _estimate(self, t, q, v):
+        from .estimator import centered_derivatives
+
+        use_v = v is not None and np.all(np.isfinite(v))
+        return centered_derivatives(t, q, self.order, window=self.window, degree=self.degree,
+                                    timeout=self.timeout, dq=v if use_v else None)
+
+    def push(self, t, q, v, extra, final=False):
+        """Add samples; returns a list of (t, derivs, valid, extra) ready to emit."""
+        if len(t):
+            self.pend.append((t, q, v, extra))
+        total = sum(len(p[0]) for p in self.pend)
+        w = self.window
+        if not final and total <= 2 * w:
+            return []
+        cat = [np.concatenate([p[i] for p in self.pend]) for i in range(3)]
+        ex = {k: np.concatenate([p[3][k] for p in self.pend]) for k in self.pend[0][3]} if self.pend else {}
+        n_emit = total if final else total - w
+        if n_emit <= 0:
+            return []
+        if self.ctx is not None:
+            c = len(self.ctx[0])
+            full = [np.concatenate([self.ctx[i], cat[i]]) for i in range(3)]
+        else:
+            c, full = 0, cat
+        d, valid = self._estimate(full[0], full[1], full[2])
+        out = (cat[0][:n_emit], d[c:c + n_emit], valid[c:c + n_emit], cat[1][:n_emit],
+               {k: v[:n_emit] for k, v in ex.items()})
+        keep_from = max(0, c + n_emit - w)
+        self.ctx = tuple(full[i][keep_from:c + n_emit] for i in range(3))
+        rest = [x[n_emit:] for x in cat]
+        self.pend = [(rest[0], rest[1], rest[2], {k: v[n_emit:] for k, v in ex.items()})] if len(rest[0]) else []
+        return [out]
+
+
+def _limits_vector(link_names, opts: AnalyzeOptions) -> np.ndarray:
+    def norm(v, what):
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what} must be a number, got {v!r}") from None
+        if math.isnan(v):
+            raise ValueError(f"{what} must be a number, got nan")
+        return math.inf if v <= 0 else v  # <= 0 or inf: no limit (JerkBound.msg)
+
+    unknown = sorted(set(opts.link_jerk) - set(link_names))
+    if unknown:
+        raise ValueError(f"jerk limit for unknown links {unknown}; links: {', '.join(link_names)}")
+    g = norm(opts.jerk_limit, "jerk limit")
+    return np.array([norm(opts.link_jerk[n], f"jerk limit of {n}") if n in opts.link_jerk else g
+                     for n in link_names])
+
+
+class _Plot:
+    """Bounded-memory per-link jerk envelope for the PNG: max per block of samples."""
+
+    def __init__(self, total: int, nl: int, bins: int = 4000):
+        self.block = max(1, -(-total // bins))
+        self.t, self.v = [], []
+        self.acc_t, self.acc_v, self.acc_n = None, None, 0
+
+    def add(self, t, jerk):
+        i = 0
+        m = len(t)
+        while i < m:
+            if self.acc_n == 0:
+                self.acc_t, self.acc_v = t[i], np.full(jerk.shape[1], -np.inf)
+            take = min(self.block - self.acc_n, m - i)
+            self.acc_v = np.maximum(self.acc_v, jerk[i:i + take].max(axis=0))
+            self.acc_n += take
+            i += take
+            if self.acc_n == self.block:
+                self.flush()
+
+    def flush(self):
+        if self.acc_n:
+            self.t.append(self.acc_t)
+            self.v.append(self.acc_v)
+            self.acc_n = 0
+
+
+def _write_plot(path, plot: _Plot, summary: AnalysisSummary, link_names, limits):
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    plot.flush()
+    fig, ax = plt.subplots(figsize=(11, 5.5), dpi=100)
+    t0 = summary.first_stamp or 0
+    if plot.t:
+        t = (np.asarray(plot.t) - t0) * 1e-9
+        v = np.asarray(plot.v)
+        for i, name in enumerate(link_names):
+            line, = ax.plot(t, v[:, i], lw=1.0, label=name)
+            lim = limits[i]
+            if math.isfinite(lim):
+                ax.axhline(lim, color=line.get_color(), ls="--", lw=0.8)
+    drawn = False
+    for name, s in summary.links.items():
+        for a, b, k, peak in s.violations:
+            ax.axvspan((a - t0) * 1e-9, max((b - t0) * 1e-9, (a - t0) * 1e-9 + 1e-3), color="red", alpha=0.15,
+                       label=None if drawn else "limit exceeded")
+            ax.plot([(a - t0) * 1e-9], [peak], "rx")
+            drawn = True
+    ax.set_xlabel("time since first sample [s]")
+    ax.set_ylabel("jerk bound over link geometry [m/s³]")
+    ax.set_title(f"per-link jerk bound ({summary.topic}, {summary.analysed} samples)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+
+
+def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummary:
+    """Analyse a bag (see the module docstring).  User mistakes raise ``ValueError``."""
+    from .kinematics import KinematicModel
+    from .resources import bundled_urdf
+
+    opts = opts or AnalyzeOptions()
+    for k, v in kw.items():
+        if not hasattr(opts, k):
+            raise TypeError(f"unknown option {k}")
+        setattr(opts, k, v)
+    if not 1 <= int(opts.order) <= 32:
+        raise ValueError(f"--order must be between 1 and 32, got {opts.order}")
+    if opts.window < 2:
+        raise ValueError(f"--window must be >= 2, got {opts.window}")
+    if opts.storage not in ("mcap", "sqlite3"):
+        raise ValueError(f"--storage must be mcap or sqlite3, got {opts.storage!r}")
+    if opts.chunk < 1:
+        raise ValueError("chunk must be >= 1")
+    order = int(opts.order)
+    model = KinematicModel.from_urdf(opts.urdf or bundled_urdf())
+    links = model.link_names
+    limits = _limits_vector(links, opts)
+    out_path = Path(opts.out) if opts.out else None
+    if out_path is not None and out_path.exists():
+        if not opts.overwrite:
+            raise ValueError(f"output {str(out_path)!r} exists; remove it or choose another --out")
+        import shutil
+
+        shutil.rmtree(out_path)
+
+    summary = AnalysisSummary(order=order, limits=dict(zip(links, limits.tolist())))
+    summary.links = {n: LinkStats() for n in links}
+    timer = _Timer(summary.timings)
+    reader = open_reader(bag)
+    writer = csv_file = None
+    try:
+        conns = joint_connection(reader, opts.topic)
+        msgtype = conns[0].msgtype
+        jet = msgtype == JOINT_JET
+        summary.topic, summary.msgtype = conns[0].topic, msgtype
+        if jet:
+            summary.estimator = "given (JointJet)"
+        elif opts.causal:
+            summary.estimator = f"causal (node's estimator, window {opts.window})"
+        else:
+            summary.estimator = f"centred offline fit (window {opts.window})"
+        total = sum(c.msgcount for c in conns)
+        progress = _Progress(total, (sys.stderr.isatty() and total > 50000) if opts.progress is None
+                             else bool(opts.progress))
+        # causal estimator as in the node
+        causal = None
+        if not jet and opts.causal:
+            from .estimator import CausalPolyEstimator
+
+            causal = CausalPolyEstimator(model.dof, order, window=opts.window, degree=opts.degree,
+                                         timeout=opts.timeout, use_velocity=opts.use_velocity)
+        centred = None if (jet or causal) else _Centred(order, opts.window, opts.degree, opts.timeout)
+        if centred is not None:
+            try:
+                centred._estimate(np.arange(opts.window + 1) * 10**6, np.zeros((opts.window + 1, model.dof)), None)
+            except ValueError as exc:
+                raise ValueError(f"estimator settings: {exc}") from None
+        if out_path is not None:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = StoragePlugin.MCAP if opts.storage == "mcap" else StoragePlugin.SQLITE3
+            try:
+                writer = Writer(out_path, version=9, storage_plugin=plugin)
+                writer.open()
+            except Exception as exc:
+                raise ValueError(f"cannot create output bag {str(out_path)!r}: {exc}") from None
+            ts = typestore()
+            c_fields = writer.add_connection(FIELDS_TOPIC, FIELDS_TYPE, typestore=ts) if opts.write_fields else None
+            c_bounds = writer.add_connection(BOUNDS_TOPIC, BOUNDS_TYPE, typestore=ts)
+            t_fields = _fields_template(links, order, model.root, not jet) if opts.write_fields else None
+            t_bounds = _bounds_template(links, model.root)
+            summary.outputs["bag"] = str(out_path)
+        if opts.csv:
+            try:
+                csv_file = open(opts.csv, "w", newline="")
+            except OSError as exc:
+                raise ValueError(f"cannot write CSV {opts.csv!r}: {exc.strerror}") from None
+            csv_file.write("stamp,link,max_speed,max_acceleration,max_jerk,limit,exceeded\n")
+            summary.outputs["csv"] = opts.csv
+        plot = _Plot(total, len(links)) if opts.plot else None
+        state = {"last": None, "done": 0}
+        n_names = ("speed", "acceleration", "jerk")
+
+        def process(t, logt, q, derivs):
+            """Fields, bounds, outputs and statistics for accepted samples with derivatives."""
+            if not len(t):
+                return
+            with timer("fields"):
+                f = model.motion_fields(q, derivs)
+            with timer("bounds"):
+                b = model.field_bounds(f)
+                for name in b.no_geometry:
+                    summary.links[name].geometry = False
+                nb = b.max_norm  # (M, L, n)
+                m = len(t)
+                zero = np.zeros((m, len(links)))
+                speed = nb[:, :, 0]
+                acc = nb[:, :, 1] if order >= 2 else zero
+                jerk = nb[:, :, 2] if order >= 3 else zero
+                point = b.argmax[:, :, 2] if order >= 3 else np.zeros((m, len(links), 3))
+                exceeded = jerk > limits
+                margin = limits - jerk
+                any_ex = exceeded.any(axis=1)
+            with timer("write"):
+                if writer is not None:
+                    if t_fields is not None:
+                        vals = fields_values(f.phi, f.a, f.origin(), order)
+                        buf, views = t_fields.encode(t, vals, np.zeros((m, 0), bool))
+                        t_fields.check(t[0], vals[0], (), views[0])
+                        for lt, mv in zip(logt.tolist(), views):
+                            writer.write(c_fields, lt, mv)
+                    bvals = np.concatenate([jerk[..., None], point, np.broadcast_to(limits[:, None], (m, len(links), 1)),
+                                            margin[..., None], speed[..., None], acc[..., None]], axis=-1)
+                    bvals = bvals.reshape(m, -1)
+                    flags = np.concatenate([exceeded, any_ex[:, None]], axis=1)
+                    buf, views = t_bounds.encode(t, bvals, flags)
+                    t_bounds.check(t[0], bvals[0], flags[0], views[0])
+                    for lt, mv in zip(logt.tolist(), views):
+                        writer.write(c_bounds, lt, mv)
+                if csv_file is not None:
+                    _write_csv(csv_file, t, links, speed, acc, jerk, limits, exceeded)
+            with timer("summary"):
+                for i, name in enumerate(links):
+                    s = summary.links[name]
+                    for arr, attr in ((speed, "speed"), (acc, "acceleration"), (jerk, "jerk")):
+                        k = int(np.argmax(arr[:, i]))
+                        if arr[k, i] > getattr(s, f"max_{attr}"):
+                            setattr(s, f"max_{attr}", float(arr[k, i]))
+                            setattr(s, f"t_{attr}", int(t[k]))
+                    ex = exceeded[:, i]
+                    if ex.any() or s.open is not None:
+                        _track_ranges(s, t, ex, jerk[:, i])
+                if plot is not None:
+                    plot.add(t, jerk)
+                if summary.first_stamp is None:
+                    summary.first_stamp = int(t[0])
+                summary.last_stamp = int(t[-1])
+                summary.analysed += len(t)
+
+        with timer("read"):
+            chunks = read_joint_samples(reader, conns, model.joint_names, order=order, chunk=opts.chunk, path=bag)
+        while True:
+            with timer("read"):
+                ch = next(chunks, None)
+            if ch is None:
+                break
+            with timer("read"):
+                m = len(ch.stamps)
+                summary.messages += m
+                for name, k in ch.unknown_names.items():
+                    summary.unknown_joints[name] = summary.unknown_joints.get(name, 0) + k
+                summary.skip("URDF joints missing", int(np.count_nonzero(ch.status == MISSING)))
+                summary.skip("malformed message", int(np.count_nonzero(ch.status == MALFORMED)))
+                finite = np.all(np.isfinite(ch.q), axis=1)
+                if jet:
+                    finite &= np.all(np.isfinite(ch.derivs), axis=(1, 2))
+                bad = ch.ok & ~finite
+                summary.skip("NaN/inf values", int(np.count_nonzero(bad)))
+                keep = ch.ok & finite
+                # strictly increasing stamps, relative to the last accepted one
+                idx = np.flatnonzero(keep)
+                st = ch.stamps[idx]
+                run = np.maximum.accumulate(st) if len(st) else st
+                prev = np.r_[state["last"] if state["last"] is not None else np.iinfo(np.int64).min, run[:-1]]
+                mono = st > prev
+                summary.skip("non-monotonic stamps", int(np.count_nonzero(~mono)))
+                idx = idx[mono]
+                if len(idx):
+                    state["last"] = int(ch.stamps[idx[-1]])
+                t, logt, q = ch.stamps[idx], ch.log_times[idx], ch.q[idx]
+                vel = ch.velocity[idx] if ch.velocity is not None else None
+            if jet:
+                process(t, logt, q, ch.derivs[idx])
+            elif causal is not None:
+                with timer("estimate"):
+                    keep_rows, rows = [], []
+                    for k in range(len(t)):
+                        v = vel[k] if (vel is not None and np.all(np.isfinite(vel[k]))) else None
+                        d = causal.update(int(t[k]), q[k], v)
+                        if d is None:
+                            continue
+                        keep_rows.append(k)
+                        rows.append(d)
+                    summary.skip("estimator warm-up", len(t) - len(keep_rows))
+                    kr = np.asarray(keep_rows, dtype=np.intp)
+                    d = np.asarray(rows).reshape(len(kr), order, model.dof)
+                process(t[kr], logt[kr], q[kr], d)
+            else:
+                with timer("estimate"):
+                    v = vel if opts.use_velocity else None
+                    ready = centred.push(t, q, v if v is not None else np.full_like(q, np.nan),
+                                         {"logt": logt})
+                for tt, d, valid, qq, ex in ready:
+                    summary.skip("segment too short for the estimator", int(np.count_nonzero(~valid)))
+                    process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
+            state["done"] += m
+            progress.update(state["done"])
+        if centred is not None:
+            with timer("estimate"):
+                ready = centred.push(np.zeros(0, np.int64), np.zeros((0, model.dof)), np.zeros((0, model.dof)),
+                                     {"logt": np.zeros(0, np.int64)}, final=True)
+            for tt, d, valid, qq, ex in ready:
+                summary.skip("segment too short for the estimator", int(np.count_nonzero(~valid)))
+                process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
+        progress.close(state["done"])
+        for s in summary.links.values():
+            if s.open is not None:
+                s.violations.append(tuple(s.open))
+                s.open = None
+    finally:
+        with timer("write"):
+            if writer is not None:
+                writer.close()
+            if csv_file is not None:
+                csv_file.close()
+        reader.close()
+    if opts.plot:
+        with timer("plot"):
+            _write_plot(opts.plot, plot, summary, links, limits)
+        summary.outputs["plot"] = opts.plot
+    return summary
+
+
+def _track_ranges(s: LinkStats, t, ex, jerk) -> None:
+    """Merge consecutive exceeded samples of one link into [start, end, samples, peak] ranges (across chunks)."""
+    n = len(t)
+    s.exceeded_samples += int(np.count_nonzero(ex))
+    i = 0
+    if s.open is not None:
+        k = int(np.argmin(ex)) if not ex.all() else n  # first non-exceeded sample
+        if k:
+            s.open[1], s.open[2] = int(t[k - 1]), s.open[2] + k
+            s.open[3] = max(s.open[3], float(jerk[:k].max()))
+        if k < n:
+            s.violations.append(tuple(s.open))
+            s.open = None
+        i = k
+    d = np.diff(np.r_[0, ex[i:].astype(np.int8), 0])
+    starts, ends = np.flatnonzero(d == 1) + i, np.flatnonzero(d == -1) + i  # ends exclusive
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        rng = [int(t[a]), int(t[b - 1]), b - a, float(jerk[a:b].max())]
+        if b < n:
+            s.violations.append(tuple(rng))
+        else:
+            s.open = rng
+
+
+def _write_csv(f, t, links, speed, acc, jerk, limits, exceeded) -> None:
+    sec = t // 1_000_000_000
+    nsec = t % 1_000_000_000
+    stamps = [f"{a}.{b:09d}" for a, b in zip(sec.tolist(), nsec.tolist())]
+    lim = ["" if not math.isfinite(x) else repr(float(x)) for x in limits.tolist()]
+    rows = []
+    sp, ac, je, exc = speed.tolist(), acc.tolist(), jerk.tolist(), exceeded.tolist()
+    for k, st in enumerate(stamps):
+        s_k, a_k, j_k, e_k = sp[k], ac[k], je[k], exc[k]
+        for i, name in enumerate(links):
+            rows.append(f"{st},{name},{s_k[i]!r},{a_k[i]!r},{j_k[i]!r},{lim[i]},{int(e_k[i])}\n")
+    f.writelines(rows)
