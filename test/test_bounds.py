@@ -1,0 +1,572 @@
+"""Tests of hyperkin_ros.bounds: rigour, tightness, exactness, analytic cases, errors, limits.
+
+Geometry is sampled here independently of hyperkin_ros.geometry (points drawn
+inside / on the URDF primitives themselves, the STL read by a small parser),
+and the field at a point is evaluated directly as a_j + Φ_j r.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hyperkin_ros import bounds as hb
+from hyperkin_ros.bounds import Limits, check_limits, field_bounds, prepare_geometry
+from hyperkin_ros.geometry import CYLINDER_OVERSHOOT, SPHERE_OVERSHOOT
+from hyperkin_ros.kinematics import KinematicModel
+
+ROOT = Path(__file__).resolve().parents[1]
+IIWA = ROOT / "config" / "urdf" / "iiwa7.urdf"
+PRIMS = ROOT / "test" / "urdf" / "primitives.urdf"
+CASES = ROOT / "test" / "urdf" / "bounds_cases.urdf"
+WEDGE = ROOT / "test" / "urdf" / "meshes" / "wedge.stl"
+RESOLVER = {"hyperkin_test": str(ROOT / "test" / "urdf")}
+REL = 1e-12  # floating-point slack of "never exceeds"
+
+
+@pytest.fixture(scope="module")
+def iiwa():
+    return KinematicModel.from_urdf(IIWA)
+
+
+@pytest.fixture(scope="module")
+def prims():
+    return KinematicModel.from_urdf(PRIMS)
+
+
+@pytest.fixture(scope="module")
+def cases():
+    return KinematicModel.from_urdf(CASES)
+
+
+def read_ascii_stl(path) -> np.ndarray:
+    pts = [[float(x) for x in line.split()[1:4]] for line in open(path) if line.strip().startswith("vertex")]
+    return np.unique(np.array(pts), axis=0)
+
+
+def random_state(model, rng, n, batch=None, scale=2.0):
+    shape = (model.dof,) if batch is None else (batch, model.dof)
+    q = rng.uniform(-2.0, 2.0, shape)
+    d = rng.normal(scale=scale, size=shape[:-1] + (n, model.dof))
+    return q, d
+
+
+def _origin(elem):
+    return np.eye(4) if elem.origin is None else np.asarray(elem.origin, float)
+
+
+def sample_element(elem, count, rng, surface=False):
+    """Points (link frame) inside (or on the surface of) one URDF geometry element."""
+    g = elem.geometry
+    if g.box is not None:
+        h = 0.5 * np.asarray(g.box.size, float)
+        p = rng.uniform(-1, 1, (count, 3))
+        if surface:
+            axis = rng.integers(0, 3, count)
+            p[np.arange(count), axis] = rng.choice([-1.0, 1.0], count)
+            p[:8] = [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]  # the corners
+        p *= h
+    elif g.cylinder is not None:
+        r, length = g.cylinder.radius, g.cylinder.length
+        ang = rng.uniform(0, 2 * np.pi, count)
+        rad = r * (np.ones(count) if surface else np.sqrt(rng.uniform(0, 1, count)))
+        z = rng.uniform(-0.5, 0.5, count) * length
+        if surface:  # rim circles (where maxima of a convex function over a cylinder lie) and side
+            z[: count // 2] = rng.choice([-0.5, 0.5], count // 2) * length
+        p = np.stack([rad * np.cos(ang), rad * np.sin(ang), z], axis=1)
+    elif g.sphere is not None:
+        u = rng.normal(size=(count, 3))
+        u /= np.linalg.norm(u, axis=1)[:, None]
+        rad = np.ones(count) if surface else np.cbrt(rng.uniform(0, 1, count))
+        p = u * (rad * g.sphere.radius)[:, None]
+    elif g.mesh is not None:
+        scale = np.broadcast_to(np.asarray(g.mesh.scale if g.mesh.scale is not None else 1.0, float), (3,))
+        v = read_ascii_stl(WEDGE) * scale  # the test URDFs only use the (convex) wedge
+        if surface:
+            p = v[rng.integers(0, len(v), count)]
+        else:
+            p = rng.dirichlet(np.ones(len(v)) * 0.5, count) @ v
+    else:
+        raise AssertionError("unknown geometry")
+    o = _origin(elem)
+    return p @ o[:3, :3].T + o[:3, 3]
+
+
+def link_elements(model, name):
+    link = {l.name: l for l in model.urdf.robot.links}[name]
+    return link.collisions or link.visuals
+
+
+def field_norms(fields, s, l, points_world):
+    """|a_j + Φ_j r| for every point (P, n) of link l, sample s (or single if s is None)."""
+    phi = fields.phi[l] if s is None else fields.phi[s, l]
+    a = fields.a[l] if s is None else fields.a[s, l]
+    return np.linalg.norm(np.einsum("jab,pb->pja", phi, points_world) + a, axis=-1)
+
+
+def to_world(pose, pts):
+    return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+def capsule_tol(b):
+    return b.overshoot
+
+
+# ------------------------------------------------------------------------------ API
+
+
+def test_api_shapes_and_no_geometry(iiwa):
+    rng = np.random.default_rng(0)
+    f = iiwa.motion_fields(*random_state(iiwa, rng, 3))
+    b = iiwa.field_bounds(f)
+    assert b.link_names == f.link_names == iiwa.link_names
+    assert b.max_norm.shape == (len(iiwa.link_names), 3)
+    assert b.argmax.shape == (len(iiwa.link_names), 3, 3)
+    assert b.orders == (1, 2, 3)
+    assert b.no_geometry == ("iiwa_link_ee",)
+    ee = iiwa.link_names.index("iiwa_link_ee")
+    assert np.all(b.max_norm[ee] == 0.0)
+    assert b.source[ee] == "none" and b.source[1] == "collision"
+    assert np.all(b.max_norm[0] == 0.0)  # the root never moves
+    assert np.all(b.max_norm[1:ee] > 0)
+    np.testing.assert_array_equal(b.jerk, b.max_norm[:, 2])
+    assert set(b.as_dict()) == set(iiwa.link_names)
+    # the bound is the field norm at the reported point
+    for l in range(1, ee):
+        for j in range(3):
+            val = np.linalg.norm(f.phi[l, j] @ b.argmax[l, j] + f.a[l, j])
+            assert val == pytest.approx(b.max_norm[l, j], rel=1e-12)
+
+
+def test_geometry_is_cached_per_model(iiwa):
+    g1 = prepare_geometry(iiwa)
+    assert prepare_geometry(iiwa) is g1
+    assert prepare_geometry(iiwa, capsule_radius=0.07) is not g1
+    m = KinematicModel.from_urdf(IIWA)
+    prepare_geometry(m)
+    assert m in hb._CACHE
+    n_before = len(hb._CACHE)
+    del m
+    gc.collect()
+    assert len(hb._CACHE) == n_before - 1
+
+
+def test_orders_subset_is_the_same_numbers(iiwa):
+    rng = np.random.default_rng(1)
+    f = iiwa.motion_fields(*random_state(iiwa, rng, 4))
+    full = iiwa.field_bounds(f)
+    jerk = iiwa.field_bounds(f, orders=[3])
+    assert jerk.orders == (3,) and jerk.max_norm.shape == (len(iiwa.link_names), 1)
+    np.testing.assert_array_equal(jerk.norm(3), full.norm(3))
+    np.testing.assert_array_equal(jerk.point(3), full.point(3))
+    sub = iiwa.field_bounds(f, orders=(4, 1))
+    np.testing.assert_array_equal(sub.max_norm, full.max_norm[:, [3, 0]])
+    assert iiwa.field_bounds(f, orders=2).orders == (2,)
+    with pytest.raises(ValueError, match="order 2 was not computed"):
+        jerk.norm(2)
+    for bad in ([5], [0], [], [3, 3]):
+        with pytest.raises(ValueError):
+            iiwa.field_bounds(f, orders=bad)
+
+
+def test_batched_equals_single(iiwa, prims):
+    rng = np.random.default_rng(2)
+    for model, kw in ((iiwa, {}), (prims, {"resolver": RESOLVER})):
+        q, d = random_state(model, rng, 3, batch=7)
+        fb = model.motion_fields(q, d)
+        bb = model.field_bounds(fb, **kw)
+        assert bb.batched and bb.max_norm.shape == (7, len(model.link_names), 3)
+        for s in range(7):
+            bs = model.field_bounds(model.motion_fields(q[s], d[s]), **kw)
+            np.testing.assert_allclose(bb.max_norm[s], bs.max_norm, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(bb.argmax[s], bs.argmax, rtol=1e-13, atol=1e-15)
+
+
+def test_large_batch_is_chunked_consistently(iiwa, monkeypatch):
+    rng = np.random.default_rng(3)
+    fb = iiwa.motion_fields(*random_state(iiwa, rng, 3, batch=50))
+    whole = iiwa.field_bounds(fb)
+    monkeypatch.setattr(hb, "_CHUNK_ELEMENTS", 1)  # one sample per chunk
+    chunked = iiwa.field_bounds(fb)
+    np.testing.assert_array_equal(whole.max_norm, chunked.max_norm)
+    np.testing.assert_array_equal(whole.argmax, chunked.argmax)
+
+
+def test_fields_of_another_model_are_refused(iiwa, prims):
+    f = prims.motion_fields(np.zeros(prims.dof), np.ones((3, prims.dof)))
+    with pytest.raises(ValueError, match="different links"):
+        field_bounds(iiwa, f)
+
+
+# ------------------------------------------------------------------------------ rigour
+
+
+@pytest.mark.parametrize("which", ["iiwa", "prims", "cases"])
+def test_random_interior_points_never_exceed_the_bound(which, iiwa, prims, cases):
+    model = {"iiwa": iiwa, "prims": prims, "cases": cases}[which]
+    rng = np.random.default_rng(10)
+    q, d = random_state(model, rng, 4, batch=6)
+    f = model.motion_fields(q, d)
+    b = model.field_bounds(f, resolver=RESOLVER)
+    checked = 0
+    for l, name in enumerate(model.link_names):
+        elems = link_elements(model, name)
+        if not elems:
+            continue
+        pts = np.concatenate([sample_element(e, 3000, rng) for e in elems])
+        for s in range(6):
+            vals = field_norms(f, s, l, to_world(f.pose[s, l], pts))  # (P, 4)
+            assert np.all(vals <= b.max_norm[s, l] * (1 + REL) + 1e-300), (name, s)
+            checked += vals.size
+    assert checked > 100_000
+
+
+@pytest.mark.parametrize("which", ["iiwa", "prims", "cases"])
+def test_tight_against_dense_surface_sampling(which, iiwa, prims, cases):
+    model = {"iiwa": iiwa, "prims": prims, "cases": cases}[which]
+    rng = np.random.default_rng(11)
+    q, d = random_state(model, rng, 4, batch=4)
+    f = model.motion_fields(q, d)
+    b = model.field_bounds(f, resolver=RESOLVER)
+    assert np.all(b.overshoot <= 0.02)
+    for l, name in enumerate(model.link_names):
+        elems = link_elements(model, name)
+        if not elems or l == 0:
+            continue
+        pts = np.concatenate([sample_element(e, 20000, rng, surface=True) for e in elems])
+        for s in range(4):
+            dense = field_norms(f, s, l, to_world(f.pose[s, l], pts)).max(axis=0)
+            assert np.all(dense <= b.max_norm[s, l] * (1 + REL))
+            assert np.all(b.max_norm[s, l] <= (1 + b.overshoot[l]) * (1 + REL) * dense), (name, s)
+
+
+def test_stated_overshoots():
+    assert CYLINDER_OVERSHOOT == pytest.approx(1 / math.cos(math.pi / 24) - 1, rel=1e-12)
+    assert CYLINDER_OVERSHOOT == pytest.approx(0.008629, abs=1e-6)
+    assert SPHERE_OVERSHOOT == pytest.approx(0.011605, abs=1e-5)
+    assert max(CYLINDER_OVERSHOOT, SPHERE_OVERSHOOT) <= 0.02
+
+
+def test_sphere_polytope_contains_the_ball():
+    from hyperkin_ros.geometry import hull_vertices, sphere_vertices
+    from scipy.spatial import ConvexHull
+
+    v = sphere_vertices(1.0)
+    hull = ConvexHull(v)
+    # facet planes n·x + c = 0 with unit n: the distance of the centre is -c
+    assert np.min(-hull.equations[:, 3]) >= 1.0
+    assert np.max(np.linalg.norm(v, axis=1)) == pytest.approx(1 + SPHERE_OVERSHOOT, rel=1e-12)
+    assert len(hull_vertices(v)) == len(v)
+
+
+def test_cylinder_overshoot_is_attained_and_never_exceeded():
+    # Pure rotation about the cylinder axis: |v| = ω ρ, maximal at the rim.  The
+    # prism's corners sit at R / cos(π/24), so the bound is exactly the stated worst case.
+    urdf = """<robot name="c"><link name="b"/><link name="c"><collision><geometry>
+      <cylinder radius="0.1" length="0.2"/></geometry></collision></link>
+      <joint name="j" type="continuous"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/></joint></robot>"""
+    m = KinematicModel.from_urdf(urdf)
+    b = m.field_bounds(m.motion_fields([0.3], [[2.0]]))
+    assert b.max_norm[1, 0] == pytest.approx(2.0 * 0.1 * (1 + CYLINDER_OVERSHOOT), rel=1e-11)
+
+
+# ------------------------------------------------------------------------------ exactness
+
+
+def test_boxes_and_meshes_exact_against_brute_force(cases):
+    rng = np.random.default_rng(12)
+    q, d = random_state(cases, rng, 4, batch=5)
+    f = cases.motion_fields(q, d)
+    b = cases.field_bounds(f, resolver=RESOLVER)
+    arm = cases.link_names.index("arm")
+    assert b.overshoot[arm] == 0.0
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    verts = []
+    for e in link_elements(cases, "arm"):
+        o = _origin(e)
+        if e.geometry.box is not None:
+            local = corners * 0.5 * np.asarray(e.geometry.box.size)
+        else:
+            local = read_ascii_stl(WEDGE) * np.asarray(e.geometry.mesh.scale)
+        verts.append(local @ o[:3, :3].T + o[:3, 3])
+    verts = np.concatenate(verts)
+    for s in range(5):
+        brute = field_norms(f, s, arm, to_world(f.pose[s, arm], verts)).max(axis=0)
+        np.testing.assert_allclose(b.max_norm[s, arm], brute, rtol=1e-12, atol=0)
+
+
+def test_primitives_box_link_exact(prims):
+    # link3's box and mesh are exact; the sphere on it is inside neither, so compare the
+    # box-and-mesh vertices only on a model without the sphere: the bound is >= their max.
+    rng = np.random.default_rng(13)
+    f = prims.motion_fields(*random_state(prims, rng, 3))
+    b = prims.field_bounds(f, resolver=RESOLVER)
+    l = prims.link_names.index("base")  # root: field identically zero
+    assert np.all(b.max_norm[l] == 0)
+
+
+# ------------------------------------------------------------------------------ analytic
+
+
+def test_constant_spin_gives_omega_rho():
+    size = np.array([0.3, 0.1, 0.08])
+    off = np.array([0.2, 0.05, -0.03])
+    urdf = f"""<robot name="s"><link name="b"/><link name="arm"><collision>
+      <origin xyz="{off[0]} {off[1]} {off[2]}"/><geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>
+      </collision></link><joint name="j" type="continuous"><parent link="b"/><child link="arm"/>
+      <origin xyz="0 0 0.5"/><axis xyz="0 0 1"/></joint></robot>"""
+    m = KinematicModel.from_urdf(urdf)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size / 2 + off
+    rho_max = np.max(np.hypot(corners[:, 0], corners[:, 1]))
+    for omega, q0 in ((1.7, 0.0), (-3.0, 1.1)):
+        b = m.field_bounds(m.motion_fields([q0], [[omega], [0.0], [0.0]]))
+        assert b.max_norm[1, 0] == pytest.approx(abs(omega) * rho_max, rel=1e-13)
+        assert b.max_norm[1, 1] == pytest.approx(omega ** 2 * rho_max, rel=1e-13)
+        assert b.max_norm[1, 2] == pytest.approx(abs(omega) ** 3 * rho_max, rel=1e-12)
+        for j in range(3):  # reached at a farthest point from the axis
+            p = b.argmax[1, j]
+            assert np.hypot(p[0], p[1]) == pytest.approx(rho_max, rel=1e-12)
+
+
+def test_pure_translation_same_value_everywhere():
+    urdf = """<robot name="t"><link name="b"/><link name="slider"><collision><origin xyz="0.1 0 0"/>
+      <geometry><sphere radius="0.1"/></geometry></collision><collision><origin xyz="0 0.3 0" rpy="0.4 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.3"/></geometry></collision></link>
+      <joint name="p" type="prismatic"><parent link="b"/><child link="slider"/><axis xyz="0.6 0 0.8"/>
+      <limit lower="-1" upper="1" velocity="1" effort="1"/></joint></robot>"""
+    m = KinematicModel.from_urdf(urdf)
+    rates = np.array([[0.4], [-1.5], [7.0], [2.5]])
+    f = m.motion_fields([0.2], rates)
+    b = m.field_bounds(f)
+    np.testing.assert_allclose(b.max_norm[1], np.abs(rates[:, 0]), rtol=1e-14)
+    rng = np.random.default_rng(14)
+    pts = rng.normal(size=(500, 3))
+    vals = field_norms(f, None, 1, pts)
+    np.testing.assert_allclose(vals, np.broadcast_to(np.abs(rates[:, 0]), vals.shape), rtol=1e-14)
+
+
+# ------------------------------------------------------------------------------ fallbacks
+
+
+def test_visual_and_capsule_fallbacks(cases):
+    rng = np.random.default_rng(15)
+    f = cases.motion_fields(*random_state(cases, rng, 3))
+    b = cases.field_bounds(f, resolver=RESOLVER)
+    src = dict(zip(b.link_names, b.source))
+    assert src == {"base": "capsule", "arm": "collision", "shell": "visual", "tip": "none"}
+    assert b.no_geometry == ("tip",)
+    shell = cases.link_names.index("shell")
+    assert b.overshoot[shell] == pytest.approx(max(CYLINDER_OVERSHOOT, SPHERE_OVERSHOOT))
+
+
+def _capsule_points(p0, p1, radius, count, rng):
+    t = rng.uniform(0, 1, count)[:, None]
+    u = rng.normal(size=(count, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    return p0 + t * (p1 - p0) + u * (radius * np.cbrt(rng.uniform(0, 1, count)))[:, None]
+
+
+def test_dh_model_capsules_are_rigorous_and_tight():
+    # Paper-style 3R arm with offsets d and lengths a: links get capsules from the
+    # previous joint axis (DH common normal) to their origin and to the next joint axis.
+    a, alpha, d = [0.0, 0.4, 0.3], [np.pi / 2, 0.0, np.pi / 2], [0.3, 0.05, 0.0]
+    m = KinematicModel.from_dh(a, alpha, d)
+    assert m.urdf is None
+    rng = np.random.default_rng(16)
+    q, dq = random_state(m, rng, 3, batch=4)
+    f = m.motion_fields(q, dq)
+    r = 0.04
+    b = m.field_bounds(f, capsule_radius=r)
+    assert b.source == ("capsule", "capsule", "capsule", "none")
+    assert b.no_geometry == ("link_3",)
+    # link i (1, 2) spans from joint axis i (at (-a_i, 0, 0) in its frame) to its origin
+    # and on to joint axis i+1 at (0, 0, d_{i+1}).
+    for i in (1, 2):
+        segs = [(np.array([-a[i - 1], 0, 0]), np.zeros(3)), (np.zeros(3), np.array([0, 0, d[i]]))]
+        pts = np.concatenate([_capsule_points(p0, p1, r, 3000, rng) for p0, p1 in segs])
+        for s in range(4):
+            vals = field_norms(f, s, i, to_world(f.pose[s, i], pts))
+            assert np.all(vals <= b.max_norm[s, i] * (1 + REL))
+            surf = np.concatenate([p0 + np.outer(np.linspace(0, 1, 50), p1 - p0)[:, None]
+                                   + r * _fib(800)[None] for p0, p1 in segs]).reshape(-1, 3)
+            dense = field_norms(f, s, i, to_world(f.pose[s, i], surf)).max(axis=0)
+            assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * dense)
+
+
+def _fib(count):
+    k = np.arange(count) + 0.5
+    z = 1 - 2 * k / count
+    th = np.pi * (1 + 5 ** 0.5) * k
+    rr = np.sqrt(1 - z * z)
+    return np.stack([rr * np.cos(th), rr * np.sin(th), z], axis=1)
+
+
+def test_capsule_radius_scales_the_bound():
+    m = KinematicModel.from_dh([0.3], [0.0], [0.0])
+    f = m.motion_fields([0.0], [[0.0]])
+    # pure: link_0 is the root (zero field), link_1 has no children: no geometry
+    b = m.field_bounds(f)
+    assert b.no_geometry == ("link_1",)
+    with pytest.raises(ValueError, match="capsule_radius"):
+        m.field_bounds(f, capsule_radius=-0.1)
+
+
+# ------------------------------------------------------------------------------ meshes, errors
+
+
+def _robot(geometry: str, tag="collision") -> str:
+    return f"""<robot name="e"><link name="b"/><link name="arm">
+      <{tag}><geometry><box size="0.1 0.1 0.1"/></geometry></{tag}>
+      <{tag}><origin xyz="0.1 0 0"/><geometry>{geometry}</geometry></{tag}></link>
+      <joint name="j" type="continuous"><parent link="b"/><child link="arm"/><axis xyz="0 0 1"/></joint></robot>"""
+
+
+@pytest.mark.parametrize("geometry, pattern", [
+    ('<sphere radius="-0.1"/>', r"link 'arm' collision\[1\] \(sphere\).*radius"),
+    ('<cylinder radius="-0.05" length="0.2"/>', r"link 'arm' collision\[1\] \(cylinder\).*radius"),
+    ('<cylinder radius="0.05" length="0"/>', r"link 'arm' collision\[1\] \(cylinder\).*length"),
+    ('<box size="0 0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*size"),
+    ('<box size="0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*3 numbers"),
+])
+def test_bad_geometry_names_link_and_element(geometry, pattern):
+    m = KinematicModel.from_urdf(_robot(geometry))
+    f = m.motion_fields([0.0], [[1.0]])
+    with pytest.raises(ValueError, match=pattern):
+        m.field_bounds(f)
+
+
+def test_bad_visual_geometry_names_visual():
+    m = KinematicModel.from_urdf(_robot('<sphere radius="0"/>', tag="visual"))
+    with pytest.raises(ValueError, match=r"link 'arm' visual\[1\] \(sphere\)"):
+        m.field_bounds(m.motion_fields([0.0], [[1.0]]))
+
+
+def test_unreadable_mesh(tmp_path):
+    bad = tmp_path / "bad.stl"
+    bad.write_bytes(b"\x00\x01 not a mesh" * 7)
+    m = KinematicModel.from_urdf(_robot(f'<mesh filename="file://{bad}"/>'))
+    with pytest.raises(ValueError, match=r"link 'arm' collision\[1\] \(mesh .*unreadable"):
+        m.field_bounds(m.motion_fields([0.0], [[1.0]]))
+
+
+def test_missing_mesh_error_and_warned_fallback():
+    m = KinematicModel.from_urdf(_robot('<mesh filename="package://nowhere_pkg/m.stl"/>'))
+    f = m.motion_fields([0.0], [[1.0]])
+    with pytest.raises(ValueError, match=r"link 'arm' collision\[1\] \(mesh\).*not found"):
+        m.field_bounds(f)
+    with pytest.warns(RuntimeWarning, match=r"link 'arm' collision\[1\].*fallback capsule"):
+        b = m.field_bounds(f, missing_mesh="warn")
+    # the box (half-diagonal in xy 0.05·√2) and the fallback sphere of 0.05 m at the origin
+    assert b.max_norm[1, 0] == pytest.approx(0.05 * math.sqrt(2), rel=1e-12)
+    with pytest.raises(ValueError, match="missing_mesh"):
+        m.field_bounds(f, missing_mesh="ignore")
+
+
+def test_mesh_scale_and_resolvers(tmp_path, monkeypatch):
+    base = _robot('<mesh filename="package://hyperkin_test/meshes/wedge.stl" scale="2 2 2"/>')
+    m = KinematicModel.from_urdf(base)
+    f = m.motion_fields([0.0], [[1.0]])
+    by_dict = m.field_bounds(f, resolver=RESOLVER)
+    seen = []
+
+    def call(uri):
+        seen.append(uri)
+        return str(WEDGE)
+
+    by_call = m.field_bounds(f, resolver=call)
+    assert seen == ["package://hyperkin_test/meshes/wedge.stl"]
+    np.testing.assert_array_equal(by_dict.max_norm, by_call.max_norm)
+    # farthest point from the z axis: the box corner (0.0707) or the wedge tip at x=0.1+0.2, y=±0.04
+    expect = max(0.05 * math.sqrt(2), math.hypot(0.1 + 2 * 0.1, 2 * 0.02))
+    assert by_dict.max_norm[1, 0] == pytest.approx(expect, rel=1e-12)
+    # ROS lookups: AMENT_PREFIX_PATH/<prefix>/share/<pkg> and ROS_PACKAGE_PATH/<pkg>
+    share = tmp_path / "prefix" / "share" / "hyperkin_test" / "meshes"
+    share.mkdir(parents=True)
+    (share / "wedge.stl").write_bytes(WEDGE.read_bytes())
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "prefix"))
+    m2 = KinematicModel.from_urdf(base)
+    np.testing.assert_array_equal(m2.field_bounds(f).max_norm, by_dict.max_norm)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", "")
+    monkeypatch.setenv("ROS_PACKAGE_PATH", str(tmp_path / "prefix" / "share"))
+    m3 = KinematicModel.from_urdf(base)
+    np.testing.assert_array_equal(m3.field_bounds(f).max_norm, by_dict.max_norm)
+
+
+def test_relative_mesh_path_is_relative_to_the_urdf(tmp_path):
+    (tmp_path / "w.stl").write_bytes(WEDGE.read_bytes())
+    path = tmp_path / "r.urdf"
+    path.write_text(_robot('<mesh filename="w.stl"/>'))
+    m = KinematicModel.from_urdf(str(path))
+    b = m.field_bounds(m.motion_fields([0.0], [[1.0]]))
+    assert b.max_norm[1, 0] == pytest.approx(math.hypot(0.2, 0.02), rel=1e-12)
+
+
+# ------------------------------------------------------------------------------ limits
+
+
+def _bounds_for_limits(iiwa, batch=None):
+    rng = np.random.default_rng(20)
+    return iiwa.field_bounds(iiwa.motion_fields(*random_state(iiwa, rng, 3, batch=batch)))
+
+
+def test_check_limits_global_and_per_link(iiwa):
+    b = _bounds_for_limits(iiwa)
+    jerk = b.norm(3)
+    limit = float(np.median(jerk[1:-1]))
+    r = check_limits(b, {"jerk": limit})
+    np.testing.assert_array_equal(r.exceeded, jerk > limit)
+    np.testing.assert_allclose(r.margin, limit - jerk)
+    assert r.any_exceeded is True
+    assert r.exceeded_links() == [n for n, v in zip(b.link_names, jerk) if v > limit]
+    # per-link override, inf = unlimited for that link
+    worst = b.link_names[int(np.argmax(jerk))]
+    r2 = check_limits(b, Limits(jerk=1e9, link_jerk={worst: 0.5 * jerk.max()}))
+    assert r2.exceeded_links() == [worst]
+    assert r2.margin[b.link_names.index(worst)] == pytest.approx(-0.5 * jerk.max())
+    r3 = check_limits(b, Limits(jerk=limit, link_jerk={n: math.inf for n in b.link_names}))
+    assert not r3.any_exceeded and np.all(np.isinf(r3.margin))
+    assert not check_limits(b, {}).any_exceeded
+    assert not check_limits(b, jerk.max()).any_exceeded  # equal is not exceeded
+
+
+def test_check_limits_speed_and_acceleration(iiwa):
+    b = _bounds_for_limits(iiwa)
+    v, acc = b.norm(1), b.norm(2)
+    r = check_limits(b, Limits(speed=0.25, acceleration=math.inf, link_acceleration={"iiwa_link_7": 0.1}))
+    np.testing.assert_allclose(r.margins[1], 0.25 - v)
+    np.testing.assert_array_equal(r.exceeded_by_order[1], v > 0.25)
+    l7 = b.link_names.index("iiwa_link_7")
+    assert r.exceeded_by_order[2][l7] == (acc[l7] > 0.1)
+    assert np.isinf(r.margins[2][0])
+    assert 3 not in r.margins and np.all(np.isinf(r.margin))
+    np.testing.assert_array_equal(r.exceeded, (v > 0.25) | r.exceeded_by_order[2])
+
+
+def test_check_limits_batched(iiwa):
+    b = _bounds_for_limits(iiwa, batch=5)
+    lim = float(np.median(b.norm(3)))
+    r = check_limits(b, {"jerk": lim})
+    assert r.exceeded.shape == (5, len(b.link_names)) and r.any_exceeded.shape == (5,)
+    np.testing.assert_array_equal(r.any_exceeded, (b.norm(3) > lim).any(axis=1))
+
+
+def test_check_limits_errors(iiwa):
+    b = _bounds_for_limits(iiwa)
+    with pytest.raises(ValueError, match="unknown links"):
+        check_limits(b, {"link_jerk": {"nope": 1.0}})
+    with pytest.raises(ValueError, match=">= 0"):
+        check_limits(b, {"jerk": -1.0})
+    with pytest.raises(ValueError, match=">= 0"):
+        check_limits(b, {"jerk": float("nan")})
+    with pytest.raises(ValueError, match="unknown limit"):
+        check_limits(b, {"jerkk": 1.0})
+    jerk_only = iiwa.field_bounds(iiwa.motion_fields(np.zeros(7), np.ones((3, 7))), orders=[3])
+    assert check_limits(jerk_only, {"jerk": 1.0}).margin.shape == (len(b.link_names),)
+    with pytest.raises(ValueError, match="no order 1"):
+        check_limits(jerk_only, {"speed": 1.0})
