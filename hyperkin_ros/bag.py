@@ -50,6 +50,7 @@ BOUNDS_TYPE = "hyperkin_msgs/msg/JerkBoundArray"
 FIELDS_TOPIC = "/hyperkin/motion_fields"
 BOUNDS_TOPIC = "/hyperkin/jerk_bounds"
 _SOURCE_ROOT = Path(__file__).resolve().parent.parent
+DBL_MAX = sys.float_info.max  # published instead of +inf (JerkBound.margin without a limit), as the node
 
 
 # ------------------------------------------------------------------------------ types
@@ -223,7 +224,25 @@ def _make_layout(raw: bytes, n_arrays: int) -> _Layout:
     return _Layout(names, arrays, np.flatnonzero(mask), np.frombuffer(raw, np.uint8))
 
 
-OK, MISSING, MALFORMED = 0, 1, 2
+# sample status codes; the names are the node's rejection reasons (hyperkin_ros.node.REASONS)
+S_OK, S_MISSING, S_DUPLICATE, S_LENGTH, S_MISSING_DERIVS, S_MALFORMED, S_EMPTY, S_BAD_STAMP = range(8)
+STATUS_REASON = {S_MISSING: "missing_joint", S_DUPLICATE: "duplicate_joint", S_LENGTH: "length_mismatch",
+                 S_MISSING_DERIVS: "missing_derivatives", S_MALFORMED: "malformed", S_EMPTY: "empty",
+                 S_BAD_STAMP: "bad_stamp"}
+REASON_TEXT = {
+    "empty": "message has no joint names",
+    "malformed": "message bytes could not be decoded",
+    "missing_joint": "a URDF joint is missing from the message",
+    "duplicate_joint": "a joint name appears more than once",
+    "length_mismatch": "array lengths do not match the joint names",
+    "missing_derivatives": "the JointJet carries fewer derivatives than the order",
+    "non_finite": "NaN or infinite value in the input",
+    "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
+    "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",
+    "estimator_warmup": "causal estimator window not filled yet",
+    "segment_too_short": "too few samples between stamp gaps for the centred fit",
+    "non_finite_output": "the fields or bounds overflowed",
+}
 
 
 @dataclass
@@ -241,12 +260,13 @@ class JointChunk:
     q: np.ndarray
     velocity: np.ndarray | None
     derivs: np.ndarray | None
-    status: np.ndarray  # int8: OK, MISSING (model joints missing), MALFORMED
+    has_velocity: np.ndarray | None  # (M,) bool, JointState: the message carried velocities
+    status: np.ndarray  # int8: S_OK or a rejection code (STATUS_REASON)
     unknown_names: dict  # name -> messages of this chunk that carried it
 
     @property
     def ok(self) -> np.ndarray:
-        return self.status == OK
+        return self.status == S_OK
 
 
 class _Decoder:
@@ -262,47 +282,78 @@ class _Decoder:
         self._plans: dict[tuple, tuple] = {}
 
     def plan(self, names):
-        """(msg index per model joint or -1, unknown names)."""
+        """(message column of every model joint, unknown names) or (status, ()) as the node matches."""
         p = self._plans.get(names)
         if p is None:
             pos = {n: i for i, n in enumerate(names)}
-            idx = np.array([pos.get(j, -1) for j in self.joints], dtype=np.intp)
-            unknown = {n for n in names if n not in set(self.joints)}
-            p = self._plans[names] = (idx, unknown)
+            if len(pos) != len(names):
+                p = (S_DUPLICATE, ())
+            elif any(j not in pos for j in self.joints):
+                p = (S_MISSING, ())
+            else:
+                known = set(self.joints)
+                p = (np.array([pos[j] for j in self.joints], dtype=np.intp),
+                     tuple(n for n in names if n not in known))
+            if len(self._plans) > 256:
+                self._plans.clear()
+            self._plans[names] = p
         return p
 
-    def _fill(self, rows, names, arrays, get, out_q, out_v, out_d, ok, unknown):
-        """Fill output rows from arrays [(offset,count)] read through get(offset, count) -> (k, count)."""
+    def _fill(self, rows, names, arrays, get, out_q, out_v, out_d, ok, unknown, out_hv):
+        """Fill output rows from arrays [(offset,count)] read through get(offset, count) -> (k, count).
+
+        Checks as the node's InputHandler: duplicate / missing joints, array lengths,
+        JointJet derivatives filled in order and at least ``order`` of them.
+        """
         idx, unk = self.plan(names)
-        for name in unk:
-            unknown[name] = unknown.get(name, 0) + len(rows)
         n = len(names)
-        if arrays[0][1] != n:
-            ok[rows] = MALFORMED
+        if n == 0:
+            ok[rows] = S_EMPTY
             return
-        if np.any(idx < 0):
-            ok[rows] = MISSING
+        if isinstance(idx, int):  # a status: duplicate / missing joints
+            ok[rows] = idx
+            return
+        if arrays[0][1] != n:
+            ok[rows] = S_LENGTH
             return
         sel = idx
-        out_q[rows] = get(*arrays[0])[:, sel]
         if not self.jet:
             off, cnt = arrays[1]
+            if cnt not in (0, n):
+                ok[rows] = S_LENGTH
+                return
+            for name in unk:
+                unknown[name] = unknown.get(name, 0) + len(rows)
+            out_q[rows] = get(*arrays[0])[:, sel]
             if cnt == n:
                 out_v[rows] = get(off, cnt)[:, sel]
+                out_hv[rows] = True
             return
-        # JointJet: velocity, acceleration, jerk, higher (orders 4..)
-        for j in range(1, min(3, self.order) + 1):
-            off, cnt = arrays[j]
-            if cnt == n:
-                out_d[rows, j - 1] = get(off, cnt)[:, sel]
-            elif cnt != 0:
-                ok[rows] = MALFORMED
+        # JointJet: velocity, acceleration, jerk, higher (orders 4..), filled in order without gaps
+        given = 0
+        for j in range(1, 4):
+            cnt = arrays[j][1]
+            if cnt == 0:
+                break
+            if cnt != n:
+                ok[rows] = S_LENGTH
                 return
+            given += 1
         off, cnt = arrays[4]
-        if cnt % max(n, 1):
-            ok[rows] = MALFORMED
+        if any(arrays[j][1] for j in range(given + 1, 4)) or (cnt and given < 3) or cnt % n:
+            ok[rows] = S_LENGTH
             return
-        extra = min(cnt // max(n, 1), max(self.order - 3, 0))
+        given += cnt // n
+        for name in unk:
+            unknown[name] = unknown.get(name, 0) + len(rows)
+        if given < self.order:
+            ok[rows] = S_MISSING_DERIVS
+            return
+        out_q[rows] = get(*arrays[0])[:, sel]
+        for j in range(1, min(3, self.order) + 1):
+            off_j, cnt_j = arrays[j]
+            out_d[rows, j - 1] = get(off_j, cnt_j)[:, sel]
+        extra = max(self.order - 3, 0)
         if extra:
             h = get(off, extra * n)
             out_d[rows, 3:3 + extra] = h.reshape(h.shape[0], extra, n)[:, :, sel]
@@ -313,7 +364,8 @@ class _Decoder:
         out_q = np.full((m, dof), np.nan)
         out_v = None if self.jet else np.full((m, dof), np.nan)
         out_d = np.zeros((m, self.order, dof)) if self.jet else None
-        ok = np.zeros(m, dtype=np.int8)  # status: OK, MISSING, MALFORMED
+        ok = np.zeros(m, dtype=np.int8)  # status: S_OK or a rejection code
+        out_hv = np.zeros(m, dtype=bool)
         sec = np.zeros(m, dtype=np.int64)
         nsec = np.zeros(m, dtype=np.int64)
         unknown: dict = {}
@@ -329,7 +381,7 @@ class _Decoder:
                 try:
                     lay = _make_layout(raws[rows[first]], self.n_arrays)
                 except (ValueError, struct.error, UnicodeError):
-                    ok[rows[first]] = MALFORMED
+                    ok[rows[first]] = S_MALFORMED
                     pending[first] = False
                     continue
                 sub = np.flatnonzero(pending)
@@ -344,23 +396,25 @@ class _Decoder:
                 def get(off, cnt, block=block):
                     return block[:, off:off + 8 * cnt].copy().view("<f8")
 
-                self._fill(r, lay.names, lay.arrays, get, out_q, out_v, out_d, ok, unknown)
+                self._fill(r, lay.names, lay.arrays, get, out_q, out_v, out_d, ok, unknown, out_hv)
             for k in np.flatnonzero(pending):  # leftovers: one by one
                 i = int(rows[k])
                 raw = raws[i]
                 try:
                     s, ns, names, arrays = _parse_layout(raw, self.n_arrays)
                 except (ValueError, struct.error, UnicodeError):
-                    ok[i] = MALFORMED
+                    ok[i] = S_MALFORMED
                     continue
                 sec[i], nsec[i] = s, ns
 
                 def get(off, cnt, raw=raw):
                     return np.frombuffer(raw, "<f8", count=cnt, offset=off)[None]
 
-                self._fill(np.array([i]), names, arrays, get, out_q, out_v, out_d, ok, unknown)
+                self._fill(np.array([i]), names, arrays, get, out_q, out_v, out_d, ok, unknown, out_hv)
+        ok[(ok == S_OK) & ((nsec < 0) | (nsec >= 1_000_000_000))] = S_BAD_STAMP
         stamps = sec * 1_000_000_000 + nsec
-        return JointChunk(stamps, np.asarray(log_times, dtype=np.int64), out_q, out_v, out_d, ok, unknown)
+        return JointChunk(stamps, np.asarray(log_times, dtype=np.int64), out_q, out_v, out_d,
+                          None if self.jet else out_hv, ok, unknown)
 
 
 def read_joint_samples(reader, conns, joint_names, *, order: int = 3, chunk: int = 20000,
@@ -541,6 +595,8 @@ class AnalyzeOptions:
     jerk_limit: float = math.inf
     link_jerk: dict = field(default_factory=dict)
     write_fields: bool = True
+    links: tuple = ()  # () = every link except the root (the node's default)
+    capsule_radius: float = 0.05
     chunk: int = 20000
     progress: bool | None = None  # None: when stderr is a terminal and the bag is long
     overwrite: bool = False
@@ -721,22 +777,25 @@ class _Centred:
         return [out]
 
 
-def _limits_vector(link_names, opts: AnalyzeOptions) -> np.ndarray:
-    def norm(v, what):
+def _limits_vector(link_names, opts: "AnalyzeOptions") -> np.ndarray:
+    """Jerk limit per selected link as the node reads its parameters: global ``jerk_limit``
+    (0 or inf: none), per-link ``link_jerk`` (0: use the global one, inf: none).  inf = no limit."""
+    def num(v, what):
         try:
             v = float(v)
         except (TypeError, ValueError):
             raise ValueError(f"{what} must be a number, got {v!r}") from None
-        if math.isnan(v):
-            raise ValueError(f"{what} must be a number, got nan")
-        return math.inf if v <= 0 else v  # <= 0 or inf: no limit (JerkBound.msg)
+        if math.isnan(v) or v < 0:
+            raise ValueError(f"{what} must be >= 0 (0 or inf: no limit), got {v}")
+        return v
 
-    unknown = sorted(set(opts.link_jerk) - set(link_names))
-    if unknown:
-        raise ValueError(f"jerk limit for unknown links {unknown}; links: {', '.join(link_names)}")
-    g = norm(opts.jerk_limit, "jerk limit")
-    return np.array([norm(opts.link_jerk[n], f"jerk limit of {n}") if n in opts.link_jerk else g
-                     for n in link_names])
+    g = num(opts.jerk_limit, "jerk limit")
+    g = math.inf if g <= 0 else g
+    out = []
+    for n in link_names:
+        v = num(opts.link_jerk[n], f"jerk limit of link {n!r}") if n in opts.link_jerk else 0.0
+        out.append(g if v == 0 else v)
+    return np.array(out, dtype=float)
 
 
 class _Plot:
@@ -820,9 +879,24 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
     if opts.chunk < 1:
         raise ValueError("chunk must be >= 1")
     order = int(opts.order)
+    from . import bounds as bounds_mod
+
     model = KinematicModel.from_urdf(opts.urdf or bundled_urdf())
-    links = model.link_names
+    links = tuple(opts.links) if opts.links else model.link_names[1:]  # the node's default: all but the root
+    unknown = [x for x in links if x not in model.link_names]
+    if unknown:
+        raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+    unknown = sorted(set(opts.link_jerk) - set(model.link_names))
+    if unknown:
+        raise ValueError(f"jerk limits for links {unknown} not in the robot model")
+    sel = np.array([model.link_names.index(x) for x in links], dtype=np.intp)
+    nsel = len(links)
     limits = _limits_vector(links, opts)
+    all_limits = _limits_vector(model.link_names, opts)
+    limits_obj = bounds_mod.Limits(jerk=math.inf, link_jerk={n: v for n, v in zip(model.link_names, all_limits)
+                                                            if math.isfinite(v)})
+    geometry = bounds_mod.prepare_geometry(model, capsule_radius=opts.capsule_radius, missing_mesh="warn")
+    b_orders = tuple(range(1, min(order, 3) + 1))
     out_path = Path(opts.out) if opts.out else None
     if out_path is not None and out_path.exists():
         if not opts.overwrite:
@@ -832,7 +906,7 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
         shutil.rmtree(out_path)
 
     summary = AnalysisSummary(order=order, limits=dict(zip(links, limits.tolist())))
-    summary.links = {n: LinkStats() for n in links}
+    summary.links = {n: LinkStats(geometry=n not in geometry.no_geometry) for n in links}
     timer = _Timer(summary.timings)
     reader = open_reader(bag)
     writer = csv_file = None
@@ -890,36 +964,49 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
         n_names = ("speed", "acceleration", "jerk")
 
         def process(t, logt, q, derivs):
-            """Fields, bounds, outputs and statistics for accepted samples with derivatives."""
+            """Fields, bounds, outputs and statistics for accepted samples with derivatives (as the node)."""
             if not len(t):
                 return
-            with timer("fields"):
+            with timer("fields"), np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
-            with timer("bounds"):
-                b = model.field_bounds(f)
-                for name in b.no_geometry:
-                    summary.links[name].geometry = False
-                nb = b.max_norm  # (M, L, n)
+            with timer("bounds"), np.errstate(all="ignore"):
+                b = bounds_mod.field_bounds(model, f, orders=b_orders, geometry=geometry)
+                nb = b.max_norm[:, sel]  # (M, L, orders)
                 m = len(t)
-                zero = np.zeros((m, len(links)))
+                zero = np.zeros((m, nsel))
                 speed = nb[:, :, 0]
                 acc = nb[:, :, 1] if order >= 2 else zero
-                jerk = nb[:, :, 2] if order >= 3 else zero
-                point = b.argmax[:, :, 2] if order >= 3 else np.zeros((m, len(links), 3))
-                exceeded = jerk > limits
-                margin = limits - jerk
+                if order >= 3:
+                    jerk, point = nb[:, :, 2], b.argmax[:, sel, 2]
+                    chk = bounds_mod.check_limits(b, limits_obj)
+                    exceeded, margin = chk.exceeded[:, sel], chk.margin[:, sel]
+                else:  # no jerk field: nothing to bound or check (as the node)
+                    jerk, point = zero, f.pose[:, sel][:, :, :3, 3]
+                    exceeded, margin = np.zeros((m, nsel), bool), np.full((m, nsel), math.inf)
+                phi, a_ = f.phi[:, sel], f.a[:, sel]
+                origin = np.einsum("mljab,mlb->mlja", phi, f.pose[:, sel][:, :, :3, 3]) + a_
+                good = np.all(np.isfinite(phi), axis=(1, 2, 3, 4)) & np.all(np.isfinite(origin), axis=(1, 2, 3))
+                good &= np.all(np.isfinite(nb), axis=(1, 2)) & np.all(np.isfinite(point), axis=(1, 2))
+                if not good.all():
+                    summary.skip("non_finite_output", int(np.count_nonzero(~good)))
+                    t, logt, speed, acc, jerk, point = t[good], logt[good], speed[good], acc[good], jerk[good], point[good]
+                    exceeded, margin, phi, a_, origin = exceeded[good], margin[good], phi[good], a_[good], origin[good]
+                    m = len(t)
+                    if not m:
+                        return
                 any_ex = exceeded.any(axis=1)
             with timer("write"):
                 if writer is not None:
                     if t_fields is not None:
-                        vals = fields_values(f.phi, f.a, f.origin(), order)
+                        vals = fields_values(phi, a_, origin, order)
                         buf, views = t_fields.encode(t, vals, np.zeros((m, 0), bool))
                         t_fields.check(t[0], vals[0], (), views[0])
                         for lt, mv in zip(logt.tolist(), views):
                             writer.write(c_fields, lt, mv)
-                    bvals = np.concatenate([jerk[..., None], point, np.broadcast_to(limits[:, None], (m, len(links), 1)),
-                                            margin[..., None], speed[..., None], acc[..., None]], axis=-1)
-                    bvals = bvals.reshape(m, -1)
+                    lim_pub = np.broadcast_to(np.where(np.isfinite(limits), limits, 0.0)[:, None], (m, nsel, 1))
+                    marg_pub = np.where(np.isfinite(margin), margin, np.where(margin > 0, DBL_MAX, -DBL_MAX))
+                    bvals = np.concatenate([jerk[..., None], point, lim_pub, marg_pub[..., None], speed[..., None],
+                                            acc[..., None]], axis=-1).reshape(m, -1)
                     flags = np.concatenate([exceeded, any_ex[:, None]], axis=1)
                     buf, views = t_bounds.encode(t, bvals, flags)
                     t_bounds.check(t[0], bvals[0], flags[0], views[0])
@@ -957,49 +1044,51 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                 summary.messages += m
                 for name, k in ch.unknown_names.items():
                     summary.unknown_joints[name] = summary.unknown_joints.get(name, 0) + k
-                summary.skip("URDF joints missing", int(np.count_nonzero(ch.status == MISSING)))
-                summary.skip("malformed message", int(np.count_nonzero(ch.status == MALFORMED)))
+                for code, reason in STATUS_REASON.items():
+                    summary.skip(reason, int(np.count_nonzero(ch.status == code)))
                 finite = np.all(np.isfinite(ch.q), axis=1)
                 if jet:
                     finite &= np.all(np.isfinite(ch.derivs), axis=(1, 2))
+                else:  # a velocity is either absent or must be finite, as in the node
+                    finite &= ~ch.has_velocity | np.all(np.isfinite(ch.velocity), axis=1)
                 bad = ch.ok & ~finite
-                summary.skip("NaN/inf values", int(np.count_nonzero(bad)))
+                summary.skip("non_finite", int(np.count_nonzero(bad)))
                 keep = ch.ok & finite
                 # strictly increasing stamps, relative to the last accepted one
                 idx = np.flatnonzero(keep)
                 st = ch.stamps[idx]
                 run = np.maximum.accumulate(st) if len(st) else st
                 prev = np.r_[state["last"] if state["last"] is not None else np.iinfo(np.int64).min, run[:-1]]
-                mono = st > prev
-                summary.skip("non-monotonic stamps", int(np.count_nonzero(~mono)))
+                mono = (st >= prev) if jet else (st > prev)  # the node: JointJet may repeat a stamp
+                summary.skip("stamp_backwards", int(np.count_nonzero(~mono)))
                 idx = idx[mono]
                 if len(idx):
                     state["last"] = int(ch.stamps[idx[-1]])
                 t, logt, q = ch.stamps[idx], ch.log_times[idx], ch.q[idx]
                 vel = ch.velocity[idx] if ch.velocity is not None else None
+                has_v = ch.has_velocity[idx] if ch.has_velocity is not None else None
             if jet:
                 process(t, logt, q, ch.derivs[idx])
             elif causal is not None:
                 with timer("estimate"):
                     keep_rows, rows = [], []
                     for k in range(len(t)):
-                        v = vel[k] if (vel is not None and np.all(np.isfinite(vel[k]))) else None
+                        v = vel[k] if has_v[k] else None
                         d = causal.update(int(t[k]), q[k], v)
                         if d is None:
                             continue
                         keep_rows.append(k)
                         rows.append(d)
-                    summary.skip("estimator warm-up", len(t) - len(keep_rows))
+                    summary.skip("estimator_warmup", len(t) - len(keep_rows))
                     kr = np.asarray(keep_rows, dtype=np.intp)
                     d = np.asarray(rows).reshape(len(kr), order, model.dof)
                 process(t[kr], logt[kr], q[kr], d)
             else:
                 with timer("estimate"):
-                    v = vel if opts.use_velocity else None
-                    ready = centred.push(t, q, v if v is not None else np.full_like(q, np.nan),
-                                         {"logt": logt})
+                    v = vel if opts.use_velocity else np.full_like(q, np.nan)  # NaN rows: no velocity
+                    ready = centred.push(t, q, v, {"logt": logt})
                 for tt, d, valid, qq, ex in ready:
-                    summary.skip("segment too short for the estimator", int(np.count_nonzero(~valid)))
+                    summary.skip("segment_too_short", int(np.count_nonzero(~valid)))
                     process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
             state["done"] += m
             progress.update(state["done"])
@@ -1008,7 +1097,7 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                 ready = centred.push(np.zeros(0, np.int64), np.zeros((0, model.dof)), np.zeros((0, model.dof)),
                                      {"logt": np.zeros(0, np.int64)}, final=True)
             for tt, d, valid, qq, ex in ready:
-                summary.skip("segment too short for the estimator", int(np.count_nonzero(~valid)))
+                summary.skip("segment_too_short", int(np.count_nonzero(~valid)))
                 process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
         progress.close(state["done"])
         for s in summary.links.values():
