@@ -685,8 +685,11 @@ class HyperkinNode(Node):
         if now - last >= self._p("warn_throttle"):
             self._warn_last[rej.reason] = now
             total = self.handler.rejected[rej.reason]
-            log = self.get_logger().info if rej.reason == "estimator_warmup" else self.get_logger().warn
-            log(f"rejected sample ({rej.reason}, {total} so far): {rej.detail}")
+            text = f"rejected sample ({rej.reason}, {total} so far): {rej.detail}"
+            if rej.reason == "estimator_warmup":
+                self.get_logger().info(text)
+            else:
+                self.get_logger().warn(text)
 
     def _on_joint_jet(self, msg):
         self._process(self.handler.handle_joint_jet, msg)
@@ -695,6 +698,16 @@ class HyperkinNode(Node):
         self._process(self.handler.handle_joint_state, msg)
 
     def _process(self, fn, msg):
+        try:
+            self._process_unguarded(fn, msg)
+        except Exception as exc:  # never let one sample take the node down
+            self.handler.rejected["compute_error"] += 1
+            try:
+                self.get_logger().error(f"internal error on a sample (counted as compute_error): {exc!r}")
+            except Exception:
+                pass
+
+    def _process_unguarded(self, fn, msg):
         t0 = time.perf_counter()
         self._inputs_in_period += 1
         try:

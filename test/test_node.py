@@ -1,0 +1,385 @@
+"""The hyperkin node in-process over DDS (plain rclpy, no launch).
+
+Each test module gets its own rclpy Context; the process uses a private ROS domain
+(set by `make test`, or chosen here from the PID) with localhost-only discovery.
+"""
+
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
+
+from hyperkin_ros import bounds  # noqa: E402
+from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
+from hyperkin_ros.messages import joint_jet, ns_to_stamp  # noqa: E402
+from hyperkin_ros.node import HyperkinNode, make_executor  # noqa: E402
+from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+
+URDF = Path(__file__).parent / "urdf"
+IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
+COUNT = [0]
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Harness:
+    """A hyperkin node + a peer node (publishers, collecting subscribers) on one executor."""
+
+    def __init__(self, context, overrides=(), ns=None):
+        COUNT[0] += 1
+        self.ns = ns or f"/t{COUNT[0]}"  # every harness in its own namespace: no cross-talk
+        overrides = [("joint_jet_topic", "joint_jet"), ("joint_states_topic", "joint_states")] + list(overrides)
+        self.node = HyperkinNode(context=context, namespace=self.ns,
+                                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides])
+        self.peer = rclpy.create_node(f"peer{COUNT[0]}", namespace=self.ns, context=context)
+        self.got = {"fields": [], "bounds": [], "markers": [], "diag": []}
+        sub = self.peer.create_subscription
+        sub(MotionFieldArray, "hyperkin/motion_fields", self.got["fields"].append, 100)
+        sub(JerkBoundArray, "hyperkin/jerk_bounds", self.got["bounds"].append, 100)
+        sub(MarkerArray, "hyperkin/markers", self.got["markers"].append, 100)
+        sub(DiagnosticArray, "/diagnostics", self.got["diag"].append, 10)
+        self.jet = self.peer.create_publisher(JointJet, "joint_jet", 100)
+        self.js = self.peer.create_publisher(JointState, "joint_states", 100)
+        self.ex = make_executor("events", context=context)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.peer)
+        self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
+                        and self.node.pub_bounds.get_subscription_count(), 5)
+
+    def spin_until(self, pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            self.ex.spin_once(timeout_sec=0.01)
+        return bool(pred())
+
+    def settle(self, seconds=0.05):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.ex.spin_once(timeout_sec=0.005)
+
+    def wait_outputs(self, n, timeout=5.0):
+        ok = self.spin_until(lambda: len(self.got["fields"]) >= n and len(self.got["bounds"]) >= n, timeout)
+        assert ok, f"expected {n} outputs, got {len(self.got['fields'])}/{len(self.got['bounds'])}"
+
+    def close(self):
+        self.ex.shutdown(timeout_sec=0.5) if hasattr(self.ex, "shutdown") else None
+        self.node.destroy_node()
+        self.peer.destroy_node()
+
+
+@pytest.fixture
+def make(context):
+    made = []
+
+    def factory(**overrides):
+        h = Harness(context, overrides=list(overrides.items()))
+        made.append(h)
+        return h
+
+    yield factory
+    for h in made:
+        h.close()
+
+
+def random_jet(rng, n, model=IIWA):
+    q = rng.uniform(model.lower, model.upper)
+    d = rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0, 40.0][:n])[:, None]
+    return q, d
+
+
+def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimated=False, rtol=0.0,
+                        atol=1e-12):
+    """Compare every published number with KinematicModel / bounds (1e-12 by default)."""
+    n = d.shape[0]
+    f = model.motion_fields(q, d)
+    b = bounds.field_bounds(model, f, orders=tuple(range(1, min(n, 3) + 1)))
+    names = links or model.link_names[1:]
+    sec, nsec = divmod(stamp_ns, 10**9)
+    for msg in (fm, bm):
+        assert msg.header.frame_id == model.root
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (sec, nsec)
+    assert fm.order == n and fm.estimated is estimated
+    assert [lm.link for lm in fm.links] == list(names) == [jb.link for jb in bm.links]
+    origin = f.origin()
+    w = f.angular_velocity()
+    dw = f.angular_acceleration() if n >= 2 else np.zeros_like(w)
+
+    def close(got, want):
+        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=rtol, atol=atol)
+
+    for lm, jb in zip(fm.links, bm.links):
+        i = model.link_names.index(lm.link)
+        close(lm.phi, f.phi[i].reshape(-1))
+        close(lm.a, f.a[i].reshape(-1))
+        for j, attr in enumerate(("linear_velocity", "linear_acceleration", "linear_jerk")):
+            v = getattr(lm, attr)
+            close([v.x, v.y, v.z], origin[i, j] if j < n else np.zeros(3))
+        for attr, want in (("angular_velocity", w[i]), ("angular_acceleration", dw[i])):
+            v = getattr(lm, attr)
+            close([v.x, v.y, v.z], want)
+        close([jb.max_speed], [b.norm(1)[i]])
+        if n >= 2:
+            close([jb.max_acceleration], [b.norm(2)[i]])
+        if n >= 3:
+            close([jb.max_jerk], [b.norm(3)[i]])
+            p = [jb.point.x, jb.point.y, jb.point.z]
+            if rtol == 0:
+                close(p, b.point(3)[i])
+            elif lm.link not in b.no_geometry:  # near-ties between vertices may pick another maximiser: check it is one
+                close([np.linalg.norm(f.at(lm.link, p)[2])], [b.norm(3)[i]])
+        else:
+            assert jb.max_jerk == 0.0 and not jb.exceeded
+        for x in (jb.max_jerk, jb.limit, jb.margin, jb.max_speed, jb.max_acceleration,
+                  jb.point.x, jb.point.y, jb.point.z):
+            assert np.isfinite(x)
+    assert bm.any_exceeded == any(jb.exceeded for jb in bm.links)
+
+
+@pytest.mark.parametrize("order", [1, 3, 5])
+def test_joint_jet_fields_match_model(make, order):
+    h = make(order=order)
+    rng = np.random.default_rng(order)
+    samples = []
+    for i in range(4):
+        q, d = random_jet(rng, order)
+        stamp = 1_700_000_000 * 10**9 + i * 1_000_123
+        names = list(IIWA.joint_names)
+        perm = rng.permutation(len(names))  # any joint order, plus a joint the model does not know
+        msg = joint_jet([names[k] for k in perm] + ["gripper_finger"], stamp,
+                        np.r_[q[perm], 0.02], np.c_[d[:, perm], np.zeros(order)])
+        samples.append((q, d, stamp))
+        h.jet.publish(msg)
+    h.wait_outputs(4)
+    h.settle()
+    assert len(h.got["fields"]) == len(h.got["bounds"]) == 4  # exactly one output per input
+    assert len(h.got["markers"]) == 4
+    for (q, d, stamp), fm, bm in zip(samples, h.got["fields"], h.got["bounds"]):
+        check_against_model(fm, bm, q, d, stamp)
+    assert h.node.handler.unknown_joints["gripper_finger"] == 4
+    assert sum(h.node.handler.rejected.values()) == 0
+
+
+def test_limits_links_and_markers_at_run_time(make):
+    h = make(order=3, jerk_limit=1.0)
+    rng = np.random.default_rng(3)
+    q, d = random_jet(rng, 3)
+    h.jet.publish(joint_jet(IIWA.joint_names, 1000, q, d))
+    h.wait_outputs(1)
+    bm = h.got["bounds"][-1]
+    for jb in bm.links:
+        assert jb.limit == 1.0 and jb.exceeded == (jb.max_jerk > 1.0)
+        assert jb.margin == pytest.approx(1.0 - jb.max_jerk, abs=1e-12)
+    assert bm.any_exceeded
+    # invalid values are refused with a reason, valid ones apply to the next sample
+    bad = [("jerk_limit", -2.0), ("links", ["no_such_link"]), ("links", ["iiwa_link_7", "iiwa_link_7"]),
+           ("jerk_limits.iiwa_link_7", float("nan")), ("marker_time_scale", 0.0)]
+    for name, value in bad:
+        r = h.node.set_parameters([Parameter(name, value=value)])[0]
+        assert not r.successful and r.reason, (name, r)
+    assert h.node.set_parameters([Parameter("order", value=4)])[0].successful is False  # read-only
+    for name, value in [("jerk_limit", 0.0), ("jerk_limits.iiwa_link_7", 1e6), ("jerk_limits.iiwa_link_6", 1e-3),
+                        ("links", ["iiwa_link_6", "iiwa_link_7"]), ("publish_markers", False)]:
+        assert h.node.set_parameters([Parameter(name, value=value)])[0].successful, name
+    h.jet.publish(joint_jet(IIWA.joint_names, 2000, q, d))
+    h.wait_outputs(2)
+    h.settle()
+    fm, bm = h.got["fields"][-1], h.got["bounds"][-1]
+    check_against_model(fm, bm, q, d, 2000, links=["iiwa_link_6", "iiwa_link_7"])
+    j6, j7 = bm.links
+    assert (j6.limit, j7.limit) == (1e-3, 1e6) and j6.exceeded and not j7.exceeded
+    assert len(h.got["markers"]) == 1  # markers disabled for the second sample
+
+
+def _bad_jets():
+    names = list(IIWA.joint_names)
+    q, d = np.zeros(7), np.ones((3, 7))
+
+    def jet(**kw):
+        m = joint_jet(names, 5 * 10**9, q, d)
+        for k, v in kw.items():
+            setattr(m, k, v)
+        return m
+
+    nan_q = q.copy()
+    nan_q[2] = np.nan
+    return [
+        ("length_mismatch", jet(position=[0.0] * 6)),
+        ("length_mismatch", jet(acceleration=[0.0] * 8)),
+        ("length_mismatch", jet(acceleration=[], jerk=[1.0] * 7)),
+        ("missing_derivatives", jet(jerk=[])),
+        ("non_finite", jet(position=list(nan_q))),
+        ("non_finite", jet(velocity=[float("inf")] + [0.0] * 6)),
+        ("missing_joint", jet(name=names[:6] + ["other"])),
+        ("duplicate_joint", jet(name=names[:6] + [names[0]])),
+        ("empty", JointJet()),
+        ("non_finite_output", jet(velocity=[1e300] * 7, acceleration=[1e300] * 7)),
+    ]
+
+
+def test_bad_joint_jets_rejected_then_next_good_processed(make):
+    h = make(order=3)
+    handler = h.node.handler
+    rng = np.random.default_rng(11)
+    stamp = 10 * 10**9
+    n_out = 0
+    for reason, bad in _bad_jets():
+        before = handler.rejected[reason]
+        stamp += 10**6
+        bad.header.stamp = ns_to_stamp(stamp)  # same stamp as the good one after it (allowed)
+        h.jet.publish(bad)
+        q, d = random_jet(rng, 3)
+        h.jet.publish(joint_jet(IIWA.joint_names, stamp, q, d))
+        n_out += 1
+        h.wait_outputs(n_out)
+        h.settle(0.02)
+        assert handler.rejected[reason] == before + 1, reason
+        assert len(h.got["fields"]) == len(h.got["bounds"]) == n_out, reason  # nothing for the bad one
+        check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q, d, stamp)
+    # stamps going backwards
+    before = handler.rejected["stamp_backwards"]
+    h.jet.publish(joint_jet(IIWA.joint_names, stamp - 10**6, q, d))
+    h.jet.publish(joint_jet(IIWA.joint_names, stamp + 10**6, q, d))
+    h.wait_outputs(n_out + 1)
+    h.settle(0.02)
+    assert handler.rejected["stamp_backwards"] == before + 1 and len(h.got["fields"]) == n_out + 1
+    # /diagnostics carries the counters
+    h.node._publish_diagnostics()
+    assert h.spin_until(lambda: any(s.name.startswith("hyperkin") for a in h.got["diag"] for s in a.status))
+    status = [s for a in h.got["diag"] for s in a.status if s.name.startswith("hyperkin")][-1]
+    values = {kv.key: kv.value for kv in status.values}
+    for key in ("input_rate_hz", "processing_p50_ms", "processing_p99_ms", "links_over_limit",
+                "rejected.non_finite", "rejected.stamp_backwards"):
+        assert key in values
+    assert int(values["rejected.non_finite"]) == 2 and int(values["accepted"]) == n_out + 1
+
+
+def _poly_traj(rng, dof, degree=3):
+    coef = rng.normal(size=(degree + 1, dof)) * np.array([1.0, 0.5, 0.5, 0.5])[:degree + 1, None]
+    from math import factorial
+
+    def at(t, k=0):
+        return sum(coef[j] * t ** (j - k) * factorial(j) / factorial(j - k) for j in range(k, degree + 1))
+
+    return at
+
+
+@pytest.mark.parametrize("with_velocity", [False, True])
+def test_joint_states_estimated_on_polynomial_at_irregular_stamps(make, with_velocity):
+    h = make(order=3, **{"estimator.window": 12})
+    rng = np.random.default_rng(5 + with_velocity)
+    at = _poly_traj(rng, IIWA.dof)
+    t0 = 1_700_000_000 * 10**9
+    stamps = t0 + np.cumsum(rng.integers(600_000, 1_400_000, size=40))
+    warm = 3 if with_velocity else 3  # min samples: degree + 1 = 4 (pos), 2 (pos + vel) → rejected before
+    for s in stamps:
+        t = (s - t0) * 1e-9
+        msg = JointState()
+        msg.header.stamp = ns_to_stamp(int(s))
+        msg.name = list(IIWA.joint_names) + ["gripper"]
+        msg.position = list(at(t)) + [0.0]
+        if with_velocity:
+            msg.velocity = list(at(t, 1)) + [0.0]
+        h.js.publish(msg)
+    need = 4 if not with_velocity else 2
+    n_expected = len(stamps) - (need - 1)
+    h.wait_outputs(n_expected)
+    h.settle(0.05)
+    assert len(h.got["fields"]) == n_expected
+    assert h.node.handler.rejected["estimator_warmup"] == need - 1
+    del warm
+    # Stated tolerance: derivatives come from a degree-3 fit of a cubic (exact up to rounding
+    # amplified by ~(2/h)^3, h ≈ 10 ms): compare at 1e-6 relative + 1e-6 absolute.
+    for s, fm, bm in list(zip(stamps[need - 1:], h.got["fields"], h.got["bounds"]))[12:]:
+        t = (s - t0) * 1e-9
+        d = np.array([at(t, k) for k in (1, 2, 3)])
+        check_against_model(fm, bm, at(t), d, int(s), estimated=True, rtol=1e-6, atol=1e-6)
+
+
+def test_joint_state_bad_inputs(make):
+    h = make(order=2, **{"estimator.window": 6})
+    handler = h.node.handler
+    names = list(IIWA.joint_names)
+    t = [10**9]
+
+    def js(pos=None, vel=None, name=None, dt=10**6):
+        t[0] += dt
+        m = JointState()
+        m.header.stamp = ns_to_stamp(t[0])
+        m.name = names if name is None else name
+        m.position = [0.1 * t[0] * 1e-9] * 7 if pos is None else pos
+        m.velocity = [] if vel is None else vel
+        return m
+
+    for _ in range(3):
+        h.js.publish(js())
+    h.wait_outputs(1)
+    n = len(h.got["fields"])
+    cases = [("length_mismatch", js(pos=[0.0] * 5)), ("length_mismatch", js(vel=[0.0] * 3)),
+             ("non_finite", js(pos=[float("nan")] * 7)), ("missing_joint", js(name=names[1:] + ["x"])),
+             ("duplicate_joint", js(name=names[:-1] + names[:1])), ("empty", JointState()),
+             ("stamp_backwards", js(dt=-5 * 10**6)), ("stamp_backwards", js(dt=0))]
+    t[0] += 10 * 10**6  # later than every bad stamp
+    for reason, bad in cases:
+        before = handler.rejected[reason]
+        h.js.publish(bad)
+        h.js.publish(js())
+        n += 1
+        h.wait_outputs(n)
+        h.settle(0.02)
+        assert handler.rejected[reason] == before + 1, reason
+        assert len(h.got["fields"]) == n, reason
+        assert h.got["fields"][-1].estimated
+
+
+def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context):
+    h = make(robot_description_topic="robot_description")
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = h.peer.create_publisher(String, "robot_description", latched)
+    assert h.node.handler.model is None
+    h.jet.publish(joint_jet(IIWA.joint_names, 1, np.zeros(7), np.zeros((3, 7))))
+    assert h.spin_until(lambda: h.node.handler.rejected["no_model"] == 1)
+    planar_xml = (URDF / "planar_2r.urdf").read_text()
+    pub.publish(String(data=planar_xml))
+    assert h.spin_until(lambda: h.node.handler.model is not None)
+    planar = h.node.handler.model
+    assert planar.joint_names == ("joint1", "joint2")
+    q, d = np.array([0.3, -0.4]), np.array([[0.5, 1.0], [0.1, 0.2], [3.0, -1.0]])
+    h.jet.publish(joint_jet(planar.joint_names, 2, q, d))
+    h.wait_outputs(1)
+    check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q, d, 2, model=planar)
+    texts = [(URDF / b).read_text() for b in ("broken_not_xml.urdf", "broken_cycle.urdf", "broken_xxe.urdf")]
+    for k, text in enumerate(texts + ["<robot name='empty'/>"]):
+        pub.publish(String(data=text))  # (keep-last 1 on the latched topic: one at a time)
+        assert h.spin_until(lambda: h.node._models_refused == k + 1), (k, h.node._models_refused)
+    assert h.node.handler.model is planar  # old model kept
+    h.jet.publish(joint_jet(planar.joint_names, 3, q, d))
+    h.wait_outputs(2)
+    # the robot_description parameter: a bad URDF is refused, a good one swaps atomically
+    r = h.node.set_parameters([Parameter("robot_description", value="<robot name='x'><link")])[0]
+    assert not r.successful and "URDF" in r.reason
+    r = h.node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0]
+    assert r.successful, r.reason
+    assert h.node.handler.model.joint_names == IIWA.joint_names
