@@ -283,6 +283,17 @@ class KinematicModel:
         for r in range(3):
             hat_map[4 * r + 3, 3 + r] = 1.0
         self._hat_map = self._frozen(hat_map)
+        hat_cols = np.zeros((3, 3, 4, 4))  # [u, R v, t] (rows x, y, z) → [ũ | R v] (eq. 45)
+        for (r, cc), (comp, sign) in {(0, 1): (2, -1), (0, 2): (1, 1), (1, 0): (2, 1), (1, 2): (0, -1),
+                                      (2, 0): (1, -1), (2, 1): (0, 1)}.items():
+            hat_cols[comp, 0, r, cc] = sign
+        for r in range(3):
+            hat_cols[r, 1, r, 3] = 1.0
+        self._hat_cols = self._frozen(hat_cols.reshape(9, 16))
+        cols = np.zeros((nl, 4, 3))  # g_top @ cols = [R w, R v, t]
+        cols[:, :3, 0], cols[:, :3, 1], cols[:, 3, 2] = self.twist[:, :3], self.twist[:, 3:], 1.0
+        self._screw_cols = self._frozen(cols)
+        self._prismatic_links = self._frozen(np.flatnonzero(self.kind == PRISMATIC))
         # Depth-by-depth schedules of the wide path.  The root's own factor is the identity
         # in practice (then its level is skipped: I · A = A exactly), and the root's ĥ is I
         # (a fixed root), so multidual products with it are skipped too.
@@ -553,19 +564,24 @@ class KinematicModel:
 
         # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²), α, β = sin θ, 1 − cos θ (revolute)
         #    or θ, 0 (prismatic; K̂² = 0 there, so β is irrelevant), then a log-depth scan.
-        ab = np.stack((np.where(self._revolute, np.sin(theta), theta), 1.0 - np.cos(theta)), axis=-1)
-        g = (ab[:, :, None, :] @ self._mk12).reshape(batch, nl, 4, 4) + self._m
+        ab = np.empty((batch, nl, 2))
+        np.sin(theta, out=ab[..., 0])
+        if self._prismatic_links.size:
+            ab[:, self._prismatic_links, 0] = theta[:, self._prismatic_links]
+        np.cos(theta, out=ab[..., 1])
+        np.subtract(1.0, ab[..., 1], out=ab[..., 1])
+        g = (ab[:, :, None, :] @ self._mk12).reshape(batch, nl, 4, 4)
+        g += self._m
         for dst, src in self._jump_slices:
             g[:, dst] = g[:, src] @ g[:, dst]
 
-        # 2. Screws transported to the fixed frame, eq. (43)–(45):
-        #    J^ = g K̂ g⁻¹ = [R ŵ Rᵀ | R v − (R ŵ Rᵀ) t] (top rows), J^² = J^ · J^.
-        gk = g[:, :, :3, :] @ self._k_hat  # [R ŵ | R v]
-        x = np.zeros((batch, nl, 2, 4, 4))
-        x1, rot, t = x[:, :, 0, :3], g[:, :, :3, :3], g[:, :, :3, 3:]
-        np.matmul(gk[..., :3], np.swapaxes(rot, -1, -2), out=x1[..., :3])
-        x1[..., 3:] = gk[..., 3:] - x1[..., :3] @ t
-        np.matmul(x1[..., :3], x1, out=x[:, :, 1, :3])
+        # 2. Screws transported to the fixed frame, eq. (43)–(45): J = (u, u₀), u = R w,
+        #    u₀ = R v + t × u.  One matmul gives the columns [u, R v, t]; a constant linear map
+        #    gives [ũ | R v] (eq. 45); then u₀ = R v − ũ t in place, and J^² = J^ J^.
+        cols = (g[:, :, :3, :] @ self._screw_cols).reshape(batch, nl, 9)
+        x1 = (cols @ self._hat_cols).reshape(batch, nl, 4, 4)
+        x1[:, :, :3, 3:] -= x1[:, :, :3, :3] @ g[:, :, :3, 3:]
+        x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(batch, nl, 2, 16)  # rows of J^ then of J^²
 
         # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
         #    E = exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² (eq. 48 factors), coefficients 0..n.
@@ -574,7 +590,7 @@ class KinematicModel:
         for m in range(1, n):
             np.matmul(powers[:, :, m - 1:m], up, out=powers[:, :, m:m + 1])
         ab_hat = weights @ powers  # (B, L, 2, n+1)
-        e = np.swapaxes(ab_hat, -1, -2) @ x.reshape(batch, nl, 2, 16)  # (B, L, n+1, 16)
+        e = np.swapaxes(ab_hat, -1, -2) @ x  # (B, L, n+1, 16)
         e[:, :, 0] += self._eye16
 
         # 4. ĥ_s = Π exp(J_k^ Δq̂_k) (eq. 48) as block-Toeplitz products, same log-depth scan.
@@ -584,9 +600,9 @@ class KinematicModel:
 
         # 5. Coefficient extraction, eq. (53)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â
         #    (first block row of T(ĥ) = [ĥ_0 … ĥ_n]).
-        blocks = h[:, :, :3, 4:].reshape(batch, nl, 3, n, 4)
-        phi = np.multiply(np.swapaxes(blocks[..., :3], 2, 3), fact[:, None, None], order="C")
-        a = np.multiply(np.swapaxes(blocks[..., 3], 2, 3), fact[:, None], order="C")
+        blocks = np.multiply(h[:, :, :3, 4:].reshape(batch, nl, 3, n, 4).transpose(0, 1, 3, 2, 4),
+                             fact[:, None, None], order="C")  # (B, L, n, 3, 4)
+        phi, a = blocks[..., :3], blocks[..., 3]
         return phi, a, g
 
     # ---------------------------------------------------------------- large batches
