@@ -139,7 +139,11 @@ def _resolver_key(resolver):
         return None
     if isinstance(resolver, Mapping):
         return ("map", tuple(sorted((str(k), str(v)) for k, v in resolver.items())))
-    return ("call", id(resolver))
+    try:
+        hash(resolver)
+    except TypeError:
+        return ("id", id(resolver))
+    return ("call", resolver)  # kept alive by the cache, so the key cannot be reused
 
 
 def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,

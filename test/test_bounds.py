@@ -301,14 +301,29 @@ def test_boxes_and_meshes_exact_against_brute_force(cases):
         np.testing.assert_allclose(b.max_norm[s, arm], brute, rtol=1e-12, atol=0)
 
 
-def test_primitives_box_link_exact(prims):
-    # link3's box and mesh are exact; the sphere on it is inside neither, so compare the
-    # box-and-mesh vertices only on a model without the sphere: the bound is >= their max.
+def test_primitives_box_and_mesh_link_exact():
+    # primitives.urdf link3 without its sphere: a box and the scaled, rotated wedge mesh.
+    text = PRIMS.read_text()
+    sphere = '<collision>\n      <origin xyz="0.26 0 0.02" rpy="0 0 0"/>\n      <geometry><sphere radius="0.02"/></geometry>\n    </collision>'
+    assert sphere in text
+    m = KinematicModel.from_urdf(text.replace(sphere, ""))
     rng = np.random.default_rng(13)
-    f = prims.motion_fields(*random_state(prims, rng, 3))
-    b = prims.field_bounds(f, resolver=RESOLVER)
-    l = prims.link_names.index("base")  # root: field identically zero
-    assert np.all(b.max_norm[l] == 0)
+    f = m.motion_fields(*random_state(m, rng, 4, batch=3))
+    b = m.field_bounds(f, resolver=RESOLVER)
+    l = m.link_names.index("link3")
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    verts = []
+    for e in link_elements(m, "link3"):
+        o = _origin(e)
+        local = (corners * 0.5 * np.asarray(e.geometry.box.size) if e.geometry.box is not None
+                 else read_ascii_stl(WEDGE) * np.asarray(e.geometry.mesh.scale))
+        verts.append(local @ o[:3, :3].T + o[:3, 3])
+    verts = np.concatenate(verts)
+    assert len(verts) == 14 and b.overshoot[l] == 0.0
+    for s in range(3):
+        brute = field_norms(f, s, l, to_world(f.pose[s, l], verts)).max(axis=0)
+        np.testing.assert_allclose(b.max_norm[s, l], brute, rtol=1e-12, atol=0)
+    assert np.all(b.max_norm[:, 0] == 0)  # the root never moves
 
 
 # ------------------------------------------------------------------------------ analytic
