@@ -1,0 +1,330 @@
+"""hyperkin analyze / replay on bags the tests write themselves (rosbags Writer, MCAP and sqlite3).
+
+Tolerances: JointJet input equals the node's InputHandler (and so KinematicModel +
+bounds) to 1e-12 (same formulas, batched).  JointState input with the default
+centred fit (window 15, degree 3, 1 kHz multi-sine, measured velocities fitted):
+jerk bounds within 5e-4 of the link's peak jerk where the window is centred
+(measured 5.5e-5; truncation error O(h^2 q^(5))) and within 3e-2 in the first/last
+7 samples of a segment, where the window is one-sided (measured 9e-3).  ``--causal`` equals the node's handler exactly.
+"""
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
+from hyperkin_ros import bag as B
+from hyperkin_ros.cli import main
+from hyperkin_ros.kinematics import KinematicModel
+from hyperkin_ros.resources import bundled_urdf
+
+T0 = 1_700_000_000_000_000_000
+RATE = 1000
+N = 600
+LIMIT = 2.5
+INNER_TOL = 5e-4  # stated estimator tolerance (relative to the link's peak jerk), centred windows
+EDGE_TOL = 3e-2  # the first/last window//2 samples of a segment, where the fit is one-sided
+
+
+@pytest.fixture(scope="module")
+def model():
+    return KinematicModel.from_urdf(bundled_urdf())
+
+
+def multisine(n=N, rate=RATE, order=3):
+    t = T0 + np.arange(n, dtype=np.int64) * (10**9 // rate)
+    s = (t - T0) * 1e-9
+    A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7) * 2, np.arange(7) * 0.3
+
+    def jet(k):
+        return A * w**k * np.sin(w * s[:, None] + ph + k * np.pi / 2)
+
+    return t, jet(0), np.stack([jet(k) for k in range(1, order + 1)], axis=1)
+
+
+def write_bag(path, plugin, msgtype, rows, topic=None):
+    """rows: iterable of (log_time, raw bytes)."""
+    path = Path(path)
+    shutil.rmtree(path, ignore_errors=True)
+    topic = topic or ("/joint_jet" if msgtype == B.JOINT_JET else "/joint_states")
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        c = w.add_connection(topic, msgtype, typestore=B.typestore())
+        for t, raw in rows:
+            w.write(c, int(t), raw)
+    return path
+
+
+def read_bag(path):
+    ts = B.typestore()
+    out = {}
+    with Reader(path) as r:
+        types = {c.topic: c.msgtype for c in r.connections}
+        for c, t, raw in r.messages():
+            out.setdefault(c.topic, []).append((t, ts.deserialize_cdr(raw, c.msgtype)))
+    return types, out
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory, model):
+    d = tmp_path_factory.mktemp("bags")
+    names = list(model.joint_names)
+    t, q, dq = multisine()
+    jet = write_bag(d / "jet", StoragePlugin.MCAP, B.JOINT_JET,
+                    ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], dq[i])) for i in range(N)))
+    js = write_bag(d / "js", StoragePlugin.SQLITE3, B.JOINT_STATE,
+                   ((t[i] + 5, B.encode_joint_state(int(t[i]), names, q[i], dq[i, 0])) for i in range(N)))
+    return {"dir": d, "jet": jet, "js": js, "t": t, "q": q, "d": dq}
+
+
+def node_handler(model, limit=LIMIT, **kw):
+    from hyperkin_ros.node import HandlerConfig, InputHandler
+
+    return InputHandler(model, HandlerConfig(order=3, jerk_limit=limit, **kw))
+
+
+def compare_with_node(out_bag, outputs):
+    types, msgs = read_bag(out_bag)
+    fields, bounds = msgs[B.FIELDS_TOPIC], msgs[B.BOUNDS_TOPIC]
+    assert len(fields) == len(bounds) == len(outputs)
+    for (_, fm), (_, bm), o in zip(fields, bounds, outputs):
+        assert (fm.header.stamp.sec, fm.header.stamp.nanosec) == (o.stamp_sec, o.stamp_nanosec)
+        assert (bm.header.stamp.sec, bm.header.stamp.nanosec) == (o.stamp_sec, o.stamp_nanosec)
+        assert fm.header.frame_id == o.frame_id and fm.order == o.order and fm.estimated == o.estimated
+        assert [lm.link for lm in fm.links] == list(o.link_names) == [jb.link for jb in bm.links]
+        for i, lm in enumerate(fm.links):
+            np.testing.assert_allclose(lm.phi, o.phi[i].reshape(-1), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(lm.a, o.a[i].reshape(-1), rtol=0, atol=1e-12)
+            v = [[x.x, x.y, x.z] for x in (lm.linear_velocity, lm.linear_acceleration, lm.linear_jerk)]
+            np.testing.assert_allclose(v, o.origin[i, :3], rtol=0, atol=1e-12)
+            np.testing.assert_allclose([lm.angular_velocity.x, lm.angular_velocity.y, lm.angular_velocity.z],
+                                       o.angular_velocity[i], rtol=0, atol=1e-12)
+            aa = lm.angular_acceleration
+            np.testing.assert_allclose([aa.x, aa.y, aa.z], o.angular_acceleration[i], rtol=0, atol=1e-12)
+        for i, jb in enumerate(bm.links):
+            assert jb.max_jerk == pytest.approx(o.max_jerk[i], abs=1e-12)
+            p = np.array([jb.point.x, jb.point.y, jb.point.z])
+            if not np.allclose(p, o.point[i], rtol=0, atol=1e-12):
+                # a tie between geometry vertices (equal |jerk| to rounding): the batched argmax may
+                # pick the other one; it must reach the same maximum
+                assert np.linalg.norm(o.phi[i, 2] @ p + o.a[i, 2]) == pytest.approx(o.max_jerk[i], abs=1e-12)
+            assert jb.limit == o.limit[i] and jb.exceeded == bool(o.exceeded[i])
+            marg = o.margin[i] if math.isfinite(o.margin[i]) else sys.float_info.max
+            assert jb.margin == pytest.approx(marg, abs=1e-12)
+            assert jb.max_speed == pytest.approx(o.max_speed[i], abs=1e-12)
+            assert jb.max_acceleration == pytest.approx(o.max_acceleration[i], abs=1e-12)
+        assert bm.any_exceeded == o.any_exceeded
+    return types, msgs
+
+
+def node_outputs(handler, in_bag, joint_state=False):
+    _, msgs = read_bag(in_bag)
+    (topic, rows), = msgs.items()
+    from hyperkin_ros.node import Output
+
+    outs = []
+    for _, m in rows:
+        o = handler.handle_joint_state(m) if joint_state else handler.handle_joint_jet(m)
+        if isinstance(o, Output):
+            outs.append(o)
+    return outs
+
+
+def test_joint_jet_equals_node_and_core(bags, model, tmp_path):
+    out = tmp_path / "out"
+    s = B.analyze_bag(bags["jet"], out=str(out), jerk_limit=LIMIT, chunk=128)
+    assert s.analysed == N and not s.skipped
+    outs = node_outputs(node_handler(model), bags["jet"])
+    assert len(outs) == N
+    types, msgs = compare_with_node(out, outs)
+    assert types == {B.FIELDS_TOPIC: B.FIELDS_TYPE, B.BOUNDS_TOPIC: B.BOUNDS_TYPE}
+    # log times copied from the input; the core + bounds directly, for a few samples
+    assert [t for t, _ in msgs[B.BOUNDS_TOPIC]] == list(bags["t"] + 5)
+    f = model.motion_fields(bags["q"][::97], bags["d"][::97])
+    b = model.field_bounds(f)
+    got = np.array([[jb.max_jerk for jb in m.links] for _, m in msgs[B.BOUNDS_TOPIC][::97]])
+    np.testing.assert_allclose(got, b.norm(3)[:, 1:], rtol=0, atol=1e-12)
+    assert any(m.any_exceeded for _, m in msgs[B.BOUNDS_TOPIC])  # the limit is crossed somewhere
+    assert s.violations and all(len(r) == 4 for v in s.violations.values() for r in v)
+
+
+def test_joint_state_causal_equals_node(bags, model, tmp_path):
+    out = tmp_path / "out"
+    s = B.analyze_bag(bags["js"], out=str(out), storage="sqlite3", causal=True, jerk_limit=LIMIT, chunk=100)
+    outs = node_outputs(node_handler(model), bags["js"], joint_state=True)
+    assert s.analysed == len(outs) == N - s.skipped["estimator_warmup"]
+    compare_with_node(out, outs)
+    assert (out / "metadata.yaml").is_file() and list(out.glob("*.db3"))
+
+
+def test_joint_state_centred_within_tolerance(bags, model, tmp_path):
+    out = tmp_path / "out"
+    csv = tmp_path / "b.csv"
+    s = B.analyze_bag(bags["js"], out=str(out), csv=str(csv), jerk_limit=LIMIT, chunk=50)
+    assert s.analysed == N and not s.skipped
+    types, msgs = read_bag(out)
+    got = np.array([[jb.max_jerk for jb in m.links] for _, m in msgs[B.BOUNDS_TOPIC]])
+    exact = model.field_bounds(model.motion_fields(bags["q"], bags["d"])).norm(3)[:, 1:]
+    scale = exact.max(axis=0)
+    err = np.abs(got - exact) / np.maximum(scale, 1e-300)
+    inner = err[8:-8].max(axis=0)  # centred windows
+    edge = err.max(axis=0)  # one-sided windows at both ends of the recording
+    print("centred fit relative jerk error: inner", inner.max(), "edges", edge.max())
+    assert np.all(inner[scale > 0] < INNER_TOL), inner
+    assert np.all(edge[scale > 0] < EDGE_TOL), edge
+    assert all(m.estimated for _, m in msgs[B.FIELDS_TOPIC])
+    # stamps like the input; one chunk size or another gives the same numbers
+    assert [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) for _, m in msgs[B.FIELDS_TOPIC]] == list(bags["t"])
+    out2 = tmp_path / "out2"
+    B.analyze_bag(bags["js"], out=str(out2), jerk_limit=LIMIT, chunk=100000, write_fields=False)
+    _, msgs2 = read_bag(out2)
+    assert B.FIELDS_TOPIC not in msgs2
+    got2 = np.array([[jb.max_jerk for jb in m.links] for _, m in msgs2[B.BOUNDS_TOPIC]])
+    np.testing.assert_array_equal(got, got2)
+    # CSV: one row per sample and link
+    lines = csv.read_text().splitlines()
+    assert lines[0] == "stamp,link,max_speed,max_acceleration,max_jerk,limit,exceeded"
+    nl = len(model.link_names) - 1
+    assert len(lines) == 1 + N * nl
+    row = lines[1 + 5 * nl + 6].split(",")
+    assert row[0] == f"{bags['t'][5] // 10**9}.{bags['t'][5] % 10**9:09d}" and row[1] == model.link_names[7]
+    assert float(row[4]) == got[5, 6] and float(row[5]) == LIMIT and row[6] in "01"
+
+
+def test_plot_png(bags, tmp_path):
+    png = tmp_path / "p.png"
+    B.analyze_bag(bags["jet"], plot=str(png), jerk_limit=LIMIT)
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(png)
+    assert img.shape[0] > 300 and img.shape[1] > 500 and float(np.std(img[..., :3])) > 0.05
+
+
+def test_bad_samples_are_skipped_and_counted(model, tmp_path):
+    names = list(model.joint_names)
+    t, q, d = multisine(200)
+    rows = []
+    for i in range(200):
+        nm, qi, stamp = names, q[i], int(t[i])
+        if i == 50:
+            qi = q[i].copy(); qi[2] = np.nan  # NaN
+        if i == 80:
+            stamp = int(t[10])  # goes backwards
+        if i == 120:
+            nm, qi = names[:6], q[i][:6]  # a URDF joint missing
+        if i in (130, 131):
+            nm, qi = names + ["gripper_finger"], np.r_[q[i], 0.01]  # unknown joint: ignored
+        rows.append((t[i], B.encode_joint_state(stamp, nm, qi, ())))
+    bag = write_bag(tmp_path / "bad", StoragePlugin.MCAP, B.JOINT_STATE, rows)
+    s = B.analyze_bag(bag, out=str(tmp_path / "o"))
+    assert s.messages == 200
+    assert s.skipped == {"non_finite": 1, "stamp_backwards": 1, "missing_joint": 1}
+    assert s.unknown_joints == {"gripper_finger": 2}
+    assert s.analysed == 197
+    text = s.table()
+    assert "gripper_finger" in text and "stamp_backwards: 1" in text
+    # the causal path counts like the node's handler
+    s2 = B.analyze_bag(bag, causal=True)
+    h = node_handler(model)
+    node_outputs(h, bag, joint_state=True)
+    want = {k: v for k, v in h.rejected.items()}
+    assert s2.skipped == want and s2.unknown_joints == dict(h.unknown_joints)
+
+
+def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
+    out = tmp_path / "cli_out"
+    assert main(["analyze", str(bags["js"]), "--out", str(out), "--jerk-limit", str(LIMIT),
+                 "--csv", str(tmp_path / "c.csv"), "--plot", str(tmp_path / "c.png")]) == 0
+    text = capsys.readouterr().out
+    assert "iiwa_link_7" in text and "violations" in text and "wrote bag" in text
+    types, msgs = read_bag(out)
+    assert len(msgs[B.BOUNDS_TOPIC]) == len(msgs[B.FIELDS_TOPIC]) == N
+    assert list(out.glob("*.mcap"))
+    # a bag with another type only, a corrupt bag, a missing topic, a non-bag, an existing --out
+    other = tmp_path / "other"
+    ts = B.typestore()
+    String = ts.types["std_msgs/msg/String"]
+    with Writer(other, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        w.write(c, 1, ts.serialize_cdr(String(data="hi"), "std_msgs/msg/String"))
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(bags["jet"], corrupt)
+    f, = corrupt.glob("*.mcap")
+    raw = f.read_bytes()
+    f.write_bytes(raw[:len(raw) // 2])
+    garbage = tmp_path / "garbage"
+    shutil.copytree(bags["jet"], garbage)
+    f, = garbage.glob("*.mcap")
+    f.write_bytes(b"\x89MCAP0\r\n" + os.urandom(5000))
+    cases = [
+        ([str(other)], "no sensor_msgs/msg/JointState or hyperkin_msgs/msg/JointJet topic"),
+        ([str(bags["jet"]), "--topic", "/nope"], "topic '/nope' is not in the bag"),
+        ([str(tmp_path / "missing")], "does not exist"),
+        ([str(tmp_path / "c.csv")], "not a rosbag2 bag directory"),
+        ([str(bags["jet"]), "--out", str(out)], "exists"),
+        ([str(bags["jet"]), "--link-limit", "no_such_link=3"], "not in the robot model"),
+        ([str(corrupt)], "cannot read bag"),
+        ([str(garbage)], "cannot read bag"),
+    ]
+    for argv, message in cases:
+        assert main(["analyze"] + argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
+    """200 messages recorded at 100 Hz (2 s) replayed at rate 2: all arrive, in order, in 1 s ± 0.2 s."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    names = list(model.joint_names)
+    n, rate = 200, 2.0
+    stamps = T0 + np.arange(n, dtype=np.int64) * 10_000_000
+    bag = write_bag(tmp_path / "rp", StoragePlugin.MCAP, B.JOINT_STATE,
+                    ((s, B.encode_joint_state(int(s), names, np.full(7, 0.001 * i))) for i, s in enumerate(stamps)),
+                    topic="/hk_replay_test")
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("replay_test_sub", context=ctx)
+    got = []
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(JointState, "/hk_replay_test",
+                             lambda m: got.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                                   time.monotonic())), qos)
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    proc = subprocess.Popen([sys.executable, "-m", "hyperkin_ros.cli", "replay", str(bag), "--rate", str(rate),
+                             "--wait-subscribers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 20
+        while time.monotonic() < end and (len(got) < n) and (proc.poll() is None or len(got) < n):
+            ex.spin_once(timeout_sec=0.01)
+            if proc.poll() is not None and len(got) < n:
+                for _ in range(50):
+                    ex.spin_once(timeout_sec=0.01)
+                break
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert proc.returncode == 0, err
+    assert [s for s, _ in got] == list(stamps)  # every message, in order
+    span = got[-1][1] - got[0][1]
+    expected = (stamps[-1] - stamps[0]) * 1e-9 / rate
+    assert abs(span - expected) < 0.2, (span, expected)
+    gaps = np.diff([w for _, w in got])
+    assert abs(np.median(gaps) - 0.01 / rate) < 0.002
