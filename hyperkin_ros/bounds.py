@@ -48,7 +48,9 @@ from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSH
 __all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "field_bounds", "prepare_geometry",
            "check_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
 
-_CHUNK_ELEMENTS = 1 << 19  # floats per batch chunk of the (B, L, 3m, K) value array (4 MiB, cache-friendly)
+_CHUNK_ELEMENTS = 1 << 15  # floats per batch chunk of the (B, L, 3m, K) value array (256 KiB, stays in L2)
+_BUCKET_MIN_BATCH = 8  # batches at least this large use per-bucket padding (less padding, more calls)
+_BUCKET_COST = 96  # padded vertices a bucket must save to be worth its extra numpy calls
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +68,7 @@ class LinkGeometry:
     no_geometry: tuple[str, ...]
     count: np.ndarray  # (L,) real vertex count per link
     mask: np.ndarray | None  # (L, 1) 1.0 / 0.0 for links with / without geometry; None if all have
+    buckets: tuple[tuple[np.ndarray, np.ndarray], ...]  # (link indices, (l, 4, K_b)) for batches
 
     @property
     def link_names(self) -> tuple[str, ...]:
@@ -181,9 +184,46 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
     for arr in (vh, has, count, mask):
         arr.setflags(write=False)
     geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count,
-                        None if has.all() else mask)
+                        None if has.all() else mask, _buckets(vh, count))
     per_model[key] = geom
     return geom
+
+
+def _buckets(vh: np.ndarray, count: np.ndarray):
+    """Group the links with geometry by vertex count (batched path): fewer padded columns.
+
+    Links sorted by count are split into consecutive groups minimising
+    Σ (links × largest count) + _BUCKET_COST per group (dynamic programme).
+    """
+    live = np.flatnonzero(count > 0)
+    if live.size == 0:
+        return ()
+    order = live[np.argsort(count[live], kind="stable")]
+    c = count[order]
+    n = len(order)
+    if n > 512:  # huge models: one bucket
+        cut = [0, n]
+    else:
+        best = np.full(n + 1, np.inf)
+        best[0], prev = 0.0, np.zeros(n + 1, dtype=np.intp)
+        for e in range(1, n + 1):
+            for s in range(e):
+                cost = best[s] + (e - s) * c[e - 1] + _BUCKET_COST
+                if cost < best[e]:
+                    best[e], prev[e] = cost, s
+        cut, e = [n], n
+        while e > 0:
+            e = prev[e]
+            cut.append(e)
+        cut = cut[::-1]
+    out = []
+    for s, e in zip(cut[:-1], cut[1:]):
+        idx = np.sort(order[s:e])
+        sub = np.ascontiguousarray(vh[idx, :, :int(count[idx].max())])
+        for arr in (idx, sub):
+            arr.setflags(write=False)
+        out.append((idx, sub))
+    return tuple(out)
 
 
 # ------------------------------------------------------------------------------ bounds
@@ -275,7 +315,17 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     batch, nl, m = a.shape[:3]
     per_sample = nl * 3 * m * vh.shape[-1]
     step = max(1, _CHUNK_ELEMENTS // max(per_sample, 1))
-    if batch <= step:
+    if batch >= _BUCKET_MIN_BATCH and (len(geometry.buckets) > 1 or mask is not None):
+        norm = np.zeros((batch, nl, m))
+        point = np.empty((batch, nl, m, 3))
+        point[...] = pose[:, :, None, :3, 3]  # links without geometry: their origin
+        for idx, sub in geometry.buckets:
+            step = max(1, _CHUNK_ELEMENTS // (len(idx) * 3 * m * sub.shape[-1]))
+            for s in range(0, batch, step):
+                e = min(batch, s + step)
+                norm[s:e, idx], point[s:e, idx] = _bounds_block(phi[s:e, idx], a[s:e, idx], pose[s:e, idx],
+                                                                sub, None)
+    elif batch <= step:
         norm, point = _bounds_block(phi, a, pose, vh, mask)
     else:
         norm = np.empty((batch, nl, m))

@@ -178,11 +178,11 @@ def test_orders_subset_is_the_same_numbers(iiwa):
 def test_batched_equals_single(iiwa, prims):
     rng = np.random.default_rng(2)
     for model, kw in ((iiwa, {}), (prims, {"resolver": RESOLVER})):
-        q, d = random_state(model, rng, 3, batch=7)
+        q, d = random_state(model, rng, 3, batch=9)  # >= _BUCKET_MIN_BATCH: the bucketed path
         fb = model.motion_fields(q, d)
         bb = model.field_bounds(fb, **kw)
-        assert bb.batched and bb.max_norm.shape == (7, len(model.link_names), 3)
-        for s in range(7):
+        assert bb.batched and bb.max_norm.shape == (9, len(model.link_names), 3)
+        for s in range(9):
             bs = model.field_bounds(model.motion_fields(q[s], d[s]), **kw)
             np.testing.assert_allclose(bb.max_norm[s], bs.max_norm, rtol=1e-13, atol=1e-15)
             np.testing.assert_allclose(bb.argmax[s], bs.argmax, rtol=1e-13, atol=1e-15)
@@ -196,6 +196,31 @@ def test_large_batch_is_chunked_consistently(iiwa, monkeypatch):
     chunked = iiwa.field_bounds(fb)
     np.testing.assert_array_equal(whole.max_norm, chunked.max_norm)
     np.testing.assert_array_equal(whole.argmax, chunked.argmax)
+
+
+@pytest.mark.parametrize("which", ["iiwa", "prims"])
+def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
+    model = {"iiwa": iiwa, "prims": prims}[which]
+    g = prepare_geometry(model, resolver=RESOLVER)
+    assert len(g.buckets) >= 2  # both models have links of very different vertex counts
+    rng = np.random.default_rng(4)
+    fb = model.motion_fields(*random_state(model, rng, 4, batch=40))
+    for orders in (None, [3], [4, 2]):
+        monkeypatch.setattr(hb, "_BUCKET_MIN_BATCH", 1)
+        bucketed = model.field_bounds(fb, orders=orders, geometry=g)
+        monkeypatch.setattr(hb, "_BUCKET_MIN_BATCH", 10 ** 9)
+        padded = model.field_bounds(fb, orders=orders, geometry=g)
+        np.testing.assert_allclose(bucketed.max_norm, padded.max_norm, rtol=1e-14, atol=1e-300)
+        none = [model.link_names.index(n) for n in g.no_geometry]
+        # the reported points carry the maxima (ties may pick different vertices)
+        for s, l, j in np.ndindex(*bucketed.max_norm.shape):
+            if l in none:
+                continue
+            p1, p2 = bucketed.argmax[s, l, j], padded.argmax[s, l, j]
+            v1 = np.linalg.norm(fb.phi[s, l, bucketed.orders[j] - 1] @ p1 + fb.a[s, l, bucketed.orders[j] - 1])
+            assert v1 == pytest.approx(padded.max_norm[s, l, j], rel=1e-12, abs=1e-300)
+        assert np.all(bucketed.max_norm[:, none] == 0)
+        np.testing.assert_array_equal(bucketed.argmax[:, none], padded.argmax[:, none])
 
 
 def test_fields_of_another_model_are_refused(iiwa, prims):
