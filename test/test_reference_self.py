@@ -84,7 +84,7 @@ def test_iiwa_axes_alternate():
 def test_iiwa_elbow_geometry():
     """Bending joint 4 by 90 deg puts the flange 0.400 + 0.126 m out horizontally."""
     q = np.zeros(7)
-    q[3] = math.pi / 2  # about -y: the forearm tips towards +x... or -x: check both
+    q[3] = math.pi / 2  # the sign of x depends on the axis direction; test |x|
     f = ref.reference_fields(IIWA, q, np.zeros((1, 7)))
     p = f["pose"][f["link_names"].index("iiwa_link_ee"), :3, 3]
     assert abs(p[0]) == pytest.approx(0.526, abs=1e-14)
