@@ -161,6 +161,8 @@ def check_trajectory(traj, *, urdf=None, rate=1000.0, order=3, jerk_limit=0.0, l
 
     if order < 3:
         raise ValueError(f"--order must be >= 3 for jerk bounds, got {order}")
+    if not (rate > 0 and math.isfinite(rate)):
+        raise ValueError(f"--rate must be > 0 Hz, got {rate}")
     model = KinematicModel.from_urdf(urdf or bundled_urdf())
     pos = {n: i for i, n in enumerate(traj.joint_names)}
     missing = [j for j in model.joint_names if j not in pos]

@@ -1,0 +1,75 @@
+"""Benchmark: analyze a generated 10-minute 1 kHz JointState bag (600 000 samples) of the iiwa end to end.
+
+Targets: >= 100 000 samples/s (read, estimate, fields, bounds, write) and peak RSS < 1 GiB.
+Prints the per-stage breakdown.  ``python benchmarks/bench_bag.py [SECONDS] [--keep DIR]``.
+"""
+
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hyperkin_ros import bag as B
+from hyperkin_ros.kinematics import KinematicModel
+from hyperkin_ros.resources import bundled_urdf
+
+
+def generate(path, seconds, rate=1000):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    model = KinematicModel.from_urdf(bundled_urdf())
+    names = list(model.joint_names)
+    n = int(seconds * rate)
+    t0 = 1_700_000_000_000_000_000
+    template = B.encode_joint_state(t0, names, np.zeros(7), np.zeros(7))
+    # fast generation: patch stamps and values into the serialised template
+    lay = B._make_layout(template, 3)
+    (po, _), (vo, _), _ = lay.arrays
+    A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7), np.arange(7) * 0.3
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:
+        c = wr.add_connection("/joint_states", B.JOINT_STATE, typestore=B.typestore())
+        for s0 in range(0, n, 50000):
+            k = np.arange(s0, min(n, s0 + 50000))
+            t = t0 + k * (10**9 // rate)
+            s = (k / rate)[:, None]
+            q = A * np.sin(w * s + ph)
+            dq = A * w * np.cos(w * s + ph)
+            buf = np.tile(np.frombuffer(template, np.uint8), (len(k), 1))
+            buf[:, 4:8] = (t // 10**9).astype("<i4").view(np.uint8).reshape(-1, 4)
+            buf[:, 8:12] = (t % 10**9).astype("<u4").view(np.uint8).reshape(-1, 4)
+            buf[:, po:po + 56] = q.view(np.uint8).reshape(-1, 56)
+            buf[:, vo:vo + 56] = dq.view(np.uint8).reshape(-1, 56)
+            for ti, row in zip(t.tolist(), buf):
+                wr.write(c, ti, row.tobytes())
+    return n
+
+
+def main():
+    seconds = float(sys.argv[1]) if len(sys.argv) > 1 and not sys.argv[1].startswith("-") else 600.0
+    tmp = Path(tempfile.mkdtemp(prefix="hyperkin_bench_"))
+    try:
+        t = time.perf_counter()
+        n = generate(tmp / "in", seconds)
+        print(f"generated {n} JointState samples in {time.perf_counter() - t:.1f} s")
+        t = time.perf_counter()
+        s = B.analyze_bag(tmp / "in", out=str(tmp / "out"), jerk_limit=5.0, progress=False)
+        wall = time.perf_counter() - t
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
+        print(s.table().splitlines()[-1])
+        print(f"analyze end to end: {s.analysed} samples in {wall:.2f} s = {s.analysed / wall:,.0f} samples/s "
+              f"(target >= 100,000)")
+        print(f"peak RSS {rss:.0f} MiB (target < 1024)")
+        for k, v in s.timings.items():
+            print(f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s")
+        size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20
+        print(f"output bag {size:.0f} MiB")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
