@@ -46,6 +46,18 @@ _SMALL_BATCH_MAX = 16
 _WIDE_CHUNK = 1024
 
 
+_FAST_MODULE: list = []
+
+
+def _fast_module():
+    """hyperkin_ros._fast if numba is importable (and not disabled), else None; imported once."""
+    if not _FAST_MODULE:
+        from . import _fast
+
+        _FAST_MODULE.append(_fast if _fast.AVAILABLE else None)
+    return _FAST_MODULE[0]
+
+
 def _as_index(idx: np.ndarray):
     """A contiguous increasing index array as a slice (a view instead of a gather copy)."""
     idx = np.asarray(idx, dtype=np.intp)
@@ -309,6 +321,10 @@ class KinematicModel:
                 mdd.append((_as_index(dst[mov]) if mov.any() else None, _as_index(src[mov]) if mov.any() else None,
                             _as_index(dst[fix]) if fix.any() else None, _as_index(src[fix]) if fix.any() else None))
         self._depth_fk, self._depth_md = tuple(fk), tuple(mdd)
+        # Arguments of the optional compiled kernel (hyperkin_ros._fast), contiguous.
+        self._fast_args = tuple(np.ascontiguousarray(x) for x in (
+            self.parent, self.kind, self.q_index, self.multiplier, self.offset, self.origin[:, :3],
+            mk[:, :3], mk2[:, :3], self.twist[:, :3], self.twist[:, 3:]))
 
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
@@ -518,6 +534,9 @@ class KinematicModel:
     def _evaluate(self, q, dq, n):
         if q.dtype == object:
             return self._evaluate_reference(q, dq, n)
+        fast = _fast_module()
+        if fast is not None:  # optional compiled path (numba installed, HYPERKIN_FAST != 0)
+            return fast.evaluate(self, q, dq, n)
         if q.shape[0] <= _SMALL_BATCH_MAX:
             return self._evaluate_small(q, dq, n)
         return self._evaluate_wide(q, dq, n)

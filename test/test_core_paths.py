@@ -121,3 +121,16 @@ def test_sympy_objects_two_link_dh():
     num = model.motion_fields(qv, dv)
     to_float = np.vectorize(lambda e: float(sympy.sympify(e).subs(subs)))
     _close((to_float(f.phi), to_float(f.a), to_float(f.pose)), (num.phi, num.a, num.pose), "sympy vs float")
+
+
+@pytest.mark.parametrize("make", MODELS)
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_compiled_path_agrees(make, n):
+    """The optional numba kernel (hyperkin_ros._fast), when numba is installed."""
+    fast = kin._fast_module()
+    if fast is None:
+        pytest.skip("numba not installed (or HYPERKIN_FAST=0): the compiled path is optional")
+    model = make()
+    for batch in (1, 9):
+        q, d = _state(model, n, batch, seed=50 + n)
+        _close(fast.evaluate(model, q, d, n), model._evaluate_reference(q, d, n), f"compiled, batch {batch}")
