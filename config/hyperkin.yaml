@@ -30,6 +30,7 @@ hyperkin:
       iiwa_link_ee: 0.0
     # --- RViz markers (run time)
     publish_markers: true          # ~/markers: arrows of velocity/acceleration/jerk at each link origin
+    marker_max_rate: 30.0          # [Hz] at most this many MarkerArrays per second (0: one per sample)
     marker_time_scale: 0.1         # arrow length = |d^j o/dt^j| * scale^j  [s]
     # --- QoS (keep-last)
     qos:

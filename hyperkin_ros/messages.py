@@ -26,7 +26,7 @@ from hyperkin_msgs.msg import (JerkBound, JerkBoundArray, JointJet, LinkMotionFi
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder",
-           "diagnostic_array", "DBL_MAX"]
+           "RawOutputBuilder", "diagnostic_array", "DBL_MAX"]
 
 DBL_MAX = sys.float_info.max
 """Published instead of +inf (e.g. ``JerkBound.margin`` without a limit), so outputs stay finite."""
@@ -197,3 +197,145 @@ def diagnostic_array(stamp, name: str, hardware_id: str, level: int, message: st
                               hardware_id=hardware_id,
                               values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+class RawOutputBuilder:
+    """Serialised (CDR) MotionFieldArray / JerkBoundArray straight from numpy, for ``publish(bytes)``.
+
+    For a fixed link selection and order the CDR layout is fixed, so the bytes
+    are a template with every float64 at a known 8-byte slot.  The template and
+    the slots are not hand-coded: a message is filled through
+    :class:`OutputBuilder` with distinct sentinel doubles, serialised by rclpy,
+    and the sentinels are located in the bytes (bool slots likewise, by
+    serialising False and True).  Per sample, one fancy-indexed numpy
+    assignment writes all doubles; the result is byte-identical to
+    ``serialize_message(OutputBuilder.fill(out))`` (tested), at a fraction of
+    the cost of rclpy's Python → C message conversion.
+    ``ok`` is False if the layout could not be mapped (callers then fall back).
+    """
+
+    def __init__(self, link_names, frame_id: str, order: int):
+        from rclpy.serialization import serialize_message
+
+        self.link_names, self.frame_id, self.order = tuple(link_names), frame_id, int(order)
+        nl, n = len(self.link_names), self.order
+        self.ok = False
+        try:
+            self._fields = self._map(serialize_message, nl, n, "fields")
+            self._bounds = self._map(serialize_message, nl, n, "bounds")
+            self.ok = True
+        except (ValueError, KeyError):
+            pass
+
+    def matches(self, link_names, frame_id: str, order: int) -> bool:
+        return self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
+
+    @staticmethod
+    def _fake(nl, n, doubles, flags):
+        """A stand-in Output whose doubles are ``doubles`` (in field order) and bools ``flags``."""
+        from types import SimpleNamespace
+
+        k = iter(doubles)
+        take = lambda shape: np.array([next(k) for _ in range(int(np.prod(shape)))]).reshape(shape)  # noqa: E731
+        phi, a, lin, ang = [], [], [], []
+        for _ in range(nl):  # LinkMotionField field order: phi, a, lin v/a/j, ang v/a
+            phi.append(take((n, 3, 3)))
+            a.append(take((n, 3)))
+            lin.append(take((3, 3)))
+            ang.append(take((2, 3)))
+        mj, pt, lim, mg, ms, ma = [], [], [], [], [], []
+        for _ in range(nl):  # JerkBound field order: max_jerk, point, limit, (exceeded), margin, speed, acc
+            mj.append(take(()))
+            pt.append(take((3,)))
+            lim.append(take(()))
+            mg.append(take(()))
+            ms.append(take(()))
+            ma.append(take(()))
+        lin = np.array(lin)
+        origin = np.zeros((nl, n, 3))
+        origin[:, :min(n, 3)] = lin[:, :min(n, 3)]
+        ang = np.array(ang)
+        return SimpleNamespace(stamp_sec=0x12345678, stamp_nanosec=0x0ABCDEF0, order=n, estimated=flags,
+                               phi=np.array(phi), a=np.array(a), origin=origin, angular_velocity=ang[:, 0],
+                               angular_acceleration=ang[:, 1], max_jerk=np.array(mj), point=np.array(pt),
+                               limit=np.array(lim), exceeded=np.full(nl, flags), margin=np.array(mg),
+                               max_speed=np.array(ms), max_acceleration=np.array(ma), any_exceeded=flags), lin
+
+    def _map(self, serialize, nl, n, which):
+        per_field = 9 * n + 3 * n + 15
+        count = nl * per_field + nl * 8
+        sentinels = (np.arange(count) + 1.0) * np.pi * 1e-200  # distinct, never produced by chance
+        fake, lin = self._fake(nl, n, sentinels, False)
+        builder = OutputBuilder(self.link_names, self.frame_id)
+        fm, bm = builder.fill(fake)
+        msg0 = fm if which == "fields" else bm
+        raw0 = bytes(serialize(msg0))
+        fake1, _ = self._fake(nl, n, sentinels, True)
+        fm1, bm1 = OutputBuilder(self.link_names, self.frame_id).fill(fake1)
+        msg1 = fm1 if which == "fields" else bm1
+        # CDR padding bytes are not initialised by the serialiser (they vary between calls):
+        # a bool slot is a byte that is 0 in every False copy and 1 in every True copy
+        c0 = np.array([np.frombuffer(bytes(serialize(msg0)), np.uint8) for _ in range(3)])
+        c1 = np.array([np.frombuffer(bytes(serialize(msg1)), np.uint8) for _ in range(3)])
+        if c0.shape != c1.shape or raw0[4:12] != np.array([0x12345678, 0x0ABCDEF0], "<u4").tobytes():
+            raise ValueError("unexpected CDR layout")
+        flags = np.flatnonzero(np.all(c0 == 0, axis=0) & np.all(c1 == 1, axis=0))
+        buf = bytearray(raw0) + bytearray((-(len(raw0) - 4)) % 8)
+        view = np.frombuffer(buf, "<f8", offset=4)
+        where = {float(v): i for i, v in enumerate(view.tolist())}
+        if which == "fields":
+            want = sentinels[:nl * per_field].reshape(nl, per_field).copy()
+            keep = np.ones(per_field, bool)
+            # linear acc/jerk slots beyond the order are written as zero by fill(): not sentinels
+            lin_start = 12 * n
+            for j in range(min(n, 3), 3):
+                keep[lin_start + 3 * j:lin_start + 3 * j + 3] = False
+            if n < 2:
+                keep[lin_start + 12:lin_start + 15] = True  # angular acceleration still written
+            slots = np.full((nl, per_field), -1, dtype=np.intp)
+            for i in range(nl):
+                for c in np.flatnonzero(keep):
+                    slots[i, c] = where[float(want[i, c])]
+            expect_flags = 1  # estimated
+        else:
+            want = sentinels[nl * per_field:].reshape(nl, 8)
+            slots = np.array([[where[float(v)] for v in row] for row in want], dtype=np.intp)
+            keep = None
+            expect_flags = nl + 1  # exceeded per link, any_exceeded
+        if len(flags) != expect_flags:
+            raise ValueError(f"bool slots not found: {flags.tolist()}")
+        return {"buf": buf, "view": view, "slots": slots, "keep": keep, "flags": flags,
+                "size": len(raw0)}
+
+    def _stamp(self, t, out):
+        t["buf"][4:12] = np.array([out.stamp_sec & 0xFFFFFFFF, out.stamp_nanosec], "<u4").tobytes()
+
+    def fields(self, out) -> bytes:
+        t = self._fields
+        nl, n = len(self.link_names), self.order
+        self._stamp(t, out)
+        ang = np.zeros((nl, 2, 3))
+        ang[:, 0] = out.angular_velocity
+        if out.angular_acceleration is not None:
+            ang[:, 1] = out.angular_acceleration
+        lin = np.zeros((nl, 3, 3))
+        lin[:, :min(n, 3)] = out.origin[:, :min(n, 3)]
+        vals = np.concatenate([out.phi.reshape(nl, -1), out.a.reshape(nl, -1), lin.reshape(nl, 9),
+                               ang.reshape(nl, 6)], axis=1)
+        keep = t["keep"]
+        t["view"][t["slots"][:, keep]] = vals[:, keep]
+        t["buf"][t["flags"][0]] = 1 if out.estimated else 0
+        return bytes(t["buf"][:t["size"]])
+
+    def bounds(self, out) -> bytes:
+        t = self._bounds
+        self._stamp(t, out)
+        vals = np.column_stack([out.max_jerk, out.point, out.limit, _finite_or_max(out.margin),
+                                out.max_speed, out.max_acceleration])
+        t["view"][t["slots"]] = vals
+        buf, fl = t["buf"], t["flags"]
+        ex = out.exceeded.astype(np.uint8)
+        for k, pos in enumerate(fl[:-1]):
+            buf[pos] = ex[k]
+        buf[fl[-1]] = 1 if out.any_exceeded else 0
+        return bytes(buf[:t["size"]])

@@ -230,6 +230,8 @@ class InputHandler:
         g = float(self.config.jerk_limit)
         g = math.inf if g <= 0 else g
         per = {k: float(v) for k, v in self.config.jerk_limits.items() if float(v) > 0}
+        if math.isinf(g) and all(math.isinf(v) for v in per.values()):
+            return None  # nothing to check
         return Limits(jerk=g, link_jerk=per)
 
     # ------------------------------------------------------------------ inputs
@@ -411,8 +413,7 @@ class InputHandler:
                 f = model.motion_fields(q, derivs)
                 orders = tuple(range(1, min(n, 3) + 1))
                 b = bounds.field_bounds(model, f, orders=orders, geometry=st.geometry)
-                if n >= 3:
-                    chk = bounds.check_limits(b, limits)
+                chk = bounds.check_limits(b, limits) if n >= 3 and limits is not None else None
                 phi, a = f.phi[idx], f.a[idx]
                 t = f.pose[idx, :3, 3]
                 origin = np.einsum("ljab,lb->lja", phi, t) + a
@@ -422,7 +423,12 @@ class InputHandler:
             return self._reject("compute_error", str(exc)[:300])
         norm = b.max_norm[idx]
         zeros = np.zeros(len(idx))
-        if n >= 3:
+        if n >= 3 and chk is None:  # no limit configured anywhere
+            max_jerk, point = norm[:, 2], b.argmax[idx, 2]
+            lim = zeros
+            margin = np.full(len(idx), math.inf)
+            exceeded = np.zeros(len(idx), dtype=bool)
+        elif n >= 3:
             jerk_col = b.orders.index(3)
             max_jerk, point = norm[:, jerk_col], b.argmax[idx, jerk_col]
             lim = chk.limit.get(3)
@@ -437,8 +443,10 @@ class InputHandler:
         lim = np.where(np.isfinite(lim), lim, 0.0)
         max_speed = norm[:, 0]
         max_acc = norm[:, 1] if n >= 2 else zeros
-        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc)
-        if not all(np.isfinite(x).all() for x in arrays) or (dw is not None and not np.isfinite(dw).all()):
+        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
+        with np.errstate(all="ignore"):  # one cheap test (a sum is finite iff ... or it overflowed)
+            quick = math.isfinite(sum(float(np.add.reduce(x, axis=None)) for x in arrays))
+        if not quick and not all(np.isfinite(x).all() for x in arrays):
             return self._reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
         self.accepted += 1
         return Output(stamp[0], stamp[1], model.root, n, estimated, names, phi, a, origin, t, w, dw,
@@ -458,7 +466,7 @@ except ImportError:  # pragma: no cover
     Node = object
 
 _RELIABILITY = {"reliable": "RELIABLE", "best_effort": "BEST_EFFORT"}
-RUNTIME_PARAMS = ("jerk_limit", "links", "publish_markers", "marker_time_scale", "warn_throttle",
+RUNTIME_PARAMS = ("jerk_limit", "links", "publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle",
                   "robot_description", "urdf_path")
 
 
@@ -481,6 +489,8 @@ class HyperkinNode(Node):
         self._published = 0
         self._models_refused = 0
         self._last_over: list[str] = []
+        self._raw = None
+        self._last_marker = -math.inf
         cfg = HandlerConfig(
             order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
             estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
@@ -552,6 +562,7 @@ class HyperkinNode(Node):
         self._declare_links()
         d("jerk_limit", 0.0, "global jerk limit of every link, m/s^3 (0 or inf: no limit)", D)
         d("publish_markers", True, "publish ~/markers (visualization_msgs/MarkerArray arrows)", B)
+        d("marker_max_rate", 30.0, "maximum ~/markers rate in Hz (RViz needs no more; 0: one per sample)", D)
         d("marker_time_scale", 0.1, "marker arrow length = |d^j o/dt^j| * scale^j (s)", D)
         d("qos.input_reliability", "reliable", "inputs: reliable | best_effort", S, read_only=True)
         d("qos.input_depth", 100, "inputs: keep-last depth", I, read_only=True)
@@ -645,6 +656,8 @@ class HyperkinNode(Node):
                 if name in ("jerk_limit",) or name.startswith("jerk_limits."):
                     if v is None or math.isnan(float(v)) or float(v) < 0:
                         raise ValueError(f"{name} must be >= 0, got {v}")
+                if name == "marker_max_rate" and not float(v) >= 0:
+                    raise ValueError(f"marker_max_rate must be >= 0, got {v}")
                 if name == "marker_time_scale" and not float(v) > 0:
                     raise ValueError(f"marker_time_scale must be > 0, got {v}")
                 if name == "warn_throttle" and not float(v) >= 0:
@@ -717,16 +730,28 @@ class HyperkinNode(Node):
         if isinstance(out, Rejection):
             self._warn(out)
             return
-        from .messages import OutputBuilder
+        from .messages import OutputBuilder, RawOutputBuilder
 
         b = self._builder
         if b is None or not b.matches(out.link_names, out.frame_id):
             b = self._builder = OutputBuilder(out.link_names, out.frame_id)
-        fm, bm = b.fill(out)
-        self.pub_fields.publish(fm)
-        self.pub_bounds.publish(bm)
+            self._raw = None
+        raw = self._raw
+        if raw is None or not raw.matches(out.link_names, out.frame_id, out.order):
+            raw = self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
+        if raw.ok:  # CDR bytes straight from numpy (same message, ~5x cheaper than rclpy's conversion)
+            self.pub_fields.publish(raw.fields(out))
+            self.pub_bounds.publish(raw.bounds(out))
+        else:
+            fm, bm = b.fill(out)
+            self.pub_fields.publish(fm)
+            self.pub_bounds.publish(bm)
         if self._p_markers():
-            self.pub_markers.publish(b.markers(out, self._p("marker_time_scale")))
+            rate = self._p("marker_max_rate")
+            now = time.monotonic()
+            if rate <= 0 or now - self._last_marker >= 1.0 / rate:
+                self._last_marker = now
+                self.pub_markers.publish(b.markers(out, self._p("marker_time_scale")))
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]

@@ -159,7 +159,7 @@ def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimate
 
 @pytest.mark.parametrize("order", [1, 3, 5])
 def test_joint_jet_fields_match_model(make, order):
-    h = make(order=order)
+    h = make(order=order, marker_max_rate=0.0)
     rng = np.random.default_rng(order)
     samples = []
     for i in range(4):
@@ -182,7 +182,7 @@ def test_joint_jet_fields_match_model(make, order):
 
 
 def test_limits_links_and_markers_at_run_time(make):
-    h = make(order=3, jerk_limit=1.0)
+    h = make(order=3, jerk_limit=1.0, marker_max_rate=0.0)
     rng = np.random.default_rng(3)
     q, d = random_jet(rng, 3)
     h.jet.publish(joint_jet(IIWA.joint_names, 1000, q, d))

@@ -1,0 +1,107 @@
+"""The node's pure-python InputHandler and the message adapter, without DDS (fast)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hyperkin_ros.kinematics import KinematicModel
+from hyperkin_ros.node import REASONS, HandlerConfig, InputHandler, Output, Rejection
+from hyperkin_ros.resources import bundled_urdf
+
+IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
+messages = pytest.importorskip("hyperkin_ros.messages")
+
+
+class Stamp:
+    def __init__(self, sec, nanosec):
+        self.sec, self.nanosec = sec, nanosec
+
+
+class Header:
+    def __init__(self, sec=0, nanosec=0):
+        self.stamp = Stamp(sec, nanosec)
+
+
+class Jet:  # duck-typed JointJet: the handler needs no ROS message classes
+    def __init__(self, name, position, velocity=(), acceleration=(), jerk=(), higher=(), sec=1, nanosec=0):
+        self.header = Header(sec, nanosec)
+        self.name, self.position, self.velocity = list(name), list(position), list(velocity)
+        self.acceleration, self.jerk, self.higher = list(acceleration), list(jerk), list(higher)
+
+
+def test_handler_accepts_duck_typed_and_matches_model():
+    h = InputHandler(IIWA, HandlerConfig(order=3))
+    rng = np.random.default_rng(0)
+    q, d = rng.normal(size=7), rng.normal(size=(3, 7))
+    out = h.handle_joint_jet(Jet(IIWA.joint_names, q, *d))
+    assert isinstance(out, Output)
+    f = IIWA.motion_fields(q, d)
+    np.testing.assert_array_equal(out.phi, f.phi[1:])
+    np.testing.assert_allclose(out.origin, f.origin()[1:], rtol=0, atol=1e-12)
+    assert out.link_names == IIWA.link_names[1:] and out.frame_id == IIWA.root
+
+
+def test_config_validation_reasons():
+    for bad in (HandlerConfig(order=0), HandlerConfig(jerk_limit=-1), HandlerConfig(jerk_limit=math.nan),
+                HandlerConfig(links=("a", "a")), HandlerConfig(estimator_window=2),
+                HandlerConfig(jerk_limits={"iiwa_link_1": -3.0})):
+        with pytest.raises(ValueError):
+            InputHandler(IIWA, bad)
+    h = InputHandler(IIWA)
+    with pytest.raises(ValueError, match="not in the robot model"):
+        h.set_config(HandlerConfig(links=("nope",)))
+    assert h.config == HandlerConfig()
+
+
+def test_fuzz_handler_invariants():
+    """Random junk: never raises, a named reason for every rejection, outputs always finite."""
+    rng = np.random.default_rng(42)
+    h = InputHandler(IIWA, HandlerConfig(order=3, jerk_limit=10.0))
+    names = list(IIWA.joint_names)
+    pool = [0.0, -0.0, 1.0, 1e-320, 1e308, -1e308, math.nan, math.inf, -math.inf, 3.0]
+    accepted = 0
+    for i in range(3000):
+        k = int(rng.integers(0, 10))
+        nm = [names[j % 7] if rng.random() < 0.9 else f"x{j}" for j in rng.permutation(k)] if k else []
+        if rng.random() < 0.5:
+            nm = list(rng.permutation(names)) + (["extra"] if rng.random() < 0.3 else [])
+        ln = len(nm)
+
+        def arr(p_empty=0.1):
+            if rng.random() < p_empty:
+                return []
+            m = ln if rng.random() < 0.9 else int(rng.integers(0, 12))
+            return [float(pool[int(rng.integers(0, len(pool)))]) if rng.random() < 0.05 else float(x)
+                    for x in rng.normal(size=m)]
+
+        msg = Jet(nm, arr(0.02), arr(), arr(), arr(), arr(0.7), sec=int(rng.integers(-5, 5)) + i,
+                  nanosec=int(rng.integers(0, 10**9)) if rng.random() < 0.98 else 10**9 + 5)
+        out = h.handle_joint_jet(msg)
+        if isinstance(out, Rejection):
+            assert out.reason in REASONS
+        else:
+            accepted += 1
+            for x in (out.phi, out.a, out.origin, out.max_jerk, out.point, out.limit, out.max_speed,
+                      out.max_acceleration):
+                assert np.isfinite(x).all()
+    assert accepted > 50 and sum(h.rejected.values()) + accepted == 3000
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_raw_cdr_equals_rclpy_serialisation(order):
+    from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
+    from rclpy.serialization import deserialize_message
+
+    h = InputHandler(IIWA, HandlerConfig(order=order, jerk_limit=2.0, links=("iiwa_link_7", "iiwa_link_2")))
+    rng = np.random.default_rng(order)
+    out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
+                                 higher=rng.normal(size=(order, 7))[3:].ravel(), sec=123, nanosec=456789))
+    out.estimated = True
+    ob = messages.OutputBuilder(out.link_names, out.frame_id)
+    rb = messages.RawOutputBuilder(out.link_names, out.frame_id, order)
+    assert rb.ok
+    fm, bm = ob.fill(out)
+    assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
+    assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
+    assert fm.estimated and fm.header.stamp.nanosec == 456789
