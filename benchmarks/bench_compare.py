@@ -46,6 +46,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import hyperkin_ros.kinematics as kin  # noqa: E402
 from hyperkin_ros.kinematics import FIXED, KinematicModel  # noqa: E402
 
 ROBOTS = {"iiwa7": ROOT / "config" / "urdf" / "iiwa7.urdf", "panda_like": ROOT / "test" / "urdf" / "panda_like.urdf"}
@@ -131,6 +132,12 @@ class PinRobot:
         return vel, acc, jerk
 
 
+def _paths():
+    """[(label, compiled module or None)]: the numpy path, and the numba kernel if importable."""
+    fast = kin._fast_module()
+    return [("numpy", None)] + ([("numba", fast)] if fast is not None else [])
+
+
 def _time_per_call(fn, number, repeat):
     return min(timeit.repeat(fn, number=number, repeat=repeat, timer=TIMER)) / number * 1e6
 
@@ -164,10 +171,16 @@ def run_robot(pin, name, path, big, loops, rep, rng):
     for (v_sp, a_cl), (v_o, a_o, *_rest) in zip(pr.fields12(*states[0][:3]), pr.jerk(*states[0])):
         assert np.allclose(v_sp.linear, v_o) and np.allclose(a_cl.linear, a_o)
 
-    # ---- timings
+    # ---- timings (each available evaluation path of motion_fields)
     q1, d1 = q[0], d[0]
-    t_single = _time_per_call(lambda: model.motion_fields(q1, d1), 300, rep)
-    t_batch = _time_per_call(lambda: model.motion_fields(q, d), 1, max(3, rep // 2)) / big
+    ours_rows = []
+    for label, module in _paths():
+        kin._FAST_MODULE[:] = [module]
+        model.motion_fields(q[:2], d[:2])  # compile / warm caches
+        ours_rows.append((f"hyperkin [{label}] n=3, single sample", _time_per_call(lambda: model.motion_fields(q1, d1), 300, rep)))
+        ours_rows.append((f"hyperkin [{label}] n=3, batched N={big}",
+                          _time_per_call(lambda: model.motion_fields(q, d), 1, max(3, rep // 2)) / big))
+    kin._FAST_MODULE[:] = [_paths()[-1][1]]
 
     def pin12():
         for s in states:
@@ -188,9 +201,7 @@ def run_robot(pin, name, path, big, loops, rep, rng):
 
     print(f"\n{name}: dof={model.dof}, links={len(model.link_names)}, pinocchio {pin.__version__}")
     print(f"{'method':58s} {'µs/sample':>10s} {'/ pin(1-2)':>10s}")
-    rows = [
-        (f"hyperkin motion_fields n=3, single sample", t_single),
-        (f"hyperkin motion_fields n=3, batched N={big}", t_batch),
+    rows = ours_rows + [
         ("pinocchio FK(q,v,a)+frames+vel+classical acc (orders 1-2)", t_pin),
         ("pinocchio FK(q,v,a) alone (no frame queries)", t_pin_fk),
         ("pinocchio jerk: FK derivatives + frame acc derivatives", t_pinj),
@@ -216,6 +227,8 @@ def main(argv=None):
     loops = 100 if args.quick else 300
     rep = 3 if args.quick else 7
     rng = np.random.default_rng(2026)
+    fast = kin._fast_module()
+    print("compiled path: " + (f"numba {fast.numba.__version__}" if fast else "not available (numba not installed)"))
     print(f"numpy {np.__version__}; times are process CPU time per sample (min of {rep} repeats)")
     for name, path in ROBOTS.items():
         run_robot(pin, name, path, big, loops, rep, rng)

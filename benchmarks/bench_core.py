@@ -24,6 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import hyperkin_ros.kinematics as kin  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 
 IIWA = ROOT / "config" / "urdf" / "iiwa7.urdf"
@@ -63,6 +64,17 @@ def main(argv=None):
     args = ap.parse_args(argv)
     big = 2000 if args.quick else 10000
     rep = 3 if args.quick else 7
+    fast = kin._fast_module()
+    paths = [("numpy", None)] + ([(f"numba {fast.numba.__version__}", fast)] if fast is not None else [])
+    if fast is None:
+        print("compiled path: not available (numba not installed); numpy path only")
+    for label, module in paths:
+        kin._FAST_MODULE[:] = [module]
+        print(f"\n===== evaluation path: {label} =====")
+        run_tables(big, rep)
+
+
+def run_tables(big, rep):
     iiwa = KinematicModel.from_urdf(IIWA)
     print(f"iiwa7: dof={iiwa.dof}, links={len(iiwa.link_names)}; numpy {np.__version__}")
     print(f"{'case':38s} {'µs/sample':>10s}")
