@@ -633,8 +633,10 @@ class KinematicModel:
         pose = np.zeros((batch, nl, 4, 4))
         pose[..., 3, 3] = 1.0
         fact = np.array([factorial(j) for j in range(1, n + 1)], dtype=float)
-        for lo in range(0, batch, _WIDE_CHUNK):
-            hi = min(batch, lo + _WIDE_CHUNK)
+        # Chunks of ~1.5 MB per (L, n, 3, 4, chunk) array, so the temporaries stay in cache.
+        chunk = min(_WIDE_CHUNK, max(64, 187_500 // (nl * n * 12)))
+        for lo in range(0, batch, chunk):
+            hi = min(batch, lo + chunk)
             h, g = self._wide_chunk(q[lo:hi], dq[lo:hi], n)
             # (L, n, 3, 4, B) → (B, L, n, 3, ·), times j! (eq. 56–57)
             ht = h.transpose(4, 0, 1, 2, 3)
