@@ -28,6 +28,7 @@ CASES = ROOT / "test" / "urdf" / "bounds_cases.urdf"
 WEDGE = ROOT / "test" / "urdf" / "meshes" / "wedge.stl"
 RESOLVER = {"hyperkin_test": str(ROOT / "test" / "urdf")}
 REL = 1e-12  # floating-point slack of "never exceeds"
+GAP = 1e-4  # dense surface samples of curved shapes fall short of the true maximum by less than this
 
 
 @pytest.fixture(scope="module")
@@ -268,7 +269,8 @@ def test_tight_against_dense_surface_sampling(which, iiwa, prims, cases):
         for s in range(4):
             dense = field_norms(f, s, l, to_world(f.pose[s, l], pts)).max(axis=0)
             assert np.all(dense <= b.max_norm[s, l] * (1 + REL))
-            assert np.all(b.max_norm[s, l] <= (1 + b.overshoot[l]) * (1 + REL) * dense), (name, s)
+            gap = REL if b.overshoot[l] == 0 else GAP
+            assert np.all(b.max_norm[s, l] <= (1 + b.overshoot[l]) * (1 + gap) * dense), (name, s)
 
 
 def test_stated_overshoots():
@@ -299,6 +301,19 @@ def test_cylinder_overshoot_is_attained_and_never_exceeded():
     m = KinematicModel.from_urdf(urdf)
     b = m.field_bounds(m.motion_fields([0.3], [[2.0]]))
     assert b.max_norm[1, 0] == pytest.approx(2.0 * 0.1 * (1 + CYLINDER_OVERSHOOT), rel=1e-11)
+
+
+def test_sphere_overshoot_is_attained():
+    # Rotation about x through the centre of a sphere: |v| = ω·(distance from the x axis).
+    # Every polytope vertex lies at R (1 + SPHERE_OVERSHOOT) and the icosahedron's vertex
+    # direction (0, 1, φ) is perpendicular to x, so the bound is exactly the stated worst case.
+    urdf = """<robot name="s"><link name="b"/><link name="s"><collision><geometry>
+      <sphere radius="0.1"/></geometry></collision></link>
+      <joint name="j" type="continuous"><parent link="b"/><child link="s"/><axis xyz="1 0 0"/></joint></robot>"""
+    m = KinematicModel.from_urdf(urdf)
+    b = m.field_bounds(m.motion_fields([0.0], [[1.5]]))
+    assert b.max_norm[1, 0] == pytest.approx(1.5 * 0.1 * (1 + SPHERE_OVERSHOOT), rel=1e-11)
+    assert b.overshoot[1] == SPHERE_OVERSHOOT
 
 
 # ------------------------------------------------------------------------------ exactness
@@ -433,10 +448,9 @@ def test_dh_model_capsules_are_rigorous_and_tight():
         for s in range(4):
             vals = field_norms(f, s, i, to_world(f.pose[s, i], pts))
             assert np.all(vals <= b.max_norm[s, i] * (1 + REL))
-            surf = np.concatenate([p0 + np.outer(np.linspace(0, 1, 50), p1 - p0)[:, None]
-                                   + r * _fib(800)[None] for p0, p1 in segs]).reshape(-1, 3)
+            surf = np.concatenate([p + r * _fib(20000) for seg in segs for p in seg])  # end spheres
             dense = field_norms(f, s, i, to_world(f.pose[s, i], surf)).max(axis=0)
-            assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * dense)
+            assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense)
 
 
 def _fib(count):
@@ -610,3 +624,54 @@ def test_check_limits_errors(iiwa):
     assert check_limits(jerk_only, {"jerk": 1.0}).margin.shape == (len(b.link_names),)
     with pytest.raises(ValueError, match="no order 1"):
         check_limits(jerk_only, {"speed": 1.0})
+
+
+# ------------------------------------------------------------------------------ capsule fallback on URDFs
+
+
+@pytest.mark.parametrize("name", ["dual_arm", "panda_like", "planar_2r", "prismatic_rpy"])
+def test_urdf_capsule_fallback_rigorous_and_tight(name):
+    # these test robots carry no geometry: every link with children gets the capsules from
+    # its origin to its children's joint origins; leaves have no geometry
+    model = KinematicModel.from_urdf(ROOT / "test" / "urdf" / f"{name}.urdf")
+    r = 0.03
+    rng = np.random.default_rng(30)
+    q, d = random_state(model, rng, 4, batch=3)
+    f = model.motion_fields(q, d)
+    b = model.field_bounds(f, capsule_radius=r)
+    children = {i: [c for c in range(1, len(model.link_names)) if model.parent[c] == i]
+                for i in range(len(model.link_names))}
+    assert set(b.no_geometry) == {model.link_names[i] for i, c in children.items() if not c}
+    for i, kids in children.items():
+        if not kids:
+            continue
+        assert b.source[i] == "capsule"
+        ends = [model.origin[c][:3, 3] for c in kids]
+        inside = np.concatenate([_capsule_points(np.zeros(3), e, r, 2000, rng) for e in ends])
+        # a capsule is the hull of its two end balls: the maximum is on one of their surfaces
+        surf = np.concatenate([np.zeros(3) + r * _fib(20000)] + [e + r * _fib(20000) for e in ends])
+        for s in range(3):
+            vals = field_norms(f, s, i, to_world(f.pose[s, i], inside))
+            assert np.all(vals <= b.max_norm[s, i] * (1 + REL) + 1e-300)
+            if i == 0:
+                continue
+            dense = field_norms(f, s, i, to_world(f.pose[s, i], surf)).max(axis=0)
+            assert np.all(dense <= b.max_norm[s, i] * (1 + REL))
+            assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense)
+
+
+def test_flat_mesh_is_exact(tmp_path):
+    # a single triangle: degenerate for a 3-D hull, still exact (its three vertices)
+    tri = np.array([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.05, 0.05, 0.0]])
+    stl = tmp_path / "tri.stl"
+    stl.write_text("solid t\n facet normal 0 0 1\n  outer loop\n" + "".join(
+        f"   vertex {x} {y} {z}\n" for x, y, z in tri) + "  endloop\n endfacet\nendsolid t\n")
+    urdf = f"""<robot name="t"><link name="b"/><link name="m"><collision><geometry>
+      <mesh filename="file://{stl}"/></geometry></collision></link>
+      <joint name="j" type="continuous"><parent link="b"/><child link="m"/><axis xyz="1 0 0"/></joint></robot>"""
+    m = KinematicModel.from_urdf(urdf)
+    f = m.motion_fields([0.4], [[1.3], [0.2]])
+    b = m.field_bounds(f)
+    brute = field_norms(f, None, 1, to_world(f.pose[1], tri)).max(axis=0)
+    np.testing.assert_allclose(b.max_norm[1], brute, rtol=1e-12)
+    assert b.max_norm[1, 0] == pytest.approx(1.3 * 0.2, rel=1e-12)  # distance 0.2 from the x axis
