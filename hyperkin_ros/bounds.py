@@ -26,11 +26,29 @@ gives the figure of each link.  The vertices are transformed by the real pose
 of the link (``fields.pose``, the real part of the same POE), so bounds and
 points are world quantities consistent with the fields.
 
+Rounding: "never below" holds up to floating-point rounding of the field
+evaluation itself (relative ~1e-15); circumscribed vertices are pushed out by
+a further 1e-12 relative.
+
+Orders and layout: ``orders=None`` computes j = 1..n (column i is order
+i + 1); ``orders=[3]`` (or any subset) computes only those, in the order given
+(``b.orders``), which costs proportionally less — index with ``b.norm(j)`` /
+``b.point(j)``.  ``b.max_norm`` is (…, L, len(orders)), ``b.argmax`` (…, L,
+len(orders), 3).
+
 Per sample the work is a few vectorised numpy calls over all links at once:
 world vertices W = g V (homogeneous, padded to one count per link by
 repeating a vertex), values [Φ_j | a_j] W for the requested orders, squared
-norms, argmax.  Vertex sets are cached per model (module-level
-``WeakKeyDictionary``; the model stays immutable).
+norms (a 0/1 block-sum matmul), argmax and two gathers.  Batches are cut into
+L2-sized chunks and links are grouped by vertex count to cut padding.  Vertex
+sets are cached per model (module-level ``WeakKeyDictionary``; the model stays
+immutable): call :func:`prepare_geometry` up front to pay the one-off cost
+(mesh loading, hulls) outside the control loop.
+
+Measured (``benchmarks/bench_bounds.py``, iiwa7, 9 links, 504 vertices, n = 3,
+on a shared 2-core VM under load ~2.5, so upper figures): single sample
+~17 µs kernel / ~24 µs per ``field_bounds`` call (all orders or jerk only);
+batched 1000: ~11 µs per sample (all orders), ~6 µs (``orders=[3]``).
 """
 
 from __future__ import annotations
