@@ -675,12 +675,19 @@ class KinematicModel:
         c = np.zeros_like(s)
         c[0] = 1.0
         for k in range(1, n + 1):
-            s[k] = np.einsum("jlb,jlb->lb", jd[:k], c[k - 1::-1]) / k
-            c[k] = np.einsum("jlb,jlb->lb", jd[:k], s[k - 1::-1]) / -k
+            ss, sc = jd[0] * c[k - 1], jd[0] * s[k - 1]
+            for j in range(2, k + 1):
+                ss += jd[j - 1] * c[k - j]
+                sc += jd[j - 1] * s[k - j]
+            np.multiply(ss, 1.0 / k, out=s[k])
+            np.multiply(sc, -1.0 / k, out=c[k])
         alpha = np.where(self._revolute[None, :, None], s[1:], delta)  # (n, L, B)
-        # E_j = α_j J^ + β_j J^² for j = 1..n (E_0 = I is implicit), layout (L, n, 3, 4, B).
-        h = (alpha.transpose(1, 0, 2)[:, :, None, None] * x1[:, None]
-             - c[1:].transpose(1, 0, 2)[:, :, None, None] * x2[:, None])
+        # E_j = α_j J^ + β_j J^² (β_j = −c_j) for j = 1..n (E_0 = I is implicit), layout
+        # (L, n, 3, 4, B); one order at a time keeps the broadcasting simple (and fast).
+        h = np.empty((nl, n, 3, 4, theta.shape[1]))
+        for j in range(n):
+            np.multiply(alpha[j][:, None, None], x1, out=h[:, j])
+            h[:, j] -= c[j + 1][:, None, None] * x2
 
         # 4. ĥ_s = ĥ_parent(s) · E_s (eq. 48), truncated Cauchy product with Ĥ_0 = Ê_0 = I:
         #    C_k = A_k + B_k + Σ_{i=1}^{k−1} A_i B_{k−i}; fixed links copy their parent.
