@@ -1,0 +1,236 @@
+"""Benchmark of the hyperkin node over DDS (not a test).
+
+    scripts/env.sh python benchmarks/bench_node.py [--duration 30] [--quick]
+
+From this process (the driver) JointJet samples are published at 1 kHz to a node
+running in another process, and its outputs are received back:
+
+1. floor: a no-op echo node (subscribe JointJet, republish it; EventsExecutor,
+   spin_once loop) — the latency any node sits on, measured in the same run;
+2. the hyperkin node (bundled iiwa, order 3, jerk limit set, markers on at their
+   default 30 Hz) with rclpy.experimental.EventsExecutor, and then with the
+   SingleThreadedExecutor;
+3. the highest sustained rate with zero loss (steps of a few seconds).
+
+Reported: delivered/expected, one-way input→output latency p50/p99 (publish time
+stamped into the header → receipt of ~/jerk_bounds in the driver), the node
+process's CPU (utime+stime from /proc over the run), and the max rate.
+
+The driver keeps itself light so that it does not limit what is measured: it
+publishes pre-serialised CDR bytes (stamp patched in place) from a thread and
+receives raw (undeserialised) bytes, reading the stamp at its fixed offset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+ECHO = r"""
+import signal, sys, threading
+import rclpy
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from hyperkin_msgs.msg import JointJet
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+stop = threading.Event()
+signal.signal(signal.SIGINT, lambda *a: stop.set()); signal.signal(signal.SIGTERM, lambda *a: stop.set())
+node = rclpy.create_node('echo')
+qi = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+qo = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+pub = node.create_publisher(JointJet, '/echo/jerk_bounds', qo)
+node.create_subscription(JointJet, '/joint_jet', pub.publish, qi)
+ex = EventsExecutor(); ex.add_node(node)
+while not stop.is_set():
+    ex.spin_once(timeout_sec=0.1)
+node.destroy_node(); rclpy.try_shutdown()
+"""
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Driver:
+    def __init__(self):
+        import rclpy
+        from hyperkin_msgs.msg import JerkBoundArray, JointJet
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rclpy.serialization import serialize_message
+
+        from hyperkin_ros.kinematics import KinematicModel
+        from hyperkin_ros.messages import joint_jet
+        from hyperkin_ros.node import make_executor
+        from hyperkin_ros.resources import bundled_urdf
+
+        rclpy.init()
+        self.rclpy = rclpy
+        self.node = rclpy.create_node("bench_driver")
+        self.qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub = self.node.create_publisher(JointJet, "/joint_jet", self.qos)
+        model = KinematicModel.from_urdf(str(bundled_urdf()))
+        rng = np.random.default_rng(0)
+        q = rng.uniform(model.lower, model.upper) * 0.5
+        d = rng.normal(size=(3, 7)) * [[0.5], [1.0], [3.0]]
+        self.template = bytearray(serialize_message(joint_jet(model.joint_names, 0, q, d)))
+        self.ex = make_executor("events")
+        self.ex.add_node(self.node)
+        self.recv = []  # (recv_ns, stamp_ns)
+        self.subs = {}
+        self.types = {"JerkBoundArray": JerkBoundArray, "JointJet": JointJet}
+
+    def listen(self, topic: str, type_name: str):
+        for s in self.subs.values():
+            self.node.destroy_subscription(s)
+        self.subs.clear()
+        recv = self.recv
+
+        def cb(raw: bytes):
+            sec, nsec = np.frombuffer(raw, "<u4", count=2, offset=4)
+            recv.append((time.time_ns(), int(sec) * 1_000_000_000 + int(nsec)))
+
+        self.subs[topic] = self.node.create_subscription(self.types[type_name], topic, cb, self.qos, raw=True)
+
+    def wait_matched(self, topic: str, timeout=30.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.ex.spin_once(timeout_sec=0.05)
+            if self.pub.get_subscription_count() and self.node.count_publishers(topic):
+                time.sleep(0.5)
+                for _ in range(20):
+                    self.ex.spin_once(timeout_sec=0.01)
+                return True
+        return False
+
+    def run(self, rate: float, duration: float, drain: float = 2.0):
+        """Publish at ``rate`` for ``duration`` s; returns (sent, received, latencies_ms)."""
+        self.recv.clear()
+        sent = [0]
+        stop = threading.Event()
+        buf = self.template
+
+        def publisher():
+            period = 1.0 / rate
+            t0 = time.monotonic()
+            k = 0
+            n = int(rate * duration)
+            while k < n and not stop.is_set():
+                wait = t0 + k * period - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                sec, nsec = divmod(time.time_ns(), 1_000_000_000)
+                buf[4:12] = np.array([sec, nsec], "<u4").tobytes()
+                self.pub.publish(bytes(buf))
+                k += 1
+                sent[0] = k
+
+        th = threading.Thread(target=publisher, daemon=True)
+        th.start()
+        while th.is_alive():
+            self.ex.spin_once(timeout_sec=0.005)
+        end = time.monotonic() + drain
+        while time.monotonic() < end and len(self.recv) < sent[0]:
+            self.ex.spin_once(timeout_sec=0.005)
+        lat = np.array([r - s for r, s in self.recv], dtype=float) * 1e-6
+        return sent[0], len(self.recv), lat
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.try_shutdown()
+
+
+def start(cmd):
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def stop(proc):
+    proc.send_signal(2)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def measure(driver, name, cmd, topic, rate, duration):
+    proc = start(cmd)
+    try:
+        driver.listen(topic, "JointJet" if topic.startswith("/echo") else "JerkBoundArray")
+        if not driver.wait_matched(topic):
+            print(f"{name}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}")
+            return None
+        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
+        sent, got, lat = driver.run(rate, duration)
+        cpu = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
+        p50, p99 = (np.percentile(lat, [50, 99]) if lat.size else (np.nan, np.nan))
+        print(f"{name:<34s} {rate:6.0f} Hz x {duration:4.0f} s: delivered {got}/{sent} "
+              f"({100.0 * got / max(sent, 1):.2f} %), latency p50 {p50:.3f} ms p99 {p99:.3f} ms, "
+              f"CPU {100 * cpu:.0f} %", flush=True)
+        return {"sent": sent, "got": got, "p50": p50, "p99": p99, "cpu": cpu}
+    finally:
+        stop(proc)
+
+
+def max_rate(driver, cmd, topic, rates, step):
+    proc = start(cmd)
+    best = 0
+    try:
+        driver.listen(topic, "JerkBoundArray")
+        if not driver.wait_matched(topic):
+            return 0
+        for rate in rates:
+            sent, got, lat = driver.run(rate, step)
+            ok = got == sent
+            print(f"  {rate:6.0f} Hz x {step:g} s: delivered {got}/{sent}, p99 "
+                  f"{np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms {'ok' if ok else 'LOSS'}",
+                  flush=True)
+            if not ok:
+                break
+            best = rate
+    finally:
+        stop(proc)
+    return best
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--duration", type=float, default=30.0, help="seconds per 1 kHz run (default 30)")
+    p.add_argument("--quick", action="store_true", help="5 s runs, short rate search")
+    args = p.parse_args(argv)
+    dur = 5.0 if args.quick else args.duration
+    driver = Driver()
+    py = sys.executable
+    node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
+    print(f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; {os.cpu_count()} CPUs; "
+          f"load {os.getloadavg()[0]:.2f}", flush=True)
+    try:
+        echo = measure(driver, "echo node (floor, EventsExecutor)", [py, "-c", ECHO], "/echo/jerk_bounds",
+                       1000, dur)
+        ev = measure(driver, "hyperkin node, EventsExecutor", node + ["-p", "executor:=events"],
+                     "/hyperkin/jerk_bounds", 1000, dur)
+        st = measure(driver, "hyperkin node, SingleThreadedExecutor", node + ["-p", "executor:=single"],
+                     "/hyperkin/jerk_bounds", 1000, min(dur, 10.0))
+        if echo and ev:
+            print(f"p99 above the echo floor: {ev['p99'] - echo['p99']:+.3f} ms (EventsExecutor)"
+                  + (f", {st['p99'] - echo['p99']:+.3f} ms (SingleThreadedExecutor)" if st else ""))
+        rates = [1000, 2000, 3000, 4000, 5000, 6000, 8000]
+        step = 2.0 if args.quick else 3.0
+        for kind in ("events", "single"):
+            print(f"max sustained rate, {kind} executor (zero loss over {step:g} s steps):", flush=True)
+            best = max_rate(driver, node + ["-p", f"executor:={kind}"], "/hyperkin/jerk_bounds", rates, step)
+            print(f"  => {best} Hz", flush=True)
+    finally:
+        driver.close()
+
+
+if __name__ == "__main__":
+    main()
