@@ -420,8 +420,9 @@ def _as_limits(limits) -> Limits:
     if isinstance(limits, (int, float)):
         return Limits(jerk=limits)
     if isinstance(limits, Mapping):
-        aliases = {"per_link_jerk": "link_jerk", "max_jerk": "jerk", "velocity": "speed",
-                   "link_velocity": "link_speed"}
+        aliases = {"per_link_jerk": "link_jerk", "per_link": "link_jerk", "jerk_limits": "link_jerk",
+                   "jerk_limit": "jerk", "max_jerk": "jerk", "velocity": "speed", "speed_limit": "speed",
+                   "link_velocity": "link_speed", "acceleration_limit": "acceleration"}
         kw = {}
         for k, v in limits.items():
             k2 = aliases.get(k, k)

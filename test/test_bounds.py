@@ -586,6 +586,8 @@ def test_check_limits_global_and_per_link(iiwa):
     r3 = check_limits(b, Limits(jerk=limit, link_jerk={n: math.inf for n in b.link_names}))
     assert not r3.any_exceeded and np.all(np.isinf(r3.margin))
     assert not check_limits(b, {}).any_exceeded
+    alias = check_limits(b, {"jerk_limit": limit, "jerk_limits": {worst: math.inf}})
+    np.testing.assert_array_equal(alias.exceeded, (jerk > limit) & (np.array(b.link_names) != worst))
     assert not check_limits(b, jerk.max()).any_exceeded  # equal is not exceeded
 
 
