@@ -178,9 +178,11 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
     capsule).  Raises ``ValueError`` naming the link and element for malformed
     geometry.
     """
-    key = (float(capsule_radius), _resolver_key(resolver), missing_mesh)
+    key = (float(capsule_radius), None if resolver is None else _resolver_key(resolver), missing_mesh)
     try:
-        per_model = _CACHE.setdefault(model, {})
+        per_model = _CACHE.get(model)  # hit: no new weak reference (the per-sample path)
+        if per_model is None:
+            per_model = _CACHE.setdefault(model, {})
     except TypeError:  # not weak-referenceable: no caching
         per_model = {}
     geom = per_model.get(key)

@@ -677,3 +677,14 @@ def test_flat_mesh_is_exact(tmp_path):
     brute = field_norms(f, None, 1, to_world(f.pose[1], tri)).max(axis=0)
     np.testing.assert_allclose(b.max_norm[1], brute, rtol=1e-12)
     assert b.max_norm[1, 0] == pytest.approx(1.3 * 0.2, rel=1e-12)  # distance 0.2 from the x axis
+
+
+def test_bounds_imports_numpy_only():
+    import subprocess
+    import sys
+
+    code = ("import sys, hyperkin_ros.bounds, hyperkin_ros.geometry; "
+            "print(sorted(m for m in ('trimesh', 'scipy', 'yourdfpy', 'lxml') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=str(ROOT))
+    assert out.stdout.strip() == "[]"
