@@ -320,6 +320,11 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     n = fields.order
     ords = _normalise_orders(orders, n)
     phi, a, pose = fields.phi, fields.a, fields.pose
+    if a.dtype == object:  # exact/symbolic fields: bounds are floating point
+        try:
+            phi, a, pose = (np.asarray(x, dtype=float) for x in (phi, a, pose))
+        except (TypeError, ValueError):
+            raise ValueError("field_bounds needs numeric fields (symbolic entries cannot be bounded)") from None
     single = a.ndim == 3
     if single:
         phi, a, pose = phi[None], a[None], pose[None]

@@ -688,3 +688,15 @@ def test_bounds_imports_numpy_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(ROOT))
     assert out.stdout.strip() == "[]"
+
+
+def test_exact_rational_fields_are_bounded_in_floating_point():
+    from fractions import Fraction
+
+    m = KinematicModel.from_urdf(ROOT / "test" / "urdf" / "planar_2r.urdf")
+    q = np.array([Fraction(0), Fraction(1, 3)], dtype=object)
+    d = np.array([[Fraction(1), Fraction(1, 2)], [Fraction(0), Fraction(2)]], dtype=object)
+    exact = m.field_bounds(m.motion_fields(q, d))
+    flt = m.field_bounds(m.motion_fields(q.astype(float), d.astype(float)))
+    assert exact.max_norm.dtype == float
+    np.testing.assert_allclose(exact.max_norm, flt.max_norm, rtol=1e-13, atol=1e-15)
