@@ -7,7 +7,7 @@ derivatives (inside the iiwa joint position and velocity limits), listens to
 input→output latency, the link with the largest jerk bound and its value) and
 writes a PNG plot of every link's jerk bound over time.
 
-    hyperkin_demo [--duration 10] [--rate 1000] [--jerk-limit 8] [--plot out/hyperkin_demo.png]
+    hyperkin_demo [--duration 10] [--rate 1000] [--jerk-limit 20] [--plot out/hyperkin_demo.png]
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def _parse(argv):
     p.add_argument("--duration", type=float, default=10.0, help="seconds of trajectory (default 10)")
     p.add_argument("--rate", type=float, default=1000.0, help="JointJet rate in Hz (default 1000)")
     p.add_argument("--order", type=int, default=3, help="derivative order (default 3)")
-    p.add_argument("--jerk-limit", type=float, default=8.0, help="global jerk limit m/s^3 (default 8)")
+    p.add_argument("--jerk-limit", type=float, default=20.0, help="global jerk limit m/s^3 (default 20)")
     p.add_argument("--plot", default="out/hyperkin_demo.png", help="PNG path (default out/hyperkin_demo.png)")
     p.add_argument("--executor", default="events", choices=["events", "single"], help="node executor")
     p.add_argument("--seed", type=int, default=0)

@@ -221,18 +221,28 @@ class InputHandler:
             st = self._state
             names = self.config.links or st.model.link_names[1:]
             idx = np.array([st.link_index[n] for n in names], dtype=np.intp)
-            self._selection = (idx, tuple(names), self._limits_for(st.model))
+            self._selection = (idx, tuple(names), self._limit_vector(st))
         return self._selection
 
-    def _limits_for(self, model):
-        from .bounds import Limits
+    def _limit_vector(self, st):
+        """Per-link jerk limits (all model links; inf = none) or None when no limit is set.
+
+        Resolved and validated once per configuration by ``bounds.check_limits`` itself (on
+        a probe bound), so the per-sample test ``exceeded = max_jerk > limit``, ``margin =
+        limit - max_jerk`` uses exactly its semantics without its per-call set-up cost.
+        """
+        from . import bounds
 
         g = float(self.config.jerk_limit)
         g = math.inf if g <= 0 else g
         per = {k: float(v) for k, v in self.config.jerk_limits.items() if float(v) > 0}
         if math.isinf(g) and all(math.isinf(v) for v in per.values()):
             return None  # nothing to check
-        return Limits(jerk=g, link_jerk=per)
+        lim = bounds.Limits(jerk=g, link_jerk=per)
+        m = st.model
+        probe = bounds.field_bounds(m, m.motion_fields(np.zeros(m.dof), np.zeros((3, m.dof))), orders=(3,),
+                                    geometry=st.geometry)
+        return np.asarray(bounds.check_limits(probe, lim).limit[3], dtype=float)
 
     # ------------------------------------------------------------------ inputs
     def _reject(self, reason: str, detail: str) -> Rejection:
@@ -413,7 +423,6 @@ class InputHandler:
                 f = model.motion_fields(q, derivs)
                 orders = tuple(range(1, min(n, 3) + 1))
                 b = bounds.field_bounds(model, f, orders=orders, geometry=st.geometry)
-                chk = bounds.check_limits(b, limits) if n >= 3 and limits is not None else None
                 phi, a = f.phi[idx], f.a[idx]
                 t = f.pose[idx, :3, 3]
                 origin = np.einsum("ljab,lb->lja", phi, t) + a
@@ -423,18 +432,16 @@ class InputHandler:
             return self._reject("compute_error", str(exc)[:300])
         norm = b.max_norm[idx]
         zeros = np.zeros(len(idx))
-        if n >= 3 and chk is None:  # no limit configured anywhere
+        if n >= 3:
             max_jerk, point = norm[:, 2], b.argmax[idx, 2]
-            lim = zeros
-            margin = np.full(len(idx), math.inf)
-            exceeded = np.zeros(len(idx), dtype=bool)
-        elif n >= 3:
-            jerk_col = b.orders.index(3)
-            max_jerk, point = norm[:, jerk_col], b.argmax[idx, jerk_col]
-            lim = chk.limit.get(3)
-            lim = zeros if lim is None else lim[idx]
-            margin = chk.margin[idx]
-            exceeded = chk.exceeded[idx]
+            if limits is None:  # no limit configured anywhere
+                lim, margin = zeros, np.full(len(idx), math.inf)
+                exceeded = np.zeros(len(idx), dtype=bool)
+            else:  # check_limits semantics (see _limit_vector): equal is not exceeded
+                lim = limits[idx]
+                with np.errstate(invalid="ignore"):
+                    margin = lim - max_jerk
+                exceeded = max_jerk > lim
         else:  # no jerk field: nothing to bound or check
             max_jerk, point = zeros, f.pose[idx, :3, 3]
             lim = zeros
@@ -466,6 +473,7 @@ except ImportError:  # pragma: no cover
     Node = object
 
 _RELIABILITY = {"reliable": "RELIABLE", "best_effort": "BEST_EFFORT"}
+_CACHED = ("publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle")
 RUNTIME_PARAMS = ("jerk_limit", "links", "publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle",
                   "robot_description", "urdf_path")
 
@@ -533,7 +541,9 @@ class HyperkinNode(Node):
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
             self.subs.append(self.create_subscription(String, topic, self._on_robot_description, latched))
             self.get_logger().info(f"waiting for the robot model on {topic}")
+        self._cache = {k: self._p(k) for k in _CACHED}  # read per sample: no get_parameter() then
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(p("diagnostics_period"), self._publish_diagnostics)
 
     # ------------------------------------------------------------------ parameters
@@ -648,6 +658,11 @@ class HyperkinNode(Node):
             self._models_refused += 1
             self.get_logger().error(f"robot_description refused, keeping the previous model: {exc}")
 
+    def _after_set_parameters(self, params):
+        for p in params:
+            if p.name in _CACHED:
+                self._cache[p.name] = p.value
+
     def _on_set_parameters(self, params):
         changes = {p.name: p.value for p in params}
         cfg = self.handler.config
@@ -695,7 +710,7 @@ class HyperkinNode(Node):
     def _warn(self, rej: Rejection):
         now = time.monotonic()
         last = self._warn_last.get(rej.reason, -math.inf)
-        if now - last >= self._p("warn_throttle"):
+        if now - last >= self._cache["warn_throttle"]:
             self._warn_last[rej.reason] = now
             total = self.handler.rejected[rej.reason]
             text = f"rejected sample ({rej.reason}, {total} so far): {rej.detail}"
@@ -746,12 +761,12 @@ class HyperkinNode(Node):
             fm, bm = b.fill(out)
             self.pub_fields.publish(fm)
             self.pub_bounds.publish(bm)
-        if self._p_markers():
-            rate = self._p("marker_max_rate")
+        if self._cache["publish_markers"]:
+            rate = self._cache["marker_max_rate"]
             now = time.monotonic()
             if rate <= 0 or now - self._last_marker >= 1.0 / rate:
                 self._last_marker = now
-                self.pub_markers.publish(b.markers(out, self._p("marker_time_scale")))
+                self.pub_markers.publish(b.markers(out, self._cache["marker_time_scale"]))
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]

@@ -105,3 +105,22 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
     assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
     assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
     assert fm.estimated and fm.header.stamp.nanosec == 456789
+
+
+def test_limits_follow_bounds_check_limits():
+    from hyperkin_ros import bounds
+
+    per = {"iiwa_link_7": 3.0, "iiwa_link_3": math.inf, "iiwa_link_5": 0.0}  # 0: inherit the global 1.5
+    h = InputHandler(IIWA, HandlerConfig(order=3, jerk_limit=1.5, jerk_limits=per))
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        q, d = rng.normal(size=7), rng.normal(size=(3, 7)) * 2
+        out = h.handle_joint_jet(Jet(IIWA.joint_names, q, *d, sec=_ + 1))
+        f = IIWA.motion_fields(q, d)
+        chk = bounds.check_limits(bounds.field_bounds(IIWA, f),
+                                  bounds.Limits(jerk=1.5, link_jerk={"iiwa_link_7": 3.0, "iiwa_link_3": math.inf}))
+        np.testing.assert_array_equal(out.exceeded, chk.exceeded[1:])
+        np.testing.assert_allclose(out.margin, chk.margin[1:], rtol=0, atol=1e-12)
+        assert out.any_exceeded == bool(chk.exceeded[1:].any())
+        lim = dict(zip(out.link_names, out.limit))
+        assert lim["iiwa_link_7"] == 3.0 and lim["iiwa_link_3"] == 0.0 and lim["iiwa_link_5"] == 1.5
