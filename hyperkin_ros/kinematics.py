@@ -43,6 +43,7 @@ MAX_ORDER = 32
 # Few samples: _evaluate_small (log-depth scan, fewest numpy calls); more: _evaluate_wide
 # (batch-last, depth by depth, fewest flops), in chunks that stay in cache.  Same results.
 _SMALL_BATCH_MAX = 16
+_SIN_COS_SHIFT = np.array([0.0, np.pi / 2])  # sin(θ + π/2) = cos θ
 _WIDE_CHUNK = 1024
 
 
@@ -271,10 +272,11 @@ class KinematicModel:
         self._schedules = {"depth": self._depth_schedule(), "jump": self._jump_schedule()}
         # --- precomputed data of the evaluation paths (see _evaluate) ---
         self._k_hat = self._frozen(k_hat)
-        self._mk12 = self._frozen(np.stack([mk, mk2], axis=1).reshape(nl, 2, 16))
+        self._mk12_sc = self._frozen(np.stack([mk, -mk2], axis=1).reshape(nl, 2, 16))
+        self._m_plus_mk2 = self._frozen(self.origin + mk2)
         self._eye16 = self._frozen(np.eye(4).reshape(16))
         self._jump_slices = tuple((_as_index(d), _as_index(s)) for d, s in self._schedules["jump"])
-        self._small_cache: dict[int, tuple] = {}
+        self._small_cache: dict = {}
         sel = np.zeros((nl, dof))
         moving = np.flatnonzero(self.kind != FIXED)
         sel[moving, self.q_index[moving]] = self.multiplier[moving]
@@ -558,11 +560,12 @@ class KinematicModel:
             for i in range(w):
                 for k in range(i + 1, w):
                     gmap[k - i, col, nl + (l * w + i) * w + k] = mult / factorial(k - i)
-        # α̂, β̂ = Σ_m w_m (Δq̂)^m: sin / 1 − cos weights (revolute), Δq̂ itself (prismatic).
-        weights = np.zeros((nl, 2, n))
+        # α̂, β̂ = Σ_m w_m (Δq̂)^m: sin / 1 − cos weights (revolute), Δq̂ itself (prismatic);
+        # stored as the Horner constants w_m e₀ᵀ, shape (n, L, 2, n+1).
+        weights = np.zeros((n, nl, 2, w))
         for m in range(1, n + 1):
-            weights[self._revolute, (m + 1) % 2, m - 1] = _series_weight(m, False)
-        weights[self.kind == PRISMATIC, 0, 0] = 1.0
+            weights[m - 1, self._revolute, (m + 1) % 2, 0] = _series_weight(m, False)
+        weights[0, self.kind == PRISMATIC, 0, 0] = 1.0
         # Toeplitz gather: E (…, n+1, 16) flattened → T(Ê), block (i, k) = E_{k−i}; the zero blocks
         # (k < i) read E_0[0, 1], which is exactly zero (E_0 = I).
         i, b, k, c = np.meshgrid(np.arange(w), np.arange(4), np.arange(w), np.arange(4), indexing="ij")
@@ -571,6 +574,12 @@ class KinematicModel:
         cached = (gmap.reshape(w * dof, -1), weights, toe, fact)
         self._small_cache[n] = cached
         return cached
+
+    def _eye_cache(self, size: int) -> np.ndarray:
+        eye = self._small_cache.get(("eye", size))
+        if eye is None:
+            eye = self._small_cache[("eye", size)] = self._frozen(np.eye(size))
+        return eye
 
     def _evaluate_small(self, q, dq, n):
         batch, nl, w = q.shape[0], len(self.link_names), n + 1
@@ -583,16 +592,18 @@ class KinematicModel:
 
         # 1. Real POE: g_s = g_parent · M (I + α K̂ + β K̂²), α, β = sin θ, 1 − cos θ (revolute)
         #    or θ, 0 (prismatic; K̂² = 0 there, so β is irrelevant), then a log-depth scan.
-        ab = np.empty((batch, nl, 2))
-        np.sin(theta, out=ab[..., 0])
+        #    Written as g = (M + MK̂²) + sin θ · MK̂ − cos θ · MK̂², with cos θ = sin(θ + π/2):
+        #    one sine call, one matmul.
+        sc = np.sin(theta[..., None] + _SIN_COS_SHIFT)  # (B, L, 2): sin θ, cos θ
         if self._prismatic_links.size:
-            ab[:, self._prismatic_links, 0] = theta[:, self._prismatic_links]
-        np.cos(theta, out=ab[..., 1])
-        np.subtract(1.0, ab[..., 1], out=ab[..., 1])
-        g = (ab[:, :, None, :] @ self._mk12).reshape(batch, nl, 4, 4)
-        g += self._m
+            sc[:, self._prismatic_links, 0] = theta[:, self._prismatic_links]
+        g = (sc[:, :, None, :] @ self._mk12_sc).reshape(batch, nl, 4, 4)
+        g += self._m_plus_mk2
         for dst, src in self._jump_slices:
-            g[:, dst] = g[:, src] @ g[:, dst]
+            if isinstance(dst, slice):
+                np.matmul(g[:, src], g[:, dst], out=g[:, dst])  # (overlap is buffered by numpy)
+            else:
+                g[:, dst] = g[:, src] @ g[:, dst]
 
         # 2. Screws transported to the fixed frame, eq. (43)–(45): J = (u, u₀), u = R w,
         #    u₀ = R v + t × u.  One matmul gives the columns [u, R v, t]; a constant linear map
@@ -604,18 +615,21 @@ class KinematicModel:
 
         # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
         #    E = exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² (eq. 48 factors), coefficients 0..n.
-        powers = np.empty((batch, nl, n, w))
-        powers[:, :, 0] = up[:, :, 0]
-        for m in range(1, n):
-            np.matmul(powers[:, :, m - 1:m], up, out=powers[:, :, m:m + 1])
-        ab_hat = weights @ powers  # (B, L, 2, n+1)
-        e = np.swapaxes(ab_hat, -1, -2) @ x  # (B, L, n+1, 16)
-        e[:, :, 0] += self._eye16
+        #    Horner: [α̂; β̂] (rows, coefficients 0..n) = ((w_n e₀ᵀ U + w_{n−1} e₀ᵀ) U + …) U.
+        ab_hat = weights[n - 1]
+        for m in range(n - 1, 0, -1):
+            ab_hat = ab_hat @ up + weights[m - 1]
+        ab_hat = ab_hat @ up  # (B, L, 2, n+1); coefficient 0 is exactly zero
+        e = np.swapaxes(ab_hat, -1, -2) @ x  # (B, L, n+1, 16): E_0 = 0 here, I added below
 
         # 4. ĥ_s = Π exp(J_k^ Δq̂_k) (eq. 48) as block-Toeplitz products, same log-depth scan.
         h = np.take(e.reshape(batch, nl, 16 * w), toe, axis=-1)  # (B, L, 4(n+1), 4(n+1))
+        h += self._eye_cache(4 * w)  # E_0 = I: the identity on the block diagonal of T(Ê)
         for dst, src in self._jump_slices:
-            h[:, dst] = h[:, src] @ h[:, dst]
+            if isinstance(dst, slice):
+                np.matmul(h[:, src], h[:, dst], out=h[:, dst])
+            else:
+                h[:, dst] = h[:, src] @ h[:, dst]
 
         # 5. Coefficient extraction, eq. (53)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â
         #    (first block row of T(ĥ) = [ĥ_0 … ĥ_n]).
