@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     from hyperkin_msgs.msg import JerkBoundArray, JointJet
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from .messages import joint_jet
+    from .messages import RawJointJet
     from .node import make_executor
 
     model = KinematicModel.from_urdf(str(bundled_urdf()))
@@ -133,6 +133,7 @@ def main(argv=None) -> int:
               f"m/s^3, {args.executor} executor); publishing JointJet at {args.rate:g} Hz for "
               f"{args.duration:g} s", flush=True)
         sent = [0]
+        encoder = RawJointJet(model.joint_names, args.order)  # CDR from numpy: keeps this process light
 
         def publisher():
             period = 1.0 / args.rate
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
                 if wait > 0:
                     time.sleep(wait)
                 q, d = traj.jet(t, args.order)
-                pub.publish(joint_jet(model.joint_names, time.time_ns(), q, d))
+                pub.publish(encoder.encode(time.time_ns(), q, d))
                 k += 1
                 sent[0] = k
 

@@ -26,7 +26,7 @@ from hyperkin_msgs.msg import (JerkBound, JerkBoundArray, JointJet, LinkMotionFi
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder",
-           "RawOutputBuilder", "diagnostic_array", "DBL_MAX"]
+           "RawOutputBuilder", "RawJointJet", "diagnostic_array", "DBL_MAX"]
 
 DBL_MAX = sys.float_info.max
 """Published instead of +inf (e.g. ``JerkBound.margin`` without a limit), so outputs stay finite."""
@@ -339,3 +339,32 @@ class RawOutputBuilder:
             buf[pos] = ex[k]
         buf[fl[-1]] = 1 if out.any_exceeded else 0
         return bytes(buf[:t["size"]])
+
+
+class RawJointJet:
+    """CDR bytes of a JointJet for fixed joint names and order, from numpy (for fast publishers).
+
+    Same template technique as :class:`RawOutputBuilder`; ``encode(stamp_ns, q, derivs)``
+    returns bytes for ``Publisher.publish``.
+    """
+
+    def __init__(self, names, order: int):
+        from rclpy.serialization import serialize_message
+
+        k, n = len(names), int(order)
+        count = k * (n + 1)
+        sentinels = (np.arange(count) + 1.0) * np.e * 1e-200
+        msg = joint_jet(names, 0x12345678 * 10**9, sentinels[:k], sentinels[k:].reshape(n, k))
+        raw = bytes(serialize_message(msg))
+        self._buf = bytearray(raw) + bytearray((-(len(raw) - 4)) % 8)
+        self._size = len(raw)
+        self._view = np.frombuffer(self._buf, "<f8", offset=4)
+        where = {float(v): i for i, v in enumerate(self._view.tolist())}
+        self._slots = np.array([where[float(v)] for v in sentinels], dtype=np.intp)
+        self.shape = (n, k)
+
+    def encode(self, stamp_ns: int, q, derivs) -> bytes:
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        self._buf[4:12] = np.array([sec & 0xFFFFFFFF, nsec], "<u4").tobytes()
+        self._view[self._slots] = np.concatenate([np.ravel(q), np.ravel(derivs)])
+        return bytes(self._buf[:self._size])

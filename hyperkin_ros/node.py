@@ -529,12 +529,13 @@ class HyperkinNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, "~/markers", out_qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.subs = []
-        if p("joint_jet_topic"):
-            self.subs.append(self.create_subscription(JointJet, p("joint_jet_topic"),
-                                                      self._on_joint_jet, in_qos))
-        if p("joint_states_topic"):
-            self.subs.append(self.create_subscription(JointState, p("joint_states_topic"),
-                                                      self._on_joint_state, in_qos))
+        self.lost = Counter()  # samples the middleware dropped before we saw them (message_lost events)
+        for in_topic, mtype, cb, key in ((p("joint_jet_topic"), JointJet, self._on_joint_jet, "joint_jet"),
+                                         (p("joint_states_topic"), JointState, self._on_joint_state,
+                                          "joint_states")):
+            if in_topic:
+                self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos,
+                                                          event_callbacks=self._lost_events(key)))
         if topic.strip() and not desc.strip() and not path.strip():
             latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                  reliability=ReliabilityPolicy.RELIABLE,
@@ -598,6 +599,17 @@ class HyperkinNode(Node):
         for k in ("qos.input_depth", "qos.output_depth"):
             if self._p(k) < 1:
                 raise ValueError(f"{k} must be >= 1, got {self._p(k)}")
+
+    def _lost_events(self, key):
+        try:
+            from rclpy.event_handler import SubscriptionEventCallbacks
+        except ImportError:  # pragma: no cover
+            return None
+
+        def on_lost(info):
+            self.lost[key] += int(info.total_count_change)
+
+        return SubscriptionEventCallbacks(message_lost=on_lost)
 
     def _declare_links(self):
         """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
@@ -795,6 +807,7 @@ class HyperkinNode(Node):
         for reason in REASONS:
             values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
         values["links_over_limit"] = ",".join(over)
+        values["inputs_lost_by_middleware"] = sum(self.lost.values())
         values["unknown_joints"] = ",".join(f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20])
         values["model"] = h.model_source
         values["models_refused"] = self._models_refused

@@ -124,3 +124,15 @@ def test_limits_follow_bounds_check_limits():
         assert out.any_exceeded == bool(chk.exceeded[1:].any())
         lim = dict(zip(out.link_names, out.limit))
         assert lim["iiwa_link_7"] == 3.0 and lim["iiwa_link_3"] == 0.0 and lim["iiwa_link_5"] == 1.5
+
+
+def test_raw_joint_jet_encoder():
+    from hyperkin_msgs.msg import JointJet
+    from rclpy.serialization import deserialize_message
+
+    rng = np.random.default_rng(1)
+    for order in (1, 3, 6):
+        enc = messages.RawJointJet(IIWA.joint_names, order)
+        q, d = rng.normal(size=7), rng.normal(size=(order, 7))
+        got = deserialize_message(enc.encode(1_700_000_000_123_456_789, q, d), JointJet)
+        assert got == messages.joint_jet(IIWA.joint_names, 1_700_000_000_123_456_789, q, d)
