@@ -1,0 +1,654 @@
+"""Property-based fuzzing of the node's input handling (hypothesis).
+
+Generated ``hyperkin_msgs/JointJet`` and ``sensor_msgs/JointState`` messages (real
+rosidl message objects) with random lengths, names (unicode, empty, duplicated,
+missing, unknown), NaN / ±inf / subnormal / ±1e308 values, missing or gapped
+derivative arrays, and stamps in any order (equal, backwards, zero, negative,
+nanosec >= 1e9, gaps longer than the estimator timeout) are fed
+
+* to :class:`hyperkin_ros.node.InputHandler` directly (fast; every accepted
+  output is also turned into the published messages with ``OutputBuilder``),
+* to a real :class:`HyperkinNode`'s subscription callbacks with its publishers
+  replaced by recorders (one output per topic per accepted sample), and
+* for a small sample, over real DDS.
+
+Invariants, checked against an independent oracle that models the message
+contract of issue 4 (which reasons apply to a message, the stamp rules, the
+estimator's warm-up/reset window):
+
+1. no exception escapes;
+2. every output (handler arrays and every float of the built messages) is finite;
+3. a valid message yields exactly one output (per topic, at node level);
+4. an invalid one yields none, and exactly one rejection counted under a named
+   reason (a key of ``REASONS``) that truly applies to it.
+
+Size of the run: ``HYPERKIN_FUZZ_EXAMPLES`` = number of fuzzed messages ("cases")
+for the handler test (default 12 000 in CI, well under 60 s; use >= 100 000 for
+the long run, e.g. ``HYPERKIN_FUZZ_EXAMPLES=100000 scripts/env.sh python -m
+pytest test/test_fuzz.py -q -s``).  The counts are printed with ``-s``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+rclpy = pytest.importorskip("rclpy")
+from builtin_interfaces.msg import Time  # noqa: E402
+from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
+
+from hyperkin_ros.estimator import min_samples  # noqa: E402
+from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
+from hyperkin_ros.messages import OutputBuilder, f64  # noqa: E402
+from hyperkin_ros.node import (MAX_JOINT_NAMES, REASONS, HandlerConfig, InputHandler,  # noqa: E402
+                               Output, Rejection)
+from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+
+URDF = Path(__file__).parent / "urdf"
+MODELS = {"iiwa": KinematicModel.from_urdf(str(bundled_urdf())),
+          "prismatic": KinematicModel.from_urdf(URDF / "prismatic_rpy.urdf")}
+
+CASES = int(os.environ.get("HYPERKIN_FUZZ_EXAMPLES", "12000"))
+MSGS_PER_EXAMPLE = 8  # every example is a stream of this many messages into a fresh handler
+STATS = {"handler_cases": 0, "handler_accepted": 0, "handler_rejected": 0, "node_cases": 0,
+         "dds_cases": 0, "reasons": {}}
+
+SPECIAL = [math.nan, -math.nan, math.inf, -math.inf]
+HUGE = [1e308, -1e308, 1.7976931348623157e308, 1e200, -1e155]
+TINY = [5e-324, -5e-324, 2.2250738585072014e-308, 1e-310, 0.0, -0.0]
+HUGE_ABS = 1e100  # a message with a used value above this may overflow the fields (non_finite_output)
+
+
+# ============================================================================ generation
+def _stamp_strategy():
+    """(mode, a, b): how the next stamp relates to the previous one."""
+    return _STAMPS
+
+
+_STAMPS = st.one_of(
+    st.tuples(st.just("step"), st.integers(1, 2_000_000), st.just(0)),           # 1 ns .. 2 ms
+    st.tuples(st.just("step"), st.integers(2_000_000, 400_000_000), st.just(0)),  # up to 0.4 s (gaps)
+    st.tuples(st.just("same"), st.just(0), st.just(0)),
+    st.tuples(st.just("back"), st.integers(1, 10**9), st.just(0)),
+    st.tuples(st.just("zero"), st.just(0), st.just(0)),
+    st.tuples(st.just("abs"), st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1)),
+)
+
+
+def _apply_stamp(prev_ns: int, mode) -> tuple[int, int, int]:
+    """Returns (sec, nanosec, new prev_ns) within the int32/uint32 ranges of builtin_interfaces/Time."""
+    kind, a, b = mode
+    if kind == "abs":
+        sec, nsec = a, b
+        ns = sec * 10**9 + min(nsec, 10**9 - 1)
+        return sec, nsec, ns
+    ns = {"step": prev_ns + a, "same": prev_ns, "back": prev_ns - a, "zero": 0}[kind]
+    ns = max(min(ns, (2**31 - 1) * 10**9), -(2**31) * 10**9)
+    sec, nsec = divmod(ns, 10**9)
+    return sec, nsec, ns
+
+
+# strange names (unicode, empty, whitespace, NUL, near-misses of real joint names); hypothesis
+# adds arbitrary text on top
+NAME_POOL = ["", " ", "gripper_finger", "iiwa_joint_1 ", "IIWA_JOINT_1", "j1_rev\x00", "ĵ1_rev", "😀",
+             "名前", "\u202eiiwa_joint_2", "a" * 300, "\t", "iiwa_joint_", "j2_prism\n"]
+_text_name = st.text(max_size=10)
+_value = st.one_of(st.sampled_from(SPECIAL), st.sampled_from(HUGE), st.sampled_from(TINY))
+_corruptions = st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _value), max_size=3)
+
+
+def _names(draw, rng, model, mode):
+    """Joint names: the model's (any order) with mutations, or something unrelated."""
+    base = [model.joint_names[i] for i in rng.permutation(model.dof)]
+    extra = [NAME_POOL[i] for i in rng.choice(len(NAME_POOL), size=int(rng.integers(1, 4)), replace=False)]
+    if mode == "extra_text":
+        extra.append(draw(_text_name))
+    if mode == "empty":
+        return []
+    if mode == "random":
+        return extra
+    if mode in ("extra", "extra_text"):
+        for name in extra:
+            base.insert(int(rng.integers(0, len(base) + 1)), name)
+    elif mode == "drop":
+        del base[int(rng.integers(0, len(base)))]
+    elif mode == "dup":
+        pick = base + ["gripper"]
+        name = pick[int(rng.integers(0, len(pick)))]
+        base.insert(int(rng.integers(0, len(base) + 1)), name)
+        if name == "gripper":
+            base.append(name)
+    return base
+
+
+NAME_MODES = ["ok", "extra", "extra_text", "drop", "dup", "random", "empty"]
+LENGTH_MODES = ["ok", "minus", "plus", "zero", "random"]
+
+
+def _length(rng, k, mode):
+    return {"ok": k, "minus": max(k - 1, 0), "plus": k + 1, "zero": 0,
+            "random": int(rng.integers(0, 2 * k + 3))}[mode]
+
+
+@st.composite
+def message(draw, kind, model, order):
+    """One JointJet / JointState: clean (half the time) or with a few mutations; numbers from a
+    hypothesis-drawn numpy seed, special values placed by hypothesis (so they shrink)."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    clean = draw(st.booleans())
+    if clean:  # valid names, in any order, sometimes with unknown extra joints
+        name_mode = "extra" if rng.random() < 0.3 else "ok"
+    else:
+        name_mode = draw(st.sampled_from(NAME_MODES))
+    names = _names(draw, rng, model, name_mode)
+    k = len(names)
+    len_mode = "ok" if clean else draw(st.sampled_from(LENGTH_MODES * 3 + ["ok"] * 6))
+    if kind == "jet":
+        given = order if clean else draw(st.sampled_from(
+            [order] * 4 + [max(order - 1, 0), order + 1, order + 2, 0, int(rng.integers(0, 7))]))
+        lens = [_length(rng, k, len_mode)] + [k if j < given else 0 for j in range(3)] + [max(given - 3, 0) * k]
+        if not clean and draw(st.integers(0, 4)) == 0:  # structural mutation of one derivative array
+            i = draw(st.integers(1, 4))
+            lens[i] = draw(st.sampled_from([0, max(lens[i] - 1, 0), lens[i] + 1, k]))
+    else:
+        lens = [_length(rng, k, len_mode), k if rng.random() < 0.6 else 0, int(rng.choice([0, k, 3]))]
+        if not clean and draw(st.integers(0, 4)) == 0:
+            lens[1] = _length(rng, k, draw(st.sampled_from(LENGTH_MODES)))
+    arrays = [rng.uniform(-3, 3, size=n) for n in lens]
+    if rng.random() < 0.3:  # large but sane magnitudes
+        arrays = [x * 10.0 ** rng.integers(0, 4) for x in arrays]
+    edits = draw(_corruptions) if not clean else [
+        (ai, sel, v) for ai, sel, v in draw(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6),
+                                                             st.sampled_from(TINY)), max_size=2))]
+    for ai, sel, v in edits:
+        if ai < len(arrays) and arrays[ai].size:
+            arrays[ai][sel % arrays[ai].size] = v
+    if kind == "jet":
+        msg = JointJet()
+        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (f64(x) for x in arrays)
+    else:
+        msg = JointState()
+        msg.position, msg.velocity, msg.effort = (f64(x) for x in arrays)
+    msg.name = names
+    msg.header.frame_id = NAME_POOL[int(rng.integers(0, len(NAME_POOL)))]
+    return msg, clean
+
+
+@st.composite
+def stream(draw, with_jet=True, with_state=True, length=MSGS_PER_EXAMPLE, fixed=None):
+    """(model key, HandlerConfig, [(kind, message)]): one stream into a fresh handler."""
+    if fixed is not None:
+        model_key, cfg = fixed
+        order = cfg.order
+    else:
+        model_key = draw(st.sampled_from(sorted(MODELS)))
+        order = draw(st.sampled_from([1, 2, 3, 3, 3, 4, 5]))
+        degree = draw(st.sampled_from([0, 0, 0, 1, 2, 3]))
+        cfg = HandlerConfig(order=order, estimator_window=draw(st.integers(max(degree, order) + 1, 8)),
+                            estimator_degree=degree, estimator_timeout=draw(st.sampled_from([0.01, 0.1])),
+                            estimator_use_velocity=draw(st.booleans()),
+                            jerk_limit=draw(st.sampled_from([0.0, 1.0, math.inf])))
+    model = MODELS[model_key]
+    kinds = [k for k, on in (("jet", with_jet), ("state", with_state)) if on]
+    msgs = []
+    prev = draw(st.integers(0, 2_000_000_000)) * 10**9
+    for _ in range(length):
+        kind = draw(st.sampled_from(kinds))
+        msg, clean = draw(message(kind, model, order))
+        mode = ("step", draw(st.integers(100_000, 3_000_000)), 0) if clean else draw(_stamp_strategy())
+        sec, nsec, prev = _apply_stamp(prev, mode)
+        msg.header.stamp = Time(sec=sec, nanosec=nsec)
+        msgs.append((kind, msg))
+    return model_key, cfg, msgs
+
+
+# ============================================================================ oracle
+def _arr(x) -> np.ndarray:
+    return np.frombuffer(x, dtype=np.float64) if len(x) else np.zeros(0)
+
+
+class Oracle:
+    """Independent model of the contract: which reasons apply; stamps; the estimator window."""
+
+    def __init__(self, model: KinematicModel, cfg: HandlerConfig):
+        self.model, self.cfg = model, cfg
+        self.last = {"jet": None, "state": None}
+        self.win_n, self.win_last, self.win_dq = 0, None, True
+        self.degree = cfg.estimator_degree or cfg.order
+        self.timeout_ns = int(round(cfg.estimator_timeout * 1e9))
+
+    def _names(self, msg, reasons):
+        names = list(msg.name)
+        if not names:
+            reasons.add("empty")
+            return None
+        if len(names) > MAX_JOINT_NAMES:
+            reasons.add("too_many_joints")
+            return None
+        if len(set(names)) != len(names):
+            reasons.add("duplicate_joint")
+        if any(j not in names for j in self.model.joint_names):
+            reasons.add("missing_joint")
+        return names
+
+    @staticmethod
+    def _stamp(msg, reasons):
+        s = msg.header.stamp
+        if not 0 <= s.nanosec < 10**9:
+            reasons.add("bad_stamp")
+            return None
+        return (s.sec, s.nanosec)
+
+    def expect(self, kind, msg):
+        """(reasons, outcome): reasons non-empty → must be rejected with one of them; else outcome
+        is a set of allowed results among {"accept", "estimator_warmup", "non_finite_output"}."""
+        reasons: set[str] = set()
+        names = self._names(msg, reasons)
+        stamp = self._stamp(msg, reasons)
+        if names is None:
+            return reasons, None
+        k = len(names)
+        pos = _arr(msg.position)
+        n = self.cfg.order
+        huge = False
+        if kind == "jet":
+            rows = [_arr(msg.velocity), _arr(msg.acceleration), _arr(msg.jerk)]
+            higher = _arr(msg.higher)
+            ok = pos.size == k
+            sizes = [r.size for r in rows]
+            given = 0
+            while given < 3 and sizes[given]:
+                given += 1
+            if any(s != k for s in sizes[:given]) or any(sizes[given:]) or (higher.size and given < 3) \
+                    or higher.size % k:
+                ok = False
+            if not ok:
+                reasons.add("length_mismatch")
+            elif given + higher.size // k < n:
+                reasons.add("missing_derivatives")
+            else:
+                used = np.concatenate([pos] + rows[:min(n, 3)] + [higher[:max(n - 3, 0) * k]])
+                if not np.isfinite(used).all():
+                    reasons.add("non_finite")
+                huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
+            if stamp is not None and self.last["jet"] is not None and stamp < self.last["jet"]:
+                reasons.add("stamp_backwards")
+            if reasons:
+                return reasons, None
+            return reasons, {"accept", "non_finite_output"} if huge else {"accept"}
+        vel = _arr(msg.velocity)
+        if pos.size != k or vel.size not in (0, k):
+            reasons.add("length_mismatch")
+        elif not ({"duplicate_joint", "missing_joint"} & reasons):
+            cols = [names.index(j) for j in self.model.joint_names]
+            used = np.concatenate([pos[cols], vel[cols] if vel.size else np.zeros(0)])
+            if not np.isfinite(used).all():
+                reasons.add("non_finite")
+            huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
+        if stamp is not None and self.last["state"] is not None and stamp <= self.last["state"]:
+            reasons.add("stamp_backwards")
+        if reasons:
+            return reasons, None
+        # the sample enters the estimator window
+        ns = stamp[0] * 10**9 + stamp[1]
+        use_dq = self.cfg.estimator_use_velocity and vel.size > 0
+        if self.win_n and ns - self.win_last > self.timeout_ns:
+            self.win_n = 0
+        if self.win_n and use_dq != self.win_dq:
+            self.win_n = 0
+        if self.win_n == 0:
+            self.win_dq = use_dq
+        self.win_n = min(self.win_n + 1, self.cfg.estimator_window)
+        self.win_last = ns
+        self.last["state"] = stamp
+        if self.win_n < min_samples(self.degree, self.win_dq):
+            return reasons, {"estimator_warmup"}
+        return reasons, {"accept", "non_finite_output"} if huge else {"accept"}
+
+    def observed(self, kind, msg, accepted: bool, reason, handler):
+        if accepted and kind == "jet":
+            s = msg.header.stamp
+            self.last["jet"] = (s.sec, s.nanosec)
+        if not accepted and reason == "non_finite_output" and kind == "state":
+            est = handler._estimator  # the estimator resets itself after an overflow of its fit
+            self.win_n = 0 if est is None else est.count
+
+
+# ============================================================================ checks
+def _all_finite_msg(fm, bm, markers):
+    vals = []
+    for lm in fm.links:
+        vals += list(lm.phi) + list(lm.a)
+        for v in (lm.linear_velocity, lm.linear_acceleration, lm.linear_jerk, lm.angular_velocity,
+                  lm.angular_acceleration):
+            vals += [v.x, v.y, v.z]
+    for jb in bm.links:
+        vals += [jb.max_jerk, jb.limit, jb.margin, jb.max_speed, jb.max_acceleration,
+                 jb.point.x, jb.point.y, jb.point.z]
+    if markers is not None:
+        for m in markers.markers:
+            vals += [c for p in m.points for c in (p.x, p.y, p.z)]
+    return bool(np.isfinite(np.asarray(vals, dtype=float)).all())
+
+
+def check_output(out: Output, kind, msg, cfg: HandlerConfig, model: KinematicModel):
+    arrays = [out.phi, out.a, out.origin, out.pose_origin, out.angular_velocity, out.max_jerk, out.point,
+              out.limit, out.max_speed, out.max_acceleration, out.q, out.derivatives]
+    if out.angular_acceleration is not None:
+        arrays.append(out.angular_acceleration)
+    for a in arrays:
+        assert np.isfinite(a).all(), "non-finite number in an accepted output"
+    assert not np.isnan(out.margin).any()
+    s = msg.header.stamp
+    assert (out.stamp_sec, out.stamp_nanosec) == (s.sec, s.nanosec)
+    assert out.order == cfg.order and out.estimated == (kind == "state")
+    assert out.frame_id == model.root and out.link_names == tuple(model.link_names[1:])
+    b = OutputBuilder(out.link_names, out.frame_id)
+    fm, bm = b.fill(out)
+    assert _all_finite_msg(fm, bm, b.markers(out, 0.1)), "non-finite number in a published message"
+
+
+def run_stream(model_key, cfg, msgs, stats_key="handler"):
+    model = MODELS[model_key]
+    h = InputHandler(model, cfg)
+    oracle = Oracle(model, cfg)
+    for kind, msg in msgs:
+        reasons, outcome = oracle.expect(kind, msg)
+        before_rej, before_acc = sum(h.rejected.values()), h.accepted
+        result = (h.handle_joint_jet if kind == "jet" else h.handle_joint_state)(msg)  # must not raise
+        oracle.observed(kind, msg, isinstance(result, Output), getattr(result, "reason", None), h)
+        STATS[f"{stats_key}_cases"] += 1
+        if isinstance(result, Output):
+            STATS[f"{stats_key}_accepted"] = STATS.get(f"{stats_key}_accepted", 0) + 1
+            assert not reasons and "accept" in outcome, (kind, reasons, outcome)
+            assert h.accepted == before_acc + 1 and sum(h.rejected.values()) == before_rej
+            check_output(result, kind, msg, cfg, model)
+        else:
+            assert isinstance(result, Rejection), type(result)
+            STATS[f"{stats_key}_rejected"] = STATS.get(f"{stats_key}_rejected", 0) + 1
+            STATS["reasons"][result.reason] = STATS["reasons"].get(result.reason, 0) + 1
+            assert result.reason in REASONS and isinstance(result.detail, str) and result.detail
+            if reasons:
+                assert result.reason in reasons, (kind, result, reasons)
+            else:
+                assert result.reason in outcome and result.reason != "accept", (kind, result, outcome)
+            assert sum(h.rejected.values()) == before_rej + 1 and h.accepted == before_acc
+    assert h.rejected["compute_error"] == 0
+    return h
+
+
+PROFILE = settings(max_examples=max(1, -(-CASES // MSGS_PER_EXAMPLE)), deadline=None, database=None,
+                   derandomize="HYPERKIN_FUZZ_EXAMPLES" not in os.environ,
+                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                          HealthCheck.filter_too_much])
+
+
+# ============================================================================ handler
+@PROFILE
+@given(stream())
+def test_fuzz_handler(case):
+    run_stream(*case)
+
+
+def test_fuzz_case_count():
+    """The handler fuzz above ran at least the configured number of cases (>= 10^4 in CI)."""
+    if STATS["handler_cases"] == 0:
+        pytest.skip("test_fuzz_handler did not run in this session")
+    print(f"\nfuzz: {STATS}")
+    assert STATS["handler_cases"] >= min(CASES, 10_000)
+    # both paths were exercised substantially
+    assert STATS["handler_accepted"] >= 0.1 * STATS["handler_cases"]
+    assert STATS["handler_rejected"] >= 0.2 * STATS["handler_cases"]
+    for reason in ("empty", "length_mismatch", "missing_derivatives", "non_finite", "missing_joint",
+                   "duplicate_joint", "bad_stamp", "stamp_backwards", "estimator_warmup"):
+        assert STATS["reasons"].get(reason, 0) > 0, reason
+
+
+def test_too_many_names_and_long_names_bounded():
+    """> MAX_JOINT_NAMES names: refused by count, fast; megabyte-long names: bounded work."""
+    model = MODELS["iiwa"]
+    h = InputHandler(model, HandlerConfig(order=1))
+    msg = JointJet()
+    msg.name = [f"j{i}" for i in range(MAX_JOINT_NAMES + 1)]
+    msg.position = f64(np.zeros(MAX_JOINT_NAMES + 1))
+    t0 = time.perf_counter()
+    r = h.handle_joint_jet(msg)
+    assert isinstance(r, Rejection) and r.reason == "too_many_joints"
+    msg = JointJet()
+    msg.name = list(model.joint_names) + ["x" * 1_000_000, "é" * 500_000]
+    msg.position, msg.velocity = f64(np.zeros(9)), f64(np.ones(9))
+    assert isinstance(h.handle_joint_jet(msg), Output)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_unknown_name_bookkeeping_is_bounded():
+    """A publisher sending ever-new unknown joint names (or ever-new name lists) must not grow
+    the handler's memory without bound (diagnostic counters and the name-match cache)."""
+    import tracemalloc
+
+    model = MODELS["iiwa"]
+    h = InputHandler(model, HandlerConfig(order=1))
+    base = list(model.joint_names)
+    q, dq = f64(np.zeros(len(base) + 50)), f64(np.ones(len(base) + 50))
+
+    def msg(i):
+        m = JointJet()
+        m.name = base + [f"stranger_{i}_{j}_" + "y" * 200 for j in range(50)]
+        m.position, m.velocity = q, dq
+        m.header.stamp = Time(sec=1, nanosec=i)
+        return m
+
+    for i in range(200):  # warm up: fill the caches to their steady state
+        assert isinstance(h.handle_joint_jet(msg(i)), Output)
+    tracemalloc.start()
+    try:
+        start = tracemalloc.get_traced_memory()[0]
+        for i in range(200, 2200):
+            assert isinstance(h.handle_joint_jet(msg(i)), Output)
+        grown = tracemalloc.get_traced_memory()[0] - start
+    finally:
+        tracemalloc.stop()
+    assert h.accepted == 2200
+    # 2000 messages × 50 new names × ~250 B = 25 MB if every name were kept
+    assert grown < 2_000_000, f"handler memory grew by {grown / 1e6:.1f} MB over 2000 messages"
+    assert len(h.unknown_joints) <= 1000
+
+
+# ============================================================================ node (callbacks)
+class Recorder:
+    """Stands in for an rclpy publisher: records what the node publishes."""
+
+    def __init__(self, msg_type):
+        self.msg_type, self.count, self.last = msg_type, 0, None
+
+    def publish(self, msg):
+        if isinstance(msg, (bytes, bytearray, memoryview)):  # publish(serialised bytes) is allowed too
+            from rclpy.serialization import deserialize_message
+
+            msg = deserialize_message(bytes(msg), self.msg_type)
+        self.count += 1
+        self.last = msg
+
+    def get_subscription_count(self):
+        return 1
+
+
+def node_step(node, oracle, kind, msg, send):
+    """Feed one message through ``send`` (callback or DDS) and check the outcome by the node's
+    counters; returns True if it was accepted."""
+    h = node.handler
+    reasons, outcome = oracle.expect(kind, msg)
+    before = dict(h.rejected)
+    acc0 = h.accepted
+    send(kind, msg)
+    assert h.rejected["compute_error"] == 0, "an exception was caught by the node's guard"
+    grew = [r for r, v in h.rejected.items() if v != before.get(r, 0)]
+    accepted = h.accepted == acc0 + 1
+    assert accepted + len(grew) == 1, (accepted, grew)  # exactly one outcome, counted
+    if grew:
+        assert h.rejected[grew[0]] == before.get(grew[0], 0) + 1
+    reason = grew[0] if grew else None
+    if reasons:
+        assert reason in reasons, (kind, reason, reasons)
+    else:
+        assert (reason or "accept") in outcome, (kind, reason, outcome)
+    oracle.observed(kind, msg, accepted, reason, h)
+    return accepted
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def _node_cfg(node, cfg):
+    from dataclasses import replace
+
+    return replace(cfg, jerk_limit=node.handler.config.jerk_limit, jerk_limits=node.handler.config.jerk_limits)
+
+
+@pytest.fixture(scope="module")
+def nodes(context):
+    """One HyperkinNode per (model, order), publishers replaced by recorders."""
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode
+
+    made = {}
+
+    def get(model_key, order):
+        key = (model_key, order)
+        if key not in made:
+            over = [Parameter("order", value=order), Parameter("joint_jet_topic", value="fz_jet"),
+                    Parameter("joint_states_topic", value="fz_js"), Parameter("warn_throttle", value=3600.0),
+                    Parameter("marker_max_rate", value=0.0)]  # markers: one per sample, not throttled
+            if model_key != "iiwa":
+                over.append(Parameter("urdf_path", value=str(URDF / "prismatic_rpy.urdf")))
+            node = HyperkinNode(context=context, namespace=f"/fuzz_{model_key}_{order}",
+                                parameter_overrides=over)
+            node.pub_fields = Recorder(MotionFieldArray)
+            node.pub_bounds = Recorder(JerkBoundArray)
+            node.pub_markers = Recorder(MarkerArray)
+            made[key] = node
+        return made[key]
+
+    yield get
+    for node in made.values():
+        node.destroy_node()
+
+
+@settings(max_examples=150, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                 HealthCheck.function_scoped_fixture])
+@given(case=stream())
+def test_fuzz_node_callbacks(nodes, case):
+    """Through the node's subscription callbacks: one publish on each of the three output
+    topics per accepted sample, none for a rejected one, every published number finite."""
+    model_key, cfg, msgs = case
+    node = nodes(model_key, cfg.order)
+    model = MODELS[model_key]
+    cfg = _node_cfg(node, cfg)
+    node.handler = InputHandler(model, cfg, source=node.handler.model_source)  # fresh stream state
+    oracle = Oracle(model, cfg)
+    pubs = (node.pub_fields, node.pub_bounds, node.pub_markers)
+
+    def send(kind, msg):
+        (node._on_joint_jet if kind == "jet" else node._on_joint_state)(msg)
+
+    for kind, msg in msgs:
+        counts = [p.count for p in pubs]
+        accepted = node_step(node, oracle, kind, msg, send)
+        STATS["node_cases"] += 1
+        assert [p.count - c for p, c in zip(pubs, counts)] == ([1, 1, 1] if accepted else [0, 0, 0])
+        if accepted:
+            assert _all_finite_msg(*(p.last for p in pubs))
+            assert node.pub_fields.last.header.stamp == msg.header.stamp
+            assert node.pub_bounds.last.header.stamp == msg.header.stamp
+
+
+# ============================================================================ over DDS
+@pytest.fixture(scope="module")
+def dds(context):
+    """A real HyperkinNode (iiwa, order 3, defaults) and a peer in this process, over DDS."""
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode, make_executor
+
+    ns = f"/fuzzdds{os.getpid()}"
+    node = HyperkinNode(context=context, namespace=ns, parameter_overrides=[
+        Parameter("joint_jet_topic", value="jet"), Parameter("joint_states_topic", value="js"),
+        Parameter("warn_throttle", value=3600.0), Parameter("marker_max_rate", value=0.0)])
+    peer = rclpy.create_node("fuzz_peer", namespace=ns, context=context)
+    got = {"f": [], "b": [], "m": []}
+    peer.create_subscription(MotionFieldArray, "hyperkin/motion_fields", got["f"].append, 1000)
+    peer.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", got["b"].append, 1000)
+    peer.create_subscription(MarkerArray, "hyperkin/markers", got["m"].append, 1000)
+    pubs = {"jet": peer.create_publisher(JointJet, "jet", 1000),
+            "state": peer.create_publisher(JointState, "js", 1000)}
+    ex = make_executor("events", context=context)
+    ex.add_node(node)
+    ex.add_node(peer)
+    end = time.monotonic() + 10
+    while time.monotonic() < end and not (all(p.get_subscription_count() for p in pubs.values())
+                                          and node.pub_fields.get_subscription_count()
+                                          and node.pub_bounds.get_subscription_count()
+                                          and node.pub_markers.get_subscription_count()):
+        ex.spin_once(timeout_sec=0.01)
+    yield node, pubs, got, ex
+    node.destroy_node()
+    peer.destroy_node()
+
+
+DDS_CFG = HandlerConfig()  # the node's defaults: iiwa, order 3, window 15, timeout 0.1 s, velocity fitted
+
+
+@settings(max_examples=40, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                 HealthCheck.function_scoped_fixture])
+@given(case=stream(fixed=("iiwa", DDS_CFG)))
+def test_fuzz_sample_over_dds(dds, case):
+    """A sample of the fuzzed streams published over real DDS (CDR round trip, the node's own
+    executor): each message is handled exactly once with the oracle's outcome, and the peer
+    receives exactly one message per output topic per accepted sample, all finite."""
+    node, pubs, got, ex = dds
+    _, cfg, msgs = case
+    node.handler = InputHandler(MODELS["iiwa"], _node_cfg(node, cfg), source=node.handler.model_source)
+    oracle = Oracle(MODELS["iiwa"], node.handler.config)
+    for v in got.values():
+        v.clear()
+
+    def send(kind, msg):
+        h = node.handler
+        total = h.accepted + sum(h.rejected.values())
+        pubs[kind].publish(msg)
+        end = time.monotonic() + 5
+        while time.monotonic() < end and h.accepted + sum(h.rejected.values()) == total:
+            ex.spin_once(timeout_sec=0.005)
+
+    accepted = 0
+    for kind, msg in msgs:
+        accepted += node_step(node, oracle, kind, msg, send)
+        STATS["dds_cases"] += 1
+    end = time.monotonic() + 5
+    while time.monotonic() < end and min(len(v) for v in got.values()) < accepted:
+        ex.spin_once(timeout_sec=0.005)
+    for _ in range(5):
+        ex.spin_once(timeout_sec=0.005)
+    assert [len(v) for v in got.values()] == [accepted] * 3
+    for fm, bm, mk in zip(got["f"], got["b"], got["m"]):
+        assert _all_finite_msg(fm, bm, mk)
