@@ -35,6 +35,12 @@ __all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "H
 MAX_JOINT_NAMES = 10_000
 """Messages with more names than this are rejected outright (bounded work per message)."""
 
+MAX_UNKNOWN_NAMES = 256
+"""Distinct unknown joint names counted by name (more are counted under ``<other>``): bounded memory."""
+
+_MATCH_CACHE_CHARS = 4096
+"""Name lists longer than this (total characters) are matched without caching (bounded memory)."""
+
 REASONS = {
     "empty": "message has no joint names",
     "no_model": "no robot model loaded yet (waiting for robot_description_topic)",
@@ -283,9 +289,10 @@ class InputHandler:
                 cols = np.array([pos[n] for n in st.model.joint_names], dtype=np.intp)
                 unknown = tuple(n for n in key if n not in st.joint_index)
                 res = (cols, unknown)
-        if len(st.match_cache) > 256:
-            st.match_cache.clear()
-        st.match_cache[key] = res
+        if sum(map(len, key)) <= _MATCH_CACHE_CHARS:  # hostile name lists are not kept
+            if len(st.match_cache) > 256:
+                st.match_cache.clear()
+            st.match_cache[key] = res
         return res
 
     def _common(self, msg, stream: str):
@@ -307,8 +314,10 @@ class InputHandler:
         if isinstance(m[0], str):
             return self._reject(m[0], m[1])
         cols, unknown = m
-        for n in unknown:
-            self.unknown_joints[n] += 1
+        counts = self.unknown_joints
+        for n in unknown:  # at most MAX_UNKNOWN_NAMES names (each cut to 64 chars) are kept
+            n = n if len(n) <= 64 else n[:61] + "..."
+            counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
         return cols, stamp, len(names)
 
     def _check_stamp(self, stream: str, stamp, strict: bool):
