@@ -309,7 +309,10 @@ def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolv
     child's joint axis nearest to the child frame, so the d offsets are
     covered) and, for a link with children, from its own joint anchor to its
     origin (the DH common normal; zero length for URDF joints).  A link with
-    neither geometry nor children has no geometry (bound 0).
+    neither geometry nor children has no geometry (bound 0) — for ``from_dh``
+    chains that includes the last link, so a tool there needs a URDF with
+    geometry.  Elements are validated here: ``ValueError`` names the link and
+    the element (``link 'x' collision[2] (cylinder): ...``).
     """
     if missing_mesh not in ("error", "warn"):
         raise ValueError(f"missing_mesh must be 'error' or 'warn', got {missing_mesh!r}")
