@@ -63,8 +63,8 @@ import numpy as np
 from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSHOOT, LinkShapes,
                        link_shapes)
 
-__all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "field_bounds", "prepare_geometry",
-           "check_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
+__all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "ResolvedLimits", "field_bounds",
+           "prepare_geometry", "check_limits", "resolve_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
 
 _CHUNK_ELEMENTS = 1 << 15  # floats per batch chunk of the (B, L, 3m, K) value array (256 KiB, stays in L2)
 _BUCKET_MIN_BATCH = 8  # batches at least this large use per-bucket padding (less padding, more calls)
@@ -440,20 +440,29 @@ def _as_limits(limits) -> Limits:
     raise ValueError(f"limits must be a Limits, a mapping or a number, got {type(limits).__name__}")
 
 
-def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
-    """Compare per-link bounds with limits.
+@dataclass(frozen=True, eq=False)
+class ResolvedLimits:
+    """Limits resolved to per-link vectors once (:func:`resolve_limits`), for fast repeated checks.
 
-    ``limits``: a :class:`Limits`, a mapping with the same keys (``jerk``,
-    ``link_jerk``, ``speed``, ``link_speed``, ``acceleration``,
-    ``link_acceleration``), or a number (a global jerk limit).  Orders whose
-    limits are all infinite are not checked; a finite limit for an order that
-    ``bounds`` does not contain raises ``ValueError``, as do unknown link names
-    and negative or NaN limits.  A bound equal to its limit is not exceeded.
+    ``vectors[j]`` (L,) is the limit of order j per link (only orders with a finite limit).
     """
+
+    link_names: tuple[str, ...]
+    vectors: dict[int, np.ndarray]
+
+
+def resolve_limits(limits, link_names) -> ResolvedLimits:
+    """Validate ``limits`` (as for :func:`check_limits`) against ``link_names`` once.
+
+    Pass the result to :func:`check_limits` in a control loop: the per-sample
+    cost is then a few vector operations.
+    """
+    if isinstance(limits, ResolvedLimits):
+        return limits
     lim = _as_limits(limits)
-    names = bounds.link_names
+    names = tuple(link_names)
     known = set(names)
-    margins, exceeded_by, applied = {}, {}, {}
+    vectors = {}
     for j, (glob, per) in {1: (lim.speed, lim.link_speed), 2: (lim.acceleration, lim.link_acceleration),
                            3: (lim.jerk, lim.link_jerk)}.items():
         word = _ORDER_NAMES[j]
@@ -462,23 +471,49 @@ def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
         unknown = sorted(set(per) - known)
         if unknown:
             raise ValueError(f"per-link {word} limits for unknown links {unknown}; known: {', '.join(names)}")
-        vec = np.array([_limit_value(per[n], f"{word} limit of link {n!r}") if n in per else g for n in names])
-        if not np.any(np.isfinite(vec)):
-            continue
+        vec = np.array([_limit_value(per[n], f"{word} limit of link {n!r}") if n in per else g for n in names],
+                       dtype=float)
+        if np.any(np.isfinite(vec)):
+            vec.setflags(write=False)
+            vectors[j] = vec
+    return ResolvedLimits(names, vectors)
+
+
+def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
+    """Compare per-link bounds with limits.
+
+    ``limits``: a :class:`Limits`, a mapping with the same keys (``jerk``,
+    ``link_jerk``, ``speed``, ``link_speed``, ``acceleration``,
+    ``link_acceleration``), a number (a global jerk limit), or a
+    :class:`ResolvedLimits` from :func:`resolve_limits` (fastest).  Orders whose
+    limits are all infinite are not checked; a finite limit for an order that
+    ``bounds`` does not contain raises ``ValueError``, as do unknown link names
+    and negative or NaN limits.  A bound equal to its limit is not exceeded.
+    """
+    res = resolve_limits(limits, bounds.link_names)
+    names = bounds.link_names
+    if res.link_names != names:
+        raise ValueError("limits were resolved for other links than the bounds have")
+    margins, exceeded_by, applied = {}, {}, {}
+    for j, vec in res.vectors.items():
         if j not in bounds.orders:
-            raise ValueError(f"a {word} limit is set but the bounds have no order {j} "
+            raise ValueError(f"a {_ORDER_NAMES[j]} limit is set but the bounds have no order {j} "
                              f"(orders {bounds.orders}); compute them with orders including {j}")
         value = bounds.norm(j)
         with np.errstate(invalid="ignore"):
-            margin = vec - value
-        margins[j] = margin
+            margins[j] = vec - value
         exceeded_by[j] = value > vec
         applied[j] = vec
     shape = bounds.max_norm.shape[:-1]
-    exceeded = np.zeros(shape, dtype=bool)
-    for e in exceeded_by.values():
-        exceeded |= e
-    margin = margins.get(3, np.full(shape, math.inf))
+    if len(exceeded_by) == 1:
+        exceeded = next(iter(exceeded_by.values()))
+    else:
+        exceeded = np.zeros(shape, dtype=bool)
+        for e in exceeded_by.values():
+            exceeded |= e
+    margin = margins.get(3)
+    if margin is None:
+        margin = np.full(shape, math.inf)
     any_ex = exceeded.any(axis=-1)
     if not bounds.batched:
         any_ex = bool(any_ex)

@@ -700,3 +700,19 @@ def test_exact_rational_fields_are_bounded_in_floating_point():
     flt = m.field_bounds(m.motion_fields(q.astype(float), d.astype(float)))
     assert exact.max_norm.dtype == float
     np.testing.assert_allclose(exact.max_norm, flt.max_norm, rtol=1e-13, atol=1e-15)
+
+
+def test_resolved_limits_same_result_and_checked(iiwa, prims):
+    b = _bounds_for_limits(iiwa, batch=4)
+    lim = Limits(jerk=float(np.median(b.norm(3))), link_jerk={"iiwa_link_7": 1.0}, speed=0.3)
+    res = hb.resolve_limits(lim, iiwa.link_names)
+    assert set(res.vectors) == {1, 3} and res.vectors[3][iiwa.link_names.index("iiwa_link_7")] == 1.0
+    direct, fast = check_limits(b, lim), check_limits(b, res)
+    for name in ("exceeded", "margin", "any_exceeded"):
+        np.testing.assert_array_equal(getattr(direct, name), getattr(fast, name))
+    for j in (1, 3):
+        np.testing.assert_array_equal(direct.margins[j], fast.margins[j])
+    other = prims.field_bounds(prims.motion_fields(np.zeros(prims.dof), np.ones((3, prims.dof))),
+                               resolver=RESOLVER)
+    with pytest.raises(ValueError, match="other links"):
+        check_limits(other, res)
