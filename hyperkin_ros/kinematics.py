@@ -29,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import bounds as _bounds
 from . import multidual as md
 from .urdf import ParsedURDF, load_urdf
 
@@ -323,10 +324,18 @@ class KinematicModel:
                 mdd.append((_as_index(dst[mov]) if mov.any() else None, _as_index(src[mov]) if mov.any() else None,
                             _as_index(dst[fix]) if fix.any() else None, _as_index(src[fix]) if fix.any() else None))
         self._depth_fk, self._depth_md = tuple(fk), tuple(mdd)
-        # Arguments of the optional compiled kernel (hyperkin_ros._fast), contiguous.
-        self._fast_args = tuple(np.ascontiguousarray(x) for x in (
-            self.parent, self.kind, self.q_index, self.multiplier, self.offset, self.origin[:, :3],
-            mk[:, :3], mk2[:, :3], self.twist[:, :3], self.twist[:, 3:]))
+        # Arguments of the optional compiled kernel (hyperkin_ros._fast), packed lazily.
+        self._fast_consts = (self.parent, self.kind, self.q_index, self.multiplier, self.offset,
+                             self.origin[:, :3], mk[:, :3], mk2[:, :3], self.twist[:, :3], self.twist[:, 3:])
+        self._fast_packed = None
+
+    @property
+    def _fast_args(self):
+        if self._fast_packed is None:
+            from ._fast import pack
+
+            self._fast_packed = pack(*self._fast_consts)
+        return self._fast_packed
 
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
@@ -474,19 +483,21 @@ class KinematicModel:
 
     def field_bounds(self, fields: MotionFields, orders=None, **kwargs):
         """Per-link maxima of |a_j + Φ_j r| over each link's geometry: see :mod:`hyperkin_ros.bounds`."""
-        from .bounds import field_bounds
-
-        return field_bounds(self, fields, orders=orders, **kwargs)
+        return _bounds.field_bounds(self, fields, orders=orders, **kwargs)
 
     # ------------------------------------------------------------------ evaluation
     def _check_inputs(self, q, derivatives):
-        q_in, d_in = np.asarray(q), np.asarray(derivatives)
-        dtype = object if (q_in.dtype == object or d_in.dtype == object) else float
-        try:
-            q = np.asarray(q_in, dtype=dtype)
-            dq = np.asarray(d_in, dtype=dtype)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"q and derivatives must be numeric arrays: {exc}") from None
+        if type(q) is np.ndarray and type(derivatives) is np.ndarray and q.dtype == np.float64 \
+                and derivatives.dtype == np.float64:  # the common case: no conversion needed
+            dtype, dq = float, derivatives
+        else:
+            q_in, d_in = np.asarray(q), np.asarray(derivatives)
+            dtype = object if (q_in.dtype == object or d_in.dtype == object) else float
+            try:
+                q = np.asarray(q_in, dtype=dtype)
+                dq = np.asarray(d_in, dtype=dtype)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"q and derivatives must be numeric arrays: {exc}") from None
         dof = self.dof
         if q.ndim not in (1, 2) or q.shape[-1] != dof:
             raise ValueError(f"q must have shape ({dof},) or (N, {dof}) for joints "
