@@ -32,8 +32,11 @@ except ImportError:  # pragma: no cover
 AVAILABLE = numba is not None
 
 
-def _kernel(q, dq, parent, kind, q_index, mult, offset, m_top, mk_top, mk2_top, w_axis, v_axis,
-            phi, a, pose):
+def _kernel(q, dq, ints, floats, phi, a, pose):
+    # Model constants packed in two arrays (fewer arguments: cheaper dispatch), see pack().
+    parent, kind, q_index = ints[:, 0], ints[:, 1], ints[:, 2]
+    mult, offset = floats[:, 0], floats[:, 1]
+    # floats[l]: multiplier, offset, M (3×4 at 2), MK̂ (at 14), MK̂² (at 26), w (at 38), v (at 41)
     batch, nl, n = q.shape[0], parent.shape[0], dq.shape[1]
     g = np.empty((nl, 3, 4))
     h = np.zeros((nl, n + 1, 3, 4))  # coefficients 1..n used (index 0 unused; ĥ_0 = I)
@@ -60,7 +63,7 @@ def _kernel(q, dq, parent, kind, q_index, mult, offset, m_top, mk_top, mk2_top, 
             # 1. local factor and g_l = g_p · A_l (the root's g is its own factor)
             for r in range(3):
                 for cc in range(4):
-                    x1[r, cc] = m_top[l, r, cc] + al * mk_top[l, r, cc] + be * mk2_top[l, r, cc]
+                    x1[r, cc] = floats[l, 2 + 4 * r + cc] + al * floats[l, 14 + 4 * r + cc] + be * floats[l, 26 + 4 * r + cc]
             if l == 0:
                 for r in range(3):
                     for cc in range(4):
@@ -86,13 +89,13 @@ def _kernel(q, dq, parent, kind, q_index, mult, offset, m_top, mk_top, mk2_top, 
                             h[l, k, r, cc] = h[p, k, r, cc] if l != 0 else 0.0
             else:
                 # 2. transported screw J = (u, u₀), J^ and J^²
-                u0 = g[l, 0, 0] * w_axis[l, 0] + g[l, 0, 1] * w_axis[l, 1] + g[l, 0, 2] * w_axis[l, 2]
-                u1 = g[l, 1, 0] * w_axis[l, 0] + g[l, 1, 1] * w_axis[l, 1] + g[l, 1, 2] * w_axis[l, 2]
-                u2 = g[l, 2, 0] * w_axis[l, 0] + g[l, 2, 1] * w_axis[l, 1] + g[l, 2, 2] * w_axis[l, 2]
+                u0 = g[l, 0, 0] * floats[l, 38] + g[l, 0, 1] * floats[l, 39] + g[l, 0, 2] * floats[l, 40]
+                u1 = g[l, 1, 0] * floats[l, 38] + g[l, 1, 1] * floats[l, 39] + g[l, 1, 2] * floats[l, 40]
+                u2 = g[l, 2, 0] * floats[l, 38] + g[l, 2, 1] * floats[l, 39] + g[l, 2, 2] * floats[l, 40]
                 t0, t1, t2 = g[l, 0, 3], g[l, 1, 3], g[l, 2, 3]
-                v0 = g[l, 0, 0] * v_axis[l, 0] + g[l, 0, 1] * v_axis[l, 1] + g[l, 0, 2] * v_axis[l, 2]
-                v1 = g[l, 1, 0] * v_axis[l, 0] + g[l, 1, 1] * v_axis[l, 1] + g[l, 1, 2] * v_axis[l, 2]
-                v2 = g[l, 2, 0] * v_axis[l, 0] + g[l, 2, 1] * v_axis[l, 1] + g[l, 2, 2] * v_axis[l, 2]
+                v0 = g[l, 0, 0] * floats[l, 41] + g[l, 0, 1] * floats[l, 42] + g[l, 0, 2] * floats[l, 43]
+                v1 = g[l, 1, 0] * floats[l, 41] + g[l, 1, 1] * floats[l, 42] + g[l, 1, 2] * floats[l, 43]
+                v2 = g[l, 2, 0] * floats[l, 41] + g[l, 2, 1] * floats[l, 42] + g[l, 2, 2] * floats[l, 43]
                 x1[0, 0], x1[0, 1], x1[0, 2], x1[0, 3] = 0.0, -u2, u1, v0 + t1 * u2 - t2 * u1
                 x1[1, 0], x1[1, 1], x1[1, 2], x1[1, 3] = u2, 0.0, -u0, v1 + t2 * u0 - t0 * u2
                 x1[2, 0], x1[2, 1], x1[2, 2], x1[2, 3] = -u1, u0, 0.0, v2 + t0 * u1 - t1 * u0
@@ -140,12 +143,22 @@ else:  # pragma: no cover
     _compiled = None
 
 
+def pack(parent, kind, q_index, multiplier, offset, m_top, mk_top, mk2_top, w_axis, v_axis):
+    """The kernel's constant arguments: an int array (L, 3) and a float array (L, 44)."""
+    nl = len(parent)
+    ints = np.ascontiguousarray(np.stack([parent, kind, q_index], axis=1).astype(np.int64))
+    floats = np.ascontiguousarray(np.concatenate(
+        [multiplier[:, None], offset[:, None], m_top.reshape(nl, 12), mk_top.reshape(nl, 12),
+         mk2_top.reshape(nl, 12), w_axis, v_axis], axis=1).astype(np.float64))
+    return ints, floats
+
+
 def evaluate(model, q, dq, n):
     """Φ, a, pose for float q (B, dof) and dq (B, n, dof); same layout as the numpy paths."""
     batch, nl = q.shape[0], len(model.link_names)
     phi = np.empty((batch, nl, n, 3, 3))
     a = np.empty((batch, nl, n, 3))
     pose = np.empty((batch, nl, 4, 4))
-    c = model._fast_args
-    _compiled(np.ascontiguousarray(q), np.ascontiguousarray(dq), *c, phi, a, pose)
+    ints, floats = model._fast_args
+    _compiled(np.ascontiguousarray(q), np.ascontiguousarray(dq), ints, floats, phi, a, pose)
     return phi, a, pose
