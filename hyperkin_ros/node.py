@@ -214,10 +214,13 @@ class InputHandler:
         if old.capsule_radius != config.capsule_radius and self._state is not None:
             self._state = _ModelState(self._state.model, self._state.source, config)
 
-    def set_model(self, model: KinematicModel, source: str = "model") -> None:
-        """Swap the robot model atomically (``ValueError`` if the config does not fit it)."""
-        self.validate_config(self.config, model)
-        state = _ModelState(model, source, self.config)  # may raise: old model kept
+    def set_model(self, model: KinematicModel, source: str = "model", config: HandlerConfig | None = None) -> None:
+        """Swap the robot model (and optionally the config) atomically; ``ValueError`` if the
+        config does not fit the model — then nothing changes."""
+        config = self.config if config is None else config
+        self.validate_config(config, model)
+        state = _ModelState(model, source, config)  # may raise: old model kept
+        self.config = config
         self._state = state
         self._selection = None
         self._estimator = None
@@ -665,9 +668,7 @@ class HyperkinNode(Node):
             raise ValueError("the URDF has no movable joints")
         self._declare_link_limits(model)
         cfg = replace(self.handler.config, jerk_limits=self._link_limits(model))
-        self.handler.validate_config(cfg, model)
-        self.handler.config = cfg
-        self.handler.set_model(model, label)
+        self.handler.set_model(model, label, cfg)
         self._builder = None
         self.get_logger().info(f"robot model from {label}: {len(model.link_names)} links, "
                                f"{model.dof} joints, root {model.root!r}")
@@ -712,12 +713,9 @@ class HyperkinNode(Node):
                     model = KinematicModel.from_urdf(src)
                     if model.dof == 0:
                         raise ValueError("the URDF has no movable joints")
-                    probe = replace(cfg, jerk_limits={})
-                    self.handler.validate_config(probe, model)
-                    InputHandler(model, probe)  # builds geometry: refuse before swapping
+                    self.handler.validate_config(replace(cfg, jerk_limits={}), model)
                     self._declare_link_limits(model)
-                    self.handler.set_model(model, label)
-                    self.handler.config = replace(cfg, jerk_limits=self._link_limits(model))
+                    self.handler.set_model(model, label, replace(cfg, jerk_limits=self._link_limits(model)))
                     self._builder = None
                     return SetParametersResult(successful=True)
             if cfg is not self.handler.config:

@@ -380,6 +380,13 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     # the robot_description parameter: a bad URDF is refused, a good one swaps atomically
     r = h.node.set_parameters([Parameter("robot_description", value="<robot name='x'><link")])[0]
     assert not r.successful and "URDF" in r.reason
+    assert h.node.set_parameters([Parameter("jerk_limits.link2", value=5.0)])[0].successful
+    assert h.node.handler.config.jerk_limits == {"link2": 5.0}
     r = h.node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0]
     assert r.successful, r.reason
     assert h.node.handler.model.joint_names == IIWA.joint_names
+    assert h.node.handler.config.jerk_limits == {}  # the planar link's limit does not carry over
+    q7, d7 = random_jet(np.random.default_rng(1), 3)
+    h.jet.publish(joint_jet(IIWA.joint_names, 4, q7, d7))
+    h.wait_outputs(3)
+    check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q7, d7, 4)

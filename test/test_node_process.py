@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
 
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
@@ -45,7 +46,8 @@ def test_console_script_with_params_file(tmp_path):
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("proc_peer", context=ctx)
-    got = {"f": [], "b": []}
+    got = {"f": [], "b": [], "d": []}
+    node.create_subscription(DiagnosticArray, "/diagnostics", got["d"].append, 10)
     node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", got["f"].append, 10)
     node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", got["b"].append, 10)
     pub = node.create_publisher(JointJet, f"/{ns}/jet_in", 100)
@@ -79,6 +81,14 @@ def test_console_script_with_params_file(tmp_path):
         np.testing.assert_allclose(np.asarray(fm.links[1].phi), f.phi[i7].reshape(-1), rtol=0, atol=1e-12)
         assert [jb.limit for jb in bm.links] == [0.5, 1000.0]
         assert bm.links[0].exceeded == (bm.links[0].max_jerk > 0.5)
+        end = time.monotonic() + 5  # /diagnostics at 1 Hz from the node's timer (EventsExecutor)
+        while time.monotonic() < end and not any(int(dict((kv.key, kv.value) for kv in st.values).get(
+                "accepted", 0)) == 3 for a in got["d"] for st in a.status if st.name.startswith("hyperkin")):
+            ex.spin_once(timeout_sec=0.05)
+        status = [st for a in got["d"] for st in a.status if st.name.startswith("hyperkin")]
+        assert status, "no /diagnostics from the node"
+        values = {kv.key: kv.value for kv in status[-1].values}
+        assert values["accepted"] == "3" and values["order"] == "4"
     finally:
         proc.send_signal(signal.SIGINT)  # our own handler: must stop within a few seconds
         try:
