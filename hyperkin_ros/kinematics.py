@@ -275,7 +275,10 @@ class KinematicModel:
         self._k_hat = self._frozen(k_hat)
         self._mk12_sc = self._frozen(np.stack([mk, -mk2], axis=1).reshape(nl, 2, 16))
         self._m_plus_mk2 = self._frozen(self.origin + mk2)
-        self._eye16 = self._frozen(np.eye(4).reshape(16))
+        self._eye4 = self._frozen(np.eye(4))
+        t_mask = np.zeros((4, 4))
+        t_mask[:3, 3] = 1.0
+        self._t_mask = self._frozen(t_mask)
         self._jump_slices = tuple((_as_index(d), _as_index(s)) for d, s in self._schedules["jump"])
         self._small_cache: dict = {}
         sel = np.zeros((nl, dof))
@@ -618,10 +621,10 @@ class KinematicModel:
 
         # 2. Screws transported to the fixed frame, eq. (43)–(45): J = (u, u₀), u = R w,
         #    u₀ = R v + t × u.  One matmul gives the columns [u, R v, t]; a constant linear map
-        #    gives [ũ | R v] (eq. 45); then u₀ = R v − ũ t in place, and J^² = J^ J^.
+        #    gives [ũ | R v] (eq. 45); then u₀ = R v − ũ t by a translation, and J^² = J^ J^
+        #    ([ũ | R v] · [[I, −t], [0, 1]] = [ũ | R v − ũ t]).
         cols = (g[:, :, :3, :] @ self._screw_cols).reshape(batch, nl, 9)
-        x1 = (cols @ self._hat_cols).reshape(batch, nl, 4, 4)
-        x1[:, :, :3, 3:] -= x1[:, :, :3, :3] @ g[:, :, :3, 3:]
+        x1 = (cols @ self._hat_cols).reshape(batch, nl, 4, 4) @ (self._eye4 - g * self._t_mask)
         x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(batch, nl, 2, 16)  # rows of J^ then of J^²
 
         # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
