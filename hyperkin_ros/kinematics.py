@@ -43,7 +43,7 @@ MAX_ORDER = 32
 
 # Few samples: _evaluate_small (log-depth scan, fewest numpy calls); more: _evaluate_wide
 # (batch-last, depth by depth, fewest flops), in chunks that stay in cache.  Same results.
-_SMALL_BATCH_MAX = 16
+_SMALL_BATCH_MAX = 24  # measured crossover of the two paths (iiwa, n = 3)
 _SIN_COS_SHIFT = np.array([0.0, np.pi / 2])  # sin(θ + π/2) = cos θ
 _WIDE_CHUNK = 1024
 
