@@ -48,6 +48,7 @@ hyperkin:
     bounds:
       capsule_radius: 0.05         # [m] fallback capsule of links without collision/visual geometry
     # --- misc
+    max_batch: 32                  # JointJets already queued are computed together, up to this many
     diagnostics_period: 1.0        # [s] /diagnostics period
     warn_throttle: 1.0             # [s] min time between two warnings of the same rejection reason (run time)
     executor: events               # events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor)

@@ -129,6 +129,7 @@ class _ModelState:
         self.source = source
         self.geometry = bounds.prepare_geometry(model, capsule_radius=config.capsule_radius,
                                                 missing_mesh="warn")
+        self.no_geometry = np.array([n in set(self.geometry.no_geometry) for n in model.link_names])
         self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
         self.link_index = {n: i for i, n in enumerate(model.link_names)}
         self.match_cache: dict[tuple, object] = {}
@@ -148,6 +149,7 @@ class InputHandler:
         self.accepted_by_input = Counter()
         self.rejected: Counter = Counter()
         self.unknown_joints: Counter = Counter()
+        self.batch_fallbacks = 0
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         self._estimator: CausalPolyEstimator | None = None
         self._selection = None  # (indices, names) of the published links
@@ -323,8 +325,8 @@ class InputHandler:
             counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
         return cols, stamp, len(names)
 
-    def _check_stamp(self, stream: str, stamp, strict: bool):
-        last = self._last_stamp[stream]
+    def _check_stamp(self, stream: str, stamp, strict: bool, last=...):
+        last = self._last_stamp[stream] if last is ... else last
         if last is not None and (stamp < last or (strict and stamp == last)):
             word = "does not increase" if stamp == last else "goes backwards"
             return self._reject("stamp_backwards", f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
@@ -333,6 +335,47 @@ class InputHandler:
 
     def handle_joint_jet(self, msg) -> Output | Rejection:
         """One ``hyperkin_msgs/JointJet`` (exact derivatives)."""
+        p = self._prepare_jet(msg)
+        if isinstance(p, Rejection):
+            return p
+        q, jet, stamp = p
+        out = self._compute(q, jet, stamp, estimated=False)
+        if isinstance(out, Output):
+            self._last_stamp["joint_jet"] = stamp
+            self.accepted_by_input["joint_jet"] += 1
+        return out
+
+    def handle_joint_jets(self, msgs) -> list:
+        """Several JointJets in arrival order (a backlog): one result per message, exactly as
+        ``[handle_joint_jet(m) for m in msgs]`` would give, but the fields and bounds of the
+        valid ones are computed as one batch (about 3x cheaper per sample at 10)."""
+        if len(msgs) == 1:
+            return [self.handle_joint_jet(msgs[0])]
+        results: list = [None] * len(msgs)
+        keep = []
+        last = self._last_stamp["joint_jet"]
+        for i, msg in enumerate(msgs):
+            p = self._prepare_jet(msg, last)
+            if isinstance(p, Rejection):
+                results[i] = p
+            else:
+                keep.append(i)
+                results[i] = p
+                last = p[2]  # provisional: a later sample is checked against this one
+        if keep:
+            q = np.stack([results[i][0] for i in keep])
+            d = np.stack([results[i][1] for i in keep])
+            stamps = [results[i][2] for i in keep]
+            outs = self._compute_batch(q, d, stamps, estimated=False)
+            for i, out in zip(keep, outs):
+                results[i] = out
+                if isinstance(out, Output):
+                    self._last_stamp["joint_jet"] = (out.stamp_sec, out.stamp_nanosec)
+                    self.accepted_by_input["joint_jet"] += 1
+        return results
+
+    def _prepare_jet(self, msg, last=...):
+        """Validate one JointJet: (q, jet) in model order + stamp, or a Rejection."""
         c = self._common(msg, "joint_jet")
         if isinstance(c, Rejection):
             return c
@@ -371,14 +414,10 @@ class InputHandler:
             jet[3:] = higher[:(n - 3) * k].reshape(n - 3, k)
         if not (np.isfinite(pos).all() and np.isfinite(jet).all()):
             return self._reject("non_finite", "position or derivatives contain NaN/inf")
-        bad = self._check_stamp("joint_jet", stamp, strict=False)
+        bad = self._check_stamp("joint_jet", stamp, strict=False, last=last)
         if bad is not None:
             return bad
-        out = self._compute(pos[cols], jet[:, cols], stamp, estimated=False)
-        if isinstance(out, Output):
-            self._last_stamp["joint_jet"] = stamp
-            self.accepted_by_input["joint_jet"] += 1
-        return out
+        return pos[cols], jet[:, cols], stamp
 
     def handle_joint_state(self, msg) -> Output | Rejection:
         """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set)."""
@@ -423,6 +462,65 @@ class InputHandler:
         return out
 
     # ------------------------------------------------------------------ compute
+    def _compute_batch(self, q, derivs, stamps, estimated: bool) -> list:
+        """Fields + bounds of N samples at once (q (N, dof), derivs (N, n, dof)); per-sample
+        results identical to :meth:`_compute` (same checks, same numbers to rounding)."""
+        st = self._state
+        model = st.model
+        idx, names, limits = self._links()
+        nb, n = derivs.shape[0], derivs.shape[1]
+        from . import bounds
+
+        try:
+            with np.errstate(all="ignore"):
+                f = model.motion_fields(q, derivs)
+                b = bounds.field_bounds(model, f, orders=tuple(range(1, min(n, 3) + 1)), geometry=st.geometry)
+                phi, a = f.phi[:, idx], f.a[:, idx]
+                t = f.pose[:, idx][..., :3, 3]  # (not pose[:, idx, :3, 3]: mixed advanced indexing)
+                origin = np.einsum("nljab,nlb->nlja", phi, t) + a
+                w = f.angular_velocity()[:, idx]
+                dw = f.angular_acceleration()[:, idx] if n >= 2 else None
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            self.batch_fallbacks += 1  # one by one then (each gets its own reason)
+            return [self._compute(q[k], derivs[k], stamps[k], estimated) for k in range(nb)]
+        norm = b.max_norm[:, idx]
+        nl = len(idx)
+        zeros = np.zeros((nb, nl))
+        if n >= 3:
+            max_jerk, point = norm[..., 2], b.argmax[:, idx][:, :, 2]
+            if limits is None:
+                lim, margin = zeros, np.full((nb, nl), math.inf)
+                exceeded = np.zeros((nb, nl), dtype=bool)
+            else:
+                lim = np.broadcast_to(limits[idx], (nb, nl))
+                with np.errstate(invalid="ignore"):
+                    margin = lim - max_jerk
+                exceeded = max_jerk > lim
+        else:
+            max_jerk, point = zeros, t
+            lim, margin = zeros, np.full((nb, nl), math.inf)
+            exceeded = np.zeros((nb, nl), dtype=bool)
+        lim = np.where(np.isfinite(lim), lim, 0.0)
+        if b.no_geometry:
+            point = np.where(st.no_geometry[idx][None, :, None], t, point)
+        max_speed = norm[..., 0]
+        max_acc = norm[..., 1] if n >= 2 else zeros
+        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
+        finite = np.ones(nb, dtype=bool)
+        for x in arrays:
+            finite &= np.isfinite(x.reshape(nb, -1)).all(axis=1)
+        out = []
+        for k in range(nb):
+            if not finite[k]:
+                out.append(self._reject("non_finite_output", "fields or bounds are not finite (inputs too large)"))
+                continue
+            self.accepted += 1
+            out.append(Output(stamps[k][0], stamps[k][1], model.root, n, estimated, names, phi[k], a[k],
+                              origin[k], t[k], w[k], None if dw is None else dw[k], max_jerk[k], point[k],
+                              lim[k], exceeded[k], margin[k], max_speed[k], max_acc[k],
+                              bool(exceeded[k].any()), q[k], derivs[k]))
+        return out
+
     def _compute(self, q, derivs, stamp, estimated: bool):
         st = self._state
         model = st.model
@@ -436,7 +534,7 @@ class InputHandler:
                 orders = tuple(range(1, min(n, 3) + 1))
                 b = bounds.field_bounds(model, f, orders=orders, geometry=st.geometry)
                 phi, a = f.phi[idx], f.a[idx]
-                t = f.pose[idx, :3, 3]
+                t = f.pose[idx][..., :3, 3]
                 origin = np.einsum("ljab,lb->lja", phi, t) + a
                 w = f.angular_velocity()[idx]
                 dw = f.angular_acceleration()[idx] if n >= 2 else None
@@ -445,7 +543,7 @@ class InputHandler:
         norm = b.max_norm[idx]
         zeros = np.zeros(len(idx))
         if n >= 3:
-            max_jerk, point = norm[:, 2], b.argmax[idx, 2]
+            max_jerk, point = norm[:, 2], b.argmax[idx][:, 2]
             if limits is None:  # no limit configured anywhere
                 lim, margin = zeros, np.full(len(idx), math.inf)
                 exceeded = np.zeros(len(idx), dtype=bool)
@@ -455,11 +553,13 @@ class InputHandler:
                     margin = lim - max_jerk
                 exceeded = max_jerk > lim
         else:  # no jerk field: nothing to bound or check
-            max_jerk, point = zeros, f.pose[idx, :3, 3]
+            max_jerk, point = zeros, t
             lim = zeros
             margin = np.full(len(idx), math.inf)
             exceeded = np.zeros(len(idx), dtype=bool)
         lim = np.where(np.isfinite(lim), lim, 0.0)
+        if b.no_geometry:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
+            point = np.where(st.no_geometry[idx][:, None], t, point)
         max_speed = norm[:, 0]
         max_acc = norm[:, 1] if n >= 2 else zeros
         arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
@@ -511,6 +611,9 @@ class HyperkinNode(Node):
         self._last_over: list[str] = []
         self._raw = None
         self._last_marker = -math.inf
+        self._jet_sub = None
+        self._max_batch = p("max_batch")
+        self.batches = Counter()  # how many callbacks processed k samples at once
         cfg = HandlerConfig(
             order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
             estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
@@ -548,6 +651,8 @@ class HyperkinNode(Node):
             if in_topic:
                 self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos,
                                                           event_callbacks=self._lost_events(key)))
+                if key == "joint_jet":
+                    self._jet_sub = self.subs[-1]
         if topic.strip() and not desc.strip() and not path.strip():
             latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                  reliability=ReliabilityPolicy.RELIABLE,
@@ -601,6 +706,9 @@ class HyperkinNode(Node):
           read_only=True)
         d("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry", D,
           read_only=True)
+        d("max_batch", 32, "JointJet samples already queued are taken and computed together, up to "
+          "this many (1: one at a time)", I, read_only=True,
+          integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])
         d("diagnostics_period", 1.0, "period of /diagnostics (s)", D, read_only=True)
         d("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", D)
         d("executor", "events", "events (rclpy.experimental.EventsExecutor) | single "
@@ -739,14 +847,30 @@ class HyperkinNode(Node):
                 self.get_logger().warn(text)
 
     def _on_joint_jet(self, msg):
-        self._process(self.handler.handle_joint_jet, msg)
+        """One JointJet, plus whatever has queued up behind it (taken now and computed as a batch:
+        under a backlog the per-sample cost drops instead of the queue overflowing)."""
+        msgs = [msg]
+        sub = self._jet_sub
+        try:
+            while len(msgs) < self._max_batch:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                msgs.append(taken[0])
+        except Exception:  # the drain is an optimisation only
+            pass
+        if len(msgs) == 1:
+            self._process(self.handler.handle_joint_jet, msg)
+        else:
+            self._process(self.handler.handle_joint_jets, msgs, batch=True)
 
     def _on_joint_state(self, msg):
         self._process(self.handler.handle_joint_state, msg)
 
-    def _process(self, fn, msg):
+    def _process(self, fn, msg, batch=False):
         try:
-            self._process_unguarded(fn, msg)
+            self._process_unguarded(fn, msg, batch)
         except Exception as exc:  # never let one sample take the node down
             self.handler.rejected["compute_error"] += 1
             try:
@@ -754,16 +878,27 @@ class HyperkinNode(Node):
             except Exception:
                 pass
 
-    def _process_unguarded(self, fn, msg):
+    def _process_unguarded(self, fn, msg, batch):
         t0 = time.perf_counter()
-        self._inputs_in_period += 1
+        count = len(msg) if batch else 1
+        self._inputs_in_period += count
+        self.batches[min(count, 64)] += 1
         try:
-            out = fn(msg)
+            outs = fn(msg) if batch else [fn(msg)]
         except Exception as exc:  # defensive: a handler bug must not kill the node
-            out = self.handler._reject("compute_error", f"{type(exc).__name__}: {exc}")
-        if isinstance(out, Rejection):
-            self._warn(out)
-            return
+            outs = [self.handler._reject("compute_error", f"{type(exc).__name__}: {exc}")]
+        published = 0
+        for out in outs:
+            if isinstance(out, Rejection):
+                self._warn(out)
+            else:
+                self._publish(out)
+                published += 1
+        if published:
+            per = (time.perf_counter() - t0) / published
+            self._proc_times.extend([per] * published)
+
+    def _publish(self, out):
         from .messages import OutputBuilder, RawOutputBuilder
 
         b = self._builder
@@ -789,7 +924,6 @@ class HyperkinNode(Node):
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]
-        self._proc_times.append(time.perf_counter() - t0)
 
     def _p_markers(self):
         return self.get_parameter("publish_markers").value
@@ -815,6 +949,7 @@ class HyperkinNode(Node):
             values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
         values["links_over_limit"] = ",".join(over)
         values["inputs_lost_by_middleware"] = sum(self.lost.values())
+        values["largest_batch"] = max(self.batches) if self.batches else 0
         values["unknown_joints"] = ",".join(f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20])
         values["model"] = h.model_source
         values["models_refused"] = self._models_refused

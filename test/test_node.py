@@ -145,7 +145,9 @@ def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimate
         if n >= 3:
             close([jb.max_jerk], [b.norm(3)[i]])
             p = [jb.point.x, jb.point.y, jb.point.z]
-            if rtol == 0:
+            if lm.link in b.no_geometry:  # nothing to bound: 0 at the link origin
+                close(p, f.pose[i, :3, 3])
+            elif rtol == 0:
                 close(p, b.point(3)[i])
             elif lm.link not in b.no_geometry:  # near-ties between vertices may pick another maximiser: check it is one
                 close([np.linalg.norm(f.at(lm.link, p)[2])], [b.norm(3)[i]])

@@ -136,3 +136,50 @@ def test_raw_joint_jet_encoder():
         q, d = rng.normal(size=7), rng.normal(size=(order, 7))
         got = deserialize_message(enc.encode(1_700_000_000_123_456_789, q, d), JointJet)
         assert got == messages.joint_jet(IIWA.joint_names, 1_700_000_000_123_456_789, q, d)
+
+
+def test_batch_equals_one_by_one():
+    """handle_joint_jets (the node's backlog path) gives exactly the per-message results."""
+    rng = np.random.default_rng(3)
+    names = list(IIWA.joint_names)
+    msgs = []
+    for i in range(12):
+        q, d = rng.normal(size=7), rng.normal(size=(3, 7))
+        m = Jet(names, q, *d, sec=10 + i)
+        if i == 3:
+            m.position[2] = math.nan  # invalid
+        if i == 5:
+            m.header.stamp.sec = 1  # backwards
+        if i == 7:
+            m.velocity = [1e300] * 7  # overflows in the fields
+            m.acceleration = [1e300] * 7
+        msgs.append(m)
+    for order_cfg in (HandlerConfig(order=3, jerk_limit=2.0), HandlerConfig(order=3),
+                      HandlerConfig(order=2, links=("iiwa_link_ee", "iiwa_link_3"))):
+        a, b = InputHandler(IIWA, order_cfg), InputHandler(IIWA, order_cfg)
+        one = [a.handle_joint_jet(m) for m in msgs]
+        many = b.handle_joint_jets(msgs)
+        assert [type(x) for x in one] == [type(x) for x in many]
+        assert a.rejected == b.rejected and a.accepted == b.accepted == 9
+        assert b.batch_fallbacks == 0  # really computed as a batch
+        for x, y in zip(one, many):
+            if isinstance(x, Rejection):
+                assert x.reason == y.reason
+                continue
+            for name in ("phi", "a", "origin", "max_jerk", "point", "limit", "margin", "max_speed",
+                         "max_acceleration", "angular_velocity", "angular_acceleration"):
+                np.testing.assert_allclose(getattr(y, name), getattr(x, name), rtol=1e-12, atol=1e-12)
+            assert (x.stamp_sec, x.exceeded.tolist(), x.any_exceeded) == (y.stamp_sec, y.exceeded.tolist(),
+                                                                          y.any_exceeded)
+
+
+def test_batch_of_one_valid_sample():
+    rng = np.random.default_rng(4)
+    q, d = rng.normal(size=7), rng.normal(size=(3, 7))
+    h = InputHandler(IIWA, HandlerConfig(order=3))
+    bad, good = Jet(IIWA.joint_names[:3], [0.0] * 3), Jet(IIWA.joint_names, q, *d)
+    r = h.handle_joint_jets([bad, good])
+    ref = InputHandler(IIWA, HandlerConfig(order=3)).handle_joint_jet(good)
+    assert isinstance(r[0], Rejection) and h.batch_fallbacks == 0
+    for name in ("phi", "origin", "pose_origin", "point", "max_jerk"):
+        np.testing.assert_allclose(getattr(r[1], name), getattr(ref, name), rtol=0, atol=1e-12)
