@@ -1,0 +1,332 @@
+"""Hostile URDFs: refused with a clear error, in bounded time and memory, by the core and the node.
+
+Every case goes through ``KinematicModel.from_urdf`` (the core) and through the node's
+``robot_description`` parameter (run-time update: refused with a reason, the previous model
+kept) and ``robot_description_topic`` callback (refused, counted in ``models_refused``, the
+reason logged, the previous model kept); a node started with a hostile
+``robot_description`` refuses to start (in-process: the constructor raises; as a process:
+exit 1 with the reason on stderr).
+
+Bounds asserted for each case (input construction excluded):
+
+* time  < ``TIME_BOUND`` = 2 s (wall clock),
+* memory < ``MEM_BOUND`` = 200 MB of extra peak RSS (VmHWM, reset per case through
+  ``/proc/self/clear_refs``, so lxml/C allocations count too).
+
+The measured worst case is printed with ``-s``.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
+from hyperkin_ros.urdf import MAX_ELEMENTS, MAX_URDF_BYTES  # noqa: E402
+
+TIME_BOUND = 2.0  # s
+MEM_BOUND = 200 * 1024  # kB of extra peak RSS
+MESH = (Path(__file__).parent / "urdf" / "meshes" / "wedge.stl").resolve()
+WORST = {"time": (0.0, ""), "mem": (0, "")}
+
+
+# ============================================================================ measuring
+def _status(key: str) -> int:
+    with open("/proc/self/status") as fh:
+        return int(re.search(rf"{key}:\s+(\d+)", fh.read()).group(1))
+
+
+def _reset_peak() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
+        return True
+    except OSError:
+        return False
+
+
+def measured(label, fn):
+    """Run ``fn``; return (exception or result, seconds, extra peak RSS kB); checks the bounds."""
+    gc.collect()
+    exact = _reset_peak()
+    rss0 = _status("VmRSS") if exact else _status("VmHWM")
+    t0 = time.perf_counter()
+    try:
+        result = fn()
+    except Exception as exc:  # noqa: BLE001 — the caller checks the type
+        result = exc
+    dt = time.perf_counter() - t0
+    extra = max(_status("VmHWM") - rss0, 0)
+    if dt > WORST["time"][0]:
+        WORST["time"] = (dt, label)
+    if extra > WORST["mem"][0]:
+        WORST["mem"] = (extra, label)
+    assert dt < TIME_BOUND, f"{label}: {dt:.2f} s (bound {TIME_BOUND} s)"
+    assert extra < MEM_BOUND, f"{label}: {extra / 1024:.0f} MB extra RSS (bound {MEM_BOUND / 1024:.0f} MB)"
+    return result, dt, extra
+
+
+# ============================================================================ the cases
+def _joint(i, parent, child, extra="", jtype="revolute", origin='<origin xyz="0 0 0.1"/>'):
+    return (f'<joint name="j{i}" type="{jtype}"><parent link="{parent}"/><child link="{child}"/>'
+            f'{origin}<axis xyz="0 0 1"/>{extra}<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>')
+
+
+def chain(n, extra=lambda i: ""):
+    links = "".join(f'<link name="l{i}"/>' for i in range(n + 1))
+    return f'<robot name="c">{links}{"".join(_joint(i, f"l{i}", f"l{i + 1}", extra(i)) for i in range(n))}</robot>'
+
+
+def star(n, extra=lambda i: ""):
+    """n links hanging off one base link (a wide, shallow tree)."""
+    links = '<link name="base"/>' + "".join(f'<link name="l{i}"/>' for i in range(n))
+    return f'<robot name="s">{links}{"".join(_joint(i, "base", f"l{i}", extra(i)) for i in range(n))}</robot>'
+
+
+def one_link(body="", joint_extra="", origin='<origin xyz="0 0 0.1"/>', axis="0 0 1"):
+    return (f'<robot name="r"><link name="a"/><link name="b">{body}</link>'
+            f'<joint name="j" type="revolute"><parent link="a"/><child link="b"/>{origin}'
+            f'<axis xyz="{axis}"/>{joint_extra}</joint></robot>')
+
+
+def billion_laughs():
+    ents = '<!ENTITY lol "lol">' + "".join(
+        f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">' for i in range(1, 10))
+    return f'<?xml version="1.0"?><!DOCTYPE lolz [{ents}]><robot name="r"><link name="&lol9;"/></robot>'
+
+
+def quadratic_blowup():
+    big = "A" * 100_000
+    return (f'<!DOCTYPE r [<!ENTITY a "{big}">]><robot name="r">'
+            + '<link name="x">' + "&a;" * 10_000 + "</link></robot>")
+
+
+def many_joints(n):
+    """n compact fixed joints (about 90 bytes each)."""
+    links = "".join(f'<link name="l{i}"/>' for i in range(n + 1))
+    joints = "".join(f'<joint name="j{i}" type="fixed"><parent link="l0"/><child link="l{i + 1}"/></joint>'
+                     for i in range(n))
+    return f'<robot name="m">{links}{joints}</robot>'
+
+
+def _mesh(scale):
+    return f'<collision><geometry><mesh filename="file://{MESH}" scale="{scale}"/></geometry></collision>'
+
+
+# (id, builder, error regex, refused by the core too?) — the core only parses kinematics;
+# geometry files are read by the node's bounds (so a mesh it cannot read is refused there).
+CASES = [
+    ("xxe_file", lambda: '<?xml version="1.0"?><!DOCTYPE r [<!ENTITY x SYSTEM "file:///etc/passwd">]>'
+                         '<robot name="r"><link name="&x;"/></robot>', "entit", True),
+    ("xxe_parameter_entity", lambda: '<!DOCTYPE r [<!ENTITY % p SYSTEM "http://127.0.0.1:9/x.dtd"> %p;]>'
+                                     '<robot name="r"><link name="a"/></robot>', "DOCTYPE", True),
+    ("xxe_lowercase_doctype", lambda: '<!doctype r [<!entity x system "file:///etc/passwd">]>'
+                                      '<robot name="r"><link name="&x;"/></robot>', "DOCTYPE|XML", True),
+    ("billion_laughs", billion_laughs, "entit", True),
+    ("quadratic_blowup", quadratic_blowup, "entit", True),
+    ("joints_1e6", lambda: many_joints(1_000_000), "bytes", True),
+    ("joints_1e5", lambda: many_joints(100_000), f"at most {MAX_ELEMENTS}", True),
+    ("chain_1e5_links", lambda: chain(100_000), r"bytes|at most", True),
+    ("chain_2e4_links", lambda: chain(20_000), f"at most {MAX_ELEMENTS}", True),
+    ("xml_nesting_1e5", lambda: "<robot name='r'>" + "<a>" * 100_000 + "</a>" * 100_000 + "</robot>",
+     "not well-formed", True),
+    ("oversize_whitespace", lambda: "<robot name='r'><link name='a'/>" + " " * MAX_URDF_BYTES + "</robot>",
+     "bytes", True),
+    ("kinematic_cycle", lambda: chain(3).replace('<child link="l3"/>', '<child link="l0"/>'),
+     "cycle|root", True),
+    ("two_roots", lambda: chain(3).replace('<parent link="l1"/>', '<parent link="l9"/>')
+     .replace("</robot>", '<link name="l9"/></robot>'), "root", True),
+    ("mimic_cycle", lambda: chain(3, lambda i: f'<mimic joint="j{(i + 1) % 3}"/>' if i < 3 else ""),
+     "cycle|mimic", True),
+    ("duplicate_link", lambda: chain(3).replace('<link name="l2"/>', '<link name="l1"/>'), "duplicate link", True),
+    ("duplicate_joint", lambda: chain(3).replace('name="j2"', 'name="j1"'), "duplicate joint", True),
+    ("nan_joint_origin", lambda: one_link(origin='<origin xyz="0 nan 0"/>'), "non-finite", True),
+    ("inf_joint_rpy", lambda: one_link(origin='<origin rpy="0 0 inf"/>'), "non-finite", True),
+    ("huge_exponent_origin", lambda: one_link(origin='<origin xyz="1e999 0 0"/>'), "non-finite", True),
+    ("nan_axis", lambda: one_link(axis="nan 0 1"), "non-finite", True),
+    ("zero_axis", lambda: one_link(axis="0 0 0"), "zero axis", True),
+    ("subnormal_axis", lambda: one_link(axis="1e-320 0 0"), "zero axis", True),
+    ("missing_parent_link", lambda: chain(3).replace('<parent link="l1"/>', '<parent link="ghost"/>'),
+     "missing parent link 'ghost'", True),
+    ("missing_child_link", lambda: chain(3).replace('<child link="l3"/>', '<child link="ghost"/>'),
+     "missing child link 'ghost'", True),
+    ("nan_visual_origin", lambda: one_link('<visual><origin xyz="nan 0 0"/><geometry><box size="1 1 1"/>'
+                                           '</geometry></visual>'), "non-finite", True),
+    ("nan_collision_origin", lambda: one_link('<collision><origin rpy="0 inf 0"/><geometry><box size="1 1 1"/>'
+                                              '</geometry></collision>'), "non-finite", True),
+    ("nan_inertial_origin", lambda: one_link('<inertial><origin xyz="0 0 nan"/><mass value="1"/>'
+                                             '<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>'
+                                             '</inertial>'), "non-finite", True),
+    ("enormous_mesh_scale", lambda: one_link(_mesh("1e300 1e300 1e300")), "scale", True),
+    ("enormous_mesh_scale_one_axis", lambda: one_link(_mesh("1 1e200 1")), "scale", True),
+    ("nan_mesh_scale", lambda: one_link(_mesh("nan 1 1")), "scale|non-finite", True),
+    ("zero_mesh_scale", lambda: one_link(_mesh("0 1 1")), "scale", True),
+    ("enormous_box", lambda: one_link('<collision><geometry><box size="1e308 1e308 1e308"/></geometry>'
+                                      '</collision>'), "size|box", True),
+    ("negative_sphere", lambda: one_link('<collision><geometry><sphere radius="-1"/></geometry></collision>'),
+     "radius|sphere", True),
+    ("mesh_is_etc_passwd", lambda: one_link('<collision><geometry><mesh filename="/etc/passwd"/></geometry>'
+                                            '</collision>'), "mesh|passwd", False),
+    ("not_a_robot", lambda: "<html><body/></html>", "<robot>", True),
+    ("empty_robot", lambda: "<robot name='r'/>", "no <link>", True),
+    ("binary_garbage", lambda: "<" + bytes(range(1, 256)).decode("latin-1") * 100, "XML|well-formed", True),
+    ("unsupported_joint", lambda: chain(2).replace('type="revolute"', 'type="floating"', 1), "floating", True),
+    ("no_movable_joints", lambda: chain(2).replace('type="revolute"', 'type="fixed"'), "movable", False),
+]
+IDS = [c[0] for c in CASES]
+
+
+@pytest.mark.parametrize("name, build, message, core", CASES, ids=IDS)
+def test_core_refuses(name, build, message, core):
+    xml = build()
+    res, dt, extra = measured(f"from_urdf:{name}", lambda: KinematicModel.from_urdf(xml))
+    if not core:
+        return  # accepted by the core; the node refuses it (test_node_refuses)
+    assert isinstance(res, ValueError), f"{name}: expected ValueError, got {res!r}"
+    assert re.search(message, str(res), re.IGNORECASE), f"{name}: {res}"
+    assert "root:x:0:0" not in str(res)  # nothing of /etc/passwd ever leaks into a message
+
+
+def test_deep_mimic_chain_no_recursion_error():
+    """4000 joints each mimicking the previous one (a valid URDF within the caps): no
+    RecursionError, resolved in bounded time, multipliers compose."""
+    xml = star(4000, lambda i: f'<mimic joint="j{i - 1}" multiplier="1" offset="0.001"/>' if i else "")
+    res, dt, _ = measured("from_urdf:mimic_chain_4000", lambda: KinematicModel.from_urdf(xml))
+    assert isinstance(res, KinematicModel), repr(res)
+    assert res.dof == 1
+    q = np.array([0.25])
+    f = res.motion_fields(q, np.ones((1, 1)))
+    assert np.isfinite(f.phi).all()
+
+
+# ============================================================================ through the node
+rclpy = pytest.importorskip("rclpy")
+
+
+@pytest.fixture(scope="module")
+def node():
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    n = HyperkinNode(context=ctx, namespace=f"/hostile{os.getpid()}",
+                     parameter_overrides=[Parameter("joint_jet_topic", value="jet"),
+                                          Parameter("joint_states_topic", value="js")])
+    yield n
+    n.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+class LogRecorder:
+    def __init__(self):
+        self.lines = []
+
+    def __getattr__(self, level):  # error / warn / info / debug
+        return lambda text, *a, **k: self.lines.append((level, str(text)))
+
+
+def _still_works(node, model):
+    from hyperkin_ros.messages import joint_jet
+    from hyperkin_ros.node import Output
+
+    assert node.handler.model is model, "the previous model was not kept"
+    node.handler._last_stamp["joint_jet"] = None
+    out = node.handler.handle_joint_jet(joint_jet(model.joint_names, 1, np.zeros(model.dof),
+                                                  np.ones((3, model.dof)) * 0.1))
+    assert isinstance(out, Output)
+
+
+@pytest.mark.parametrize("name, build, message, core", CASES, ids=IDS)
+def test_node_refuses(node, name, build, message, core):
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    xml = build()
+    model = node.handler.model
+    # 1. run-time robot_description parameter: refused with the reason, previous model kept
+    res, _, _ = measured(f"node.param:{name}",
+                         lambda: node.set_parameters([Parameter("robot_description", value=xml)])[0])
+    if res.successful:  # put the iiwa back so that one failure does not cascade into the next cases
+        from hyperkin_ros.resources import bundled_urdf
+
+        assert node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0].successful
+        node.handler._state.model = model
+    assert not res.successful, f"{name}: a hostile URDF was accepted"
+    assert res.reason and (not core or re.search(message, res.reason, re.IGNORECASE)), res.reason
+    assert node.get_parameter("robot_description").value != xml
+    _still_works(node, model)
+    # 2. robot_description_topic callback: refused, counted, logged, previous model kept
+    log = LogRecorder()
+    node.get_logger = lambda: log  # (instance attribute: this node only)
+    try:
+        refused = node._models_refused
+        measured(f"node.topic:{name}", lambda: node._on_robot_description(String(data=xml)))
+    finally:
+        del node.get_logger
+    assert node._models_refused == refused + 1
+    errors = [t for lvl, t in log.lines if lvl == "error"]
+    assert errors and "refused" in errors[0] and "keeping the previous model" in errors[0], log.lines
+    assert not core or re.search(message, errors[0], re.IGNORECASE), errors[0]
+    _still_works(node, model)
+
+
+@pytest.mark.parametrize("name", ["xxe_file", "billion_laughs", "nan_visual_origin", "enormous_mesh_scale",
+                                  "mesh_is_etc_passwd"])
+def test_node_refuses_to_start_in_process(name):
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode
+
+    xml = dict((c[0], c[1]) for c in CASES)[name]()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        res, _, _ = measured(f"node.start:{name}", lambda: HyperkinNode(
+            context=ctx, namespace=f"/start{os.getpid()}",
+            parameter_overrides=[Parameter("robot_description", value=xml)]))
+        assert isinstance(res, ValueError), repr(res)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_console_script_refuses_to_start(tmp_path):
+    """The real ``hyperkin_node`` with a hostile robot_description in its params file: exit 1,
+    the reason on stderr, no traceback, nothing read from the file the entity names."""
+    import shutil
+
+    import yaml
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("TOPSECRET")
+    xml = (f'<?xml version="1.0"?><!DOCTYPE r [<!ENTITY x SYSTEM "file://{secret}">]>'
+           '<robot name="r"><link name="&x;"/></robot>')
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"hyperkin": {"ros__parameters": {"robot_description": xml}}}))
+    exe = shutil.which("hyperkin_node")
+    cmd = [exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd + ["--ros-args", "--params-file", str(params)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 1, (proc.returncode, proc.stdout, proc.stderr)
+    assert "refusing to start" in proc.stderr and "entit" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and "TOPSECRET" not in proc.stdout + proc.stderr
+    assert time.monotonic() - t0 < 30
+
+
+def test_report_worst_case():
+    print(f"\nhostile URDF worst time {WORST['time'][0]:.3f} s ({WORST['time'][1]}), "
+          f"worst extra RSS {WORST['mem'][0] / 1024:.1f} MB ({WORST['mem'][1]}); "
+          f"bounds {TIME_BOUND} s, {MEM_BOUND / 1024:.0f} MB; {len(CASES)} cases")
