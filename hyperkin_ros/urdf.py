@@ -20,7 +20,7 @@ from lxml import etree
 from yourdfpy import URDF
 from yourdfpy.urdf import Robot
 
-__all__ = ["MAX_URDF_BYTES", "MAX_ELEMENTS", "ParsedURDF", "load_urdf"]
+__all__ = ["MAX_URDF_BYTES", "MAX_ELEMENTS", "MAX_GEOMETRY_SIZE", "ParsedURDF", "load_urdf"]
 
 MAX_URDF_BYTES = 16 * 1024 * 1024
 """Largest URDF accepted (bytes). Real robot descriptions are well below 1 MiB."""
@@ -29,6 +29,9 @@ MAX_ELEMENTS = 4096
 """Most links, and most joints, accepted in one URDF."""
 
 SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
+
+MAX_GEOMETRY_SIZE = 1e6
+"""Largest accepted box size, cylinder/sphere dimension and |mesh scale| (larger ones overflow the bounds)."""
 
 _DOCTYPE = re.compile(rb"<!DOCTYPE|<!ENTITY", re.IGNORECASE)
 
@@ -100,6 +103,30 @@ def _floats(text: str | None, count: int, what: str) -> None:
         raise ValueError(f"URDF {what}: non-finite value in {text!r}")
 
 
+def _check_link_numbers(link, name: str) -> None:
+    """Origins of <visual>/<collision>/<inertial> finite; geometry sizes and mesh scales not enormous."""
+    for tag in ("visual", "collision", "inertial"):
+        for k, elem in enumerate(link.findall(tag)):
+            what = f"link {name!r} <{tag}>[{k}]"
+            origin = elem.find("origin")
+            if origin is not None:
+                _floats(origin.get("xyz"), 3, f"{what} origin xyz")
+                _floats(origin.get("rpy"), 3, f"{what} origin rpy")
+            geom = elem.find("geometry")
+            for shape, attr in (("box", "size"), ("cylinder", "radius"), ("cylinder", "length"),
+                                ("sphere", "radius"), ("mesh", "scale")):
+                for g in () if geom is None else geom.findall(shape):
+                    # signs, zeros and counts are checked with the geometry (bounds); here only
+                    # magnitudes that would overflow every bound
+                    try:
+                        v = np.abs(np.array([float(x) for x in (g.get(attr) or "").split()]))
+                    except ValueError:
+                        continue
+                    if np.any(v > MAX_GEOMETRY_SIZE):
+                        raise ValueError(f"URDF {what}: {shape} {attr} {g.get(attr)!r} is larger than "
+                                         f"{MAX_GEOMETRY_SIZE:g} in magnitude")
+
+
 def _check_structure(root: etree._Element, where: str) -> None:
     links = root.findall("link")
     joints = root.findall("joint")
@@ -114,6 +141,7 @@ def _check_structure(root: etree._Element, where: str) -> None:
         if name in seen:
             raise ValueError(f"URDF {where}: duplicate link name {name!r}")
         seen.add(name)
+        _check_link_numbers(link, name)
     jseen: set[str] = set()
     for joint in joints:
         name = _require(joint, "name", "<joint>")

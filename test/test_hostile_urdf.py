@@ -124,8 +124,10 @@ def _mesh(scale):
     return f'<collision><geometry><mesh filename="file://{MESH}" scale="{scale}"/></geometry></collision>'
 
 
-# (id, builder, error regex, refused by the core too?) — the core only parses kinematics;
-# geometry files are read by the node's bounds (so a mesh it cannot read is refused there).
+# (id, builder, error regex, refused by the core too?) — the core checks kinematics, all
+# origins, and geometry magnitudes; the signs/zeros of geometry and the mesh files are checked
+# by the bounds' geometry (so those are refused by the node; the regex is checked where the
+# core refuses).
 CASES = [
     ("xxe_file", lambda: '<?xml version="1.0"?><!DOCTYPE r [<!ENTITY x SYSTEM "file:///etc/passwd">]>'
                          '<robot name="r"><link name="&x;"/></robot>', "entit", True),
@@ -170,12 +172,12 @@ CASES = [
                                              '</inertial>'), "non-finite", True),
     ("enormous_mesh_scale", lambda: one_link(_mesh("1e300 1e300 1e300")), "scale", True),
     ("enormous_mesh_scale_one_axis", lambda: one_link(_mesh("1 1e200 1")), "scale", True),
-    ("nan_mesh_scale", lambda: one_link(_mesh("nan 1 1")), "scale|non-finite", True),
-    ("zero_mesh_scale", lambda: one_link(_mesh("0 1 1")), "scale", True),
+    ("nan_mesh_scale", lambda: one_link(_mesh("nan 1 1")), "scale|non-finite", False),
+    ("zero_mesh_scale", lambda: one_link(_mesh("0 1 1")), "scale", False),
     ("enormous_box", lambda: one_link('<collision><geometry><box size="1e308 1e308 1e308"/></geometry>'
                                       '</collision>'), "size|box", True),
     ("negative_sphere", lambda: one_link('<collision><geometry><sphere radius="-1"/></geometry></collision>'),
-     "radius|sphere", True),
+     "radius|sphere", False),
     ("mesh_is_etc_passwd", lambda: one_link('<collision><geometry><mesh filename="/etc/passwd"/></geometry>'
                                             '</collision>'), "mesh|passwd", False),
     ("not_a_robot", lambda: "<html><body/></html>", "<robot>", True),
