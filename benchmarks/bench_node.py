@@ -168,6 +168,7 @@ def measure(driver, name, cmd, topic, rate, duration):
         if not driver.wait_matched(topic):
             print(f"{name}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}")
             return None
+        driver.run(rate, 1.0)  # 1 s warm-up, not counted (first DDS/Python-path calls)
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
         sent, got, lat = driver.run(rate, duration)
         cpu = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
@@ -187,6 +188,7 @@ def max_rate(driver, cmd, topic, rates, step):
         driver.listen(topic, "JerkBoundArray")
         if not driver.wait_matched(topic):
             return 0
+        driver.run(1000, 1.0)  # warm-up, not counted
         for rate in rates:
             sent, got, lat = driver.run(rate, step)
             ok = got == sent

@@ -778,8 +778,33 @@ class HyperkinNode(Node):
         cfg = replace(self.handler.config, jerk_limits=self._link_limits(model))
         self.handler.set_model(model, label, cfg)
         self._builder = None
+        self._warm_up()
         self.get_logger().info(f"robot model from {label}: {len(model.link_names)} links, "
                                f"{model.dof} joints, root {model.root!r}")
+
+    def _warm_up(self):
+        """Run the whole pipeline once on a zero sample (not published, not counted), so the
+        first real samples do not pay for first-call set-up (output templates, caches): at
+        1 kHz a 100 ms hiccup would otherwise overflow the input queue."""
+        h = self.handler
+        if h.model is None:
+            return
+        try:
+            accepted = h.accepted
+            n, dof = h.config.order, h.model.dof
+            out = h._compute(np.zeros(dof), np.zeros((n, dof)), (0, 0), False)
+            h._compute_batch(np.zeros((2, dof)), np.zeros((2, n, dof)), [(0, 0), (0, 1)], False)
+            h.accepted = accepted
+            if isinstance(out, Output):
+                from .messages import OutputBuilder, RawOutputBuilder
+
+                self._builder = OutputBuilder(out.link_names, out.frame_id)
+                self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
+                if self._raw.ok:
+                    self._raw.fields(out), self._raw.bounds(out)
+                self._builder.markers(out)
+        except Exception as exc:  # only an optimisation
+            self.get_logger().warn(f"warm-up failed (harmless): {exc!r}")
 
     def _on_robot_description(self, msg):
         try:
@@ -825,6 +850,7 @@ class HyperkinNode(Node):
                     self._declare_link_limits(model)
                     self.handler.set_model(model, label, replace(cfg, jerk_limits=self._link_limits(model)))
                     self._builder = None
+                    self._warm_up()
                     return SetParametersResult(successful=True)
             if cfg is not self.handler.config:
                 self.handler.set_config(cfg)
