@@ -86,7 +86,8 @@ def _cmd_fields(args) -> int:
         print(f"\n== {name}  origin at {fields.pose[i, :3, 3]} m")
         for j in range(fields.order):
             label = labels[j] if j < len(labels) else f"order {j + 1}"
-            print(f"  Phi_{j + 1} [1/s^{j + 1}] = {fields.phi[i, j].tolist()}")
+            rows = np.array2string(fields.phi[i, j], separator=", ").replace("\n", "")
+            print(f"  Phi_{j + 1} [1/s^{j + 1}] = {rows}")
             print(f"  a_{j + 1}   [m/s^{j + 1}] = {fields.a[i, j]}   origin {label}: {origin[i, j]}")
     return 0
 
