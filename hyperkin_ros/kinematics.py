@@ -359,16 +359,26 @@ class KinematicModel:
         active = [j.name for j in robot.joints if j.type != "fixed" and j.mimic is None]
         column = {name: i for i, name in enumerate(active)}
 
-        def resolve(name: str, seen=()):  # mimic chains → (active column, multiplier, offset)
-            joint = joints[name]
-            if joint.mimic is None:
-                return column[name], 1.0, 0.0
-            if name in seen:
-                raise ValueError(f"URDF mimic joints form a cycle through {name!r}")
-            idx, mult, off = resolve(joint.mimic.joint, seen + (name,))
-            m = 1.0 if joint.mimic.multiplier is None else float(joint.mimic.multiplier)
-            o = 0.0 if joint.mimic.offset is None else float(joint.mimic.offset)
-            return idx, m * mult, m * off + o
+        resolved: dict[str, tuple] = {}
+
+        def resolve(name: str):  # mimic chains → (active column, multiplier, offset)
+            # iterative and memoised: a URDF may chain thousands of mimics (no RecursionError,
+            # linear time)
+            chain, seen = [], set()
+            while name not in resolved and joints[name].mimic is not None:
+                if name in seen:
+                    raise ValueError(f"URDF mimic joints form a cycle through {name!r}")
+                seen.add(name)
+                chain.append(name)
+                name = joints[name].mimic.joint
+            idx, mult, off = resolved[name] if name in resolved else (column[name], 1.0, 0.0)
+            for n in reversed(chain):
+                mimic = joints[n].mimic
+                m = 1.0 if mimic.multiplier is None else float(mimic.multiplier)
+                o = 0.0 if mimic.offset is None else float(mimic.offset)
+                mult, off = m * mult, m * off + o
+                resolved[n] = (idx, mult, off)
+            return idx, mult, off
 
         order = parsed.link_order
         index = {name: i for i, name in enumerate(order)}

@@ -207,6 +207,7 @@ def test_deep_mimic_chain_no_recursion_error():
     res, dt, _ = measured("from_urdf:mimic_chain_4000", lambda: KinematicModel.from_urdf(xml))
     assert isinstance(res, KinematicModel), repr(res)
     assert res.dof == 1
+    assert np.isclose(np.max(res.offset), 3.999) and np.allclose(res.multiplier[1:], 1.0)  # q_i = q_0 + i·0.001
     q = np.array([0.25])
     f = res.motion_fields(q, np.ones((1, 1)))
     assert np.isfinite(f.phi).all()
