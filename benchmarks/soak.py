@@ -1,0 +1,197 @@
+"""Soak: the real ``hyperkin_node`` (a subprocess) fed JointJet at a fixed rate for minutes.
+
+    scripts/env.sh python benchmarks/soak.py --minutes 10          # the full soak (1 kHz)
+    scripts/env.sh python benchmarks/soak.py --seconds 20 --rate 1000
+
+Reports, from one window per ``--window`` seconds:
+
+* node RSS (``/proc/<pid>/status`` VmRSS) at start and end, and its slope (least squares
+  over the windows after the first, kB/min);
+* in-flight backlog (sent − received outputs) per window: must not grow (queue sizes);
+* input→output latency p50/p99 per window (send time → ``~/jerk_bounds`` received, matched by
+  the header stamp); drift = p99 of the last window − p99 of the first;
+* loss: samples sent without an output on ``~/motion_fields`` and ``~/jerk_bounds``.
+
+Exit code 0 when there is zero loss, the RSS slope is below ``--max-slope`` kB/min and the
+backlog does not grow; 1 otherwise.  ``run_soak()`` is used by ``test/test_faults.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+PARAMS = """\
+hyperkin:
+  ros__parameters:
+    order: 3
+    joint_jet_topic: /{ns}/jet
+    joint_states_topic: ""
+    publish_markers: false
+    executor: events
+"""
+
+
+def _rss_kb(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, warmup: float = 2.0,
+             verbose: bool = True) -> dict:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
+
+    from hyperkin_ros.kinematics import KinematicModel
+    from hyperkin_ros.messages import joint_jet
+    from hyperkin_ros.node import make_executor
+    from hyperkin_ros.resources import bundled_urdf
+
+    ns = f"soak{os.getpid()}_{int(time.time() * 1000) % 100000}"
+    tmp = tempfile.mkdtemp(prefix="hyperkin_soak_")
+    params = os.path.join(tmp, "params.yaml")
+    with open(params, "w") as fh:
+        fh.write(PARAMS.format(ns=ns))
+    exe = shutil.which("hyperkin_node")
+    cmd = ([exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"])
+    # (outputs on /hyperkin/...: run it in its own ROS_DOMAIN_ID, as `make` and the tests do)
+    proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("soak_peer", namespace=f"/{ns}", context=ctx)
+    sent_at: dict[int, float] = {}
+    lat: list[tuple[float, float]] = []  # (send time, latency s)
+    got = {"f": 0, "b": 0}
+
+    def on_bounds(msg):
+        k = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        t = sent_at.pop(k, None)
+        if t is not None:
+            lat.append((t, time.perf_counter() - t))
+        got["b"] += 1
+
+    def on_fields(msg):
+        got["f"] += 1
+
+    node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000)
+    node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000)
+    pub = node.create_publisher(JointJet, "jet", 1000)
+    ex = make_executor("events", context=ctx)
+    ex.add_node(node)
+    model = KinematicModel.from_urdf(str(bundled_urdf()))
+    rng = np.random.default_rng(0)
+    msgs = [joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))) for _ in range(64)]
+    result: dict = {}
+    try:
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not (pub.get_subscription_count()
+                                              and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))):
+            ex.spin_once(timeout_sec=0.05)
+            if proc.poll() is not None:
+                raise RuntimeError(f"node exited: {proc.stderr.read()}")
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.01)
+        period = 1.0 / rate
+        windows = []
+        t0 = time.perf_counter()
+        next_t = t0
+        i = 0
+        win_start, win_lat_from = t0, 0
+        total = warmup + seconds
+        while True:
+            now = time.perf_counter()
+            if now - t0 >= total:
+                break
+            while now >= next_t:  # catch up if the loop was late (keeps the average rate)
+                m = msgs[i % len(msgs)]
+                stamp = 10**9 + i * 1000
+                m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10**9)
+                sent_at[stamp] = time.perf_counter()
+                pub.publish(m)
+                i += 1
+                next_t += period
+            ex.spin_once(timeout_sec=max(0.0, min(period, next_t - time.perf_counter())))
+            if now - win_start >= window:
+                in_window = [x[1] for x in lat[win_lat_from:]]
+                win_lat_from = len(lat)
+                windows.append({"t": round(now - t0, 2), "rss_kb": _rss_kb(proc.pid), "sent": i,
+                                "received": got["b"], "backlog": i - got["b"],
+                                "p50_ms": float(np.percentile(in_window, 50) * 1e3) if in_window else None,
+                                "p99_ms": float(np.percentile(in_window, 99) * 1e3) if in_window else None,
+                                "warmup": now - t0 < warmup + 1e-9})
+                win_start = now
+                if verbose:
+                    w = windows[-1]
+                    print(f"t={w['t']:7.1f}s rss={w['rss_kb'] / 1024:7.1f} MB sent={w['sent']} "
+                          f"backlog={w['backlog']} p50={w['p50_ms'] or 0:.3f} ms p99={w['p99_ms'] or 0:.3f} ms",
+                          flush=True)
+        end = time.monotonic() + 5
+        while time.monotonic() < end and (got["b"] < i or got["f"] < i):
+            ex.spin_once(timeout_sec=0.01)
+        steady = [w for w in windows if not w["warmup"]] or windows
+        ts = np.array([w["t"] for w in steady]) / 60.0
+        rss = np.array([w["rss_kb"] for w in steady], float)
+        slope = float(np.polyfit(ts, rss, 1)[0]) if len(steady) >= 2 else 0.0
+        backlog = [w["backlog"] for w in steady]
+        p99 = [w["p99_ms"] for w in steady if w["p99_ms"] is not None]
+        result = {"seconds": seconds, "rate_hz": rate, "sent": i, "received_fields": got["f"],
+                  "received_bounds": got["b"], "lost": i - min(got["f"], got["b"]),
+                  "rss_start_kb": int(rss[0]), "rss_end_kb": int(rss[-1]), "rss_slope_kb_per_min": slope,
+                  "backlog_first": backlog[0], "backlog_max": max(backlog), "backlog_last": backlog[-1],
+                  "p99_first_ms": p99[0] if p99 else None, "p99_last_ms": p99[-1] if p99 else None,
+                  "p99_drift_ms": (p99[-1] - p99[0]) if p99 else None,
+                  "p50_ms": float(np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])),
+                  "windows": windows, "node_alive": proc.poll() is None}
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=None, help="soak length in minutes (default: --seconds)")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rate", type=float, default=1000.0, help="JointJet rate in Hz")
+    ap.add_argument("--window", type=float, default=None, help="report window in s (default 5 s, 60 s for --minutes)")
+    ap.add_argument("--max-slope", type=float, default=1024.0, help="allowed RSS slope in kB/min")
+    ap.add_argument("--json", default=None, help="write the result as JSON here")
+    args = ap.parse_args(argv)
+    seconds = args.minutes * 60 if args.minutes else args.seconds
+    window = args.window or (60.0 if args.minutes and args.minutes >= 2 else 5.0)
+    r = run_soak(seconds, args.rate, window)
+    summary = {k: v for k, v in r.items() if k != "windows"}
+    print(json.dumps(summary, indent=1))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(r, fh, indent=1)
+    ok = (r["lost"] == 0 and r["rss_slope_kb_per_min"] < args.max_slope and r["node_alive"]
+          and r["backlog_last"] <= max(r["backlog_first"], 0) + 200)
+    print("soak: " + ("OK" if ok else "FAILED"))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
