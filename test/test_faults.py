@@ -1,0 +1,301 @@
+"""Faults: publisher restart, estimator gap reset, 10x bursts, invalid parameters mid-stream,
+kill -9 and restart from the params file, and a short soak (benchmarks/soak.py)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from hyperkin_ros.estimator import CausalPolyEstimator, min_samples  # noqa: E402
+from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
+from hyperkin_ros.messages import joint_jet, ns_to_stamp  # noqa: E402
+from hyperkin_ros.node import HyperkinNode, make_executor  # noqa: E402
+from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+
+IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
+ROOT = Path(__file__).resolve().parent.parent
+N = [0]
+
+
+@pytest.fixture(scope="module")
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Rig:
+    """A hyperkin node and a (replaceable) publisher peer in this process, one executor."""
+
+    def __init__(self, context, **params):
+        N[0] += 1
+        self.ctx, self.ns = context, f"/faults{os.getpid()}_{N[0]}"
+        over = {"joint_jet_topic": "jet", "joint_states_topic": "js", "publish_markers": False,
+                "warn_throttle": 3600.0, **params}
+        self.node = HyperkinNode(context=context, namespace=self.ns,
+                                 parameter_overrides=[Parameter(k, value=v) for k, v in over.items()])
+        self.sink = rclpy.create_node(f"sink{N[0]}", namespace=self.ns, context=context)
+        self.got = {"f": [], "b": [], "d": []}
+        self.sink.create_subscription(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append, 1000)
+        self.sink.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, 1000)
+        self.sink.create_subscription(DiagnosticArray, "/diagnostics", self.got["d"].append, 50)
+        self.ex = make_executor("events", context=context)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.sink)
+        self.peer = None
+        self.start_publisher()
+
+    def start_publisher(self):
+        N[0] += 1
+        self.peer = rclpy.create_node(f"pub{N[0]}", namespace=self.ns, context=self.ctx)
+        self.jet = self.peer.create_publisher(JointJet, "jet", 100)
+        self.js = self.peer.create_publisher(JointState, "js", 100)
+        self.ex.add_node(self.peer)
+        assert self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
+                               and self.node.pub_bounds.get_subscription_count())
+
+    def kill_publisher(self):
+        self.ex.remove_node(self.peer)
+        self.peer.destroy_node()
+        self.peer = None
+
+    def spin_until(self, pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            self.ex.spin_once(timeout_sec=0.005)
+        return bool(pred())
+
+    def handled(self):
+        h = self.node.handler
+        return h.accepted + sum(h.rejected.values())
+
+    def close(self):
+        for n in (self.node, self.sink, self.peer):
+            if n is not None:
+                n.destroy_node()
+
+
+@pytest.fixture
+def rig(context):
+    made = []
+
+    def make(**params):
+        r = Rig(context, **params)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+def _js(stamp_ns, q, dq=None):
+    m = JointState()
+    m.header.stamp = ns_to_stamp(stamp_ns)
+    m.name = list(IIWA.joint_names)
+    m.position = [float(x) for x in q]
+    if dq is not None:
+        m.velocity = [float(x) for x in dq]
+    return m
+
+
+def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
+    """JointState at 1 kHz; the publisher process dies; a new one starts 0.5 s of stamps later
+    (> estimator.timeout = 0.1 s).  The window restarts: the first new samples are warm-up, and
+    the first new output equals a fresh estimator fed only post-gap samples (no differentiation
+    across the gap); the JointJet path resumes with the very first new sample."""
+    r = rig(**{"estimator.window": 8, "estimator.timeout": 0.1, "estimator.use_velocity": False})
+    t0 = 1_700_000_000 * 10**9
+    rng = np.random.default_rng(3)
+    q_of = lambda t: 0.3 * np.sin(np.arange(1, 8) * t) + 0.1 * t  # noqa: E731
+    sent = 0
+    for i in range(30):
+        r.js.publish(_js(t0 + i * 10**6, q_of(i * 1e-3)))
+        sent += 1
+    need = min_samples(3, False)
+    assert r.spin_until(lambda: r.handled() == sent and len(r.got["f"]) == sent - (need - 1))
+    before = len(r.got["f"])
+    assert before >= 1 and r.node.handler.rejected["estimator_warmup"] == need - 1
+    r.kill_publisher()
+    for _ in range(20):
+        r.ex.spin_once(timeout_sec=0.005)
+    r.start_publisher()
+    t1 = t0 + 29 * 10**6 + 500 * 10**6  # 0.5 s gap; the position jumps too (a different trajectory)
+    fresh = CausalPolyEstimator(7, 3, window=8, timeout=0.1, use_velocity=False)
+    expect = None
+    post = []
+    for i in range(10):
+        q = q_of(2.0 + i * 1e-3) + rng.normal(scale=1e-3, size=7)
+        post.append(q)
+        d = fresh.update(t1 + i * 10**6, q)
+        expect = d if expect is None and d is not None else expect
+        r.js.publish(_js(t1 + i * 10**6, q))
+        sent += 1
+    assert r.spin_until(lambda: r.handled() == sent and len(r.got["f"]) == before + 10 - (need - 1))
+    h = r.node.handler
+    assert h.estimator_resets == 1
+    assert h.rejected["estimator_warmup"] == 2 * (need - 1)
+    first_new = r.got["f"][before]
+    assert (first_new.header.stamp.sec, first_new.header.stamp.nanosec) == divmod(t1 + (need - 1) * 10**6, 10**9)
+    f = IIWA.motion_fields(post[need - 1], expect)
+    i7 = IIWA.link_names.index("iiwa_link_7")
+    np.testing.assert_allclose(np.asarray(first_new.links[i7 - 1].phi), f.phi[i7].reshape(-1), rtol=1e-9, atol=1e-9)
+    # JointJet resumes with the first new sample
+    n0 = len(r.got["b"])
+    r.jet.publish(joint_jet(IIWA.joint_names, t1 + 10**9, np.zeros(7), np.ones((3, 7))))
+    assert r.spin_until(lambda: len(r.got["b"]) == n0 + 1)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG (open): samples dropped by the node's keep-last input queue "
+                   "in a burst are not counted anywhere (measured: 9985 sent, 6009 handled, 0 rejected, "
+                   "0 reported lost) — message_lost events do not cover keep-last overwrites")
+def test_burst_10x_rate_losses_counted_never_silent(rig):
+    """1 s at 10 kHz (10x the nominal 1 kHz) into the node: no crash; every sample is accounted
+    for — accepted, rejected, or counted as lost in /diagnostics; the node then processes the
+    next sample normally."""
+    r = rig(diagnostics_period=0.5)
+    rng = np.random.default_rng(0)
+    msgs = [joint_jet(IIWA.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))) for _ in range(32)]
+    t0 = time.perf_counter()
+    sent = 0
+    while time.perf_counter() - t0 < 1.0:
+        due = int((time.perf_counter() - t0) * 10_000)
+        while sent < due:
+            m = msgs[sent % 32]
+            m.header.stamp = ns_to_stamp(10**9 + sent * 100_000)
+            r.jet.publish(m)
+            sent += 1
+        r.ex.spin_once(timeout_sec=0.0001)
+    r.spin_until(lambda: r.handled() >= sent, timeout=10)
+    for _ in range(50):
+        r.ex.spin_once(timeout_sec=0.005)
+    lost = sum(getattr(r.node, "lost", {}).values()) if hasattr(r.node, "lost") else 0
+    h = r.node.handler
+    assert h.rejected["compute_error"] == 0
+    assert r.node._published == h.accepted  # every accepted sample published (each topic, once)
+    # (the in-process sink itself cannot keep up with a 10 kHz burst of outputs: not counted here)
+    # every sent sample is accounted for (loss is reported, not silent)
+    assert h.accepted + sum(h.rejected.values()) + lost == sent, (sent, h.accepted, dict(h.rejected), lost)
+    r.node._publish_diagnostics()
+    assert r.spin_until(lambda: any(s.name.startswith("hyperkin") for a in r.got["d"] for s in a.status))
+    status = [s for a in r.got["d"] for s in a.status if s.name.startswith("hyperkin")][-1]
+    values = {kv.key: kv.value for kv in status.values}
+    assert int(values["accepted"]) == h.accepted
+    if lost:
+        assert int(values.get("inputs_lost_by_middleware", -1)) == lost
+    n0 = len(r.got["b"])
+    r.jet.publish(joint_jet(IIWA.joint_names, 10**10, np.zeros(7), np.ones((3, 7))))
+    assert r.spin_until(lambda: len(r.got["b"]) == n0 + 1)
+    print(f"\nburst: sent {sent} in 1 s, accepted {h.accepted}, lost (reported) {lost}")
+
+
+def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
+    r = rig(jerk_limit=5.0)
+    rng = np.random.default_rng(1)
+    sent = 0
+    for i in range(200):
+        q, d = rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))
+        r.jet.publish(joint_jet(IIWA.joint_names, 10**9 + i * 10**6, q, d))
+        sent += 1
+        if i == 100:
+            for name, value in (("jerk_limit", -1.0), ("jerk_limit", float("nan")), ("links", ["nope"]),
+                                ("marker_time_scale", -1.0), ("order", 5), ("robot_description", "<robot")):
+                res = r.node.set_parameters([Parameter(name, value=value)])[0]
+                assert not res.successful and res.reason, name
+        r.ex.spin_once(timeout_sec=0.0005)
+    assert r.spin_until(lambda: len(r.got["b"]) == sent and len(r.got["f"]) == sent)
+    assert sum(r.node.handler.rejected.values()) == 0
+    assert all(jb.limit == 5.0 for bm in r.got["b"] for jb in bm.links)
+    assert r.node.get_parameter("jerk_limit").value == 5.0 and r.node.handler.config.order == 3
+
+
+PARAMS = """\
+hyperkin:
+  ros__parameters:
+    order: 2
+    links: [iiwa_link_3, iiwa_link_7]
+    jerk_limit: 7.5
+    joint_jet_topic: /{ns}/jet
+    publish_markers: false
+"""
+
+
+def test_node_killed_and_restarted_comes_back_with_its_params(tmp_path):
+    ns = f"kill{os.getpid()}"
+    params = tmp_path / "params.yaml"
+    params.write_text(PARAMS.format(ns=ns))
+    exe = shutil.which("hyperkin_node")
+    cmd = ([exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]) + ["--ros-args", "--params-file",
+                                                                            str(params)]
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    peer = rclpy.create_node("kill_peer", context=ctx)
+    got = []
+    peer.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", got.append, 10)
+    pub = peer.create_publisher(JointJet, f"/{ns}/jet", 10)
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(peer)
+    results = []
+    try:
+        for run in range(2):
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                got.clear()
+                end = time.monotonic() + 20
+                k = 0
+                while time.monotonic() < end and not got:  # publish until the restarted node answers
+                    pub.publish(joint_jet(IIWA.joint_names, 10**9 + k, np.zeros(7), np.ones((2, 7))))
+                    k += 1
+                    ex.spin_once(timeout_sec=0.1)
+                    assert proc.poll() is None
+                assert got, f"run {run}: no output"
+                results.append((got[-1].order, [lm.link for lm in got[-1].links]))
+            finally:
+                proc.send_signal(signal.SIGKILL)  # killed, not shut down
+                proc.wait(timeout=10)
+        # wait for the dead node's endpoints to be irrelevant: the second run answered by itself
+    finally:
+        peer.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert results == [(2, ["iiwa_link_3", "iiwa_link_7"])] * 2
+
+
+def test_soak_short():
+    """benchmarks/soak.py for 20 s at 1 kHz against the real node process (the 10-minute soak:
+    ``scripts/env.sh python benchmarks/soak.py --minutes 10``).  Bounds for this short run on a
+    shared 2-core CI machine: zero loss, backlog never above the input queue depth (100),
+    RSS growth over the steady windows < 16 MB, p99 of the last window < p99 of the first + 10 ms."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from soak import run_soak
+    finally:
+        sys.path.pop(0)
+    r = run_soak(seconds=20.0, rate=1000.0, window=2.0, warmup=2.0, verbose=False)
+    print(f"\nsoak: { {k: v for k, v in r.items() if k != 'windows'} }")
+    assert r["node_alive"]
+    assert r["lost"] == 0, r
+    assert r["backlog_max"] <= 100, r
+    assert r["rss_end_kb"] - r["rss_start_kb"] < 16 * 1024, r
+    assert r["p99_last_ms"] is not None and r["p99_last_ms"] < r["p99_first_ms"] + 10.0, r
