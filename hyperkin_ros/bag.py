@@ -28,11 +28,13 @@ per-message path.  Nothing here imports rclpy.
 from __future__ import annotations
 
 import math
+import os
 import struct
 import sys
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
+from io import BytesIO
 from pathlib import Path
 from typing import Iterator
 
@@ -484,12 +486,227 @@ class _Template:
         views = [flat[start + i * self.row: start + i * self.row + self.size] for i in range(m)]
         return buf, views
 
+    def runs(self):
+        """Contiguous runs (message double index, value column, length) of the doubles (cached)."""
+        r = getattr(self, "_runs", None)
+        if r is None:
+            d = (self.f64_cols * 8 - 8) // 8  # double index j <-> raw message byte 4 + 8 j
+            r = []
+            s = 0
+            for k in range(1, len(d) + 1):
+                if k == len(d) or d[k] != d[k - 1] + 1:
+                    r.append((int(d[s]), s, k - s))
+                    s = k
+            self._runs = r = tuple(r)
+            self._raw = self.template[4:4 + self.size].copy()
+            self._boffs = self.bool_cols - 4
+        return r
+
+    def fill(self, buf: np.ndarray, start: int, row: int, stamps_ns, values, flags) -> None:
+        """Write k messages into the flat uint8 ``buf``: message i at byte ``start + i * row`` (any alignment)."""
+        runs = self.runs()
+        k = len(stamps_ns)
+        rows = np.ndarray((k, self.size), np.uint8, buffer=buf, offset=start, strides=(row, 1))
+        rows[:] = self._raw
+        rows[:, 4:8] = (stamps_ns // 1_000_000_000).astype("<i4").view(np.uint8).reshape(k, 4)
+        rows[:, 8:12] = (stamps_ns % 1_000_000_000).astype("<u4").view(np.uint8).reshape(k, 4)
+        nd = (self.size - 4) // 8
+        dv = np.ndarray((k, nd), "<f8", buffer=buf, offset=start + 4, strides=(row, 8))
+        for j, c, n in runs:
+            dv[:, j:j + n] = values[:, c:c + n]
+        if len(self._boffs):
+            rows[:, self._boffs] = flags.astype(np.uint8)
+
     def check(self, stamp_ns, values, flags, encoded) -> None:
         """Compare one encoded message with a full rosbags serialisation (guards the template)."""
         ref = typestore().serialize_cdr(self.build(int(stamp_ns) // 1_000_000_000, int(stamp_ns) % 1_000_000_000,
                                                    values, flags), self.msgtype)
         if bytes(ref) != bytes(encoded):
             raise RuntimeError(f"batch encoder of {self.msgtype} disagrees with rosbags")
+
+
+_MSG_HDR = 31  # MCAP Message record: opcode, length, channel id, sequence, log time, publish time
+_CHUNK_HDR = 49  # MCAP Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
+_BLOCK = 4096  # O_DIRECT alignment (file offset, length, memory)
+
+
+class _BulkUnsupported(Exception):
+    pass
+
+
+def _aligned_empty(n: int) -> np.ndarray:
+    a = np.empty(n + _BLOCK, np.uint8)
+    o = (-a.ctypes.data) % _BLOCK
+    return a[o:o + n]
+
+
+class _McapBulk:
+    """Whole MCAP chunks of fixed-size, pre-serialised messages, written into a ``rosbags`` MCAP writer.
+
+    ``rosbags`` writes the header, schemas, channels, summary, footer and
+    metadata.yaml as usual (so ``ros2 bag info`` / the rosbags Reader read the
+    bag); the message data is laid out here with numpy — one row per sample
+    holding one Message record per part (fields, bounds), message indexes and
+    chunk indexes as rosbags writes them, no chunk compression — instead of
+    ~10 µs of Python per message.  The file is appended with ``O_DIRECT``
+    (page-aligned blocks, on a writer thread) where the file system allows it:
+    on this class of VM buffered writes cost ~2.7 s of kernel CPU per GB,
+    direct ones ~0.1 s.  Anything unexpected in the rosbags internals raises
+    :class:`_BulkUnsupported` at set-up (the caller then writes per message).
+    """
+
+    CHUNK_BYTES = 4 << 20
+
+    def __init__(self, writer, parts):
+        st = getattr(writer, "storage", None)
+        need_st = ("bio", "chunks", "chunk", "channel_stats", "message_start_time", "message_end_time",
+                   "compression", "path")
+        if st is None or not all(hasattr(st, a) for a in need_st) or st.compression != "" \
+                or not all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp")) \
+                or not hasattr(st.chunk, "bio") or getattr(st.chunk, "msgs", None):
+            raise _BulkUnsupported("rosbags MCAP writer internals differ")
+        self.w, self.st = writer, st
+        self.parts = list(parts)  # [(connection, _Template)]
+        self.cols, col = [], 0
+        self.static = []
+        for conn, tmpl in self.parts:
+            self.cols.append(col)
+            self.static.append(np.frombuffer(struct.pack("<BQHI", 0x05, 22 + tmpl.size, conn.id, 0), np.uint8))
+            col += _MSG_HDR + tmpl.size
+        self.row = col
+        self.rows_per_chunk = max(1, self.CHUNK_BYTES // self.row)
+        self.prefix = np.frombuffer(st.chunk.bio.getvalue(), np.uint8)  # schema + channel records
+        st.chunk.bio = BytesIO()
+        st.bio.flush()
+        end = st.bio.tell()
+        path = str(st.path)
+        self.fd_plain = os.open(path, os.O_WRONLY)
+        self.fd_direct = None
+        if hasattr(os, "O_DIRECT") and os.environ.get("HYPERKIN_BAG_DIRECT", "1") != "0":
+            try:
+                self.fd_direct = os.open(path, os.O_WRONLY | os.O_DIRECT)
+            except OSError:
+                self.fd_direct = None
+        self.tail_off = end - end % _BLOCK
+        with open(path, "rb") as f:
+            f.seek(self.tail_off)
+            self.tail = np.frombuffer(f.read(end - self.tail_off), np.uint8)
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-write")
+        self.pending = []
+        self.error = None
+
+    def _pwrite(self, buf, n, off):
+        mv = memoryview(buf)[:n]
+        done = 0
+        if self.fd_direct is not None:
+            try:
+                while done < n:
+                    k = os.pwrite(self.fd_direct, mv[done:], off + done)
+                    if k <= 0 or k % _BLOCK:
+                        done += max(k, 0)
+                        break
+                    done += k
+            except OSError:  # e.g. EINVAL: the file system refuses direct I/O; buffered from now on
+                self.fd_direct = None
+        while done < n:
+            done += os.pwrite(self.fd_plain, mv[done:], off + done)
+
+    def _submit(self, buf, n, off):
+        if self.pending and len(self.pending) >= 4:
+            self.pending.pop(0).result()
+        self.pending.append(self.pool.submit(self._pwrite, buf, n, off))
+
+    def write(self, log_times, stamps, payloads) -> None:
+        """m samples: log times (m,), header stamps (m,), per part (values (m, n_f64), flags (m, n_bool))."""
+        m = len(log_times)
+        if not m:
+            return
+        logt = np.asarray(log_times, dtype=np.int64)
+        nparts = len(self.parts)
+        for s in range(0, m, self.rows_per_chunk):
+            e = min(m, s + self.rows_per_chunk)
+            k = e - s
+            pre = self.prefix
+            self.prefix = self.prefix[:0]
+            rec_len = len(pre) + k * self.row
+            idx_len = nparts * (15 + 16 * k)
+            total = _CHUNK_HDR + rec_len + idx_len
+            r = len(self.tail)
+            buf = _aligned_empty(r + total)
+            buf[:r] = self.tail
+            lt = logt[s:e]
+            t0, t1 = int(lt.min()), int(lt.max())
+            buf[r:r + _CHUNK_HDR] = np.frombuffer(struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0,
+                                                              rec_len), np.uint8)
+            p0 = r + _CHUNK_HDR
+            buf[p0:p0 + len(pre)] = pre
+            r0 = p0 + len(pre)
+            rows = buf[r0:r0 + k * self.row].reshape(k, self.row)
+            ltb = lt.astype("<u8").view(np.uint8).reshape(k, 8)
+            for (conn, tmpl), col, stat, (vals, flags) in zip(self.parts, self.cols, self.static, payloads):
+                rows[:, col:col + 15] = stat
+                rows[:, col + 15:col + 23] = ltb
+                rows[:, col + 23:col + 31] = ltb
+                tmpl.fill(buf, r0 + col + _MSG_HDR, self.row, stamps[s:e], vals[s:e], flags[s:e])
+            chunk_off = self.tail_off + r  # file offset of the Chunk record
+            q = p0 + rec_len
+            index_offsets = []
+            for (conn, tmpl), col in zip(self.parts, self.cols):
+                index_offsets.append((conn.id, chunk_off + (q - r)))
+                buf[q:q + 15] = np.frombuffer(struct.pack("<BQHI", 0x07, 6 + 16 * k, conn.id, 16 * k), np.uint8)
+                pairs = np.empty((k, 2), "<u8")
+                pairs[:, 0] = lt
+                pairs[:, 1] = len(pre) + col + np.arange(k, dtype=np.int64) * self.row
+                buf[q + 15:q + 15 + 16 * k] = pairs.view(np.uint8).reshape(-1)
+                q += 15 + 16 * k
+            rec = BytesIO()
+            rec.write(struct.pack("<QQQQI", t0, t1, chunk_off, _CHUNK_HDR + rec_len, 10 * nparts))
+            for cid, off in index_offsets:
+                rec.write(struct.pack("<HQ", cid, off))
+            rec.write(struct.pack("<QIQQ", idx_len, 0, rec_len, rec_len))
+            self.st.chunks.append(rec)
+            end = r + total
+            n_al = end - end % _BLOCK
+            if n_al:
+                self._submit(buf, n_al, self.tail_off)
+            self.tail = buf[n_al:end].copy()
+            self.tail_off += n_al
+        t0, t1 = int(logt.min()), int(logt.max())
+        st, w = self.st, self.w
+        st.message_start_time = min(st.message_start_time, t0)
+        st.message_end_time = max(st.message_end_time, t1)
+        w.min_timestamp = min(w.min_timestamp, t0)
+        w.max_timestamp = max(w.max_timestamp, t1)
+        for conn, _ in self.parts:
+            st.channel_stats[conn.id] += m
+            w.counts[conn.id] += m
+
+    def finish(self) -> None:
+        """Wait for the writes, write the unaligned tail; rosbags then appends the summary at the end."""
+        if self.pool is None:
+            return
+        try:
+            for f in self.pending:
+                f.result()
+        finally:
+            self.pending = []
+            self.pool.shutdown(wait=True)
+            self.pool = None
+            try:
+                if len(self.prefix):  # nothing was written: the schema/channel records go back to rosbags
+                    self.st.chunk.bio.write(self.prefix.tobytes())
+                if len(self.tail):
+                    tail = self.tail.tobytes()
+                    done = 0
+                    while done < len(tail):
+                        done += os.pwrite(self.fd_plain, tail[done:], self.tail_off + done)
+            finally:
+                for fd in (self.fd_plain, self.fd_direct):
+                    if fd is not None:
+                        os.close(fd)
+                self.st.bio.seek(self.tail_off + len(self.tail))
 
 
 def _vec(ts, xyz):
@@ -909,7 +1126,7 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
     summary.links = {n: LinkStats(geometry=n not in geometry.no_geometry) for n in links}
     timer = _Timer(summary.timings)
     reader = open_reader(bag)
-    writer = csv_file = None
+    writer = csv_file = bulk = None
     try:
         conns = joint_connection(reader, opts.topic)
         msgtype = conns[0].msgtype
@@ -952,6 +1169,12 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
             t_fields = _fields_template(links, order, model.root, not jet) if opts.write_fields else None
             t_bounds = _bounds_template(links, model.root)
             summary.outputs["bag"] = str(out_path)
+            if opts.storage == "mcap":
+                parts = ([(c_fields, t_fields)] if t_fields is not None else []) + [(c_bounds, t_bounds)]
+                try:
+                    bulk = _McapBulk(writer, parts)
+                except _BulkUnsupported:
+                    bulk = None
         if opts.csv:
             try:
                 csv_file = open(opts.csv, "w", newline="")
@@ -997,21 +1220,29 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                 any_ex = exceeded.any(axis=1)
             with timer("write"):
                 if writer is not None:
+                    payloads = []
                     if t_fields is not None:
                         vals = fields_values(phi, a_, origin, order)
-                        buf, views = t_fields.encode(t, vals, np.zeros((m, 0), bool))
-                        t_fields.check(t[0], vals[0], (), views[0])
-                        for lt, mv in zip(logt.tolist(), views):
-                            writer.write(c_fields, lt, mv)
+                        payloads.append((vals, np.zeros((m, 0), bool)))
                     lim_pub = np.broadcast_to(np.where(np.isfinite(limits), limits, 0.0)[:, None], (m, nsel, 1))
                     marg_pub = np.where(np.isfinite(margin), margin, np.where(margin > 0, DBL_MAX, -DBL_MAX))
                     bvals = np.concatenate([jerk[..., None], point, lim_pub, marg_pub[..., None], speed[..., None],
                                             acc[..., None]], axis=-1).reshape(m, -1)
                     flags = np.concatenate([exceeded, any_ex[:, None]], axis=1)
-                    buf, views = t_bounds.encode(t, bvals, flags)
-                    t_bounds.check(t[0], bvals[0], flags[0], views[0])
-                    for lt, mv in zip(logt.tolist(), views):
-                        writer.write(c_bounds, lt, mv)
+                    payloads.append((bvals, flags))
+                    tmpls = ([(c_fields, t_fields)] if t_fields is not None else []) + [(c_bounds, t_bounds)]
+                    if bulk is not None:
+                        for (_, tm), (vv, ff) in zip(tmpls, payloads):  # guard the batch layout, once per chunk
+                            one = np.empty(tm.size, np.uint8)
+                            tm.fill(one, 0, tm.size, t[:1], vv[:1], ff[:1])
+                            tm.check(t[0], vv[0], ff[0], one)
+                        bulk.write(logt, t, payloads)
+                    else:
+                        for (conn, tm), (vv, ff) in zip(tmpls, payloads):
+                            buf, views = tm.encode(t, vv, ff)
+                            tm.check(t[0], vv[0], ff[0], views[0])
+                            for lt, mv in zip(logt.tolist(), views):
+                                writer.write(conn, lt, mv)
                 if csv_file is not None:
                     _write_csv(csv_file, t, links, speed, acc, jerk, limits, exceeded)
             with timer("summary"):
@@ -1106,6 +1337,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                 s.open = None
     finally:
         with timer("write"):
+            if bulk is not None:
+                bulk.finish()
             if writer is not None:
                 writer.close()
             if csv_file is not None:
