@@ -25,8 +25,11 @@ __all__ = ["MAX_URDF_BYTES", "MAX_ELEMENTS", "MAX_GEOMETRY_SIZE", "ParsedURDF", 
 MAX_URDF_BYTES = 16 * 1024 * 1024
 """Largest URDF accepted (bytes). Real robot descriptions are well below 1 MiB."""
 
-MAX_ELEMENTS = 4096
-"""Most links, and most joints, accepted in one URDF."""
+MAX_ELEMENTS = 1024
+"""Most links, and most joints, accepted in one URDF.
+
+Humanoids with hands have a few hundred links; at 1024 a chain still loads in
+about 0.1 s and evaluates in under 1 ms, while 4096 took tens of seconds."""
 
 SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
 

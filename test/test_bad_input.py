@@ -56,7 +56,7 @@ def test_billion_laughs_refused_fast():
 def test_absurd_size_fails_fast():
     xml = chain_urdf(5000)
     start = time.perf_counter()
-    with pytest.raises(ValueError, match="at most 4096"):
+    with pytest.raises(ValueError, match="at most 1024"):
         KinematicModel.from_urdf(xml)
     assert time.perf_counter() - start < 2.0
 

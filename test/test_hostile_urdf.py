@@ -201,13 +201,15 @@ def test_core_refuses(name, build, message, core):
 
 
 def test_deep_mimic_chain_no_recursion_error():
-    """4000 joints each mimicking the previous one (a valid URDF within the caps): no
-    RecursionError, resolved in bounded time, multipliers compose."""
-    xml = star(4000, lambda i: f'<mimic joint="j{i - 1}" multiplier="1" offset="0.001"/>' if i else "")
-    res, dt, _ = measured("from_urdf:mimic_chain_4000", lambda: KinematicModel.from_urdf(xml))
+    """A joint star at the link cap, each joint mimicking the previous one (a valid URDF
+    within the caps, deeper than Python's recursion limit): no RecursionError, resolved
+    in bounded time, multipliers compose."""
+    joints = MAX_ELEMENTS - 1
+    xml = star(joints, lambda i: f'<mimic joint="j{i - 1}" multiplier="1" offset="0.001"/>' if i else "")
+    res, dt, _ = measured(f"from_urdf:mimic_chain_{joints}", lambda: KinematicModel.from_urdf(xml))
     assert isinstance(res, KinematicModel), repr(res)
     assert res.dof == 1
-    assert np.isclose(np.max(res.offset), 3.999) and np.allclose(res.multiplier[1:], 1.0)  # q_i = q_0 + i·0.001
+    assert np.isclose(np.max(res.offset), (joints - 1) * 0.001) and np.allclose(res.multiplier[1:], 1.0)
     q = np.array([0.25])
     f = res.motion_fields(q, np.ones((1, 1)))
     assert np.isfinite(f.phi).all()
