@@ -817,6 +817,7 @@ class AnalyzeOptions:
     chunk: int = 20000
     progress: bool | None = None  # None: when stderr is a terminal and the bag is long
     overwrite: bool = False
+    fast_bounds: bool = True  # the numba bounds kernel (hyperkin_ros._fast_bounds) when available
 
 
 @dataclass
@@ -1113,6 +1114,11 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
     limits_obj = bounds_mod.Limits(jerk=math.inf, link_jerk={n: v for n, v in zip(model.link_names, all_limits)
                                                             if math.isfinite(v)})
     geometry = bounds_mod.prepare_geometry(model, capsule_radius=opts.capsule_radius, missing_mesh="warn")
+    fast_bounds = None
+    if opts.fast_bounds:
+        from . import _fast_bounds
+
+        fast_bounds = _fast_bounds if _fast_bounds.AVAILABLE else None
     b_orders = tuple(range(1, min(order, 3) + 1))
     out_path = Path(opts.out) if opts.out else None
     if out_path is not None and out_path.exists():
@@ -1193,7 +1199,14 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
             with timer("fields"), np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
             with timer("bounds"), np.errstate(all="ignore"):
-                b = bounds_mod.field_bounds(model, f, orders=b_orders, geometry=geometry)
+                origin = None
+                if fast_bounds is not None and order <= 3:  # any batch size: results independent of chunking
+                    nrm, pts, org = fast_bounds.bounds(f, geometry, len(b_orders))
+                    b = bounds_mod.FieldBounds(geometry.link_names, b_orders, nrm, pts, geometry.no_geometry,
+                                               geometry.overshoot, geometry.shapes.source)
+                    origin = org[:, sel]
+                else:
+                    b = bounds_mod.field_bounds(model, f, orders=b_orders, geometry=geometry)
                 nb = b.max_norm[:, sel]  # (M, L, orders)
                 m = len(t)
                 zero = np.zeros((m, nsel))
@@ -1207,7 +1220,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                     jerk, point = zero, f.pose[:, sel][:, :, :3, 3]
                     exceeded, margin = np.zeros((m, nsel), bool), np.full((m, nsel), math.inf)
                 phi, a_ = f.phi[:, sel], f.a[:, sel]
-                origin = np.einsum("mljab,mlb->mlja", phi, f.pose[:, sel][:, :, :3, 3]) + a_
+                if origin is None:
+                    origin = np.einsum("mljab,mlb->mlja", phi, f.pose[:, sel][:, :, :3, 3]) + a_
                 good = np.all(np.isfinite(phi), axis=(1, 2, 3, 4)) & np.all(np.isfinite(origin), axis=(1, 2, 3))
                 good &= np.all(np.isfinite(nb), axis=(1, 2)) & np.all(np.isfinite(point), axis=(1, 2))
                 if not good.all():

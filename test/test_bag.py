@@ -328,3 +328,51 @@ def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
     assert abs(span - expected) < 0.2, (span, expected)
     gaps = np.diff([w for _, w in got])
     assert abs(np.median(gaps) - 0.01 / rate) < 0.002
+
+
+def test_fast_bounds_kernel_agrees_with_numpy_bounds(model):
+    """The optional numba bounds kernel (used by analyze) against bounds.field_bounds, the reference."""
+    from hyperkin_ros import _fast_bounds
+    from hyperkin_ros import bounds as hb
+
+    if not _fast_bounds.AVAILABLE:
+        pytest.skip("numba not available")
+    rng = np.random.default_rng(7)
+    t, q, d = multisine(400)
+    q = q + rng.normal(0, 0.5, q.shape)
+    d = d * rng.uniform(0.5, 3.0, (len(q), 1, 1))
+    f = model.motion_fields(q, d)
+    g = hb.prepare_geometry(model, missing_mesh="warn")
+    ref = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=g)
+    norm, point, origin = _fast_bounds.bounds(f, g, 3)
+    scale = np.maximum(ref.max_norm.max(axis=0), 1e-300)
+    assert np.all(np.abs(norm - ref.max_norm) <= 1e-12 * scale)
+    np.testing.assert_allclose(origin, np.einsum("mljab,mlb->mlja", f.phi, f.pose[:, :, :3, 3]) + f.a,
+                               rtol=0, atol=1e-12)
+    # the reported point carries the maximum (ties between vertices may pick another one)
+    none = [model.link_names.index(n) for n in g.no_geometry]
+    live = [i for i in range(len(model.link_names)) if i not in none]
+    val = np.linalg.norm(np.einsum("mljab,mljb->mlja", f.phi, point) + f.a, axis=-1)
+    assert np.all(np.abs(val - ref.max_norm)[:, live] <= 1e-12 * scale[live])
+    assert np.all(norm[:, none] == 0)
+    np.testing.assert_array_equal(point[:, none], ref.argmax[:, none])
+
+
+def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch):
+    """The chunked MCAP writer produces the same messages as rosbags' per-message writer."""
+    out1, out2 = tmp_path / "bulk", tmp_path / "plain"
+    B.analyze_bag(bags["js"], out=str(out1), jerk_limit=LIMIT, chunk=70)
+    monkeypatch.setattr(B, "_McapBulk", lambda *a: (_ for _ in ()).throw(B._BulkUnsupported()))
+    B.analyze_bag(bags["js"], out=str(out2), jerk_limit=LIMIT, chunk=70)
+    raw = []
+    for p in (out1, out2):
+        with Reader(p) as r:
+            raw.append([(c.topic, t, bytes(d)) for c, t, d in r.messages()])
+            assert r.message_count == 2 * N
+    assert sorted(raw[0]) == sorted(raw[1])
+    from mcap.reader import make_reader
+
+    f, = out1.glob("*.mcap")
+    with open(f, "rb") as fh:
+        n = sum(1 for _ in make_reader(fh).iter_messages(log_time_order=True))
+    assert n == 2 * N
