@@ -48,7 +48,8 @@ hyperkin:
     bounds:
       capsule_radius: 0.05         # [m] fallback capsule of links without collision/visual geometry
     # --- misc
-    max_batch: 32                  # JointJets already queued are computed together, up to this many
+    max_batch: 10                  # JointJets already queued are computed together, up to this many
+    #                                (capped at qos.output_depth: a batch is published as a burst)
     diagnostics_period: 1.0        # [s] /diagnostics period
     warn_throttle: 1.0             # [s] min time between two warnings of the same rejection reason (run time)
     executor: events               # events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor)

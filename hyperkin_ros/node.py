@@ -612,7 +612,9 @@ class HyperkinNode(Node):
         self._raw = None
         self._last_marker = -math.inf
         self._jet_sub = None
-        self._max_batch = p("max_batch")
+        # a batch is published as a burst: keep it within the output history (reliable keep-last
+        # writers overwrite unacknowledged samples beyond their depth)
+        self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
         self.batches = Counter()  # how many callbacks processed k samples at once
         cfg = HandlerConfig(
             order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
@@ -706,8 +708,8 @@ class HyperkinNode(Node):
           read_only=True)
         d("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry", D,
           read_only=True)
-        d("max_batch", 32, "JointJet samples already queued are taken and computed together, up to "
-          "this many (1: one at a time)", I, read_only=True,
+        d("max_batch", 10, "JointJet samples already queued are taken and computed together, up to "
+          "this many (1: one at a time; capped at qos.output_depth)", I, read_only=True,
           integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])
         d("diagnostics_period", 1.0, "period of /diagnostics (s)", D, read_only=True)
         d("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", D)
