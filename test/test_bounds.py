@@ -152,6 +152,7 @@ def test_geometry_is_cached_per_model(iiwa):
     m = KinematicModel.from_urdf(IIWA)
     prepare_geometry(m)
     assert m in hb._CACHE
+    gc.collect()  # models other tests left behind must not be counted below
     n_before = len(hb._CACHE)
     del m
     gc.collect()
