@@ -27,7 +27,7 @@ COLCON_ARGS := --symlink-install --base-paths . hyperkin_msgs \
 ROS_ISOLATION = export ROS_DOMAIN_ID=$${HYPERKIN_ROS_DOMAIN_ID:-$$(( $$$$ % 101 + 1 ))} \
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; echo "ROS_DOMAIN_ID=$$ROS_DOMAIN_ID (localhost only)"
 
-.PHONY: setup test demo bench lock clean distclean FORCE
+.PHONY: setup test demo bench soak lock clean distclean FORCE
 
 setup: $(STAMP_WS)
 
@@ -64,6 +64,12 @@ bench: setup
 	@shopt -s nullglob; files=(benchmarks/*.py); \
 	if [ $${#files[@]} -eq 0 ]; then echo "no benchmarks/*.py"; exit 0; fi; \
 	$(ROS_ISOLATION); for f in "$${files[@]}"; do echo "== $$f"; $(ENV) python "$$f"; done
+
+# The long soak of issue 7 (CI runs a 20 s version inside the tests): node at 1 kHz for
+# SOAK_MINUTES minutes; prints RSS start/end/slope, backlog, latency p99 per window, loss.
+SOAK_MINUTES ?= 10
+soak: setup
+	$(ROS_ISOLATION); $(ENV) python benchmarks/soak.py --minutes $(SOAK_MINUTES)
 
 # Regenerate requirements/lock.txt from requirements/*.in (needs the registry).
 lock:
