@@ -203,16 +203,38 @@ def centered_derivatives(stamps_ns, q, order: int, *, window: int = 15, degree: 
         idx = np.arange(s0, s1)
         start = np.clip(idx - m // 2, s0, s1 - m)  # centred, shifted at the segment ends
         win = start[:, None] + np.arange(m)  # (S, m)
-        dt = (t[win] - t[idx][:, None]).astype(float) * 1e-9
+        # The fit is linear in the data: one filter per local stamp pattern (integer offsets of the
+        # window from the sample), computed once per distinct pattern (few for uniform stamps) and
+        # applied to every sample with that pattern; a sample's result depends on its window only.
+        off = t[win] - t[idx][:, None]  # (S, m) int64
+        ref = off[len(idx) // 2]
+        same = np.all(off == ref, axis=1)
+        pat = np.zeros(len(idx), dtype=np.intp)
+        rest = np.flatnonzero(~same)
+        if len(rest):
+            uniq, inv = np.unique(off[rest], axis=0, return_inverse=True)
+            pats = np.concatenate([ref[None], uniq])
+            pat[rest] = inv.reshape(-1) + 1
+        else:
+            pats = ref[None]
+        dt = pats.astype(float) * 1e-9
         h = np.max(np.abs(dt), axis=1)  # > 0 since m >= 2
-        tau = dt / h[:, None]
-        a = _design(tau, degree, with_v)  # (S, m·k, d+1)
-        rhs = q[win]
-        if with_v:
-            rhs = np.concatenate([rhs, dq[win] * h[:, None, None]], axis=1)
+        a = _design(dt / h[:, None], degree, with_v)  # (U, m·k, d+1)
         qm, rm = np.linalg.qr(a)  # batched reduced QR
-        coef = np.linalg.solve(rm, np.swapaxes(qm, -1, -2) @ rhs)  # (S, d+1, dof)
         top = min(order, degree)
-        derivs[idx, :top] = coef[:, 1:top + 1] * _derivative_scale(top, degree, h)[:, :, None]
+        filt = np.linalg.solve(rm, np.swapaxes(qm, -1, -2))[:, 1:top + 1]  # (U, top, m·k)
+        filt = filt * _derivative_scale(top, degree, h)[:, :, None]
+        if with_v:
+            filt[:, :, m:] *= h[:, None, None]  # velocity rows enter scaled by h
+        out = np.empty((len(idx), top, dof))
+        for u in range(len(pats)):
+            rows = np.flatnonzero(pat == u) if len(pats) > 1 else slice(None)
+            w = win[rows]
+            fu = filt[u]
+            acc = np.einsum("jk,skd->sjd", fu[:, :m], q[w], optimize=False)
+            if with_v:
+                acc += np.einsum("jk,skd->sjd", fu[:, m:], dq[w], optimize=False)
+            out[rows] = acc
+        derivs[idx, :top] = out
         valid[idx] = True
     return derivs, valid
