@@ -153,6 +153,182 @@ def _iter_raw(reader, conns, path) -> Iterator[tuple[int, bytes]]:
         yield t, raw
 
 
+# --- fast MCAP path: whole chunks, message indexes, one stacked buffer per chunk
+class _FastReadUnsupported(Exception):
+    pass
+
+
+def _storage_connmap(storage, conns):
+    """storage connection id -> the reader's connection (the matching of rosbags' DirectoryReader.messages)."""
+    out = {}
+    for x in storage.connections:
+        for y in conns:
+            if y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext \
+                    and (not x.digest or not y.digest or y.digest == x.digest):
+                out[x.id] = y
+                break
+    return out
+
+
+def _mcap_plan(reader, conns):
+    """[(storage, channel ids, chunks in the order rosbags yields them)] or raise _FastReadUnsupported.
+
+    Only bags whose message order rosbags defines as the plain concatenation of
+    the chunks (chunks of one file do not overlap in time) take this path.
+    """
+    if os.environ.get("HYPERKIN_BAG_FAST_READ", "1") == "0":
+        raise _FastReadUnsupported("disabled")
+    try:
+        from rosbags.rosbag2.reader import DirectoryReader
+        from rosbags.rosbag2.storage_mcap import McapReader
+    except ImportError as exc:  # pragma: no cover
+        raise _FastReadUnsupported(str(exc)) from None
+    st = getattr(reader, "storage", None)
+    if not isinstance(st, DirectoryReader) or st.metadata.compression_mode == "message":
+        raise _FastReadUnsupported("not a plain rosbag2 directory")
+    plan = []
+    for storage in st.storages:
+        if not isinstance(storage, McapReader) or storage.bio is None:
+            raise _FastReadUnsupported("not MCAP storage")
+        cmap = _storage_connmap(storage, conns)
+        if not cmap:
+            continue
+        if not storage.chunks:
+            raise _FastReadUnsupported("unchunked MCAP")
+        ids = set(cmap)
+        chunks = [c for c in storage.chunks if any(c.channel_count.get(i, 0) for i in ids)]
+        chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        for a, b in zip(chunks, chunks[1:]):
+            if not (a.message_end_time < b.message_start_time
+                    or (a.message_end_time == b.message_start_time and a.chunk_start_offset < b.chunk_start_offset)):
+                raise _FastReadUnsupported("chunks overlap in time")
+        plan.append((storage, sorted(ids), chunks))
+    return plan
+
+
+def _read_at(bio, off: int, n: int) -> bytes:
+    bio.seek(off)
+    b = bio.read(n)
+    if len(b) != n:
+        raise ValueError("unexpected end of file")
+    return b
+
+
+def _mcap_chunk_messages(storage, ids, chunk):
+    """(log_times (k,), stacked (k, size) uint8 or None, raws list or None) of one chunk, rosbags' order."""
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    bio = storage.bio
+    head = _read_at(bio, chunk.chunk_start_offset, 9 + 40 + len(chunk.compression))
+    if head[0] != 0x06:
+        raise ValueError("chunk index points at no chunk")
+    crc = struct.unpack_from("<I", head, 9 + 24)[0]
+    data = decompress(_read_at(bio, chunk.chunk_start_offset + 9 + 40 + len(chunk.compression),
+                               chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc)
+    recs = np.frombuffer(data, np.uint8)
+    offs, lts = [], []
+    for cid in ids:
+        if not chunk.channel_count.get(cid, 0):
+            continue
+        io = chunk.message_index_offsets.get(cid)
+        if io is None:
+            raise _FastReadUnsupported("no message index")
+        h = _read_at(bio, io, 15)
+        op, ln, ch, alen = struct.unpack("<BQHI", h)
+        if op != 0x07 or ch != cid or alen % 16 or ln != 6 + alen:
+            raise _FastReadUnsupported("unexpected message index record")
+        pairs = np.frombuffer(_read_at(bio, io + 15, alen), "<u8").reshape(-1, 2)
+        lts.append(pairs[:, 0].astype(np.int64))
+        offs.append(pairs[:, 1].astype(np.int64))
+    if not offs:
+        return np.zeros(0, np.int64), None, []
+    off = np.concatenate(offs)
+    lt = np.concatenate(lts)
+    o = np.argsort(off, kind="stable")  # file order, then by log time (stable), as rosbags sorts a chunk
+    off, lt = off[o], lt[o]
+    n = len(recs)
+    if len(off) and (off.min() < 0 or off.max() + 31 > n):
+        raise _FastReadUnsupported("message index offsets outside the chunk")
+    # validate the records the index points at: opcode, channel, log time, length
+    hdr = recs[off[:, None] + np.arange(31)]
+    reclen = hdr[:, 1:9].copy().view("<u8")[:, 0].astype(np.int64)
+    chan = hdr[:, 9:11].copy().view("<u2")[:, 0]
+    rlt = hdr[:, 15:23].copy().view("<u8")[:, 0].astype(np.int64)
+    if np.any(hdr[:, 0] != 0x05) or not np.all(np.isin(chan, ids)) or np.any(rlt != lt) \
+            or np.any(reclen < 22) or np.any(off + 9 + reclen > n):
+        raise _FastReadUnsupported("message index disagrees with the chunk records")
+    if len(off) > 1 and np.any(np.diff(off) < 9 + reclen[:-1]):
+        raise _FastReadUnsupported("overlapping message records")
+    keep = (lt >= chunk.message_start_time) & (lt <= chunk.message_end_time)  # rosbags' start/stop filter
+    if not keep.all():
+        off, lt, reclen = off[keep], lt[keep], reclen[keep]
+    o = np.argsort(lt, kind="stable")
+    off, lt, reclen = off[o], lt[o], reclen[o]
+    size = reclen - 22
+    k = len(off)
+    if k and np.all(size == size[0]):
+        sz = int(size[0])
+        start = off + 31
+        if k > 1 and np.all(np.diff(start) == start[1] - start[0]) and start[1] > start[0]:
+            view = np.lib.stride_tricks.as_strided(recs[int(start[0]):], (k, sz), (int(start[1] - start[0]), 1))
+            stacked = view.copy()
+        else:
+            stacked = np.empty((k, sz), np.uint8)
+            for s in range(0, k, 2048):
+                e = min(k, s + 2048)
+                stacked[s:e] = recs[start[s:e, None] + np.arange(sz)]
+        return lt, stacked, None
+    return lt, None, [data[int(a) + 31:int(a) + 9 + int(b)] for a, b in zip(off.tolist(), reclen.tolist())]
+
+
+def _scan_chunk(storage, ids, chunk):
+    """One chunk read record by record (rosbags' ``msgsrc``): (log_times, None, raws)."""
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    bio = storage.bio
+    head = _read_at(bio, chunk.chunk_start_offset, 9 + 40 + len(chunk.compression))
+    crc = struct.unpack_from("<I", head, 9 + 24)[0]
+    data = decompress(_read_at(bio, chunk.chunk_start_offset + 9 + 40 + len(chunk.compression),
+                               chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc)
+    msgs = []
+    p, n = 0, len(data)
+    while p < n:
+        op = data[p]
+        if p + 9 > n:
+            raise ValueError("truncated record in chunk")
+        ln = struct.unpack_from("<Q", data, p + 1)[0]
+        if p + 9 + ln > n:
+            raise ValueError("truncated record in chunk")
+        if op == 0x05:
+            cid, _, lt, _ = struct.unpack_from("<HIQQ", data, p + 9)
+            if chunk.message_start_time <= lt <= chunk.message_end_time and cid in ids:
+                msgs.append((lt, data[p + 31:p + 9 + ln]))
+        p += 9 + ln
+    msgs.sort(key=lambda x: x[0])
+    return np.array([m[0] for m in msgs], dtype=np.int64), None, [m[1] for m in msgs]
+
+
+def _iter_fast(reader, conns, path):
+    """(log_times, stacked uint8 (k, size) or None, raws or None) per MCAP chunk, or None if unsupported."""
+    try:
+        plan = _mcap_plan(reader, conns)
+    except _FastReadUnsupported:
+        return None
+
+    def gen():
+        for storage, ids, chunks in plan:
+            for ch in chunks:
+                try:
+                    try:
+                        yield _mcap_chunk_messages(storage, ids, ch)
+                    except _FastReadUnsupported:  # this chunk record by record, as rosbags reads it
+                        yield _scan_chunk(storage, ids, ch)
+                except Exception as exc:  # truncated / corrupt storage
+                    raise _bag_error(path, exc) from None
+
+    return gen()
+
+
 # --- CDR (little endian, XCDR1 plain) layout of JointState / JointJet
 class _Cursor:
     __slots__ = ("b", "o")
@@ -360,8 +536,9 @@ class _Decoder:
             h = get(off, extra * n)
             out_d[rows, 3:3 + extra] = h.reshape(h.shape[0], extra, n)[:, :, sel]
 
-    def decode(self, log_times, raws) -> JointChunk:
-        m = len(raws)
+    def decode(self, log_times, raws, stacked=None) -> JointChunk:
+        """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one size)."""
+        m = len(raws) if stacked is None else len(stacked)
         dof = self.dof
         out_q = np.full((m, dof), np.nan)
         out_v = None if self.jet else np.full((m, dof), np.nan)
@@ -371,17 +548,23 @@ class _Decoder:
         sec = np.zeros(m, dtype=np.int64)
         nsec = np.zeros(m, dtype=np.int64)
         unknown: dict = {}
-        lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
-        for size in np.unique(lens):
-            rows = np.flatnonzero(lens == size)
-            buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(len(rows), int(size))
+        if stacked is not None:
+            groups = [(stacked.shape[1], np.arange(m), stacked)] if m else []
+        else:
+            lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
+            groups = []
+            for size in np.unique(lens):
+                rows = np.flatnonzero(lens == size)
+                groups.append((size, rows, np.frombuffer(b"".join([raws[i] for i in rows]),
+                                                         np.uint8).reshape(len(rows), int(size))))
+        for size, rows, buf in groups:
             pending = np.ones(len(rows), dtype=bool)
             for _ in range(4):  # a few layouts per size are tried in bulk, the rest one by one
                 if not pending.any():
                     break
                 first = int(np.flatnonzero(pending)[0])
                 try:
-                    lay = _make_layout(raws[rows[first]], self.n_arrays)
+                    lay = _make_layout(buf[first].tobytes(), self.n_arrays)
                 except (ValueError, struct.error, UnicodeError):
                     ok[rows[first]] = S_MALFORMED
                     pending[first] = False
@@ -401,7 +584,7 @@ class _Decoder:
                 self._fill(r, lay.names, lay.arrays, get, out_q, out_v, out_d, ok, unknown, out_hv)
             for k in np.flatnonzero(pending):  # leftovers: one by one
                 i = int(rows[k])
-                raw = raws[i]
+                raw = buf[k].tobytes()
                 try:
                     s, ns, names, arrays = _parse_layout(raw, self.n_arrays)
                 except (ValueError, struct.error, UnicodeError):
@@ -423,6 +606,10 @@ def read_joint_samples(reader, conns, joint_names, *, order: int = 3, chunk: int
                        path="bag") -> Iterator[JointChunk]:
     """Decoded chunks of the joint topic in bag order."""
     dec = _Decoder(conns[0].msgtype, joint_names, order)
+    fast = _iter_fast(reader, conns, path)
+    if fast is not None:
+        yield from _read_fast(dec, fast, chunk)
+        return
     times: list[int] = []
     raws: list[bytes] = []
     for t, raw in _iter_raw(reader, conns, path):
@@ -433,6 +620,45 @@ def read_joint_samples(reader, conns, joint_names, *, order: int = 3, chunk: int
             times, raws = [], []
     if raws:
         yield dec.decode(times, raws)
+
+
+def _read_fast(dec, pieces, chunk: int) -> Iterator[JointChunk]:
+    """Regroup per-MCAP-chunk pieces (log times, stacked or raws) into decoded chunks of ``chunk`` samples."""
+    buf: list = []  # [(lt, stacked, raws)]
+    have = 0
+
+    def emit(parts):
+        lt = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
+        if all(p[1] is not None for p in parts) and len({p[1].shape[1] for p in parts}) == 1:
+            st = parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts])
+            return dec.decode(lt, None, stacked=st)
+        raws = []
+        for _, st, rw in parts:
+            raws.extend([r.tobytes() for r in st] if st is not None else rw)
+        return dec.decode(lt, raws)
+
+    for piece in pieces:
+        if not len(piece[0]):
+            continue
+        buf.append(piece)
+        have += len(piece[0])
+        while have >= chunk:
+            take, parts, rest = chunk, [], []
+            for lt, st, rw in buf:
+                k = len(lt)
+                if take >= k:
+                    parts.append((lt, st, rw))
+                    take -= k
+                elif take > 0:
+                    parts.append((lt[:take], None if st is None else st[:take], None if rw is None else rw[:take]))
+                    rest.append((lt[take:], None if st is None else st[take:], None if rw is None else rw[take:]))
+                    take = 0
+                else:
+                    rest.append((lt, st, rw))
+            buf, have = rest, have - chunk
+            yield emit(parts)
+    if have:
+        yield emit(buf)
 
 
 # ------------------------------------------------------------------------------ encoding

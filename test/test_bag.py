@@ -376,3 +376,71 @@ def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch)
     with open(f, "rb") as fh:
         n = sum(1 for _ in make_reader(fh).iter_messages(log_time_order=True))
     assert n == 2 * N
+
+
+@pytest.mark.parametrize("compression", ["none", "storage"])
+def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch, compression):
+    """The numpy MCAP chunk reader yields what rosbags' per-message iteration yields (order, bytes, status):
+    several chunks (plain and zstd), another topic interleaved, log times out of order inside a chunk,
+    messages of other sizes (an extra joint), and chunkings that split MCAP chunks."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+    names = list(model.joint_names)
+    n = 9000
+    t, q, d = multisine(n)
+    path = tmp_path / f"fr_{compression}"
+    ts = B.typestore()
+    String = ts.types["std_msgs/msg/String"]
+    w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compression == "storage":
+        w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with w:
+        c = w.add_connection("/joint_states", B.JOINT_STATE, typestore=ts)
+        o = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        for i in range(n):
+            lt = int(t[i]) + (3000 if i % 17 == 5 else 0)  # some log times later than their neighbours
+            if i % 23 == 0:
+                raw = B.encode_joint_state(int(t[i]), names + ["extra"], np.r_[q[i], 1.0], np.r_[d[i, 0], 0.0])
+            else:
+                raw = B.encode_joint_state(int(t[i]), names, q[i], d[i, 0])
+            w.write(c, lt, raw)
+            if i % 7 == 0:
+                w.write(o, lt, ts.serialize_cdr(String(data="x" * (i % 13)), "std_msgs/msg/String"))
+
+    def run(fast, chunk):
+        monkeypatch.setenv("HYPERKIN_BAG_FAST_READ", "1" if fast else "0")
+        r = B.open_reader(path)
+        try:
+            conns = B.joint_connection(r, None)
+            if fast:
+                assert B._iter_fast(r, conns, path) is not None
+            return list(B.read_joint_samples(r, conns, model.joint_names, order=3, chunk=chunk, path=path))
+        finally:
+            r.close()
+
+    def cat(chunks):
+        return {k: np.concatenate([getattr(ch, k) for ch in chunks])
+                for k in ("stamps", "log_times", "q", "velocity", "has_velocity", "status")}
+
+    ref = run(False, 20000)
+    want = cat(ref)
+    assert len(want["stamps"]) == n and np.all(np.diff(want["log_times"]) >= 0)
+    for chunk in (20000, 777):
+        got = run(True, chunk)
+        assert [len(ch.stamps) for ch in got] == [min(chunk, n - s) for s in range(0, n, chunk)]
+        g = cat(got)
+        for k in want:
+            np.testing.assert_array_equal(g[k], want[k], err_msg=k)
+        unk = {}
+        for ch in got:
+            for k2, v in ch.unknown_names.items():
+                unk[k2] = unk.get(k2, 0) + v
+        assert unk == {"extra": len(range(0, n, 23))}
+    # the record-by-record fallback of a chunk whose index cannot be used
+    def refuse(*a):
+        raise B._FastReadUnsupported("test")
+
+    monkeypatch.setattr(B, "_mcap_chunk_messages", refuse)
+    g = cat(run(True, 5000))
+    for k in want:
+        np.testing.assert_array_equal(g[k], want[k], err_msg=k)
