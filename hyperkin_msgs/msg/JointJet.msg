@@ -26,3 +26,9 @@ float64[] jerk
 # higher[(k - 4) * len(name) + i] = d^k q_i / dt^k [rad/s^k or m/s^k].
 # Empty for n <= 3.
 float64[] higher
+
+# sequence number of this sample in its publisher's stream [count]: 1, 2, 3, ... with no
+# gaps, so a receiver can count samples lost in between exactly (the hyperkin node reports
+# them in /diagnostics as inputs_lost.joint_jet_seq). 0 = not set (then losses can only be
+# estimated from header stamp gaps). A value that does not increase marks a publisher restart.
+uint64 seq
