@@ -399,6 +399,8 @@ def _make_layout(raw: bytes, n_arrays: int) -> _Layout:
     mask[4:12] = False
     for off, cnt in arrays:
         mask[off:off + 8 * cnt] = False
+    if n_arrays == 5 and arrays:  # JointJet: its uint64 seq (and any tail bytes) after the arrays vary
+        mask[arrays[-1][0] + 8 * arrays[-1][1]:] = False
     return _Layout(names, arrays, np.flatnonzero(mask), np.frombuffer(raw, np.uint8))
 
 
@@ -1008,15 +1010,16 @@ def encode_joint_state(stamp_ns: int, names, position, velocity=(), effort=(), f
     return bytes(ts.serialize_cdr(msg, JOINT_STATE))
 
 
-def encode_joint_jet(stamp_ns: int, names, position, derivs, frame_id: str = "") -> bytes:
-    """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof)."""
+def encode_joint_jet(stamp_ns: int, names, position, derivs, frame_id: str = "", seq: int = 0) -> bytes:
+    """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof) (``seq``: 0 = not set)."""
     ts = typestore()
     d = np.asarray(derivs, float).reshape(-1, len(names))
     rows = [d[j] if j < len(d) else np.zeros(0) for j in range(3)]
     higher = d[3:].reshape(-1) if len(d) > 3 else np.zeros(0)
     msg = ts.types[JOINT_JET](header=_header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
                               position=np.asarray(position, float), velocity=rows[0], acceleration=rows[1],
-                              jerk=rows[2], higher=higher)
+                              jerk=rows[2], higher=higher,
+                              **({"seq": int(seq)} if "seq" in ts.types[JOINT_JET].__dataclass_fields__ else {}))
     return bytes(ts.serialize_cdr(msg, JOINT_JET))
 
 
