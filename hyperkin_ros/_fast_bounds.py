@@ -128,3 +128,237 @@ def bounds(fields, geometry, n_orders: int):
     origin = np.empty((b, nl, n_orders, 3))
     _compiled(phi, a, pose, verts, start, count, n_orders, norm, point, origin)
     return norm, point, origin
+
+
+# ------------------------------------------------------------------------------ bag analysis kernels
+# (hyperkin_ros.bag): bounds of the selected links with the finite checks and the jerk limit check folded
+# in, and the output messages (MotionFieldArray / JerkBoundArray CDR inside MCAP Message records) written
+# straight into the chunk buffer.  Same numbers as the generic path (test/test_bag.py checks the bytes).
+def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, check_jerk,
+             speed, acc, jerk, point, origin, exceeded, margin, good):
+    """Per sample b and selected link i (link sel[i]): speed/acc/jerk bounds (0 above n_orders), the point
+    of the jerk bound (the link origin below order 3), the field at the link origin per order, exceeded /
+    margin of the jerk limit, and good[b]: every Φ, origin, bound and point finite."""
+    batch, n = a.shape[0], a.shape[2]
+    ns = sel.shape[0]
+    kmax = 1
+    for i in range(ns):
+        if count[sel[i]] > kmax:
+            kmax = count[sel[i]]
+    sq = np.empty(kmax)
+    nrm = np.empty(3)
+    for b in range(batch):
+        ok = True
+        for ii in range(ns):
+            l = sel[ii]
+            g = pose[b, l]
+            t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
+            s0, k = start[l], count[l]
+            for j in range(n):
+                for r in range(3):
+                    for c in range(3):
+                        if not np.isfinite(phi[b, l, j, r, c]):
+                            ok = False
+            nrm[0] = 0.0
+            nrm[1] = 0.0
+            nrm[2] = 0.0
+            pj0, pj1, pj2 = t0, t1, t2
+            for j in range(n_orders):
+                p = phi[b, l, j]
+                c0 = a[b, l, j, 0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2
+                c1 = a[b, l, j, 1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2
+                c2 = a[b, l, j, 2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2
+                origin[b, ii, j, 0] = c0
+                origin[b, ii, j, 1] = c1
+                origin[b, ii, j, 2] = c2
+                if not (np.isfinite(c0) and np.isfinite(c1) and np.isfinite(c2)):
+                    ok = False
+                if k == 0:  # no geometry: bound 0 at the link origin
+                    continue
+                m00 = p[0, 0] * g[0, 0] + p[0, 1] * g[1, 0] + p[0, 2] * g[2, 0]
+                m01 = p[0, 0] * g[0, 1] + p[0, 1] * g[1, 1] + p[0, 2] * g[2, 1]
+                m02 = p[0, 0] * g[0, 2] + p[0, 1] * g[1, 2] + p[0, 2] * g[2, 2]
+                m10 = p[1, 0] * g[0, 0] + p[1, 1] * g[1, 0] + p[1, 2] * g[2, 0]
+                m11 = p[1, 0] * g[0, 1] + p[1, 1] * g[1, 1] + p[1, 2] * g[2, 1]
+                m12 = p[1, 0] * g[0, 2] + p[1, 1] * g[1, 2] + p[1, 2] * g[2, 2]
+                m20 = p[2, 0] * g[0, 0] + p[2, 1] * g[1, 0] + p[2, 2] * g[2, 0]
+                m21 = p[2, 0] * g[0, 1] + p[2, 1] * g[1, 1] + p[2, 2] * g[2, 1]
+                m22 = p[2, 0] * g[0, 2] + p[2, 1] * g[1, 2] + p[2, 2] * g[2, 2]
+                # search |c + M v|^2 - |c|^2 = 2 (M^T c).v + v^T (M^T M) v (no cancellation against |c|^2)
+                b0 = 2.0 * (m00 * c0 + m10 * c1 + m20 * c2)
+                b1 = 2.0 * (m01 * c0 + m11 * c1 + m21 * c2)
+                b2 = 2.0 * (m02 * c0 + m12 * c1 + m22 * c2)
+                q00 = m00 * m00 + m10 * m10 + m20 * m20
+                q11 = m01 * m01 + m11 * m11 + m21 * m21
+                q22 = m02 * m02 + m12 * m12 + m22 * m22
+                q01 = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
+                q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
+                q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
+                for i in range(k):
+                    v = s0 + i
+                    sq[i] = (b0 * feats[0, v] + b1 * feats[1, v] + b2 * feats[2, v] + q00 * feats[3, v]
+                             + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
+                             + q12 * feats[8, v])
+                best, bi = sq[0], 0
+                for i in range(1, k):
+                    if sq[i] > best:
+                        best, bi = sq[i], i
+                # value and world point recomputed as the numpy path does (world vertex, then Φ w + a)
+                vx, vy, vz = verts[0, s0 + bi], verts[1, s0 + bi], verts[2, s0 + bi]
+                w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
+                w1 = g[1, 0] * vx + g[1, 1] * vy + g[1, 2] * vz + t1
+                w2 = g[2, 0] * vx + g[2, 1] * vy + g[2, 2] * vz + t2
+                e0 = p[0, 0] * w0 + p[0, 1] * w1 + p[0, 2] * w2 + a[b, l, j, 0]
+                e1 = p[1, 0] * w0 + p[1, 1] * w1 + p[1, 2] * w2 + a[b, l, j, 1]
+                e2 = p[2, 0] * w0 + p[2, 1] * w1 + p[2, 2] * w2 + a[b, l, j, 2]
+                nrm[j] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                if j == 2:
+                    pj0, pj1, pj2 = w0, w1, w2
+            speed[b, ii] = nrm[0]
+            acc[b, ii] = nrm[1]
+            jerk[b, ii] = nrm[2]
+            point[b, ii, 0] = pj0
+            point[b, ii, 1] = pj1
+            point[b, ii, 2] = pj2
+            if not (np.isfinite(nrm[0]) and np.isfinite(nrm[1]) and np.isfinite(nrm[2])
+                    and np.isfinite(pj0) and np.isfinite(pj1) and np.isfinite(pj2)):
+                ok = False
+            lim = limits[ii]
+            if check_jerk:
+                exceeded[b, ii] = nrm[2] > lim
+                margin[b, ii] = lim - nrm[2]
+            else:
+                exceeded[b, ii] = False
+                margin[b, ii] = np.inf
+        good[b] = ok
+
+
+def _put_u32(rows, r, pos, v):
+    rows[r, pos] = v & 0xFF
+    rows[r, pos + 1] = (v >> 8) & 0xFF
+    rows[r, pos + 2] = (v >> 16) & 0xFF
+    rows[r, pos + 3] = (v >> 24) & 0xFF
+
+
+def _records(rows, col, hdr, raw, logt, stamps):
+    """MCAP Message record headers (opcode .. publish time) and the template message bytes with the stamp."""
+    k, size = rows.shape[0], raw.shape[0]
+    for r in range(k):
+        for i in range(15):
+            rows[r, col + i] = hdr[i]
+        lt = logt[r]
+        for i in range(8):
+            byte = (lt >> (8 * i)) & 0xFF
+            rows[r, col + 15 + i] = byte
+            rows[r, col + 23 + i] = byte
+        m0 = col + 31
+        for i in range(size):
+            rows[r, m0 + i] = raw[i]
+        st = stamps[r]
+        sec = st // 1000000000
+        nsec = st - sec * 1000000000
+        _put_u32_c(rows, r, m0 + 4, sec & 0xFFFFFFFF)
+        _put_u32_c(rows, r, m0 + 8, nsec)
+
+
+def _fields_values(dv, jcol, src, phi, a, origin, sel, n, n_orders):
+    """MotionFieldArray doubles of output row r from sample src[r]: per link Φ (9n), a (3n), the field at the
+    link origin for orders 1..3 (0 above n_orders), ω = vee(Φ_1), ω̇ = vee(skew part of Φ_2) (0 for n < 2)."""
+    ns = sel.shape[0]
+    per = 12 * n + 15
+    for r in range(src.shape[0]):
+        b = src[r]
+        for ii in range(ns):
+            l = sel[ii]
+            base = ii * per
+            q = 0
+            for j in range(n):
+                for x in range(3):
+                    for y in range(3):
+                        dv[r, jcol[base + q]] = phi[b, l, j, x, y]
+                        q += 1
+            for j in range(n):
+                for x in range(3):
+                    dv[r, jcol[base + q]] = a[b, l, j, x]
+                    q += 1
+            for j in range(3):
+                for x in range(3):
+                    dv[r, jcol[base + q]] = origin[b, ii, j, x] if j < n_orders else 0.0
+                    q += 1
+            dv[r, jcol[base + q]] = phi[b, l, 0, 2, 1]
+            dv[r, jcol[base + q + 1]] = phi[b, l, 0, 0, 2]
+            dv[r, jcol[base + q + 2]] = phi[b, l, 0, 1, 0]
+            if n >= 2:
+                dv[r, jcol[base + q + 3]] = (phi[b, l, 1, 2, 1] - phi[b, l, 1, 1, 2]) * 0.5
+                dv[r, jcol[base + q + 4]] = (phi[b, l, 1, 0, 2] - phi[b, l, 1, 2, 0]) * 0.5
+                dv[r, jcol[base + q + 5]] = (phi[b, l, 1, 1, 0] - phi[b, l, 1, 0, 1]) * 0.5
+            else:
+                dv[r, jcol[base + q + 3]] = 0.0
+                dv[r, jcol[base + q + 4]] = 0.0
+                dv[r, jcol[base + q + 5]] = 0.0
+
+
+def _bounds_values(dv, jcol, rows, col, bpos, src, speed, acc, jerk, point, exceeded, margin, lim_pub, dbl_max):
+    """JerkBoundArray doubles (per link: jerk, point, limit, margin, speed, acceleration) and bools
+    (exceeded per link, any) of output row r from compact sample src[r]."""
+    ns = speed.shape[1]
+    for r in range(src.shape[0]):
+        b = src[r]
+        anyx = False
+        for ii in range(ns):
+            base = 8 * ii
+            dv[r, jcol[base]] = jerk[b, ii]
+            dv[r, jcol[base + 1]] = point[b, ii, 0]
+            dv[r, jcol[base + 2]] = point[b, ii, 1]
+            dv[r, jcol[base + 3]] = point[b, ii, 2]
+            dv[r, jcol[base + 4]] = lim_pub[ii]
+            mg = margin[b, ii]
+            if not np.isfinite(mg):
+                mg = dbl_max if mg > 0 else -dbl_max
+            dv[r, jcol[base + 5]] = mg
+            dv[r, jcol[base + 6]] = speed[b, ii]
+            dv[r, jcol[base + 7]] = acc[b, ii]
+            e = exceeded[b, ii]
+            rows[r, col + bpos[ii]] = 1 if e else 0
+            anyx = anyx or e
+        rows[r, col + bpos[ns]] = 1 if anyx else 0
+
+
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    _jit = numba.njit(cache=True, fastmath=False, nogil=True)
+    _analyse_c = _jit(_analyse)
+    _put_u32_c = _jit(_put_u32)
+    _records_c = _jit(_records)
+    _fields_values_c = _jit(_fields_values)
+    _bounds_values_c = _jit(_bounds_values)
+else:  # pragma: no cover
+    _analyse_c = _records_c = _fields_values_c = _bounds_values_c = None
+
+
+def vertex_features(geometry):
+    """(9, V) per link-frame vertex: x, y, z, x², y², z², xy, xz, yz (the quadratic-form search of _analyse)."""
+    cached = getattr(vertex_features, "_cache", None)
+    if cached is not None and cached[0] is geometry:
+        return cached[1]
+    vv, _, _ = pack_geometry(geometry)
+    x, y, z = vv
+    out = np.ascontiguousarray(np.stack([x, y, z, x * x, y * y, z * z, x * y, x * z, y * z]))
+    vertex_features._cache = (geometry, out)
+    return out
+
+
+def analyse(phi, a, pose, geometry, sel, n_orders, limits, check_jerk):
+    """Compact per-sample results of :func:`_analyse` for batched fields (B, L, n, ...)."""
+    phi, a, pose = (np.ascontiguousarray(x, dtype=float) for x in (phi, a, pose))
+    if a.ndim != 4 or not 1 <= n_orders <= min(3, a.shape[2]):
+        raise ValueError("analyse needs batched fields with 1 <= n_orders <= min(3, order)")
+    b, ns = a.shape[0], len(sel)
+    verts, start, count = pack_geometry(geometry)
+    feats = vertex_features(geometry)
+    out = dict(speed=np.empty((b, ns)), acc=np.empty((b, ns)), jerk=np.empty((b, ns)), point=np.empty((b, ns, 3)),
+               origin=np.empty((b, ns, n_orders, 3)), exceeded=np.empty((b, ns), np.bool_),
+               margin=np.empty((b, ns)), good=np.empty(b, np.bool_))
+    _analyse_c(phi, a, pose, verts, feats, start, count, np.asarray(sel, np.int64), n_orders,
+               np.asarray(limits, float), bool(check_jerk), out["speed"], out["acc"], out["jerk"], out["point"],
+               out["origin"], out["exceeded"], out["margin"], out["good"])
+    return out

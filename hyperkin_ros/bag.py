@@ -694,6 +694,9 @@ class _Template:
         self.row = -(-(self.size + 4) // 8) * 8
         self.f64_cols = (offs + 4) // 8
         self.bool_cols = boffs + 4
+        self._jcols = np.ascontiguousarray((offs - 4) // 8, dtype=np.int64)  # double index after the CDR header
+        self._bpos = np.ascontiguousarray(boffs, dtype=np.int64)
+        self._raw_bytes = np.frombuffer(raw, np.uint8).copy()
         self.template = np.zeros(self.row, np.uint8)
         self.template[4:4 + self.size] = np.frombuffer(raw, np.uint8)
 
@@ -713,6 +716,18 @@ class _Template:
         start = 4
         views = [flat[start + i * self.row: start + i * self.row + self.size] for i in range(m)]
         return buf, views
+
+    def jcols(self) -> np.ndarray:
+        """Double index (from message byte 4) of every value, template order."""
+        return self._jcols
+
+    def bpos(self) -> np.ndarray:
+        """Message byte of every bool, template order."""
+        return self._bpos
+
+    def runs_raw(self) -> np.ndarray:
+        """The template message bytes."""
+        return self._raw_bytes
 
     def runs(self):
         """Contiguous runs (message double index, value column, length) of the doubles (cached)."""
@@ -842,17 +857,22 @@ class _McapBulk:
             done += os.pwrite(self.fd_plain, mv[done:], off + done)
 
     def _submit(self, buf, n, off):
-        if self.pending and len(self.pending) >= 4:
+        if self.pending and len(self.pending) >= 8:
             self.pending.pop(0).result()
         self.pending.append(self.pool.submit(self._pwrite, buf, n, off))
 
-    def write(self, log_times, stamps, payloads) -> None:
-        """m samples: log times (m,), header stamps (m,), per part (values (m, n_f64), flags (m, n_bool))."""
+    def write(self, log_times, stamps, payloads=None, fill=None) -> None:
+        """m samples: log times (m,), header stamps (m,), and either per part (values (m, n_f64), flags (m, n_bool))
+        in ``payloads`` or a ``fill(segments)`` callback that writes the Message records of output rows
+        [s, e) into ``rows`` (uint8 (e - s, row), part p at column ``cols[p]``) for every
+        (buf, offset of rows in buf, rows, s, e) of ``segments`` (payloads: the record headers are written here)."""
         m = len(log_times)
         if not m:
             return
         logt = np.asarray(log_times, dtype=np.int64)
         nparts = len(self.parts)
+        segs, chunks = [], []
+        r = len(self.tail)
         for s in range(0, m, self.rows_per_chunk):
             e = min(m, s + self.rows_per_chunk)
             k = e - s
@@ -861,9 +881,7 @@ class _McapBulk:
             rec_len = len(pre) + k * self.row
             idx_len = nparts * (15 + 16 * k)
             total = _CHUNK_HDR + rec_len + idx_len
-            r = len(self.tail)
             buf = _aligned_empty(r + total)
-            buf[:r] = self.tail
             lt = logt[s:e]
             t0, t1 = int(lt.min()), int(lt.max())
             buf[r:r + _CHUNK_HDR] = np.frombuffer(struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0,
@@ -872,12 +890,7 @@ class _McapBulk:
             buf[p0:p0 + len(pre)] = pre
             r0 = p0 + len(pre)
             rows = buf[r0:r0 + k * self.row].reshape(k, self.row)
-            ltb = lt.astype("<u8").view(np.uint8).reshape(k, 8)
-            for (conn, tmpl), col, stat, (vals, flags) in zip(self.parts, self.cols, self.static, payloads):
-                rows[:, col:col + 15] = stat
-                rows[:, col + 15:col + 23] = ltb
-                rows[:, col + 23:col + 31] = ltb
-                tmpl.fill(buf, r0 + col + _MSG_HDR, self.row, stamps[s:e], vals[s:e], flags[s:e])
+            segs.append((buf, r0, rows, s, e))
             chunk_off = self.tail_off + r  # file offset of the Chunk record
             q = p0 + rec_len
             index_offsets = []
@@ -897,10 +910,25 @@ class _McapBulk:
             self.st.chunks.append(rec)
             end = r + total
             n_al = end - end % _BLOCK
-            if n_al:
-                self._submit(buf, n_al, self.tail_off)
-            self.tail = buf[n_al:end].copy()
+            chunks.append((buf, r, end, n_al, self.tail_off))
             self.tail_off += n_al
+            r = end - n_al
+        if fill is not None:
+            fill(segs)
+        else:
+            for buf, r0, rows, s, e in segs:
+                ltb = logt[s:e].astype("<u8").view(np.uint8).reshape(e - s, 8)
+                for (conn, tmpl), col, stat, (vals, flags) in zip(self.parts, self.cols, self.static, payloads):
+                    rows[:, col:col + 15] = stat
+                    rows[:, col + 15:col + 23] = ltb
+                    rows[:, col + 23:col + 31] = ltb
+                    tmpl.fill(buf, r0 + col + _MSG_HDR, self.row, stamps[s:e], vals[s:e], flags[s:e])
+        # each buffer starts with the unaligned tail of the one before; then the aligned blocks go out
+        for buf, r, end, n_al, off in chunks:
+            buf[:r] = self.tail
+            if n_al:
+                self._submit(buf, n_al, off)
+            self.tail = buf[n_al:end].copy()
         t0, t1 = int(logt.min()), int(logt.max())
         st, w = self.st, self.w
         st.message_start_time = min(st.message_start_time, t0)
@@ -1349,6 +1377,15 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
 
         fast_bounds = _fast_bounds if _fast_bounds.AVAILABLE else None
     b_orders = tuple(range(1, min(order, 3) + 1))
+    n_b = len(b_orders)
+    # the compiled analysis (bounds of the selected links, checks, limits, message bytes by kernels)
+    fast_ok = fast_bounds is not None and order <= 3 and getattr(fast_bounds, "_analyse_c", None) is not None
+    lim_pub = np.ascontiguousarray(np.where(np.isfinite(limits), limits, 0.0))
+    pool = None
+    if fast_ok:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag")
     out_path = Path(opts.out) if opts.out else None
     if out_path is not None and out_path.exists():
         if not opts.overwrite:
@@ -1410,6 +1447,7 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                     bulk = _McapBulk(writer, parts)
                 except _BulkUnsupported:
                     bulk = None
+                bulk_tmpls = [tm for _, tm in parts]
         if opts.csv:
             try:
                 csv_file = open(opts.csv, "w", newline="")
@@ -1425,6 +1463,147 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
             """Fields, bounds, outputs and statistics for accepted samples with derivatives (as the node)."""
             if not len(t):
                 return
+            if fast_ok:
+                r = process_fast(t, logt, q, derivs)
+            else:
+                r = process_numpy(t, logt, q, derivs)
+            if r is None:
+                return
+            t, speed, acc, jerk, exceeded = r
+            with timer("write"):
+                if csv_file is not None:
+                    _write_csv(csv_file, t, links, speed, acc, jerk, limits, exceeded)
+            with timer("summary"):
+                for i, name in enumerate(links):
+                    s = summary.links[name]
+                    for arr, attr in ((speed, "speed"), (acc, "acceleration"), (jerk, "jerk")):
+                        k = int(np.argmax(arr[:, i]))
+                        if arr[k, i] > getattr(s, f"max_{attr}"):
+                            setattr(s, f"max_{attr}", float(arr[k, i]))
+                            setattr(s, f"t_{attr}", int(t[k]))
+                    ex = exceeded[:, i]
+                    if ex.any() or s.open is not None:
+                        _track_ranges(s, t, ex, jerk[:, i])
+                if plot is not None:
+                    plot.add(t, jerk)
+                if summary.first_stamp is None:
+                    summary.first_stamp = int(t[0])
+                summary.last_stamp = int(t[-1])
+                summary.analysed += len(t)
+
+        def payloads_of(t, phi, a_, origin, speed, acc, jerk, point, exceeded, margin):
+            """Message doubles and bools in template order (numpy), per output part."""
+            m = len(t)
+            payloads = []
+            if t_fields is not None:
+                payloads.append((fields_values(phi, a_, origin, order), np.zeros((m, 0), bool)))
+            lim_pub = np.broadcast_to(np.where(np.isfinite(limits), limits, 0.0)[:, None], (m, nsel, 1))
+            marg_pub = np.where(np.isfinite(margin), margin, np.where(margin > 0, DBL_MAX, -DBL_MAX))
+            bvals = np.concatenate([jerk[..., None], point, lim_pub, marg_pub[..., None], speed[..., None],
+                                    acc[..., None]], axis=-1).reshape(m, -1)
+            flags = np.concatenate([exceeded, exceeded.any(axis=1)[:, None]], axis=1)
+            payloads.append((bvals, flags))
+            return payloads
+
+        def write_messages(t, logt, payloads):
+            tmpls = ([(c_fields, t_fields)] if t_fields is not None else []) + [(c_bounds, t_bounds)]
+            if bulk is not None:
+                for (_, tm), (vv, ff) in zip(tmpls, payloads):  # guard the batch layout, once per chunk
+                    one = np.empty(tm.size, np.uint8)
+                    tm.fill(one, 0, tm.size, t[:1], vv[:1], ff[:1])
+                    tm.check(t[0], vv[0], ff[0], one)
+                bulk.write(logt, t, payloads)
+            else:
+                for (conn, tm), (vv, ff) in zip(tmpls, payloads):
+                    buf, views = tm.encode(t, vv, ff)
+                    tm.check(t[0], vv[0], ff[0], views[0])
+                    for lt, mv in zip(logt.tolist(), views):
+                        writer.write(conn, lt, mv)
+
+        def process_fast(t, logt, q, derivs):
+            """Compiled path: fields and bounds in two halves on two threads, messages written by kernels."""
+            m = len(t)
+            cuts = [0, m // 2, m] if m >= 2048 else [0, m]
+            spans = list(zip(cuts[:-1], cuts[1:]))
+
+            def run(fn, args):
+                if len(args) == 1:
+                    return [fn(*args[0])]
+                return list(pool.map(lambda x: fn(*x), args))
+
+            with timer("fields"), np.errstate(all="ignore"):
+                fs = run(lambda lo, hi: model.motion_fields(q[lo:hi], derivs[lo:hi]), spans)
+            with timer("bounds"), np.errstate(all="ignore"):
+                rs = run(lambda f: fast_bounds.analyse(f.phi, f.a, f.pose, geometry, sel, n_b, limits, order >= 3),
+                         [(f,) for f in fs])
+                srcs = [np.flatnonzero(r["good"]) for r in rs]
+                n_good = sum(len(s) for s in srcs)
+                if n_good < m:
+                    summary.skip("non_finite_output", m - n_good)
+                    if not n_good:
+                        return None
+                good = np.concatenate([r["good"] for r in rs])
+                tg, lg = (t, logt) if n_good == m else (t[good], logt[good])
+
+                def cat(key):
+                    return np.concatenate([r[key][s] for r, s in zip(rs, srcs)])
+
+                speed, acc, jerk, exceeded = cat("speed"), cat("acc"), cat("jerk"), cat("exceeded")
+            with timer("write"):
+                if writer is None:
+                    pass
+                elif bulk is None:
+                    phi = np.concatenate([f.phi[s][:, sel] for f, s in zip(fs, srcs)])
+                    a_ = np.concatenate([f.a[s][:, sel] for f, s in zip(fs, srcs)])
+                    write_messages(tg, lg, payloads_of(tg, phi, a_, cat("origin"), speed, acc, jerk, cat("point"),
+                                                       exceeded, cat("margin")))
+                else:
+                    offs = np.cumsum([0] + [len(s) for s in srcs])
+
+                    def fill_half(h, segs):
+                        f, r, src, o0, o1 = fs[h], rs[h], srcs[h], offs[h], offs[h + 1]
+                        for buf, r0, rows, s, e in segs:
+                            a0, b0 = max(s, o0), min(e, o1)
+                            if a0 >= b0:
+                                continue
+                            sub = rows[a0 - s:b0 - s]
+                            ss = src[a0 - o0:b0 - o0]
+                            for p, (tm, col, hdr) in enumerate(zip(bulk_tmpls, bulk.cols, bulk.static)):
+                                fast_bounds._records_c(sub, col, hdr, tm.runs_raw(), lg[a0:b0], tg[a0:b0])
+                                dv = np.ndarray((b0 - a0, (tm.size - 4) // 8), "<f8", buffer=buf,
+                                                offset=r0 + (a0 - s) * bulk.row + col + _MSG_HDR + 4,
+                                                strides=(bulk.row, 8))
+                                if tm is t_fields:
+                                    fast_bounds._fields_values_c(dv, tm.jcols(), ss, f.phi, f.a, r["origin"], sel,
+                                                                 order, n_b)
+                                else:
+                                    fast_bounds._bounds_values_c(dv, tm.jcols(), sub, col + _MSG_HDR, tm.bpos(), ss,
+                                                                 r["speed"], r["acc"], r["jerk"], r["point"],
+                                                                 r["exceeded"], r["margin"], lim_pub, DBL_MAX)
+
+                    def fill(segs):
+                        run(fill_half, [(h, segs) for h in range(len(fs))])
+                        # guard: the first message of the batch against a full rosbags serialisation
+                        h = next(i for i, s in enumerate(srcs) if len(s))
+                        k0 = int(srcs[h][0])
+                        f, r = fs[h], rs[h]
+                        one = lambda key: r[key][k0:k0 + 1]  # noqa: E731
+                        pl = payloads_of(tg[:1], f.phi[k0:k0 + 1][:, sel], f.a[k0:k0 + 1][:, sel], one("origin"),
+                                         one("speed"), one("acc"), one("jerk"), one("point"), one("exceeded"),
+                                         one("margin"))
+                        buf, r0, rows, s, e = segs[0]
+                        for tm, col, (vv, ff) in zip(bulk_tmpls, bulk.cols, pl):
+                            tm.check(tg[0], vv[0], ff[0], rows[0, col + _MSG_HDR:col + _MSG_HDR + tm.size])
+                            rec = np.empty(_MSG_HDR, np.uint8)
+                            rec[:15] = bulk.static[bulk_tmpls.index(tm)]
+                            rec[15:23] = rec[23:31] = np.frombuffer(struct.pack("<Q", int(lg[0])), np.uint8)
+                            if not np.array_equal(rows[0, col:col + _MSG_HDR], rec):
+                                raise RuntimeError("bulk MCAP message record header disagrees")
+
+                    bulk.write(lg, tg, fill=fill)
+            return tg, speed, acc, jerk, exceeded
+
+        def process_numpy(t, logt, q, derivs):
             with timer("fields"), np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
             with timer("bounds"), np.errstate(all="ignore"):
@@ -1459,52 +1638,12 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                     exceeded, margin, phi, a_, origin = exceeded[good], margin[good], phi[good], a_[good], origin[good]
                     m = len(t)
                     if not m:
-                        return
-                any_ex = exceeded.any(axis=1)
+                        return None
             with timer("write"):
                 if writer is not None:
-                    payloads = []
-                    if t_fields is not None:
-                        vals = fields_values(phi, a_, origin, order)
-                        payloads.append((vals, np.zeros((m, 0), bool)))
-                    lim_pub = np.broadcast_to(np.where(np.isfinite(limits), limits, 0.0)[:, None], (m, nsel, 1))
-                    marg_pub = np.where(np.isfinite(margin), margin, np.where(margin > 0, DBL_MAX, -DBL_MAX))
-                    bvals = np.concatenate([jerk[..., None], point, lim_pub, marg_pub[..., None], speed[..., None],
-                                            acc[..., None]], axis=-1).reshape(m, -1)
-                    flags = np.concatenate([exceeded, any_ex[:, None]], axis=1)
-                    payloads.append((bvals, flags))
-                    tmpls = ([(c_fields, t_fields)] if t_fields is not None else []) + [(c_bounds, t_bounds)]
-                    if bulk is not None:
-                        for (_, tm), (vv, ff) in zip(tmpls, payloads):  # guard the batch layout, once per chunk
-                            one = np.empty(tm.size, np.uint8)
-                            tm.fill(one, 0, tm.size, t[:1], vv[:1], ff[:1])
-                            tm.check(t[0], vv[0], ff[0], one)
-                        bulk.write(logt, t, payloads)
-                    else:
-                        for (conn, tm), (vv, ff) in zip(tmpls, payloads):
-                            buf, views = tm.encode(t, vv, ff)
-                            tm.check(t[0], vv[0], ff[0], views[0])
-                            for lt, mv in zip(logt.tolist(), views):
-                                writer.write(conn, lt, mv)
-                if csv_file is not None:
-                    _write_csv(csv_file, t, links, speed, acc, jerk, limits, exceeded)
-            with timer("summary"):
-                for i, name in enumerate(links):
-                    s = summary.links[name]
-                    for arr, attr in ((speed, "speed"), (acc, "acceleration"), (jerk, "jerk")):
-                        k = int(np.argmax(arr[:, i]))
-                        if arr[k, i] > getattr(s, f"max_{attr}"):
-                            setattr(s, f"max_{attr}", float(arr[k, i]))
-                            setattr(s, f"t_{attr}", int(t[k]))
-                    ex = exceeded[:, i]
-                    if ex.any() or s.open is not None:
-                        _track_ranges(s, t, ex, jerk[:, i])
-                if plot is not None:
-                    plot.add(t, jerk)
-                if summary.first_stamp is None:
-                    summary.first_stamp = int(t[0])
-                summary.last_stamp = int(t[-1])
-                summary.analysed += len(t)
+                    write_messages(t, logt, payloads_of(t, phi, a_, origin, speed, acc, jerk, point, exceeded,
+                                                        margin))
+            return t, speed, acc, jerk, exceeded
 
         with timer("read"):
             chunks = read_joint_samples(reader, conns, model.joint_names, order=order, chunk=opts.chunk, path=bag)
@@ -1587,6 +1726,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
             if csv_file is not None:
                 csv_file.close()
         reader.close()
+        if pool is not None:
+            pool.shutdown(wait=True)
     if opts.plot:
         with timer("plot"):
             _write_plot(opts.plot, plot, summary, links, limits)
