@@ -444,3 +444,61 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
     g = cat(run(True, 5000))
     for k in want:
         np.testing.assert_array_equal(g[k], want[k], err_msg=k)
+
+
+def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
+    """Batches large enough for the two-thread split and several MCAP chunks per batch, with samples whose
+    fields overflow (skipped as non_finite_output): the bulk kernels' bytes equal rosbags' per-message
+    output exactly, and the numpy reference path gives the same counts and numbers."""
+    from hyperkin_ros import _fast_bounds
+
+    if not _fast_bounds.AVAILABLE:
+        pytest.skip("numba not available")
+    names = list(model.joint_names)
+    n = 7000
+    t, q, d = multisine(n)
+    d = d.copy()
+    bad = [3, 2500, 4999, 6998]
+    d[bad, 2, 3] = 1e300  # finite input, overflowing jerk field
+    bag = write_bag(tmp_path / "big", StoragePlugin.MCAP, B.JOINT_JET,
+                    ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], d[i])) for i in range(n)))
+    runs = {}
+    for name, kw in (("bulk", {}), ("bulk_small", {"chunk": 3001}), ("numpy", {"fast_bounds": False})):
+        out = tmp_path / name
+        s = B.analyze_bag(bag, out=str(out), jerk_limit=LIMIT, chunk=kw.pop("chunk", 5000), **kw)
+        assert s.skipped == {"non_finite_output": len(bad)} and s.analysed == n - len(bad)
+        with Reader(out) as r:
+            runs[name] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
+        runs[name + "_summary"] = s
+    monkeypatch.setattr(B, "_McapBulk", lambda *a: (_ for _ in ()).throw(B._BulkUnsupported()))
+    s = B.analyze_bag(bag, out=str(tmp_path / "plain"), jerk_limit=LIMIT, chunk=5000)
+    with Reader(tmp_path / "plain") as r:
+        plain = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
+    assert runs["bulk"] == plain == runs["bulk_small"]
+    assert len(plain) == 2 * (n - len(bad))
+    keep = np.setdiff1d(np.arange(n), bad)
+    assert [t_ for topic, t_, _ in plain if topic == B.BOUNDS_TOPIC] == list(t[keep] + 5)
+    # against the numpy reference: same stamps and fields; bounds to 1e-12 of the link's peak
+    ts = B.typestore()
+    ref = [ts.deserialize_cdr(x, B.BOUNDS_TYPE) for topic, _, x in runs["numpy"] if topic == B.BOUNDS_TOPIC]
+    got = [ts.deserialize_cdr(x, B.BOUNDS_TYPE) for topic, _, x in plain if topic == B.BOUNDS_TOPIC]
+    rj = np.array([[jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin] for m in ref for jb in m.links])
+    gj = np.array([[jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin] for m in got for jb in m.links])
+    assert np.all(np.abs(gj - rj) <= 1e-12 * np.maximum(np.abs(rj).max(axis=0), 1e-300))
+    assert [[jb.exceeded for jb in m.links] for m in got] == [[jb.exceeded for jb in m.links] for m in ref]
+    assert [m.any_exceeded for m in got] == [m.any_exceeded for m in ref]
+    fr = [x for topic, _, x in runs["numpy"] if topic == B.FIELDS_TOPIC]
+    fg = [x for topic, _, x in plain if topic == B.FIELDS_TOPIC]
+    assert len(fr) == len(fg)
+    for x, y in zip(fr, fg):  # the fields messages: same layout, doubles to rounding (origin: c = a + Φ t)
+        assert len(x) == len(y)
+        k = (len(x) - 4) // 8
+        np.testing.assert_allclose(np.frombuffer(y, "<f8", k, 4), np.frombuffer(x, "<f8", k, 4), rtol=1e-12,
+                                   atol=1e-12, equal_nan=True)
+    a, b = runs["bulk_summary"], runs["numpy_summary"]
+    for name in a.links:
+        la, lb = a.links[name], b.links[name]
+        assert la.max_jerk == pytest.approx(lb.max_jerk, rel=1e-12) and la.t_jerk == lb.t_jerk
+        assert [v[:3] for v in la.violations] == [v[:3] for v in lb.violations]
+        assert [v[3] for v in la.violations] == pytest.approx([v[3] for v in lb.violations], rel=1e-12)
+    assert a.violations
