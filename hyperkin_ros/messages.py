@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import array
+import struct
 import sys
 
 import numpy as np
@@ -26,7 +27,9 @@ from hyperkin_msgs.msg import (JerkBound, JerkBoundArray, JointJet, LinkMotionFi
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder",
-           "RawOutputBuilder", "RawJointJet", "diagnostic_array", "DBL_MAX"]
+           "RawOutputBuilder", "RawJointJet", "JointJetDecoder", "diagnostic_array", "DBL_MAX"]
+
+_SEQ_SENTINEL = 0x0F1E2D3C4B5A6978  # located in the CDR template (never a real sequence number by chance)
 
 DBL_MAX = sys.float_info.max
 """Published instead of +inf (e.g. ``JerkBound.margin`` without a limit), so outputs stay finite."""
@@ -55,8 +58,8 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=sec, nanosec=nsec)
 
 
-def joint_jet(names, stamp_ns: int, q, derivs, frame_id: str = "") -> JointJet:
-    """A JointJet from q (dof,) and derivatives (n, dof) (rows q̇, q̈, q⃛, q⁽⁴⁾, …)."""
+def joint_jet(names, stamp_ns: int, q, derivs, frame_id: str = "", seq: int = 0) -> JointJet:
+    """A JointJet from q (dof,) and derivatives (n, dof) (rows q̇, q̈, q⃛, q⁽⁴⁾, …); ``seq``: 0 = not set."""
     q = np.asarray(q, dtype=float)
     d = np.asarray(derivs, dtype=float).reshape(-1, q.shape[0])
     msg = JointJet()
@@ -73,6 +76,7 @@ def joint_jet(names, stamp_ns: int, q, derivs, frame_id: str = "") -> JointJet:
         msg.jerk = f64(d[2])
     if n >= 4:
         msg.higher = f64(d[3:])
+    msg.seq = int(seq)
     return msg
 
 
@@ -354,8 +358,12 @@ class RawJointJet:
         k, n = len(names), int(order)
         count = k * (n + 1)
         sentinels = (np.arange(count) + 1.0) * np.e * 1e-200
-        msg = joint_jet(names, 0x12345678 * 10**9, sentinels[:k], sentinels[k:].reshape(n, k))
+        msg = joint_jet(names, 0x12345678 * 10**9, sentinels[:k], sentinels[k:].reshape(n, k),
+                        seq=_SEQ_SENTINEL)
         raw = bytes(serialize_message(msg))
+        self._seq_at = raw.find(struct.pack("<Q", _SEQ_SENTINEL))
+        if self._seq_at < 0 or (self._seq_at - 4) % 8:
+            raise ValueError("JointJet.seq not found in the CDR template")
         self._buf = bytearray(raw) + bytearray((-(len(raw) - 4)) % 8)
         self._size = len(raw)
         self._view = np.frombuffer(self._buf, "<f8", offset=4)
@@ -363,8 +371,154 @@ class RawJointJet:
         self._slots = np.array([where[float(v)] for v in sentinels], dtype=np.intp)
         self.shape = (n, k)
 
-    def encode(self, stamp_ns: int, q, derivs) -> bytes:
+    def encode(self, stamp_ns: int, q, derivs, seq: int = 0) -> bytes:
+        """CDR bytes; ``seq``: the sample's sequence number (1, 2, ...; 0 = not set)."""
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         self._buf[4:12] = np.array([sec & 0xFFFFFFFF, nsec], "<u4").tobytes()
+        struct.pack_into("<Q", self._buf, self._seq_at, int(seq))
         self._view[self._slots] = np.concatenate([np.ravel(q), np.ravel(derivs)])
         return bytes(self._buf[:self._size])
+
+
+# ---------------------------------------------------------------------------- raw JointJet input
+class _Stamp:
+    __slots__ = ("sec", "nanosec")
+
+
+class _Header:
+    __slots__ = ("stamp", "frame_id")
+
+
+class DecodedJointJet:
+    """A JointJet decoded from CDR by :class:`JointJetDecoder`: the message's attributes, with
+    ``float64[]`` fields as read-only numpy views into the received bytes (no copy)."""
+
+    __slots__ = ("header", "name", "position", "velocity", "acceleration", "jerk", "higher", "seq")
+
+
+_STAMP = struct.Struct("<iI")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_ARRAYS = ("position", "velocity", "acceleration", "jerk", "higher")
+
+
+class _Layout:
+    __slots__ = ("size", "idx", "vals", "names", "frame_id", "doff", "nd", "slices", "seq_at")
+
+
+class JointJetDecoder:
+    """CDR bytes of a ``hyperkin_msgs/JointJet`` (from a ``raw=True`` subscription) → message object.
+
+    A stream repeats one layout (same joint names and array lengths), so the first
+    message of a layout is parsed field by field and checked against rclpy's own
+    deserialisation; after that a message of the same size whose meaningful bytes
+    outside the stamp, the doubles and ``seq`` (frame_id, names, array lengths —
+    never the CDR padding, which the serialiser leaves uninitialised) equal the
+    cached layout's is read with one ``np.frombuffer``.  ``decode`` returns a
+    :class:`DecodedJointJet` (or rclpy's message if the field parser disagreed
+    with it), or ``None`` when the bytes are not a valid JointJet.
+    """
+
+    def __init__(self):
+        self._layout: _Layout | None = None
+        self.fast = 0  # messages decoded through the cached layout
+        self.slow = 0  # messages parsed field by field
+
+    def decode(self, raw: bytes):
+        lay = self._layout
+        if lay is not None and len(raw) == lay.size:
+            b = np.frombuffer(raw, np.uint8)
+            if (b[lay.idx] == lay.vals).all():
+                self.fast += 1
+                return self._make(raw, lay)
+        return self._slow(raw)
+
+    @staticmethod
+    def _make(raw, lay):
+        m = DecodedJointJet()
+        h = m.header = _Header()
+        st = h.stamp = _Stamp()
+        st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
+        h.frame_id = lay.frame_id
+        m.name = lay.names
+        d = np.frombuffer(raw, "<f8", count=lay.nd, offset=lay.doff) if lay.nd else np.zeros(0)
+        (a0, b0), (a1, b1), (a2, b2), (a3, b3), (a4, b4) = lay.slices
+        m.position, m.velocity, m.acceleration, m.jerk, m.higher = d[a0:b0], d[a1:b1], d[a2:b2], d[a3:b3], d[a4:b4]
+        m.seq = _U64.unpack_from(raw, lay.seq_at)[0]
+        return m
+
+    def _slow(self, raw):
+        from rclpy.serialization import deserialize_message
+
+        self.slow += 1
+        try:
+            ref = deserialize_message(raw, JointJet)
+        except Exception:
+            return None
+        try:
+            lay = self._parse(raw)
+        except (ValueError, struct.error, UnicodeDecodeError):
+            return ref
+        m = self._make(raw, lay)
+        same = (m.name == tuple(ref.name) and m.header.frame_id == ref.header.frame_id and m.seq == ref.seq
+                and (m.header.stamp.sec, m.header.stamp.nanosec) == (ref.header.stamp.sec, ref.header.stamp.nanosec)
+                and all(np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
+                        for f in _ARRAYS))
+        if not same:
+            return ref
+        self._layout = lay
+        return m
+
+    @staticmethod
+    def _parse(raw):
+        """The layout of one JointJet's CDR (little-endian XCDR1), with its meaningful static bytes."""
+        if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
+            raise ValueError("not little-endian CDR")
+        keep = []  # (start, end) byte ranges that define the layout
+        o = 12
+
+        def u32(o):
+            o += (-(o - 4)) % 4
+            if o + 4 > len(raw):
+                raise ValueError("truncated")
+            keep.append((o, o + 4))
+            return _U32.unpack_from(raw, o)[0], o + 4
+
+        def string(o):
+            n, o = u32(o)
+            if n == 0 or o + n > len(raw):
+                raise ValueError("bad string")
+            keep.append((o, o + n))
+            return raw[o:o + n - 1].decode("utf-8"), o + n
+
+        frame_id, o = string(o)
+        count, o = u32(o)
+        if count > 100_000:
+            raise ValueError("implausible name count")
+        names = []
+        for _ in range(count):
+            s, o = string(o)
+            names.append(s)
+        arrays = []
+        for _ in _ARRAYS:
+            n, o = u32(o)
+            if n:
+                o += (-(o - 4)) % 8
+            arrays.append((o, n))
+            o += 8 * n
+            if o > len(raw):
+                raise ValueError("array runs past the end")
+        o += (-(o - 4)) % 8
+        if o + 8 > len(raw):
+            raise ValueError("no seq")
+        lay = _Layout()
+        lay.size, lay.seq_at = len(raw), o
+        lay.names, lay.frame_id = tuple(names), frame_id
+        idx = np.concatenate([np.arange(a, b) for a, b in keep])
+        lay.idx, lay.vals = idx, np.frombuffer(raw, np.uint8)[idx].copy()
+        full = [(off, n) for off, n in arrays if n]
+        lay.doff = full[0][0] if full else 4
+        lay.nd = ((full[-1][0] + 8 * full[-1][1]) - lay.doff) // 8 if full else 0
+        lay.slices = tuple(((off - lay.doff) // 8, (off - lay.doff) // 8 + n) if n else (0, 0)
+                           for off, n in arrays)
+        return lay

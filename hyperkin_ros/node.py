@@ -18,6 +18,7 @@ See ``config/hyperkin.yaml`` for every parameter.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -55,7 +56,53 @@ REASONS = {
     "estimator_warmup": "JointState estimator window not filled yet (not an error)",
     "non_finite_output": "the fields or bounds overflowed (inputs too large)",
     "compute_error": "the kinematics or bounds computation raised",
+    "malformed": "the message bytes are not a valid JointJet (CDR)",
 }
+
+LOSS_GAP_FACTOR = 1.5
+"""A stamp gap counts as suspected loss when it exceeds this many median periods."""
+
+
+class _GapTracker:
+    """Samples missing from a stream, estimated from its header stamps (no sequence numbers).
+
+    Keeps the last 64 periods between consecutive increasing stamps; once 8 are known,
+    a gap ``d`` longer than ``LOSS_GAP_FACTOR`` median periods ``p`` counts
+    ``round(d / p) - 1`` samples as suspected lost (exact for a uniform stream, an
+    estimate under jitter), unless it is longer than ``max_gap_ns``: that is a pause or a
+    publisher restart (counted in ``gaps``), not loss.  Gap periods do not enter the median.
+    """
+
+    __slots__ = ("periods", "last", "median", "gaps", "max_gap_ns", "_since")
+
+    def __init__(self, max_gap_ns: int):
+        self.periods = deque(maxlen=64)
+        self.last = None
+        self.median = 0
+        self.gaps = 0
+        self.max_gap_ns = int(max_gap_ns)
+        self._since = 0
+
+    def observe(self, t_ns: int, count: bool = True) -> int:
+        last = self.last
+        if last is None or t_ns <= last:  # first sample, or backwards/repeated (rejected or harmless)
+            if last is None:
+                self.last = t_ns
+            return 0
+        self.last = t_ns
+        d = t_ns - last
+        med = self.median
+        if med and d > LOSS_GAP_FACTOR * med:
+            if d > self.max_gap_ns:
+                self.gaps += 1
+                return 0
+            return max(int(round(d / med)) - 1, 1) if count else 0
+        self.periods.append(d)
+        self._since += 1
+        if len(self.periods) >= 8 and (self._since >= 16 or not med):
+            self._since = 0
+            self.median = int(np.median(self.periods))
+        return 0
 
 
 @dataclass(frozen=True)
@@ -110,6 +157,12 @@ class Rejection:
         return f"{self.reason}: {self.detail}"
 
 
+def _vee(m: np.ndarray) -> np.ndarray:
+    """Axial vector of the skew part of m (..., 3, 3) (as kinematics.MotionFields does)."""
+    return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                           m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+
+
 def _as_float_array(field_value) -> np.ndarray:
     try:
         if hasattr(field_value, "typecode") and field_value.typecode == "d":
@@ -150,6 +203,13 @@ class InputHandler:
         self.rejected: Counter = Counter()
         self.unknown_joints: Counter = Counter()
         self.batch_fallbacks = 0
+        # loss accounting (samples that never reached the handler): exact from JointJet.seq gaps,
+        # estimated from stamp gaps otherwise (see _GapTracker)
+        self.lost_seq = 0
+        self.seq_restarts = 0
+        self.suspected_lost: Counter = Counter()
+        self._seq_last = 0
+        self._gaps = {}
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         self._estimator: CausalPolyEstimator | None = None
         self._selection = None  # (indices, names) of the published links
@@ -315,6 +375,7 @@ class InputHandler:
         stamp = self._stamp(msg)
         if stamp is None:
             return self._reject("bad_stamp", "header.stamp is not a valid time")
+        self._track_loss(stream, msg, stamp)
         m = self._match(names)
         if isinstance(m[0], str):
             return self._reject(m[0], m[1])
@@ -324,6 +385,33 @@ class InputHandler:
             n = n if len(n) <= 64 else n[:61] + "..."
             counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
         return cols, stamp, len(names)
+
+    def _track_loss(self, stream: str, msg, stamp) -> None:
+        """Count samples lost before this one: JointJet ``seq`` gaps (exact) or stamp gaps (estimate)."""
+        seq = 0
+        if stream == "joint_jet":
+            try:
+                seq = int(getattr(msg, "seq", 0) or 0)
+            except (TypeError, ValueError):
+                seq = 0
+            if seq > 0:
+                last = self._seq_last
+                if last and seq > last + 1:
+                    self.lost_seq += seq - last - 1
+                elif last and seq <= last:  # the publisher restarted (or a second one joined)
+                    self.seq_restarts += 1
+                self._seq_last = seq
+        g = self._gaps.get(stream)
+        if g is None:
+            g = self._gaps[stream] = _GapTracker(self.config.estimator_timeout * 1e9)
+        missing = g.observe(stamp[0] * 1_000_000_000 + stamp[1], count=seq == 0)
+        if missing:
+            self.suspected_lost[stream] += missing
+
+    @property
+    def stream_gaps(self) -> int:
+        """Stamp gaps longer than estimator.timeout (pauses, publisher restarts): not counted as loss."""
+        return sum(g.gaps for g in self._gaps.values())
 
     def _check_stamp(self, stream: str, stamp, strict: bool, last=...):
         last = self._last_stamp[stream] if last is ... else last
@@ -474,20 +562,20 @@ class InputHandler:
         try:
             with np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
-                b = bounds.field_bounds(model, f, orders=tuple(range(1, min(n, 3) + 1)), geometry=st.geometry)
+                norm_all, point_all, origin_all = self._bounds(st, f, f.phi, f.a, f.pose, n)
                 phi, a = f.phi[:, idx], f.a[:, idx]
                 t = f.pose[:, idx][..., :3, 3]  # (not pose[:, idx, :3, 3]: mixed advanced indexing)
-                origin = np.einsum("nljab,nlb->nlja", phi, t) + a
-                w = f.angular_velocity()[:, idx]
-                dw = f.angular_acceleration()[:, idx] if n >= 2 else None
+                origin = origin_all[:, idx] if origin_all is not None else np.einsum("nljab,nlb->nlja", phi, t) + a
+                w = _vee(phi[:, :, 0])
+                dw = _vee(phi[:, :, 1]) if n >= 2 else None
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             self.batch_fallbacks += 1  # one by one then (each gets its own reason)
             return [self._compute(q[k], derivs[k], stamps[k], estimated) for k in range(nb)]
-        norm = b.max_norm[:, idx]
+        norm = norm_all[:, idx]
         nl = len(idx)
         zeros = np.zeros((nb, nl))
         if n >= 3:
-            max_jerk, point = norm[..., 2], b.argmax[:, idx][:, :, 2]
+            max_jerk, point = norm[..., 2], point_all[:, idx][:, :, 2]
             if limits is None:
                 lim, margin = zeros, np.full((nb, nl), math.inf)
                 exceeded = np.zeros((nb, nl), dtype=bool)
@@ -501,7 +589,7 @@ class InputHandler:
             lim, margin = zeros, np.full((nb, nl), math.inf)
             exceeded = np.zeros((nb, nl), dtype=bool)
         lim = np.where(np.isfinite(lim), lim, 0.0)
-        if b.no_geometry:
+        if st.geometry.no_geometry:
             point = np.where(st.no_geometry[idx][None, :, None], t, point)
         max_speed = norm[..., 0]
         max_acc = norm[..., 1] if n >= 2 else zeros
@@ -521,6 +609,23 @@ class InputHandler:
                               bool(exceeded[k].any()), q[k], derivs[k]))
         return out
 
+    @staticmethod
+    def _bounds(st, f, phi, a, pose, n):
+        """Bounds of orders 1..min(n, 3) of every link, batched (B, L, ...): (norm, point, None).
+
+        :func:`bounds.field_bounds` itself.  (The numba kernel of ``_fast_bounds`` agrees on the
+        values to 1e-12 but, on the near-exact ties between vertices that a link turning about
+        a fixed axis has, reports another vertex of the same value than the reference: the node
+        publishes the reference's point, so it is not used here.)"""
+        m = min(n, 3)
+        from . import bounds
+
+        b = bounds.field_bounds(st.model, f, orders=tuple(range(1, m + 1)), geometry=st.geometry)
+        norm, point = b.max_norm, b.argmax
+        if norm.ndim == 2:
+            norm, point = norm[None], point[None]
+        return norm, point, None
+
     def _compute(self, q, derivs, stamp, estimated: bool):
         st = self._state
         model = st.model
@@ -531,19 +636,18 @@ class InputHandler:
         try:
             with np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
-                orders = tuple(range(1, min(n, 3) + 1))
-                b = bounds.field_bounds(model, f, orders=orders, geometry=st.geometry)
+                norm_all, point_all, origin_all = self._bounds(st, f, f.phi[None], f.a[None], f.pose[None], n)
                 phi, a = f.phi[idx], f.a[idx]
                 t = f.pose[idx][..., :3, 3]
-                origin = np.einsum("ljab,lb->lja", phi, t) + a
-                w = f.angular_velocity()[idx]
-                dw = f.angular_acceleration()[idx] if n >= 2 else None
+                origin = origin_all[0, idx] if origin_all is not None else np.einsum("ljab,lb->lja", phi, t) + a
+                w = _vee(phi[:, 0])
+                dw = _vee(phi[:, 1]) if n >= 2 else None
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return self._reject("compute_error", str(exc)[:300])
-        norm = b.max_norm[idx]
+        norm = norm_all[0, idx]
         zeros = np.zeros(len(idx))
         if n >= 3:
-            max_jerk, point = norm[:, 2], b.argmax[idx][:, 2]
+            max_jerk, point = norm[:, 2], point_all[0, idx][:, 2]
             if limits is None:  # no limit configured anywhere
                 lim, margin = zeros, np.full(len(idx), math.inf)
                 exceeded = np.zeros(len(idx), dtype=bool)
@@ -558,7 +662,7 @@ class InputHandler:
             margin = np.full(len(idx), math.inf)
             exceeded = np.zeros(len(idx), dtype=bool)
         lim = np.where(np.isfinite(lim), lim, 0.0)
-        if b.no_geometry:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
+        if st.geometry.no_geometry:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
             point = np.where(st.no_geometry[idx][:, None], t, point)
         max_speed = norm[:, 0]
         max_acc = norm[:, 1] if n >= 2 else zeros
@@ -608,10 +712,14 @@ class HyperkinNode(Node):
         self._period_start = time.monotonic()
         self._published = 0
         self._models_refused = 0
+        self._lost_reported = 0
         self._last_over: list[str] = []
         self._raw = None
         self._last_marker = -math.inf
         self._jet_sub = None
+        from .messages import JointJetDecoder
+
+        self._jet_decoder = JointJetDecoder()
         # a batch is published as a burst: keep it within the output history (reliable keep-last
         # writers overwrite unacknowledged samples beyond their depth)
         self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
@@ -651,7 +759,8 @@ class HyperkinNode(Node):
                                          (p("joint_states_topic"), JointState, self._on_joint_state,
                                           "joint_states")):
             if in_topic:
-                self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos,
+                # JointJet raw: CDR bytes decoded with numpy (JointJetDecoder), not rclpy's conversion
+                self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos, raw=key == "joint_jet",
                                                           event_callbacks=self._lost_events(key)))
                 if key == "joint_jet":
                     self._jet_sub = self.subs[-1]
@@ -875,21 +984,39 @@ class HyperkinNode(Node):
                 self.get_logger().warn(text)
 
     def _on_joint_jet(self, msg):
-        """One JointJet, plus whatever has queued up behind it (taken now and computed as a batch:
-        under a backlog the per-sample cost drops instead of the queue overflowing)."""
+        """One JointJet (CDR bytes from the raw subscription, or a message object), plus whatever
+        has queued up behind it (taken now and computed as a batch: under a backlog the per-sample
+        cost drops instead of the queue overflowing)."""
         msgs = [msg]
         sub = self._jet_sub
-        try:
-            while len(msgs) < self._max_batch:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is None:
-                    break
-                msgs.append(taken[0])
-        except Exception:  # the drain is an optimisation only
-            pass
+        if sub is not None:
+            try:
+                handle, mtype, raw = sub.handle, sub.msg_type, sub.raw
+                while len(msgs) < self._max_batch:
+                    with handle:
+                        taken = handle.take_message(mtype, raw)
+                    if taken is None:
+                        break
+                    msgs.append(taken[0])
+            except Exception:  # the drain is an optimisation only
+                pass
+        decode = self._jet_decoder.decode
+        bad = 0
+        for i, m in enumerate(msgs):
+            if isinstance(m, (bytes, bytearray, memoryview)):
+                d = decode(m)
+                if d is None:
+                    bad += 1
+                    self._inputs_in_period += 1
+                    self._warn(self.handler._reject("malformed", f"{len(m)} bytes that do not deserialise "
+                                                                 "as a hyperkin_msgs/JointJet"))
+                msgs[i] = d
+        if bad:
+            msgs = [m for m in msgs if m is not None]
+            if not msgs:
+                return
         if len(msgs) == 1:
-            self._process(self.handler.handle_joint_jet, msg)
+            self._process(self.handler.handle_joint_jet, msgs[0])
         else:
             self._process(self.handler.handle_joint_jets, msgs, batch=True)
 
@@ -976,7 +1103,20 @@ class HyperkinNode(Node):
         for reason in REASONS:
             values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
         values["links_over_limit"] = ",".join(over)
-        values["inputs_lost_by_middleware"] = sum(self.lost.values())
+        middleware = sum(self.lost.values())
+        values["inputs_lost_by_middleware"] = middleware
+        # losses before the node saw a sample (keep-last queue overflow in a burst, network): exact
+        # from JointJet.seq gaps; estimated from stamp gaps for JointState and JointJet without seq
+        lost_total = middleware + h.lost_seq
+        values["inputs_lost"] = lost_total
+        values["inputs_lost.joint_jet_seq"] = h.lost_seq
+        values["inputs_suspected_lost.joint_jet"] = h.suspected_lost.get("joint_jet", 0)
+        values["inputs_suspected_lost.joint_states"] = h.suspected_lost.get("joint_states", 0)
+        values["seq_restarts"] = h.seq_restarts
+        values["stream_gaps"] = h.stream_gaps
+        suspected = sum(h.suspected_lost.values())
+        new_loss = lost_total + suspected - self._lost_reported
+        self._lost_reported = lost_total + suspected
         values["largest_batch"] = max(self.batches) if self.batches else 0
         values["unknown_joints"] = ",".join(f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20])
         values["model"] = h.model_source
@@ -988,6 +1128,10 @@ class HyperkinNode(Node):
             level, message = DiagnosticStatus.WARN, "no robot model yet"
         elif over:
             level, message = DiagnosticStatus.WARN, f"links over their jerk limit: {', '.join(over)}"
+        elif new_loss > 0:
+            level, message = DiagnosticStatus.WARN, (f"{new_loss} input samples lost (or suspected lost) "
+                                                     f"in the last period; {lost_total} lost, {suspected} "
+                                                     "suspected in total")
         else:
             level, message = DiagnosticStatus.OK, f"ok ({bad} samples rejected in total)"
         self.pub_diag.publish(diagnostic_array(self.get_clock().now().to_msg(), "hyperkin: motion fields",
@@ -1016,7 +1160,31 @@ def spin_until(executor, stop: threading.Event, timeout: float = 0.1) -> None:
         executor.spin_once(timeout_sec=timeout)
 
 
+def single_threaded_blas() -> bool:
+    """Limit numpy's OpenBLAS to one thread (best effort; True if done).  The node's matrices are
+    tiny: extra BLAS threads only spin beside the executor and double its CPU on 2 cores."""
+    import ctypes
+    import glob
+    import os
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*"))
+    for lib in libs:
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(handle, name, None)
+            if fn is not None:
+                fn(1)
+                return True
+    return False
+
+
 def main(args=None) -> int:
+    if os.environ.get("HYPERKIN_BLAS_THREADS", "1") == "1":
+        single_threaded_blas()
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=_no_signals())
     stop = threading.Event()
 

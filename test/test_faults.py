@@ -166,47 +166,94 @@ def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
     assert r.spin_until(lambda: len(r.got["b"]) == n0 + 1)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (open): samples dropped by the node's keep-last input queue "
-                   "in a burst are not counted anywhere (measured: 9985 sent, 6009 handled, 0 rejected, "
-                   "0 reported lost) — message_lost events do not cover keep-last overwrites")
-def test_burst_10x_rate_losses_counted_never_silent(rig):
-    """1 s at 10 kHz (10x the nominal 1 kHz) into the node: no crash; every sample is accounted
-    for — accepted, rejected, or counted as lost in /diagnostics; the node then processes the
-    next sample normally."""
-    r = rig(diagnostics_period=0.5)
+def _burst(r, seq: bool, seconds=1.0, rate=10_000):
+    """``seconds`` at ``rate`` Hz of JointJet (uniform stamps 1/rate apart, seq 1, 2, ... when
+    ``seq``) from the in-process publisher, then one more sample after the burst (so that samples
+    lost at the burst's end are followed by a received one).  Returns how many were sent."""
     rng = np.random.default_rng(0)
     msgs = [joint_jet(IIWA.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))) for _ in range(32)]
+    period = 10**9 // rate
     t0 = time.perf_counter()
     sent = 0
-    while time.perf_counter() - t0 < 1.0:
-        due = int((time.perf_counter() - t0) * 10_000)
+    while time.perf_counter() - t0 < seconds:
+        due = int((time.perf_counter() - t0) * rate)
         while sent < due:
             m = msgs[sent % 32]
-            m.header.stamp = ns_to_stamp(10**9 + sent * 100_000)
+            m.header.stamp = ns_to_stamp(10**9 + sent * period)
+            m.seq = sent + 1 if seq else 0
             r.jet.publish(m)
             sent += 1
         r.ex.spin_once(timeout_sec=0.0001)
-    r.spin_until(lambda: r.handled() >= sent, timeout=10)
+    r.spin_until(lambda: r.handled() + _lost(r) >= sent, timeout=10)
     for _ in range(50):
         r.ex.spin_once(timeout_sec=0.005)
-    lost = sum(getattr(r.node, "lost", {}).values()) if hasattr(r.node, "lost") else 0
+    n0 = len(r.got["b"])
+    last = joint_jet(IIWA.joint_names, 10**9 + sent * period, np.zeros(7), np.ones((3, 7)),
+                     seq=sent + 1 if seq else 0)
+    r.jet.publish(last)
+    sent += 1
+    # the node processes the next sample normally
+    assert r.spin_until(lambda: len(r.got["b"]) > n0 and r.node.pub_bounds.get_subscription_count()
+                        and r.got["b"][-1].header.stamp.sec == last.header.stamp.sec
+                        and r.got["b"][-1].header.stamp.nanosec == last.header.stamp.nanosec, timeout=10)
+    return sent
+
+
+def _lost(r):
     h = r.node.handler
-    assert h.rejected["compute_error"] == 0
-    assert r.node._published == h.accepted  # every accepted sample published (each topic, once)
-    # (the in-process sink itself cannot keep up with a 10 kHz burst of outputs: not counted here)
-    # every sent sample is accounted for (loss is reported, not silent)
-    assert h.accepted + sum(h.rejected.values()) + lost == sent, (sent, h.accepted, dict(h.rejected), lost)
+    return sum(r.node.lost.values()) + h.lost_seq + sum(h.suspected_lost.values())
+
+
+def _diag_values(r):
     r.node._publish_diagnostics()
     assert r.spin_until(lambda: any(s.name.startswith("hyperkin") for a in r.got["d"] for s in a.status))
     status = [s for a in r.got["d"] for s in a.status if s.name.startswith("hyperkin")][-1]
-    values = {kv.key: kv.value for kv in status.values}
+    return status, {kv.key: kv.value for kv in status.values}
+
+
+def test_burst_10x_rate_losses_counted_never_silent(rig):
+    """1 s at 10 kHz (10x the nominal 1 kHz) of JointJet carrying ``seq`` into the node: no crash;
+    every sample is accounted for EXACTLY — accepted, rejected, or counted as lost (keep-last
+    input queue overflow: the seq gaps; middleware message_lost events) and reported in
+    /diagnostics (WARN level when there was loss); every accepted one is published once."""
+    r = rig(diagnostics_period=3600.0)
+    sent = _burst(r, seq=True)
+    h = r.node.handler
+    middleware = sum(r.node.lost.values())
+    assert h.rejected["compute_error"] == 0 and sum(h.suspected_lost.values()) == 0
+    assert r.node._published == h.accepted  # every accepted sample published (each topic, once)
+    # (the in-process sink itself cannot keep up with a 10 kHz burst of outputs: not counted here)
+    assert h.accepted + sum(h.rejected.values()) + h.lost_seq + middleware == sent, \
+        (sent, h.accepted, dict(h.rejected), h.lost_seq, middleware)
+    status, values = _diag_values(r)
     assert int(values["accepted"]) == h.accepted
-    if lost:
-        assert int(values.get("inputs_lost_by_middleware", -1)) == lost
-    n0 = len(r.got["b"])
-    r.jet.publish(joint_jet(IIWA.joint_names, 10**10, np.zeros(7), np.ones((3, 7))))
-    assert r.spin_until(lambda: len(r.got["b"]) == n0 + 1)
-    print(f"\nburst: sent {sent} in 1 s, accepted {h.accepted}, lost (reported) {lost}")
+    assert int(values["inputs_lost.joint_jet_seq"]) == h.lost_seq
+    assert int(values["inputs_lost"]) == h.lost_seq + middleware
+    if h.lost_seq + middleware:
+        assert int.from_bytes(status.level, "little") == 1 and "lost" in status.message, status.message
+    print(f"\nburst (seq): sent {sent} in 1 s, accepted {h.accepted}, lost (exact, reported) {h.lost_seq}, "
+          f"middleware {middleware}, largest batch {max(r.node.batches)}")
+
+
+def test_burst_10x_rate_without_seq_losses_estimated_from_stamps(rig):
+    """The same burst without ``seq`` (0 = not set, as any JointJet publisher that predates it):
+    the missing samples are estimated from the stamp gaps against the median period and reported
+    as ``inputs_suspected_lost.joint_jet``.  Tolerance: within 1 % of the samples sent + 10 (exact
+    for the uniform stamps used here, except loss among the first 8 samples before a period is
+    known).  estimator.timeout (the gap above which a pause, not loss, is assumed) is set to 1 s
+    so that a long stall of this shared machine inside the burst still counts as loss."""
+    r = rig(diagnostics_period=3600.0, **{"estimator.timeout": 1.0})
+    sent = _burst(r, seq=False)
+    h = r.node.handler
+    suspected = h.suspected_lost["joint_jet"]
+    middleware = sum(r.node.lost.values())
+    assert h.lost_seq == 0 and r.node._published == h.accepted
+    seen = h.accepted + sum(h.rejected.values())
+    assert abs(seen + suspected + middleware - sent) <= 0.01 * sent + 10, (sent, seen, suspected, middleware)
+    _, values = _diag_values(r)
+    assert int(values["inputs_suspected_lost.joint_jet"]) == suspected
+    print(f"\nburst (stamps): sent {sent}, seen {seen}, suspected lost {suspected} "
+          f"(true {sent - seen - middleware})")
 
 
 def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
