@@ -147,7 +147,7 @@ def main(argv=None) -> int:
                 if wait > 0:
                     time.sleep(wait)
                 q, d = traj.jet(t, args.order)
-                pub.publish(encoder.encode(time.time_ns(), q, d))
+                pub.publish(encoder.encode(time.time_ns(), q, d, seq=k + 1))  # seq: the node counts gaps exactly
                 k += 1
                 sent[0] = k
 

@@ -183,3 +183,85 @@ def test_batch_of_one_valid_sample():
     assert isinstance(r[0], Rejection) and h.batch_fallbacks == 0
     for name in ("phi", "origin", "pose_origin", "point", "max_jerk"):
         np.testing.assert_allclose(getattr(r[1], name), getattr(ref, name), rtol=0, atol=1e-12)
+
+
+def test_raw_joint_jet_encoder_seq():
+    from hyperkin_msgs.msg import JointJet
+    from rclpy.serialization import deserialize_message
+
+    enc = messages.RawJointJet(IIWA.joint_names, 3)
+    for seq in (0, 1, 2**64 - 1):
+        got = deserialize_message(enc.encode(5 * 10**9, np.zeros(7), np.ones((3, 7)), seq=seq), JointJet)
+        assert got.seq == seq
+
+
+def test_joint_jet_decoder_equals_rclpy():
+    """The raw-subscription decoder gives the fields rclpy's deserialisation gives (orders 1..6, any
+    names, seq), through the cached layout after the first message; bytes that are not a JointJet
+    give None (the node rejects them as 'malformed')."""
+    from hyperkin_msgs.msg import JointJet
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    rng = np.random.default_rng(7)
+    dec = messages.JointJetDecoder()
+    fields = ("position", "velocity", "acceleration", "jerk", "higher")
+    for names in (list(IIWA.joint_names), ["ä", "", "x" * 33], ["j"]):
+        for order in (1, 2, 3, 4, 6):
+            for k in range(3):
+                msg = messages.joint_jet(names, int(rng.integers(0, 2**62)), rng.normal(size=len(names)),
+                                         rng.normal(size=(order, len(names))), frame_id="w" * order, seq=k * 1000)
+                raw = bytes(serialize_message(msg))
+                got, ref = dec.decode(raw), deserialize_message(raw, JointJet)
+                assert tuple(got.name) == tuple(ref.name) and got.seq == ref.seq
+                assert (got.header.stamp.sec, got.header.stamp.nanosec) == (ref.header.stamp.sec,
+                                                                            ref.header.stamp.nanosec)
+                for f in fields:
+                    np.testing.assert_array_equal(np.asarray(getattr(got, f), float), np.asarray(getattr(ref, f)))
+    assert dec.fast > 0 and dec.slow < dec.fast
+    good = bytes(serialize_message(messages.joint_jet(["a"], 0, [1.0], [[2.0]])))
+    for bad in (b"", b"\x00\x01\x00\x00", good[:len(good) // 2], b"\x00\x01\x00\x00" + b"\xff" * 40):
+        assert dec.decode(bad) is None
+
+
+class JS:  # duck-typed JointState
+    def __init__(self, stamp_ns, q):
+        self.header = Header(*divmod(stamp_ns, 10**9))
+        self.name, self.position, self.velocity = list(IIWA.joint_names), list(q), []
+
+
+def test_loss_accounting_seq_exact_and_stamp_estimate():
+    """seq gaps count exactly (a seq that does not increase is a restart, not loss); without seq,
+    stamp gaps against the median period estimate the missing samples (exact for uniform stamps,
+    within 2 % + 2 under ±10 % jitter); a gap longer than estimator.timeout is a pause (stream_gaps)
+    and the JointState estimator resets across it."""
+    rng = np.random.default_rng(5)
+    h = InputHandler(IIWA, HandlerConfig(order=3, estimator_timeout=0.1))
+    q, d = rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))
+    keep = rng.random(2000) > 0.3
+    keep[:10] = True
+    for i in np.flatnonzero(keep):  # seq 1..2000, 30 % dropped
+        m = Jet(IIWA.joint_names, q, *d, sec=1, nanosec=int(i) * 100_000)
+        m.seq = int(i) + 1
+        assert isinstance(h.handle_joint_jet(m), Output)
+    assert h.lost_seq == int((~keep).sum()) - 0 and sum(h.suspected_lost.values()) == 0
+    m = Jet(IIWA.joint_names, q, *d, sec=2)
+    m.seq = 1  # publisher restart
+    h.handle_joint_jet(m)
+    assert h.seq_restarts == 1 and h.lost_seq == int((~keep).sum())
+    # JointState at 1 kHz, uniform stamps: exact
+    h = InputHandler(IIWA, HandlerConfig(order=3, estimator_timeout=0.1))
+    t0 = 10**9
+    for i in np.flatnonzero(keep):
+        h.handle_joint_state(JS(t0 + int(i) * 10**6, q))
+    assert h.suspected_lost["joint_states"] == int((~keep[:np.flatnonzero(keep)[-1]]).sum())
+    # jittered stamps: an estimate
+    h = InputHandler(IIWA, HandlerConfig(order=3, estimator_timeout=0.1))
+    stamps = t0 + (np.arange(2000) * 1e6 + rng.uniform(-1e5, 1e5, 2000)).astype(np.int64)
+    for i in np.flatnonzero(keep):
+        h.handle_joint_state(JS(int(stamps[i]), q))
+    true = int((~keep[:np.flatnonzero(keep)[-1]]).sum())
+    assert abs(h.suspected_lost["joint_states"] - true) <= 0.02 * true + 2, (h.suspected_lost, true)
+    # a long pause: not loss, and the estimator window restarts
+    resets, before = h.estimator_resets, h.suspected_lost["joint_states"]
+    h.handle_joint_state(JS(int(stamps[-1]) + 5 * 10**8, q))
+    assert h.stream_gaps == 1 and h.suspected_lost["joint_states"] == before and h.estimator_resets == resets + 1
