@@ -135,17 +135,18 @@ def bounds(fields, geometry, n_orders: int):
 # in, and the output messages (MotionFieldArray / JerkBoundArray CDR inside MCAP Message records) written
 # straight into the chunk buffer.  Same numbers as the generic path (test/test_bag.py checks the bytes).
 def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, check_jerk,
-             speed, acc, jerk, point, origin, exceeded, margin, good):
+             speed, acc, jerk, point, origin, exceeded, margin, good, clu, cl_start, cl_count, vidx, rmax):
     """Per sample b and selected link i (link sel[i]): speed/acc/jerk bounds (0 above n_orders), the point
     of the jerk bound (the link origin below order 3), the field at the link origin per order, exceeded /
     margin of the jerk limit, and good[b]: every Φ, origin, bound and point finite."""
     batch, n = a.shape[0], a.shape[2]
     ns = sel.shape[0]
-    kmax = 1
+    cmax = 1
     for i in range(ns):
-        if count[sel[i]] > kmax:
-            kmax = count[sel[i]]
-    sq = np.empty(kmax)
+        if cl_count[sel[i]] > cmax:
+            cmax = cl_count[sel[i]]
+    ubs = np.empty(cmax)
+    order = np.empty(cmax, np.int64)
     nrm = np.empty(3)
     for b in range(batch):
         ok = True
@@ -194,17 +195,48 @@ def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, ch
                 q01 = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
                 q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
                 q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
-                for i in range(k):
-                    v = s0 + i
-                    sq[i] = (b0 * feats[0, v] + b1 * feats[1, v] + b2 * feats[2, v] + q00 * feats[3, v]
-                             + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
-                             + q12 * feats[8, v])
-                best, bi = sq[0], 0
-                for i in range(1, k):
-                    if sq[i] > best:
-                        best, bi = sq[i], i
+                # branch and bound over vertex clusters (centre x̄, radius ρ): |c + M v| <= |c + M x̄| + |M|_F ρ.
+                # Clusters are visited by decreasing bound and skipped once their bound is below the best
+                # value by more than any rounding, so the result is the exhaustive one: the largest value,
+                # ties to the lowest vertex index — whatever the batch or the visiting order.
+                mf = np.sqrt(m00 * m00 + m01 * m01 + m02 * m02 + m10 * m10 + m11 * m11 + m12 * m12
+                             + m20 * m20 + m21 * m21 + m22 * m22)
+                cn2 = c0 * c0 + c1 * c1 + c2 * c2
+                u0, nu = cl_start[l], cl_count[l]
+                for u in range(nu):
+                    x0 = c0 + m00 * clu[0, u0 + u] + m01 * clu[1, u0 + u] + m02 * clu[2, u0 + u]
+                    x1 = c1 + m10 * clu[0, u0 + u] + m11 * clu[1, u0 + u] + m12 * clu[2, u0 + u]
+                    x2 = c2 + m20 * clu[0, u0 + u] + m21 * clu[1, u0 + u] + m22 * clu[2, u0 + u]
+                    ub = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) + mf * clu[3, u0 + u]
+                    ubs[u] = ub * ub - cn2
+                    order[u] = u
+                for u in range(1, nu):  # insertion sort, decreasing bound
+                    x = order[u]
+                    w = u - 1
+                    while w >= 0 and ubs[order[w]] < ubs[x]:
+                        order[w + 1] = order[w]
+                        w -= 1
+                    order[w + 1] = x
+                sc = np.sqrt(cn2) + mf * rmax[l]
+                tol = 1e-9 * sc * sc
+                best, bi, bpos = -np.inf, -1, -1
+                for w in range(nu):
+                    u = u0 + order[w]
+                    if ubs[order[w]] < best - tol:
+                        break
+                    for v in range(int(clu[4, u]), int(clu[4, u]) + int(clu[5, u])):
+                        val = (b0 * feats[0, v] + b1 * feats[1, v] + b2 * feats[2, v] + q00 * feats[3, v]
+                               + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
+                               + q12 * feats[8, v])
+                        if val > best or (val == best and vidx[v] < bi):
+                            best, bi, bpos = val, vidx[v], v
+                if bpos < 0:  # NaN fields: the exhaustive search's first vertex
+                    bpos = s0
+                    for v in range(s0, s0 + k):
+                        if vidx[v] == 0:
+                            bpos = v
                 # value and world point recomputed as the numpy path does (world vertex, then Φ w + a)
-                vx, vy, vz = verts[0, s0 + bi], verts[1, s0 + bi], verts[2, s0 + bi]
+                vx, vy, vz = verts[0, bpos], verts[1, bpos], verts[2, bpos]
                 w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
                 w1 = g[1, 0] * vx + g[1, 1] * vy + g[1, 2] * vz + t1
                 w2 = g[2, 0] * vx + g[2, 1] * vy + g[2, 2] * vz + t2
@@ -347,18 +379,74 @@ def vertex_features(geometry):
     return out
 
 
+def clusters(geometry, size: int = 16):
+    """Vertices regrouped into small clusters per link (recursive median split along the widest axis).
+
+    Returns (verts (3, V), feats (9, V)) in cluster order, start/count per link (into V), the clusters
+    (6, U): centre x, y, z, radius, first vertex, vertex count; cl_start/cl_count per link (into U);
+    vidx (V,) each vertex's index within its link; rmax (L,) the largest vertex distance per link.
+    """
+    cached = getattr(clusters, "_cache", None)
+    if cached is not None and cached[0] is geometry and cached[1] == size:
+        return cached[2]
+    vv, start, count = pack_geometry(geometry)
+    vs, idx, cl, cls, clc, rmax = [], [], [], [], [], []
+    nv = 0
+    for l in range(len(start)):
+        k = int(count[l])
+        cls.append(len(cl))
+        if k == 0:
+            clc.append(0)
+            rmax.append(0.0)
+            continue
+        pts = vv[:, start[l]:start[l] + k].T
+        rmax.append(float(np.sqrt((pts ** 2).sum(axis=1)).max()))
+        groups, todo = [], [np.arange(k)]
+        while todo:
+            g = todo.pop()
+            if len(g) <= size:
+                groups.append(g)
+                continue
+            ax = int(np.argmax(np.ptp(pts[g], axis=0)))
+            o = g[np.argsort(pts[g, ax], kind="stable")]
+            todo += [o[len(o) // 2:], o[:len(o) // 2]]
+        for g in groups:
+            g = np.sort(g)
+            c = pts[g].mean(axis=0)
+            rad = float(np.sqrt(((pts[g] - c) ** 2).sum(axis=1)).max()) * (1 + 1e-12)
+            cl.append([c[0], c[1], c[2], rad, nv, len(g)])
+            vs.append(pts[g])
+            idx.append(g)
+            nv += len(g)
+        clc.append(len(cl) - cls[-1])
+    if vs:
+        v = np.ascontiguousarray(np.concatenate(vs).T)
+    else:
+        v = np.zeros((3, 1))
+    x, y, z = v
+    feats = np.ascontiguousarray(np.stack([x, y, z, x * x, y * y, z * z, x * y, x * z, y * z]))
+    new_start = np.zeros(len(start), np.int64)
+    for l in range(len(start)):  # the vertices of link l are its clusters' vertices, contiguous
+        new_start[l] = int(cl[cls[l]][4]) if clc[l] else 0
+    out = (v, feats, new_start, np.asarray(count, np.int64),
+           np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((6, 1)),
+           np.array(cls, np.int64), np.array(clc, np.int64),
+           np.concatenate(idx).astype(np.int64) if idx else np.zeros(1, np.int64), np.array(rmax, float))
+    clusters._cache = (geometry, size, out)
+    return out
+
+
 def analyse(phi, a, pose, geometry, sel, n_orders, limits, check_jerk):
     """Compact per-sample results of :func:`_analyse` for batched fields (B, L, n, ...)."""
     phi, a, pose = (np.ascontiguousarray(x, dtype=float) for x in (phi, a, pose))
     if a.ndim != 4 or not 1 <= n_orders <= min(3, a.shape[2]):
         raise ValueError("analyse needs batched fields with 1 <= n_orders <= min(3, order)")
     b, ns = a.shape[0], len(sel)
-    verts, start, count = pack_geometry(geometry)
-    feats = vertex_features(geometry)
+    verts, feats, start, count, clu, cl_start, cl_count, vidx, rmax = clusters(geometry)
     out = dict(speed=np.empty((b, ns)), acc=np.empty((b, ns)), jerk=np.empty((b, ns)), point=np.empty((b, ns, 3)),
                origin=np.empty((b, ns, n_orders, 3)), exceeded=np.empty((b, ns), np.bool_),
                margin=np.empty((b, ns)), good=np.empty(b, np.bool_))
     _analyse_c(phi, a, pose, verts, feats, start, count, np.asarray(sel, np.int64), n_orders,
                np.asarray(limits, float), bool(check_jerk), out["speed"], out["acc"], out["jerk"], out["point"],
-               out["origin"], out["exceeded"], out["margin"], out["good"])
+               out["origin"], out["exceeded"], out["margin"], out["good"], clu, cl_start, cl_count, vidx, rmax)
     return out

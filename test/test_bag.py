@@ -502,3 +502,39 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
         assert [v[:3] for v in la.violations] == [v[:3] for v in lb.violations]
         assert [v[3] for v in la.violations] == pytest.approx([v[3] for v in lb.violations], rel=1e-12)
     assert a.violations
+
+
+def test_analyse_kernel_pruning_is_exact(model, monkeypatch):
+    """_fast_bounds.analyse (cluster branch and bound) returns exactly what the exhaustive search (one cluster
+    per link) returns, and agrees with bounds.field_bounds to 1e-12 of the peak (points: ties allowed)."""
+    from hyperkin_ros import _fast_bounds as fb
+    from hyperkin_ros import bounds as hb
+
+    if not fb.AVAILABLE:
+        pytest.skip("numba not available")
+    rng = np.random.default_rng(11)
+    t, q, d = multisine(1500)
+    q = q + rng.normal(0, 0.7, q.shape)
+    d = d * rng.uniform(0.2, 4.0, (len(q), 1, 1))
+    f = model.motion_fields(q, d)
+    g = hb.prepare_geometry(model, missing_mesh="warn")
+    sel = np.arange(1, len(model.link_names))
+    lim = np.full(len(sel), 3.0)
+    got = fb.analyse(f.phi, f.a, f.pose, g, sel, 3, lim, True)
+    full = fb.clusters(g, 10**6)
+    monkeypatch.setattr(fb, "clusters", lambda geometry: full)
+    want = fb.analyse(f.phi, f.a, f.pose, g, sel, 3, lim, True)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    ref = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=g)
+    for k, j in (("speed", 0), ("acc", 1), ("jerk", 2)):
+        r = ref.max_norm[:, sel, j]
+        assert np.all(np.abs(got[k] - r) <= 1e-12 * np.maximum(r.max(axis=0), 1e-300)), k
+    live = np.array([model.link_names[i] not in g.no_geometry for i in sel])
+    val = np.linalg.norm(np.einsum("mlab,mlb->mla", f.phi[:, sel, 2], got["point"]) + f.a[:, sel, 2], axis=-1)
+    r = ref.max_norm[:, sel, 2]
+    assert live.sum() >= 7 and not live.all()
+    assert np.all(np.abs(val - r)[:, live] <= 1e-12 * r.max(axis=0)[live])
+    np.testing.assert_array_equal(got["point"][:, ~live], f.pose[:, sel[~live]][..., :3, 3])  # origin, bound 0
+    assert np.all(got["jerk"][:, ~live] == 0)
+    assert np.array_equal(got["exceeded"], got["jerk"] > 3.0) and got["good"].all()
