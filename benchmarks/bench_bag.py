@@ -4,6 +4,7 @@ Targets: >= 100 000 samples/s (read, estimate, fields, bounds, write) and peak R
 Prints the per-stage breakdown.  ``python benchmarks/bench_bag.py [SECONDS] [--keep DIR]``.
 """
 
+import os
 import resource
 import shutil
 import sys
@@ -55,14 +56,20 @@ def main():
         t = time.perf_counter()
         n = generate(tmp / "in", seconds)
         print(f"generated {n} JointState samples in {time.perf_counter() - t:.1f} s")
+        load = os.getloadavg()[0]
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
         t = time.perf_counter()
         s = B.analyze_bag(tmp / "in", out=str(tmp / "out"), jerk_limit=5.0, progress=False)
         wall = time.perf_counter() - t
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_u, cpu_s = r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
         print(s.table().splitlines()[-1])
         print(f"analyze end to end: {s.analysed} samples in {wall:.2f} s = {s.analysed / wall:,.0f} samples/s "
               f"(target >= 100,000)")
         print(f"peak RSS {rss:.0f} MiB (target < 1024)")
+        print(f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
+              f"(load average before the run {load:.2f}: other processes share the machine)")
         for k, v in s.timings.items():
             print(f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s")
         size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20

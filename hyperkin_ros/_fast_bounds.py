@@ -273,7 +273,8 @@ def _put_u32(rows, r, pos, v):
 
 
 def _records(rows, col, hdr, raw, logt, stamps):
-    """MCAP Message record headers (opcode .. publish time) and the template message bytes with the stamp."""
+    """MCAP Message record headers (opcode .. publish time) and the message stamp; the template message bytes
+    too when ``raw`` is not empty (else they are in place already)."""
     k, size = rows.shape[0], raw.shape[0]
     for r in range(k):
         for i in range(15):

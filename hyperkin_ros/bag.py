@@ -768,6 +768,7 @@ class _Template:
             raise RuntimeError(f"batch encoder of {self.msgtype} disagrees with rosbags")
 
 
+_NO_BYTES = np.zeros(0, np.uint8)
 _MSG_HDR = 31  # MCAP Message record: opcode, length, channel id, sequence, log time, publish time
 _CHUNK_HDR = 49  # MCAP Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
 _BLOCK = 4096  # O_DIRECT alignment (file offset, length, memory)
@@ -837,7 +838,9 @@ class _McapBulk:
         from concurrent.futures import ThreadPoolExecutor
 
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-write")
-        self.pending = []
+        self.pending = []  # [(future, buffer)]
+        self.free = []  # recycled page-aligned buffers
+        self.buf_bytes = _CHUNK_HDR + self.rows_per_chunk * (self.row + 32) + 2 * _BLOCK + len(self.prefix) + 4096
         self.error = None
 
     def _pwrite(self, buf, n, off):
@@ -856,10 +859,32 @@ class _McapBulk:
         while done < n:
             done += os.pwrite(self.fd_plain, mv[done:], off + done)
 
-    def _submit(self, buf, n, off):
-        if self.pending and len(self.pending) >= 8:
-            self.pending.pop(0).result()
-        self.pending.append(self.pool.submit(self._pwrite, buf, n, off))
+    def _alloc(self, n: int) -> np.ndarray:
+        """A page-aligned buffer of n bytes, recycled from finished writes (fresh pages cost a fault and a
+        zeroing each: ~0.4 s of kernel time per GB)."""
+        free = self.free
+        for i in range(len(free) - 1, -1, -1):
+            if len(free[i]) >= n:
+                base = free.pop(i)
+                return base, base[:n]
+        base = _aligned_empty(max(n, self.buf_bytes))
+        return base, base[:n]
+
+    def _reap(self, block: bool) -> None:
+        while self.pending and (block or self.pending[0][0].done()):
+            fut, base = self.pending.pop(0)
+            fut.result()
+            if len(base) >= self.buf_bytes and len(self.free) < 64:
+                self.free.append(base)
+
+    def _submit(self, buf, n, off, base):
+        self._reap(False)
+        while len(self.pending) >= 8:  # bounded queue: wait for the oldest write
+            fut, done_base = self.pending.pop(0)
+            fut.result()
+            if len(done_base) >= self.buf_bytes and len(self.free) < 64:
+                self.free.append(done_base)
+        self.pending.append((self.pool.submit(self._pwrite, buf, n, off), base))
 
     def write(self, log_times, stamps, payloads=None, fill=None) -> None:
         """m samples: log times (m,), header stamps (m,), and either per part (values (m, n_f64), flags (m, n_bool))
@@ -881,7 +906,7 @@ class _McapBulk:
             rec_len = len(pre) + k * self.row
             idx_len = nparts * (15 + 16 * k)
             total = _CHUNK_HDR + rec_len + idx_len
-            buf = _aligned_empty(r + total)
+            base, buf = self._alloc(r + total)
             lt = logt[s:e]
             t0, t1 = int(lt.min()), int(lt.max())
             buf[r:r + _CHUNK_HDR] = np.frombuffer(struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0,
@@ -910,7 +935,7 @@ class _McapBulk:
             self.st.chunks.append(rec)
             end = r + total
             n_al = end - end % _BLOCK
-            chunks.append((buf, r, end, n_al, self.tail_off))
+            chunks.append((buf, r, end, n_al, self.tail_off, base))
             self.tail_off += n_al
             r = end - n_al
         if fill is not None:
@@ -924,11 +949,13 @@ class _McapBulk:
                     rows[:, col + 23:col + 31] = ltb
                     tmpl.fill(buf, r0 + col + _MSG_HDR, self.row, stamps[s:e], vals[s:e], flags[s:e])
         # each buffer starts with the unaligned tail of the one before; then the aligned blocks go out
-        for buf, r, end, n_al, off in chunks:
+        for buf, r, end, n_al, off, base in chunks:
             buf[:r] = self.tail
-            if n_al:
-                self._submit(buf, n_al, off)
             self.tail = buf[n_al:end].copy()
+            if n_al:
+                self._submit(buf, n_al, off, base)
+            elif len(base) >= self.buf_bytes:
+                self.free.append(base)
         t0, t1 = int(logt.min()), int(logt.max())
         st, w = self.st, self.w
         st.message_start_time = min(st.message_start_time, t0)
@@ -944,7 +971,7 @@ class _McapBulk:
         if self.pool is None:
             return
         try:
-            for f in self.pending:
+            for f, _ in self.pending:
                 f.result()
         finally:
             self.pending = []
@@ -1569,7 +1596,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                             sub = rows[a0 - s:b0 - s]
                             ss = src[a0 - o0:b0 - o0]
                             for p, (tm, col, hdr) in enumerate(zip(bulk_tmpls, bulk.cols, bulk.static)):
-                                fast_bounds._records_c(sub, col, hdr, tm.runs_raw(), lg[a0:b0], tg[a0:b0])
+                                sub[:, col + _MSG_HDR:col + _MSG_HDR + tm.size] = tm.runs_raw()  # numpy: fast copy
+                                fast_bounds._records_c(sub, col, hdr, _NO_BYTES, lg[a0:b0], tg[a0:b0])
                                 dv = np.ndarray((b0 - a0, (tm.size - 4) // 8), "<f8", buffer=buf,
                                                 offset=r0 + (a0 - s) * bulk.row + col + _MSG_HDR + 4,
                                                 strides=(bulk.row, 8))
