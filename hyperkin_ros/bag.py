@@ -1413,6 +1413,11 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
         from concurrent.futures import ThreadPoolExecutor
 
         pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag")
+    stage_pool = None
+    if fast_ok and os.environ.get("HYPERKIN_BAG_PIPELINE", "1") != "0":
+        from concurrent.futures import ThreadPoolExecutor
+
+        stage_pool = ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-stage")
     out_path = Path(opts.out) if opts.out else None
     if out_path is not None and out_path.exists():
         if not opts.overwrite:
@@ -1673,6 +1678,20 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                                                         margin))
             return t, speed, acc, jerk, exceeded
 
+        inflight = []
+
+        def stage(*batch):
+            """process() of a batch on the stage thread (in order, one batch in flight) while the caller
+            reads and estimates the next; stage(None) waits for the last."""
+            if inflight:
+                inflight.pop().result()
+            if batch[0] is None:
+                return
+            if stage_pool is None or (writer is not None and opts.storage == "sqlite3"):  # sqlite: one thread
+                process(*batch)
+            else:
+                inflight.append(stage_pool.submit(process, *batch))
+
         with timer("read"):
             chunks = read_joint_samples(reader, conns, model.joint_names, order=order, chunk=opts.chunk, path=bag)
         while True:
@@ -1709,7 +1728,7 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                 vel = ch.velocity[idx] if ch.velocity is not None else None
                 has_v = ch.has_velocity[idx] if ch.has_velocity is not None else None
             if jet:
-                process(t, logt, q, ch.derivs[idx])
+                stage(t, logt, q, ch.derivs[idx])
             elif causal is not None:
                 with timer("estimate"):
                     keep_rows, rows = [], []
@@ -1723,14 +1742,14 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                     summary.skip("estimator_warmup", len(t) - len(keep_rows))
                     kr = np.asarray(keep_rows, dtype=np.intp)
                     d = np.asarray(rows).reshape(len(kr), order, model.dof)
-                process(t[kr], logt[kr], q[kr], d)
+                stage(t[kr], logt[kr], q[kr], d)
             else:
                 with timer("estimate"):
                     v = vel if opts.use_velocity else np.full_like(q, np.nan)  # NaN rows: no velocity
                     ready = centred.push(t, q, v, {"logt": logt})
                 for tt, d, valid, qq, ex in ready:
                     summary.skip("segment_too_short", int(np.count_nonzero(~valid)))
-                    process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
+                    stage(tt[valid], ex["logt"][valid], qq[valid], d[valid])
             state["done"] += m
             progress.update(state["done"])
         if centred is not None:
@@ -1739,13 +1758,16 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                                      {"logt": np.zeros(0, np.int64)}, final=True)
             for tt, d, valid, qq, ex in ready:
                 summary.skip("segment_too_short", int(np.count_nonzero(~valid)))
-                process(tt[valid], ex["logt"][valid], qq[valid], d[valid])
+                stage(tt[valid], ex["logt"][valid], qq[valid], d[valid])
+        stage(None)
         progress.close(state["done"])
         for s in summary.links.values():
             if s.open is not None:
                 s.violations.append(tuple(s.open))
                 s.open = None
     finally:
+        if stage_pool is not None:
+            stage_pool.shutdown(wait=True)  # after an error: the batch in flight ends before the files close
         with timer("write"):
             if bulk is not None:
                 bulk.finish()
