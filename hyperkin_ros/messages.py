@@ -27,7 +27,7 @@ from hyperkin_msgs.msg import (JerkBound, JerkBoundArray, JointJet, LinkMotionFi
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder",
-           "RawOutputBuilder", "RawJointJet", "JointJetDecoder", "diagnostic_array", "DBL_MAX"]
+           "RawOutputBuilder", "RawMarkerBuilder", "RawJointJet", "JointJetDecoder", "diagnostic_array", "DBL_MAX"]
 
 _SEQ_SENTINEL = 0x0F1E2D3C4B5A6978  # located in the CDR template (never a real sequence number by chance)
 
@@ -343,6 +343,81 @@ class RawOutputBuilder:
             buf[pos] = ex[k]
         buf[fl[-1]] = 1 if out.any_exceeded else 0
         return bytes(buf[:t["size"]])
+
+
+class RawMarkerBuilder:
+    """Serialised (CDR) MarkerArray of :meth:`OutputBuilder.markers` straight from numpy.
+
+    rclpy's Python → C conversion of the ~20-marker MarkerArray costs about a millisecond
+    per publish (the largest single cost of the node at the default 30 Hz); for a fixed link
+    selection, frame, order, namespace and marker count the CDR layout is fixed, so this
+    uses the template technique of :class:`RawOutputBuilder`: the array is built once by
+    :class:`OutputBuilder`, its points are set to distinct sentinel doubles and its stamps to
+    a sentinel time, it is serialised by rclpy, and the sentinels are located in the bytes.
+    Per sample the stamps and the 2 points of every arrow (computed with the same numpy
+    expression as :meth:`OutputBuilder.markers`) are written in place: the bytes deserialise
+    to exactly the message ``OutputBuilder.markers(out, time_scale)`` returns (tested).
+    ``ok`` is False if the layout could not be mapped (callers then fall back).
+    """
+
+    def __init__(self, link_names, frame_id: str, order: int, ns: str = "hyperkin"):
+        from types import SimpleNamespace
+
+        from rclpy.serialization import serialize_message
+
+        self.link_names, self.frame_id, self.order, self.ns = tuple(link_names), frame_id, int(order), ns
+        nl, kinds = len(self.link_names), min(int(order), 3)
+        self.kinds = kinds
+        self.ok = False
+        if nl == 0:
+            return
+        try:
+            fake = SimpleNamespace(stamp_sec=0, stamp_nanosec=0, order=self.order,
+                                   pose_origin=np.zeros((nl, 3)), origin=np.zeros((nl, self.order, 3)))
+            ma = OutputBuilder(self.link_names, frame_id).markers(fake, 0.1, ns)
+            nm = len(ma.markers)
+            sentinels = (np.arange(nm * 6) + 1.0) * np.sqrt(2.0) * 1e-200
+            sec, nsec = 0x12345678, 0x0ABCDEF0
+            for k, m in enumerate(ma.markers):
+                m.header.stamp = Time(sec=sec, nanosec=nsec)
+                p0, p1 = m.points
+                p0.x, p0.y, p0.z, p1.x, p1.y, p1.z = sentinels[6 * k:6 * k + 6].tolist()
+            raw = bytes(serialize_message(ma))
+            if raw[:2] != b"\x00\x01":
+                raise ValueError("not little-endian CDR")
+            buf = bytearray(raw) + bytearray((-(len(raw) - 4)) % 8)
+            view = np.frombuffer(buf, "<f8", offset=4)
+            where = {float(v): i for i, v in enumerate(view.tolist())}
+            slots = np.array([where[float(v)] for v in sentinels], dtype=np.intp).reshape(nm, 6)
+            pattern = np.array([sec, nsec], "<u4").tobytes()
+            at, o = [], raw.find(pattern)
+            while o >= 0:
+                at.append(o)
+                o = raw.find(pattern, o + 1)
+            if len(at) != nm or any((o - 4) % 4 for o in at):
+                raise ValueError(f"{len(at)} marker stamps found for {nm} markers")
+            self._u32 = np.frombuffer(buf, "<u4", offset=4, count=(len(buf) - 4) // 4)
+            self._sec_at = (np.array(at, dtype=np.intp) - 4) // 4
+            self._buf, self._view, self._slots, self._size = buf, view, slots, len(raw)
+            self._nm = nm
+            self.ok = True
+        except (ValueError, KeyError):
+            pass
+
+    def matches(self, link_names, frame_id: str, order: int) -> bool:
+        return self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
+
+    def markers(self, out, time_scale: float = 0.1) -> bytes:
+        kinds = self.kinds
+        start = out.pose_origin  # (L, 3), as OutputBuilder.markers
+        scale = np.asarray([time_scale ** (j + 1) for j in range(kinds)])
+        ends = start[None] + out.origin[:, :kinds].transpose(1, 0, 2) * scale[:, None, None]
+        vals = np.concatenate([np.broadcast_to(start[None], ends.shape), ends], axis=2).reshape(self._nm, 6)
+        self._view[self._slots] = vals
+        u = self._u32
+        u[self._sec_at] = out.stamp_sec & 0xFFFFFFFF
+        u[self._sec_at + 1] = out.stamp_nanosec
+        return bytes(self._buf[:self._size])
 
 
 class RawJointJet:

@@ -715,6 +715,7 @@ class HyperkinNode(Node):
         self._lost_reported = 0
         self._last_over: list[str] = []
         self._raw = None
+        self._raw_markers = None
         self._last_marker = -math.inf
         self._jet_sub = None
         from .messages import JointJetDecoder
@@ -907,13 +908,16 @@ class HyperkinNode(Node):
             h._compute_batch(np.zeros((2, dof)), np.zeros((2, n, dof)), [(0, 0), (0, 1)], False)
             h.accepted = accepted
             if isinstance(out, Output):
-                from .messages import OutputBuilder, RawOutputBuilder
+                from .messages import OutputBuilder, RawMarkerBuilder, RawOutputBuilder
 
                 self._builder = OutputBuilder(out.link_names, out.frame_id)
                 self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
                 if self._raw.ok:
                     self._raw.fields(out), self._raw.bounds(out)
                 self._builder.markers(out)
+                self._raw_markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
+                if self._raw_markers.ok:
+                    self._raw_markers.markers(out)
         except Exception as exc:  # only an optimisation
             self.get_logger().warn(f"warm-up failed (harmless): {exc!r}")
 
@@ -1054,7 +1058,7 @@ class HyperkinNode(Node):
             self._proc_times.extend([per] * published)
 
     def _publish(self, out):
-        from .messages import OutputBuilder, RawOutputBuilder
+        from .messages import OutputBuilder, RawMarkerBuilder, RawOutputBuilder
 
         b = self._builder
         if b is None or not b.matches(out.link_names, out.frame_id):
@@ -1075,7 +1079,13 @@ class HyperkinNode(Node):
             now = time.monotonic()
             if rate <= 0 or now - self._last_marker >= 1.0 / rate:
                 self._last_marker = now
-                self.pub_markers.publish(b.markers(out, self._cache["marker_time_scale"]))
+                rm = self._raw_markers
+                if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
+                    rm = self._raw_markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
+                if rm.ok:  # CDR bytes: rclpy's conversion of a MarkerArray costs ~1 ms, this ~30 us
+                    self.pub_markers.publish(rm.markers(out, self._cache["marker_time_scale"]))
+                else:
+                    self.pub_markers.publish(b.markers(out, self._cache["marker_time_scale"]))
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]

@@ -107,6 +107,34 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
     assert fm.estimated and fm.header.stamp.nanosec == 456789
 
 
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_raw_markers_equal_rclpy_serialisation(order):
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    for links in ((), ("iiwa_link_7", "iiwa_link_2")):
+        h = InputHandler(IIWA, HandlerConfig(order=order, links=links))
+        rng = np.random.default_rng(order)
+        ob = rb = None
+        for k in range(3):  # the template is refilled in place: every sample must be complete
+            out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
+                                         higher=rng.normal(size=(order, 7))[3:].ravel(), sec=100 + k,
+                                         nanosec=456789 + k))
+            ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
+            rb = rb or messages.RawMarkerBuilder(out.link_names, out.frame_id, order)
+            assert rb.ok and rb.matches(out.link_names, out.frame_id, order)
+            for scale in (0.1, 0.37):
+                want = ob.markers(out, scale)
+                assert len(want.markers) == min(order, 3) * len(out.link_names)
+                # (compared after a round trip: colours are float32 on the wire)
+                assert deserialize_message(rb.markers(out, scale), MarkerArray) == \
+                    deserialize_message(serialize_message(want), MarkerArray)
+                got = deserialize_message(rb.markers(out, scale), MarkerArray)
+                assert all((m.header.stamp.sec, m.header.stamp.nanosec) == (100 + k, 456789 + k)
+                           for m in got.markers)
+
+
 def test_limits_follow_bounds_check_limits():
     from hyperkin_ros import bounds
 
