@@ -250,11 +250,16 @@ def _mcap_chunk_messages(storage, ids, chunk):
     if len(off) and (off.min() < 0 or off.max() + 31 > n):
         raise _FastReadUnsupported("message index offsets outside the chunk")
     # validate the records the index points at: opcode, channel, log time, length
-    hdr = recs[off[:, None] + np.arange(31)]
+    step = int(off[1] - off[0]) if len(off) > 1 else 0
+    if len(off) > 1 and step > 0 and np.all(np.diff(off) == step):  # evenly spaced records: a strided view
+        hdr = np.lib.stride_tricks.as_strided(recs[int(off[0]):], (len(off), 31), (step, 1))
+    else:
+        hdr = recs[off[:, None] + np.arange(31)]
     reclen = hdr[:, 1:9].copy().view("<u8")[:, 0].astype(np.int64)
     chan = hdr[:, 9:11].copy().view("<u2")[:, 0]
     rlt = hdr[:, 15:23].copy().view("<u8")[:, 0].astype(np.int64)
-    if np.any(hdr[:, 0] != 0x05) or not np.all(np.isin(chan, ids)) or np.any(rlt != lt) \
+    chan_ok = np.all(chan == ids[0]) if len(ids) == 1 else np.all(np.isin(chan, ids))
+    if np.any(hdr[:, 0] != 0x05) or not chan_ok or np.any(rlt != lt) \
             or np.any(reclen < 22) or np.any(off + 9 + reclen > n):
         raise _FastReadUnsupported("message index disagrees with the chunk records")
     if len(off) > 1 and np.any(np.diff(off) < 9 + reclen[:-1]):
@@ -572,10 +577,18 @@ class _Decoder:
                     pending[first] = False
                     continue
                 sub = np.flatnonzero(pending)
-                match = np.all(buf[np.ix_(sub, lay.static)] == lay.template[lay.static], axis=1)
-                sub = sub[match]
+                whole = len(sub) == len(buf)
+                cand = buf if whole else buf[sub]
+                smask = np.zeros(cand.shape[1], np.uint8)
+                smask[lay.static] = 0xFF
+                # static bytes equal the template's: (x ^ template) & mask == 0 (elementwise, no gather)
+                match = ~np.any(np.bitwise_and(np.bitwise_xor(cand, lay.template), smask), axis=1)
+                if match.all():
+                    block = cand
+                else:
+                    sub = sub[match]
+                    block = cand[match]
                 pending[sub] = False
-                block = buf[sub]
                 r = rows[sub]
                 sec[r] = block[:, 4:8].copy().view("<i4")[:, 0]
                 nsec[r] = block[:, 8:12].copy().view("<u4")[:, 0]

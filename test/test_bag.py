@@ -538,3 +538,28 @@ def test_analyse_kernel_pruning_is_exact(model, monkeypatch):
     np.testing.assert_array_equal(got["point"][:, ~live], f.pose[:, sel[~live]][..., :3, 3])  # origin, bound 0
     assert np.all(got["jerk"][:, ~live] == 0)
     assert np.array_equal(got["exceeded"], got["jerk"] > 3.0) and got["good"].all()
+
+
+def test_decoder_layouts_of_one_size(model):
+    """Messages of one byte size with different static bytes (joint order permuted, another frame id of the
+    same length) decode per layout, in the model's joint order, as the per-message parse does."""
+    names = list(model.joint_names)
+    t, q, d = multisine(40)
+    perm = [3, 1, 0, 2, 6, 5, 4]
+    raws = []
+    for i in range(40):
+        if i % 3 == 1:
+            raws.append(B.encode_joint_state(int(t[i]), [names[k] for k in perm], q[i][perm], d[i, 0][perm]))
+        elif i % 3 == 2:
+            raws.append(B.encode_joint_state(int(t[i]), names, q[i], d[i, 0], frame_id="abc"))
+        else:
+            raws.append(B.encode_joint_state(int(t[i]), names, q[i], d[i, 0], frame_id="xyz"))
+    assert len({len(r) for r in raws}) == 1
+    dec = B._Decoder(B.JOINT_STATE, model.joint_names, 3)
+    for ch in (dec.decode(t + 1, raws), dec.decode(t + 1, None, stacked=np.frombuffer(b"".join(raws), np.uint8)
+                                                     .reshape(40, -1))):
+        assert ch.ok.all()
+        np.testing.assert_array_equal(ch.q, q)
+        np.testing.assert_array_equal(ch.velocity, d[:, 0])
+        np.testing.assert_array_equal(ch.stamps, t)
+        np.testing.assert_array_equal(ch.log_times, t + 1)
