@@ -141,12 +141,7 @@ def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, ch
     margin of the jerk limit, and good[b]: every Φ, origin, bound and point finite."""
     batch, n = a.shape[0], a.shape[2]
     ns = sel.shape[0]
-    cmax = 1
-    for i in range(ns):
-        if cl_count[sel[i]] > cmax:
-            cmax = cl_count[sel[i]]
-    ubs = np.empty(cmax)
-    order = np.empty(cmax, np.int64)
+    prev = np.full((ns, 3), -1, np.int64)  # per link and order: storage position of the last maximum
     nrm = np.empty(3)
     for b in range(batch):
         ok = True
@@ -196,45 +191,50 @@ def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, ch
                 q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
                 q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
                 # branch and bound over vertex clusters (centre x̄, radius ρ): |c + M v| <= |c + M x̄| + |M|_F ρ.
-                # Clusters are visited by decreasing bound and skipped once their bound is below the best
-                # value by more than any rounding, so the result is the exhaustive one: the largest value,
-                # ties to the lowest vertex index — whatever the batch or the visiting order.
+                # A cluster whose bound is below the best value so far by more than any rounding is skipped,
+                # so the result is the exhaustive one: the largest value, ties to the lowest vertex index —
+                # whatever the batch, the start or the visiting order.
                 mf = np.sqrt(m00 * m00 + m01 * m01 + m02 * m02 + m10 * m10 + m11 * m11 + m12 * m12
                              + m20 * m20 + m21 * m21 + m22 * m22)
                 cn2 = c0 * c0 + c1 * c1 + c2 * c2
                 u0, nu = cl_start[l], cl_count[l]
-                for u in range(nu):
-                    x0 = c0 + m00 * clu[0, u0 + u] + m01 * clu[1, u0 + u] + m02 * clu[2, u0 + u]
-                    x1 = c1 + m10 * clu[0, u0 + u] + m11 * clu[1, u0 + u] + m12 * clu[2, u0 + u]
-                    x2 = c2 + m20 * clu[0, u0 + u] + m21 * clu[1, u0 + u] + m22 * clu[2, u0 + u]
-                    ub = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) + mf * clu[3, u0 + u]
-                    ubs[u] = ub * ub - cn2
-                    order[u] = u
-                for u in range(1, nu):  # insertion sort, decreasing bound
-                    x = order[u]
-                    w = u - 1
-                    while w >= 0 and ubs[order[w]] < ubs[x]:
-                        order[w + 1] = order[w]
-                        w -= 1
-                    order[w + 1] = x
                 sc = np.sqrt(cn2) + mf * rmax[l]
                 tol = 1e-9 * sc * sc
                 best, bi, bpos = -np.inf, -1, -1
-                for w in range(nu):
-                    u = u0 + order[w]
-                    if ubs[order[w]] < best - tol:
-                        break
+                pv = prev[ii, j]  # the previous sample's maximum: usually (near) this one's, a strong start
+                if pv >= 0:
+                    best = (b0 * feats[0, pv] + b1 * feats[1, pv] + b2 * feats[2, pv] + q00 * feats[3, pv]
+                            + q11 * feats[4, pv] + q22 * feats[5, pv] + q01 * feats[6, pv] + q02 * feats[7, pv]
+                            + q12 * feats[8, pv])
+                    bi, bpos = vidx[pv], pv
+                if not np.isfinite(best):
+                    best, bi, bpos = -np.inf, -1, -1
+                for u in range(u0, u0 + nu):
+                    x0 = c0 + m00 * clu[0, u] + m01 * clu[1, u] + m02 * clu[2, u]
+                    x1 = c1 + m10 * clu[0, u] + m11 * clu[1, u] + m12 * clu[2, u]
+                    x2 = c2 + m20 * clu[0, u] + m21 * clu[1, u] + m22 * clu[2, u]
+                    ub = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) + mf * clu[3, u]
+                    if ub * ub - cn2 < best - tol:
+                        continue
                     for v in range(int(clu[4, u]), int(clu[4, u]) + int(clu[5, u])):
                         val = (b0 * feats[0, v] + b1 * feats[1, v] + b2 * feats[2, v] + q00 * feats[3, v]
                                + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
                                + q12 * feats[8, v])
                         if val > best or (val == best and vidx[v] < bi):
                             best, bi, bpos = val, vidx[v], v
-                if bpos < 0:  # NaN fields: the exhaustive search's first vertex
-                    bpos = s0
+                if not np.isfinite(best):  # overflow / NaN: the exhaustive search, no bound trusted
+                    best, bi, bpos = -np.inf, -1, -1
                     for v in range(s0, s0 + k):
-                        if vidx[v] == 0:
-                            bpos = v
+                        val = (b0 * feats[0, v] + b1 * feats[1, v] + b2 * feats[2, v] + q00 * feats[3, v]
+                               + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
+                               + q12 * feats[8, v])
+                        if val > best or (val == best and vidx[v] < bi):
+                            best, bi, bpos = val, vidx[v], v
+                    if bpos < 0:  # all NaN: the link's first vertex
+                        for v in range(s0, s0 + k):
+                            if vidx[v] == 0:
+                                bpos = v
+                prev[ii, j] = bpos
                 # value and world point recomputed as the numpy path does (world vertex, then Φ w + a)
                 vx, vy, vz = verts[0, bpos], verts[1, bpos], verts[2, bpos]
                 w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
