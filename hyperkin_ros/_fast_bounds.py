@@ -272,10 +272,10 @@ def _put_u32(rows, r, pos, v):
     rows[r, pos + 3] = (v >> 24) & 0xFF
 
 
-def _records(rows, col, hdr, raw, logt, stamps):
-    """MCAP Message record headers (opcode .. publish time) and the message stamp; the template message bytes
-    too when ``raw`` is not empty (else they are in place already)."""
-    k, size = rows.shape[0], raw.shape[0]
+def _records(rows, col, hdr, raw, runs, logt, stamps):
+    """MCAP Message record headers (opcode .. publish time), the message's fixed bytes (``runs`` of the
+    template ``raw``: everything no value, bool or the stamp covers) and the stamp."""
+    k, nr = rows.shape[0], runs.shape[0]
     for r in range(k):
         for i in range(15):
             rows[r, col + i] = hdr[i]
@@ -285,8 +285,10 @@ def _records(rows, col, hdr, raw, logt, stamps):
             rows[r, col + 15 + i] = byte
             rows[r, col + 23 + i] = byte
         m0 = col + 31
-        for i in range(size):
-            rows[r, m0 + i] = raw[i]
+        for q in range(nr):
+            s0, n = runs[q, 0], runs[q, 1]
+            for i in range(s0, s0 + n):
+                rows[r, m0 + i] = raw[i]
         st = stamps[r]
         sec = st // 1000000000
         nsec = st - sec * 1000000000

@@ -710,6 +710,15 @@ class _Template:
         self._jcols = np.ascontiguousarray((offs - 4) // 8, dtype=np.int64)  # double index after the CDR header
         self._bpos = np.ascontiguousarray(boffs, dtype=np.int64)
         self._raw_bytes = np.frombuffer(raw, np.uint8).copy()
+        # the bytes no value lands on (CDR header, strings, lengths, padding): (start, length) runs
+        fixed = np.ones(self.size, bool)
+        fixed[4:12] = False  # stamp
+        for o in offs:
+            fixed[o:o + 8] = False
+        fixed[boffs] = False
+        d = np.diff(np.r_[0, fixed.astype(np.int8), 0])
+        st, en = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+        self._static_runs = np.ascontiguousarray(np.stack([st, en - st], axis=1), dtype=np.int64)
         self.template = np.zeros(self.row, np.uint8)
         self.template[4:4 + self.size] = np.frombuffer(raw, np.uint8)
 
@@ -741,6 +750,10 @@ class _Template:
     def runs_raw(self) -> np.ndarray:
         """The template message bytes."""
         return self._raw_bytes
+
+    def static_runs(self) -> np.ndarray:
+        """(start, length) of the message bytes that no double, bool or the stamp covers."""
+        return self._static_runs
 
     def runs(self):
         """Contiguous runs (message double index, value column, length) of the doubles (cached)."""
@@ -781,7 +794,6 @@ class _Template:
             raise RuntimeError(f"batch encoder of {self.msgtype} disagrees with rosbags")
 
 
-_NO_BYTES = np.zeros(0, np.uint8)
 _MSG_HDR = 31  # MCAP Message record: opcode, length, channel id, sequence, log time, publish time
 _CHUNK_HDR = 49  # MCAP Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
 _BLOCK = 4096  # O_DIRECT alignment (file offset, length, memory)
@@ -1614,8 +1626,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **kw) -> AnalysisSummar
                             sub = rows[a0 - s:b0 - s]
                             ss = src[a0 - o0:b0 - o0]
                             for p, (tm, col, hdr) in enumerate(zip(bulk_tmpls, bulk.cols, bulk.static)):
-                                sub[:, col + _MSG_HDR:col + _MSG_HDR + tm.size] = tm.runs_raw()  # numpy: fast copy
-                                fast_bounds._records_c(sub, col, hdr, _NO_BYTES, lg[a0:b0], tg[a0:b0])
+                                fast_bounds._records_c(sub, col, hdr, tm.runs_raw(), tm.static_runs(), lg[a0:b0],
+                                                       tg[a0:b0])
                                 dv = np.ndarray((b0 - a0, (tm.size - 4) // 8), "<f8", buffer=buf,
                                                 offset=r0 + (a0 - s) * bulk.row + col + _MSG_HDR + 4,
                                                 strides=(bulk.row, 8))

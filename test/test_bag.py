@@ -470,11 +470,24 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
         with Reader(out) as r:
             runs[name] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
         runs[name + "_summary"] = s
+    # chunk buffers full of garbage (as recycled ones can be): every byte of every message is written
+    real_empty = B._aligned_empty
+
+    def garbage(n):
+        a = real_empty(n)
+        a[:] = 0xAB
+        return a
+
+    monkeypatch.setattr(B, "_aligned_empty", garbage)
+    B.analyze_bag(bag, out=str(tmp_path / "garbage"), jerk_limit=LIMIT, chunk=2500)
+    with Reader(tmp_path / "garbage") as r:
+        runs["garbage"] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
+    monkeypatch.setattr(B, "_aligned_empty", real_empty)
     monkeypatch.setattr(B, "_McapBulk", lambda *a: (_ for _ in ()).throw(B._BulkUnsupported()))
     s = B.analyze_bag(bag, out=str(tmp_path / "plain"), jerk_limit=LIMIT, chunk=5000)
     with Reader(tmp_path / "plain") as r:
         plain = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
-    assert runs["bulk"] == plain == runs["bulk_small"]
+    assert runs["bulk"] == plain == runs["bulk_small"] == runs["garbage"]
     assert len(plain) == 2 * (n - len(bad))
     keep = np.setdiff1d(np.arange(n), bad)
     assert [t_ for topic, t_, _ in plain if topic == B.BOUNDS_TOPIC] == list(t[keep] + 5)
