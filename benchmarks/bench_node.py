@@ -32,6 +32,11 @@ import time
 
 import numpy as np
 
+# a private domain, localhost only (set before rclpy loads): parallel runs (other benchmarks or
+# tests on this shared machine) never cross-talk; the node subprocesses inherit it
+os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
 ECHO = r"""
 import signal, sys, threading
 import rclpy

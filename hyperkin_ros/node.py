@@ -17,6 +17,7 @@ See ``config/hyperkin.yaml`` for every parameter.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -161,6 +162,15 @@ def _vee(m: np.ndarray) -> np.ndarray:
     """Axial vector of the skew part of m (..., 3, 3) (as kinematics.MotionFields does)."""
     return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
                            m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+
+
+_VEE_I = np.array([2, 0, 1])
+_VEE_J = np.array([1, 2, 0])
+
+
+def _vee2(m: np.ndarray) -> np.ndarray:
+    """:func:`_vee` with one fancy index instead of three slices and a stack (same arithmetic)."""
+    return 0.5 * (m[..., _VEE_I, _VEE_J] - m[..., _VEE_J, _VEE_I])
 
 
 def _as_float_array(field_value) -> np.ndarray:
@@ -640,8 +650,9 @@ class InputHandler:
                 phi, a = f.phi[idx], f.a[idx]
                 t = f.pose[idx][..., :3, 3]
                 origin = origin_all[0, idx] if origin_all is not None else np.einsum("ljab,lb->lja", phi, t) + a
-                w = _vee(phi[:, 0])
-                dw = _vee(phi[:, 1]) if n >= 2 else None
+                wd = _vee2(phi[:, :2])  # (L, min(n, 2), 3): angular velocity (and acceleration)
+                w = wd[:, 0]
+                dw = wd[:, 1] if n >= 2 else None
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return self._reject("compute_error", str(exc)[:300])
         norm = norm_all[0, idx]
@@ -1213,6 +1224,10 @@ def main(args=None) -> int:
             return 1
         executor = make_executor(node.get_parameter("executor").value)
         executor.add_node(node)
+        # everything allocated so far (modules, model, templates: ~170k tracked objects) is
+        # long-lived: frozen, a full collection no longer walks it (a multi-ms pause otherwise)
+        gc.collect()
+        gc.freeze()
         node.get_logger().info(f"ready: order {node.handler.config.order}, model {node.handler.model_source}, "
                                f"executor {node.get_parameter('executor').value}")
         spin_until(executor, stop)
