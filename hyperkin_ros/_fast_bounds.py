@@ -285,10 +285,12 @@ def _records(rows, col, hdr, raw, runs, logt, stamps):
             rows[r, col + 15 + i] = byte
             rows[r, col + 23 + i] = byte
         m0 = col + 31
+        ru = np.uint64(r)  # unsigned indices: no negative-index wraparound test per byte (4x faster)
         for q in range(nr):
-            s0, n = runs[q, 0], runs[q, 1]
-            for i in range(s0, s0 + n):
-                rows[r, m0 + i] = raw[i]
+            s0, n = np.uint64(runs[q, 0]), np.uint64(runs[q, 1])
+            o = np.uint64(m0) + s0
+            for i in range(n):
+                rows[ru, o + i] = raw[s0 + i]
         st = stamps[r]
         sec = st // 1000000000
         nsec = st - sec * 1000000000
