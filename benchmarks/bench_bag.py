@@ -70,6 +70,8 @@ def main():
         print(f"peak RSS {rss:.0f} MiB (target < 1024)")
         print(f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
               f"(load average before the run {load:.2f}: other processes share the machine)")
+        print("  stage wall times (read/estimate on the main thread overlap fields/bounds/write of the previous "
+              "batch on the stage thread, so they add up to more than the wall time):")
         for k, v in s.timings.items():
             print(f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s")
         size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20
