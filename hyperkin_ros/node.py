@@ -1078,13 +1078,15 @@ class HyperkinNode(Node):
         raw = self._raw
         if raw is None or not raw.matches(out.link_names, out.frame_id, out.order):
             raw = self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
+        # jerk bounds first (the safety signal: limit exceeded), then the fields; each publish
+        # of the raw bytes costs ~75 us in the middleware here
         if raw.ok:  # CDR bytes straight from numpy (same message, ~5x cheaper than rclpy's conversion)
-            self.pub_fields.publish(raw.fields(out))
             self.pub_bounds.publish(raw.bounds(out))
+            self.pub_fields.publish(raw.fields(out))
         else:
             fm, bm = b.fill(out)
-            self.pub_fields.publish(fm)
             self.pub_bounds.publish(bm)
+            self.pub_fields.publish(fm)
         if self._cache["publish_markers"]:
             rate = self._cache["marker_max_rate"]
             now = time.monotonic()
