@@ -102,7 +102,10 @@ class _GapTracker:
         self._since += 1
         if len(self.periods) >= 8 and (self._since >= 16 or not med):
             self._since = 0
-            self.median = int(np.median(self.periods))
+            s = sorted(self.periods)
+            h = len(s) // 2
+            # = int(np.median(...)) (the ints are far below 2**53: the float mean is exact)
+            self.median = int(s[h] if len(s) % 2 else (s[h - 1] + s[h]) / 2)
         return 0
 
 
@@ -174,6 +177,8 @@ def _vee2(m: np.ndarray) -> np.ndarray:
 
 
 def _as_float_array(field_value) -> np.ndarray:
+    if type(field_value) is np.ndarray and field_value.dtype == np.float64 and field_value.ndim == 1:
+        return field_value  # DecodedJointJet: already a float64 view of the received bytes
     try:
         if hasattr(field_value, "typecode") and field_value.typecode == "d":
             return np.frombuffer(field_value, dtype=np.float64) if len(field_value) else np.zeros(0)
@@ -196,6 +201,7 @@ class _ModelState:
         self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
         self.link_index = {n: i for i, n in enumerate(model.link_names)}
         self.match_cache: dict[tuple, object] = {}
+        self.last_match = None  # (names tuple, result) of the last cached match
 
 
 class InputHandler:
@@ -223,6 +229,7 @@ class InputHandler:
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         self._estimator: CausalPolyEstimator | None = None
         self._selection = None  # (indices, names) of the published links
+        self._plan_cache = None
         if model is not None:
             self.set_model(model, source)
 
@@ -343,9 +350,14 @@ class InputHandler:
     def _match(self, names):
         """Column of every model joint in the message, or a Rejection (cached per name tuple)."""
         st = self._state
+        last = st.last_match  # a decoded stream repeats one names tuple object: no hashing then
+        if last is not None and last[0] is names:
+            return last[1]
         key = tuple(names)
         hit = st.match_cache.get(key)
         if hit is not None:
+            if key is names:
+                st.last_match = (names, hit)
             return hit
         if len(set(key)) != len(key):
             seen, dup = set(), []
@@ -368,16 +380,20 @@ class InputHandler:
             if len(st.match_cache) > 256:
                 st.match_cache.clear()
             st.match_cache[key] = res
+            if key is names:
+                st.last_match = (names, res)
         return res
 
     def _common(self, msg, stream: str):
         """Shared checks: names, stamp. Returns (cols, stamp, n_names) or a Rejection."""
         if self._state is None:
             return self._reject("no_model", REASONS["no_model"])
-        try:
-            names = list(msg.name)
-        except TypeError:
-            return self._reject("empty", "name is not a list")
+        names = msg.name
+        if type(names) is not tuple:  # (a tuple is kept as is: the match cache key)
+            try:
+                names = tuple(names)
+            except TypeError:
+                return self._reject("empty", "name is not a list")
         if not names:
             return self._reject("empty", "message has no joint names")
         if len(names) > MAX_JOINT_NAMES:
@@ -505,17 +521,19 @@ class InputHandler:
         if given < n:
             return self._reject("missing_derivatives", f"JointJet has derivatives up to order {given}, "
                                                        f"order is {n}")
-        jet = np.empty((n, k))
+        full = np.empty((n + 1, k))  # rows q, q', ..., q^(n) in message order: one test, one gather
+        full[0] = pos
         for j in range(min(n, 3)):
-            jet[j] = rows[j]
+            full[j + 1] = rows[j]
         if n > 3:
-            jet[3:] = higher[:(n - 3) * k].reshape(n - 3, k)
-        if not (np.isfinite(pos).all() and np.isfinite(jet).all()):
+            full[4:] = higher[:(n - 3) * k].reshape(n - 3, k)
+        if not np.isfinite(full).all():
             return self._reject("non_finite", "position or derivatives contain NaN/inf")
         bad = self._check_stamp("joint_jet", stamp, strict=False, last=last)
         if bad is not None:
             return bad
-        return pos[cols], jet[:, cols], stamp
+        sel = full[:, cols]
+        return sel[0], sel[1:], stamp
 
     def handle_joint_state(self, msg) -> Output | Rejection:
         """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set)."""
@@ -636,56 +654,131 @@ class InputHandler:
             norm, point = norm[None], point[None]
         return norm, point, None
 
+    def _plan(self):
+        """Per-configuration constants of :meth:`_compute` (built once per selection/model)."""
+        sel_key = self._links()
+        plan = self._plan_cache
+        if plan is not None and plan.key is sel_key and plan.state is self._state:
+            return plan
+        self._plan_cache = plan = _Plan(self._state, sel_key, self.config.order)
+        return plan
+
     def _compute(self, q, derivs, stamp, estimated: bool):
         st = self._state
         model = st.model
-        idx, names, limits = self._links()
+        plan = self._plan()
+        idx, names, limits = plan.key
+        sel = plan.sel
         n = derivs.shape[0]
-        from . import bounds
-
         try:
             with np.errstate(all="ignore"):
-                f = model.motion_fields(q, derivs)
-                norm_all, point_all, origin_all = self._bounds(st, f, f.phi[None], f.a[None], f.pose[None], n)
-                phi, a = f.phi[idx], f.a[idx]
-                t = f.pose[idx][..., :3, 3]
-                origin = origin_all[0, idx] if origin_all is not None else np.einsum("ljab,lb->lja", phi, t) + a
+                if (plan.direct and type(q) is np.ndarray and type(derivs) is np.ndarray and q.dtype == np.float64
+                        and derivs.dtype == np.float64 and q.shape == plan.q_shape
+                        and derivs.shape == (n, plan.q_shape[0])):
+                    # inputs validated (finite, shapes): KinematicModel.motion_fields minus its checks
+                    phi_all, a_all, pose_all = model._evaluate(q[None], derivs[None], n)
+                else:
+                    f = model.motion_fields(q, derivs)
+                    phi_all, a_all, pose_all = f.phi[None], f.a[None], f.pose[None]
+                norm_all, point_all = plan.bounds(phi_all, a_all, pose_all, n)
+                phi, a = phi_all[0, sel], a_all[0, sel]
+                t = pose_all[0][sel][..., :3, 3]
+                origin = np.einsum("ljab,lb->lja", phi, t) + a
                 wd = _vee2(phi[:, :2])  # (L, min(n, 2), 3): angular velocity (and acceleration)
                 w = wd[:, 0]
                 dw = wd[:, 1] if n >= 2 else None
+                norm = norm_all[sel]
+                nl = plan.nl
+                if n >= 3:
+                    max_jerk, point = norm[:, 2], point_all[sel][:, 2]
+                    if limits is None:  # no limit configured anywhere
+                        lim, margin = np.zeros(nl), np.full(nl, math.inf)
+                        exceeded = np.zeros(nl, dtype=bool)
+                    else:  # check_limits semantics (see _limit_vector): equal is not exceeded
+                        margin = plan.lim - max_jerk
+                        exceeded = max_jerk > plan.lim
+                        lim = plan.lim_pub.copy()
+                else:  # no jerk field: nothing to bound or check
+                    max_jerk, point = np.zeros(nl), t
+                    lim = np.zeros(nl)
+                    margin = np.full(nl, math.inf)
+                    exceeded = np.zeros(nl, dtype=bool)
+                if plan.no_geometry is not None:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
+                    point = np.where(plan.no_geometry, t, point)
+                max_speed = norm[:, 0]
+                max_acc = norm[:, 1] if n >= 2 else np.zeros(nl)
+                # one cheap test (a sum is finite iff every term is, or it overflowed): the norms
+                # cover max_speed/max_acc/max_jerk, wd both angular vectors
+                red = np.add.reduce
+                quick = math.isfinite(float(red(phi, None)) + float(red(a, None)) + float(red(origin, None))
+                                      + float(red(t, None)) + float(red(wd, None)) + float(red(norm, None))
+                                      + float(red(point, None)))
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return self._reject("compute_error", str(exc)[:300])
-        norm = norm_all[0, idx]
-        zeros = np.zeros(len(idx))
-        if n >= 3:
-            max_jerk, point = norm[:, 2], point_all[0, idx][:, 2]
-            if limits is None:  # no limit configured anywhere
-                lim, margin = zeros, np.full(len(idx), math.inf)
-                exceeded = np.zeros(len(idx), dtype=bool)
-            else:  # check_limits semantics (see _limit_vector): equal is not exceeded
-                lim = limits[idx]
-                with np.errstate(invalid="ignore"):
-                    margin = lim - max_jerk
-                exceeded = max_jerk > lim
-        else:  # no jerk field: nothing to bound or check
-            max_jerk, point = zeros, t
-            lim = zeros
-            margin = np.full(len(idx), math.inf)
-            exceeded = np.zeros(len(idx), dtype=bool)
-        lim = np.where(np.isfinite(lim), lim, 0.0)
-        if st.geometry.no_geometry:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
-            point = np.where(st.no_geometry[idx][:, None], t, point)
-        max_speed = norm[:, 0]
-        max_acc = norm[:, 1] if n >= 2 else zeros
-        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
-        with np.errstate(all="ignore"):  # one cheap test (a sum is finite iff ... or it overflowed)
-            quick = math.isfinite(sum(float(np.add.reduce(x, axis=None)) for x in arrays))
-        if not quick and not all(np.isfinite(x).all() for x in arrays):
-            return self._reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
+        if not quick:
+            arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
+            if not all(np.isfinite(x).all() for x in arrays):
+                return self._reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
         self.accepted += 1
         return Output(stamp[0], stamp[1], model.root, n, estimated, names, phi, a, origin, t, w, dw,
                       max_jerk, point, lim, exceeded, margin, max_speed, max_acc, bool(exceeded.any()),
                       q, derivs)
+
+
+class _Plan:
+    """What :meth:`InputHandler._compute` needs per sample that depends only on the model and the
+    link selection: index (a slice when contiguous: views, no copies), limits, and the bounds call."""
+
+    def __init__(self, st: _ModelState, key, order: int):
+        from . import bounds
+
+        idx, names, limits = key
+        self.key, self.state = key, st
+        self.nl = len(idx)
+        contiguous = self.nl > 0 and np.array_equal(idx, np.arange(idx[0], idx[0] + self.nl))
+        self.sel = slice(int(idx[0]), int(idx[0]) + self.nl) if contiguous else idx
+        self.q_shape = (st.model.dof,)
+        self.direct = hasattr(st.model, "_evaluate")
+        if limits is not None:
+            self.lim = limits[idx]
+            self.lim_pub = np.where(np.isfinite(self.lim), self.lim, 0.0)
+        self.no_geometry = st.no_geometry[idx][:, None] if st.geometry.no_geometry else None
+        self._st = st
+        self._block = None
+        # bounds.field_bounds of one sample is bounds._bounds_block(phi, a, pose, vertices, mask)
+        # on orders 1..min(n, 3) (the batch-1 branch); called directly (its argument checks and
+        # FieldBounds wrapping cost more than the block itself) once checked to give exactly the
+        # same numbers and points as field_bounds on a probe sample — else field_bounds it is
+        try:
+            g, m = st.geometry, min(int(order), 3)
+            block = getattr(bounds, "_bounds_block", None)
+            if block is not None and tuple(st.model.link_names) == g.link_names:
+                rng = np.random.default_rng(1)
+                model = st.model
+                f = model.motion_fields(rng.uniform(-1, 1, model.dof), rng.uniform(-2, 2, (int(order), model.dof)))
+                ref = bounds.field_bounds(model, f, orders=tuple(range(1, m + 1)), geometry=g)
+                self._block = (block, g.vertices_h, g.mask, m)
+                norm, point = self.bounds(f.phi[None], f.a[None], f.pose[None], int(order))
+                if not (np.array_equal(norm, ref.max_norm) and np.array_equal(point, ref.argmax)):
+                    self._block = None
+        except Exception:
+            self._block = None
+
+    def bounds(self, phi, a, pose, n):
+        """Bounds of orders 1..min(n, 3) of every link of one sample (batch axis 1): (L, m), (L, m, 3)."""
+        blk = self._block
+        if blk is not None:
+            block, vh, mask, m = blk
+            if n > m:
+                phi, a = phi[:, :, :m], a[:, :, :m]
+            norm, point = block(phi, a, pose, vh, mask)
+            return norm[0], point[0]
+        from .kinematics import MotionFields
+
+        st = self._st
+        f = MotionFields(st.model.link_names, n, phi[0], a[0], pose[0])
+        norm, point, _ = InputHandler._bounds(st, f, None, None, None, n)
+        return norm[0], point[0]
 
 
 # ====================================================================== rclpy plumbing
