@@ -225,7 +225,7 @@ class Oracle:
     def __init__(self, model: KinematicModel, cfg: HandlerConfig):
         self.model, self.cfg = model, cfg
         self.last = {"jet": None, "state": None}
-        self.win_n, self.win_last, self.win_dq = 0, None, True
+        self.win_n, self.win_last, self.win_dq, self.win_huge = 0, None, True, 0
         self.degree = cfg.estimator_degree or cfg.order
         self.timeout_ns = int(round(cfg.estimator_timeout * 1e9))
 
@@ -310,12 +310,15 @@ class Oracle:
             self.win_n = 0
         if self.win_n == 0:
             self.win_dq = use_dq
+            self.win_huge = 0
         self.win_n = min(self.win_n + 1, self.cfg.estimator_window)
         self.win_last = ns
         self.last["state"] = stamp
+        # a huge sample can overflow the fit for as long as it stays in the window (W samples)
+        self.win_huge = self.cfg.estimator_window if huge else max(self.win_huge - 1, 0)
         if self.win_n < min_samples(self.degree, self.win_dq):
             return reasons, {"estimator_warmup"}
-        return reasons, {"accept", "non_finite_output"} if huge else {"accept"}
+        return reasons, {"accept", "non_finite_output"} if self.win_huge else {"accept"}
 
     def observed(self, kind, msg, accepted: bool, reason, handler):
         if accepted and kind == "jet":
@@ -324,6 +327,8 @@ class Oracle:
         if not accepted and reason == "non_finite_output" and kind == "state":
             est = handler._estimator  # the estimator resets itself after an overflow of its fit
             self.win_n = 0 if est is None else est.count
+            if self.win_n == 0:
+                self.win_huge = 0
 
 
 # ============================================================================ checks
