@@ -227,9 +227,27 @@ class RawOutputBuilder:
         try:
             self._fields = self._map(serialize_message, nl, n, "fields")
             self._bounds = self._map(serialize_message, nl, n, "bounds")
+            self._groups()
             self.ok = True
         except (ValueError, KeyError):
             pass
+
+    def _groups(self):
+        """Per-call constants: the slots of each output array (so that every array is written by
+        one fancy assignment, no concatenation), a bytes view of each template."""
+        n = self.order
+        t = self._fields
+        sl = t["slots"]
+        o = 12 * n
+        t["groups"] = (sl[:, :9 * n], sl[:, 9 * n:o], sl[:, o:o + 3 * min(n, 3)], sl[:, o + 9:o + 12],
+                       sl[:, o + 12:o + 15])
+        t["view"][t["groups"][4]] = 0.0  # angular acceleration when there is none (n < 2)
+        b = self._bounds
+        sl = b["slots"]
+        b["groups"] = (sl[:, 0], sl[:, 1:4], sl[:, 4], sl[:, 5], sl[:, 6], sl[:, 7])
+        for d in (t, b):
+            d["mv"] = memoryview(d["buf"])[:d["size"]]
+            d["u8"] = np.frombuffer(d["buf"], np.uint8)
 
     def matches(self, link_names, frame_id: str, order: int) -> bool:
         return self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
@@ -312,37 +330,39 @@ class RawOutputBuilder:
                 "size": len(raw0)}
 
     def _stamp(self, t, out):
-        t["buf"][4:12] = np.array([out.stamp_sec & 0xFFFFFFFF, out.stamp_nanosec], "<u4").tobytes()
+        _STAMP_U.pack_into(t["buf"], 4, out.stamp_sec & 0xFFFFFFFF, out.stamp_nanosec)
 
     def fields(self, out) -> bytes:
         t = self._fields
         nl, n = len(self.link_names), self.order
         self._stamp(t, out)
-        ang = np.zeros((nl, 2, 3))
-        ang[:, 0] = out.angular_velocity
+        view = t["view"]
+        g_phi, g_a, g_lin, g_w, g_dw = t["groups"]
+        view[g_phi] = out.phi.reshape(nl, -1)
+        view[g_a] = out.a.reshape(nl, -1)
+        view[g_lin] = out.origin[:, :min(n, 3)].reshape(nl, -1)
+        view[g_w] = out.angular_velocity
         if out.angular_acceleration is not None:
-            ang[:, 1] = out.angular_acceleration
-        lin = np.zeros((nl, 3, 3))
-        lin[:, :min(n, 3)] = out.origin[:, :min(n, 3)]
-        vals = np.concatenate([out.phi.reshape(nl, -1), out.a.reshape(nl, -1), lin.reshape(nl, 9),
-                               ang.reshape(nl, 6)], axis=1)
-        keep = t["keep"]
-        t["view"][t["slots"][:, keep]] = vals[:, keep]
+            view[g_dw] = out.angular_acceleration
         t["buf"][t["flags"][0]] = 1 if out.estimated else 0
-        return bytes(t["buf"][:t["size"]])
+        return bytes(t["mv"])
 
     def bounds(self, out) -> bytes:
         t = self._bounds
         self._stamp(t, out)
-        vals = np.column_stack([out.max_jerk, out.point, out.limit, _finite_or_max(out.margin),
-                                out.max_speed, out.max_acceleration])
-        t["view"][t["slots"]] = vals
-        buf, fl = t["buf"], t["flags"]
-        ex = out.exceeded.astype(np.uint8)
-        for k, pos in enumerate(fl[:-1]):
-            buf[pos] = ex[k]
-        buf[fl[-1]] = 1 if out.any_exceeded else 0
-        return bytes(buf[:t["size"]])
+        view = t["view"]
+        g_mj, g_pt, g_lim, g_mg, g_ms, g_ma = t["groups"]
+        view[g_mj] = out.max_jerk
+        view[g_pt] = out.point
+        view[g_lim] = out.limit
+        margin = out.margin
+        view[g_mg] = margin if np.isfinite(np.add.reduce(margin, None)) else _finite_or_max(margin)
+        view[g_ms] = out.max_speed
+        view[g_ma] = out.max_acceleration
+        fl = t["flags"]
+        t["u8"][fl[:-1]] = out.exceeded
+        t["buf"][fl[-1]] = 1 if out.any_exceeded else 0
+        return bytes(t["mv"])
 
 
 class RawMarkerBuilder:
@@ -472,6 +492,7 @@ class DecodedJointJet:
 
 
 _STAMP = struct.Struct("<iI")
+_STAMP_U = struct.Struct("<II")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _ARRAYS = ("position", "velocity", "acceleration", "jerk", "higher")

@@ -680,17 +680,20 @@ class InputHandler:
                 else:
                     f = model.motion_fields(q, derivs)
                     phi_all, a_all, pose_all = f.phi[None], f.a[None], f.pose[None]
-                norm_all, point_all = plan.bounds(phi_all, a_all, pose_all, n)
+                norm, point_sel = plan.bounds(phi_all, a_all, pose_all, n)  # selected links only
                 phi, a = phi_all[0, sel], a_all[0, sel]
                 t = pose_all[0][sel][..., :3, 3]
                 origin = np.einsum("ljab,lb->lja", phi, t) + a
-                wd = _vee2(phi[:, :2])  # (L, min(n, 2), 3): angular velocity (and acceleration)
+                # angular velocity (and acceleration): _vee2 of Φ_1 (Φ_2) as two column gathers
+                # of the flattened Φ rows (same arithmetic: 0.5 * (m[i, j] - m[j, i]))
+                flat = phi_all[0].reshape(phi_all.shape[1], -1)[sel]
+                vi, vj = plan.vee_index[min(n, 2)]
+                wd = (0.5 * (flat[:, vi] - flat[:, vj])).reshape(plan.nl, -1, 3)
                 w = wd[:, 0]
                 dw = wd[:, 1] if n >= 2 else None
-                norm = norm_all[sel]
                 nl = plan.nl
                 if n >= 3:
-                    max_jerk, point = norm[:, 2], point_all[sel][:, 2]
+                    max_jerk, point = norm[:, 2], point_sel[:, 2]
                     if limits is None:  # no limit configured anywhere
                         lim, margin = np.zeros(nl), np.full(nl, math.inf)
                         exceeded = np.zeros(nl, dtype=bool)
@@ -745,6 +748,10 @@ class _Plan:
         self.no_geometry = st.no_geometry[idx][:, None] if st.geometry.no_geometry else None
         self._st = st
         self._block = None
+        # flat column indices of m[i, j] and m[j, i] (see _vee2) for Φ_1 (and Φ_2), rows of 9 n
+        self.vee_index = {k: (np.concatenate([9 * j + 3 * _VEE_I + _VEE_J for j in range(k)]),
+                              np.concatenate([9 * j + 3 * _VEE_J + _VEE_I for j in range(k)]))
+                          for k in (1, 2)}
         # bounds.field_bounds of one sample is bounds._bounds_block(phi, a, pose, vertices, mask)
         # on orders 1..min(n, 3) (the batch-1 branch); called directly (its argument checks and
         # FieldBounds wrapping cost more than the block itself) once checked to give exactly the
@@ -757,18 +764,25 @@ class _Plan:
                 model = st.model
                 f = model.motion_fields(rng.uniform(-1, 1, model.dof), rng.uniform(-2, 2, (int(order), model.dof)))
                 ref = bounds.field_bounds(model, f, orders=tuple(range(1, m + 1)), geometry=g)
-                self._block = (block, g.vertices_h, g.mask, m)
+                # the block on the selected links only (each link's bounds are its own matmuls
+                # and argmax: the same numbers as in the all-links call, checked here)
+                vh = np.ascontiguousarray(g.vertices_h[self.sel])
+                mask = None if g.mask is None else np.ascontiguousarray(g.mask[self.sel])
+                self._block = (block, vh, mask, m)
                 norm, point = self.bounds(f.phi[None], f.a[None], f.pose[None], int(order))
-                if not (np.array_equal(norm, ref.max_norm) and np.array_equal(point, ref.argmax)):
+                if not (np.array_equal(norm, ref.max_norm[self.sel]) and np.array_equal(point, ref.argmax[self.sel])):
                     self._block = None
         except Exception:
             self._block = None
 
     def bounds(self, phi, a, pose, n):
-        """Bounds of orders 1..min(n, 3) of every link of one sample (batch axis 1): (L, m), (L, m, 3)."""
+        """Bounds of orders 1..min(n, 3) of the selected links of one sample (batch axis 1 in,
+        none out): (L_sel, m), (L_sel, m, 3)."""
         blk = self._block
         if blk is not None:
             block, vh, mask, m = blk
+            sel = self.sel
+            phi, a, pose = phi[:, sel], a[:, sel], pose[:, sel]
             if n > m:
                 phi, a = phi[:, :, :m], a[:, :, :m]
             norm, point = block(phi, a, pose, vh, mask)
@@ -778,7 +792,7 @@ class _Plan:
         st = self._st
         f = MotionFields(st.model.link_names, n, phi[0], a[0], pose[0])
         norm, point, _ = InputHandler._bounds(st, f, None, None, None, n)
-        return norm[0], point[0]
+        return norm[0][self.sel], point[0][self.sel]
 
 
 # ====================================================================== rclpy plumbing
@@ -819,6 +833,7 @@ class HyperkinNode(Node):
         self._lost_reported = 0
         self._last_over: list[str] = []
         self._raw = None
+        self._builders_for = None  # (link names, frame id, order) self._builder/_raw were checked for
         self._raw_markers = None
         self._last_marker = -math.inf
         self._jet_sub = None
@@ -1162,15 +1177,20 @@ class HyperkinNode(Node):
             self._proc_times.extend([per] * published)
 
     def _publish(self, out):
-        from .messages import OutputBuilder, RawMarkerBuilder, RawOutputBuilder
+        b, raw = self._builder, self._raw
+        key = self._builders_for
+        # the handler hands out the same names tuple per selection: an identity test per sample
+        if (key is None or key[0] is not out.link_names or key[1] != out.frame_id or key[2] != out.order
+                or b is None or raw is None):
+            from .messages import OutputBuilder, RawOutputBuilder
 
-        b = self._builder
-        if b is None or not b.matches(out.link_names, out.frame_id):
-            b = self._builder = OutputBuilder(out.link_names, out.frame_id)
-            self._raw = None
-        raw = self._raw
-        if raw is None or not raw.matches(out.link_names, out.frame_id, out.order):
-            raw = self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
+            if b is None or not b.matches(out.link_names, out.frame_id):
+                b = self._builder = OutputBuilder(out.link_names, out.frame_id)
+                self._raw = None
+            raw = self._raw
+            if raw is None or not raw.matches(out.link_names, out.frame_id, out.order):
+                raw = self._raw = RawOutputBuilder(out.link_names, out.frame_id, out.order)
+            self._builders_for = (out.link_names, out.frame_id, out.order)
         # jerk bounds first (the safety signal: limit exceeded), then the fields; each publish
         # of the raw bytes costs ~75 us in the middleware here
         if raw.ok:  # CDR bytes straight from numpy (same message, ~5x cheaper than rclpy's conversion)
@@ -1187,6 +1207,8 @@ class HyperkinNode(Node):
                 self._last_marker = now
                 rm = self._raw_markers
                 if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
+                    from .messages import RawMarkerBuilder
+
                     rm = self._raw_markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
                 if rm.ok:  # CDR bytes: rclpy's conversion of a MarkerArray costs ~1 ms, this ~30 us
                     self.pub_markers.publish(rm.markers(out, self._cache["marker_time_scale"]))

@@ -109,6 +109,33 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_raw_cdr_refilled_in_place_stays_exact(order):
+    """The raw templates are refilled per sample: consecutive samples (limit exceeded or not,
+    estimated or not, no limit → margin inf) each equal rclpy's serialisation of OutputBuilder."""
+    from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
+    from rclpy.serialization import deserialize_message
+
+    for cfg in (HandlerConfig(order=order), HandlerConfig(order=order, jerk_limit=3.0,
+                                                          links=("iiwa_link_3", "iiwa_link_7", "iiwa_link_1"))):
+        h = InputHandler(IIWA, cfg)
+        rng = np.random.default_rng(10 + order)
+        ob = rb = None
+        for k in range(6):
+            s = 0.2 if k % 2 else 3.0  # alternate under / over the limit
+            out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *(s * rng.normal(size=(order, 7)))[:3],
+                                         higher=(s * rng.normal(size=(order, 7)))[3:].ravel(), sec=50 + k,
+                                         nanosec=1000 + k))
+            assert isinstance(out, Output), out
+            out.estimated = bool(k % 3 == 1)
+            ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
+            rb = rb or messages.RawOutputBuilder(out.link_names, out.frame_id, order)
+            assert rb.ok
+            fm, bm = ob.fill(out)
+            assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
+            assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
 def test_raw_markers_equal_rclpy_serialisation(order):
     from rclpy.serialization import deserialize_message, serialize_message
     from visualization_msgs.msg import MarkerArray
