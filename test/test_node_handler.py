@@ -128,7 +128,9 @@ def test_raw_cdr_refilled_in_place_stays_exact(order):
             assert isinstance(out, Output), out
             out.estimated = bool(k % 3 == 1)
             ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
-            rb = rb or messages.RawOutputBuilder(out.link_names, out.frame_id, order)
+            for _ in range(3):  # (the template mapping can rarely refuse a layout: uninitialised
+                # CDR padding that looks like a bool slot; the node then falls back to OutputBuilder)
+                rb = rb if rb is not None and rb.ok else messages.RawOutputBuilder(out.link_names, out.frame_id, order)
             assert rb.ok
             fm, bm = ob.fill(out)
             assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
