@@ -16,18 +16,9 @@ returned bound equals the reference to rounding.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-try:  # pragma: no cover - depends on the environment
-    if os.environ.get("HYPERKIN_FAST", "1") == "0":
-        raise ImportError("disabled by HYPERKIN_FAST=0")
-    import numba
-except ImportError:  # pragma: no cover
-    numba = None
-
-AVAILABLE = numba is not None
+from ._fast import AVAILABLE, numba  # one numba import guard (and HYPERKIN_FAST switch) for both kernels
 
 
 def _kernel(phi, a, pose, verts, start, count, n_orders, norm, point, origin):
