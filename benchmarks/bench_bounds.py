@@ -4,7 +4,8 @@
 
 Reports the best of ``--repeat`` runs (µs): motion_fields alone, field_bounds
 (all orders and the jerk-only path) on top of the fields, single sample and
-batched (per sample), plus a trivial numpy call as a yardstick for machine load.
+batched (per sample), on the compiled kernel (the default with numba) and on the
+numpy path, with their ratios, plus a trivial numpy call as a yardstick for load.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hyperkin_ros import bounds
 from hyperkin_ros.bounds import prepare_geometry
 from hyperkin_ros.kinematics import KinematicModel
 
@@ -40,22 +42,40 @@ def main(argv=None):
     f, fb = model.motion_fields(q, d), model.motion_fields(qb, db)
     ns = dict(model=model, q=q, d=d, qb=qb, db=db, f=f, fb=fb, x=np.ones(8))
     nb = max(1, 20000 // args.batch)
+    compiled = bounds._fast_bounds()
+
+    def bounds_rows(tag):
+        return [
+            (f"field_bounds all orders, single [{tag}]", best("model.field_bounds(f)", ns, args.number, args.repeat)),
+            (f"field_bounds orders=[3], single [{tag}]",
+             best("model.field_bounds(f, orders=[3])", ns, args.number, args.repeat)),
+            (f"field_bounds all orders, batch {args.batch} (per sample) [{tag}]",
+             best("model.field_bounds(fb)", ns, nb, args.repeat) / args.batch),
+            (f"field_bounds orders=[3], batch {args.batch} (per sample) [{tag}]",
+             best("model.field_bounds(fb, orders=[3])", ns, nb, args.repeat) / args.batch),
+        ]
+
     rows = [
         ("numpy yardstick x + 1", best("x + 1", ns, args.number, args.repeat)),
         ("motion_fields, single", best("model.motion_fields(q, d)", ns, args.number, args.repeat)),
-        ("field_bounds all orders, single", best("model.field_bounds(f)", ns, args.number, args.repeat)),
-        ("field_bounds orders=[3], single", best("model.field_bounds(f, orders=[3])", ns, args.number, args.repeat)),
         (f"motion_fields, batch {args.batch} (per sample)",
          best("model.motion_fields(qb, db)", ns, nb, args.repeat) / args.batch),
-        (f"field_bounds all orders, batch {args.batch} (per sample)",
-         best("model.field_bounds(fb)", ns, nb, args.repeat) / args.batch),
-        (f"field_bounds orders=[3], batch {args.batch} (per sample)",
-         best("model.field_bounds(fb, orders=[3])", ns, nb, args.repeat) / args.batch),
     ]
+    fast_rows = bounds_rows("compiled") if compiled is not None else []
+    saved = list(bounds._FAST_BOUNDS)
+    bounds._FAST_BOUNDS[:] = [None]  # the numpy path (what HYPERKIN_FAST=0 or no numba gives)
+    try:
+        numpy_rows = bounds_rows("numpy")
+    finally:
+        bounds._FAST_BOUNDS[:] = saved
     print(f"iiwa7: {len(model.link_names)} links, vertices per link {geom.count.tolist()} "
-          f"(padded to {geom.vertices_h.shape[-1]}), n = 3")
-    for name, us in rows:
-        print(f"{name:<52s} {us:9.2f} us")
+          f"(padded to {geom.vertices_h.shape[-1]} on the numpy path), n = 3; target <= 20 us single sample")
+    for name, us in rows + fast_rows + numpy_rows:
+        print(f"{name:<66s} {us:9.2f} us")
+    if fast_rows:
+        print("numpy / compiled, same run: " + ", ".join(
+            f"{n.split(' [')[0].replace('field_bounds ', '')} {u / c:.1f}x"
+            for (n, c), (_, u) in zip(fast_rows, numpy_rows)))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@ Prints, measured in one run on this machine:
   * iiwa 7 (config/urdf/iiwa7.urdf), all 9 links, n = 3 and n = 6: single sample
     (motion_fields incl. input checks) and batched (N = 10 000), µs per sample;
   * cost against the order n = 1..8 (single and batched), with the ratio to n = 1 and to n²;
-  * cost against the chain length (synthetic 2..30-joint DH chain, n = 3).
+  * cost against the chain length (synthetic 2..30-joint DH chain, n = 3);
+  * field_bounds of all iiwa links at n = 3 on top of the fields (all orders and jerk only),
+    single sample and batched (the numba path uses the compiled bounds kernel too).
 Timings are process CPU time, minimum over repeats (the machines are noisy); compare ratios
 within one run.
 
@@ -24,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import hyperkin_ros.bounds as hb  # noqa: E402
 import hyperkin_ros.kinematics as kin  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 
@@ -65,11 +68,13 @@ def main(argv=None):
     big = 2000 if args.quick else 10000
     rep = 3 if args.quick else 7
     fast = kin._fast_module()
+    fast_bounds = hb._fast_bounds()  # the compiled bounds kernel goes with the compiled core
     paths = [("numpy", None)] + ([(f"numba {fast.numba.__version__}", fast)] if fast is not None else [])
     if fast is None:
         print("compiled path: not available (numba not installed); numpy path only")
     for label, module in paths:
         kin._FAST_MODULE[:] = [module]
+        hb._FAST_BOUNDS[:] = [None if module is None else fast_bounds]
         print(f"\n===== evaluation path: {label} =====")
         run_tables(big, rep)
 
@@ -98,6 +103,19 @@ def run_tables(big, rep):
         s = per_sample_us(model, 3, None, rep)
         b = per_sample_us(model, 3, big // 2, rep)
         print(f"{m:6d} {s:10.2f} {b:9.2f} {b / m:14.3f}")
+
+    print("\nfield_bounds over the link geometry, on top of the fields (iiwa, n = 3; target <= 20 µs single)")
+    print(f"{'orders':12s} {'single µs':>10s} {'batch µs':>9s}")
+    hb.prepare_geometry(iiwa)  # the one-off geometry set-up outside the timing
+    q, d = states(iiwa, 3, None)
+    qb, db = states(iiwa, 3, big)
+    f, fb = iiwa.motion_fields(q, d), iiwa.motion_fields(qb, db)
+    for label, orders in (("all (1..3)", None), ("[3]", [3])):
+        iiwa.field_bounds(f, orders=orders)
+        s = min(timeit.repeat(lambda: iiwa.field_bounds(f, orders=orders), number=300, repeat=rep, timer=TIMER))
+        b = min(timeit.repeat(lambda: iiwa.field_bounds(fb, orders=orders), number=1, repeat=max(3, rep // 2),
+                              timer=TIMER))
+        print(f"{label:12s} {s / 300 * 1e6:10.2f} {b / big * 1e6:9.2f}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
-"""Optional compiled (numba) batch kernel for the per-link field bounds of :mod:`hyperkin_ros.bounds`.
+"""Optional compiled (numba) kernels for the per-link field bounds of :mod:`hyperkin_ros.bounds`.
 
-Used by the bag analysis (:mod:`hyperkin_ros.bag`) for large batches when numba is
-importable and ``HYPERKIN_FAST`` is not ``0``; :func:`hyperkin_ros.bounds.field_bounds`
-(numpy) stays the reference, and test/test_bag.py checks that the two agree (bounds to
+Used when numba is importable and ``HYPERKIN_FAST`` is not ``0``: by
+:func:`hyperkin_ros.bounds.field_bounds` (single samples and batches, any subset of
+orders), by the node through it, and by the bag analysis (:mod:`hyperkin_ros.bag`,
+which also has the fused kernels below).  The numpy path of ``field_bounds`` stays the
+reference: test/test_bounds.py and test/test_bag.py check that they agree (bounds to
 1e-12 relative; the reported point carries the maximum — on exact ties between vertices
 the two may report different vertices of the same value).
 
@@ -21,7 +23,8 @@ import numpy as np
 from ._fast import AVAILABLE, numba  # one numba import guard (and HYPERKIN_FAST switch) for both kernels
 
 
-def _kernel(phi, a, pose, verts, start, count, n_orders, norm, point, origin):
+def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
+    # ords: 0-based order indices into phi/a (axis 2); outputs have len(ords) orders
     batch, nl = a.shape[0], a.shape[1]
     kmax = 1
     for l in range(nl):
@@ -33,11 +36,11 @@ def _kernel(phi, a, pose, verts, start, count, n_orders, norm, point, origin):
             g = pose[b, l]
             t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
             s0, k = start[l], count[l]
-            for j in range(n_orders):
-                p = phi[b, l, j]
-                c0 = a[b, l, j, 0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2
-                c1 = a[b, l, j, 1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2
-                c2 = a[b, l, j, 2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2
+            for j in range(ords.shape[0]):  # output column j is order ords[j] + 1
+                p, aj = phi[b, l, ords[j]], a[b, l, ords[j]]
+                c0 = aj[0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2
+                c1 = aj[1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2
+                c2 = aj[2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2
                 origin[b, l, j, 0] = c0
                 origin[b, l, j, 1] = c1
                 origin[b, l, j, 2] = c2
@@ -66,14 +69,18 @@ def _kernel(phi, a, pose, verts, start, count, n_orders, norm, point, origin):
                 for i in range(1, k):
                     if sq[i] > best:
                         best, bi = sq[i], i
+                nan = best != best
+                for i in range(k):
+                    if sq[i] != sq[i]:  # as numpy's argmax: a NaN value wins (the bound is NaN)
+                        nan = True
                 vx, vy, vz = verts[0, s0 + bi], verts[1, s0 + bi], verts[2, s0 + bi]
                 w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
                 w1 = g[1, 0] * vx + g[1, 1] * vy + g[1, 2] * vz + t1
                 w2 = g[2, 0] * vx + g[2, 1] * vy + g[2, 2] * vz + t2
-                e0 = p[0, 0] * w0 + p[0, 1] * w1 + p[0, 2] * w2 + a[b, l, j, 0]
-                e1 = p[1, 0] * w0 + p[1, 1] * w1 + p[1, 2] * w2 + a[b, l, j, 1]
-                e2 = p[2, 0] * w0 + p[2, 1] * w1 + p[2, 2] * w2 + a[b, l, j, 2]
-                norm[b, l, j] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                e0 = p[0, 0] * w0 + p[0, 1] * w1 + p[0, 2] * w2 + aj[0]
+                e1 = p[1, 0] * w0 + p[1, 1] * w1 + p[1, 2] * w2 + aj[1]
+                e2 = p[2, 0] * w0 + p[2, 1] * w1 + p[2, 2] * w2 + aj[2]
+                norm[b, l, j] = np.nan if nan else np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
                 point[b, l, j, 0] = w0
                 point[b, l, j, 1] = w1
                 point[b, l, j, 2] = w2
@@ -117,8 +124,31 @@ def bounds(fields, geometry, n_orders: int):
     norm = np.empty((b, nl, n_orders))
     point = np.empty((b, nl, n_orders, 3))
     origin = np.empty((b, nl, n_orders, 3))
-    _compiled(phi, a, pose, verts, start, count, n_orders, norm, point, origin)
+    _compiled(phi, a, pose, verts, start, count, _arange(n_orders), norm, point, origin)
     return norm, point, origin
+
+
+_ARANGE: dict[int, np.ndarray] = {}
+
+
+def _arange(n: int) -> np.ndarray:
+    r = _ARANGE.get(n)
+    if r is None:
+        r = _ARANGE[n] = np.arange(n, dtype=np.int64)
+    return r
+
+
+def field_bounds(phi, a, pose, geometry, ords):
+    """(norm (B, L, m), point (B, L, m, 3)) of the orders ``ords`` (0-based int64 indices, length m)
+    of batched float64 fields: what :func:`hyperkin_ros.bounds.field_bounds` returns, computed by
+    the compiled kernel (its default path when numba is available)."""
+    b, nl = a.shape[:2]
+    m = ords.shape[0]
+    verts, start, count = pack_geometry(geometry)
+    norm = np.empty((b, nl, m))
+    point = np.empty((b, nl, m, 3))
+    _compiled(phi, a, pose, verts, start, count, ords, norm, point, np.empty((b, nl, m, 3)))
+    return norm, point
 
 
 # ------------------------------------------------------------------------------ bag analysis kernels

@@ -36,19 +36,24 @@ i + 1); ``orders=[3]`` (or any subset) computes only those, in the order given
 ``b.point(j)``.  ``b.max_norm`` is (…, L, len(orders)), ``b.argmax`` (…, L,
 len(orders), 3).
 
-Per sample the work is a few vectorised numpy calls over all links at once:
-world vertices W = g V (homogeneous, padded to one count per link by
-repeating a vertex), values [Φ_j | a_j] W for the requested orders, squared
-norms (a 0/1 block-sum matmul), argmax and two gathers.  Batches are cut into
-L2-sized chunks and links are grouped by vertex count to cut padding.  Vertex
-sets are cached per model (module-level ``WeakKeyDictionary``; the model stays
-immutable): call :func:`prepare_geometry` up front to pay the one-off cost
-(mesh loading, hulls) outside the control loop.
+Evaluation: when numba is importable (and ``HYPERKIN_FAST`` is not ``0``) the
+work is the compiled kernel of :mod:`hyperkin_ros._fast_bounds`: per sample,
+link and order one pass over the link's own vertices (no padding), the same
+maximum to 1e-12 relative as the numpy path (test/test_bounds.py runs every
+test on both and compares them).  The numpy path, the reference and the
+fallback, is a few vectorised calls over all links at once: world vertices
+W = g V (homogeneous, padded to one count per link by repeating a vertex),
+values [Φ_j | a_j] W for the requested orders, squared norms (a 0/1 block-sum
+matmul), argmax and two gathers; batches are cut into L2-sized chunks and
+links are grouped by vertex count to cut padding.  Vertex sets are cached per
+model (module-level ``WeakKeyDictionary``; the model stays immutable): call
+:func:`prepare_geometry` up front to pay the one-off cost (mesh loading,
+hulls) outside the control loop.
 
 Measured (``benchmarks/bench_bounds.py``, iiwa7, 9 links, 504 vertices, n = 3,
-on a shared 2-core VM under load ~2.5, so upper figures): single sample
-~17 µs kernel / ~24 µs per ``field_bounds`` call (all orders or jerk only);
-batched 1000: ~11 µs per sample (all orders), ~6 µs (``orders=[3]``).
+one run on a shared 2-core VM), per ``field_bounds`` call on top of the fields:
+compiled 9.5 µs (all orders) / 7.4 µs (``orders=[3]``) single sample, 4.3 / 1.5 µs
+per sample batched 1000; numpy 25.5 / 22.9 µs single, 12.0 / 5.4 µs batched.
 """
 
 from __future__ import annotations
@@ -301,6 +306,20 @@ def _bounds_block(phi, a, pose, vh, mask):
     return norm, point
 
 
+_FAST_BOUNDS: list = []
+_ORDER_INDEX: dict[tuple[int, ...], np.ndarray] = {}
+
+
+def _fast_bounds():
+    """hyperkin_ros._fast_bounds (compiled kernel) if numba is importable and not disabled by
+    ``HYPERKIN_FAST=0``, else None; imported once.  This module itself needs numpy only."""
+    if not _FAST_BOUNDS:
+        from . import _fast_bounds as fb
+
+        _FAST_BOUNDS.append(fb if fb.AVAILABLE else None)
+    return _FAST_BOUNDS[0]
+
+
 def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, geometry: LinkGeometry | None = None,
                  capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
                  missing_mesh: str = "error") -> FieldBounds:
@@ -328,6 +347,19 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     single = a.ndim == 3
     if single:
         phi, a, pose = phi[None], a[None], pose[None]
+    fast = _fast_bounds()
+    if fast is not None and phi.dtype == a.dtype == pose.dtype == np.float64:
+        # compiled: the same vertices and the same maximum (test/test_bounds.py checks it
+        # against the numpy path below to 1e-12), one pass per sample and link, no padding
+        sel = _ORDER_INDEX.get(ords)
+        if sel is None:
+            sel = _ORDER_INDEX.setdefault(ords, np.asarray(ords, dtype=np.int64) - 1)
+        c = np.ascontiguousarray
+        norm, point = fast.field_bounds(c(phi), c(a), c(pose), geometry, sel)
+        if single:
+            norm, point = norm[0], point[0]
+        return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
+                           geometry.overshoot, geometry.shapes.source)
     if ords != tuple(range(1, n + 1)):
         sel = np.asarray(ords) - 1
         if len(sel) == 1:

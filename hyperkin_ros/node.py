@@ -641,10 +641,8 @@ class InputHandler:
     def _bounds(st, f, phi, a, pose, n):
         """Bounds of orders 1..min(n, 3) of every link, batched (B, L, ...): (norm, point, None).
 
-        :func:`bounds.field_bounds` itself.  (The numba kernel of ``_fast_bounds`` agrees on the
-        values to 1e-12 but, on the near-exact ties between vertices that a link turning about
-        a fixed axis has, reports another vertex of the same value than the reference: the node
-        publishes the reference's point, so it is not used here.)"""
+        :func:`bounds.field_bounds` itself (so the node publishes exactly its numbers and points,
+        whichever of its evaluation paths is active)."""
         m = min(n, 3)
         from . import bounds
 
@@ -752,10 +750,13 @@ class _Plan:
         self.vee_index = {k: (np.concatenate([9 * j + 3 * _VEE_I + _VEE_J for j in range(k)]),
                               np.concatenate([9 * j + 3 * _VEE_J + _VEE_I for j in range(k)]))
                           for k in (1, 2)}
-        # bounds.field_bounds of one sample is bounds._bounds_block(phi, a, pose, vertices, mask)
-        # on orders 1..min(n, 3) (the batch-1 branch); called directly (its argument checks and
-        # FieldBounds wrapping cost more than the block itself) once checked to give exactly the
-        # same numbers and points as field_bounds on a probe sample — else field_bounds it is
+        # bounds.field_bounds of one sample on orders 1..min(n, 3) is, inside, the compiled kernel
+        # of _fast_bounds (numba installed) or bounds._bounds_block (numpy): called directly on the
+        # selected links (the argument checks and FieldBounds wrapping cost more than the kernel)
+        # once checked to give exactly the same numbers and points as field_bounds on a probe
+        # sample — else field_bounds it is.  Each link's bounds are computed on their own, so the
+        # selected links' numbers are those of the all-links call.
+        self._fast = None
         try:
             g, m = st.geometry, min(int(order), 3)
             block = getattr(bounds, "_bounds_block", None)
@@ -764,20 +765,33 @@ class _Plan:
                 model = st.model
                 f = model.motion_fields(rng.uniform(-1, 1, model.dof), rng.uniform(-2, 2, (int(order), model.dof)))
                 ref = bounds.field_bounds(model, f, orders=tuple(range(1, m + 1)), geometry=g)
-                # the block on the selected links only (each link's bounds are its own matmuls
-                # and argmax: the same numbers as in the all-links call, checked here)
-                vh = np.ascontiguousarray(g.vertices_h[self.sel])
-                mask = None if g.mask is None else np.ascontiguousarray(g.mask[self.sel])
-                self._block = (block, vh, mask, m)
+                fast = bounds._fast_bounds()
+                if fast is not None:
+                    verts, start, count = fast.pack_geometry(g)
+                    self._fast = (fast._compiled, verts, np.ascontiguousarray(start[idx]),
+                                  np.ascontiguousarray(count[idx]), np.arange(m, dtype=np.int64),
+                                  np.empty((1, self.nl, m)), np.empty((1, self.nl, m, 3)),
+                                  np.empty((1, self.nl, m, 3)))
+                else:
+                    vh = np.ascontiguousarray(g.vertices_h[self.sel])
+                    mask = None if g.mask is None else np.ascontiguousarray(g.mask[self.sel])
+                    self._block = (block, vh, mask, m)
                 norm, point = self.bounds(f.phi[None], f.a[None], f.pose[None], int(order))
                 if not (np.array_equal(norm, ref.max_norm[self.sel]) and np.array_equal(point, ref.argmax[self.sel])):
-                    self._block = None
+                    self._block = self._fast = None
         except Exception:
-            self._block = None
+            self._block = self._fast = None
 
     def bounds(self, phi, a, pose, n):
         """Bounds of orders 1..min(n, 3) of the selected links of one sample (batch axis 1 in,
         none out): (L_sel, m), (L_sel, m, 3)."""
+        fast = self._fast
+        if fast is not None:
+            kernel, verts, start, count, ords, norm, point, origin = fast
+            sel = self.sel
+            kernel(np.ascontiguousarray(phi[:, sel]), np.ascontiguousarray(a[:, sel]),
+                   np.ascontiguousarray(pose[:, sel]), verts, start, count, ords, norm, point, origin)
+            return norm[0].copy(), point[0].copy()
         blk = self._block
         if blk is not None:
             block, vh, mask, m = blk

@@ -31,6 +31,18 @@ REL = 1e-12  # floating-point slack of "never exceeds"
 GAP = 1e-4  # dense surface samples of curved shapes fall short of the true maximum by less than this
 
 
+@pytest.fixture(autouse=True, params=["compiled", "numpy"])
+def path(request, monkeypatch):
+    """Every test runs on both evaluation paths of field_bounds: the compiled kernel
+    (hyperkin_ros._fast_bounds, the default when numba is installed) and the numpy one."""
+    if request.param == "compiled":
+        if hb._fast_bounds() is None:
+            pytest.skip("numba not available (or HYPERKIN_FAST=0)")
+    else:
+        monkeypatch.setattr(hb, "_FAST_BOUNDS", [None])
+    return request.param
+
+
 @pytest.fixture(scope="module")
 def iiwa():
     return KinematicModel.from_urdf(IIWA)
@@ -223,6 +235,48 @@ def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
             assert v1 == pytest.approx(padded.max_norm[s, l, j], rel=1e-12, abs=1e-300)
         assert np.all(bucketed.max_norm[:, none] == 0)
         np.testing.assert_array_equal(bucketed.argmax[:, none], padded.argmax[:, none])
+
+
+@pytest.mark.parametrize("which", ["iiwa", "prims", "cases"])
+def test_compiled_and_numpy_paths_agree(which, iiwa, prims, cases, path, monkeypatch):
+    """The compiled kernel against the numpy evaluation: the same maxima to 1e-12 relative, and
+    points that carry them (on near-exact ties between vertices the two may pick different ones)."""
+    if path == "numpy":
+        pytest.skip("compares the two paths once")
+    model = {"iiwa": iiwa, "prims": prims, "cases": cases}[which]
+    g = prepare_geometry(model, resolver=RESOLVER)
+    rng = np.random.default_rng(12)
+    q, d = random_state(model, rng, 5, batch=30)
+    fb = model.motion_fields(q, d)
+    none = [model.link_names.index(n) for n in g.no_geometry]
+    for orders in (None, [3], [5, 1], 2):
+        for fields in (fb, model.motion_fields(q[0], d[0])):
+            fast = model.field_bounds(fields, orders=orders, geometry=g)
+            with monkeypatch.context() as mp:
+                mp.setattr(hb, "_FAST_BOUNDS", [None])
+                ref = model.field_bounds(fields, orders=orders, geometry=g)
+            assert fast.orders == ref.orders and fast.max_norm.shape == ref.max_norm.shape
+            assert fast.argmax.shape == ref.argmax.shape and fast.no_geometry == ref.no_geometry
+            scale = np.abs(ref.max_norm).max() + 1e-300
+            np.testing.assert_allclose(fast.max_norm, ref.max_norm, rtol=1e-12, atol=1e-12 * scale)
+            phi, a = fields.phi, fields.a
+            for j, order in enumerate(fast.orders):
+                val = np.linalg.norm(np.einsum("...lab,...lb->...la", phi[..., order - 1, :, :],
+                                               fast.argmax[..., j, :]) + a[..., order - 1, :], axis=-1)
+                live = [i for i in range(len(model.link_names)) if i not in none]
+                np.testing.assert_allclose(val[..., live], ref.max_norm[..., live, j], rtol=1e-12,
+                                           atol=1e-12 * scale)
+            np.testing.assert_array_equal(fast.max_norm[..., none, :], 0.0)
+            np.testing.assert_array_equal(fast.argmax[..., none, :, :], ref.argmax[..., none, :, :])
+    # non-finite fields give non-finite bounds on both paths (never a finite number from NaN input)
+    f = model.motion_fields(q[0], d[0])
+    bad_phi = f.phi.copy()
+    bad_phi[1, 2, 0, 0] = np.nan
+    from hyperkin_ros.kinematics import MotionFields
+
+    bad = MotionFields(f.link_names, f.order, bad_phi, f.a, f.pose)
+    fast = model.field_bounds(bad, geometry=g)
+    assert np.isnan(fast.max_norm[1, 2]) and np.isfinite(np.delete(fast.max_norm[1], 2)).all()
 
 
 def test_fields_of_another_model_are_refused(iiwa, prims):
