@@ -210,10 +210,11 @@ class RawOutputBuilder:
     are a template with every float64 at a known 8-byte slot.  The template and
     the slots are not hand-coded: a message is filled through
     :class:`OutputBuilder` with distinct sentinel doubles, serialised by rclpy,
-    and the sentinels are located in the bytes (bool slots likewise, by
-    serialising False and True).  Per sample, one fancy-indexed numpy
-    assignment writes all doubles; the result is byte-identical to
-    ``serialize_message(OutputBuilder.fill(out))`` (tested), at a fraction of
+    and the sentinels are located in the bytes.  Bool offsets follow from the
+    fixed CDR structure and are cross-checked by serialising False and True.
+    Per sample, one fancy-indexed numpy assignment writes all doubles; the result equals
+    ``serialize_message(OutputBuilder.fill(out))`` (tested through deserialisation;
+    bytes agree except in uninitialised CDR padding), at a fraction of
     the cost of rclpy's Python → C message conversion.
     ``ok`` is False if the layout could not be mapped (callers then fall back).
     """
@@ -295,13 +296,13 @@ class RawOutputBuilder:
         fake1, _ = self._fake(nl, n, sentinels, True)
         fm1, bm1 = OutputBuilder(self.link_names, self.frame_id).fill(fake1)
         msg1 = fm1 if which == "fields" else bm1
-        # CDR padding bytes are not initialised by the serialiser (they vary between calls):
-        # a bool slot is a byte that is 0 in every False copy and 1 in every True copy
+        # The bool offsets follow from the (fixed) CDR structure; serialised False / True copies
+        # only cross-check them.  (Searching the copies for bytes that are 0 / 1 is not reliable:
+        # CDR padding is not initialised by the serialiser and can happen to look like a bool.)
         c0 = np.array([np.frombuffer(bytes(serialize(msg0)), np.uint8) for _ in range(3)])
         c1 = np.array([np.frombuffer(bytes(serialize(msg1)), np.uint8) for _ in range(3)])
         if c0.shape != c1.shape or raw0[4:12] != np.array([0x12345678, 0x0ABCDEF0], "<u4").tobytes():
             raise ValueError("unexpected CDR layout")
-        flags = np.flatnonzero(np.all(c0 == 0, axis=0) & np.all(c1 == 1, axis=0))
         buf = bytearray(raw0) + bytearray((-(len(raw0) - 4)) % 8)
         view = np.frombuffer(buf, "<f8", offset=4)
         where = {float(v): i for i, v in enumerate(view.tolist())}
@@ -318,14 +319,23 @@ class RawOutputBuilder:
             for i in range(nl):
                 for c in np.flatnonzero(keep):
                     slots[i, c] = where[float(want[i, c])]
-            expect_flags = 1  # estimated
+            # header: 4-byte encapsulation, stamp (2 x uint32), frame_id (uint32 length incl. NUL,
+            # bytes), then uint8 order, bool estimated
+            (flen,) = struct.unpack_from("<I", raw0, 12)
+            order_at = 16 + flen
+            if order_at + 1 >= len(raw0) or raw0[order_at] != n:
+                raise ValueError("unexpected CDR layout: order byte")
+            flags = np.array([order_at + 1], dtype=np.intp)  # estimated
         else:
             want = sentinels[nl * per_field:].reshape(nl, 8)
-            slots = np.array([[where[float(v)] for v in row] for row in want], dtype=np.intp)
+            slots = np.array([[where[float(v)] for v in row] for row in want], dtype=np.intp).reshape(nl, 8)
             keep = None
-            expect_flags = nl + 1  # exceeded per link, any_exceeded
-        if len(flags) != expect_flags:
-            raise ValueError(f"bool slots not found: {flags.tolist()}")
+            # JerkBound: bool exceeded directly follows float64 limit (slot column 4);
+            # JerkBoundArray: bool any_exceeded is the last field, i.e. the last byte
+            flags = np.array([4 + 8 * int(k) + 8 for k in slots[:, 4]] + [len(raw0) - 1], dtype=np.intp)
+        if (flags.min() < 0 or flags.max() >= len(raw0) or not np.all(c0[:, flags] == 0)
+                or not np.all(c1[:, flags] == 1)):
+            raise ValueError(f"bool slots not confirmed: {flags.tolist()}")
         return {"buf": buf, "view": view, "slots": slots, "keep": keep, "flags": flags,
                 "size": len(raw0)}
 

@@ -128,13 +128,93 @@ def test_raw_cdr_refilled_in_place_stays_exact(order):
             assert isinstance(out, Output), out
             out.estimated = bool(k % 3 == 1)
             ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
-            for _ in range(3):  # (the template mapping can rarely refuse a layout: uninitialised
-                # CDR padding that looks like a bool slot; the node then falls back to OutputBuilder)
-                rb = rb if rb is not None and rb.ok else messages.RawOutputBuilder(out.link_names, out.frame_id, order)
+            rb = rb or messages.RawOutputBuilder(out.link_names, out.frame_id, order)
             assert rb.ok
             fm, bm = ob.fill(out)
             assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
             assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
+
+
+def _adversarial_serialiser(real, old, new):
+    """rclpy's serialiser, except that in messages whose bools are True every byte that would be
+    ``old`` becomes ``new`` (0 → 1: uninitialised CDR padding, and anything else, that looks like a
+    bool slot; 1 → 0: True bools that do not come out as 1)."""
+    def serialize(msg):
+        raw = bytes(real(msg))
+        flag = getattr(msg, "estimated", None)
+        flag = msg.any_exceeded if flag is None else flag
+        return bytes(new if b == old else b for b in raw) if flag else raw
+    return serialize
+
+
+@pytest.mark.parametrize("order", [1, 2, 5])
+def test_raw_cdr_bool_offsets_do_not_depend_on_padding(order, monkeypatch):
+    """The bool offsets come from the CDR structure, not from searching serialised copies: padding
+    bytes that are 0 when the flags are False and 1 when True (the old flake, made certain here) do
+    not make the mapping fail, and the flags are written at exactly the right bytes."""
+    import copy
+
+    import rclpy.serialization
+    from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
+    from rclpy.serialization import deserialize_message
+
+    links = ("iiwa_link_7", "iiwa_link_2", "iiwa_link_4")
+    h = InputHandler(IIWA, HandlerConfig(order=order, jerk_limit=2.0, links=links))
+    rng = np.random.default_rng(20 + order)
+    out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
+                                 higher=rng.normal(size=(order, 7))[3:].ravel(), sec=77, nanosec=4242))
+    assert isinstance(out, Output), out
+    real = rclpy.serialization.serialize_message
+    monkeypatch.setattr(rclpy.serialization, "serialize_message", _adversarial_serialiser(real, 0, 1))
+    rb = messages.RawOutputBuilder(out.link_names, out.frame_id, order)
+    monkeypatch.setattr(rclpy.serialization, "serialize_message", real)
+    assert rb.ok
+    nl = len(out.link_names)
+    fl, bl = rb._fields["flags"], rb._bounds["flags"]
+    assert len(fl) == 1 and len(bl) == nl + 1
+    # structure: estimated right after the uint8 order byte; exceeded right after limit; any_exceeded last
+    ob = messages.OutputBuilder(out.link_names, out.frame_id)
+    out.estimated, out.exceeded, out.any_exceeded = False, np.zeros(nl, bool), False
+    fm, bm = ob.fill(out)
+    fraw, braw = rb.fields(out), rb.bounds(out)
+    assert fraw[fl[0] - 1] == order and bl[-1] == len(braw) - 1 == len(real(bm)) - 1
+    assert len(fraw) == len(real(fm))
+    limit_at = [4 + 8 * int(k) for k in rb._bounds["slots"][:, 4]]
+    assert bl[:-1].tolist() == [a + 8 for a in limit_at]
+    for i in range(nl):
+        assert np.frombuffer(braw, "<f8", count=1, offset=limit_at[i])[0] == bm.links[i].limit
+    assert deserialize_message(fraw, MotionFieldArray) == fm
+    assert deserialize_message(braw, JerkBoundArray) == bm
+    # setting exactly one mapped byte flips exactly that bool (and nothing else)
+    f = bytearray(fraw)
+    f[fl[0]] = 1
+    want = copy.deepcopy(fm)
+    want.estimated = True
+    assert deserialize_message(bytes(f), MotionFieldArray) == want
+    for j, at in enumerate(bl):
+        b = bytearray(braw)
+        b[at] = 1
+        want = copy.deepcopy(bm)
+        if j < nl:
+            want.links[j].exceeded = True
+        else:
+            want.any_exceeded = True
+        assert deserialize_message(bytes(b), JerkBoundArray) == want
+    # and the builder's own output for set flags equals rclpy's message
+    out.estimated, out.exceeded, out.any_exceeded = True, np.array([True, False, True]), True
+    fm, bm = ob.fill(out)
+    assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
+    assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
+
+
+def test_raw_cdr_refuses_a_layout_whose_bools_do_not_check_out(monkeypatch):
+    """The serialised copies still cross-check the structural offsets: if True is not a 1 at the
+    mapped bytes, the builder is not ok (the node then falls back to rclpy serialisation)."""
+    import rclpy.serialization
+
+    real = rclpy.serialization.serialize_message
+    monkeypatch.setattr(rclpy.serialization, "serialize_message", _adversarial_serialiser(real, 1, 0))
+    assert not messages.RawOutputBuilder(("iiwa_link_7", "iiwa_link_2"), "world", 2).ok
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
