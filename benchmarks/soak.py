@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -55,6 +54,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     import rclpy
     from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
 
+    from hyperkin_ros.demo import stop_process
     from hyperkin_ros.kinematics import KinematicModel
     from hyperkin_ros.messages import joint_jet
     from hyperkin_ros.node import make_executor
@@ -158,12 +158,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                   "p50_ms": float(np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])),
                   "windows": windows, "node_alive": proc.poll() is None}
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
         shutil.rmtree(tmp, ignore_errors=True)

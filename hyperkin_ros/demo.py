@@ -61,6 +61,16 @@ class MultiSine:
         return self.c + d[0], d[1:]
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Stop a child process like Ctrl-C: SIGINT, wait up to ``timeout`` s, else SIGKILL (and reap it)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _parse(argv):
     p = argparse.ArgumentParser(prog="hyperkin_demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=10.0, help="seconds of trajectory (default 10)")
@@ -187,11 +197,7 @@ def main(argv=None) -> int:
             _plot(path, received, link_names, args.jerk_limit)
             print(f"hyperkin_demo: plot written to {path}")
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
         node.destroy_node()
         rclpy.try_shutdown()
     return code
