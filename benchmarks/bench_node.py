@@ -6,10 +6,12 @@ From this process (the driver) JointJet samples are published at 1 kHz to a node
 running in another process, and its outputs are received back:
 
 1. floor: a no-op echo node (subscribe JointJet, republish it; EventsExecutor,
-   spin_once loop) — the latency any node sits on, measured in the same run;
-2. the hyperkin node (bundled iiwa, order 3, jerk limit set, markers on at their
-   default 30 Hz) with rclpy.experimental.EventsExecutor, and then with the
-   SingleThreadedExecutor;
+   spin_once loop) — the latency any node sits on — and the hyperkin node (bundled
+   iiwa, order 3, jerk limit set, markers on at their default 30 Hz,
+   rclpy.experimental.EventsExecutor), both started once and measured in alternating
+   segments (``--rounds``; the echo gets its input on its own topic, so the one not
+   being measured idles): slow swings of the machine's load fall on both alike;
+2. the hyperkin node with the SingleThreadedExecutor;
 3. the highest sustained rate with zero loss (steps of a few seconds).
 
 Reported: delivered/expected, one-way input→output latency p50/p99 (publish time
@@ -37,6 +39,7 @@ import numpy as np
 os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
+ECHO_INPUT = "/echo/joint_jet"
 ECHO = r"""
 import signal, sys, threading
 import rclpy
@@ -51,7 +54,7 @@ node = rclpy.create_node('echo')
 qi = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 qo = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 pub = node.create_publisher(JointJet, '/echo/jerk_bounds', qo)
-node.create_subscription(JointJet, '/joint_jet', pub.publish, qi)
+node.create_subscription(JointJet, sys.argv[1] if len(sys.argv) > 1 else '/joint_jet', pub.publish, qi)
 ex = EventsExecutor(); ex.add_node(node)
 while not stop.is_set():
     ex.spin_once(timeout_sec=0.1)
@@ -81,7 +84,8 @@ class Driver:
         self.rclpy = rclpy
         self.node = rclpy.create_node("bench_driver")
         self.qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.pub = self.node.create_publisher(JointJet, "/joint_jet", self.qos)
+        self.pubs = {t: self.node.create_publisher(JointJet, t, self.qos) for t in ("/joint_jet", ECHO_INPUT)}
+        self.pub = self.pubs["/joint_jet"]
         model = KinematicModel.from_urdf(str(bundled_urdf()))
         rng = np.random.default_rng(0)
         q = rng.uniform(model.lower, model.upper) * 0.5
@@ -93,10 +97,11 @@ class Driver:
         self.subs = {}
         self.types = {"JerkBoundArray": JerkBoundArray, "JointJet": JointJet}
 
-    def listen(self, topic: str, type_name: str):
-        for s in self.subs.values():
-            self.node.destroy_subscription(s)
-        self.subs.clear()
+    def listen(self, topic: str, type_name: str, keep: bool = False):
+        if not keep:
+            for s in self.subs.values():
+                self.node.destroy_subscription(s)
+            self.subs.clear()
         recv = self.recv
 
         def cb(raw: bytes):
@@ -105,23 +110,24 @@ class Driver:
 
         self.subs[topic] = self.node.create_subscription(self.types[type_name], topic, cb, self.qos, raw=True)
 
-    def wait_matched(self, topic: str, timeout=30.0) -> bool:
+    def wait_matched(self, topic: str, timeout=30.0, input_topic: str = "/joint_jet") -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.ex.spin_once(timeout_sec=0.05)
-            if self.pub.get_subscription_count() and self.node.count_publishers(topic):
+            if self.pubs[input_topic].get_subscription_count() and self.node.count_publishers(topic):
                 time.sleep(0.5)
                 for _ in range(20):
                     self.ex.spin_once(timeout_sec=0.01)
                 return True
         return False
 
-    def run(self, rate: float, duration: float, drain: float = 2.0):
+    def run(self, rate: float, duration: float, drain: float = 2.0, input_topic: str = "/joint_jet"):
         """Publish at ``rate`` for ``duration`` s; returns (sent, received, latencies_ms)."""
         self.recv.clear()
         sent = [0]
         stop = threading.Event()
         buf = self.template
+        pub = self.pubs[input_topic]
 
         def publisher():
             period = 1.0 / rate
@@ -134,7 +140,7 @@ class Driver:
                     time.sleep(wait)
                 sec, nsec = divmod(time.time_ns(), 1_000_000_000)
                 buf[4:12] = np.array([sec, nsec], "<u4").tobytes()
-                self.pub.publish(bytes(buf))
+                pub.publish(bytes(buf))
                 k += 1
                 sent[0] = k
 
@@ -186,6 +192,44 @@ def measure(driver, name, cmd, topic, rate, duration):
         stop(proc)
 
 
+def interleaved(driver, node_cmd, rounds, seconds, rate=1000):
+    """Echo and hyperkin both up, measured in alternating segments (echo, node, echo, node, …):
+    the slow swings of this shared machine's load fall on both alike.  The idle one costs
+    nothing (no input).  Returns per-kind pooled latencies, per-round p99s and CPU."""
+    echo = start([sys.executable, "-c", ECHO, ECHO_INPUT])
+    node = start(node_cmd)
+    kinds = {"echo": (echo, "/echo/jerk_bounds", "JointJet", ECHO_INPUT),
+             "node": (node, "/hyperkin/jerk_bounds", "JerkBoundArray", "/joint_jet")}
+    try:
+        driver.listen("/echo/jerk_bounds", "JointJet")
+        driver.listen("/hyperkin/jerk_bounds", "JerkBoundArray", keep=True)
+        for kind, (proc, topic, _, inp) in kinds.items():
+            if not driver.wait_matched(topic, input_topic=inp):
+                print(f"{kind}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}")
+                return None
+            driver.run(rate, 1.0, input_topic=inp)  # warm-up, not counted
+        res = {k: {"lat": [], "p99": [], "sent": 0, "got": 0, "cpu": 0.0, "wall": 0.0} for k in kinds}
+        for r in range(rounds):
+            for kind, (proc, topic, _, inp) in kinds.items():
+                c0, w0 = cpu_seconds(proc.pid), time.monotonic()
+                sent, got, lat = driver.run(rate, seconds, input_topic=inp)
+                d = res[kind]
+                d["cpu"] += cpu_seconds(proc.pid) - c0
+                d["wall"] += time.monotonic() - w0
+                d["sent"] += sent
+                d["got"] += got
+                d["lat"].append(lat)
+                d["p99"].append(np.percentile(lat, 99) if lat.size else np.nan)
+            e, n = res["echo"]["p99"][-1], res["node"]["p99"][-1]
+            print(f"  round {r + 1}/{rounds}: p99 echo {e:.3f} ms, node {n:.3f} ms ({n - e:+.3f})", flush=True)
+        for d in res.values():
+            d["lat"] = np.concatenate(d["lat"])
+        return res
+    finally:
+        stop(node)
+        stop(echo)
+
+
 def max_rate(driver, cmd, topic, rates, step):
     proc = start(cmd)
     best = 0
@@ -212,23 +256,41 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=30.0, help="seconds per 1 kHz run (default 30)")
     p.add_argument("--quick", action="store_true", help="5 s runs, short rate search")
+    p.add_argument("--rounds", type=int, default=6, help="alternating echo/node segments (default 6)")
+    p.add_argument("--no-rate", action="store_true", help="skip the max-rate search")
+    p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor run")
+    p.add_argument("-p", dest="params", action="append", default=[], metavar="NAME:=VALUE",
+                   help="extra node parameter (repeatable), e.g. -p publish_markers:=false")
     args = p.parse_args(argv)
     dur = 5.0 if args.quick else args.duration
     driver = Driver()
     py = sys.executable
     node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
+    for extra in args.params:
+        node += ["-p", extra]
     print(f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; {os.cpu_count()} CPUs; "
           f"load {os.getloadavg()[0]:.2f}", flush=True)
     try:
-        echo = measure(driver, "echo node (floor, EventsExecutor)", [py, "-c", ECHO], "/echo/jerk_bounds",
-                       1000, dur)
-        ev = measure(driver, "hyperkin node, EventsExecutor", node + ["-p", "executor:=events"],
-                     "/hyperkin/jerk_bounds", 1000, dur)
-        st = measure(driver, "hyperkin node, SingleThreadedExecutor", node + ["-p", "executor:=single"],
-                     "/hyperkin/jerk_bounds", 1000, min(dur, 10.0))
-        if echo and ev:
-            print(f"p99 above the echo floor: {ev['p99'] - echo['p99']:+.3f} ms (EventsExecutor)"
-                  + (f", {st['p99'] - echo['p99']:+.3f} ms (SingleThreadedExecutor)" if st else ""))
+        seg = dur / args.rounds
+        print(f"1 kHz, {args.rounds} rounds of {seg:.1f} s echo then {seg:.1f} s hyperkin (EventsExecutor), "
+              "both processes up throughout:", flush=True)
+        res = interleaved(driver, node + ["-p", "executor:=events"], args.rounds, seg)
+        if res:
+            for kind, label in (("echo", "echo node (floor, EventsExecutor)"), ("node", "hyperkin node, EventsExecutor")):
+                d = res[kind]
+                p50, p99 = np.percentile(d["lat"], [50, 99]) if d["lat"].size else (np.nan, np.nan)
+                print(f"{label:<34s} delivered {d['got']}/{d['sent']} ({100.0 * d['got'] / max(d['sent'], 1):.2f} %), "
+                      f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms, CPU {100 * d['cpu'] / max(d['wall'], 1e-9):.0f} %",
+                      flush=True)
+            diff = np.array(res["node"]["p99"]) - np.array(res["echo"]["p99"])
+            pooled = np.percentile(res["node"]["lat"], 99) - np.percentile(res["echo"]["lat"], 99)
+            print(f"p99 above the echo floor: {pooled:+.3f} ms pooled; per round median {np.median(diff):+.3f} ms "
+                  f"(min {diff.min():+.3f}, max {diff.max():+.3f}); target +0.5 ms")
+        st = None if args.no_single else measure(driver, "hyperkin node, SingleThreadedExecutor",
+                                                  node + ["-p", "executor:=single"], "/hyperkin/jerk_bounds",
+                                                  1000, min(dur, 10.0))
+        if args.no_rate:
+            return
         rates = [1000, 2000, 3000, 4000, 5000, 6000, 8000]
         step = 2.0 if args.quick else 3.0
         for kind in ("events", "single"):
