@@ -53,7 +53,7 @@ signal.signal(signal.SIGINT, lambda *a: stop.set()); signal.signal(signal.SIGTER
 node = rclpy.create_node('echo')
 qi = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 qo = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-pub = node.create_publisher(JointJet, '/echo/jerk_bounds', qo)
+pub = node.create_publisher(JointJet, sys.argv[2] if len(sys.argv) > 2 else '/echo/jerk_bounds', qo)
 node.create_subscription(JointJet, sys.argv[1] if len(sys.argv) > 1 else '/joint_jet', pub.publish, qi)
 ex = EventsExecutor(); ex.add_node(node)
 while not stop.is_set():

@@ -10,7 +10,12 @@ Reports, from one window per ``--window`` seconds:
 * in-flight backlog (sent − received outputs) per window: must not grow (queue sizes);
 * input→output latency p50/p99 per window (send time → ``~/jerk_bounds`` received, matched by
   the header stamp); drift = p99 of the last window − p99 of the first;
-* loss: samples sent without an output on ``~/motion_fields`` and ``~/jerk_bounds``.
+* loss: samples sent without an output on ``~/motion_fields`` and ``~/jerk_bounds``;
+* with ``--floor`` (default for the CLI): a no-op echo node (bench_node's) fed the same
+  stream at the same time, its p50/p99 per window — the machine's own latency floor at that
+  moment — and the node's p99 above it; the node's own processing time p99 per window (from
+  its /diagnostics); the machine's CPU use and steal per window (/proc/stat).  A spike that
+  the echo shares is the machine's; one the echo does not share is the node's.
 
 Exit code 0 when there is zero loss, the RSS slope is below ``--max-slope`` kB/min and the
 backlog does not grow; 1 otherwise.  ``run_soak()`` is used by ``test/test_faults.py``.
@@ -28,6 +33,8 @@ import tempfile
 import time
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 PARAMS = """\
 hyperkin:
@@ -48,10 +55,25 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
+def _cpu_ticks() -> tuple[int, int, int]:
+    """(busy, steal, total) jiffies of all CPUs since boot (/proc/stat)."""
+    with open("/proc/stat") as fh:
+        v = [int(x) for x in fh.readline().split()[1:]]
+    idle = v[3] + (v[4] if len(v) > 4 else 0)
+    steal = v[7] if len(v) > 7 else 0
+    total = sum(v[:8])
+    return total - idle - steal, steal, total
+
+
+def _p(values, q):
+    return float(np.percentile(values, q) * 1e3) if len(values) else None
+
+
 def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, warmup: float = 2.0,
-             verbose: bool = True) -> dict:
+             verbose: bool = True, floor: bool = False) -> dict:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
 
     from hyperkin_ros.demo import stop_process
@@ -70,12 +92,36 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     # (outputs on /hyperkin/...: run it in its own ROS_DOMAIN_ID, as `make` and the tests do)
     proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    echo = None
+    if floor:
+        from bench_node import ECHO
+
+        echo = subprocess.Popen([sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("soak_peer", namespace=f"/{ns}", context=ctx)
     sent_at: dict[int, float] = {}
     lat: list[tuple[float, float]] = []  # (send time, latency s)
+    echo_sent: dict[int, float] = {}
+    echo_lat: list[float] = []
+    proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
     got = {"f": 0, "b": 0}
+
+    def on_echo(msg):
+        t = echo_sent.pop(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, None)
+        if t is not None:
+            echo_lat.append(time.perf_counter() - t)
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name.startswith("hyperkin"):
+                for kv in st.values:
+                    if kv.key == "processing_p99_ms":
+                        try:
+                            proc_p99.append(float(kv.value))
+                        except ValueError:
+                            pass
 
     def on_bounds(msg):
         k = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
@@ -89,6 +135,9 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
 
     node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000)
     node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+    if echo is not None:
+        node.create_subscription(JointJet, "echo", on_echo, 1000)
     pub = node.create_publisher(JointJet, "jet", 1000)
     ex = make_executor("events", context=ctx)
     ex.add_node(node)
@@ -98,11 +147,14 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     result: dict = {}
     try:
         end = time.monotonic() + 30
-        while time.monotonic() < end and not (pub.get_subscription_count()
-                                              and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))):
+        while time.monotonic() < end and not (pub.get_subscription_count() >= (2 if echo else 1)
+                                              and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
+                                              and (echo is None or node.get_publishers_info_by_topic(f"/{ns}/echo"))):
             ex.spin_once(timeout_sec=0.05)
             if proc.poll() is not None:
                 raise RuntimeError(f"node exited: {proc.stderr.read()}")
+            if echo is not None and echo.poll() is not None:
+                raise RuntimeError(f"echo exited: {echo.stderr.read()}")
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.01)
@@ -111,7 +163,8 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         t0 = time.perf_counter()
         next_t = t0
         i = 0
-        win_start, win_lat_from = t0, 0
+        win_start, win_lat_from, win_echo_from, win_proc_from = t0, 0, 0, 0
+        ticks = _cpu_ticks()
         total = warmup + seconds
         while True:
             now = time.perf_counter()
@@ -122,6 +175,8 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 stamp = 10**9 + i * 1000
                 m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10**9)
                 sent_at[stamp] = time.perf_counter()
+                if echo is not None:
+                    echo_sent[stamp] = sent_at[stamp]
                 pub.publish(m)
                 i += 1
                 next_t += period
@@ -129,17 +184,30 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
             if now - win_start >= window:
                 in_window = [x[1] for x in lat[win_lat_from:]]
                 win_lat_from = len(lat)
-                windows.append({"t": round(now - t0, 2), "rss_kb": _rss_kb(proc.pid), "sent": i,
-                                "received": got["b"], "backlog": i - got["b"],
-                                "p50_ms": float(np.percentile(in_window, 50) * 1e3) if in_window else None,
-                                "p99_ms": float(np.percentile(in_window, 99) * 1e3) if in_window else None,
-                                "warmup": now - t0 < warmup + 1e-9})
+                e_window, win_echo_from = echo_lat[win_echo_from:], len(echo_lat)
+                pp, win_proc_from = proc_p99[win_proc_from:], len(proc_p99)
+                t_now = _cpu_ticks()
+                dt = max(t_now[2] - ticks[2], 1)
+                w = {"t": round(now - t0, 2), "rss_kb": _rss_kb(proc.pid), "sent": i,
+                     "received": got["b"], "backlog": i - got["b"],
+                     "p50_ms": _p(in_window, 50), "p99_ms": _p(in_window, 99),
+                     "cpu_busy": (t_now[0] - ticks[0]) / dt, "cpu_steal": (t_now[1] - ticks[1]) / dt,
+                     "node_processing_p99_ms": max(pp) if pp else None,
+                     "warmup": now - t0 < warmup + 1e-9}
+                ticks = t_now
+                if echo is not None:
+                    w.update(echo_p50_ms=_p(e_window, 50), echo_p99_ms=_p(e_window, 99))
+                    w["above_floor_p99_ms"] = (w["p99_ms"] - w["echo_p99_ms"]
+                                               if w["p99_ms"] is not None and w["echo_p99_ms"] is not None else None)
+                windows.append(w)
                 win_start = now
                 if verbose:
-                    w = windows[-1]
+                    extra = (f" | echo p50={w['echo_p50_ms'] or 0:.3f} p99={w['echo_p99_ms'] or 0:.3f} ms"
+                             if echo is not None else "")
                     print(f"t={w['t']:7.1f}s rss={w['rss_kb'] / 1024:7.1f} MB sent={w['sent']} "
-                          f"backlog={w['backlog']} p50={w['p50_ms'] or 0:.3f} ms p99={w['p99_ms'] or 0:.3f} ms",
-                          flush=True)
+                          f"backlog={w['backlog']} p50={w['p50_ms'] or 0:.3f} ms p99={w['p99_ms'] or 0:.3f} ms"
+                          f"{extra} | node processing p99={w['node_processing_p99_ms'] or 0:.3f} ms | "
+                          f"cpu {100 * w['cpu_busy']:.0f}% steal {100 * w['cpu_steal']:.1f}%", flush=True)
         end = time.monotonic() + 5
         while time.monotonic() < end and (got["b"] < i or got["f"] < i):
             ex.spin_once(timeout_sec=0.01)
@@ -157,8 +225,28 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                   "p99_drift_ms": (p99[-1] - p99[0]) if p99 else None,
                   "p50_ms": float(np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])),
                   "windows": windows, "node_alive": proc.poll() is None}
+        proc_w = [w["node_processing_p99_ms"] for w in steady if w["node_processing_p99_ms"] is not None]
+        if proc_w:
+            result.update(node_processing_p99_first_ms=proc_w[0], node_processing_p99_last_ms=proc_w[-1],
+                          node_processing_p99_max_ms=max(proc_w))
+        if echo is not None:
+            above = [w["above_floor_p99_ms"] for w in steady if w.get("above_floor_p99_ms") is not None]
+            ep99 = [w["echo_p99_ms"] for w in steady if w.get("echo_p99_ms") is not None]
+            if above:
+                result.update(above_floor_p99_first_ms=above[0], above_floor_p99_last_ms=above[-1],
+                              above_floor_p99_drift_ms=above[-1] - above[0],
+                              above_floor_p99_median_ms=float(np.median(above)),
+                              echo_p99_first_ms=ep99[0], echo_p99_last_ms=ep99[-1], echo_p99_max_ms=max(ep99))
+            # how much of the node's p99 swing the machine (the echo, same instants) shares
+            pair = [(w["p99_ms"], w["echo_p99_ms"]) for w in steady
+                    if w.get("echo_p99_ms") is not None and w["p99_ms"] is not None]
+            if len(pair) >= 3:
+                x = np.log(np.array(pair))
+                result["p99_log_correlation_node_echo"] = float(np.corrcoef(x[:, 0], x[:, 1])[0, 1])
     finally:
         stop_process(proc)
+        if echo is not None:
+            stop_process(echo)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
         shutil.rmtree(tmp, ignore_errors=True)
@@ -173,10 +261,12 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=None, help="report window in s (default 5 s, 60 s for --minutes)")
     ap.add_argument("--max-slope", type=float, default=1024.0, help="allowed RSS slope in kB/min")
     ap.add_argument("--json", default=None, help="write the result as JSON here")
+    ap.add_argument("--no-floor", dest="floor", action="store_false",
+                    help="no echo node alongside (the latency floor of the machine per window)")
     args = ap.parse_args(argv)
     seconds = args.minutes * 60 if args.minutes else args.seconds
     window = args.window or (60.0 if args.minutes and args.minutes >= 2 else 5.0)
-    r = run_soak(seconds, args.rate, window)
+    r = run_soak(seconds, args.rate, window, floor=args.floor)
     summary = {k: v for k, v in r.items() if k != "windows"}
     print(json.dumps(summary, indent=1))
     if args.json:

@@ -23,6 +23,23 @@ import numpy as np
 from ._fast import AVAILABLE, numba  # one numba import guard (and HYPERKIN_FAST switch) for both kernels
 
 
+def _phi_r(p, g):
+    """The nine entries (row-major) of M = Φ_j R, R the rotation block of the pose g."""
+    return (p[0, 0] * g[0, 0] + p[0, 1] * g[1, 0] + p[0, 2] * g[2, 0],
+            p[0, 0] * g[0, 1] + p[0, 1] * g[1, 1] + p[0, 2] * g[2, 1],
+            p[0, 0] * g[0, 2] + p[0, 1] * g[1, 2] + p[0, 2] * g[2, 2],
+            p[1, 0] * g[0, 0] + p[1, 1] * g[1, 0] + p[1, 2] * g[2, 0],
+            p[1, 0] * g[0, 1] + p[1, 1] * g[1, 1] + p[1, 2] * g[2, 1],
+            p[1, 0] * g[0, 2] + p[1, 1] * g[1, 2] + p[1, 2] * g[2, 2],
+            p[2, 0] * g[0, 0] + p[2, 1] * g[1, 0] + p[2, 2] * g[2, 0],
+            p[2, 0] * g[0, 1] + p[2, 1] * g[1, 1] + p[2, 2] * g[2, 1],
+            p[2, 0] * g[0, 2] + p[2, 1] * g[1, 2] + p[2, 2] * g[2, 2])
+
+
+if AVAILABLE:  # pragma: no cover - compiled helper, inlined into the kernels below
+    _phi_r = numba.njit(inline="always", cache=True)(_phi_r)
+
+
 def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
     # ords: 0-based order indices into phi/a (axis 2); outputs have len(ords) orders
     batch, nl = a.shape[0], a.shape[1]
@@ -50,15 +67,7 @@ def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
                     point[b, l, j, 1] = t1
                     point[b, l, j, 2] = t2
                     continue
-                m00 = p[0, 0] * g[0, 0] + p[0, 1] * g[1, 0] + p[0, 2] * g[2, 0]
-                m01 = p[0, 0] * g[0, 1] + p[0, 1] * g[1, 1] + p[0, 2] * g[2, 1]
-                m02 = p[0, 0] * g[0, 2] + p[0, 1] * g[1, 2] + p[0, 2] * g[2, 2]
-                m10 = p[1, 0] * g[0, 0] + p[1, 1] * g[1, 0] + p[1, 2] * g[2, 0]
-                m11 = p[1, 0] * g[0, 1] + p[1, 1] * g[1, 1] + p[1, 2] * g[2, 1]
-                m12 = p[1, 0] * g[0, 2] + p[1, 1] * g[1, 2] + p[1, 2] * g[2, 2]
-                m20 = p[2, 0] * g[0, 0] + p[2, 1] * g[1, 0] + p[2, 2] * g[2, 0]
-                m21 = p[2, 0] * g[0, 1] + p[2, 1] * g[1, 1] + p[2, 2] * g[2, 1]
-                m22 = p[2, 0] * g[0, 2] + p[2, 1] * g[1, 2] + p[2, 2] * g[2, 2]
+                m00, m01, m02, m10, m11, m12, m20, m21, m22 = _phi_r(p, g)
                 for i in range(k):
                     vx, vy, vz = verts[0, s0 + i], verts[1, s0 + i], verts[2, s0 + i]
                     e0 = c0 + m00 * vx + m01 * vy + m02 * vz
@@ -192,15 +201,7 @@ def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, ch
                     ok = False
                 if k == 0:  # no geometry: bound 0 at the link origin
                     continue
-                m00 = p[0, 0] * g[0, 0] + p[0, 1] * g[1, 0] + p[0, 2] * g[2, 0]
-                m01 = p[0, 0] * g[0, 1] + p[0, 1] * g[1, 1] + p[0, 2] * g[2, 1]
-                m02 = p[0, 0] * g[0, 2] + p[0, 1] * g[1, 2] + p[0, 2] * g[2, 2]
-                m10 = p[1, 0] * g[0, 0] + p[1, 1] * g[1, 0] + p[1, 2] * g[2, 0]
-                m11 = p[1, 0] * g[0, 1] + p[1, 1] * g[1, 1] + p[1, 2] * g[2, 1]
-                m12 = p[1, 0] * g[0, 2] + p[1, 1] * g[1, 2] + p[1, 2] * g[2, 2]
-                m20 = p[2, 0] * g[0, 0] + p[2, 1] * g[1, 0] + p[2, 2] * g[2, 0]
-                m21 = p[2, 0] * g[0, 1] + p[2, 1] * g[1, 1] + p[2, 2] * g[2, 1]
-                m22 = p[2, 0] * g[0, 2] + p[2, 1] * g[1, 2] + p[2, 2] * g[2, 2]
+                m00, m01, m02, m10, m11, m12, m20, m21, m22 = _phi_r(p, g)
                 # search |c + M v|^2 - |c|^2 = 2 (M^T c).v + v^T (M^T M) v (no cancellation against |c|^2)
                 b0 = 2.0 * (m00 * c0 + m10 * c1 + m20 * c2)
                 b1 = 2.0 * (m01 * c0 + m11 * c1 + m21 * c2)

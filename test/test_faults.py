@@ -351,3 +351,9 @@ def test_soak_short():
     steady = [w for w in r["windows"] if not w["warmup"] and w["p50_ms"] is not None]
     assert len(steady) >= 5, r
     assert steady[-1]["p50_ms"] < steady[0]["p50_ms"] + 5.0, r
+    # the node's own view (its /diagnostics, once a second) reaches the peer in (nearly) every
+    # window, and the machine figures that tell a node stall from a machine one are there
+    proc = [w["node_processing_p99_ms"] for w in steady]
+    assert sum(p is not None for p in proc) >= len(steady) - 1, r
+    assert 0.0 < max(p for p in proc if p is not None) < 50.0, r
+    assert all(0.0 <= w["cpu_busy"] <= 1.0 and 0.0 <= w["cpu_steal"] <= 1.0 for w in steady), r
