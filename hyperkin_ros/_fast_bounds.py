@@ -40,6 +40,53 @@ if AVAILABLE:  # pragma: no cover - compiled helper, inlined into the kernels be
     _phi_r = numba.njit(inline="always", cache=True)(_phi_r)
 
 
+def _link_bound(p, aj, g, c0, c1, c2, verts, s0, k, sq):
+    """max |a_j + Φ_j w| over the k link-frame vertices verts[:, s0:s0 + k] placed by the pose g,
+    with c = a_j + Φ_j t the field at the link origin: (norm, world point).  The vertex is searched
+    with |c + M v|² (M = Φ_j R); its value and point are then recomputed the way the numpy path
+    computes them (world vertex first, then Φ_j w + a_j).  No geometry (k = 0): 0 at the origin;
+    a NaN value anywhere gives a NaN bound (as numpy's argmax)."""
+    t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
+    if k == 0:
+        return 0.0, t0, t1, t2
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = _phi_r(p, g)
+    for i in range(k):
+        vx, vy, vz = verts[0, s0 + i], verts[1, s0 + i], verts[2, s0 + i]
+        e0 = c0 + m00 * vx + m01 * vy + m02 * vz
+        e1 = c1 + m10 * vx + m11 * vy + m12 * vz
+        e2 = c2 + m20 * vx + m21 * vy + m22 * vz
+        sq[i] = e0 * e0 + e1 * e1 + e2 * e2
+    best, bi = sq[0], 0
+    for i in range(1, k):
+        if sq[i] > best:
+            best, bi = sq[i], i
+    nan = best != best
+    for i in range(k):
+        if sq[i] != sq[i]:
+            nan = True
+    vx, vy, vz = verts[0, s0 + bi], verts[1, s0 + bi], verts[2, s0 + bi]
+    w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
+    w1 = g[1, 0] * vx + g[1, 1] * vy + g[1, 2] * vz + t1
+    w2 = g[2, 0] * vx + g[2, 1] * vy + g[2, 2] * vz + t2
+    e0 = p[0, 0] * w0 + p[0, 1] * w1 + p[0, 2] * w2 + aj[0]
+    e1 = p[1, 0] * w0 + p[1, 1] * w1 + p[1, 2] * w2 + aj[1]
+    e2 = p[2, 0] * w0 + p[2, 1] * w1 + p[2, 2] * w2 + aj[2]
+    return (np.nan if nan else np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)), w0, w1, w2
+
+
+def _origin_field(p, aj, g):
+    """a_j + Φ_j t, the field at the link origin t (the translation of the pose g)."""
+    t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
+    return (aj[0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2,
+            aj[1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2,
+            aj[2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2)
+
+
+if AVAILABLE:  # pragma: no cover - compiled helpers, inlined into the kernels below
+    _link_bound = numba.njit(inline="always", cache=True)(_link_bound)
+    _origin_field = numba.njit(inline="always", cache=True)(_origin_field)
+
+
 def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
     # ords: 0-based order indices into phi/a (axis 2); outputs have len(ords) orders
     batch, nl = a.shape[0], a.shape[1]
@@ -51,54 +98,69 @@ def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
     for b in range(batch):
         for l in range(nl):
             g = pose[b, l]
-            t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
             s0, k = start[l], count[l]
             for j in range(ords.shape[0]):  # output column j is order ords[j] + 1
                 p, aj = phi[b, l, ords[j]], a[b, l, ords[j]]
-                c0 = aj[0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2
-                c1 = aj[1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2
-                c2 = aj[2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2
+                c0, c1, c2 = _origin_field(p, aj, g)
                 origin[b, l, j, 0] = c0
                 origin[b, l, j, 1] = c1
                 origin[b, l, j, 2] = c2
-                if k == 0:  # no geometry: bound 0 at the link origin
-                    norm[b, l, j] = 0.0
-                    point[b, l, j, 0] = t0
-                    point[b, l, j, 1] = t1
-                    point[b, l, j, 2] = t2
-                    continue
-                m00, m01, m02, m10, m11, m12, m20, m21, m22 = _phi_r(p, g)
-                for i in range(k):
-                    vx, vy, vz = verts[0, s0 + i], verts[1, s0 + i], verts[2, s0 + i]
-                    e0 = c0 + m00 * vx + m01 * vy + m02 * vz
-                    e1 = c1 + m10 * vx + m11 * vy + m12 * vz
-                    e2 = c2 + m20 * vx + m21 * vy + m22 * vz
-                    sq[i] = e0 * e0 + e1 * e1 + e2 * e2
-                best, bi = sq[0], 0
-                for i in range(1, k):
-                    if sq[i] > best:
-                        best, bi = sq[i], i
-                nan = best != best
-                for i in range(k):
-                    if sq[i] != sq[i]:  # as numpy's argmax: a NaN value wins (the bound is NaN)
-                        nan = True
-                vx, vy, vz = verts[0, s0 + bi], verts[1, s0 + bi], verts[2, s0 + bi]
-                w0 = g[0, 0] * vx + g[0, 1] * vy + g[0, 2] * vz + t0
-                w1 = g[1, 0] * vx + g[1, 1] * vy + g[1, 2] * vz + t1
-                w2 = g[2, 0] * vx + g[2, 1] * vy + g[2, 2] * vz + t2
-                e0 = p[0, 0] * w0 + p[0, 1] * w1 + p[0, 2] * w2 + aj[0]
-                e1 = p[1, 0] * w0 + p[1, 1] * w1 + p[1, 2] * w2 + aj[1]
-                e2 = p[2, 0] * w0 + p[2, 1] * w1 + p[2, 2] * w2 + aj[2]
-                norm[b, l, j] = np.nan if nan else np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                nrm, w0, w1, w2 = _link_bound(p, aj, g, c0, c1, c2, verts, s0, k, sq)
+                norm[b, l, j] = nrm
                 point[b, l, j, 0] = w0
                 point[b, l, j, 1] = w1
                 point[b, l, j, 2] = w2
 
 
+def _node_kernel(phi, a, pose, verts, start, count, sel, m, norm, point, origin, t, wd, good):
+    """What the node publishes of each sample b, for the selected links sel (indices into L; start and
+    count are per selected link): bounds of orders 1..m (as _kernel: the same numbers and points),
+    the field at the link origin for every order, the link origins t, ω = vee(Φ_1) and ω̇ = vee(Φ_2)
+    (wd[..., 0, :] and wd[..., 1, :] when n >= 2), and good[b]: all of it and Φ, a finite."""
+    batch, n, ns = a.shape[0], a.shape[2], sel.shape[0]
+    kmax = 1
+    for i in range(ns):
+        if count[i] > kmax:
+            kmax = count[i]
+    sq = np.empty(kmax)
+    for b in range(batch):
+        ok = True
+        for i in range(ns):
+            l = sel[i]
+            g = pose[b, l]
+            t[b, i, 0], t[b, i, 1], t[b, i, 2] = g[0, 3], g[1, 3], g[2, 3]
+            for j in range(n):
+                p, aj = phi[b, l, j], a[b, l, j]
+                c0, c1, c2 = _origin_field(p, aj, g)
+                origin[b, i, j, 0] = c0
+                origin[b, i, j, 1] = c1
+                origin[b, i, j, 2] = c2
+                acc = c0 + c1 + c2 + aj[0] + aj[1] + aj[2]  # finite iff every term is (or overflow)
+                for r in range(3):
+                    acc += p[r, 0] + p[r, 1] + p[r, 2]
+                if j < m:
+                    nrm, w0, w1, w2 = _link_bound(p, aj, g, c0, c1, c2, verts, start[i], count[i], sq)
+                    norm[b, i, j] = nrm
+                    point[b, i, j, 0] = w0
+                    point[b, i, j, 1] = w1
+                    point[b, i, j, 2] = w2
+                    acc += nrm + w0 + w1 + w2
+                if j < 2:  # vee(Φ_j) = 0.5 (Φ[i, j] - Φ[j, i]) for (i, j) = (2, 1), (0, 2), (1, 0)
+                    wd[b, i, j, 0] = 0.5 * (p[2, 1] - p[1, 2])
+                    wd[b, i, j, 1] = 0.5 * (p[0, 2] - p[2, 0])
+                    wd[b, i, j, 2] = 0.5 * (p[1, 0] - p[0, 1])
+                    acc += wd[b, i, j, 0] + wd[b, i, j, 1] + wd[b, i, j, 2]
+                if not np.isfinite(acc):
+                    ok = False
+            ok = ok and np.isfinite(g[0, 3] + g[1, 3] + g[2, 3])
+        good[b] = ok
+
+
 if AVAILABLE:  # pragma: no cover - depends on the environment
     _compiled = numba.njit(cache=True, fastmath=False, nogil=True)(_kernel)
+    _node_compiled = numba.njit(cache=True, fastmath=False, nogil=True)(_node_kernel)
 else:  # pragma: no cover
-    _compiled = None
+    _compiled = _node_compiled = None
 
 
 def pack_geometry(geometry):
@@ -158,6 +220,21 @@ def field_bounds(phi, a, pose, geometry, ords):
     point = np.empty((b, nl, m, 3))
     _compiled(phi, a, pose, verts, start, count, ords, norm, point, np.empty((b, nl, m, 3)))
     return norm, point
+
+
+def node_outputs(phi, a, pose, verts, start, count, sel, m: int):
+    """:func:`_node_kernel` on batched float64 fields (B, L, n, ...) for the selected links ``sel``
+    (int64, with ``start``/``count`` of those links into ``verts``): (norm (B, S, m), point (B, S, m, 3),
+    origin (B, S, n, 3), t (B, S, 3), wd (B, S, 2, 3), good (B,))."""
+    b, n, ns = a.shape[0], a.shape[2], sel.shape[0]
+    norm = np.empty((b, ns, m))
+    point = np.empty((b, ns, m, 3))
+    origin = np.empty((b, ns, n, 3))
+    t = np.empty((b, ns, 3))
+    wd = np.zeros((b, ns, 2, 3))
+    good = np.empty(b, np.bool_)
+    _node_compiled(phi, a, pose, verts, start, count, sel, m, norm, point, origin, t, wd, good)
+    return norm, point, origin, t, wd, good
 
 
 # ------------------------------------------------------------------------------ bag analysis kernels

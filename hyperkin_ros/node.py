@@ -678,15 +678,20 @@ class InputHandler:
                 else:
                     f = model.motion_fields(q, derivs)
                     phi_all, a_all, pose_all = f.phi[None], f.a[None], f.pose[None]
-                norm, point_sel = plan.bounds(phi_all, a_all, pose_all, n)  # selected links only
                 phi, a = phi_all[0, sel], a_all[0, sel]
-                t = pose_all[0][sel][..., :3, 3]
-                origin = np.einsum("ljab,lb->lja", phi, t) + a
-                # angular velocity (and acceleration): _vee2 of Φ_1 (Φ_2) as two column gathers
-                # of the flattened Φ rows (same arithmetic: 0.5 * (m[i, j] - m[j, i]))
-                flat = phi_all[0].reshape(phi_all.shape[1], -1)[sel]
-                vi, vj = plan.vee_index[min(n, 2)]
-                wd = (0.5 * (flat[:, vi] - flat[:, vj])).reshape(plan.nl, -1, 3)
+                fused = plan.fused(phi_all, a_all, pose_all, n) if plan.fused_ok else None
+                if fused is not None:  # one compiled pass: bounds, origins, ω, ω̇ and the finite test
+                    norm, point_sel, origin, t, wd, good = fused
+                    wd = wd[:, :min(n, 2)]
+                else:
+                    norm, point_sel = plan.bounds(phi_all, a_all, pose_all, n)  # selected links only
+                    t = pose_all[0][sel][..., :3, 3]
+                    origin = np.einsum("ljab,lb->lja", phi, t) + a
+                    # angular velocity (and acceleration): _vee2 of Φ_1 (Φ_2) as two column gathers
+                    # of the flattened Φ rows (same arithmetic: 0.5 * (m[i, j] - m[j, i]))
+                    flat = phi_all[0].reshape(phi_all.shape[1], -1)[sel]
+                    vi, vj = plan.vee_index[min(n, 2)]
+                    wd = (0.5 * (flat[:, vi] - flat[:, vj])).reshape(plan.nl, -1, 3)
                 w = wd[:, 0]
                 dw = wd[:, 1] if n >= 2 else None
                 nl = plan.nl
@@ -704,16 +709,19 @@ class InputHandler:
                     lim = np.zeros(nl)
                     margin = np.full(nl, math.inf)
                     exceeded = np.zeros(nl, dtype=bool)
-                if plan.no_geometry is not None:  # no body to bound: 0 at the link origin (the bounds' argmax is arbitrary)
-                    point = np.where(plan.no_geometry, t, point)
+                if plan.no_geometry is not None and fused is None:  # no body to bound: 0 at the link origin
+                    point = np.where(plan.no_geometry, t, point)  # (the fused kernel puts it there itself)
                 max_speed = norm[:, 0]
                 max_acc = norm[:, 1] if n >= 2 else np.zeros(nl)
-                # one cheap test (a sum is finite iff every term is, or it overflowed): the norms
-                # cover max_speed/max_acc/max_jerk, wd both angular vectors
-                red = np.add.reduce
-                quick = math.isfinite(float(red(phi, None)) + float(red(a, None)) + float(red(origin, None))
-                                      + float(red(t, None)) + float(red(wd, None)) + float(red(norm, None))
-                                      + float(red(point, None)))
+                if fused is not None:
+                    quick = bool(good[0])
+                else:
+                    # one cheap test (a sum is finite iff every term is, or it overflowed): the norms
+                    # cover max_speed/max_acc/max_jerk, wd both angular vectors
+                    red = np.add.reduce
+                    quick = math.isfinite(float(red(phi, None)) + float(red(a, None)) + float(red(origin, None))
+                                          + float(red(t, None)) + float(red(wd, None)) + float(red(norm, None))
+                                          + float(red(point, None)))
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return self._reject("compute_error", str(exc)[:300])
         if not quick:
@@ -756,7 +764,8 @@ class _Plan:
         # once checked to give exactly the same numbers and points as field_bounds on a probe
         # sample — else field_bounds it is.  Each link's bounds are computed on their own, so the
         # selected links' numbers are those of the all-links call.
-        self._fast = None
+        self._fast = self._fused = None
+        self.fused_ok = False
         try:
             g, m = st.geometry, min(int(order), 3)
             block = getattr(bounds, "_bounds_block", None)
@@ -779,8 +788,36 @@ class _Plan:
                 norm, point = self.bounds(f.phi[None], f.a[None], f.pose[None], int(order))
                 if not (np.array_equal(norm, ref.max_norm[self.sel]) and np.array_equal(point, ref.argmax[self.sel])):
                     self._block = self._fast = None
+                elif self._fast is not None:
+                    # the fused per-sample kernel (bounds as above plus origins, ω, ω̇, finite test),
+                    # checked on the probe against the bounds and the numpy expressions
+                    self._fused = (fast.node_outputs, verts, self._fast[2], self._fast[3],
+                                   np.ascontiguousarray(idx, dtype=np.int64), m)
+                    got = self.fused(f.phi[None], f.a[None], f.pose[None], int(order))
+                    phi, a = f.phi[self.sel], f.a[self.sel]
+                    t = f.pose[self.sel][..., :3, 3]
+                    origin = np.einsum("ljab,lb->lja", phi, t) + a
+                    wd = np.stack([_vee(phi[:, j]) for j in range(min(int(order), 2))], axis=1)
+                    pt = np.where(self.no_geometry[..., None], t[:, None], point) if self.no_geometry is not None \
+                        else point
+                    self.fused_ok = bool(got[5][0] and np.array_equal(got[0], norm)
+                                         and np.array_equal(got[1], pt)
+                                         and np.allclose(got[2], origin, rtol=0,
+                                                         atol=1e-13 * max(1.0, float(np.abs(origin).max())))
+                                         and np.array_equal(got[3], t)
+                                         and np.array_equal(got[4][:, :wd.shape[1]], wd))
         except Exception:
             self._block = self._fast = None
+            self.fused_ok = False
+
+    def fused(self, phi, a, pose, n):
+        """The compiled per-sample pass (batch axis 1 in, none out): (norm (S, m), point (S, m, 3)
+        — the link origin for links without geometry —, origin (S, n, 3), t (S, 3), wd (S, 2, 3),
+        good (1,))."""
+        kernel, verts, start, count, sel, m = self._fused
+        c = np.ascontiguousarray
+        norm, point, origin, t, wd, good = kernel(c(phi), c(a), c(pose), verts, start, count, sel, m)
+        return norm[0], point[0], origin[0], t[0], wd[0], good
 
     def bounds(self, phi, a, pose, n):
         """Bounds of orders 1..min(n, 3) of the selected links of one sample (batch axis 1 in,

@@ -402,3 +402,41 @@ def test_loss_accounting_seq_exact_and_stamp_estimate():
     resets, before = h.estimator_resets, h.suspected_lost["joint_states"]
     h.handle_joint_state(JS(int(stamps[-1]) + 5 * 10**8, q))
     assert h.stream_gaps == 1 and h.suspected_lost["joint_states"] == before and h.estimator_resets == resets + 1
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_fused_compiled_pass_equals_the_numpy_expressions(order):
+    """The node's single compiled pass per sample (_fast_bounds.node_outputs: bounds, link-origin
+    fields, ω, ω̇, finite test) against the numpy path it replaces, on the iiwa and on a robot with
+    links without geometry; overflowing inputs are rejected on both."""
+    from hyperkin_ros import _fast_bounds
+
+    if not _fast_bounds.AVAILABLE:
+        pytest.skip("numba not available")
+    from pathlib import Path
+
+    prims = KinematicModel.from_urdf(str(Path(__file__).parent / "urdf" / "primitives.urdf"))
+    rng = np.random.default_rng(order)
+    for model, links in ((IIWA, ()), (IIWA, tuple(IIWA.link_names[i] for i in (5, 2, 8))), (prims, ())):
+        fused = InputHandler(model, HandlerConfig(order=order, jerk_limit=5.0, links=links))
+        plain = InputHandler(model, HandlerConfig(order=order, jerk_limit=5.0, links=links))
+        assert fused._plan().fused_ok
+        plain._plan().fused_ok = False
+        for k in range(20):
+            q, d = rng.uniform(-2, 2, model.dof), rng.normal(size=(order, model.dof)) * 3
+            a = fused._compute(q, d, (1, k), False)
+            b = plain._compute(q, d, (1, k), False)
+            assert isinstance(a, Output) and isinstance(b, Output)
+            for name in ("phi", "a", "pose_origin", "angular_velocity", "max_jerk", "point", "limit",
+                         "exceeded", "margin", "max_speed", "max_acceleration"):
+                x, y = getattr(a, name), getattr(b, name)
+                np.testing.assert_array_equal(x, y, err_msg=name)
+            scale = max(1.0, float(np.abs(b.origin).max()))  # summation order differs: rounding only
+            np.testing.assert_allclose(a.origin, b.origin, rtol=0, atol=1e-14 * scale)
+            if order >= 2:
+                np.testing.assert_array_equal(a.angular_acceleration, b.angular_acceleration)
+            else:
+                assert a.angular_acceleration is None and b.angular_acceleration is None
+        huge = np.full((order, model.dof), 1e300)
+        ra, rb = fused._compute(np.zeros(model.dof), huge, (2, 0), False), plain._compute(np.zeros(model.dof), huge, (2, 0), False)
+        assert isinstance(ra, Rejection) and isinstance(rb, Rejection) and ra.reason == rb.reason == "non_finite_output"
