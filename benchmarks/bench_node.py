@@ -15,8 +15,9 @@ running in another process, and its outputs are received back:
 3. the highest sustained rate with zero loss (steps of a few seconds).
 
 Reported: delivered/expected, one-way input→output latency p50/p99 (publish time
-stamped into the header → receipt of ~/jerk_bounds in the driver), the node
-process's CPU (utime+stime from /proc over the run), and the max rate.
+stamped into the header → receipt of ~/jerk_bounds in the driver; ~/motion_fields is
+subscribed too, so that the node delivers both outputs), the node process's CPU
+(utime+stime from /proc over the run), and the max rate.
 
 The driver keeps itself light so that it does not limit what is measured: it
 publishes pre-serialised CDR bytes (stamp patched in place) from a thread and
@@ -71,7 +72,7 @@ def cpu_seconds(pid: int) -> float:
 class Driver:
     def __init__(self):
         import rclpy
-        from hyperkin_msgs.msg import JerkBoundArray, JointJet
+        from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.serialization import serialize_message
 
@@ -96,6 +97,12 @@ class Driver:
         self.recv = []  # (recv_ns, stamp_ns)
         self.subs = {}
         self.types = {"JerkBoundArray": JerkBoundArray, "JointJet": JointJet}
+        # ~/motion_fields has a subscriber too (counted, not timed), as a consumer of the fields
+        # would: the node pays for delivering both outputs
+        self.fields_got = [0]
+        self.node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields",
+                                      lambda raw: self.fields_got.__setitem__(0, self.fields_got[0] + 1),
+                                      self.qos, raw=True)
 
     def listen(self, topic: str, type_name: str, keep: bool = False):
         if not keep:
@@ -256,7 +263,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=30.0, help="seconds per 1 kHz run (default 30)")
     p.add_argument("--quick", action="store_true", help="5 s runs, short rate search")
-    p.add_argument("--rounds", type=int, default=6, help="alternating echo/node segments (default 6)")
+    p.add_argument("--rounds", type=int, default=10, help="alternating echo/node segments (default 10)")
     p.add_argument("--no-rate", action="store_true", help="skip the max-rate search")
     p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor run")
     p.add_argument("-p", dest="params", action="append", default=[], metavar="NAME:=VALUE",

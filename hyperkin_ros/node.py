@@ -887,6 +887,7 @@ class HyperkinNode(Node):
         self._builders_for = None  # (link names, frame id, order) self._builder/_raw were checked for
         self._raw_markers = None
         self._last_marker = -math.inf
+        self.markers_published = 0
         self._jet_sub = None
         from .messages import JointJetDecoder
 
@@ -1254,7 +1255,8 @@ class HyperkinNode(Node):
         if self._cache["publish_markers"]:
             rate = self._cache["marker_max_rate"]
             now = time.monotonic()
-            if rate <= 0 or now - self._last_marker >= 1.0 / rate:
+            # lazily, as image_transport does: nothing is built while no one subscribes (RViz closed)
+            if (rate <= 0 or now - self._last_marker >= 1.0 / rate) and self.pub_markers.get_subscription_count():
                 self._last_marker = now
                 rm = self._raw_markers
                 if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
@@ -1265,6 +1267,7 @@ class HyperkinNode(Node):
                     self.pub_markers.publish(rm.markers(out, self._cache["marker_time_scale"]))
                 else:
                     self.pub_markers.publish(b.markers(out, self._cache["marker_time_scale"]))
+                self.markers_published += 1
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]
@@ -1288,6 +1291,7 @@ class HyperkinNode(Node):
         over, self._last_over = self._last_over, []
         values = {"input_rate_hz": f"{rate:.1f}", "processing_p50_ms": f"{p50:.3f}",
                   "processing_p99_ms": f"{p99:.3f}", "accepted": h.accepted, "published": self._published,
+                  "markers_published": self.markers_published,
                   "rejected": sum(h.rejected.values())}
         for reason in REASONS:
             values[f"rejected.{reason}"] = h.rejected.get(reason, 0)

@@ -64,7 +64,9 @@ class Harness:
         self.ex.add_node(self.node)
         self.ex.add_node(self.peer)
         self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
-                        and self.node.pub_bounds.get_subscription_count(), 5)
+                        and self.node.pub_bounds.get_subscription_count()
+                        and self.node.pub_fields.get_subscription_count()
+                        and self.node.pub_markers.get_subscription_count(), 5)
 
     def spin_until(self, pred, timeout=5.0):
         end = time.monotonic() + timeout
@@ -181,6 +183,27 @@ def test_joint_jet_fields_match_model(make, order):
         check_against_model(fm, bm, q, d, stamp)
     assert h.node.handler.unknown_joints["gripper_finger"] == 4
     assert sum(h.node.handler.rejected.values()) == 0
+
+
+def test_markers_are_built_only_while_someone_subscribes(make):
+    """~/markers is lazy (as image_transport is): with no subscriber nothing is built or
+    published; once one subscribes, every sample (marker_max_rate 0) gets its MarkerArray."""
+    h = make(order=3, marker_max_rate=0.0)
+    h.peer.destroy_subscription([s for s in h.peer.subscriptions if s.topic_name.endswith("/markers")][0])
+    assert h.spin_until(lambda: h.node.pub_markers.get_subscription_count() == 0)
+    rng = np.random.default_rng(5)
+    for i in range(3):
+        h.jet.publish(joint_jet(IIWA.joint_names, 1000 + i, *random_jet(rng, 3)))
+    h.wait_outputs(3)
+    assert h.node.markers_published == 0 and h.node.handler.accepted == 3
+    got = []
+    h.peer.create_subscription(MarkerArray, "hyperkin/markers", got.append, 100)
+    assert h.spin_until(lambda: h.node.pub_markers.get_subscription_count() == 1)
+    for i in range(2):
+        h.jet.publish(joint_jet(IIWA.joint_names, 2000 + i, *random_jet(rng, 3)))
+    h.wait_outputs(5)
+    assert h.spin_until(lambda: len(got) == 2) and h.node.markers_published == 2
+    assert len(got[0].markers) == 3 * len(IIWA.link_names[1:])
 
 
 def test_limits_links_and_markers_at_run_time(make):
