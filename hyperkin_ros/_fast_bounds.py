@@ -82,7 +82,17 @@ def _origin_field(p, aj, g):
             aj[2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2)
 
 
+def _scratch(count):
+    """Room for the squared values of the largest vertex set (at least one)."""
+    kmax = 1
+    for i in range(count.shape[0]):
+        if count[i] > kmax:
+            kmax = count[i]
+    return np.empty(kmax)
+
+
 if AVAILABLE:  # pragma: no cover - compiled helpers, inlined into the kernels below
+    _scratch = numba.njit(inline="always", cache=True)(_scratch)
     _link_bound = numba.njit(inline="always", cache=True)(_link_bound)
     _origin_field = numba.njit(inline="always", cache=True)(_origin_field)
 
@@ -90,11 +100,7 @@ if AVAILABLE:  # pragma: no cover - compiled helpers, inlined into the kernels b
 def _kernel(phi, a, pose, verts, start, count, ords, norm, point, origin):
     # ords: 0-based order indices into phi/a (axis 2); outputs have len(ords) orders
     batch, nl = a.shape[0], a.shape[1]
-    kmax = 1
-    for l in range(nl):
-        if count[l] > kmax:
-            kmax = count[l]
-    sq = np.empty(kmax)
+    sq = _scratch(count)
     for b in range(batch):
         for l in range(nl):
             g = pose[b, l]
@@ -118,11 +124,7 @@ def _node_kernel(phi, a, pose, verts, start, count, sel, m, norm, point, origin,
     the field at the link origin for every order, the link origins t, ω = vee(Φ_1) and ω̇ = vee(Φ_2)
     (wd[..., 0, :] and wd[..., 1, :] when n >= 2), and good[b]: all of it and Φ, a finite."""
     batch, n, ns = a.shape[0], a.shape[2], sel.shape[0]
-    kmax = 1
-    for i in range(ns):
-        if count[i] > kmax:
-            kmax = count[i]
-    sq = np.empty(kmax)
+    sq = _scratch(count)
     for b in range(batch):
         ok = True
         for i in range(ns):
