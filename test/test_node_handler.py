@@ -440,3 +440,33 @@ def test_fused_compiled_pass_equals_the_numpy_expressions(order):
         huge = np.full((order, model.dof), 1e300)
         ra, rb = fused._compute(np.zeros(model.dof), huge, (2, 0), False), plain._compute(np.zeros(model.dof), huge, (2, 0), False)
         assert isinstance(ra, Rejection) and isinstance(rb, Rejection) and ra.reason == rb.reason == "non_finite_output"
+
+
+def test_numpy_only_path_gives_the_same_outputs(monkeypatch):
+    """Without the compiled bounds (no numba, or HYPERKIN_FAST=0) the node computes the bounds with
+    the numpy block of bounds.field_bounds: the same outputs as the compiled path, to rounding."""
+    from hyperkin_ros import bounds as hb
+
+    rng = np.random.default_rng(11)
+    fast = InputHandler(IIWA, HandlerConfig(order=4, jerk_limit=5.0))
+    monkeypatch.setattr(hb, "_FAST_BOUNDS", [None])
+    plain = InputHandler(IIWA, HandlerConfig(order=4, jerk_limit=5.0))
+    plan = plain._plan()
+    assert plan._block is not None and plan._fast is None and not plan.fused_ok
+    for k in range(10):
+        q, d = rng.uniform(-2, 2, IIWA.dof), rng.normal(size=(4, IIWA.dof)) * 3
+        a, b = fast._compute(q, d, (1, k), False), plain._compute(q, d, (1, k), False)
+        assert isinstance(a, Output) and isinstance(b, Output)
+        for name in ("phi", "a", "pose_origin", "angular_velocity", "angular_acceleration", "limit"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        for name in ("origin", "max_jerk", "max_speed", "max_acceleration", "margin"):
+            x, y = getattr(a, name), getattr(b, name)
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * max(1.0, float(np.abs(y).max())), err_msg=name)
+        # the reported points carry the maxima (near-ties between vertices may pick another one);
+        # a link without geometry has bound 0 at its origin on both
+        body = b.max_jerk > 0
+        assert body.sum() == len(body) - 1  # iiwa_link_ee has no geometry
+        val = np.linalg.norm(np.einsum("lab,lb->la", a.phi[:, 2], a.point) + a.a[:, 2], axis=-1)
+        np.testing.assert_allclose(val[body], b.max_jerk[body], rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(a.point[~body], b.point[~body])
+        np.testing.assert_array_equal(a.exceeded, b.exceeded)
