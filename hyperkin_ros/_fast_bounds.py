@@ -18,6 +18,8 @@ returned bound equals the reference to rounding.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from ._fast import AVAILABLE, numba  # one numba import guard (and HYPERKIN_FAST switch) for both kernels
@@ -165,11 +167,14 @@ else:  # pragma: no cover
     _compiled = _node_compiled = None
 
 
+_PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # per LinkGeometry (immutable, per model)
+
+
 def pack_geometry(geometry):
-    """(vertices (3, V) link frame, start (L,), count (L,)) of a prepared LinkGeometry."""
-    cached = getattr(pack_geometry, "_cache", None)
-    if cached is not None and cached[0] is geometry:
-        return cached[1]
+    """(vertices (3, V) link frame, start (L,), count (L,)) of a prepared LinkGeometry (cached)."""
+    hit = _PACKED.get(geometry)
+    if hit is not None:
+        return hit
     verts, start, count, s = [], [], [], 0
     for v in geometry.shapes.vertices:
         k = 0 if v is None else len(v)
@@ -180,7 +185,7 @@ def pack_geometry(geometry):
         s += k
     vv = np.ascontiguousarray(np.concatenate(verts).T) if verts else np.zeros((3, 1))
     out = (vv, np.array(start, np.int64), np.array(count, np.int64))
-    pack_geometry._cache = (geometry, out)
+    _PACKED[geometry] = out  # (writable: a read-only array would be another numba signature)
     return out
 
 

@@ -353,6 +353,8 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
         # against the numpy path below to 1e-12), one pass per sample and link, no padding
         sel = _ORDER_INDEX.get(ords)
         if sel is None:
+            if len(_ORDER_INDEX) > 256:  # bounded, whatever order subsets callers ask for
+                _ORDER_INDEX.clear()
             sel = _ORDER_INDEX.setdefault(ords, np.asarray(ords, dtype=np.int64) - 1)
         c = np.ascontiguousarray
         norm, point = fast.field_bounds(c(phi), c(a), c(pose), geometry, sel)
