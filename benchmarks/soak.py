@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 import tempfile
@@ -45,6 +46,9 @@ hyperkin:
     publish_markers: false
     executor: events
 """
+
+
+_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time in little-endian CDR: int32 sec, uint32 nanosec
 
 
 def _rss_kb(pid: int) -> int:
@@ -108,8 +112,15 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
     got = {"f": 0, "b": 0}
 
-    def on_echo(msg):
-        t = echo_sent.pop(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, None)
+    # outputs are taken raw (CDR bytes; the stamp read at its fixed offset after the 4-byte
+    # encapsulation header): the peer stays light, so that it does not become the bottleneck
+    # both the node's and the echo's latencies would share
+    def stamp_of(raw: bytes) -> int:
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        return sec * 10**9 + nsec
+
+    def on_echo(raw):
+        t = echo_sent.pop(stamp_of(raw), None)
         if t is not None:
             echo_lat.append(time.perf_counter() - t)
 
@@ -123,27 +134,30 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                         except ValueError:
                             pass
 
-    def on_bounds(msg):
-        k = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        t = sent_at.pop(k, None)
+    def on_bounds(raw):
+        t = sent_at.pop(stamp_of(raw), None)
         if t is not None:
             lat.append((t, time.perf_counter() - t))
         got["b"] += 1
 
-    def on_fields(msg):
+    def on_fields(raw):
         got["f"] += 1
 
-    node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000)
-    node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000)
+    node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True)
+    node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000, raw=True)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
     if echo is not None:
-        node.create_subscription(JointJet, "echo", on_echo, 1000)
+        node.create_subscription(JointJet, "echo", on_echo, 1000, raw=True)
     pub = node.create_publisher(JointJet, "jet", 1000)
     ex = make_executor("events", context=ctx)
     ex.add_node(node)
     model = KinematicModel.from_urdf(str(bundled_urdf()))
     rng = np.random.default_rng(0)
-    msgs = [joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))) for _ in range(64)]
+    from rclpy.serialization import serialize_message
+
+    # pre-serialised inputs, the stamp patched in place (as bench_node's driver)
+    msgs = [bytearray(serialize_message(joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7),
+                                                  rng.normal(size=(3, 7))))) for _ in range(64)]
     result: dict = {}
     try:
         end = time.monotonic() + 30
@@ -173,11 +187,11 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
             while now >= next_t:  # catch up if the loop was late (keeps the average rate)
                 m = msgs[i % len(msgs)]
                 stamp = 10**9 + i * 1000
-                m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10**9)
+                _STAMP.pack_into(m, 4, *divmod(stamp, 10**9))
                 sent_at[stamp] = time.perf_counter()
                 if echo is not None:
                     echo_sent[stamp] = sent_at[stamp]
-                pub.publish(m)
+                pub.publish(bytes(m))
                 i += 1
                 next_t += period
             ex.spin_once(timeout_sec=max(0.0, min(period, next_t - time.perf_counter())))
