@@ -9,7 +9,8 @@ Reports, from one window per ``--window`` seconds:
   over the windows after the first, kB/min);
 * in-flight backlog (sent − received outputs) per window: must not grow (queue sizes);
 * input→output latency p50/p99 per window (send time → ``~/jerk_bounds`` received, matched by
-  the header stamp); drift = p99 of the last window − p99 of the first;
+  the header stamp); drift = p99 of the last window − p99 of the first, the least-squares
+  slope of the window p99s (ms/min: creep) and their min/max (the noise to read it against);
 * loss: samples sent without an output on ``~/motion_fields`` and ``~/jerk_bounds``;
 * with ``--floor`` (default for the CLI): a no-op echo node (bench_node's) fed the same
   stream at the same time, its p50/p99 per window — the machine's own latency floor at that
@@ -237,6 +238,10 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                   "backlog_first": backlog[0], "backlog_max": max(backlog), "backlog_last": backlog[-1],
                   "p99_first_ms": p99[0] if p99 else None, "p99_last_ms": p99[-1] if p99 else None,
                   "p99_drift_ms": (p99[-1] - p99[0]) if p99 else None,
+                  # creep shows as a slope; the window-to-window spread is the noise to read it against
+                  "p99_slope_ms_per_min": (float(np.polyfit([w["t"] / 60.0 for w in steady if w["p99_ms"] is not None],
+                                                            p99, 1)[0]) if len(p99) >= 2 else None),
+                  "p99_min_ms": min(p99) if p99 else None, "p99_max_ms": max(p99) if p99 else None,
                   "p50_ms": float(np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])),
                   "windows": windows, "node_alive": proc.poll() is None}
         proc_w = [w["node_processing_p99_ms"] for w in steady if w["node_processing_p99_ms"] is not None]
