@@ -816,7 +816,8 @@ class _Plan:
         good (1,))."""
         kernel, verts, start, count, sel, m = self._fused
         c = np.ascontiguousarray
-        norm, point, origin, t, wd, good = kernel(c(phi), c(a), c(pose), verts, start, count, sel, m)
+        norm, point, origin, t, wd, good = kernel(c(phi, dtype=float), c(a, dtype=float), c(pose, dtype=float),
+                                                  verts, start, count, sel, m)
         return norm[0], point[0], origin[0], t[0], wd[0], good
 
     def bounds(self, phi, a, pose, n):
@@ -826,8 +827,9 @@ class _Plan:
         if fast is not None:
             kernel, verts, start, count, ords, norm, point, origin = fast
             sel = self.sel
-            kernel(np.ascontiguousarray(phi[:, sel]), np.ascontiguousarray(a[:, sel]),
-                   np.ascontiguousarray(pose[:, sel]), verts, start, count, ords, norm, point, origin)
+            c = np.ascontiguousarray
+            kernel(c(phi[:, sel], dtype=float), c(a[:, sel], dtype=float), c(pose[:, sel], dtype=float),
+                   verts, start, count, ords, norm, point, origin)
             return norm[0].copy(), point[0].copy()
         blk = self._block
         if blk is not None:
