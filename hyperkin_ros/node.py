@@ -587,23 +587,30 @@ class InputHandler:
         nb, n = derivs.shape[0], derivs.shape[1]
         from . import bounds
 
+        plan = self._plan()
+        good = None
         try:
             with np.errstate(all="ignore"):
                 f = model.motion_fields(q, derivs)
-                norm_all, point_all, origin_all = self._bounds(st, f, f.phi, f.a, f.pose, n)
                 phi, a = f.phi[:, idx], f.a[:, idx]
-                t = f.pose[:, idx][..., :3, 3]  # (not pose[:, idx, :3, 3]: mixed advanced indexing)
-                origin = origin_all[:, idx] if origin_all is not None else np.einsum("nljab,nlb->nlja", phi, t) + a
-                w = _vee(phi[:, :, 0])
-                dw = _vee(phi[:, :, 1]) if n >= 2 else None
+                if plan.fused_ok and plan.key[0] is idx:  # the single-sample pass, batched
+                    norm, point_sel, origin, t, wd, good = plan.fused_batch(f.phi, f.a, f.pose)
+                    w, dw = wd[:, :, 0], (wd[:, :, 1] if n >= 2 else None)
+                else:
+                    norm_all, point_all, origin_all = self._bounds(st, f, f.phi, f.a, f.pose, n)
+                    t = f.pose[:, idx][..., :3, 3]  # (not pose[:, idx, :3, 3]: mixed advanced indexing)
+                    origin = (origin_all[:, idx] if origin_all is not None
+                              else np.einsum("nljab,nlb->nlja", phi, t) + a)
+                    w = _vee(phi[:, :, 0])
+                    dw = _vee(phi[:, :, 1]) if n >= 2 else None
+                    norm, point_sel = norm_all[:, idx], point_all[:, idx]
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             self.batch_fallbacks += 1  # one by one then (each gets its own reason)
             return [self._compute(q[k], derivs[k], stamps[k], estimated) for k in range(nb)]
-        norm = norm_all[:, idx]
         nl = len(idx)
         zeros = np.zeros((nb, nl))
         if n >= 3:
-            max_jerk, point = norm[..., 2], point_all[:, idx][:, :, 2]
+            max_jerk, point = norm[..., 2], point_sel[:, :, 2]
             if limits is None:
                 lim, margin = zeros, np.full((nb, nl), math.inf)
                 exceeded = np.zeros((nb, nl), dtype=bool)
@@ -621,10 +628,13 @@ class InputHandler:
             point = np.where(st.no_geometry[idx][None, :, None], t, point)
         max_speed = norm[..., 0]
         max_acc = norm[..., 1] if n >= 2 else zeros
-        arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
-        finite = np.ones(nb, dtype=bool)
-        for x in arrays:
-            finite &= np.isfinite(x.reshape(nb, -1)).all(axis=1)
+        if good is not None:  # the compiled pass tested every output for finiteness
+            finite = good
+        else:
+            arrays = (phi, a, origin, t, w, max_jerk, point, max_speed, max_acc) + ((dw,) if dw is not None else ())
+            finite = np.ones(nb, dtype=bool)
+            for x in arrays:
+                finite &= np.isfinite(x.reshape(nb, -1)).all(axis=1)
         out = []
         for k in range(nb):
             if not finite[k]:
@@ -819,6 +829,12 @@ class _Plan:
         norm, point, origin, t, wd, good = kernel(c(phi, dtype=float), c(a, dtype=float), c(pose, dtype=float),
                                                   verts, start, count, sel, m)
         return norm[0], point[0], origin[0], t[0], wd[0], good
+
+    def fused_batch(self, phi, a, pose):
+        """:meth:`fused` for a batch (B, L, ...): the same arrays with the batch axis kept."""
+        kernel, verts, start, count, sel, m = self._fused
+        c = np.ascontiguousarray
+        return kernel(c(phi, dtype=float), c(a, dtype=float), c(pose, dtype=float), verts, start, count, sel, m)
 
     def bounds(self, phi, a, pose, n):
         """Bounds of orders 1..min(n, 3) of the selected links of one sample (batch axis 1 in,

@@ -299,6 +299,9 @@ def test_batch_equals_one_by_one():
         assert [type(x) for x in one] == [type(x) for x in many]
         assert a.rejected == b.rejected and a.accepted == b.accepted == 9
         assert b.batch_fallbacks == 0  # really computed as a batch
+        from hyperkin_ros import _fast_bounds
+
+        assert b._plan().fused_ok == _fast_bounds.AVAILABLE  # through the compiled pass when there is one
         for x, y in zip(one, many):
             if isinstance(x, Rejection):
                 assert x.reason == y.reason
