@@ -61,7 +61,7 @@ demo: setup
 	$(ROS_ISOLATION); $(ENV) hyperkin_demo $(ARGS)
 
 bench: setup
-	@shopt -s nullglob; files=(benchmarks/*.py); \
+	@shopt -s nullglob; files=(benchmarks/[!_]*.py); \
 	if [ $${#files[@]} -eq 0 ]; then echo "no benchmarks/*.py"; exit 0; fi; \
 	$(ROS_ISOLATION); for f in "$${files[@]}"; do echo "== $$f"; $(ENV) python "$$f"; done
 

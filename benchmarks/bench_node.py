@@ -40,27 +40,7 @@ import numpy as np
 os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-ECHO_INPUT = "/echo/joint_jet"
-ECHO = r"""
-import signal, sys, threading
-import rclpy
-from rclpy.experimental import EventsExecutor
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
-from hyperkin_msgs.msg import JointJet
-rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-stop = threading.Event()
-signal.signal(signal.SIGINT, lambda *a: stop.set()); signal.signal(signal.SIGTERM, lambda *a: stop.set())
-node = rclpy.create_node('echo')
-qi = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-qo = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-pub = node.create_publisher(JointJet, sys.argv[2] if len(sys.argv) > 2 else '/echo/jerk_bounds', qo)
-node.create_subscription(JointJet, sys.argv[1] if len(sys.argv) > 1 else '/joint_jet', pub.publish, qi)
-ex = EventsExecutor(); ex.add_node(node)
-while not stop.is_set():
-    ex.spin_once(timeout_sec=0.1)
-node.destroy_node(); rclpy.try_shutdown()
-"""
+from _echo import ECHO, ECHO_INPUT  # noqa: E402  (the no-op echo node, shared with soak.py)
 
 
 def cpu_seconds(pid: int) -> float:

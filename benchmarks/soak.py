@@ -99,7 +99,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     echo = None
     if floor:
-        from bench_node import ECHO
+        from _echo import ECHO  # (not from bench_node: importing that one sets ROS_DOMAIN_ID)
 
         echo = subprocess.Popen([sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
