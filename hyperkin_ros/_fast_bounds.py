@@ -197,12 +197,17 @@ def bounds(fields, geometry, n_orders: int):
     phi, a, pose = (np.ascontiguousarray(x, dtype=float) for x in (fields.phi, fields.a, fields.pose))
     if a.ndim != 4 or not 1 <= n_orders <= a.shape[2]:
         raise ValueError("bounds kernel needs batched fields with at least n_orders orders")
-    b, nl = a.shape[:2]
+    return _run(phi, a, pose, geometry, _arange(n_orders))
+
+
+def _run(phi, a, pose, geometry, ords):
+    """The kernel on batched float64 fields for the orders ``ords``: (norm, point, origin)."""
+    b, nl, m = a.shape[0], a.shape[1], ords.shape[0]
     verts, start, count = pack_geometry(geometry)
-    norm = np.empty((b, nl, n_orders))
-    point = np.empty((b, nl, n_orders, 3))
-    origin = np.empty((b, nl, n_orders, 3))
-    _compiled(phi, a, pose, verts, start, count, _arange(n_orders), norm, point, origin)
+    norm = np.empty((b, nl, m))
+    point = np.empty((b, nl, m, 3))
+    origin = np.empty((b, nl, m, 3))
+    _compiled(phi, a, pose, verts, start, count, ords, norm, point, origin)
     return norm, point, origin
 
 
@@ -220,12 +225,7 @@ def field_bounds(phi, a, pose, geometry, ords):
     """(norm (B, L, m), point (B, L, m, 3)) of the orders ``ords`` (0-based int64 indices, length m)
     of batched float64 fields: what :func:`hyperkin_ros.bounds.field_bounds` returns, computed by
     the compiled kernel (its default path when numba is available)."""
-    b, nl = a.shape[:2]
-    m = ords.shape[0]
-    verts, start, count = pack_geometry(geometry)
-    norm = np.empty((b, nl, m))
-    point = np.empty((b, nl, m, 3))
-    _compiled(phi, a, pose, verts, start, count, ords, norm, point, np.empty((b, nl, m, 3)))
+    norm, point, _ = _run(phi, a, pose, geometry, ords)
     return norm, point
 
 
@@ -275,9 +275,7 @@ def _analyse(phi, a, pose, verts, feats, start, count, sel, n_orders, limits, ch
             pj0, pj1, pj2 = t0, t1, t2
             for j in range(n_orders):
                 p = phi[b, l, j]
-                c0 = a[b, l, j, 0] + p[0, 0] * t0 + p[0, 1] * t1 + p[0, 2] * t2
-                c1 = a[b, l, j, 1] + p[1, 0] * t0 + p[1, 1] * t1 + p[1, 2] * t2
-                c2 = a[b, l, j, 2] + p[2, 0] * t0 + p[2, 1] * t1 + p[2, 2] * t2
+                c0, c1, c2 = _origin_field(p, a[b, l, j], g)
                 origin[b, ii, j, 0] = c0
                 origin[b, ii, j, 1] = c1
                 origin[b, ii, j, 2] = c2

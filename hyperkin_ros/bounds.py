@@ -358,10 +358,16 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
             sel = _ORDER_INDEX.setdefault(ords, np.asarray(ords, dtype=np.int64) - 1)
         c = np.ascontiguousarray
         norm, point = fast.field_bounds(c(phi), c(a), c(pose), geometry, sel)
-        if single:
-            norm, point = norm[0], point[0]
-        return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
-                           geometry.overshoot, geometry.shapes.source)
+    else:
+        norm, point = _numpy_bounds(phi, a, pose, geometry, ords, n)
+    if single:
+        norm, point = norm[0], point[0]
+    return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
+                       geometry.overshoot, geometry.shapes.source)
+
+
+def _numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
+    """The numpy path of :func:`field_bounds` on batched fields: (norm (B, L, m), point (B, L, m, 3))."""
     if ords != tuple(range(1, n + 1)):
         sel = np.asarray(ords) - 1
         if len(sel) == 1:
@@ -392,10 +398,7 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
         for s in range(0, batch, step):
             norm[s:s + step], point[s:s + step] = _bounds_block(phi[s:s + step], a[s:s + step],
                                                                 pose[s:s + step], vh, mask)
-    if single:
-        norm, point = norm[0], point[0]
-    return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
-                       geometry.overshoot, geometry.shapes.source)
+    return norm, point
 
 
 # ------------------------------------------------------------------------------ limits

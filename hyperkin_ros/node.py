@@ -824,10 +824,7 @@ class _Plan:
         """The compiled per-sample pass (batch axis 1 in, none out): (norm (S, m), point (S, m, 3)
         — the link origin for links without geometry —, origin (S, n, 3), t (S, 3), wd (S, 2, 3),
         good (1,))."""
-        kernel, verts, start, count, sel, m = self._fused
-        c = np.ascontiguousarray
-        norm, point, origin, t, wd, good = kernel(c(phi, dtype=float), c(a, dtype=float), c(pose, dtype=float),
-                                                  verts, start, count, sel, m)
+        norm, point, origin, t, wd, good = self.fused_batch(phi, a, pose)
         return norm[0], point[0], origin[0], t[0], wd[0], good
 
     def fused_batch(self, phi, a, pose):
