@@ -81,7 +81,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     from diagnostic_msgs.msg import DiagnosticArray
     from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
 
-    from hyperkin_ros.demo import stop_process
+    from hyperkin_ros.demo import node_command, stop_process
     from hyperkin_ros.kinematics import KinematicModel
     from hyperkin_ros.messages import joint_jet
     from hyperkin_ros.node import make_executor
@@ -92,8 +92,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     params = os.path.join(tmp, "params.yaml")
     with open(params, "w") as fh:
         fh.write(PARAMS.format(ns=ns))
-    exe = shutil.which("hyperkin_node")
-    cmd = ([exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"])
+    cmd = node_command()
     # (outputs on /hyperkin/...: run it in its own ROS_DOMAIN_ID, as `make` and the tests do)
     proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

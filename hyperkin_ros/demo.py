@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -61,6 +62,13 @@ class MultiSine:
         return self.c + d[0], d[1:]
 
 
+def node_command() -> list[str]:
+    """The command that starts the node: the ``hyperkin_node`` console script when it is on PATH
+    (what ``ros2 run hyperkin_ros hyperkin_node`` runs), else ``python -m hyperkin_ros.node``."""
+    exe = shutil.which("hyperkin_node")
+    return [exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]
+
+
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
     """Stop a child process like Ctrl-C: SIGINT, wait up to ``timeout`` s, else SIGKILL (and reap it)."""
     proc.send_signal(signal.SIGINT)
@@ -101,7 +109,7 @@ def main(argv=None) -> int:
     assert np.all(qs >= model.lower) and np.all(qs <= model.upper)
     assert np.all(np.abs(vs) <= model.velocity_limit)
 
-    node_cmd = [sys.executable, "-m", "hyperkin_ros.node", "--ros-args",
+    node_cmd = node_command() + ["--ros-args",
                 "-p", f"order:={args.order}", "-p", f"jerk_limit:={args.jerk_limit}",
                 "-p", f"executor:={args.executor}", "-p", "publish_markers:=true"]
     proc = subprocess.Popen(node_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -330,6 +330,18 @@ def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
     assert abs(np.median(gaps) - 0.01 / rate) < 0.002
 
 
+def scattered_fields(model, n, seed, noise, scale):
+    """Fields of the multisine trajectory with joint noise and derivative scales drawn per sample
+    (states well away from the smooth path), and the model's bounds geometry."""
+    from hyperkin_ros import bounds as hb
+
+    rng = np.random.default_rng(seed)
+    t, q, d = multisine(n)
+    q = q + rng.normal(0, noise, q.shape)
+    d = d * rng.uniform(*scale, (len(q), 1, 1))
+    return model.motion_fields(q, d), hb.prepare_geometry(model, missing_mesh="warn")
+
+
 def test_fast_bounds_kernel_agrees_with_numpy_bounds(model):
     """The optional numba bounds kernel (used by analyze) against bounds.field_bounds, the reference."""
     from hyperkin_ros import _fast_bounds
@@ -337,12 +349,7 @@ def test_fast_bounds_kernel_agrees_with_numpy_bounds(model):
 
     if not _fast_bounds.AVAILABLE:
         pytest.skip("numba not available")
-    rng = np.random.default_rng(7)
-    t, q, d = multisine(400)
-    q = q + rng.normal(0, 0.5, q.shape)
-    d = d * rng.uniform(0.5, 3.0, (len(q), 1, 1))
-    f = model.motion_fields(q, d)
-    g = hb.prepare_geometry(model, missing_mesh="warn")
+    f, g = scattered_fields(model, 400, seed=7, noise=0.5, scale=(0.5, 3.0))
     ref = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=g)
     norm, point, origin = _fast_bounds.bounds(f, g, 3)
     scale = np.maximum(ref.max_norm.max(axis=0), 1e-300)
@@ -525,12 +532,7 @@ def test_analyse_kernel_pruning_is_exact(model, monkeypatch):
 
     if not fb.AVAILABLE:
         pytest.skip("numba not available")
-    rng = np.random.default_rng(11)
-    t, q, d = multisine(1500)
-    q = q + rng.normal(0, 0.7, q.shape)
-    d = d * rng.uniform(0.2, 4.0, (len(q), 1, 1))
-    f = model.motion_fields(q, d)
-    g = hb.prepare_geometry(model, missing_mesh="warn")
+    f, g = scattered_fields(model, 1500, seed=11, noise=0.7, scale=(0.2, 4.0))
     sel = np.arange(1, len(model.link_names))
     lim = np.full(len(sel), 3.0)
     got = fb.analyse(f.phi, f.a, f.pose, g, sel, 3, lim, True)

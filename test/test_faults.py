@@ -4,7 +4,6 @@ kill -9 and restart from the params file, and a short soak (benchmarks/soak.py).
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -23,6 +22,7 @@ from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
+from hyperkin_ros.demo import node_command  # noqa: E402
 from hyperkin_ros.estimator import CausalPolyEstimator, min_samples  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.messages import joint_jet, ns_to_stamp  # noqa: E402
@@ -32,14 +32,6 @@ from hyperkin_ros.resources import bundled_urdf  # noqa: E402
 IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
 ROOT = Path(__file__).resolve().parent.parent
 N = [0]
-
-
-@pytest.fixture(scope="module")
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 class Rig:
@@ -291,9 +283,7 @@ def test_node_killed_and_restarted_comes_back_with_its_params(tmp_path):
     ns = f"kill{os.getpid()}"
     params = tmp_path / "params.yaml"
     params.write_text(PARAMS.format(ns=ns))
-    exe = shutil.which("hyperkin_node")
-    cmd = ([exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]) + ["--ros-args", "--params-file",
-                                                                            str(params)]
+    cmd = node_command() + ["--ros-args", "--params-file", str(params)]
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     peer = rclpy.create_node("kill_peer", context=ctx)

@@ -513,14 +513,6 @@ def node_step(node, oracle, kind, msg, send):
     return accepted
 
 
-@pytest.fixture(scope="module")
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 def _node_cfg(node, cfg):
     from dataclasses import replace
 

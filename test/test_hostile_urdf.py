@@ -22,7 +22,6 @@ import gc
 import os
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -310,9 +309,9 @@ def test_node_refuses_to_start_in_process(name):
 def test_console_script_refuses_to_start(tmp_path):
     """The real ``hyperkin_node`` with a hostile robot_description in its params file: exit 1,
     the reason on stderr, no traceback, nothing read from the file the entity names."""
-    import shutil
-
     import yaml
+
+    from hyperkin_ros.demo import node_command
 
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET")
@@ -320,8 +319,7 @@ def test_console_script_refuses_to_start(tmp_path):
            '<robot name="r"><link name="&x;"/></robot>')
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({"hyperkin": {"ros__parameters": {"robot_description": xml}}}))
-    exe = shutil.which("hyperkin_node")
-    cmd = [exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]
+    cmd = node_command()
     t0 = time.monotonic()
     proc = subprocess.run(cmd + ["--ros-args", "--params-file", str(params)], capture_output=True,
                           text=True, timeout=60)

@@ -34,14 +34,6 @@ IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
 COUNT = [0]
 
 
-@pytest.fixture(scope="module")
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 class Harness:
     """A hyperkin node + a peer node (publishers, collecting subscribers) on one executor."""
 

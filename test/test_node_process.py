@@ -1,10 +1,8 @@
 """The real `hyperkin_node` console script as a subprocess, with a params file, over DDS."""
 
 import os
-import shutil
 import signal
 import subprocess
-import sys
 import time
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
@@ -17,6 +15,7 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
 
+from hyperkin_ros.demo import node_command  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.messages import joint_jet  # noqa: E402
 from hyperkin_ros.resources import bundled_urdf  # noqa: E402
@@ -39,8 +38,7 @@ def test_console_script_with_params_file(tmp_path):
     ns = f"proc{os.getpid()}"
     params = tmp_path / "params.yaml"
     params.write_text(PARAMS.format(ns=ns))
-    exe = shutil.which("hyperkin_node")
-    cmd = [exe] if exe else [sys.executable, "-m", "hyperkin_ros.node"]
+    cmd = node_command()
     proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", str(params)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
