@@ -244,6 +244,80 @@ def node_outputs(phi, a, pose, verts, start, count, sel, m: int):
     return norm, point, origin, t, wd, good
 
 
+# ------------------------------------------------------------------------------ the node's steady state
+def _jet_outputs(d, fin, phi, a, pose, verts, start, count, sel, m, lim, lim_pub, check,
+                 fv, fslots, bv, bslots, u8f, est_at, u8b, bflags, norm, point, origin, t, wd, good, dbl_max):
+    """One JointJet sample, from its fields to both outputs' CDR (the node's fast path, see
+    hyperkin_ros.node._FastJet): every input double d[fin] finite, :func:`_node_kernel` on the
+    fields (batch of one), the jerk limit test, then the MotionFieldArray doubles into fv at fslots
+    (per selected link: Φ 9n, a 3n, linear v/a/j at the origin (-1: slot not written), ω, ω̇) and
+    the JerkBoundArray doubles into bv at bslots (jerk bound, point, limit, margin, speed bound,
+    acceleration bound) with its bools (u8b[bflags]: exceeded per link, any) and ``estimated``
+    (u8f[est_at]) cleared.  Same numbers as InputHandler._compute + RawOutputBuilder.
+    Returns 0 if an input or output is not finite (nothing usable written), 1 if written, 2 if
+    written and some link exceeds its limit."""
+    for i in range(fin.shape[0]):
+        if not np.isfinite(d[fin[i]]):
+            return 0
+    _node_compiled(phi, a, pose, verts, start, count, sel, m, norm, point, origin, t, wd, good)
+    if not good[0]:
+        return 0
+    n, ns = a.shape[2], sel.shape[0]
+    anyx = False
+    for i in range(ns):
+        l = sel[i]
+        row = fslots[i]
+        c = 0
+        for j in range(n):
+            for r in range(3):
+                for cc in range(3):
+                    fv[row[c]] = phi[0, l, j, r, cc]
+                    c += 1
+        for j in range(n):
+            for r in range(3):
+                fv[row[c]] = a[0, l, j, r]
+                c += 1
+        for j in range(3):
+            for r in range(3):
+                if row[c] >= 0:
+                    fv[row[c]] = origin[0, i, j, r]
+                c += 1
+        for j in range(2):
+            for r in range(3):
+                fv[row[c]] = wd[0, i, j, r]
+                c += 1
+        if n >= 3:
+            mj, p0, p1, p2 = norm[0, i, 2], point[0, i, 2, 0], point[0, i, 2, 1], point[0, i, 2, 2]
+        else:  # no jerk field: 0 at the link origin
+            mj, p0, p1, p2 = 0.0, t[0, i, 0], t[0, i, 1], t[0, i, 2]
+        if check and n >= 3:  # equal is not exceeded (bounds.check_limits)
+            margin, exc, lp = lim[i] - mj, mj > lim[i], lim_pub[i]
+        else:
+            margin, exc, lp = np.inf, False, 0.0
+        if not np.isfinite(margin):
+            margin = dbl_max if margin > 0 else -dbl_max
+        row = bslots[i]
+        bv[row[0]] = mj
+        bv[row[1]] = p0
+        bv[row[2]] = p1
+        bv[row[3]] = p2
+        bv[row[4]] = lp
+        bv[row[5]] = margin
+        bv[row[6]] = norm[0, i, 0]
+        bv[row[7]] = norm[0, i, 1] if m >= 2 else 0.0
+        u8b[bflags[i]] = 1 if exc else 0
+        anyx = anyx or exc
+    u8b[bflags[ns]] = 1 if anyx else 0
+    u8f[est_at] = 0
+    return 2 if anyx else 1
+
+
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    _jet_outputs_c = numba.njit(cache=True, fastmath=False, nogil=True)(_jet_outputs)
+else:  # pragma: no cover
+    _jet_outputs_c = None
+
+
 # ------------------------------------------------------------------------------ bag analysis kernels
 # (hyperkin_ros.bag): bounds of the selected links with the finite checks and the jerk limit check folded
 # in, and the output messages (MotionFieldArray / JerkBoundArray CDR inside MCAP Message records) written

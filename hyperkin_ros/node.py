@@ -21,6 +21,7 @@ import gc
 import math
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -35,6 +36,7 @@ from .kinematics import MAX_ORDER, KinematicModel
 __all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "HyperkinNode", "main"]
 
 MAX_JOINT_NAMES = 10_000
+_DBL_MAX = sys.float_info.max  # published instead of ±inf (messages.DBL_MAX)
 """Messages with more names than this are rejected outright (bounded work per message)."""
 
 MAX_UNKNOWN_NAMES = 256
@@ -401,25 +403,41 @@ class InputHandler:
         stamp = self._stamp(msg)
         if stamp is None:
             return self._reject("bad_stamp", "header.stamp is not a valid time")
-        self._track_loss(stream, msg, stamp)
-        m = self._match(names)
-        if isinstance(m[0], str):
-            return self._reject(m[0], m[1])
-        cols, unknown = m
-        counts = self.unknown_joints
-        for n in unknown:  # at most MAX_UNKNOWN_NAMES names (each cut to 64 chars) are kept
-            n = n if len(n) <= 64 else n[:61] + "..."
-            counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
-        return cols, stamp, len(names)
-
-    def _track_loss(self, stream: str, msg, stamp) -> None:
-        """Count samples lost before this one: JointJet ``seq`` gaps (exact) or stamp gaps (estimate)."""
         seq = 0
         if stream == "joint_jet":
             try:
                 seq = int(getattr(msg, "seq", 0) or 0)
             except (TypeError, ValueError):
                 seq = 0
+        self._track_loss(stream, seq, stamp)
+        m = self._match(names)
+        if isinstance(m[0], str):
+            return self._reject(m[0], m[1])
+        cols, unknown = m
+        if unknown:
+            self._count_unknown(unknown)
+        return cols, stamp, len(names)
+
+    def _count_unknown(self, unknown) -> None:
+        counts = self.unknown_joints
+        for n in unknown:  # at most MAX_UNKNOWN_NAMES names (each cut to 64 chars) are kept
+            n = n if len(n) <= 64 else n[:61] + "..."
+            counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
+
+    def accept_jet(self, stamp, seq: int, unknown) -> None:
+        """The bookkeeping of :meth:`handle_joint_jet` for an accepted JointJet whose outputs were
+        computed elsewhere (the node's fast path, ``_FastJet``): loss tracking, unknown-name counts,
+        accepted counters and the last accepted stamp, exactly as ``handle_joint_jet`` does them."""
+        self._track_loss("joint_jet", seq, stamp)
+        if unknown:
+            self._count_unknown(unknown)
+        self.accepted += 1
+        self.accepted_by_input["joint_jet"] += 1
+        self._last_stamp["joint_jet"] = stamp
+
+    def _track_loss(self, stream: str, seq: int, stamp) -> None:
+        """Count samples lost before this one: JointJet ``seq`` gaps (exact) or stamp gaps (estimate)."""
+        if stream == "joint_jet":
             if seq > 0:
                 last = self._seq_last
                 if last and seq > last + 1:
@@ -861,6 +879,98 @@ class _Plan:
         return norm[0][self.sel], point[0][self.sel]
 
 
+def _fast_module_available() -> bool:
+    from . import _fast_bounds
+
+    return bool(_fast_bounds.AVAILABLE)
+
+
+_STAMP_IU = struct.Struct("<iI")
+_STAMP_UU = struct.Struct("<II")
+_SEQ = struct.Struct("<Q")
+
+
+class _FastJet:
+    """The node's steady state for JointJet: CDR bytes in, both outputs' CDR bytes out.
+
+    Per sample: one byte comparison (the input layout), one numpy gather of the jet into model
+    order, the compiled POE kernel (hyperkin_ros._fast, as KinematicModel.motion_fields) and
+    :func:`hyperkin_ros._fast_bounds._jet_outputs` (the fused bounds pass of ``_compute``, the limit
+    test, and the doubles and bools written into the RawOutputBuilder templates) — instead of the
+    decode → validate → compute → build chain of some forty Python and numpy steps.  It is built for
+    one input layout (JointJetDecoder's: frame id, names, array lengths) once the general path has
+    accepted a sample of it, with the handler's model state, link plan and output templates of that
+    moment; a sample it cannot take as it is (another layout, a stamp before the last accepted one, a
+    non-finite input or output) goes the general path, which gives the rejection or the output.
+    The published messages are the general path's (test/test_node_handler.py)."""
+
+    def __init__(self, handler, plan, layout, raw, cols, unknown):
+        from . import _fast, _fast_bounds
+
+        st = handler._state
+        n, dof, k = int(handler.config.order), st.model.dof, len(layout.names)
+        # first double of each jet row in the message (position, velocity, acceleration, jerk, higher rows)
+        first = [layout.slices[i][0] for i in range(4)] + [layout.slices[4][0] + j * k for j in range(max(n - 3, 0))]
+        rows = np.array(first[:n + 1], dtype=np.intp)[:, None]
+        self.gather = (rows + np.asarray(cols, dtype=np.intp)[None, :]).ravel()  # (n + 1) x dof, model order
+        self.finite = np.ascontiguousarray((rows + np.arange(k)[None, :]).ravel(), dtype=np.int64)  # all names
+        self.state, self.key, self.layout, self.raw, self.unknown = st, plan.key, layout, raw, unknown
+        self.dof, self.n = dof, n
+        self.poe = (_fast._compiled, *st.model._fast_args)
+        nl = len(st.model.link_names)
+        self.phi, self.a, self.pose = np.empty((1, nl, n, 3, 3)), np.empty((1, nl, n, 3)), np.empty((1, nl, 4, 4))
+        _, verts, start, count, sel, m = plan._fused
+        ns = plan.nl
+        idx, names, limits = plan.key
+        check = limits is not None
+        lim = plan.lim if check else np.zeros(ns)
+        lim_pub = plan.lim_pub if check else np.zeros(ns)
+        f, b = raw._fields, raw._bounds
+        self.names = names
+        self.bufs = (f["buf"], b["buf"])
+        self.out = (f["mv"], b["mv"])
+        self.kernel = _fast_bounds._jet_outputs_c
+        self.args = (verts, start, count, sel, m, np.ascontiguousarray(lim, dtype=float),
+                     np.ascontiguousarray(lim_pub, dtype=float), check, f["view"], np.ascontiguousarray(f["slots"]),
+                     b["view"], np.ascontiguousarray(b["slots"]), f["u8"], int(f["flags"][0]), b["u8"],
+                     np.ascontiguousarray(b["flags"], dtype=np.int64), np.empty((1, ns, m)), np.empty((1, ns, m, 3)),
+                     np.empty((1, ns, n, 3)), np.empty((1, ns, 3)), np.zeros((1, ns, 2, 3)), np.empty(1, np.bool_),
+                     _DBL_MAX)
+        self.exceeded_at = np.asarray(b["flags"][:-1], dtype=np.intp)
+
+    def valid(self, handler, raw) -> bool:
+        """Still built on the handler's model state and link plan and the node's output templates."""
+        return handler._state is self.state and handler._selection is self.key and raw is self.raw
+
+    def step(self, data: bytes, last):
+        """Outputs of one JointJet's CDR ``data`` written into the templates: (stamp, seq, code)
+        with code 2 if some link exceeds its limit, else 1; or None (take the general path)."""
+        lay = self.layout
+        if len(data) != lay.size:
+            return None
+        if not (np.frombuffer(data, np.uint8)[lay.idx] == lay.vals).all():
+            return None
+        stamp = _STAMP_IU.unpack_from(data, 4)
+        if stamp[1] >= 1_000_000_000 or (last is not None and stamp < last):
+            return None
+        d = np.frombuffer(data, "<f8", count=lay.nd, offset=lay.doff)
+        x = d[self.gather]
+        dof = self.dof
+        kernel, ints, floats = self.poe
+        kernel(x[:dof].reshape(1, dof), x[dof:].reshape(1, self.n, dof), ints, floats, self.phi, self.a, self.pose)
+        code = self.kernel(d, self.finite, self.phi, self.a, self.pose, *self.args)
+        if not code:
+            return None
+        for buf in self.bufs:
+            _STAMP_UU.pack_into(buf, 4, stamp[0] & 0xFFFFFFFF, stamp[1])
+        return stamp, _SEQ.unpack_from(data, lay.seq_at)[0], code
+
+    def exceeded(self) -> list[str]:
+        """Names of the links the last step found over their limit."""
+        u8 = self.args[14]
+        return [nm for nm, e in zip(self.names, u8[self.exceeded_at].tolist()) if e]
+
+
 # ====================================================================== rclpy plumbing
 try:  # the handler above works without ROS; the node needs rclpy
     import rclpy
@@ -904,6 +1014,10 @@ class HyperkinNode(Node):
         self._last_marker = -math.inf
         self.markers_published = 0
         self._jet_sub = None
+        self._fast: _FastJet | None = None
+        # HYPERKIN_NODE_FAST=0: every JointJet through the general path (A/B benchmarks)
+        self._fast_enabled = _fast_module_available() and os.environ.get("HYPERKIN_NODE_FAST", "1") != "0"
+        self.fast_published = 0  # samples published through _FastJet
         from .messages import JointJetDecoder
 
         self._jet_decoder = JointJetDecoder()
@@ -1104,8 +1218,22 @@ class HyperkinNode(Node):
                 self._raw_markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
                 if self._raw_markers.ok:
                     self._raw_markers.markers(out)
+                if self._raw.ok and self._fast_enabled:  # compile (or load) the fast path's kernels now
+                    self._warm_fast()
         except Exception as exc:  # only an optimisation
             self.get_logger().warn(f"warm-up failed (harmless): {exc!r}")
+
+    def _warm_fast(self):
+        """One zero JointJet through a throw-away :class:`_FastJet` (same argument types as the real
+        ones: the kernels' first call compiles or loads them, which must not happen mid-stream)."""
+        from rclpy.serialization import serialize_message
+
+        from .messages import JointJetDecoder, joint_jet
+
+        h = self.handler
+        dof, n = h.model.dof, h.config.order
+        data = bytes(serialize_message(joint_jet(h.model.joint_names, 0, np.zeros(dof), np.zeros((n, dof)))))
+        _FastJet(h, h._plan(), JointJetDecoder._parse(data), self._raw, np.arange(dof), ()).step(data, None)
 
     def _on_robot_description(self, msg):
         try:
@@ -1177,6 +1305,8 @@ class HyperkinNode(Node):
         """One JointJet (CDR bytes from the raw subscription, or a message object), plus whatever
         has queued up behind it (taken now and computed as a batch: under a backlog the per-sample
         cost drops instead of the queue overflowing)."""
+        if type(msg) is bytes and self._fast is not None and self._fast_jet(msg):
+            return
         msgs = [msg]
         sub = self._jet_sub
         if sub is not None:
@@ -1206,9 +1336,70 @@ class HyperkinNode(Node):
             if not msgs:
                 return
         if len(msgs) == 1:
-            self._process(self.handler.handle_joint_jet, msgs[0])
+            h = self.handler
+            before = h.accepted_by_input["joint_jet"]
+            self._process(h.handle_joint_jet, msgs[0])
+            if self._fast is None and self._fast_enabled and h.accepted_by_input["joint_jet"] == before + 1:
+                self._build_fast(msgs[0])
         else:
             self._process(self.handler.handle_joint_jets, msgs, batch=True)
+
+    def _fast_jet(self, data: bytes) -> bool:
+        """One JointJet through :class:`_FastJet` (outputs published, counted as the general path
+        counts them); False when the sample must take the general path instead."""
+        fj, h = self._fast, self.handler
+        if not fj.valid(h, self._raw):
+            self._fast = None
+            return False
+        if self._cache["publish_markers"]:  # a MarkerArray due: the general path builds it
+            rate = self._cache["marker_max_rate"]
+            if ((rate <= 0 or time.monotonic() - self._last_marker >= 1.0 / rate)
+                    and self.pub_markers.get_subscription_count()):
+                return False
+        t0 = time.perf_counter()
+        try:
+            r = fj.step(data, h._last_stamp["joint_jet"])
+        except Exception as exc:  # an optimisation only: the general path from now on
+            self._fast, self._fast_enabled = None, False
+            self.get_logger().warn(f"JointJet fast path disabled: {exc!r}")
+            return False
+        if r is None:
+            return False
+        stamp, seq, code = r
+        h.accept_jet(stamp, seq, fj.unknown)
+        self._inputs_in_period += 1
+        self.batches[1] += 1
+        bounds, fields = fj.out[1], fj.out[0]
+        self.pub_bounds.publish(bytes(bounds))  # jerk bounds first, as _publish
+        self.pub_fields.publish(bytes(fields))
+        self._published += 1
+        self.fast_published += 1
+        if code == 2:
+            self._last_over = fj.exceeded()
+        self._proc_times.append(time.perf_counter() - t0)
+        return True
+
+    def _build_fast(self, msg) -> None:
+        """The :class:`_FastJet` of the input layout of ``msg``, a JointJet the general path has just
+        accepted and published through the raw templates (else nothing is built)."""
+        from .messages import DecodedJointJet
+
+        h, raw = self.handler, self._raw
+        lay = self._jet_decoder._layout
+        plan = h._plan_cache
+        if (not isinstance(msg, DecodedJointJet) or lay is None or msg.name is not lay.names or raw is None
+                or not raw.ok or plan is None or not plan.fused_ok or not plan.direct
+                or plan.key is not h._selection or plan.state is not h._state
+                or not raw.matches(plan.key[1], h._state.model.root, h.config.order)):
+            return
+        match = h._state.match_cache.get(lay.names)
+        if match is None or isinstance(match[0], str):
+            return
+        try:
+            self._fast = _FastJet(h, plan, lay, raw, *match)
+        except Exception as exc:
+            self._fast_enabled = False
+            self.get_logger().warn(f"JointJet fast path not available: {exc!r}")
 
     def _on_joint_state(self, msg):
         self._process(self.handler.handle_joint_state, msg)
@@ -1306,7 +1497,7 @@ class HyperkinNode(Node):
         over, self._last_over = self._last_over, []
         values = {"input_rate_hz": f"{rate:.1f}", "processing_p50_ms": f"{p50:.3f}",
                   "processing_p99_ms": f"{p99:.3f}", "accepted": h.accepted, "published": self._published,
-                  "markers_published": self.markers_published,
+                  "markers_published": self.markers_published, "fast_path_published": self.fast_published,
                   "rejected": sum(h.rejected.values())}
         for reason in REASONS:
             values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
