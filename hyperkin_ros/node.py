@@ -1303,23 +1303,23 @@ class HyperkinNode(Node):
 
     def _on_joint_jet(self, msg):
         """One JointJet (CDR bytes from the raw subscription, or a message object), plus whatever
-        has queued up behind it (taken now and computed as a batch: under a backlog the per-sample
-        cost drops instead of the queue overflowing)."""
-        if type(msg) is bytes and self._fast is not None and self._fast_jet(msg):
-            return
+        has queued up behind it (up to max_batch per callback: under a backlog the executor's
+        per-callback cost is shared instead of the queue overflowing).  The steady stream goes
+        through :class:`_FastJet` one sample at a time; the rest is decoded and computed as a batch."""
+        if type(msg) is bytes and self._fast is not None:
+            done = 0  # the fast path, one sample after the other, with what queued up meanwhile
+            while self._fast is not None and self._fast_jet(msg):
+                done += 1
+                msg = self._take_jet() if done < self._max_batch else None
+                if msg is None:
+                    return
+            # msg is for the general path, with what else has queued up
         msgs = [msg]
-        sub = self._jet_sub
-        if sub is not None:
-            try:
-                handle, mtype, raw = sub.handle, sub.msg_type, sub.raw
-                while len(msgs) < self._max_batch:
-                    with handle:
-                        taken = handle.take_message(mtype, raw)
-                    if taken is None:
-                        break
-                    msgs.append(taken[0])
-            except Exception:  # the drain is an optimisation only
-                pass
+        while len(msgs) < self._max_batch:
+            taken = self._take_jet()
+            if taken is None:
+                break
+            msgs.append(taken)
         decode = self._jet_decoder.decode
         bad = 0
         for i, m in enumerate(msgs):
@@ -1336,13 +1336,23 @@ class HyperkinNode(Node):
             if not msgs:
                 return
         if len(msgs) == 1:
-            h = self.handler
-            before = h.accepted_by_input["joint_jet"]
-            self._process(h.handle_joint_jet, msgs[0])
-            if self._fast is None and self._fast_enabled and h.accepted_by_input["joint_jet"] == before + 1:
-                self._build_fast(msgs[0])
+            outs = self._process(self.handler.handle_joint_jet, msgs[0])
         else:
-            self._process(self.handler.handle_joint_jets, msgs, batch=True)
+            outs = self._process(self.handler.handle_joint_jets, msgs, batch=True)
+        if self._fast is None and self._fast_enabled and outs and isinstance(outs[-1], Output):
+            self._build_fast(msgs[-1])
+
+    def _take_jet(self):
+        """The next JointJet waiting in the subscription's queue (CDR bytes), or None."""
+        sub = self._jet_sub
+        if sub is None:
+            return None
+        try:  # the drain is an optimisation only
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:
+            return None
+        return None if taken is None else taken[0]
 
     def _fast_jet(self, data: bytes) -> bool:
         """One JointJet through :class:`_FastJet` (outputs published, counted as the general path
@@ -1405,14 +1415,16 @@ class HyperkinNode(Node):
         self._process(self.handler.handle_joint_state, msg)
 
     def _process(self, fn, msg, batch=False):
+        """The outcomes (Output or Rejection per sample), or None after an internal error."""
         try:
-            self._process_unguarded(fn, msg, batch)
+            return self._process_unguarded(fn, msg, batch)
         except Exception as exc:  # never let one sample take the node down
             self.handler.rejected["compute_error"] += 1
             try:
                 self.get_logger().error(f"internal error on a sample (counted as compute_error): {exc!r}")
             except Exception:
                 pass
+        return None
 
     def _process_unguarded(self, fn, msg, batch):
         t0 = time.perf_counter()
@@ -1433,6 +1445,7 @@ class HyperkinNode(Node):
         if published:
             per = (time.perf_counter() - t0) / published
             self._proc_times.extend([per] * published)
+        return outs
 
     def _publish(self, out):
         b, raw = self._builder, self._raw

@@ -407,3 +407,168 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     h.jet.publish(joint_jet(IIWA.joint_names, 4, q7, d7))
     h.wait_outputs(3)
     check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q7, d7, 4)
+
+
+# ------------------------------------------------------------------ the JointJet fast path (_FastJet)
+def _raw(names, stamp_ns, q, d, seq=0, frame_id=""):
+    from rclpy.serialization import serialize_message
+
+    return bytes(serialize_message(joint_jet(names, stamp_ns, q, d, frame_id=frame_id, seq=seq)))
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
+    """A stream of one layout (permuted names + an unknown joint) goes through _FastJet after its
+    first sample; every output still equals KinematicModel / bounds to 1e-12, limits included."""
+    h = make(order=order, publish_markers=False, jerk_limit=4.0)
+    rng = np.random.default_rng(20 + order)
+    names = list(IIWA.joint_names)
+    perm = rng.permutation(7)
+    samples = []
+    for i in range(12):
+        q, d = random_jet(rng, order)
+        d *= 0.2 if i % 3 else 2.0  # some samples under, some over the limit
+        stamp = 1_700_000_000 * 10**9 + i * 1_000_003
+        samples.append((q, d, stamp))
+        h.jet.publish(joint_jet([names[k] for k in perm] + ["gripper"], stamp, np.r_[q[perm], 0.1],
+                                np.c_[d[:, perm], np.ones(order)], seq=i + 1))
+        h.wait_outputs(i + 1)  # paced, as a robot's stream (a burst is drained as a batch instead)
+    h.settle()
+    assert len(h.got["fields"]) == len(h.got["bounds"]) == 12
+    assert h.node.fast_published == 11  # all but the first, which builds it
+    for (q, d, stamp), fm, bm in zip(samples, h.got["fields"], h.got["bounds"]):
+        check_against_model(fm, bm, q, d, stamp)
+        if order >= 3:
+            for jb in bm.links:
+                assert jb.limit == 4.0 and jb.exceeded == (jb.max_jerk > 4.0)
+    if order >= 3:
+        assert any(bm.any_exceeded for bm in h.got["bounds"]) and not all(bm.any_exceeded for bm in h.got["bounds"])
+    handler = h.node.handler
+    assert handler.unknown_joints["gripper"] == 12 and handler.accepted == 12 and handler.lost_seq == 0
+
+
+def _adversarial_stream(rng, order, model=IIWA):
+    """(label, CDR bytes or a parameter change) of a JointJet stream that keeps leaving and
+    re-entering the fast path's conditions."""
+    names = list(model.joint_names)
+    perm = rng.permutation(len(names))
+    lay_a = [names[k] for k in perm] + ["gripper"]  # the main layout
+    dof = len(names)
+    t = 5 * 10**9
+    seq = 0
+    out = []
+
+    def jet(layout=lay_a, scale=1.0, dt=10**6, q=None, d=None, seq_step=1, frame_id="", patch=None):
+        nonlocal t, seq
+        t += dt
+        seq += seq_step
+        qq, dd = random_jet(rng, order, model) if q is None else (q, d)
+        dd = dd * scale
+        if layout is lay_a:
+            qm, dm = np.r_[qq[perm], 0.3], np.c_[dd[:, perm], rng.normal(size=order)]
+        else:
+            col = [layout.index(nm) for nm in names]
+            qm, dm = np.zeros(len(layout)), np.zeros((order, len(layout)))
+            qm[col], dm[:, col] = qq, dd
+        data = bytearray(_raw(layout, t, qm, dm, seq=max(seq, 0), frame_id=frame_id))
+        if patch:
+            patch(data)
+        return bytes(data)
+
+    for i in range(6):
+        out.append(("good", jet(scale=0.1 if i % 2 else 3.0)))
+    out.append(("equal stamp", jet(dt=0)))
+    out.append(("backwards", jet(dt=-5 * 10**5)))
+    out.append(("good", jet(dt=10**6)))
+    q, d = random_jet(rng, order, model)
+    q[1] = np.nan
+    out.append(("nan joint", jet(q=q, d=d)))
+    q, d = random_jet(rng, order, model)
+    d[-1, 0] = np.inf
+    out.append(("inf derivative", jet(q=q, d=d)))
+    out.append(("nan unknown joint", jet(patch=lambda b: b.__setitem__(
+        slice(*_unknown_position_slot(bytes(b), len(lay_a))), np.array([np.nan]).tobytes()))))
+    out.append(("good", jet()))
+    out.append(("overflow", jet(scale=1e300)))
+    out.append(("seq gap", jet(seq_step=5)))
+    out.append(("seq restart", jet(seq_step=-20)))
+    out.append(("long pause", jet(dt=3 * 10**9)))
+    out.append(("bad nanosec", jet(patch=lambda b: b.__setitem__(slice(8, 12), (1_500_000_000).to_bytes(4, "little")))))
+    out.append(("other layout", jet(layout=names)))
+    out.append(("back to the main layout", jet()))
+    out.append(("another frame_id", jet(frame_id="world")))
+    out.append(("good", jet()))
+    out.append(("param", ("jerk_limit", 0.5)))
+    out.append(("good", jet()))
+    out.append(("param", ("links", [model.link_names[-1], model.link_names[2]])))
+    out.append(("good", jet()))
+    out.append(("good", jet(scale=5.0)))
+    out.append(("param", (f"jerk_limits.{model.link_names[-1]}", float("inf"))))
+    out.append(("good", jet(scale=5.0)))
+    out.append(("param", ("links", [])))
+    out.append(("param", ("jerk_limit", 0.0)))
+    for _ in range(3):
+        out.append(("good", jet()))
+    return out
+
+
+def _unknown_position_slot(data: bytes, k: int):
+    """Byte range of position[k - 1] (the unknown joint's position) in a JointJet's CDR."""
+    from hyperkin_ros.messages import JointJetDecoder
+
+    lay = JointJetDecoder._parse(data)
+    at = lay.doff + 8 * (lay.slices[0][0] + k - 1)
+    return at, at + 8
+
+
+@pytest.mark.parametrize("order", [1, 3, 5])
+def test_fast_path_publishes_what_the_general_path_publishes(context, order):
+    """Two nodes take the same CDR stream, one with the fast path and one without: the published
+    messages (deserialised), /diagnostics counters and loss accounting are the same, sample by
+    sample, through rejections, layout changes, seq gaps and restarts and parameter changes."""
+    from rclpy.serialization import deserialize_message
+
+    from hyperkin_ros import _fast_bounds
+
+    if not _fast_bounds.AVAILABLE:
+        pytest.skip("the fast path needs numba")
+    nodes, got = [], []
+    for k, fast in enumerate((True, False)):
+        node = HyperkinNode(context=context, namespace=f"/fastab{order}{k}",
+                            parameter_overrides=[Parameter("order", value=order), Parameter("jerk_limit", value=3.0),
+                                                 Parameter("joint_jet_topic", value="unused_in")])
+        node._fast_enabled = node._fast_enabled and fast
+        sink = []
+        node.pub_bounds.publish = lambda b, s=sink: s.append((JerkBoundArray, b))
+        node.pub_fields.publish = lambda b, s=sink: s.append((MotionFieldArray, b))
+        nodes.append(node)
+        got.append(sink)
+    fast, general = nodes
+    rng = np.random.default_rng(order)
+    stream = _adversarial_stream(rng, order)
+    try:
+        for label, item in stream:
+            for node in nodes:
+                if label == "param":
+                    param = (Parameter(item[0], Parameter.Type.STRING_ARRAY, item[1]) if isinstance(item[1], list)
+                             else Parameter(item[0], value=item[1]))
+                    assert node.set_parameters([param])[0].successful, item
+                else:
+                    node._on_joint_jet(item)
+            assert len(got[0]) == len(got[1]), label
+            for (ta, a), (tb, b) in zip(got[0][-2:], got[1][-2:]):
+                assert ta is tb and deserialize_message(a, ta) == deserialize_message(b, tb), label
+            ha, hb = fast.handler, general.handler
+            state = lambda node, h: (h.accepted, dict(h.rejected), dict(h.unknown_joints), h.lost_seq,  # noqa: E731
+                                     h.seq_restarts, dict(h.suspected_lost), h.stream_gaps, h._last_stamp,
+                                     dict(h.accepted_by_input), node._published, node._last_over,
+                                     node._inputs_in_period)
+            assert state(fast, ha) == state(general, hb), label
+        assert general.fast_published == 0
+        assert fast.fast_published >= len([x for x in stream if x[0] == "good"]) // 2  # really exercised
+        assert fast.handler.rejected["stamp_backwards"] == 1 and fast.handler.rejected["non_finite"] == 3
+        assert fast.handler.lost_seq == 4 and fast.handler.seq_restarts == 1 and fast.handler.stream_gaps == 1
+        assert fast.handler.rejected["bad_stamp"] == 1 and fast.handler.rejected["non_finite_output"] == 1
+    finally:
+        for node in nodes:
+            node.destroy_node()
