@@ -12,7 +12,9 @@ running in another process, and its outputs are received back:
    segments (``--rounds``; the echo gets its input on its own topic, so the one not
    being measured idles): slow swings of the machine's load fall on both alike;
 2. the hyperkin node with the SingleThreadedExecutor;
-3. the highest sustained rate with zero loss (steps of a few seconds).
+3. the highest sustained rate with zero loss (steps of a few seconds), for the node with
+   either executor (where a step loses samples, the node's /diagnostics ``published`` count
+   says whether they were lost before or after the node) and for the echo node.
 
 Reported: delivered/expected, one-way input→output latency p50/p99 (publish time
 stamped into the header → receipt of ~/jerk_bounds in the driver; ~/motion_fields is
@@ -50,7 +52,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 class Driver:
-    def __init__(self):
+    def __init__(self, fields: bool = True):
         import rclpy
         from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
         from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -80,9 +82,30 @@ class Driver:
         # ~/motion_fields has a subscriber too (counted, not timed), as a consumer of the fields
         # would: the node pays for delivering both outputs
         self.fields_got = [0]
-        self.node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields",
-                                      lambda raw: self.fields_got.__setitem__(0, self.fields_got[0] + 1),
-                                      self.qos, raw=True)
+        if fields:
+            self.node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields",
+                                          lambda raw: self.fields_got.__setitem__(0, self.fields_got[0] + 1),
+                                          self.qos, raw=True)
+        # the node's own counters (1 Hz): where samples are lost in the rate search
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.diag = {}
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    def _on_diag(self, msg):
+        for st in msg.status:
+            if st.name.startswith("hyperkin"):
+                self.diag = {kv.key: kv.value for kv in st.values}
+                self.diag["_t"] = time.monotonic()
+
+    def node_published(self, timeout=3.0):
+        """The node's ``published`` count from its next /diagnostics (None if none arrives)."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            self.ex.spin_once(timeout_sec=0.05)
+            if self.diag.get("_t", 0) > t0:
+                return int(self.diag["published"])
+        return None
 
     def listen(self, topic: str, type_name: str, keep: bool = False):
         if not keep:
@@ -217,19 +240,28 @@ def interleaved(driver, node_cmd, rounds, seconds, rate=1000):
         stop(echo)
 
 
-def max_rate(driver, cmd, topic, rates, step):
+def max_rate(driver, cmd, topic, rates, step, type_name="JerkBoundArray", input_topic="/joint_jet", node=True):
+    """Highest rate of ``rates`` delivered without loss over ``step`` s (``node``: the hyperkin node,
+    whose /diagnostics count says whether a loss is on its input or its output side)."""
     proc = start(cmd)
     best = 0
     try:
-        driver.listen(topic, "JerkBoundArray")
-        if not driver.wait_matched(topic):
+        driver.listen(topic, type_name)
+        if not driver.wait_matched(topic, input_topic=input_topic):
             return 0
-        driver.run(1000, 1.0)  # warm-up, not counted
+        driver.run(1000, 1.0, input_topic=input_topic)  # warm-up, not counted
         for rate in rates:
-            sent, got, lat = driver.run(rate, step)
+            before = driver.node_published() if node else None
+            f0 = driver.fields_got[0]
+            sent, got, lat = driver.run(rate, step, input_topic=input_topic)
+            after = driver.node_published() if node else None
             ok = got == sent
+            where = ""
+            if not ok and before is not None and after is not None:  # the node's count tells where
+                where = (f" (the node published {after - before}, the driver received {got} bounds and "
+                         f"{driver.fields_got[0] - f0} fields)")
             print(f"  {rate:6.0f} Hz x {step:g} s: delivered {got}/{sent}, p99 "
-                  f"{np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms {'ok' if ok else 'LOSS'}",
+                  f"{np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms {'ok' if ok else 'LOSS'}{where}",
                   flush=True)
             if not ok:
                 break
@@ -245,12 +277,14 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="5 s runs, short rate search")
     p.add_argument("--rounds", type=int, default=10, help="alternating echo/node segments (default 10)")
     p.add_argument("--no-rate", action="store_true", help="skip the max-rate search")
-    p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor run")
+    p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor runs")
+    p.add_argument("--no-fields-subscriber", action="store_true",
+                   help="do not subscribe to ~/motion_fields (the node then delivers ~/jerk_bounds only)")
     p.add_argument("-p", dest="params", action="append", default=[], metavar="NAME:=VALUE",
                    help="extra node parameter (repeatable), e.g. -p publish_markers:=false")
     args = p.parse_args(argv)
     dur = 5.0 if args.quick else args.duration
-    driver = Driver()
+    driver = Driver(fields=not args.no_fields_subscriber)
     py = sys.executable
     node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
     for extra in args.params:
@@ -280,10 +314,14 @@ def main(argv=None):
             return
         rates = [1000, 2000, 3000, 4000, 5000, 6000, 8000]
         step = 2.0 if args.quick else 3.0
-        for kind in ("events", "single"):
+        for kind in ("events",) if args.no_single else ("events", "single"):
             print(f"max sustained rate, {kind} executor (zero loss over {step:g} s steps):", flush=True)
             best = max_rate(driver, node + ["-p", f"executor:={kind}"], "/hyperkin/jerk_bounds", rates, step)
             print(f"  => {best} Hz", flush=True)
+        print(f"max sustained rate, echo node (one output; zero loss over {step:g} s steps):", flush=True)
+        best = max_rate(driver, [py, "-c", ECHO, ECHO_INPUT], "/echo/jerk_bounds", rates, step, "JointJet",
+                        ECHO_INPUT, node=False)
+        print(f"  => {best} Hz", flush=True)
     finally:
         driver.close()
 

@@ -1312,7 +1312,11 @@ class HyperkinNode(Node):
                 done += 1
                 msg = self._take_jet() if done < self._max_batch else None
                 if msg is None:
-                    return
+                    break
+            if done:
+                self.batches[min(done, 64)] += 1
+            if msg is None:
+                return
             # msg is for the general path, with what else has queued up
         msgs = [msg]
         while len(msgs) < self._max_batch:
@@ -1378,7 +1382,6 @@ class HyperkinNode(Node):
         stamp, seq, code = r
         h.accept_jet(stamp, seq, fj.unknown)
         self._inputs_in_period += 1
-        self.batches[1] += 1
         bounds, fields = fj.out[1], fj.out[0]
         self.pub_bounds.publish(bytes(bounds))  # jerk bounds first, as _publish
         self.pub_fields.publish(bytes(fields))

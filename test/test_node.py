@@ -425,17 +425,19 @@ def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
     names = list(IIWA.joint_names)
     perm = rng.permutation(7)
     samples = []
-    for i in range(12):
+    for i in range(42):
         q, d = random_jet(rng, order)
         d *= 0.2 if i % 3 else 2.0  # some samples under, some over the limit
         stamp = 1_700_000_000 * 10**9 + i * 1_000_003
         samples.append((q, d, stamp))
         h.jet.publish(joint_jet([names[k] for k in perm] + ["gripper"], stamp, np.r_[q[perm], 0.1],
                                 np.c_[d[:, perm], np.ones(order)], seq=i + 1))
-        h.wait_outputs(i + 1)  # paced, as a robot's stream (a burst is drained as a batch instead)
+        if i < 12:  # paced, as a robot's stream (a first burst is drained as a batch instead) ...
+            h.wait_outputs(i + 1)
+    h.wait_outputs(42)  # ... then a burst of 30, drained by the fast path
     h.settle()
-    assert len(h.got["fields"]) == len(h.got["bounds"]) == 12
-    assert h.node.fast_published == 11  # all but the first, which builds it
+    assert len(h.got["fields"]) == len(h.got["bounds"]) == 42
+    assert h.node.fast_published == 41  # all but the first, which builds it
     for (q, d, stamp), fm, bm in zip(samples, h.got["fields"], h.got["bounds"]):
         check_against_model(fm, bm, q, d, stamp)
         if order >= 3:
@@ -444,7 +446,7 @@ def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
     if order >= 3:
         assert any(bm.any_exceeded for bm in h.got["bounds"]) and not all(bm.any_exceeded for bm in h.got["bounds"])
     handler = h.node.handler
-    assert handler.unknown_joints["gripper"] == 12 and handler.accepted == 12 and handler.lost_seq == 0
+    assert handler.unknown_joints["gripper"] == 42 and handler.accepted == 42 and handler.lost_seq == 0
 
 
 def _adversarial_stream(rng, order, model=IIWA):
