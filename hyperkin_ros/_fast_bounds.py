@@ -245,6 +245,22 @@ def node_outputs(phi, a, pose, verts, start, count, sel, m: int):
 
 
 # ------------------------------------------------------------------------------ the node's steady state
+def _jet_inputs(u8, idx, vals, d, gather, q, dq):
+    """A JointJet's CDR bytes u8 of the fast path's layout (u8[idx] == vals: frame id, names, array
+    lengths)? Then its jet, d[gather] (d: the message's doubles), is copied into q (1, dof) and
+    dq (1, n, dof) in model order and True returned; else False (nothing written)."""
+    for i in range(idx.shape[0]):
+        if u8[idx[i]] != vals[i]:
+            return False
+    dof, n = q.shape[1], dq.shape[1]
+    for c in range(dof):
+        q[0, c] = d[gather[c]]
+    for j in range(n):
+        for c in range(dof):
+            dq[0, j, c] = d[gather[(j + 1) * dof + c]]
+    return True
+
+
 def _jet_outputs(d, fin, phi, a, pose, verts, start, count, sel, m, lim, lim_pub, check,
                  fv, fslots, bv, bslots, u8f, est_at, u8b, bflags, norm, point, origin, t, wd, good, dbl_max):
     """One JointJet sample, from its fields to both outputs' CDR (the node's fast path, see
@@ -313,9 +329,10 @@ def _jet_outputs(d, fin, phi, a, pose, verts, start, count, sel, m, lim, lim_pub
 
 
 if AVAILABLE:  # pragma: no cover - depends on the environment
+    _jet_inputs_c = numba.njit(cache=True, fastmath=False, nogil=True)(_jet_inputs)
     _jet_outputs_c = numba.njit(cache=True, fastmath=False, nogil=True)(_jet_outputs)
 else:  # pragma: no cover
-    _jet_outputs_c = None
+    _jet_inputs_c = _jet_outputs_c = None
 
 
 # ------------------------------------------------------------------------------ bag analysis kernels

@@ -912,11 +912,15 @@ class _FastJet:
         # first double of each jet row in the message (position, velocity, acceleration, jerk, higher rows)
         first = [layout.slices[i][0] for i in range(4)] + [layout.slices[4][0] + j * k for j in range(max(n - 3, 0))]
         rows = np.array(first[:n + 1], dtype=np.intp)[:, None]
-        self.gather = (rows + np.asarray(cols, dtype=np.intp)[None, :]).ravel()  # (n + 1) x dof, model order
+        self.gather = np.ascontiguousarray((rows + np.asarray(cols, dtype=np.intp)[None, :]).ravel(),
+                                           dtype=np.int64)  # (n + 1) x dof, model order
         self.finite = np.ascontiguousarray((rows + np.arange(k)[None, :]).ravel(), dtype=np.int64)  # all names
         self.state, self.key, self.layout, self.raw, self.unknown = st, plan.key, layout, raw, unknown
-        self.dof, self.n = dof, n
         self.poe = (_fast._compiled, *st.model._fast_args)
+        self.inputs = _fast_bounds._jet_inputs_c
+        self.idx = np.ascontiguousarray(layout.idx, dtype=np.int64)
+        self.vals = np.ascontiguousarray(layout.vals, dtype=np.uint8)
+        self.q, self.dq = np.empty((1, dof)), np.empty((1, n, dof))
         nl = len(st.model.link_names)
         self.phi, self.a, self.pose = np.empty((1, nl, n, 3, 3)), np.empty((1, nl, n, 3)), np.empty((1, nl, 4, 4))
         _, verts, start, count, sel, m = plan._fused
@@ -938,26 +942,20 @@ class _FastJet:
                      _DBL_MAX)
         self.exceeded_at = np.asarray(b["flags"][:-1], dtype=np.intp)
 
-    def valid(self, handler, raw) -> bool:
-        """Still built on the handler's model state and link plan and the node's output templates."""
-        return handler._state is self.state and handler._selection is self.key and raw is self.raw
-
     def step(self, data: bytes, last):
         """Outputs of one JointJet's CDR ``data`` written into the templates: (stamp, seq, code)
         with code 2 if some link exceeds its limit, else 1; or None (take the general path)."""
         lay = self.layout
         if len(data) != lay.size:
             return None
-        if not (np.frombuffer(data, np.uint8)[lay.idx] == lay.vals).all():
-            return None
         stamp = _STAMP_IU.unpack_from(data, 4)
         if stamp[1] >= 1_000_000_000 or (last is not None and stamp < last):
             return None
         d = np.frombuffer(data, "<f8", count=lay.nd, offset=lay.doff)
-        x = d[self.gather]
-        dof = self.dof
+        if not self.inputs(np.frombuffer(data, np.uint8), self.idx, self.vals, d, self.gather, self.q, self.dq):
+            return None
         kernel, ints, floats = self.poe
-        kernel(x[:dof].reshape(1, dof), x[dof:].reshape(1, self.n, dof), ints, floats, self.phi, self.a, self.pose)
+        kernel(self.q, self.dq, ints, floats, self.phi, self.a, self.pose)
         code = self.kernel(d, self.finite, self.phi, self.a, self.pose, *self.args)
         if not code:
             return None
@@ -1362,14 +1360,11 @@ class HyperkinNode(Node):
         """One JointJet through :class:`_FastJet` (outputs published, counted as the general path
         counts them); False when the sample must take the general path instead."""
         fj, h = self._fast, self.handler
-        if not fj.valid(h, self._raw):
-            self._fast = None
+        if h._state is not fj.state or h._selection is not fj.key or self._raw is not fj.raw:
+            self._fast = None  # built on another model, link plan or output templates
             return False
-        if self._cache["publish_markers"]:  # a MarkerArray due: the general path builds it
-            rate = self._cache["marker_max_rate"]
-            if ((rate <= 0 or time.monotonic() - self._last_marker >= 1.0 / rate)
-                    and self.pub_markers.get_subscription_count()):
-                return False
+        if self._cache["publish_markers"] and self._markers_due(time.monotonic()):
+            return False  # a MarkerArray is due: the general path builds it
         t0 = time.perf_counter()
         try:
             r = fj.step(data, h._last_stamp["joint_jet"])
@@ -1475,10 +1470,8 @@ class HyperkinNode(Node):
             self.pub_bounds.publish(bm)
             self.pub_fields.publish(fm)
         if self._cache["publish_markers"]:
-            rate = self._cache["marker_max_rate"]
             now = time.monotonic()
-            # lazily, as image_transport does: nothing is built while no one subscribes (RViz closed)
-            if (rate <= 0 or now - self._last_marker >= 1.0 / rate) and self.pub_markers.get_subscription_count():
+            if self._markers_due(now):
                 self._last_marker = now
                 rm = self._raw_markers
                 if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
@@ -1493,6 +1486,19 @@ class HyperkinNode(Node):
         self._published += 1
         if out.any_exceeded:
             self._last_over = [n for n, e in zip(out.link_names, out.exceeded.tolist()) if e]
+
+    def _markers_due(self, now: float) -> bool:
+        """A MarkerArray is due (marker_max_rate) and someone subscribes to ~/markers.  Lazily, as
+        image_transport does: nothing is built while no one subscribes (RViz closed); the
+        subscriber count is asked at most once per marker period (a check that finds no one counts
+        as that period's marker)."""
+        rate = self._cache["marker_max_rate"]
+        if rate > 0 and now - self._last_marker < 1.0 / rate:
+            return False
+        if self.pub_markers.get_subscription_count():
+            return True
+        self._last_marker = now
+        return False
 
     def _p_markers(self):
         return self.get_parameter("publish_markers").value
