@@ -11,6 +11,9 @@ Two layers:
 * :class:`HyperkinNode` — the rclpy plumbing: parameters (declared with
   descriptors, run-time validation), subscriptions, publishers, diagnostics,
   robot model sources.  :func:`main` is the ``hyperkin_node`` console script.
+  Its steady JointJet stream takes :class:`_FastJet` (CDR bytes in, CDR bytes
+  out, two compiled calls), which publishes exactly what the general path
+  (decode → InputHandler → message builders) would.
 
 See ``config/hyperkin.yaml`` for every parameter.
 """
