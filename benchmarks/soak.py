@@ -94,72 +94,72 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         fh.write(PARAMS.format(ns=ns))
     cmd = node_command()
     # (outputs on /hyperkin/...: run it in its own ROS_DOMAIN_ID, as `make` and the tests do)
-    proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    echo = None
-    if floor:
-        from _echo import ECHO  # (not from bench_node: importing that one sets ROS_DOMAIN_ID)
-
-        echo = subprocess.Popen([sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("soak_peer", namespace=f"/{ns}", context=ctx)
-    sent_at: dict[int, float] = {}
-    lat: list[tuple[float, float]] = []  # (send time, latency s)
-    echo_sent: dict[int, float] = {}
-    echo_lat: list[float] = []
-    proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
-    got = {"f": 0, "b": 0}
-
-    # outputs are taken raw (CDR bytes; the stamp read at its fixed offset after the 4-byte
-    # encapsulation header): the peer stays light, so that it does not become the bottleneck
-    # both the node's and the echo's latencies would share
-    def stamp_of(raw: bytes) -> int:
-        sec, nsec = _STAMP.unpack_from(raw, 4)
-        return sec * 10**9 + nsec
-
-    def on_echo(raw):
-        t = echo_sent.pop(stamp_of(raw), None)
-        if t is not None:
-            echo_lat.append(time.perf_counter() - t)
-
-    def on_diag(msg):
-        for st in msg.status:
-            if st.name.startswith("hyperkin"):
-                for kv in st.values:
-                    if kv.key == "processing_p99_ms":
-                        try:
-                            proc_p99.append(float(kv.value))
-                        except ValueError:
-                            pass
-
-    def on_bounds(raw):
-        t = sent_at.pop(stamp_of(raw), None)
-        if t is not None:
-            lat.append((t, time.perf_counter() - t))
-        got["b"] += 1
-
-    def on_fields(raw):
-        got["f"] += 1
-
-    node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True)
-    node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000, raw=True)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
-    if echo is not None:
-        node.create_subscription(JointJet, "echo", on_echo, 1000, raw=True)
-    pub = node.create_publisher(JointJet, "jet", 1000)
-    ex = make_executor("events", context=ctx)
-    ex.add_node(node)
-    model = KinematicModel.from_urdf(str(bundled_urdf()))
-    rng = np.random.default_rng(0)
-    from rclpy.serialization import serialize_message
-
-    # pre-serialised inputs, the stamp patched in place (as bench_node's driver)
-    msgs = [bytearray(serialize_message(joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7),
-                                                  rng.normal(size=(3, 7))))) for _ in range(64)]
+    proc = echo = node = ctx = None  # (cleaned up in the finally below, whatever fails first)
     result: dict = {}
     try:
+        proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if floor:
+            from _echo import ECHO  # (not from bench_node: importing that one sets ROS_DOMAIN_ID)
+
+            echo = subprocess.Popen([sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx)
+        node = rclpy.create_node("soak_peer", namespace=f"/{ns}", context=ctx)
+        sent_at: dict[int, float] = {}
+        lat: list[tuple[float, float]] = []  # (send time, latency s)
+        echo_sent: dict[int, float] = {}
+        echo_lat: list[float] = []
+        proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
+        got = {"f": 0, "b": 0}
+
+        # outputs are taken raw (CDR bytes; the stamp read at its fixed offset after the 4-byte
+        # encapsulation header): the peer stays light, so that it does not become the bottleneck
+        # both the node's and the echo's latencies would share
+        def stamp_of(raw: bytes) -> int:
+            sec, nsec = _STAMP.unpack_from(raw, 4)
+            return sec * 10**9 + nsec
+
+        def on_echo(raw):
+            t = echo_sent.pop(stamp_of(raw), None)
+            if t is not None:
+                echo_lat.append(time.perf_counter() - t)
+
+        def on_diag(msg):
+            for st in msg.status:
+                if st.name.startswith("hyperkin"):
+                    for kv in st.values:
+                        if kv.key == "processing_p99_ms":
+                            try:
+                                proc_p99.append(float(kv.value))
+                            except ValueError:
+                                pass
+
+        def on_bounds(raw):
+            t = sent_at.pop(stamp_of(raw), None)
+            if t is not None:
+                lat.append((t, time.perf_counter() - t))
+            got["b"] += 1
+
+        def on_fields(raw):
+            got["f"] += 1
+
+        node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True)
+        node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000, raw=True)
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+        if echo is not None:
+            node.create_subscription(JointJet, "echo", on_echo, 1000, raw=True)
+        pub = node.create_publisher(JointJet, "jet", 1000)
+        ex = make_executor("events", context=ctx)
+        ex.add_node(node)
+        model = KinematicModel.from_urdf(str(bundled_urdf()))
+        rng = np.random.default_rng(0)
+        from rclpy.serialization import serialize_message
+
+        # pre-serialised inputs, the stamp patched in place (as bench_node's driver)
+        msgs = [bytearray(serialize_message(joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7),
+                                                      rng.normal(size=(3, 7))))) for _ in range(64)]
         end = time.monotonic() + 30
         while time.monotonic() < end and not (pub.get_subscription_count() >= (2 if echo else 1)
                                               and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
@@ -262,11 +262,13 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 x = np.log(np.array(pair))
                 result["p99_log_correlation_node_echo"] = float(np.corrcoef(x[:, 0], x[:, 1])[0, 1])
     finally:
-        stop_process(proc)
-        if echo is not None:
-            stop_process(echo)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        for child in (proc, echo):
+            if child is not None:
+                stop_process(child)
+        if node is not None:
+            node.destroy_node()
+        if ctx is not None:
+            rclpy.try_shutdown(context=ctx)
         shutil.rmtree(tmp, ignore_errors=True)
     return result
 

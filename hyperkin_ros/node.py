@@ -39,7 +39,6 @@ from .kinematics import MAX_ORDER, KinematicModel
 __all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "HyperkinNode", "main"]
 
 MAX_JOINT_NAMES = 10_000
-_DBL_MAX = sys.float_info.max  # published instead of ±inf (messages.DBL_MAX)
 """Messages with more names than this are rejected outright (bounded work per message)."""
 
 MAX_UNKNOWN_NAMES = 256
@@ -888,6 +887,7 @@ def _fast_module_available() -> bool:
     return bool(_fast_bounds.AVAILABLE)
 
 
+_DBL_MAX = sys.float_info.max  # published instead of ±inf (messages.DBL_MAX)
 _STAMP_IU = struct.Struct("<iI")
 _STAMP_UU = struct.Struct("<II")
 _SEQ = struct.Struct("<Q")
@@ -896,16 +896,18 @@ _SEQ = struct.Struct("<Q")
 class _FastJet:
     """The node's steady state for JointJet: CDR bytes in, both outputs' CDR bytes out.
 
-    Per sample: one byte comparison (the input layout), one numpy gather of the jet into model
-    order, the compiled POE kernel (hyperkin_ros._fast, as KinematicModel.motion_fields) and
-    :func:`hyperkin_ros._fast_bounds._jet_outputs` (the fused bounds pass of ``_compute``, the limit
-    test, and the doubles and bools written into the RawOutputBuilder templates) — instead of the
-    decode → validate → compute → build chain of some forty Python and numpy steps.  It is built for
-    one input layout (JointJetDecoder's: frame id, names, array lengths) once the general path has
-    accepted a sample of it, with the handler's model state, link plan and output templates of that
-    moment; a sample it cannot take as it is (another layout, a stamp before the last accepted one, a
-    non-finite input or output) goes the general path, which gives the rejection or the output.
-    The published messages are the general path's (test/test_node_handler.py)."""
+    Per sample three compiled calls: :func:`hyperkin_ros._fast_bounds._jet_inputs` (the input
+    layout's bytes compared, the jet gathered into model order), the POE kernel of
+    hyperkin_ros._fast (as KinematicModel.motion_fields) and
+    :func:`hyperkin_ros._fast_bounds._jet_outputs` (the fused bounds pass of ``_compute``, the
+    limit test, and the doubles and bools written into the RawOutputBuilder templates) — instead
+    of the decode → validate → compute → build chain of some forty Python and numpy steps.  It is
+    built for one input layout (JointJetDecoder's: frame id, names, array lengths) once the
+    general path has accepted a sample of it, with the handler's model state, link plan and output
+    templates of that moment; a sample it cannot take as it is (another layout, a stamp before the
+    last accepted one, a non-finite input or output) goes the general path, which gives the
+    rejection or the output.  The published messages and counters are the general path's
+    (test/test_node.py::test_fast_path_publishes_what_the_general_path_publishes)."""
 
     def __init__(self, handler, plan, layout, raw, cols, unknown):
         from . import _fast, _fast_bounds
@@ -1219,7 +1221,7 @@ class HyperkinNode(Node):
                 self._raw_markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
                 if self._raw_markers.ok:
                     self._raw_markers.markers(out)
-                if self._raw.ok and self._fast_enabled:  # compile (or load) the fast path's kernels now
+                if self._raw.ok and self._fast_enabled and h._plan().fused_ok:  # compile (or load) its kernels now
                     self._warm_fast()
         except Exception as exc:  # only an optimisation
             self.get_logger().warn(f"warm-up failed (harmless): {exc!r}")
@@ -1381,8 +1383,13 @@ class HyperkinNode(Node):
         h.accept_jet(stamp, seq, fj.unknown)
         self._inputs_in_period += 1
         bounds, fields = fj.out[1], fj.out[0]
-        self.pub_bounds.publish(bytes(bounds))  # jerk bounds first, as _publish
-        self.pub_fields.publish(bytes(fields))
+        try:
+            self.pub_bounds.publish(bytes(bounds))  # jerk bounds first, as _publish
+            self.pub_fields.publish(bytes(fields))
+        except Exception as exc:  # as _process: counted, never fatal (the sample is consumed)
+            h.rejected["compute_error"] += 1
+            self.get_logger().error(f"internal error on a sample (counted as compute_error): {exc!r}")
+            return True
         self._published += 1
         self.fast_published += 1
         if code == 2:

@@ -574,3 +574,26 @@ def test_fast_path_publishes_what_the_general_path_publishes(context, order):
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_marker_subscriber_count_is_asked_once_per_marker_period(context):
+    """With no ~/markers subscriber the count is asked at most once per marker period (not per
+    sample); a subscriber that appears gets a MarkerArray from the next period on."""
+    node = HyperkinNode(context=context, namespace="/markerdue",
+                        parameter_overrides=[Parameter("marker_max_rate", value=20.0)])
+    try:
+        subs, asked = [0], [0]
+
+        def count():
+            asked[0] += 1
+            return subs[0]
+
+        node.pub_markers.get_subscription_count = count
+        due = [t for t in np.arange(0.0, 1.0, 0.001) if node._markers_due(t)]
+        assert due == [] and 19 <= asked[0] <= 21  # 1000 samples at 1 kHz, 20 Hz markers
+        subs[0] = 1
+        t0 = 1.0
+        first = next(t for t in np.arange(t0, t0 + 0.2, 0.001) if node._markers_due(t))
+        assert first - t0 <= 0.05 + 1e-9  # within one marker period
+    finally:
+        node.destroy_node()
