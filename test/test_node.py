@@ -455,6 +455,11 @@ def _adversarial_stream(rng, order, model=IIWA):
     names = list(model.joint_names)
     perm = rng.permutation(len(names))
     lay_a = [names[k] for k in perm] + ["gripper"]  # the main layout
+
+    def random_jet(rng, n, model):  # (joint limits clipped: continuous joints have none)
+        q = rng.uniform(np.maximum(model.lower, -2.0), np.minimum(model.upper, 2.0))
+        return q, rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0, 40.0][:n])[:, None]
+
     dof = len(names)
     t = 5 * 10**9
     seq = 0
@@ -523,8 +528,9 @@ def _unknown_position_slot(data: bytes, k: int):
     return at, at + 8
 
 
-@pytest.mark.parametrize("order", [1, 3, 5])
-def test_fast_path_publishes_what_the_general_path_publishes(context, order):
+@pytest.mark.parametrize("order, urdf", [(1, None), (3, None), (5, None), (3, "prismatic_rpy.urdf"),
+                                         (2, "dual_arm.urdf"), (3, "panda_like.urdf"), (4, "primitives.urdf")])
+def test_fast_path_publishes_what_the_general_path_publishes(context, order, urdf):
     """Two nodes take the same CDR stream, one with the fast path and one without: the published
     messages (deserialised), /diagnostics counters and loss accounting are the same, sample by
     sample, through rejections, layout changes, seq gaps and restarts and parameter changes."""
@@ -534,11 +540,14 @@ def test_fast_path_publishes_what_the_general_path_publishes(context, order):
 
     if not _fast_bounds.AVAILABLE:
         pytest.skip("the fast path needs numba")
+    model = IIWA if urdf is None else KinematicModel.from_urdf(str(URDF / urdf))
+    extra = [] if urdf is None else [Parameter("urdf_path", value=str(URDF / urdf))]
     nodes, got = [], []
     for k, fast in enumerate((True, False)):
-        node = HyperkinNode(context=context, namespace=f"/fastab{order}{k}",
+        node = HyperkinNode(context=context, namespace=f"/fastab{order}{k}{(urdf or 'iiwa').split('.')[0]}",
                             parameter_overrides=[Parameter("order", value=order), Parameter("jerk_limit", value=3.0),
-                                                 Parameter("joint_jet_topic", value="unused_in")])
+                                                 Parameter("joint_jet_topic", value="unused_in")] + extra)
+        assert node.handler.model.joint_names == model.joint_names
         node._fast_enabled = node._fast_enabled and fast
         sink = []
         node.pub_bounds.publish = lambda b, s=sink: s.append((JerkBoundArray, b))
@@ -547,7 +556,7 @@ def test_fast_path_publishes_what_the_general_path_publishes(context, order):
         got.append(sink)
     fast, general = nodes
     rng = np.random.default_rng(order)
-    stream = _adversarial_stream(rng, order)
+    stream = _adversarial_stream(rng, order, model)
     try:
         for label, item in stream:
             for node in nodes:
