@@ -63,7 +63,7 @@ MODELS = {"iiwa": KinematicModel.from_urdf(str(bundled_urdf())),
 CASES = int(os.environ.get("HYPERKIN_FUZZ_EXAMPLES", "12000"))
 MSGS_PER_EXAMPLE = 8  # every example is a stream of this many messages into a fresh handler
 STATS = {"handler_cases": 0, "handler_accepted": 0, "handler_rejected": 0, "node_cases": 0,
-         "dds_cases": 0, "reasons": {}}
+         "dds_cases": 0, "fast_path_cases": 0, "reasons": {}}
 
 SPECIAL = [math.nan, -math.nan, math.inf, -math.inf]
 HUGE = [1e308, -1e308, 1.7976931348623157e308, 1e200, -1e155]
@@ -576,6 +576,120 @@ def test_fuzz_node_callbacks(nodes, case):
             assert _all_finite_msg(*(p.last for p in pubs))
             assert node.pub_fields.last.header.stamp == msg.header.stamp
             assert node.pub_bounds.last.header.stamp == msg.header.stamp
+
+
+# ============================================================================ the JointJet fast path
+@st.composite
+def layout_stream(draw, length=24):
+    """(model key, order, [CDR bytes]): JointJets that mostly share one layout (names, lengths,
+    frame id) — what takes the node's fast path — with fuzzed values and stamps, and now and then
+    another layout. The first two are clean, so that the fast path is built and used."""
+    from rclpy.serialization import serialize_message
+
+    model_key = draw(st.sampled_from(sorted(MODELS)))
+    order = draw(st.sampled_from([1, 2, 3, 3, 4, 5]))
+    model = MODELS[model_key]
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    names = [model.joint_names[i] for i in rng.permutation(model.dof)]
+    if draw(st.booleans()):
+        names.insert(int(rng.integers(0, len(names) + 1)), "gripper")
+    frame = NAME_POOL[int(rng.integers(0, len(NAME_POOL)))]
+    prev = draw(st.integers(0, 2_000_000_000)) * 10**9
+    out = []
+    for i in range(length):
+        layout = names
+        if i >= 2 and draw(st.integers(0, 11)) == 0:  # another layout: a name more or less, swapped
+            layout = draw(st.sampled_from([names + ["extra"], names[:-1], names[::-1]]))
+        k = len(layout)
+        arrays = [rng.uniform(-3, 3, k) for _ in range(1 + min(order, 3))]
+        arrays += [np.zeros(0)] * (3 - min(order, 3)) + [rng.uniform(-3, 3, max(order - 3, 0) * k)]
+        if rng.random() < 0.3:
+            arrays = [x * 10.0 ** rng.integers(0, 4) for x in arrays]
+        if i >= 2:
+            for ai, at, v in draw(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _value), max_size=2)):
+                if arrays[ai].size and draw(st.integers(0, 3)) == 0:
+                    arrays[ai][at % arrays[ai].size] = v
+        msg = JointJet()
+        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (f64(x) for x in arrays)
+        msg.name = layout
+        msg.header.frame_id = frame
+        msg.seq = i + 1 if draw(st.integers(0, 7)) else int(draw(st.integers(0, 40)))
+        mode = ("step", 1_000_000, 0) if i < 2 else draw(st.one_of(
+            st.tuples(st.just("step"), st.integers(100_000, 3_000_000), st.just(0)), _stamp_strategy()))
+        sec, nsec, prev = _apply_stamp(prev, mode)
+        msg.header.stamp = Time(sec=sec, nanosec=nsec)
+        out.append(bytes(serialize_message(msg)))
+    return model_key, order, out
+
+
+@pytest.fixture(scope="module")
+def node_pairs(context):
+    """Per (model, order) two HyperkinNodes, with and without the fast path (markers off: with
+    markers due, every sample takes the general path), publishers replaced by recorders."""
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode
+
+    made = {}
+
+    def get(model_key, order):
+        key = (model_key, order)
+        if key not in made:
+            pair = []
+            for fast in (True, False):
+                over = [Parameter("order", value=order), Parameter("joint_jet_topic", value="fp_jet"),
+                        Parameter("joint_states_topic", value=""), Parameter("warn_throttle", value=3600.0),
+                        Parameter("publish_markers", value=False), Parameter("jerk_limit", value=2.0)]
+                if model_key != "iiwa":
+                    over.append(Parameter("urdf_path", value=str(URDF / "prismatic_rpy.urdf")))
+                node = HyperkinNode(context=context, namespace=f"/fp_{model_key}_{order}_{int(fast)}",
+                                    parameter_overrides=over)
+                node._fast_enabled = node._fast_enabled and fast
+                node.pub_fields = Recorder(MotionFieldArray)
+                node.pub_bounds = Recorder(JerkBoundArray)
+                pair.append(node)
+            made[key] = pair
+        return made[key]
+
+    yield get
+    for pair in made.values():
+        for node in pair:
+            node.destroy_node()
+
+
+@settings(max_examples=120, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                 HealthCheck.function_scoped_fixture])
+@given(case=layout_stream())
+def test_fuzz_fast_path_equals_general_path(node_pairs, case):
+    """The same CDR stream into a node with the fast path and one without: after every message the
+    same outcome (accepted, or rejected under the same reason), the same published messages and the
+    same loss and unknown-name accounting; and the fast path really took part."""
+    from hyperkin_ros import _fast_bounds
+    from hyperkin_ros.messages import JointJetDecoder
+
+    if not _fast_bounds.AVAILABLE:
+        pytest.skip("the fast path needs numba")
+    model_key, order, msgs = case
+    fast, general = node_pairs(model_key, order)
+    for node in (fast, general):  # fresh stream state
+        node.handler = InputHandler(MODELS[model_key], node.handler.config, source=node.handler.model_source)
+        node._fast, node._jet_decoder = None, JointJetDecoder()
+    used = fast.fast_published
+    for data in msgs:
+        fast._on_joint_jet(data)
+        general._on_joint_jet(data)
+        a, b = fast.handler, general.handler
+        assert (a.accepted, dict(a.rejected), a.lost_seq, a.seq_restarts, dict(a.suspected_lost), a.stream_gaps,
+                dict(a.unknown_joints), a._last_stamp) == (b.accepted, dict(b.rejected), b.lost_seq, b.seq_restarts,
+                                                           dict(b.suspected_lost), b.stream_gaps,
+                                                           dict(b.unknown_joints), b._last_stamp)
+        for pa, pb in ((fast.pub_fields, general.pub_fields), (fast.pub_bounds, general.pub_bounds)):
+            assert pa.count == pb.count and pa.last == pb.last
+        assert fast._last_over == general._last_over and fast.handler.rejected["compute_error"] == 0
+    STATS["fast_path_cases"] += len(msgs)
+    assert fast.fast_published >= used + 1  # (the 2nd message at least)
+    assert general.fast_published == 0
 
 
 # ============================================================================ over DDS
