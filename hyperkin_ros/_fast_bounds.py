@@ -2,8 +2,9 @@
 
 Used when numba is importable and ``HYPERKIN_FAST`` is not ``0``: by
 :func:`hyperkin_ros.bounds.field_bounds` (single samples and batches, any subset of
-orders), by the node through it, and by the bag analysis (:mod:`hyperkin_ros.bag`,
-which also has the fused kernels below).  The numpy path of ``field_bounds`` stays the
+orders), by the node through it and through its JointJet fast path (``_jet_inputs``,
+``_jet_outputs``: CDR bytes in, CDR bytes out), and by the bag analysis
+(:mod:`hyperkin_ros.bag`, which also has the fused kernels below).  The numpy path of ``field_bounds`` stays the
 reference: test/test_bounds.py and test/test_bag.py check that they agree (bounds to
 1e-12 relative; the reported point carries the maximum — on exact ties between vertices
 the two may report different vertices of the same value).
