@@ -437,7 +437,10 @@ def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
     h.wait_outputs(42)  # ... then a burst of 30, drained by the fast path
     h.settle()
     assert len(h.got["fields"]) == len(h.got["bounds"]) == 42
-    assert h.node.fast_published == 41  # all but the first, which builds it
+    from hyperkin_ros import _fast_bounds
+
+    # all but the first, which builds it (no fast path without numba / with HYPERKIN_FAST=0)
+    assert h.node.fast_published == (41 if _fast_bounds.AVAILABLE else 0)
     for (q, d, stamp), fm, bm in zip(samples, h.got["fields"], h.got["bounds"]):
         check_against_model(fm, bm, q, d, stamp)
         if order >= 3:
