@@ -945,7 +945,7 @@ class _FastJet:
                      np.ascontiguousarray(b["flags"], dtype=np.int64), np.empty((1, ns, m)), np.empty((1, ns, m, 3)),
                      np.empty((1, ns, n, 3)), np.empty((1, ns, 3)), np.zeros((1, ns, 2, 3)), np.empty(1, np.bool_),
                      _DBL_MAX)
-        self.exceeded_at = np.asarray(b["flags"][:-1], dtype=np.intp)
+        self.exceeded_at, self.bounds_u8 = np.asarray(b["flags"][:-1], dtype=np.intp), b["u8"]
 
     def step(self, data: bytes, last):
         """Outputs of one JointJet's CDR ``data`` written into the templates: (stamp, seq, code)
@@ -970,8 +970,7 @@ class _FastJet:
 
     def exceeded(self) -> list[str]:
         """Names of the links the last step found over their limit."""
-        u8 = self.args[14]
-        return [nm for nm, e in zip(self.names, u8[self.exceeded_at].tolist()) if e]
+        return [nm for nm, e in zip(self.names, self.bounds_u8[self.exceeded_at].tolist()) if e]
 
 
 # ====================================================================== rclpy plumbing

@@ -394,6 +394,9 @@ def run_stream(model_key, cfg, msgs, stats_key="handler"):
     return h
 
 
+NODE_SETTINGS = dict(deadline=None, database=None, derandomize=True,  # the node-level fuzz tests
+                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                            HealthCheck.function_scoped_fixture])
 PROFILE = settings(max_examples=max(1, -(-CASES // MSGS_PER_EXAMPLE)), deadline=None, database=None,
                    derandomize="HYPERKIN_FUZZ_EXAMPLES" not in os.environ,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
@@ -519,29 +522,34 @@ def _node_cfg(node, cfg):
     return replace(cfg, jerk_limit=node.handler.config.jerk_limit, jerk_limits=node.handler.config.jerk_limits)
 
 
-@pytest.fixture(scope="module")
-def nodes(context):
-    """One HyperkinNode per (model, order), publishers replaced by recorders."""
+def _recorded_node(context, namespace, model_key, order, **params):
+    """A HyperkinNode on MODELS[model_key] at ``order`` (warnings throttled away), its publishers
+    replaced by recorders; ``params``: more parameter overrides."""
     from rclpy.parameter import Parameter
 
     from hyperkin_ros.node import HyperkinNode
 
+    params = {"order": order, "warn_throttle": 3600.0, **params}
+    if model_key != "iiwa":
+        params["urdf_path"] = str(URDF / "prismatic_rpy.urdf")
+    node = HyperkinNode(context=context, namespace=namespace,
+                        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    node.pub_fields = Recorder(MotionFieldArray)
+    node.pub_bounds = Recorder(JerkBoundArray)
+    node.pub_markers = Recorder(MarkerArray)
+    return node
+
+
+@pytest.fixture(scope="module")
+def nodes(context):
+    """One HyperkinNode per (model, order), publishers replaced by recorders."""
     made = {}
 
     def get(model_key, order):
         key = (model_key, order)
-        if key not in made:
-            over = [Parameter("order", value=order), Parameter("joint_jet_topic", value="fz_jet"),
-                    Parameter("joint_states_topic", value="fz_js"), Parameter("warn_throttle", value=3600.0),
-                    Parameter("marker_max_rate", value=0.0)]  # markers: one per sample, not throttled
-            if model_key != "iiwa":
-                over.append(Parameter("urdf_path", value=str(URDF / "prismatic_rpy.urdf")))
-            node = HyperkinNode(context=context, namespace=f"/fuzz_{model_key}_{order}",
-                                parameter_overrides=over)
-            node.pub_fields = Recorder(MotionFieldArray)
-            node.pub_bounds = Recorder(JerkBoundArray)
-            node.pub_markers = Recorder(MarkerArray)
-            made[key] = node
+        if key not in made:  # markers: one per sample, not throttled
+            made[key] = _recorded_node(context, f"/fuzz_{model_key}_{order}", model_key, order,
+                                       joint_jet_topic="fz_jet", joint_states_topic="fz_js", marker_max_rate=0.0)
         return made[key]
 
     yield get
@@ -549,9 +557,7 @@ def nodes(context):
         node.destroy_node()
 
 
-@settings(max_examples=150, deadline=None, database=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                 HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, **NODE_SETTINGS)
 @given(case=stream())
 def test_fuzz_node_callbacks(nodes, case):
     """Through the node's subscription callbacks: one publish on each of the three output
@@ -626,10 +632,6 @@ def layout_stream(draw, length=24):
 def node_pairs(context):
     """Per (model, order) two HyperkinNodes, with and without the fast path (markers off: with
     markers due, every sample takes the general path), publishers replaced by recorders."""
-    from rclpy.parameter import Parameter
-
-    from hyperkin_ros.node import HyperkinNode
-
     made = {}
 
     def get(model_key, order):
@@ -637,16 +639,10 @@ def node_pairs(context):
         if key not in made:
             pair = []
             for fast in (True, False):
-                over = [Parameter("order", value=order), Parameter("joint_jet_topic", value="fp_jet"),
-                        Parameter("joint_states_topic", value=""), Parameter("warn_throttle", value=3600.0),
-                        Parameter("publish_markers", value=False), Parameter("jerk_limit", value=2.0)]
-                if model_key != "iiwa":
-                    over.append(Parameter("urdf_path", value=str(URDF / "prismatic_rpy.urdf")))
-                node = HyperkinNode(context=context, namespace=f"/fp_{model_key}_{order}_{int(fast)}",
-                                    parameter_overrides=over)
+                node = _recorded_node(context, f"/fp_{model_key}_{order}_{int(fast)}", model_key, order,
+                                      joint_jet_topic="fp_jet", joint_states_topic="", publish_markers=False,
+                                      jerk_limit=2.0)
                 node._fast_enabled = node._fast_enabled and fast
-                node.pub_fields = Recorder(MotionFieldArray)
-                node.pub_bounds = Recorder(JerkBoundArray)
                 pair.append(node)
             made[key] = pair
         return made[key]
@@ -657,9 +653,7 @@ def node_pairs(context):
             node.destroy_node()
 
 
-@settings(max_examples=120, deadline=None, database=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                 HealthCheck.function_scoped_fixture])
+@settings(max_examples=120, **NODE_SETTINGS)
 @given(case=layout_stream())
 def test_fuzz_fast_path_equals_general_path(node_pairs, case):
     """The same CDR stream into a node with the fast path and one without: after every message the
@@ -728,9 +722,7 @@ def dds(context):
 DDS_CFG = HandlerConfig()  # the node's defaults: iiwa, order 3, window 15, timeout 0.1 s, velocity fitted
 
 
-@settings(max_examples=40, deadline=None, database=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                 HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, **NODE_SETTINGS)
 @given(case=stream(fixed=("iiwa", DDS_CFG)))
 def test_fuzz_sample_over_dds(dds, case):
     """A sample of the fuzzed streams published over real DDS (CDR round trip, the node's own

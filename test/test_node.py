@@ -98,7 +98,9 @@ def make(context):
 
 
 def random_jet(rng, n, model=IIWA):
-    q = rng.uniform(model.lower, model.upper)
+    # (a joint without limits, continuous or prismatic, is drawn in [-pi, pi])
+    q = rng.uniform(np.where(np.isfinite(model.lower), model.lower, -np.pi),
+                    np.where(np.isfinite(model.upper), model.upper, np.pi))
     d = rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0, 40.0][:n])[:, None]
     return q, d
 
@@ -458,10 +460,6 @@ def _adversarial_stream(rng, order, model=IIWA):
     names = list(model.joint_names)
     perm = rng.permutation(len(names))
     lay_a = [names[k] for k in perm] + ["gripper"]  # the main layout
-
-    def random_jet(rng, n, model):  # (joint limits clipped: continuous joints have none)
-        q = rng.uniform(np.maximum(model.lower, -2.0), np.minimum(model.upper, 2.0))
-        return q, rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0, 40.0][:n])[:, None]
 
     dof = len(names)
     t = 5 * 10**9
