@@ -353,17 +353,45 @@ def test_fixed_child_shares_parent_field():
 # --------------------------------------------------------------------------
 # malformed URDFs
 # --------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["broken_missing_parent", "broken_cycle", "broken_floating", "broken_not_xml"])
+BROKEN = {  # file -> what the ValueError must name (hyperkin_ros/urdf.py words it so)
+    "broken_missing_parent": r"^URDF joint 'joint2' refers to missing parent link 'no_such_link'$",
+    "broken_cycle": r"^URDF .*broken_cycle\.urdf: no root link \(every link has a parent: the joints form a cycle\)$",
+    "broken_floating": r"^URDF joint 'float' has type 'floating'; supported: revolute, continuous, prismatic, fixed$",
+    "broken_not_xml": r"^URDF .*broken_not_xml\.urdf is not well-formed XML: ",
+}
+
+
+@pytest.mark.parametrize("name", sorted(BROKEN))
 def test_broken_urdf_rejected(name):
-    with pytest.raises(Exception):
+    """Each broken file: a ValueError whose one-line message names the problem."""
+    with pytest.raises(ValueError, match=BROKEN[name]) as info:
         KinematicModel.from_urdf(str(URDF / (name + ".urdf")))
+    assert type(info.value) is ValueError and "\n" not in str(info.value)
+
+
+XXE_REFUSAL = (r"^URDF {where} declares a DOCTYPE or XML entities; entity expansion is refused "
+               r"\(external entities and entity bombs are never resolved\)$")
+
+
+def _entity_text_absent(message):
+    """Nothing of /etc/passwd (the entity's target) or of an internal entity's value in ``message``."""
+    with open("/etc/passwd") as fh:
+        passwd = [line.strip() for line in fh if line.strip()]
+    assert not any(line in message for line in passwd), message
+    assert "root:" not in message and "/bin/" not in message and "EXPANDED" not in message, message
 
 
 def test_xxe_never_expanded():
+    """The XXE file, the same XML as a string and as bytes, and an internal entity: all refused
+    before parsing with the one DOCTYPE/entity ValueError; no entity text in the message."""
     path = URDF / "broken_xxe.urdf"
-    try:
-        m = KinematicModel.from_urdf(str(path))
-    except Exception:
-        return  # refusing is the expected behaviour
-    for n in m.link_names:  # if accepted, the entity must not have been read
-        assert "root:" not in n and "/bin/" not in n
+    text = path.read_text()
+    assert '<!ENTITY x SYSTEM "file:///etc/passwd">' in text and 'name="&x;"' in text
+    internal = text.replace('SYSTEM "file:///etc/passwd"', '"EXPANDED"')
+    for source, where in ((str(path), ".*broken_xxe\\.urdf"), (text, "<string>"),
+                          (text.encode(), "<string>"), (internal, "<string>")):
+        with pytest.raises(ValueError, match=XXE_REFUSAL.format(where=where)) as info:
+            KinematicModel.from_urdf(source)
+        assert type(info.value) is ValueError
+        assert info.value.__cause__ is None and info.value.__context__ is None  # refused, not parsed
+        _entity_text_absent(str(info.value))

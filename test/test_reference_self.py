@@ -240,10 +240,19 @@ def test_single_revolute_exact_fields():
 
 
 def test_broken_urdfs_rejected_by_reference():
-    for name in ("broken_missing_parent", "broken_cycle", "broken_floating",
-                 "broken_xxe", "broken_not_xml"):
-        with pytest.raises(Exception):
+    """The reference's own refusals: ValueError naming the problem, ElementTree's ParseError for
+    the non-XML file and the external entity (ElementTree never reads an external entity)."""
+    import xml.etree.ElementTree as ET
+
+    for name, kind, pattern in (
+            ("broken_missing_parent", ValueError, r"joint 'joint2' references unknown link 'no_such_link'"),
+            ("broken_cycle", ValueError, r"expected exactly one root link, found \[\]"),
+            ("broken_floating", ValueError, r"unsupported joint type 'floating' \(joint 'float'\)"),
+            ("broken_xxe", ET.ParseError, r"reference to external entity"),
+            ("broken_not_xml", ET.ParseError, r"syntax error")):
+        with pytest.raises(kind, match=pattern) as info:
             ref.RefModel(URDF / (name + ".urdf"))
+        assert "root:" not in str(info.value)
 
 
 def test_primitives_urdf_parses():
