@@ -13,7 +13,7 @@ Bounds asserted for each case (input construction excluded):
 * memory < ``MEM_BOUND`` = 200 MB of extra peak RSS (VmHWM, reset per case through
   ``/proc/self/clear_refs``, so lxml/C allocations count too).
 
-The measured worst case is printed with ``-s``.
+The worst case over all cases is reported by ``benchmarks/bench_hostile_urdf.py``.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from hyperkin_ros.urdf import MAX_ELEMENTS, MAX_URDF_BYTES  # noqa: E402
 TIME_BOUND = 2.0  # s
 MEM_BOUND = 200 * 1024  # kB of extra peak RSS
 MESH = (Path(__file__).parent / "urdf" / "meshes" / "wedge.stl").resolve()
-WORST = {"time": (0.0, ""), "mem": (0, "")}
+WORST = {"time": (0.0, ""), "mem": (0, "")}  # worst case seen, read by benchmarks/bench_hostile_urdf.py
 
 
 # ============================================================================ measuring
@@ -123,79 +123,93 @@ def _mesh(scale):
     return f'<collision><geometry><mesh filename="file://{MESH}" scale="{scale}"/></geometry></collision>'
 
 
-# (id, builder, error regex, refused by the core too?) — the core checks kinematics, all
-# origins, and geometry magnitudes; the signs/zeros of geometry and the mesh files are checked
-# by the bounds' geometry (so those are refused by the node; the regex is checked where the
-# core refuses).
+# (id, builder, error regex, stage that refuses it): "core" — KinematicModel.from_urdf (kinematics,
+# all origins, geometry magnitudes); "geometry" — the core accepts, bounds.prepare_geometry refuses
+# (signs/zeros of geometry, mesh files); "node" — a valid model the node refuses (no movable joints).
+# The regex is checked at the stage that refuses, and on the node's reason for core and geometry.
 CASES = [
     ("xxe_file", lambda: '<?xml version="1.0"?><!DOCTYPE r [<!ENTITY x SYSTEM "file:///etc/passwd">]>'
-                         '<robot name="r"><link name="&x;"/></robot>', "entit", True),
+                         '<robot name="r"><link name="&x;"/></robot>', "entit", "core"),
     ("xxe_parameter_entity", lambda: '<!DOCTYPE r [<!ENTITY % p SYSTEM "http://127.0.0.1:9/x.dtd"> %p;]>'
-                                     '<robot name="r"><link name="a"/></robot>', "DOCTYPE", True),
+                                     '<robot name="r"><link name="a"/></robot>', "DOCTYPE", "core"),
     ("xxe_lowercase_doctype", lambda: '<!doctype r [<!entity x system "file:///etc/passwd">]>'
-                                      '<robot name="r"><link name="&x;"/></robot>', "DOCTYPE|XML", True),
-    ("billion_laughs", billion_laughs, "entit", True),
-    ("quadratic_blowup", quadratic_blowup, "entit", True),
-    ("joints_1e6", lambda: many_joints(1_000_000), "bytes", True),
-    ("joints_1e5", lambda: many_joints(100_000), f"at most {MAX_ELEMENTS}", True),
-    ("chain_1e5_links", lambda: chain(100_000), r"bytes|at most", True),
-    ("chain_2e4_links", lambda: chain(20_000), f"at most {MAX_ELEMENTS}", True),
+                                      '<robot name="r"><link name="&x;"/></robot>', "DOCTYPE|XML", "core"),
+    ("billion_laughs", billion_laughs, "entit", "core"),
+    ("quadratic_blowup", quadratic_blowup, "entit", "core"),
+    ("joints_1e6", lambda: many_joints(1_000_000), "bytes", "core"),
+    ("joints_1e5", lambda: many_joints(100_000), f"at most {MAX_ELEMENTS}", "core"),
+    ("chain_1e5_links", lambda: chain(100_000), r"bytes|at most", "core"),
+    ("chain_2e4_links", lambda: chain(20_000), f"at most {MAX_ELEMENTS}", "core"),
     ("xml_nesting_1e5", lambda: "<robot name='r'>" + "<a>" * 100_000 + "</a>" * 100_000 + "</robot>",
-     "not well-formed", True),
+     "not well-formed", "core"),
     ("oversize_whitespace", lambda: "<robot name='r'><link name='a'/>" + " " * MAX_URDF_BYTES + "</robot>",
-     "bytes", True),
+     "bytes", "core"),
     ("kinematic_cycle", lambda: chain(3).replace('<child link="l3"/>', '<child link="l0"/>'),
-     "cycle|root", True),
+     "cycle|root", "core"),
     ("two_roots", lambda: chain(3).replace('<parent link="l1"/>', '<parent link="l9"/>')
-     .replace("</robot>", '<link name="l9"/></robot>'), "root", True),
+     .replace("</robot>", '<link name="l9"/></robot>'), "root", "core"),
     ("mimic_cycle", lambda: chain(3, lambda i: f'<mimic joint="j{(i + 1) % 3}"/>' if i < 3 else ""),
-     "cycle|mimic", True),
-    ("duplicate_link", lambda: chain(3).replace('<link name="l2"/>', '<link name="l1"/>'), "duplicate link", True),
-    ("duplicate_joint", lambda: chain(3).replace('name="j2"', 'name="j1"'), "duplicate joint", True),
-    ("nan_joint_origin", lambda: one_link(origin='<origin xyz="0 nan 0"/>'), "non-finite", True),
-    ("inf_joint_rpy", lambda: one_link(origin='<origin rpy="0 0 inf"/>'), "non-finite", True),
-    ("huge_exponent_origin", lambda: one_link(origin='<origin xyz="1e999 0 0"/>'), "non-finite", True),
-    ("nan_axis", lambda: one_link(axis="nan 0 1"), "non-finite", True),
-    ("zero_axis", lambda: one_link(axis="0 0 0"), "zero axis", True),
-    ("subnormal_axis", lambda: one_link(axis="1e-320 0 0"), "zero axis", True),
+     "cycle|mimic", "core"),
+    ("duplicate_link", lambda: chain(3).replace('<link name="l2"/>', '<link name="l1"/>'), "duplicate link", "core"),
+    ("duplicate_joint", lambda: chain(3).replace('name="j2"', 'name="j1"'), "duplicate joint", "core"),
+    ("nan_joint_origin", lambda: one_link(origin='<origin xyz="0 nan 0"/>'), "non-finite", "core"),
+    ("inf_joint_rpy", lambda: one_link(origin='<origin rpy="0 0 inf"/>'), "non-finite", "core"),
+    ("huge_exponent_origin", lambda: one_link(origin='<origin xyz="1e999 0 0"/>'), "non-finite", "core"),
+    ("nan_axis", lambda: one_link(axis="nan 0 1"), "non-finite", "core"),
+    ("zero_axis", lambda: one_link(axis="0 0 0"), "zero axis", "core"),
+    ("subnormal_axis", lambda: one_link(axis="1e-320 0 0"), "zero axis", "core"),
     ("missing_parent_link", lambda: chain(3).replace('<parent link="l1"/>', '<parent link="ghost"/>'),
-     "missing parent link 'ghost'", True),
+     "missing parent link 'ghost'", "core"),
     ("missing_child_link", lambda: chain(3).replace('<child link="l3"/>', '<child link="ghost"/>'),
-     "missing child link 'ghost'", True),
+     "missing child link 'ghost'", "core"),
     ("nan_visual_origin", lambda: one_link('<visual><origin xyz="nan 0 0"/><geometry><box size="1 1 1"/>'
-                                           '</geometry></visual>'), "non-finite", True),
+                                           '</geometry></visual>'), "non-finite", "core"),
     ("nan_collision_origin", lambda: one_link('<collision><origin rpy="0 inf 0"/><geometry><box size="1 1 1"/>'
-                                              '</geometry></collision>'), "non-finite", True),
+                                              '</geometry></collision>'), "non-finite", "core"),
     ("nan_inertial_origin", lambda: one_link('<inertial><origin xyz="0 0 nan"/><mass value="1"/>'
                                              '<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>'
-                                             '</inertial>'), "non-finite", True),
-    ("enormous_mesh_scale", lambda: one_link(_mesh("1e300 1e300 1e300")), "scale", True),
-    ("enormous_mesh_scale_one_axis", lambda: one_link(_mesh("1 1e200 1")), "scale", True),
-    ("nan_mesh_scale", lambda: one_link(_mesh("nan 1 1")), "scale|non-finite", False),
-    ("zero_mesh_scale", lambda: one_link(_mesh("0 1 1")), "scale", False),
+                                             '</inertial>'), "non-finite", "core"),
+    ("enormous_mesh_scale", lambda: one_link(_mesh("1e300 1e300 1e300")), "scale", "core"),
+    ("enormous_mesh_scale_one_axis", lambda: one_link(_mesh("1 1e200 1")), "scale", "core"),
+    ("nan_mesh_scale", lambda: one_link(_mesh("nan 1 1")), "scale|non-finite", "geometry"),
+    ("zero_mesh_scale", lambda: one_link(_mesh("0 1 1")), "scale", "geometry"),
     ("enormous_box", lambda: one_link('<collision><geometry><box size="1e308 1e308 1e308"/></geometry>'
-                                      '</collision>'), "size|box", True),
+                                      '</collision>'), "size|box", "core"),
     ("negative_sphere", lambda: one_link('<collision><geometry><sphere radius="-1"/></geometry></collision>'),
-     "radius|sphere", False),
+     "radius|sphere", "geometry"),
     ("mesh_is_etc_passwd", lambda: one_link('<collision><geometry><mesh filename="/etc/passwd"/></geometry>'
-                                            '</collision>'), "mesh|passwd", False),
-    ("not_a_robot", lambda: "<html><body/></html>", "<robot>", True),
-    ("empty_robot", lambda: "<robot name='r'/>", "no <link>", True),
-    ("binary_garbage", lambda: "<" + bytes(range(1, 256)).decode("latin-1") * 100, "XML|well-formed", True),
-    ("unsupported_joint", lambda: chain(2).replace('type="revolute"', 'type="floating"', 1), "floating", True),
-    ("no_movable_joints", lambda: chain(2).replace('type="revolute"', 'type="fixed"'), "movable", False),
+                                            '</collision>'), "mesh|passwd", "geometry"),
+    ("not_a_robot", lambda: "<html><body/></html>", "<robot>", "core"),
+    ("empty_robot", lambda: "<robot name='r'/>", "no <link>", "core"),
+    ("binary_garbage", lambda: "<" + bytes(range(1, 256)).decode("latin-1") * 100, "XML|well-formed", "core"),
+    ("unsupported_joint", lambda: chain(2).replace('type="revolute"', 'type="floating"', 1), "floating", "core"),
+    ("no_movable_joints", lambda: chain(2).replace('type="revolute"', 'type="fixed"'), "movable", "node"),
 ]
 IDS = [c[0] for c in CASES]
 
 
-@pytest.mark.parametrize("name, build, message, core", CASES, ids=IDS)
-def test_core_refuses(name, build, message, core):
+@pytest.mark.parametrize("name, build, message, stage", CASES, ids=IDS)
+def test_core_refuses(name, build, message, stage):
+    """Core cases: one ValueError matching the regex.  Geometry cases: the core loads the model and
+    prepare_geometry refuses it with that ValueError.  Node cases: the core loads a model (the node
+    refuses it, test_node_refuses)."""
+    from hyperkin_ros.bounds import prepare_geometry
+
     xml = build()
     res, dt, extra = measured(f"from_urdf:{name}", lambda: KinematicModel.from_urdf(xml))
-    if not core:
-        return  # accepted by the core; the node refuses it (test_node_refuses)
-    assert isinstance(res, ValueError), f"{name}: expected ValueError, got {res!r}"
+    if stage == "core":
+        assert type(res) is ValueError, f"{name}: expected ValueError, got {res!r}"
+    else:
+        assert isinstance(res, KinematicModel), f"{name}: the core should load it, got {res!r}"
+        if stage == "node":
+            assert res.dof == 0 and name == "no_movable_joints", (name, res.dof)
+            return
+        assert stage == "geometry", stage
+        res, _, _ = measured(f"prepare_geometry:{name}", lambda: prepare_geometry(res))
+        assert type(res) is ValueError, f"{name}: expected ValueError from prepare_geometry, got {res!r}"
+        assert str(res).startswith("link 'b' collision[0] ("), f"{name}: {res}"  # names link and element
     assert re.search(message, str(res), re.IGNORECASE), f"{name}: {res}"
+    assert "\n" not in str(res), f"{name}: one line expected: {res}"
     assert "root:x:0:0" not in str(res)  # nothing of /etc/passwd ever leaks into a message
 
 
@@ -253,8 +267,8 @@ def _still_works(node, model):
     assert isinstance(out, Output)
 
 
-@pytest.mark.parametrize("name, build, message, core", CASES, ids=IDS)
-def test_node_refuses(node, name, build, message, core):
+@pytest.mark.parametrize("name, build, message, stage", CASES, ids=IDS)
+def test_node_refuses(node, name, build, message, stage):
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
 
@@ -269,7 +283,7 @@ def test_node_refuses(node, name, build, message, core):
         assert node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0].successful
         node.handler._state.model = model
     assert not res.successful, f"{name}: a hostile URDF was accepted"
-    assert res.reason and (not core or re.search(message, res.reason, re.IGNORECASE)), res.reason
+    assert res.reason and (stage == "node" or re.search(message, res.reason, re.IGNORECASE)), res.reason
     assert node.get_parameter("robot_description").value != xml
     _still_works(node, model)
     # 2. robot_description_topic callback: refused, counted, logged, previous model kept
@@ -283,7 +297,7 @@ def test_node_refuses(node, name, build, message, core):
     assert node._models_refused == refused + 1
     errors = [t for lvl, t in log.lines if lvl == "error"]
     assert errors and "refused" in errors[0] and "keeping the previous model" in errors[0], log.lines
-    assert not core or re.search(message, errors[0], re.IGNORECASE), errors[0]
+    assert stage == "node" or re.search(message, errors[0], re.IGNORECASE), errors[0]
     _still_works(node, model)
 
 
@@ -327,9 +341,3 @@ def test_console_script_refuses_to_start(tmp_path):
     assert "refusing to start" in proc.stderr and "entit" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr and "TOPSECRET" not in proc.stdout + proc.stderr
     assert time.monotonic() - t0 < 30
-
-
-def test_report_worst_case():
-    print(f"\nhostile URDF worst time {WORST['time'][0]:.3f} s ({WORST['time'][1]}), "
-          f"worst extra RSS {WORST['mem'][0] / 1024:.1f} MB ({WORST['mem'][1]}); "
-          f"bounds {TIME_BOUND} s, {MEM_BOUND / 1024:.0f} MB; {len(CASES)} cases")
