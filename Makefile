@@ -27,7 +27,7 @@ COLCON_ARGS := --symlink-install --base-paths . hyperkin_msgs \
 ROS_ISOLATION = export ROS_DOMAIN_ID=$${HYPERKIN_ROS_DOMAIN_ID:-$$(( $$$$ % 101 + 1 ))} \
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; echo "ROS_DOMAIN_ID=$$ROS_DOMAIN_ID (localhost only)"
 
-.PHONY: setup test demo bench soak lock clean distclean FORCE
+.PHONY: setup test lint demo bench soak lock clean distclean FORCE
 
 setup: $(STAMP_WS)
 
@@ -41,7 +41,7 @@ $(STAMP_VENV): $(LOCK)
 # Rewritten only when a file is added or removed, so the build below reruns then.
 $(SOURCES): FORCE
 	@mkdir -p build
-	@find hyperkin_ros config -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null \
+	@find hyperkin_ros config launch -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null \
 	  | LC_ALL=C sort > $@.tmp || true
 	@if cmp -s $@.tmp $@; then rm -f $@.tmp; else mv -f $@.tmp $@; fi
 
@@ -56,6 +56,10 @@ $(STAMP_WS): $(STAMP_VENV) $(MSG_SRCS) $(PKG_SRCS) $(SOURCES)
 
 test: setup
 	$(ROS_ISOLATION); $(ENV) python -m pytest test -q
+
+# Lint with ruff (pinned in the lock, config in ruff.toml); needs only the venv.
+lint: $(STAMP_VENV)
+	$(ENV) ruff check hyperkin_ros test benchmarks scripts
 
 demo: setup
 	$(ROS_ISOLATION); $(ENV) hyperkin_demo $(ARGS)
