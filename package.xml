@@ -7,21 +7,48 @@
   <maintainer email="maintainers@hyperkin-ros.example.com">hyperkin_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key below is checked against the imports of hyperkin_ros/ and test/ by
+       test/test_package_deps.py (its module to rosdep key table says which module
+       each key is for). Keys ending in -pip are rosdep pip keys (no Debian/Ubuntu
+       package); see README.md, "Building in your own ROS 2 Jazzy workspace". -->
+
+  <!-- ROS 2 packages -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>hyperkin_msgs</exec_depend>
+  <!-- launch/hyperkin.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+
+  <!-- Python libraries -->
   <exec_depend>python3-numpy</exec_depend>
-  <!-- yourdfpy has no Debian/Ubuntu package; the rosdep pip-key convention is
-       python3-<name>-pip. If your rosdep database does not define it, run
-       skip this key in rosdep and install yourdfpy==0.0.60 with pip
-       (see README.md). -->
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-lxml</exec_depend>
   <exec_depend>python3-yourdfpy-pip</exec_depend>
+  <exec_depend>python3-trimesh-pip</exec_depend>
+  <!-- optional: mesh support functions (geometry), compiled kernels (numba) -->
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+  <!-- hyperkin symbolic, hyperkin analyze and the demo's plots -->
+  <exec_depend>python3-sympy</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- bags: rosbags; MCAP (mcap-ros2-support pip-installs mcap, which brings
+       zstandard and lz4 for compressed chunks) -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <!-- test/test_workspace.py builds a colcon workspace and reads it as rosdep does -->
+  <test_depend>python3-colcon-common-extensions</test_depend>
+  <test_depend>python3-catkin-pkg</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

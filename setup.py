@@ -14,6 +14,8 @@ setup(
         # globs, so an empty config/ (or config/urdf/) still builds
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
         ('share/' + package_name + '/config/urdf', sorted(glob('config/urdf/*.urdf'))),
+        # `ros2 launch hyperkin_ros hyperkin.launch.py`
+        ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
