@@ -59,7 +59,7 @@ test: setup
 
 # Lint with ruff (pinned in the lock, config in ruff.toml); needs only the venv.
 lint: $(STAMP_VENV)
-	$(ENV) ruff check hyperkin_ros test benchmarks scripts
+	$(ENV) ruff check hyperkin_ros test benchmarks scripts launch
 
 demo: setup
 	$(ROS_ISOLATION); $(ENV) hyperkin_demo $(ARGS)
