@@ -28,7 +28,7 @@ def generate(path, seconds, rate=1000):
     t0 = 1_700_000_000_000_000_000
     template = B.encode_joint_state(t0, names, np.zeros(7), np.zeros(7))
     # fast generation: patch stamps and values into the serialised template
-    lay = B._make_layout(template, 3)
+    lay = B.make_layout(template, 3)
     (po, _), (vo, _), _ = lay.arrays
     A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7), np.arange(7) * 0.3
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:

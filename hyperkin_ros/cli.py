@@ -156,7 +156,7 @@ def _extensions():
     from importlib.util import find_spec
 
     return [import_module(f"{__package__}.{name}").register
-            for name in ("bag_cli",) if find_spec(f"{__package__}.{name}") is not None]
+            for name in ("bag.cli",) if find_spec(f"{__package__}.{name}") is not None]
 
 
 def main(argv=None) -> int:

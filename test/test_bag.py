@@ -365,11 +365,18 @@ def test_fast_bounds_kernel_agrees_with_numpy_bounds(model):
     np.testing.assert_array_equal(point[:, none], ref.argmax[:, none])
 
 
+def public_writer(monkeypatch):
+    """Make analyze write its output bag through rosbags' public Writer instead of the hand-written one."""
+    from hyperkin_ros.bag import analyze, writing
+
+    monkeypatch.setattr(analyze, "open_output", lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage))
+
+
 def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch):
-    """The chunked MCAP writer produces the same messages as rosbags' per-message writer."""
+    """The hand-written MCAP writer produces the same messages as rosbags' per-message writer."""
     out1, out2 = tmp_path / "bulk", tmp_path / "plain"
     B.analyze_bag(bags["js"], out=str(out1), jerk_limit=LIMIT, chunk=70)
-    monkeypatch.setattr(B, "_McapBulk", lambda *a: (_ for _ in ()).throw(B._BulkUnsupported()))
+    public_writer(monkeypatch)
     B.analyze_bag(bags["js"], out=str(out2), jerk_limit=LIMIT, chunk=70)
     raw = []
     for p in (out1, out2):
@@ -414,14 +421,16 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
             if i % 7 == 0:
                 w.write(o, lt, ts.serialize_cdr(String(data="x" * (i % 13)), "std_msgs/msg/String"))
 
+    from hyperkin_ros.bag import mcap_reader
+
     def run(fast, chunk):
-        monkeypatch.setenv("HYPERKIN_BAG_FAST_READ", "1" if fast else "0")
         r = B.open_reader(path)
         try:
             conns = B.joint_connection(r, None)
             if fast:
-                assert B._iter_fast(r, conns, path) is not None
-            return list(B.read_joint_samples(r, conns, model.joint_names, order=3, chunk=chunk, path=path))
+                assert mcap_reader.chunk_batches(path, r.compression_mode, conns, path) is not None
+            return list(B.read_joint_samples(r, conns, model.joint_names, order=3, chunk=chunk, path=path,
+                                             chunk_reader=fast))
         finally:
             r.close()
 
@@ -445,9 +454,9 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
         assert unk == {"extra": len(range(0, n, 23))}
     # the record-by-record fallback of a chunk whose index cannot be used
     def refuse(*a):
-        raise B._FastReadUnsupported("test")
+        raise mcap_reader._Unsupported("test")
 
-    monkeypatch.setattr(B, "_mcap_chunk_messages", refuse)
+    monkeypatch.setattr(mcap_reader, "_indexed_messages", refuse)
     g = cat(run(True, 5000))
     for k in want:
         np.testing.assert_array_equal(g[k], want[k], err_msg=k)
@@ -478,19 +487,21 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
             runs[name] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
         runs[name + "_summary"] = s
     # chunk buffers full of garbage (as recycled ones can be): every byte of every message is written
-    real_empty = B._aligned_empty
+    from hyperkin_ros.bag import mcap_writer
+
+    real_empty = mcap_writer.aligned_empty
 
     def garbage(n):
         a = real_empty(n)
         a[:] = 0xAB
         return a
 
-    monkeypatch.setattr(B, "_aligned_empty", garbage)
+    monkeypatch.setattr(mcap_writer, "aligned_empty", garbage)
     B.analyze_bag(bag, out=str(tmp_path / "garbage"), jerk_limit=LIMIT, chunk=2500)
     with Reader(tmp_path / "garbage") as r:
         runs["garbage"] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
-    monkeypatch.setattr(B, "_aligned_empty", real_empty)
-    monkeypatch.setattr(B, "_McapBulk", lambda *a: (_ for _ in ()).throw(B._BulkUnsupported()))
+    monkeypatch.setattr(mcap_writer, "aligned_empty", real_empty)
+    public_writer(monkeypatch)
     s = B.analyze_bag(bag, out=str(tmp_path / "plain"), jerk_limit=LIMIT, chunk=5000)
     with Reader(tmp_path / "plain") as r:
         plain = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
@@ -570,7 +581,7 @@ def test_decoder_layouts_of_one_size(model):
         else:
             raws.append(B.encode_joint_state(int(t[i]), names, q[i], d[i, 0], frame_id="xyz"))
     assert len({len(r) for r in raws}) == 1
-    dec = B._Decoder(B.JOINT_STATE, model.joint_names, 3)
+    dec = B.Decoder(B.JOINT_STATE, model.joint_names, 3)
     for ch in (dec.decode(t + 1, raws), dec.decode(t + 1, None, stacked=np.frombuffer(b"".join(raws), np.uint8)
                                                      .reshape(40, -1))):
         assert ch.ok.all()
@@ -578,3 +589,53 @@ def test_decoder_layouts_of_one_size(model):
         np.testing.assert_array_equal(ch.velocity, d[:, 0])
         np.testing.assert_array_equal(ch.stamps, t)
         np.testing.assert_array_equal(ch.log_times, t + 1)
+
+
+def test_options_are_not_changed_and_bad_options_are_one_line(bags, tmp_path):
+    """analyze_bag works on a copy of the caller's options; a bad option is a ValueError naming it."""
+    opts = B.AnalyzeOptions(jerk_limit=LIMIT, chunk=256)
+    before = repr(opts)
+    s = B.analyze_bag(bags["jet"], opts, order=2, chunk=100)
+    assert repr(opts) == before and s.order == 2
+    for kw, text in (({"order": 0}, "--order"), ({"window": 1}, "--window"), ({"storage": "zip"}, "--storage"),
+                     ({"chunk": 0}, "chunk")):
+        with pytest.raises(ValueError, match=text):
+            B.analyze_bag(bags["jet"], opts, **kw)
+    with pytest.raises(TypeError, match="unknown option"):
+        B.analyze_bag(bags["jet"], opts, no_such_option=1)
+    assert repr(opts) == before
+
+
+def test_mcap_writer_bag_matches_rosbags_writer_bag(bags, tmp_path, monkeypatch):
+    """The hand-written MCAP output: metadata.yaml as rosbags writes it (but the distro and the file name),
+    and the same schemas, channels, statistics and messages read through the mcap package's reader."""
+    import yaml
+    from mcap.reader import make_reader
+
+    out1, out2 = tmp_path / "own", tmp_path / "rosbags"
+    B.analyze_bag(bags["jet"], out=str(out1), jerk_limit=LIMIT, chunk=50)
+    public_writer(monkeypatch)
+    B.analyze_bag(bags["jet"], out=str(out2), jerk_limit=LIMIT, chunk=50)
+    meta = []
+    for p in (out1, out2):
+        info = yaml.safe_load((p / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        f, = p.glob("*.mcap")
+        assert info["relative_file_paths"] == [f.name] and info["files"][0]["path"] == f.name
+        for k in ("relative_file_paths", "ros_distro"):
+            info.pop(k)
+        info["files"][0].pop("path")
+        with open(f, "rb") as fh:
+            rd = make_reader(fh)
+            summ = rd.get_summary()
+            schemas = sorted((s.name, s.encoding, s.data) for s in summ.schemas.values())
+            chans = sorted((c.topic, c.message_encoding, c.metadata["offered_qos_profiles"])
+                           for c in summ.channels.values())
+            counts = sorted((summ.channels[k].topic, v) for k, v in summ.statistics.channel_message_counts.items())
+            fh.seek(0)
+            msgs = [(summ.channels[c.id].topic, m.log_time, m.publish_time, m.data)
+                    for _, c, m in make_reader(fh).iter_messages(log_time_order=True)]
+        meta.append((info, schemas, chans, counts, sorted(msgs)))
+    assert meta[0][0] == meta[1][0]
+    for a, b in zip(meta[0][1:], meta[1][1:]):
+        assert a == b
+    assert len(meta[0][4]) == 2 * N

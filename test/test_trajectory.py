@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from hyperkin_ros.bag_cli import check_trajectory
+from hyperkin_ros.bag.check import check_trajectory
 from hyperkin_ros.cli import main
 from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.resources import bundled_urdf
@@ -139,7 +139,7 @@ def test_check_trajectory_from_a_bag(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     from hyperkin_ros.bag import typestore
-    from hyperkin_ros.bag_cli import _trajectory_from_bag
+    from hyperkin_ros.bag.check import trajectory_from_bag
 
     ts = typestore()
     JT, JTP = ts.types["trajectory_msgs/msg/JointTrajectory"], ts.types["trajectory_msgs/msg/JointTrajectoryPoint"]
@@ -154,7 +154,7 @@ def test_check_trajectory_from_a_bag(tmp_path):
     with Writer(tmp_path / "tb", version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
         c = w.add_connection("/arm_controller/joint_trajectory", JT.__msgtype__, typestore=ts)
         w.write(c, 1, ts.serialize_cdr(msg, JT.__msgtype__))
-    traj = _trajectory_from_bag(tmp_path / "tb", None, 0)
+    traj = trajectory_from_bag(tmp_path / "tb", None, 0)
     ref = from_mapping(doc)
     np.testing.assert_allclose(traj.times, ref.times, atol=1e-9)
     np.testing.assert_array_equal(traj.positions, ref.positions)

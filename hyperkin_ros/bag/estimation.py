@@ -1,0 +1,194 @@
+"""The samples that go on, and their joint derivatives: screening, then given / causal / centred derivatives.
+
+:class:`Screen` keeps what the node would accept (decoded, finite, stamps
+increasing); the derivative steps turn accepted samples into batches
+``Batch(t, log_times, q, derivs)`` with ``derivs`` (k, n, dof), through
+:mod:`hyperkin_ros.estimator` as the node does (causal) or with its offline
+centred fit, streamed over chunks with exact results (:class:`Centred`).
+Each step reports what it drops to ``skip(reason, count)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .decoding import STATUS_REASON, JointChunk
+
+
+@dataclass
+class Batch:
+    """Accepted samples with derivatives: stamps (k,) ns, bag times (k,) ns, q (k, dof), derivs (k, n, dof)."""
+
+    t: np.ndarray
+    log_times: np.ndarray
+    q: np.ndarray
+    derivs: np.ndarray
+
+
+@dataclass
+class Accepted:
+    """Screened samples of one chunk: as :class:`Batch`, with JointState velocities instead of derivatives."""
+
+    t: np.ndarray
+    log_times: np.ndarray
+    q: np.ndarray
+    velocity: np.ndarray | None  # (k, dof) JointState (NaN rows: none)
+    has_velocity: np.ndarray | None
+    derivs: np.ndarray | None  # (k, n, dof) JointJet
+
+
+class Screen:
+    """Status, finiteness and stamp order as the node's InputHandler checks them (across chunks)."""
+
+    def __init__(self, jet: bool):
+        self.jet = jet
+        self.last_stamp: int | None = None
+
+    def __call__(self, ch: JointChunk, skip) -> Accepted:
+        for code, reason in STATUS_REASON.items():
+            skip(reason, int(np.count_nonzero(ch.status == code)))
+        finite = np.all(np.isfinite(ch.q), axis=1)
+        if self.jet:
+            finite &= np.all(np.isfinite(ch.derivs), axis=(1, 2))
+        else:  # a velocity is either absent or must be finite, as in the node
+            finite &= ~ch.has_velocity | np.all(np.isfinite(ch.velocity), axis=1)
+        skip("non_finite", int(np.count_nonzero(ch.ok & ~finite)))
+        idx = np.flatnonzero(ch.ok & finite)
+        st = ch.stamps[idx]
+        run = np.maximum.accumulate(st) if len(st) else st
+        first = self.last_stamp if self.last_stamp is not None else np.iinfo(np.int64).min
+        prev = np.r_[first, run[:-1]]
+        mono = (st >= prev) if self.jet else (st > prev)  # the node: a JointJet may repeat a stamp
+        skip("stamp_backwards", int(np.count_nonzero(~mono)))
+        idx = idx[mono]
+        if len(idx):
+            self.last_stamp = int(ch.stamps[idx[-1]])
+        return Accepted(ch.stamps[idx], ch.log_times[idx], ch.q[idx],
+                        None if ch.velocity is None else ch.velocity[idx],
+                        None if ch.has_velocity is None else ch.has_velocity[idx],
+                        None if ch.derivs is None else ch.derivs[idx])
+
+
+class GivenDerivatives:
+    """JointJet: the message's derivatives as they are."""
+
+    description = "given (JointJet)"
+
+    def feed(self, a: Accepted, skip) -> list[Batch]:
+        return [Batch(a.t, a.log_times, a.q, a.derivs)]
+
+    def finish(self, skip) -> list[Batch]:
+        return []
+
+
+class CausalDerivatives:
+    """JointState through the node's causal estimator, sample by sample (same numbers as the node)."""
+
+    def __init__(self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool):
+        from ..estimator import CausalPolyEstimator
+
+        self.dof, self.order = dof, order
+        self.estimator = CausalPolyEstimator(dof, order, window=window, degree=degree, timeout=timeout,
+                                             use_velocity=use_velocity)
+        self.description = f"causal (node's estimator, window {window})"
+
+    def feed(self, a: Accepted, skip) -> list[Batch]:
+        keep, rows = [], []
+        for k in range(len(a.t)):
+            d = self.estimator.update(int(a.t[k]), a.q[k], a.velocity[k] if a.has_velocity[k] else None)
+            if d is not None:
+                keep.append(k)
+                rows.append(d)
+        skip("estimator_warmup", len(a.t) - len(keep))
+        kr = np.asarray(keep, dtype=np.intp)
+        return [Batch(a.t[kr], a.log_times[kr], a.q[kr], np.asarray(rows).reshape(len(kr), self.order, self.dof))]
+
+    def finish(self, skip) -> list[Batch]:
+        return []
+
+
+class Centred:
+    """Streams :func:`centered_derivatives` over chunks with a context of ``window`` samples on each side.
+
+    Results equal a single call over the whole recording: the centred window of
+    a sample (and its segment clipping) only sees ``window // 2`` neighbours, and
+    segments split at gaps are local.  ``push`` returns
+    [(t, derivs, valid, q, log times)] ready to emit.
+    """
+
+    def __init__(self, order, window, degree, timeout):
+        self.order, self.window, self.degree, self.timeout = order, window, degree, timeout
+        self.ctx = None  # (t, q, v) of the last `window` emitted samples
+        self.pend = []  # [(t, q, v, log times)] not emitted yet
+
+    def estimate(self, t, q, v):
+        """(derivs (k, n, dof), valid (k,)) of one stretch of samples."""
+        from ..estimator import centered_derivatives
+
+        use_v = v is not None and np.all(np.isfinite(v))
+        return centered_derivatives(t, q, self.order, window=self.window, degree=self.degree,
+                                    timeout=self.timeout, dq=v if use_v else None)
+
+    def push(self, t, q, v, logt, final=False):
+        if len(t):
+            self.pend.append((t, q, v, logt))
+        total = sum(len(p[0]) for p in self.pend)
+        w = self.window
+        if not final and total <= 2 * w:
+            return []
+        n_emit = total if final else total - w
+        if n_emit <= 0:
+            return []
+        cat = [np.concatenate([p[i] for p in self.pend]) for i in range(4)]
+        if self.ctx is not None:
+            c = len(self.ctx[0])
+            full = [np.concatenate([self.ctx[i], cat[i]]) for i in range(3)]
+        else:
+            c, full = 0, cat[:3]
+        d, valid = self.estimate(*full)
+        out = (cat[0][:n_emit], d[c:c + n_emit], valid[c:c + n_emit], cat[1][:n_emit], cat[3][:n_emit])
+        keep_from = max(0, c + n_emit - w)
+        self.ctx = tuple(full[i][keep_from:c + n_emit] for i in range(3))
+        rest = [x[n_emit:] for x in cat]
+        self.pend = [tuple(rest)] if len(rest[0]) else []
+        return [out]
+
+
+class CentredDerivatives:
+    """JointState through the offline centred fit (uses future samples); ``use_velocity``: fit measured ones."""
+
+    def __init__(self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool):
+        self.dof, self.use_velocity = dof, use_velocity
+        self.centred = Centred(order, window, degree, timeout)
+        self.description = f"centred offline fit (window {window})"
+        try:  # the estimator's own checks of the settings, before any sample
+            self.centred.estimate(np.arange(window + 1) * 10**6, np.zeros((window + 1, dof)), None)
+        except ValueError as exc:
+            raise ValueError(f"estimator settings: {exc}") from None
+
+    @staticmethod
+    def _batches(ready, skip) -> list[Batch]:
+        out = []
+        for t, d, valid, q, logt in ready:
+            skip("segment_too_short", int(np.count_nonzero(~valid)))
+            out.append(Batch(t[valid], logt[valid], q[valid], d[valid]))
+        return out
+
+    def feed(self, a: Accepted, skip) -> list[Batch]:
+        v = a.velocity if self.use_velocity else np.full_like(a.q, np.nan)  # NaN rows: no velocity
+        return self._batches(self.centred.push(a.t, a.q, v, a.log_times), skip)
+
+    def finish(self, skip) -> list[Batch]:
+        empty = np.zeros((0, self.dof))
+        return self._batches(self.centred.push(np.zeros(0, np.int64), empty, empty, np.zeros(0, np.int64),
+                                               final=True), skip)
+
+
+def derivative_step(jet: bool, dof: int, opts):
+    """The derivative step of the options ``opts`` (AnalyzeOptions)."""
+    if jet:
+        return GivenDerivatives()
+    cls = CausalDerivatives if opts.causal else CentredDerivatives
+    return cls(dof, int(opts.order), opts.window, opts.degree, opts.timeout, opts.use_velocity)
