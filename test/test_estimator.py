@@ -114,3 +114,57 @@ def test_centered_short_segment_invalid_and_bad_input():
     q[1, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         centered_derivatives(stamps, q, 2, window=3)
+
+
+def _window_reference(stamps, q, order, window, degree, dq=None):
+    """Independent per-sample fit: window [i - m//2, i - m//2 + m) clipped into the recording,
+    lstsq on τ = (t - t_i) / h (h = the window's largest |t - t_i|; velocity rows k τ^(k-1)
+    against q̇·h, the weighting the estimator documents), derivatives at τ = 0."""
+    n, m = len(stamps), window
+    out = np.zeros((n, order, q.shape[1]))
+    k = np.arange(degree + 1)
+    for i in range(n):
+        s = min(max(i - m // 2, 0), n - m)
+        dt = (stamps[s:s + m] - stamps[i]).astype(float) * 1e-9
+        h = np.abs(dt).max()
+        tau = dt / h
+        a, rhs = tau[:, None] ** k, q[s:s + m]
+        if dq is not None:
+            a = np.vstack([a, k * tau[:, None] ** np.maximum(k - 1, 0)])
+            rhs = np.vstack([rhs, dq[s:s + m] * h])
+        c = np.linalg.lstsq(a, rhs, rcond=None)[0]
+        for j in range(1, min(order, degree) + 1):
+            out[i, j - 1] = c[j] * factorial(j) / h ** j
+    return out
+
+
+@pytest.mark.parametrize("window", [9, 10])
+def test_centered_window_is_centred_on_the_sample(window):
+    """The window of sample i is samples i - W//2 .. i - W//2 + W - 1 (shifted inside at the ends):
+    a unit impulse at sample k reaches exactly the samples whose window holds k, and on
+    non-polynomial data (where the window's position matters) every sample equals an independent
+    lstsq fit over that window.  A one-sample shift of the window fails both."""
+    rng = np.random.default_rng(window)
+    n, k, degree = 40, 20, 3
+    stamps = T0 + np.cumsum(rng.integers(800_000, 1_200_000, size=n))
+    q = np.zeros((n, 1))
+    q[k] = 1.0
+    d, valid = centered_derivatives(stamps, q, 2, window=window, degree=degree)
+    assert valid.all()
+    reached = np.flatnonzero(np.any(d[:, :, 0] != 0, axis=1))
+    first = [min(max(i - window // 2, 0), n - window) for i in range(n)]
+    holds_k = [i for i in range(n) if first[i] <= k < first[i] + window]
+    assert reached.tolist() == holds_k, (reached.tolist(), holds_k)
+    assert holds_k == list(range(k - (window - 1 - window // 2), k + window // 2 + 1))
+    ts = (stamps - T0) * 1e-9
+    wave = np.stack([np.sin(40 * ts), np.cos(25 * ts) + 3 * ts ** 4], axis=1)
+    got, _ = centered_derivatives(stamps, wave, 3, window=window, degree=degree)
+    want = _window_reference(stamps, wave, 3, window, degree)
+    scale = np.abs(want).max(axis=0)  # per order and joint
+    np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-9)  # measured 5e-12
+    # with measured velocities (extra rows): the same window
+    vel = np.stack([40 * np.cos(40 * ts), -25 * np.sin(25 * ts) + 12 * ts ** 3], axis=1)
+    got_v, _ = centered_derivatives(stamps, wave, 3, window=window, degree=degree, dq=vel)
+    want_v = _window_reference(stamps, wave, 3, window, degree, dq=vel)
+    scale = np.abs(want_v).max(axis=0)
+    np.testing.assert_allclose(got_v / scale, want_v / scale, rtol=0, atol=1e-9)
