@@ -37,7 +37,7 @@ i + 1); ``orders=[3]`` (or any subset) computes only those, in the order given
 len(orders), 3).
 
 Evaluation: when numba is importable (and ``HYPERKIN_FAST`` is not ``0``) the
-work is the compiled kernel of :mod:`hyperkin_ros._fast_bounds`: per sample,
+work is the compiled pass of :mod:`hyperkin_ros._link_kernel` (the pipeline's): per sample,
 link and order one pass over the link's own vertices (no padding), the same
 maximum to 1e-12 relative as the numpy path (test/test_bounds.py runs every
 test on both and compares them).  The numpy path, the reference and the
@@ -65,6 +65,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from ._jit import AVAILABLE
 from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSHOOT, LinkShapes,
                        link_shapes)
 
@@ -306,18 +307,28 @@ def _bounds_block(phi, a, pose, vh, mask):
     return norm, point
 
 
-_FAST_BOUNDS: list = []
-_ORDER_INDEX: dict[tuple[int, ...], np.ndarray] = {}
+_BOUND_COLUMNS: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
 
 
-def _fast_bounds():
-    """hyperkin_ros._fast_bounds (compiled kernel) if numba is importable and not disabled by
-    ``HYPERKIN_FAST=0``, else None; imported once.  This module itself needs numpy only."""
-    if not _FAST_BOUNDS:
-        from . import _fast_bounds as fb
+def _compiled_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
+    """The compiled per-link pass of :mod:`hyperkin_ros._link_kernel` (the pipeline's) on
+    batched float64 fields, every link, the orders ``ords``: (norm (B, L, m), point (B, L, m, 3))."""
+    from . import _link_kernel
 
-        _FAST_BOUNDS.append(fb if fb.AVAILABLE else None)
-    return _FAST_BOUNDS[0]
+    col = _BOUND_COLUMNS.get((ords, n))
+    if col is None:
+        if len(_BOUND_COLUMNS) > 256:  # bounded, whatever order subsets callers ask for
+            _BOUND_COLUMNS.clear()
+        col = np.full(n, -1, dtype=np.int64)
+        col[np.asarray(ords) - 1] = np.arange(len(ords))
+        _BOUND_COLUMNS[(ords, n)] = col
+    b, nl, m = a.shape[0], a.shape[1], len(ords)
+    norm, point = np.empty((b, nl, m)), np.empty((b, nl, m, 3))
+    _link_kernel.link_pass(phi, a, pose, np.arange(nl, dtype=np.int64), *_link_kernel.pack(geometry), col,
+                           np.zeros(nl), False, -1, np.empty((b, nl, 3)), np.empty((b, nl, n, 3)),
+                           np.zeros((b, nl, 2, 3)), norm, point, np.empty((b, nl), np.bool_),
+                           np.empty((b, nl)), np.empty(b, np.bool_))
+    return norm, point
 
 
 def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, geometry: LinkGeometry | None = None,
@@ -347,27 +358,22 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     single = a.ndim == 3
     if single:
         phi, a, pose = phi[None], a[None], pose[None]
-    fast = _fast_bounds()
-    if fast is not None and phi.dtype == a.dtype == pose.dtype == np.float64:
-        # compiled: the same vertices and the same maximum (test/test_bounds.py checks it
-        # against the numpy path below to 1e-12), one pass per sample and link, no padding
-        sel = _ORDER_INDEX.get(ords)
-        if sel is None:
-            if len(_ORDER_INDEX) > 256:  # bounded, whatever order subsets callers ask for
-                _ORDER_INDEX.clear()
-            sel = _ORDER_INDEX.setdefault(ords, np.asarray(ords, dtype=np.int64) - 1)
+    if AVAILABLE and phi.dtype == a.dtype == pose.dtype == np.float64:
+        # compiled: the same vertices and the same maximum as the numpy path (test/test_bounds.py
+        # and test/test_pipeline.py check it to 1e-12), one pass per sample and link, no padding
         c = np.ascontiguousarray
-        norm, point = fast.field_bounds(c(phi), c(a), c(pose), geometry, sel)
+        norm, point = _compiled_bounds(c(phi), c(a), c(pose), geometry, ords, n)
     else:
-        norm, point = _numpy_bounds(phi, a, pose, geometry, ords, n)
+        norm, point = numpy_bounds(phi, a, pose, geometry, ords, n)
     if single:
         norm, point = norm[0], point[0]
     return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
                        geometry.overshoot, geometry.shapes.source)
 
 
-def _numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
-    """The numpy path of :func:`field_bounds` on batched fields: (norm (B, L, m), point (B, L, m, 3))."""
+def numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
+    """The numpy reference of :func:`field_bounds` on batched fields (B, L, …) for the orders
+    ``ords``: (norm (B, L, m), point (B, L, m, 3)); links without geometry: 0 at their origin."""
     if ords != tuple(range(1, n + 1)):
         sel = np.asarray(ords) - 1
         if len(sel) == 1:

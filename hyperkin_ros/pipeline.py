@@ -1,0 +1,223 @@
+"""The one per-link computation: joint jets in, everything published about each link out.
+
+Pinocchio's model/data split: a :class:`Workspace` is built once from the immutable model,
+its geometry, the order n, the link selection and the jerk limits, and holds the buffers;
+:func:`link_outputs` evaluates a batch of samples into them and returns a
+:class:`LinkOutputs`.  The node (one sample, a backlog, the steady JointJet stream), the bag
+analysis, ``check-trajectory`` and ``replay`` all call it, so their numbers agree by
+construction.  Per sample and selected link (world frame, SI units):
+
+* Φ_j, a_j (j = 1..n) of the multidual POE (eq. 43–57, :mod:`hyperkin_ros.kinematics`);
+* the link origin t and the fields there, c_j = a_j + Φ_j t (eq. 58);
+* ω = vee(Φ_1) and ω̇ = vee(skew part of Φ_2) (Φ_2 = ω̇^ + ω̂²);
+* the bounds max |a_j + Φ_j r| over the link's body for j = 1..min(n, 3) and the points
+  where they are reached (:mod:`hyperkin_ros.bounds`: the same vertex sets);
+* the jerk-limit test (``exceeded = max_jerk > limit``, ``margin = limit − max_jerk``).
+
+Two implementations: the compiled pass of :mod:`hyperkin_ros._link_kernel` (the default when
+numba is importable) and the numpy reference :func:`reference_pass` (``HYPERKIN_FAST=0``);
+test/test_pipeline.py holds them equal to rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _link_kernel
+from ._jit import AVAILABLE
+from .bounds import DEFAULT_CAPSULE_RADIUS, LinkGeometry, numpy_bounds, prepare_geometry, resolve_limits
+from .kinematics import MAX_ORDER, KinematicModel
+
+__all__ = ["Workspace", "LinkOutputs", "link_outputs", "reference_pass"]
+
+
+@dataclass(frozen=True, eq=False)
+class LinkOutputs:
+    """Per-link outputs of a batch of B samples for the S links ``link_names`` (world frame, SI).
+
+    ``phi`` (B, S, n, 3, 3) 1/s^j and ``a`` (B, S, n, 3) m/s^j: the fields; ``position``
+    (B, S, 3) m: link origins; ``origin`` (B, S, n, 3): fields at the origins; ``angular``
+    (B, S, 2, 3): ω (rad/s) and ω̇ (rad/s², 0 for n < 2); ``bound`` (B, S, m) and ``point``
+    (B, S, m, 3): max |a_j + Φ_j r| over each link's body for j = 1..m, m = min(n, 3), and its
+    world point (0 at the origin for links without geometry); ``limit`` (S,) m/s³ (inf: none);
+    ``exceeded`` (B, S), ``margin`` (B, S) (inf without a limit); ``finite`` (B,): every output
+    of the sample is finite.  Arrays are views into the workspace, valid until its next call.
+    """
+
+    link_names: tuple[str, ...]
+    order: int
+    phi: np.ndarray
+    a: np.ndarray
+    position: np.ndarray
+    origin: np.ndarray
+    angular: np.ndarray
+    bound: np.ndarray
+    point: np.ndarray
+    limit: np.ndarray
+    exceeded: np.ndarray
+    margin: np.ndarray
+    finite: np.ndarray
+
+    @property
+    def angular_velocity(self) -> np.ndarray:
+        return self.angular[:, :, 0]
+
+    @property
+    def angular_acceleration(self) -> np.ndarray:
+        return self.angular[:, :, 1]
+
+    def _bound_of(self, order: int) -> np.ndarray:
+        if self.bound.shape[-1] >= order:
+            return self.bound[..., order - 1]
+        return np.zeros(self.bound.shape[:2])
+
+    @property
+    def max_speed(self) -> np.ndarray:
+        """(B, S) m/s."""
+        return self._bound_of(1)
+
+    @property
+    def max_acceleration(self) -> np.ndarray:
+        """(B, S) m/s² (0 for n < 2)."""
+        return self._bound_of(2)
+
+    @property
+    def max_jerk(self) -> np.ndarray:
+        """(B, S) m/s³ (0 for n < 3)."""
+        return self._bound_of(3)
+
+    @property
+    def jerk_point(self) -> np.ndarray:
+        """(B, S, 3) world point of the jerk bound (the link origin for n < 3)."""
+        return self.point[..., 2, :] if self.bound.shape[-1] >= 3 else self.position
+
+    @property
+    def any_exceeded(self) -> np.ndarray:
+        """(B,) some link over its jerk limit."""
+        return self.exceeded.any(axis=1)
+
+
+class Workspace:
+    """What :func:`link_outputs` needs for one model, geometry, order, link selection and limits.
+
+    ``links``: link names to output (default: every link except the root); ``jerk_limits``:
+    None (no limit) or what :func:`hyperkin_ros.bounds.check_limits` takes (a number is a global
+    jerk limit in m/s³, a :class:`~hyperkin_ros.bounds.Limits` or mapping may set per-link ones;
+    only jerk limits are tested here).  ``geometry``: a prepared
+    :class:`~hyperkin_ros.bounds.LinkGeometry` (default :func:`prepare_geometry` of the model
+    with ``capsule_radius`` / ``missing_mesh``).  Raises ``ValueError`` naming what is wrong.
+    The inputs are fixed; the buffers grow to the largest batch seen.
+    """
+
+    def __init__(self, model: KinematicModel, order: int = 3, links=None, jerk_limits=None, *,
+                 geometry: LinkGeometry | None = None, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+                 missing_mesh: str = "error"):
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
+            raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}, got {order!r}")
+        self.model, self.order = model, int(order)
+        self.geometry = geometry if geometry is not None else prepare_geometry(
+            model, capsule_radius=capsule_radius, missing_mesh=missing_mesh)
+        if self.geometry.link_names != tuple(model.link_names):
+            raise ValueError("geometry was prepared for another model (different links)")
+        names = tuple(model.link_names[1:]) if links is None else tuple(links)
+        index = {name: i for i, name in enumerate(model.link_names)}
+        unknown = [x for x in names if x not in index]
+        if unknown:
+            raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+        if len(set(names)) != len(names):
+            raise ValueError(f"links has duplicates: {list(names)}")
+        self.link_names = names
+        self.links = np.array([index[x] for x in names], dtype=np.int64)
+        contiguous = len(names) > 0 and np.array_equal(self.links, np.arange(self.links[0], self.links[0] + len(names)))
+        self._take = slice(int(self.links[0]), int(self.links[0]) + len(names)) if contiguous else self.links
+        self.limit = self._resolve_limits(jerk_limits)
+        self.check = self.order >= 3 and bool(np.isfinite(self.limit).any())
+        m = min(self.order, 3)
+        self.bounded_orders = tuple(range(1, m + 1))
+        self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
+        self._jerk_col = 2 if self.order >= 3 else -1
+        self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
+        self._capacity = 0
+
+    def _resolve_limits(self, jerk_limits) -> np.ndarray:
+        """(S,) jerk limit per selected link, m/s³ (inf: none), validated as check_limits does."""
+        if jerk_limits is None:
+            return np.full(len(self.link_names), math.inf)
+        res = resolve_limits(jerk_limits, self.model.link_names)
+        if set(res.vectors) - {3}:
+            raise ValueError("the pipeline tests jerk limits only (speed/acceleration limits: bounds.check_limits)")
+        vec = res.vectors.get(3)
+        return np.full(len(self.link_names), math.inf) if vec is None else np.array(vec[self.links], dtype=float)
+
+    def buffers(self, batch: int) -> dict:
+        """The output arrays for ``batch`` samples (views of buffers grown to the largest batch)."""
+        if batch > self._capacity:
+            cap, s, n, m = max(batch, 2 * self._capacity), len(self.link_names), self.order, len(self.bounded_orders)
+            self._buf = dict(position=np.empty((cap, s, 3)), origin=np.empty((cap, s, n, 3)),
+                             angular=np.zeros((cap, s, 2, 3)), bound=np.empty((cap, s, m)),
+                             point=np.empty((cap, s, m, 3)), exceeded=np.empty((cap, s), np.bool_),
+                             margin=np.empty((cap, s)), finite=np.empty(cap, np.bool_))
+            self._capacity = cap
+        return {k: v[:batch] for k, v in self._buf.items()}
+
+
+def link_outputs(ws: Workspace, q, derivatives) -> LinkOutputs:
+    """Fields, origins, ω, ω̇, bounds and the limit test of a batch (see the module docstring).
+
+    ``q``: (B, dof) or (dof,) joint positions (rad or m, model ``joint_names`` order);
+    ``derivatives``: (B, n, dof) or (n, dof), rows q̇, q̈, q⃛, … with n the workspace's order.
+    Outputs always carry the batch axis.  Raises ``ValueError`` on wrong shapes or a
+    non-finite input (as ``KinematicModel.motion_fields``); overflowing outputs are not an
+    error: ``finite`` is False for those samples.
+    """
+    q = np.asarray(q, dtype=float)
+    d = np.asarray(derivatives, dtype=float)
+    if q.ndim == 1:
+        q, d = q[None], d[None]
+    if d.ndim != 3 or d.shape[1] != ws.order:
+        raise ValueError(f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}")
+    with np.errstate(all="ignore"):
+        fields = ws.model.motion_fields(q, d)
+        buf = ws.buffers(q.shape[0])
+        if ws._packed is not None:
+            _link_kernel.link_pass(fields.phi, fields.a, fields.pose, ws.links, *ws._packed, ws._bound_col,
+                                   ws.limit, ws.check, ws._jerk_col, buf["position"], buf["origin"],
+                                   buf["angular"], buf["bound"], buf["point"], buf["exceeded"], buf["margin"],
+                                   buf["finite"])
+        else:
+            reference_pass(ws, fields.phi, fields.a, fields.pose, buf)
+    take = ws._take
+    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, take], fields.a[:, take], limit=ws.limit, **buf)
+
+
+def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:
+    """The numpy reference of the compiled pass: fields (B, L, …) of every model link in,
+    ``out`` (the arrays of :meth:`Workspace.buffers`) written.  Plain numpy expressions of the
+    module docstring's formulas; the bounds are :func:`hyperkin_ros.bounds.numpy_bounds`."""
+    take, n = ws._take, ws.order
+    phi_s, a_s, t = phi[:, take], a[:, take], pose[:, take][..., :3, 3]  # (not [:, take, :3, 3]: mixed indexing)
+    out["position"][...] = t
+    out["origin"][...] = np.einsum("bljxy,bly->bljx", phi_s, t) + a_s
+    out["angular"][...] = 0.0
+    for j in range(min(n, 2)):
+        m = phi_s[:, :, j]
+        out["angular"][:, :, j] = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                                                  m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+    norm, point = numpy_bounds(phi, a, pose, ws.geometry, ws.bounded_orders, n)
+    out["bound"][...] = norm[:, take]
+    out["point"][...] = point[:, take]
+    if ws.check:
+        mj = out["bound"][..., 2]
+        out["exceeded"][...] = mj > ws.limit
+        out["margin"][...] = ws.limit - mj
+    else:
+        out["exceeded"][...] = False
+        out["margin"][...] = math.inf
+    batch = phi.shape[0]
+    finite = np.ones(batch, dtype=bool)
+    for x in (phi_s, a_s, t, out["origin"], out["bound"], out["point"]):
+        finite &= np.isfinite(x.reshape(batch, -1)).all(axis=1)
+    out["finite"][...] = finite
