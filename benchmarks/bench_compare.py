@@ -28,7 +28,12 @@ a_3 = j_o − Φ_3 p (p: origin).  The table's "max |Δ|" columns compare origin
 acceleration and jerk (and Φ_3, a_3) against this project.
 
 Timings are process CPU time (minimum over repeats); the machines are shared and noisy, so
-the ratios within one run are what counts.
+the ratios within one run are what counts.  The first table (iiwa, n = 3, all links) times,
+in interleaved rounds, Pinocchio's orders-1–2 call per sample and this project's plain
+``motion_fields(q, d)`` per sample, ``motion_fields(q, d, out=data)`` with a reused
+``data = model.create_data(3)`` per sample, and the batched call (N samples at once), and
+prints each one's median and minimum per sample and its ratio to Pinocchio's (targets of
+issue 12: plain <= 1.0, out= <= 0.8, batched <= 1.0 µs per sample).
 
     scripts/env.sh python benchmarks/bench_compare.py [--quick]
 """
@@ -132,17 +137,75 @@ class PinRobot:
         return vel, acc, jerk
 
 
+def _kernel_module():
+    """The compiled POE kernel module in use (None: the numpy path)."""
+    return kin._compiled_kernel()
+
+
 def _paths():
     """[(label, compiled module or None)]: the numpy path, and the numba kernel if importable."""
-    fast = kin._fast_module()
+    fast = _kernel_module()
     return [("numpy", None)] + ([("numba", fast)] if fast is not None else [])
+
+
+def ratio_rounds(model, pr, q, d, states, rounds):
+    """Per-sample µs of Pinocchio (orders 1-2) and of motion_fields plain / out= / batched.
+
+    One round times each method once, in turn (interleaved: a slow spell of the machine hits
+    all of them); returns {label: [µs per sample of each round]}.  The single-sample calls loop
+    over the same states as Pinocchio's, one call per state.
+    """
+    loops = len(states)
+    singles = [(np.ascontiguousarray(q[i]), np.ascontiguousarray(d[i])) for i in range(loops)]
+    mf = model.motion_fields
+    data = model.create_data(d.shape[-2]) if hasattr(model, "create_data") else None
+    data_b = model.create_data(d.shape[-2], batch=len(q)) if data is not None else None
+
+    def pin12():
+        for s in states:
+            pr.fields12(*s[:3])
+
+    def plain():
+        for qi, di in singles:
+            mf(qi, di)
+
+    def reused():
+        for qi, di in singles:
+            mf(qi, di, out=data)
+
+    methods = [("pinocchio FK+frames+vel+classical acc", pin12, loops), ("motion_fields(q, d)", plain, loops)]
+    if data is not None:
+        methods.append(("motion_fields(q, d, out=data)", reused, loops))
+    methods.append((f"motion_fields batched N={len(q)}", lambda: mf(q, d), len(q)))
+    if data is not None:
+        methods.append((f"motion_fields batched N={len(q)}, out=", lambda: mf(q, d, out=data_b), len(q)))
+    for _label, fn, _count in methods:  # warm caches and compiled code
+        fn()
+    times = {label: [] for label, _fn, _count in methods}
+    for _ in range(rounds):
+        for label, fn, count in methods:
+            t0 = TIMER()
+            fn()
+            times[label].append((TIMER() - t0) / count * 1e6)
+    return times
+
+
+def print_ratios(name, times):
+    pin_label = next(iter(times))
+    pin_med, pin_min = np.median(times[pin_label]), min(times[pin_label])
+    print(f"\n{name}, n=3, all links: ratios to Pinocchio's orders-1-2 call, {len(times[pin_label])} "
+          "interleaved rounds (process CPU time)")
+    print(f"{'method':44s} {'median µs':>10s} {'min µs':>8s} {'/pin med':>9s} {'/pin min':>9s}")
+    for label, ts in times.items():
+        med, lo = np.median(ts), min(ts)
+        print(f"{label:44s} {med:10.2f} {lo:8.2f} {med / pin_med:9.2f} {lo / pin_min:9.2f}")
 
 
 def _time_per_call(fn, number, repeat):
     return min(timeit.repeat(fn, number=number, repeat=repeat, timer=TIMER)) / number * 1e6
 
 
-def run_robot(pin, name, path, big, loops, rep, rng):
+def run_robot(pin, name, path, big, loops, rep, rng, ratios=False):
     model = KinematicModel.from_urdf(path)
     pr = PinRobot(pin, path, model)
     q = rng.uniform(-1.2, 1.2, (big, model.dof))
@@ -171,16 +234,18 @@ def run_robot(pin, name, path, big, loops, rep, rng):
     for (v_sp, a_cl), (v_o, a_o, *_rest) in zip(pr.fields12(*states[0][:3]), pr.jerk(*states[0])):
         assert np.allclose(v_sp.linear, v_o) and np.allclose(a_cl.linear, a_o)
 
-    # ---- timings (each available evaluation path of motion_fields)
+    # ---- interleaved ratios (default evaluation path), then each path's timings
+    if ratios:
+        print_ratios(name, ratio_rounds(model, pr, q, d, states, rounds=3 * rep))
     q1, d1 = q[0], d[0]
     ours_rows = []
     for label, module in _paths():
-        kin._FAST_MODULE[:] = [module]
+        kin._KERNEL[:] = [module]
         model.motion_fields(q[:2], d[:2])  # compile / warm caches
         ours_rows.append((f"hyperkin [{label}] n=3, single sample", _time_per_call(lambda: model.motion_fields(q1, d1), 300, rep)))
         ours_rows.append((f"hyperkin [{label}] n=3, batched N={big}",
                           _time_per_call(lambda: model.motion_fields(q, d), 1, max(3, rep // 2)) / big))
-    kin._FAST_MODULE[:] = [_paths()[-1][1]]
+    kin._KERNEL.clear()  # back to the default (HYPERKIN_FAST) choice
 
     def pin12():
         for s in states:
@@ -227,11 +292,11 @@ def main(argv=None):
     loops = 100 if args.quick else 300
     rep = 3 if args.quick else 7
     rng = np.random.default_rng(2026)
-    fast = kin._fast_module()
+    fast = _kernel_module()
     print("compiled path: " + (f"numba {fast.numba.__version__}" if fast else "not available (numba not installed)"))
     print(f"numpy {np.__version__}; times are process CPU time per sample (min of {rep} repeats)")
     for name, path in ROBOTS.items():
-        run_robot(pin, name, path, big, loops, rep, rng)
+        run_robot(pin, name, path, big, loops, rep, rng, ratios=name == "iiwa7")
     return 0
 
 

@@ -67,16 +67,18 @@ def main(argv=None):
     args = ap.parse_args(argv)
     big = 2000 if args.quick else 10000
     rep = 3 if args.quick else 7
-    fast = kin._fast_module()
-    fast_bounds = hb._fast_bounds()  # the compiled bounds kernel goes with the compiled core
+    fast = kin._compiled_kernel()
+    compiled_bounds = hb.AVAILABLE  # bounds.field_bounds takes its compiled pass when this is True
     paths = [("numpy", None)] + ([(f"numba {fast.numba.__version__}", fast)] if fast is not None else [])
     if fast is None:
-        print("compiled path: not available (numba not installed); numpy path only")
+        print("compiled path: not available (numba not installed or HYPERKIN_FAST=0); numpy path only")
     for label, module in paths:
-        kin._FAST_MODULE[:] = [module]
-        hb._FAST_BOUNDS[:] = [None if module is None else fast_bounds]
+        kin._KERNEL[:] = [module]
+        hb.AVAILABLE = compiled_bounds and module is not None
         print(f"\n===== evaluation path: {label} =====")
         run_tables(big, rep)
+    kin._KERNEL.clear()
+    hb.AVAILABLE = compiled_bounds
 
 
 def run_tables(big, rep):

@@ -2,7 +2,9 @@
 
 Pinocchio-style split: :class:`KinematicModel` is built once (from a URDF or a
 standard-DH table) and is immutable; :meth:`KinematicModel.motion_fields`
-evaluates one sample or a batch with a handful of vectorised numpy calls.
+evaluates one sample or a batch (compiled kernel :mod:`hyperkin_ros._poe_kernel`, or a
+handful of vectorised numpy calls), into new arrays or into preallocated ones
+(``out=model.create_data(order, batch)``, the "data" of the split).
 
 Per sample and link s, with joint jets Δq̂_k = Σ_j ε^j q_k^(j)/j! (eq. 46):
 
@@ -29,7 +31,6 @@ from typing import Sequence
 
 import numpy as np
 
-from . import bounds as _bounds
 from . import multidual as md
 from .urdf import ParsedURDF, load_urdf
 
@@ -48,16 +49,46 @@ _SIN_COS_SHIFT = np.array([0.0, np.pi / 2])  # sin(θ + π/2) = cos θ
 _WIDE_CHUNK = 1024
 
 
-_FAST_MODULE: list = []
+_KERNEL: list = []
+"""[hyperkin_ros._poe_kernel, or None for the numpy paths] once resolved (benchmarks and tests
+may set it to compare the paths; HYPERKIN_FAST=0 is the switch, see hyperkin_ros._jit)."""
+_ENTRY: list = []
+_NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
+_FAST_SPECS_MAX = 64  # distinct (q, derivatives) shape pairs remembered per model
 
 
-def _fast_module():
-    """hyperkin_ros._fast if numba is importable (and not disabled), else None; imported once."""
-    if not _FAST_MODULE:
-        from . import _fast
+def _compiled_kernel():
+    """hyperkin_ros._poe_kernel if compiled code is on (numba, HYPERKIN_FAST != 0), else None.
 
-        _FAST_MODULE.append(_fast if _fast.AVAILABLE else None)
-    return _FAST_MODULE[0]
+    Imported on first use (numba's import is slow), not with this module."""
+    if not _KERNEL:
+        from . import _poe_kernel
+
+        _KERNEL.append(_poe_kernel if _poe_kernel.AVAILABLE else None)
+    return _KERNEL[0]
+
+
+def _entry_points(kernel):
+    """(single, batch) compiled entry points of the kernel module (its dispatchers if numba's
+    entry points cannot be had), resolved once."""
+    if not _ENTRY:
+        try:
+            _ENTRY.extend(kernel.entry_points())
+        except Exception:  # noqa: BLE001 - a numba internals change: the dispatchers are exact too
+            _ENTRY.extend((kernel.single_kernel, kernel.batch_kernel))
+    return _ENTRY
+
+
+def _new_fields(link_names, order, phi, a, pose):
+    """MotionFields(link_names, order, phi, a, pose) without the frozen dataclass's per-field
+    ``object.__setattr__`` calls (the same instance dict; the hot path's constructor)."""
+    fields = _object_new(MotionFields)
+    d = fields.__dict__
+    d["link_names"], d["order"], d["phi"], d["a"], d["pose"] = link_names, order, phi, a, pose
+    return fields
+
+
+_object_new = object.__new__
 
 
 def _as_index(idx: np.ndarray):
@@ -128,30 +159,11 @@ def _vee(m: np.ndarray) -> np.ndarray:
                            m[..., 1, 0] - m[..., 0, 1]], axis=-1)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b on the last axis (also for dtype=object, where np.cross is not reliable)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
 def _twist_matrix(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     """se(3) matrix [[ŵ, v], [0, 0]] (eq. 45) for w, v of shape (..., 3)."""
     out = np.zeros(w.shape[:-1] + (4, 4), dtype=np.result_type(w, v))
     out[..., :3, :3] = _skew(w)
     out[..., :3, 3] = v
-    return out
-
-
-def _rpy_matrix(xyz, rpy) -> np.ndarray:
-    """Homogeneous transform of a URDF/DH origin: translation xyz, rotation Rz(y) Ry(p) Rx(r)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    out = np.eye(4)
-    out[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                   [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                   [-sp, cp * sr, cp * cr]]
-    out[:3, 3] = xyz
     return out
 
 
@@ -327,18 +339,22 @@ class KinematicModel:
                 mdd.append((_as_index(dst[mov]) if mov.any() else None, _as_index(src[mov]) if mov.any() else None,
                             _as_index(dst[fix]) if fix.any() else None, _as_index(src[fix]) if fix.any() else None))
         self._depth_fk, self._depth_md = tuple(fk), tuple(mdd)
-        # Arguments of the optional compiled kernel (hyperkin_ros._fast), packed lazily.
-        self._fast_consts = (self.parent, self.kind, self.q_index, self.multiplier, self.offset,
-                             self.origin[:, :3], mk[:, :3], mk2[:, :3], self.twist[:, :3], self.twist[:, 3:])
-        self._fast_packed = None
+        # Constant arguments of the compiled kernel (hyperkin_ros._poe_kernel): ints[l] = parent,
+        # kind, column of q; floats[l] = multiplier, offset, M, MK̂, MK̂² (top 3×4 rows), w, v.
+        ints = np.stack([self.parent, self.kind, self.q_index], axis=1).astype(np.int64)
+        floats = np.concatenate([self.multiplier[:, None], self.offset[:, None], self.origin[:, :3].reshape(nl, 12),
+                                 mk[:, :3].reshape(nl, 12), mk2[:, :3].reshape(nl, 12), self.twist], axis=1)
+        self._kernel_ints = self._frozen(np.ascontiguousarray(ints))
+        self._kernel_floats = self._frozen(np.ascontiguousarray(floats, dtype=np.float64))
+        # Caches of the fast path of motion_fields (not model state): (q.shape, derivatives.shape)
+        # pairs already validated → (entry point, n, output shapes); the last `out` validated.
+        self._fast_specs: dict = {}
+        self._out_checked: tuple = (None, None, None, None, None)
 
     @property
     def _fast_args(self):
-        if self._fast_packed is None:
-            from ._fast import pack
-
-            self._fast_packed = pack(*self._fast_consts)
-        return self._fast_packed
+        """(ints, floats): the compiled kernel's model constants (read by node._FastJet)."""
+        return self._kernel_ints, self._kernel_floats
 
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
@@ -495,8 +511,14 @@ class KinematicModel:
             anc[dst] = anc[anc[dst]]
 
     def field_bounds(self, fields: MotionFields, orders=None, **kwargs):
-        """Per-link maxima of |a_j + Φ_j r| over each link's geometry: see :mod:`hyperkin_ros.bounds`."""
-        return _bounds.field_bounds(self, fields, orders=orders, **kwargs)
+        """Per-link maxima of |a_j + Φ_j r| over each link's geometry.
+
+        A convenience for ``hyperkin_ros.bounds.field_bounds(model, fields, ...)`` (see there);
+        the import is inside the call, so the model does not depend on its consumer.
+        """
+        from .bounds import field_bounds
+
+        return field_bounds(self, fields, orders=orders, **kwargs)
 
     # ------------------------------------------------------------------ evaluation
     def _check_inputs(self, q, derivatives):
@@ -533,22 +555,100 @@ class KinematicModel:
                                      f"(joint {self.joint_names[bad[-1]]!r})")
         return q, dq, n
 
-    def motion_fields(self, q, derivatives) -> MotionFields:
+    def create_data(self, order: int, batch: int | None = None) -> MotionFields:
+        """Preallocated fields to fill with ``motion_fields(q, derivatives, out=data)``.
+
+        ``order``: n, the rows of the derivatives it will take (1..MAX_ORDER); ``batch``: None
+        for one sample (q of shape (dof,)), else N (q of shape (N, dof)).  The arrays (zeros)
+        are ``phi`` (L, n, 3, 3), ``a`` (L, n, 3), ``pose`` (L, 4, 4), with a leading N axis
+        when batched; each call overwrites them.
+        """
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
+            raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}; got {order!r}")
+        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 0):
+            raise ValueError(f"batch must be None (one sample) or an integer >= 0; got {batch!r}")
+        lead, nl, n = (() if batch is None else (int(batch),)), len(self.link_names), int(order)
+        return MotionFields(self.link_names, n, np.zeros(lead + (nl, n, 3, 3)), np.zeros(lead + (nl, n, 3)),
+                            np.zeros(lead + (nl, 4, 4)))
+
+    def motion_fields(self, q, derivatives, *, out: MotionFields | None = None) -> MotionFields:
         """Φ_j, a_j (j = 1..n) and the pose of every link.
 
         ``q``: joint positions (rad or m), shape (dof,) or (N, dof), columns in
         ``joint_names`` order.  ``derivatives``: rows q̇, q̈, q⃛, … (units/s^j),
-        shape (n, dof) or (N, n, dof); n is the order.  Raises ``ValueError``
-        on wrong shapes or non-finite values (nothing is broadcast silently).
+        shape (n, dof) or (N, n, dof); n is the order.  Returns new arrays, or with
+        ``out=model.create_data(n, batch)`` (batch None or N) fills those and returns ``out``.
+        Raises ``ValueError`` on wrong shapes, non-finite values (nothing is broadcast
+        silently) or an ``out`` of the wrong order, batch or links (``out`` then unchanged).
         """
+        # Fast path: compiled kernel, float64 C-contiguous arrays of a shape pair validated
+        # before; anything else (or a kernel status other than OK) takes the general path,
+        # which validates everything and raises the errors.
+        if _KERNEL and _KERNEL[0] is not None and type(q) is _NDARRAY and type(derivatives) is _NDARRAY \
+                and q.dtype is _F64 and derivatives.dtype is _F64:
+            spec = self._fast_specs.get((q.shape, derivatives.shape))
+            if spec is not None:
+                qf, df = q.flags, derivatives.flags
+                if qf.c_contiguous and qf.aligned and df.c_contiguous and df.aligned:
+                    kernel, n, phi_shape, a_shape, pose_shape = spec
+                    if out is None:
+                        phi, a, pose = np.empty(phi_shape), np.empty(a_shape), np.empty(pose_shape)
+                        if not kernel(q, derivatives, self._kernel_ints, self._kernel_floats, phi, a, pose):
+                            return _new_fields(self.link_names, n, phi, a, pose)
+                    else:
+                        seen_out, seen_spec, phi, a, pose = self._out_checked
+                        if out is seen_out and spec is seen_spec and out.phi is phi and out.a is a \
+                                and out.pose is pose and not kernel(q, derivatives, self._kernel_ints,
+                                                                    self._kernel_floats, phi, a, pose):
+                            return out
+        return self._motion_fields_checked(q, derivatives, out)
+
+    def _motion_fields_checked(self, q, derivatives, out):
+        """motion_fields with every check (first call of a shape pair, any dtype or layout)."""
         q, dq, n = self._check_inputs(q, derivatives)
+        if out is not None:
+            self._check_out(out, q, n)
         single = q.ndim == 1
-        if single:
-            q, dq = q[None], dq[None]
-        phi, a, pose = self._evaluate(q, dq, n)
+        kernel = _compiled_kernel() if q.dtype == _F64 else None
+        if kernel is not None:  # remember the validated shape pair (and out) for the fast path
+            specs = self._fast_specs
+            lead, nl = q.shape[:-1], len(self.link_names)
+            spec = specs.get((q.shape, dq.shape))
+            if spec is None:
+                if len(specs) >= _FAST_SPECS_MAX:
+                    specs.clear()
+                entry = _entry_points(kernel)[0 if single else 1]
+                spec = specs[(q.shape, dq.shape)] = (entry, n, lead + (nl, n, 3, 3), lead + (nl, n, 3),
+                                                     lead + (nl, 4, 4))
+            if out is not None:
+                self._out_checked = (out, spec, out.phi, out.a, out.pose)
+        phi, a, pose = self._evaluate(q[None], dq[None], n) if single else self._evaluate(q, dq, n)
         if single:
             phi, a, pose = phi[0], a[0], pose[0]
-        return MotionFields(self.link_names, n, phi, a, pose)
+        if out is None:
+            return MotionFields(self.link_names, n, phi, a, pose)
+        out.phi[...], out.a[...], out.pose[...] = phi, a, pose
+        return out
+
+    def _check_out(self, out, q, n):
+        """ValueError naming the problem unless ``out`` fits q (its batch) and order n."""
+        if type(out) is not MotionFields:
+            raise ValueError(f"out must be the MotionFields of model.create_data(order, batch); got {type(out).__name__}")
+        if out.link_names != self.link_names:
+            raise ValueError("out was made for other links than this model's (use this model's create_data)")
+        if q.dtype == object:
+            raise ValueError("out= takes float inputs only (symbolic inputs return new fields)")
+        lead, nl = q.shape[:-1], len(self.link_names)
+        hint = f"model.create_data({n}{'' if not lead else f', batch={lead[0]}'})"
+        if out.order != n:
+            raise ValueError(f"out has order {out.order} but derivatives have n = {n} rows; use {hint}")
+        for name, want in (("phi", lead + (nl, n, 3, 3)), ("a", lead + (nl, n, 3)), ("pose", lead + (nl, 4, 4))):
+            arr = getattr(out, name)
+            if type(arr) is not _NDARRAY or arr.shape != want:
+                got = arr.shape if isinstance(arr, np.ndarray) else type(arr).__name__
+                raise ValueError(f"out.{name} has shape {got} but q of shape {q.shape} needs {want}; use {hint}")
+            if arr.dtype != _F64 or not arr.flags.c_contiguous or not arr.flags.writeable:
+                raise ValueError(f"out.{name} must be a writeable C-contiguous float64 array; use {hint}")
 
     # Three evaluation paths give the same numbers (test/test_core_paths.py checks 1e-12):
     #  * _evaluate_small  (float, few samples): minimal numpy call count; log-depth "jump" scan,
@@ -560,8 +660,8 @@ class KinematicModel:
     def _evaluate(self, q, dq, n):
         if q.dtype == object:
             return self._evaluate_reference(q, dq, n)
-        fast = _fast_module()
-        if fast is not None:  # optional compiled path (numba installed, HYPERKIN_FAST != 0)
+        fast = _compiled_kernel()
+        if fast is not None:  # compiled path (numba installed, HYPERKIN_FAST != 0)
             return fast.evaluate(self, q, dq, n)
         if q.shape[0] <= _SMALL_BATCH_MAX:
             return self._evaluate_small(q, dq, n)

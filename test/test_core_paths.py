@@ -126,8 +126,8 @@ def test_sympy_objects_two_link_dh():
 @pytest.mark.parametrize("make", MODELS)
 @pytest.mark.parametrize("n", [1, 3, 6])
 def test_compiled_path_agrees(make, n):
-    """The optional numba kernel (hyperkin_ros._fast), when numba is installed."""
-    fast = kin._fast_module()
+    """The compiled kernel (hyperkin_ros._poe_kernel), when numba is installed."""
+    fast = kin._compiled_kernel()
     if fast is None:
         pytest.skip("numba not installed (or HYPERKIN_FAST=0): the compiled path is optional")
     model = make()
