@@ -1,5 +1,8 @@
 """Faults: publisher restart, estimator gap reset, 10x bursts, invalid parameters mid-stream,
-kill -9 and restart from the params file, and a short soak (benchmarks/soak.py)."""
+kill -9 and restart from the params file, and a short soak (benchmarks/soak.py).
+
+The node is observed through its public surface only (topics, parameters, its /diagnostics
+counters, published every 0.1 s here), never its private state."""
 
 from __future__ import annotations
 
@@ -34,6 +37,21 @@ ROOT = Path(__file__).resolve().parent.parent
 N = [0]
 
 
+def _statuses(arrays):
+    """(level, message, values) of each hyperkin status on /diagnostics, in arrival order."""
+    out = []
+    for arr in arrays:
+        for st in arr.status:
+            if st.name.startswith("hyperkin"):
+                level = st.level if isinstance(st.level, int) else int.from_bytes(st.level, "little")
+                out.append((level, st.message, {kv.key: kv.value for kv in st.values}))
+    return out
+
+
+COUNTERS = ("accepted", "published", "rejected", "inputs_lost", "inputs_lost_by_middleware",
+            "inputs_suspected_lost.joint_jet", "inputs_suspected_lost.joint_states", "estimator_resets")
+
+
 class Rig:
     """A hyperkin node and a (replaceable) publisher peer in this process, one executor."""
 
@@ -41,14 +59,15 @@ class Rig:
         N[0] += 1
         self.ctx, self.ns = context, f"/faults{os.getpid()}_{N[0]}"
         over = {"joint_jet_topic": "jet", "joint_states_topic": "js", "publish_markers": False,
-                "warn_throttle": 3600.0, **params}
+                "warn_throttle": 3600.0, "diagnostics_period": 0.1, **params}
         self.node = HyperkinNode(context=context, namespace=self.ns,
                                  parameter_overrides=[Parameter(k, value=v) for k, v in over.items()])
         self.sink = rclpy.create_node(f"sink{N[0]}", namespace=self.ns, context=context)
         self.got = {"f": [], "b": [], "d": []}
-        self.sink.create_subscription(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append, 1000)
-        self.sink.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, 1000)
-        self.sink.create_subscription(DiagnosticArray, "/diagnostics", self.got["d"].append, 50)
+        self.sub_f = self.sink.create_subscription(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append,
+                                                   1000)
+        self.sub_b = self.sink.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, 1000)
+        self.sink.create_subscription(DiagnosticArray, "/diagnostics", self.got["d"].append, 1000)
         self.ex = make_executor("events", context=context)
         self.ex.add_node(self.node)
         self.ex.add_node(self.sink)
@@ -62,7 +81,7 @@ class Rig:
         self.js = self.peer.create_publisher(JointState, "js", 100)
         self.ex.add_node(self.peer)
         assert self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
-                               and self.node.pub_bounds.get_subscription_count())
+                               and self.sub_b.get_publisher_count() and self.sub_f.get_publisher_count())
 
     def kill_publisher(self):
         self.ex.remove_node(self.peer)
@@ -77,9 +96,29 @@ class Rig:
             self.ex.spin_once(timeout_sec=0.005)
         return bool(pred())
 
+    def values(self) -> dict:
+        """The node's latest /diagnostics values ({} before the first)."""
+        st = _statuses(self.got["d"][-1:])
+        return st[-1][2] if st else {}
+
+    def count(self, key: str) -> int:
+        return int(self.values().get(key, 0))
+
     def handled(self):
-        h = self.node.handler
-        return h.accepted + sum(h.rejected.values())
+        """Samples the node has taken (accepted + rejected), as of its latest /diagnostics."""
+        return self.count("accepted") + self.count("rejected")
+
+    def settled(self, timeout=20.0) -> dict:
+        """The node's /diagnostics values once its counters have stopped changing (the same in
+        five statuses in a row, all received after this call)."""
+        n0 = len(self.got["d"])
+
+        def still():
+            st = _statuses(self.got["d"][n0:])[-5:]
+            return len(st) == 5 and len({tuple(v[k] for k in COUNTERS) for _, _, v in st}) == 1
+
+        assert self.spin_until(still, timeout), "the node's counters never settled"
+        return self.values()
 
     def close(self):
         for n in (self.node, self.sink, self.peer):
@@ -127,7 +166,7 @@ def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
     need = min_samples(3, False)
     assert r.spin_until(lambda: r.handled() == sent and len(r.got["f"]) == sent - (need - 1))
     before = len(r.got["f"])
-    assert before >= 1 and r.node.handler.rejected["estimator_warmup"] == need - 1
+    assert before >= 1 and r.count("rejected.estimator_warmup") == need - 1
     r.kill_publisher()
     for _ in range(20):
         r.ex.spin_once(timeout_sec=0.005)
@@ -144,9 +183,9 @@ def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
         r.js.publish(_js(t1 + i * 10**6, q))
         sent += 1
     assert r.spin_until(lambda: r.handled() == sent and len(r.got["f"]) == before + 10 - (need - 1))
-    h = r.node.handler
-    assert h.estimator_resets == 1
-    assert h.rejected["estimator_warmup"] == 2 * (need - 1)
+    v = r.values()
+    assert v["estimator_resets"] == "1"
+    assert v["rejected.estimator_warmup"] == str(2 * (need - 1)) and v["rejected"] == str(2 * (need - 1))
     first_new = r.got["f"][before]
     assert (first_new.header.stamp.sec, first_new.header.stamp.nanosec) == divmod(t1 + (need - 1) * 10**6, 10**9)
     f = IIWA.motion_fields(post[need - 1], expect)
@@ -176,7 +215,7 @@ def _burst(r, seq: bool, seconds=1.0, rate=10_000):
             r.jet.publish(m)
             sent += 1
         r.ex.spin_once(timeout_sec=0.0001)
-    r.spin_until(lambda: r.handled() + _lost(r) >= sent, timeout=10)
+    r.spin_until(lambda: r.handled() + _lost(r.values()) >= sent, timeout=10)
     for _ in range(50):
         r.ex.spin_once(timeout_sec=0.005)
     n0 = len(r.got["b"])
@@ -185,22 +224,16 @@ def _burst(r, seq: bool, seconds=1.0, rate=10_000):
     r.jet.publish(last)
     sent += 1
     # the node processes the next sample normally
-    assert r.spin_until(lambda: len(r.got["b"]) > n0 and r.node.pub_bounds.get_subscription_count()
+    assert r.spin_until(lambda: len(r.got["b"]) > n0 and r.sub_b.get_publisher_count()
                         and r.got["b"][-1].header.stamp.sec == last.header.stamp.sec
                         and r.got["b"][-1].header.stamp.nanosec == last.header.stamp.nanosec, timeout=10)
     return sent
 
 
-def _lost(r):
-    h = r.node.handler
-    return sum(r.node.lost.values()) + h.lost_seq + sum(h.suspected_lost.values())
-
-
-def _diag_values(r):
-    r.node._publish_diagnostics()
-    assert r.spin_until(lambda: any(s.name.startswith("hyperkin") for a in r.got["d"] for s in a.status))
-    status = [s for a in r.got["d"] for s in a.status if s.name.startswith("hyperkin")][-1]
-    return status, {kv.key: kv.value for kv in status.values}
+def _lost(values: dict) -> int:
+    """Inputs the node counts as lost or suspected lost (its /diagnostics values)."""
+    return sum(int(values.get(k, 0)) for k in ("inputs_lost", "inputs_suspected_lost.joint_jet",
+                                                 "inputs_suspected_lost.joint_states"))
 
 
 def test_burst_10x_rate_losses_counted_never_silent(rig):
@@ -208,23 +241,22 @@ def test_burst_10x_rate_losses_counted_never_silent(rig):
     every sample is accounted for EXACTLY — accepted, rejected, or counted as lost (keep-last
     input queue overflow: the seq gaps; middleware message_lost events) and reported in
     /diagnostics (WARN level when there was loss); every accepted one is published once."""
-    r = rig(diagnostics_period=3600.0)
+    r = rig()
+    n0 = len(r.got["d"])
     sent = _burst(r, seq=True)
-    h = r.node.handler
-    middleware = sum(r.node.lost.values())
-    assert h.rejected["compute_error"] == 0 and sum(h.suspected_lost.values()) == 0
-    assert r.node._published == h.accepted  # every accepted sample published (each topic, once)
+    v = r.settled()
+    accepted, rejected, lost_seq = int(v["accepted"]), int(v["rejected"]), int(v["inputs_lost.joint_jet_seq"])
+    middleware = int(v["inputs_lost_by_middleware"])
+    assert v["rejected.compute_error"] == "0" and _lost(v) == lost_seq + middleware  # nothing merely suspected
+    assert int(v["published"]) == accepted  # every accepted sample published (each topic, once)
     # (the in-process sink itself cannot keep up with a 10 kHz burst of outputs: not counted here)
-    assert h.accepted + sum(h.rejected.values()) + h.lost_seq + middleware == sent, \
-        (sent, h.accepted, dict(h.rejected), h.lost_seq, middleware)
-    status, values = _diag_values(r)
-    assert int(values["accepted"]) == h.accepted
-    assert int(values["inputs_lost.joint_jet_seq"]) == h.lost_seq
-    assert int(values["inputs_lost"]) == h.lost_seq + middleware
-    if h.lost_seq + middleware:
-        assert int.from_bytes(status.level, "little") == 1 and "lost" in status.message, status.message
-    print(f"\nburst (seq): sent {sent} in 1 s, accepted {h.accepted}, lost (exact, reported) {h.lost_seq}, "
-          f"middleware {middleware}, largest batch {max(r.node.batches)}")
+    assert accepted + rejected + lost_seq + middleware == sent, (sent, v)
+    assert int(v["inputs_lost"]) == lost_seq + middleware
+    if lost_seq + middleware:  # the loss raised the level in the period(s) it happened
+        warned = [m for level, m, _ in _statuses(r.got["d"][n0:]) if level == 1]
+        assert warned and all("lost" in m for m in warned), warned
+    print(f"\nburst (seq): sent {sent} in 1 s, accepted {accepted}, lost (exact, reported) {lost_seq}, "
+          f"middleware {middleware}, largest batch {v['largest_batch']}")
 
 
 def test_burst_10x_rate_without_seq_losses_estimated_from_stamps(rig):
@@ -234,16 +266,14 @@ def test_burst_10x_rate_without_seq_losses_estimated_from_stamps(rig):
     for the uniform stamps used here, except loss among the first 8 samples before a period is
     known).  estimator.timeout (the gap above which a pause, not loss, is assumed) is set to 1 s
     so that a long stall of this shared machine inside the burst still counts as loss."""
-    r = rig(diagnostics_period=3600.0, **{"estimator.timeout": 1.0})
+    r = rig(**{"estimator.timeout": 1.0})
     sent = _burst(r, seq=False)
-    h = r.node.handler
-    suspected = h.suspected_lost["joint_jet"]
-    middleware = sum(r.node.lost.values())
-    assert h.lost_seq == 0 and r.node._published == h.accepted
-    seen = h.accepted + sum(h.rejected.values())
+    v = r.settled()
+    suspected = int(v["inputs_suspected_lost.joint_jet"])
+    middleware = int(v["inputs_lost_by_middleware"])
+    assert v["inputs_lost.joint_jet_seq"] == "0" and v["published"] == v["accepted"]
+    seen = int(v["accepted"]) + int(v["rejected"])
     assert abs(seen + suspected + middleware - sent) <= 0.01 * sent + 10, (sent, seen, suspected, middleware)
-    _, values = _diag_values(r)
-    assert int(values["inputs_suspected_lost.joint_jet"]) == suspected
     print(f"\nburst (stamps): sent {sent}, seen {seen}, suspected lost {suspected} "
           f"(true {sent - seen - middleware})")
 
@@ -263,9 +293,11 @@ def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
                 assert not res.successful and res.reason, name
         r.ex.spin_once(timeout_sec=0.0005)
     assert r.spin_until(lambda: len(r.got["b"]) == sent and len(r.got["f"]) == sent)
-    assert sum(r.node.handler.rejected.values()) == 0
+    v = r.settled()
+    assert v["rejected"] == "0" and v["accepted"] == v["published"] == str(sent)
     assert all(jb.limit == 5.0 for bm in r.got["b"] for jb in bm.links)
-    assert r.node.get_parameter("jerk_limit").value == 5.0 and r.node.handler.config.order == 3
+    assert r.node.get_parameter("jerk_limit").value == 5.0 and r.node.get_parameter("order").value == 3
+    assert v["order"] == "3"
 
 
 PARAMS = """\
