@@ -1,13 +1,15 @@
-"""Benchmark: analyze a generated 10-minute 1 kHz JointState bag (600 000 samples) of the iiwa end to end.
+"""Benchmark: analyze a generated 10-minute 1 kHz bag (600 000 samples) of the iiwa end to end.
 
-Targets: >= 100 000 samples/s (read, estimate, fields, bounds, write) and peak RSS < 1 GiB.
-Prints the per-stage breakdown.  ``python benchmarks/bench_bag.py [SECONDS] [--keep DIR]``.
+Targets: >= 100 000 samples/s for JointState with --out (read, estimate, fields, bounds,
+write) and peak RSS < 1 GiB.  Prints the per-stage breakdown.
+
+    python benchmarks/bench_bag.py [SECONDS] [--kind state|jet] [--no-out] [--keep DIR]
 """
 
+import argparse
 import os
 import resource
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,47 +21,60 @@ from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.resources import bundled_urdf
 
 
-def generate(path, seconds, rate=1000):
+def generate(path, seconds, rate=1000, kind="state"):
+    """A multi-sine JointState (q, dq) or JointJet (q, dq, ddq, dddq) MCAP bag; returns the sample count."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     model = KinematicModel.from_urdf(bundled_urdf())
     names = list(model.joint_names)
     n = int(seconds * rate)
     t0 = 1_700_000_000_000_000_000
-    template = B.encode_joint_state(t0, names, np.zeros(7), np.zeros(7))
+    jet = kind == "jet"
+    if jet:
+        template = B.encode_joint_jet(t0, names, np.zeros(7), np.zeros((3, 7)))
+    else:
+        template = B.encode_joint_state(t0, names, np.zeros(7), np.zeros(7))
     # fast generation: patch stamps and values into the serialised template
-    lay = B.make_layout(template, 3)
-    (po, _), (vo, _), _ = lay.arrays
+    lay = B.make_layout(template, 5 if jet else 3)
+    offsets = [off for off, cnt in lay.arrays if cnt]
     A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7), np.arange(7) * 0.3
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:
-        c = wr.add_connection("/joint_states", B.JOINT_STATE, typestore=B.typestore())
+        c = wr.add_connection("/joint_jet" if jet else "/joint_states", B.JOINT_JET if jet else B.JOINT_STATE,
+                              typestore=B.typestore())
         for s0 in range(0, n, 50000):
             k = np.arange(s0, min(n, s0 + 50000))
             t = t0 + k * (10**9 // rate)
             s = (k / rate)[:, None]
-            q = A * np.sin(w * s + ph)
-            dq = A * w * np.cos(w * s + ph)
             buf = np.tile(np.frombuffer(template, np.uint8), (len(k), 1))
             buf[:, 4:8] = (t // 10**9).astype("<i4").view(np.uint8).reshape(-1, 4)
             buf[:, 8:12] = (t % 10**9).astype("<u4").view(np.uint8).reshape(-1, 4)
-            buf[:, po:po + 56] = q.view(np.uint8).reshape(-1, 56)
-            buf[:, vo:vo + 56] = dq.view(np.uint8).reshape(-1, 56)
+            for j, off in enumerate(offsets):  # q, dq (, ddq, dddq): the j-th derivative of the multisine
+                v = A * w**j * np.sin(w * s + ph + j * np.pi / 2)
+                buf[:, off:off + 56] = v.view(np.uint8).reshape(-1, 56)
             for ti, row in zip(t.tolist(), buf):
                 wr.write(c, ti, row.tobytes())
     return n
 
 
 def main():
-    seconds = float(sys.argv[1]) if len(sys.argv) > 1 and not sys.argv[1].startswith("-") else 600.0
-    tmp = Path(tempfile.mkdtemp(prefix="hyperkin_bench_"))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("seconds", nargs="?", type=float, default=600.0)
+    ap.add_argument("--kind", choices=["state", "jet"], default="state")
+    ap.add_argument("--no-out", action="store_true", help="no output bag (summary only)")
+    ap.add_argument("--keep", help="keep the bags in this directory")
+    args = ap.parse_args()
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hyperkin_bench_"))
+    tmp.mkdir(parents=True, exist_ok=True)
     try:
         t = time.perf_counter()
-        n = generate(tmp / "in", seconds)
-        print(f"generated {n} JointState samples in {time.perf_counter() - t:.1f} s")
+        n = generate(tmp / "in", args.seconds, kind=args.kind)
+        print(f"generated {n} {'JointJet' if args.kind == 'jet' else 'JointState'} samples "
+              f"in {time.perf_counter() - t:.1f} s")
         load = os.getloadavg()[0]
         r0 = resource.getrusage(resource.RUSAGE_SELF)
         t = time.perf_counter()
-        s = B.analyze_bag(tmp / "in", out=str(tmp / "out"), jerk_limit=5.0, progress=False)
+        out = None if args.no_out else str(tmp / "out")
+        s = B.analyze_bag(tmp / "in", out=out, jerk_limit=5.0, progress=False)
         wall = time.perf_counter() - t
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu_u, cpu_s = r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime
@@ -70,14 +85,16 @@ def main():
         print(f"peak RSS {rss:.0f} MiB (target < 1024)")
         print(f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
               f"(load average before the run {load:.2f}: other processes share the machine)")
-        print("  stage wall times (read/estimate on the main thread overlap fields/bounds/write of the previous "
+        print("  stage wall times (read/estimate on the main thread overlap links/write of the previous "
               "batch on the stage thread, so they add up to more than the wall time):")
         for k, v in s.timings.items():
             print(f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s")
-        size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20
-        print(f"output bag {size:.0f} MiB")
+        if out:
+            size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20
+            print(f"output bag {size:.0f} MiB")
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -174,6 +174,8 @@ class Analysis:
         with self.timer("write"):
             for sink in self.sinks:
                 sink.close(ok)
+        if hasattr(self, "link_step"):
+            self.link_step.close()
         self.reader.close()
 
     def finish(self) -> None:

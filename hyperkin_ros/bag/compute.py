@@ -7,6 +7,7 @@ all finite (``dropped`` counts the others, reason ``non_finite_output``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -55,9 +56,35 @@ class LinkStep:
         all_limits = {n: limits[i] for i, n in enumerate(self.links) if math.isfinite(limits[i])}
         self.limits_obj = bounds_mod.Limits(jerk=math.inf, link_jerk=all_limits)
         self.fast = _fast_bounds if (compiled and _fast_bounds.AVAILABLE and order <= 3) else None
+        self.pool = None
+
+    SPLIT = 2048  # batches from this size are evaluated in two halves on two threads (the kernels release the GIL)
 
     def __call__(self, t, log_times, q, derivs) -> tuple[Results | None, int]:
         """(results of the finite samples or None, samples dropped for non-finite outputs)."""
+        m = len(t)
+        if self.fast is None or m < self.SPLIT:
+            return self._evaluate(t, log_times, q, derivs)
+        if self.pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
+        h = m // 2
+        parts = list(self.pool.map(lambda s: self._evaluate(t[s], log_times[s], q[s], derivs[s]),
+                                   (slice(0, h), slice(h, m))))
+        dropped = parts[0][1] + parts[1][1]
+        kept = [r for r, _ in parts if r is not None]
+        if len(kept) < 2:
+            return (kept[0] if kept else None), dropped
+        return Results(*(np.concatenate([getattr(r, f.name) for r in kept])
+                         for f in dataclasses.fields(Results))), dropped
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None
+
+    def _evaluate(self, t, log_times, q, derivs) -> tuple[Results | None, int]:
         with np.errstate(all="ignore"):
             f = self.model.motion_fields(q, derivs)
             r = self._fast(f) if self.fast is not None else self._numpy(f)

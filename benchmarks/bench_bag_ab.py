@@ -1,0 +1,95 @@
+"""A/B benchmark of ``analyze_bag``: two checkouts of hyperkin_ros side by side in one run, rounds alternating.
+
+    python benchmarks/bench_bag_ab.py OLD_ROOT [NEW_ROOT] [--seconds 600] [--rounds 2]
+
+OLD_ROOT / NEW_ROOT: directories holding a ``hyperkin_ros`` package (e.g. an export of an
+older commit: ``git archive COMMIT hyperkin_ros hyperkin_msgs | tar -x -C /tmp/old``;
+NEW_ROOT defaults to this checkout).  Generates a JointState and a JointJet bag once
+(600 000 samples each at the default), then analyses each with and without ``--out``
+(MCAP) in a fresh process per run (after a 3 s bag of the same kind, which compiles the kernels), A and B alternating, and prints samples/s per run
+and the median per configuration.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RUN = """
+import json, sys, time
+from hyperkin_ros import bag as B
+bag, warm, out = sys.argv[1], sys.argv[2], sys.argv[3] or None
+B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False)  # compiles the kernels
+t = time.perf_counter()
+s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False)
+wall = time.perf_counter() - t
+print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "timings": s.timings}))
+"""
+
+
+def run(root: Path, bag: Path, warm: Path, out: Path | None) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = f"{root}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    if out is not None:
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(f"{out}_warm", ignore_errors=True)
+    p = subprocess.run([sys.executable, "-c", RUN, str(bag), str(warm), str(out or "")], env=env, capture_output=True,
+                       text=True, check=True, cwd=tempfile.gettempdir())
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    if not res["file"].startswith(str(root)):
+        raise RuntimeError(f"{root}: imported {res['file']}")
+    if out is not None:
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(f"{out}_warm", ignore_errors=True)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("old", type=Path)
+    ap.add_argument("new", type=Path, nargs="?", default=HERE.parent)
+    ap.add_argument("--seconds", type=float, default=600.0)
+    ap.add_argument("--rounds", type=int, default=2)
+    args = ap.parse_args()
+    sys.path.insert(0, str(HERE))
+    from bench_bag import generate
+
+    tmp = Path(tempfile.mkdtemp(prefix="hyperkin_ab_"))
+    try:
+        bags = {kind: tmp / kind for kind in ("jet", "state")}
+        warm = {kind: tmp / f"{kind}_warm" for kind in bags}
+        for kind, p in bags.items():
+            n = generate(p, args.seconds, kind=kind)
+            generate(warm[kind], 3.0, kind=kind)
+        print(f"{n} samples per bag; old = {args.old}, new = {args.new}; load average {os.getloadavg()[0]:.2f}")
+        results = {}
+        for rnd in range(args.rounds):
+            for kind, bag in bags.items():
+                for with_out in (False, True):
+                    order = (("old", args.old), ("new", args.new)) if rnd % 2 == 0 else \
+                        (("new", args.new), ("old", args.old))
+                    for name, root in order:
+                        r = run(root, bag, warm[kind], tmp / "out" if with_out else None)
+                        rate = r["analysed"] / r["wall"]
+                        results.setdefault((kind, with_out, name), []).append(rate)
+                        stages = ", ".join(f"{k} {v:.2f}" for k, v in r["timings"].items())
+                        print(f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} {name}: "
+                              f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s; {stages})", flush=True)
+        print("\nmedian samples/s      old        new    new/old")
+        for kind in bags:
+            for with_out in (False, True):
+                o = statistics.median(results[(kind, with_out, "old")])
+                nw = statistics.median(results[(kind, with_out, "new")])
+                print(f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>10,.0f} {nw:>10,.0f} {nw / o:9.2f}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
