@@ -1,8 +1,9 @@
 <?xml version="1.0"?>
 <!-- 3-dof test arm whose links carry box, cylinder, sphere and mesh collision
      elements (several per link, each with its own origin).  The mesh is
-     test/urdf/meshes/wedge.stl (ASCII STL, metres), referenced through the
-     package "hyperkin_test" (package root = test/urdf) with a scale. -->
+     test/urdf/meshes/wedge.stl (ASCII STL, metres, 6 vertices), referenced by a
+     path relative to this file (so every loader that reads this file, the node's
+     urdf_path included, finds it without a package resolver) with a scale. -->
 <robot name="primitives">
   <link name="base">
     <collision>
@@ -53,7 +54,7 @@
     </collision>
     <collision>
       <origin xyz="0.24 0 0" rpy="0 0 1.5707963267948966"/>
-      <geometry><mesh filename="package://hyperkin_test/meshes/wedge.stl" scale="0.5 0.5 0.5"/></geometry>
+      <geometry><mesh filename="meshes/wedge.stl" scale="0.5 0.5 0.5"/></geometry>
     </collision>
     <collision>
       <origin xyz="0.26 0 0.02" rpy="0 0 0"/>
