@@ -3,6 +3,11 @@
 Geometry is sampled here independently of hyperkin_ros.geometry (points drawn
 inside / on the URDF primitives themselves, the STL read by a small parser),
 and the field at a point is evaluated directly as a_j + Φ_j r.
+
+Both evaluation paths of field_bounds run every test, chosen by the public switch only: this
+process runs the compiled one (numba, the default) and test_this_file_on_the_numpy_path runs the
+file again with HYPERKIN_FAST=0 (or, when this process is the HYPERKIN_FAST=0 run, it is the
+numpy one); test_compiled_and_numpy_paths_agree compares the two paths' numbers.
 """
 
 from __future__ import annotations
@@ -10,6 +15,7 @@ from __future__ import annotations
 import gc
 import math
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -29,18 +35,6 @@ WEDGE = ROOT / "test" / "urdf" / "meshes" / "wedge.stl"
 RESOLVER = {"hyperkin_test": str(ROOT / "test" / "urdf")}
 REL = 1e-12  # floating-point slack of "never exceeds"
 GAP = 1e-4  # dense surface samples of curved shapes fall short of the true maximum by less than this
-
-
-@pytest.fixture(autouse=True, params=["compiled", "numpy"])
-def path(request, monkeypatch):
-    """Every test runs on both evaluation paths of field_bounds: the compiled kernel
-    (hyperkin_ros._fast_bounds, the default when numba is installed) and the numpy one."""
-    if request.param == "compiled":
-        if hb._fast_bounds() is None:
-            pytest.skip("numba not available (or HYPERKIN_FAST=0)")
-    else:
-        monkeypatch.setattr(hb, "_FAST_BOUNDS", [None])
-    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -237,46 +231,99 @@ def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
         np.testing.assert_array_equal(bucketed.argmax[:, none], padded.argmax[:, none])
 
 
-@pytest.mark.parametrize("which", ["iiwa", "prims", "cases"])
-def test_compiled_and_numpy_paths_agree(which, iiwa, prims, cases, path, monkeypatch):
-    """The compiled kernel against the numpy evaluation: the same maxima to 1e-12 relative, and
-    points that carry them (on near-exact ties between vertices the two may pick different ones)."""
-    if path == "numpy":
-        pytest.skip("compares the two paths once")
-    model = {"iiwa": iiwa, "prims": prims, "cases": cases}[which]
-    g = prepare_geometry(model, resolver=RESOLVER)
-    rng = np.random.default_rng(12)
-    q, d = random_state(model, rng, 5, batch=30)
-    fb = model.motion_fields(q, d)
-    none = [model.link_names.index(n) for n in g.no_geometry]
-    for orders in (None, [3], [5, 1], 2):
-        for fields in (fb, model.motion_fields(q[0], d[0])):
-            fast = model.field_bounds(fields, orders=orders, geometry=g)
-            with monkeypatch.context() as mp:
-                mp.setattr(hb, "_FAST_BOUNDS", [None])
-                ref = model.field_bounds(fields, orders=orders, geometry=g)
-            assert fast.orders == ref.orders and fast.max_norm.shape == ref.max_norm.shape
-            assert fast.argmax.shape == ref.argmax.shape and fast.no_geometry == ref.no_geometry
-            scale = np.abs(ref.max_norm).max() + 1e-300
-            np.testing.assert_allclose(fast.max_norm, ref.max_norm, rtol=1e-12, atol=1e-12 * scale)
-            phi, a = fields.phi, fields.a
-            for j, order in enumerate(fast.orders):
-                val = np.linalg.norm(np.einsum("...lab,...lb->...la", phi[..., order - 1, :, :],
-                                               fast.argmax[..., j, :]) + a[..., order - 1, :], axis=-1)
-                live = [i for i in range(len(model.link_names)) if i not in none]
-                np.testing.assert_allclose(val[..., live], ref.max_norm[..., live, j], rtol=1e-12,
-                                           atol=1e-12 * scale)
-            np.testing.assert_array_equal(fast.max_norm[..., none, :], 0.0)
-            np.testing.assert_array_equal(fast.argmax[..., none, :, :], ref.argmax[..., none, :, :])
-    # non-finite fields give non-finite bounds on both paths (never a finite number from NaN input)
-    f = model.motion_fields(q[0], d[0])
-    bad_phi = f.phi.copy()
-    bad_phi[1, 2, 0, 0] = np.nan
-    from hyperkin_ros.kinematics import MotionFields
+def _numbers_in_subprocess(tmp_path, fast: str) -> dict:
+    """test/bounds_paths.py's numbers from a fresh process with HYPERKIN_FAST=``fast``."""
+    import subprocess
+    import sys
 
-    bad = MotionFields(f.link_names, f.order, bad_phi, f.a, f.pose)
-    fast = model.field_bounds(bad, geometry=g)
-    assert np.isnan(fast.max_norm[1, 2]) and np.isfinite(np.delete(fast.max_norm[1], 2)).all()
+    out = tmp_path / f"fast{fast}.npz"
+    env = dict(os.environ, HYPERKIN_FAST=fast)
+    proc = subprocess.run([sys.executable, str(ROOT / "test" / "bounds_paths.py"), str(out)], env=env,
+                          cwd=str(ROOT), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    with np.load(out) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_compiled_and_numpy_paths_agree(tmp_path):
+    """The compiled pass against the numpy evaluation, switched by HYPERKIN_FAST only (the other
+    path runs in a subprocess): the same maxima to 1e-12 relative on three robots, orders
+    all / [3] / [5, 1] / 2, batched and single, points that carry them (on near-exact ties the
+    two may pick different vertices), zero at links without geometry, NaN from NaN fields."""
+    import importlib.util
+
+    from hyperkin_ros import _jit
+
+    if importlib.util.find_spec("numba") is None:
+        pytest.skip("numba is not installed: there is no compiled path")
+    import bounds_paths
+
+    here = bounds_paths.path_numbers()
+    other = _numbers_in_subprocess(tmp_path, "0" if _jit.AVAILABLE else "1")
+    fast, ref = (here, other) if _jit.AVAILABLE else (other, here)
+    assert bool(fast["compiled"]) and not bool(ref["compiled"])
+    assert set(fast) == set(ref)
+    checked = 0
+    for robot, path in bounds_paths.MODELS.items():
+        model = KinematicModel.from_urdf(str(path))
+        g = prepare_geometry(model, resolver=RESOLVER)
+        none = [model.link_names.index(n) for n in g.no_geometry]
+        live = [i for i in range(len(model.link_names)) if i not in none]
+        for kind, (q, d) in bounds_paths.states(model).items():
+            fields = model.motion_fields(q, d)
+            for label in bounds_paths.ORDERS:
+                key = f"{robot}/{label}/{kind}"
+                orders = fast[key + "/orders"]
+                np.testing.assert_array_equal(orders, ref[key + "/orders"])
+                f_norm, r_norm = fast[key + "/max_norm"], ref[key + "/max_norm"]
+                f_pt, r_pt = fast[key + "/argmax"], ref[key + "/argmax"]
+                assert f_norm.shape == r_norm.shape and f_pt.shape == r_pt.shape
+                assert f_norm.shape[-2:] == (len(model.link_names), len(orders))
+                scale = np.abs(r_norm).max() + 1e-300
+                np.testing.assert_allclose(f_norm, r_norm, rtol=1e-12, atol=1e-12 * scale, err_msg=key)
+                for j, order in enumerate(orders):
+                    val = np.linalg.norm(np.einsum("...lab,...lb->...la", fields.phi[..., order - 1, :, :],
+                                                   f_pt[..., j, :]) + fields.a[..., order - 1, :], axis=-1)
+                    np.testing.assert_allclose(val[..., live], r_norm[..., live, j], rtol=1e-12,
+                                               atol=1e-12 * scale, err_msg=key)
+                np.testing.assert_array_equal(f_norm[..., none, :], 0.0)
+                np.testing.assert_array_equal(r_norm[..., none, :], 0.0)
+                origin = np.broadcast_to(fields.pose[..., :3, 3][..., none, :][..., None, :], f_pt[..., none, :, :].shape)
+                for pts in (f_pt, r_pt):  # links without geometry: their frame origin (the fields of
+                    # each process, which round differently)
+                    np.testing.assert_allclose(pts[..., none, :, :], origin, rtol=0, atol=1e-12, err_msg=key)
+                checked += f_norm.size
+        # non-finite fields give non-finite bounds on both paths (never a finite number from NaN
+        # input), the same NaN pattern on both, and the NaN stays on its link.  (The other orders
+        # of the poisoned link are NaN too on both paths now: the numpy path's block-sum matmul
+        # always spread 0·NaN over them, and _link_kernel documents a NaN bound per link.)
+        fast_nan, ref_nan = fast[f"{robot}/nan/max_norm"], ref[f"{robot}/nan/max_norm"]
+        np.testing.assert_array_equal(np.isnan(fast_nan), np.isnan(ref_nan))
+        for nan in (fast_nan, ref_nan):
+            assert np.isnan(nan[1, 2]) and np.isfinite(np.delete(nan, 1, axis=0)).all()
+    assert checked > 5000
+
+
+def test_this_file_on_the_numpy_path():
+    """Every test of this file again with HYPERKIN_FAST=0 (the numpy path), in a subprocess; this
+    process is the compiled run.  Skipped only when this process already is the numpy run."""
+    import subprocess
+    import sys
+
+    from hyperkin_ros import _jit
+
+    if not _jit.AVAILABLE:
+        pytest.skip("this run is the HYPERKIN_FAST=0 (numpy) run")
+    env = dict(os.environ, HYPERKIN_FAST="0")
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__,
+                           "-k", "not test_this_file_on_the_numpy_path and not test_compiled_and_numpy_paths_agree"],
+                          env=env, cwd=str(ROOT), capture_output=True, text=True, timeout=900)
+    tail = proc.stdout[-3000:]
+    assert proc.returncode == 0, tail + proc.stderr[-2000:]
+    summary = proc.stdout.strip().splitlines()[-1]
+    # every other test of the file ran and passed: nothing skipped, failed or errored
+    passed = re.fullmatch(r"(\d+) passed, 2 deselected(, \d+ warnings?)? in [\d.]+s( \([\d:]+\))?", summary)
+    assert passed and int(passed.group(1)) >= 40, tail
 
 
 def test_fields_of_another_model_are_refused(iiwa, prims):
@@ -396,12 +443,16 @@ def test_boxes_and_meshes_exact_against_brute_force(cases):
         np.testing.assert_allclose(b.max_norm[s, arm], brute, rtol=1e-12, atol=0)
 
 
-def test_primitives_box_and_mesh_link_exact():
-    # primitives.urdf link3 without its sphere: a box and the scaled, rotated wedge mesh.
+def test_primitives_box_and_mesh_link_exact(tmp_path):
+    # primitives.urdf link3 without its sphere: a box and the scaled, rotated wedge mesh (the
+    # mesh path is relative to the URDF file, so the variant is written beside a copy of it).
     text = PRIMS.read_text()
     sphere = '<collision>\n      <origin xyz="0.26 0 0.02" rpy="0 0 0"/>\n      <geometry><sphere radius="0.02"/></geometry>\n    </collision>'
-    assert sphere in text
-    m = KinematicModel.from_urdf(text.replace(sphere, ""))
+    assert sphere in text and 'filename="meshes/wedge.stl"' in text
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "wedge.stl").write_bytes(WEDGE.read_bytes())
+    (tmp_path / "no_sphere.urdf").write_text(text.replace(sphere, ""))
+    m = KinematicModel.from_urdf(str(tmp_path / "no_sphere.urdf"))
     rng = np.random.default_rng(13)
     f = m.motion_fields(*random_state(m, rng, 4, batch=3))
     b = m.field_bounds(f, resolver=RESOLVER)
@@ -516,7 +567,19 @@ def _fib(count):
     return np.stack([rr * np.cos(th), rr * np.sin(th), z], axis=1)
 
 
+_TWO_JOINTS = """<robot name="r"><link name="b"/><link name="arm"/><link name="tip"/>
+  <joint name="j1" type="revolute"><parent link="b"/><child link="arm"/><origin xyz="0 0 0.2"/>
+    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="arm"/><child link="tip"/><origin xyz="0.4 0 0.1"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint></robot>"""
+
+
 def test_capsule_radius_scales_the_bound():
+    """A link without geometry (arm: origin -> the child joint at (0.4, 0, 0.1)) gets the fallback
+    capsule of radius r: for several r its bound lies between the maximum over dense points of
+    the capsule's surface (the two end spheres, computed here) and (1 + SPHERE_OVERSHOOT) times
+    it; under a pure spin about the base y axis the speed bound is ω·(|p| + r)..ω·(|p| + r·(1 +
+    SPHERE_OVERSHOOT)), |p| the far end's distance from the axis, so it grows with r as stated."""
     m = KinematicModel.from_dh([0.3], [0.0], [0.0])
     f = m.motion_fields([0.0], [[0.0]])
     # pure: link_0 is the root (zero field), link_1 has no children: no geometry
@@ -524,6 +587,29 @@ def test_capsule_radius_scales_the_bound():
     assert b.no_geometry == ("link_1",)
     with pytest.raises(ValueError, match="capsule_radius"):
         m.field_bounds(f, capsule_radius=-0.1)
+    model = KinematicModel.from_urdf(_TWO_JOINTS)
+    arm = model.link_names.index("arm")
+    end = np.array([0.4, 0.0, 0.1])  # the child joint's origin in the arm frame
+    rng = np.random.default_rng(17)
+    q, d = random_state(model, rng, 3, batch=4)
+    f = model.motion_fields(q, d)
+    spin = model.motion_fields(np.array([0.3, -0.7]), np.array([[1.5, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    # the far end's world distance from the j1 axis (world y through (0, 0, 0.2)): the spin's field
+    p = to_world(spin.pose[arm], end) - np.array([0.0, 0.0, 0.2])
+    rho = math.hypot(p[0], p[2])
+    previous = 0.0
+    for r in (0.01, 0.05, 0.2, 1.0):
+        b = model.field_bounds(f, capsule_radius=r)
+        assert b.source[arm] == "capsule" and b.overshoot[arm] == SPHERE_OVERSHOOT
+        surface = np.concatenate([r * _fib(40000), end + r * _fib(40000)])
+        for s in range(4):
+            dense = field_norms(f, s, arm, to_world(f.pose[s, arm], surface)).max(axis=0)
+            assert np.all(dense <= b.max_norm[s, arm] * (1 + REL)), (r, s)
+            assert np.all(b.max_norm[s, arm] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense), (r, s)
+        v = model.field_bounds(spin, capsule_radius=r).max_norm[arm, 0]
+        assert 1.5 * (rho + r) * (1 - REL) <= v <= 1.5 * (rho + r * (1 + SPHERE_OVERSHOOT)) * (1 + REL), (r, v)
+        assert v > previous
+        previous = v
 
 
 # ------------------------------------------------------------------------------ meshes, errors
