@@ -156,9 +156,11 @@ class OutputEncoder:
         self.parts.append((BOUNDS_TOPIC, BOUNDS_TYPE, bounds_template(link_names, frame),
                            lambda r: bounds_values(r, self.limits)))
 
-    def fill(self, r, views) -> None:
-        """Write the messages of Results ``r`` into ``views`` [(k, size) uint8 per part]; checks the first."""
+    def fill(self, r, views, check: bool = True) -> None:
+        """Write the messages of Results ``r`` into ``views`` [(k, size) uint8 per part]; ``check``: compare
+        the first with a full rosbags serialisation."""
         for (_, _, tm, values), rows in zip(self.parts, views):
             vals, flags = values(r)
             tm.fill(rows, r.t, vals, flags)
-            tm.check(r.t[0], vals[0], flags[0], rows[0])
+            if check:
+                tm.check(r.t[0], vals[0], flags[0], rows[0])

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import struct
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,9 +77,10 @@ class _Appender:
         """File offset of the next byte appended."""
         return self.written + len(self.tail)
 
-    def buffer(self, n: int) -> tuple[np.ndarray, int]:
-        """A buffer for n more bytes and the offset in it where they go (the tail is put in front of them)."""
-        r = len(self.tail)
+    def buffer(self, n: int, r: int | None = None) -> tuple[np.ndarray, int]:
+        """A buffer for n more bytes and the offset in it where they go: after ``r`` bytes, the length the
+        tail will have when the buffer is committed (default: the tail now), which go in front of them."""
+        r = len(self.tail) if r is None else r
         need = r + n
         for i in range(len(self.free) - 1, -1, -1):
             if len(self.free[i]) >= need:
@@ -88,6 +90,8 @@ class _Appender:
     def commit(self, buf: np.ndarray, end: int) -> None:
         """Append buf[len(tail):end] (buf from :meth:`buffer`): whole pages now, the rest as the new tail."""
         r = len(self.tail)
+        if end < r:
+            raise ValueError("buffer committed out of order")
         buf[:r] = self.tail
         n_al = end - end % _BLOCK
         self.tail = buf[n_al:end].copy()
@@ -183,27 +187,43 @@ class McapBagWriter:
         self.out.append(MAGIC + _record(0x01, _string("ros2") + _string("hyperkin_ros"))
                         + b"".join(self.schemas) + b"".join(self.channels))
         self.chunk_indexes = []
+        self.fill_pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-fill")
         self.count = 0
         self.t_min, self.t_max = None, None
 
     def write(self, log_times, fill) -> None:
-        """k samples, one message per topic each: bag times (k,) ns; ``fill(s, e, views)`` writes them."""
+        """k samples, one message per topic each: bag times (k,) ns; ``fill(s, e, views)`` writes them.
+
+        The chunks of one call are laid out first, then filled on two threads (numpy releases the
+        GIL while it copies), then indexed and appended in order.
+        """
         logt = np.asarray(log_times, dtype=np.int64)
+        chunks, r = [], len(self.out.tail)
         for s in range(0, len(logt), self.rows_per_chunk):
-            e = min(len(logt), s + self.rows_per_chunk)
-            self._chunk(logt[s:e], s, e, fill)
+            chunks.append(self._layout(logt[s:s + self.rows_per_chunk], s, r))
+            r = (r + self._chunk_bytes(chunks[-1].k)) % _BLOCK  # the tail once this chunk is committed
+        if len(chunks) > 1:
+            list(self.fill_pool.map(lambda c: fill(c.start, c.start + c.k, c.views), chunks))
+        elif chunks:
+            fill(chunks[0].start, chunks[0].start + chunks[0].k, chunks[0].views)
+        for c in chunks:
+            self._index(c)
         if len(logt):
             self.count += len(logt)
             lo, hi = int(logt.min()), int(logt.max())
             self.t_min = lo if self.t_min is None else min(self.t_min, lo)
             self.t_max = hi if self.t_max is None else max(self.t_max, hi)
 
-    def _chunk(self, lt, s, e, fill) -> None:
-        k, nt = e - s, len(self.topics)
+    def _chunk_bytes(self, k: int) -> int:
+        """File bytes of a chunk of k samples with its message indexes."""
+        return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
+
+    def _layout(self, lt, start: int, r: int) -> "_Chunk":
+        """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r`` bytes long):
+        chunk header, message record headers, views."""
+        k = len(lt)
         rec_len = k * self.row
-        idx_len = nt * (15 + 16 * k)
-        chunk_off = self.out.position
-        buf, r = self.out.buffer(_CHUNK_HDR + rec_len + idx_len)
+        buf, r = self.out.buffer(self._chunk_bytes(k), r)
         t0, t1 = int(lt.min()), int(lt.max())
         buf[r:r + _CHUNK_HDR] = np.frombuffer(struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0,
                                                           rec_len), np.uint8)
@@ -216,18 +236,27 @@ class McapBagWriter:
             rows[:, col + 15:col + 23] = ltb
             rows[:, col + 23:col + 31] = ltb
             views.append(rows[:, col + _MSG_HDR:col + _MSG_HDR + size])
-        fill(s, e, views)
-        q = r0 + rec_len
+        return _Chunk(buf, r, lt, start, k, t0, t1, views)
+
+    def _index(self, c: "_Chunk") -> None:
+        """The message indexes after the chunk, its chunk index entry; the chunk appended to the file."""
+        nt, k, buf = len(self.topics), c.k, c.buf
+        rec_len = k * self.row
+        idx_len = nt * (15 + 16 * k)
+        if len(self.out.tail) != c.r:
+            raise RuntimeError("MCAP chunks committed out of order")
+        chunk_off = self.out.position
+        q = c.r + _CHUNK_HDR + rec_len
         index_offsets = []
         for i, col in enumerate(self.cols, start=1):
-            index_offsets.append(struct.pack("<HQ", i, chunk_off + (q - r)))
+            index_offsets.append(struct.pack("<HQ", i, chunk_off + (q - c.r)))
             buf[q:q + 15] = np.frombuffer(struct.pack("<BQHI", 0x07, 6 + 16 * k, i, 16 * k), np.uint8)
             pairs = np.empty((k, 2), "<u8")
-            pairs[:, 0] = lt
+            pairs[:, 0] = c.lt
             pairs[:, 1] = col + np.arange(k, dtype=np.int64) * self.row
             buf[q + 15:q + 15 + 16 * k] = pairs.view(np.uint8).reshape(-1)
             q += 15 + 16 * k
-        self.chunk_indexes.append(_record(0x08, struct.pack("<QQQQI", t0, t1, chunk_off, _CHUNK_HDR + rec_len,
+        self.chunk_indexes.append(_record(0x08, struct.pack("<QQQQI", c.t0, c.t1, chunk_off, _CHUNK_HDR + rec_len,
                                                             10 * nt) + b"".join(index_offsets)
                                           + struct.pack("<QIQQ", idx_len, 0, rec_len, rec_len)))
         self.out.commit(buf, q)
@@ -275,8 +304,20 @@ class McapBagWriter:
         offsets_start = self.out.position
         self.out.append(b"".join(offsets) + _record(0x02, struct.pack("<QQI", summary_start, offsets_start, 0)) + MAGIC)
         self.out.close()
+        self.fill_pool.shutdown(wait=True)
         (self.dir / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}))
 
-    def abort(self) -> None:
-        """Close the file after an error (what was written stays; the bag has no summary)."""
-        self.out.close()
+
+
+@dataclass
+class _Chunk:
+    """One chunk being written: its buffer (record from ``r``), bag times, samples [start, start + k)."""
+
+    buf: np.ndarray
+    r: int
+    lt: np.ndarray
+    start: int
+    k: int
+    t0: int
+    t1: int
+    views: list

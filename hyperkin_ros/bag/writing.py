@@ -48,7 +48,7 @@ class McapOutput:
             raise ValueError(f"cannot create output bag {str(path)!r}: {exc.strerror or exc}") from None
 
     def write(self, r) -> None:
-        self.bag.write(r.log_times, lambda s, e, views: self.encoder.fill(_part(r, s, e), views))
+        self.bag.write(r.log_times, lambda s, e, views: self.encoder.fill(_part(r, s, e), views, check=s == 0))
 
     def close(self, ok: bool = True) -> None:
         """Summary, footer and metadata.yaml, also after an error (the samples written so far stay readable)."""
