@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     from hyperkin_msgs.msg import JerkBoundArray, JointJet
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from .messages import RawJointJet
+    from .wire import JointJetLayout
     from .node import make_executor
 
     model = KinematicModel.from_urdf(str(bundled_urdf()))
@@ -151,7 +151,7 @@ def main(argv=None) -> int:
               f"m/s^3, {args.executor} executor); publishing JointJet at {args.rate:g} Hz for "
               f"{args.duration:g} s", flush=True)
         sent = [0]
-        encoder = RawJointJet(model.joint_names, args.order)  # CDR from numpy: keeps this process light
+        encoder = JointJetLayout(model.joint_names, args.order)  # CDR from numpy: keeps this process light
 
         def publisher():
             period = 1.0 / args.rate

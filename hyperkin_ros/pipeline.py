@@ -42,9 +42,10 @@ class LinkOutputs:
     (B, S, 3) m: link origins; ``origin`` (B, S, n, 3): fields at the origins; ``angular``
     (B, S, 2, 3): ω (rad/s) and ω̇ (rad/s², 0 for n < 2); ``bound`` (B, S, m) and ``point``
     (B, S, m, 3): max |a_j + Φ_j r| over each link's body for j = 1..m, m = min(n, 3), and its
-    world point (0 at the origin for links without geometry); ``limit`` (S,) m/s³ (inf: none);
+    world point (0 at the origin for links without geometry); ``limit`` (S,) m/s³, the jerk limit
+    applied (inf: none, and for n < 3);
     ``exceeded`` (B, S), ``margin`` (B, S) (inf without a limit); ``finite`` (B,): every output
-    of the sample is finite.  Arrays are views into the workspace, valid until its next call.
+    of the sample is finite.  The arrays belong to this result (a later call does not touch them).
     """
 
     link_names: tuple[str, ...]
@@ -109,7 +110,7 @@ class Workspace:
     only jerk limits are tested here).  ``geometry``: a prepared
     :class:`~hyperkin_ros.bounds.LinkGeometry` (default :func:`prepare_geometry` of the model
     with ``capsule_radius`` / ``missing_mesh``).  Raises ``ValueError`` naming what is wrong.
-    The inputs are fixed; the buffers grow to the largest batch seen.
+    Everything is resolved once here; per call only the output arrays are allocated.
     """
 
     def __init__(self, model: KinematicModel, order: int = 3, links=None, jerk_limits=None, *,
@@ -135,12 +136,12 @@ class Workspace:
         self._take = slice(int(self.links[0]), int(self.links[0]) + len(names)) if contiguous else self.links
         self.limit = self._resolve_limits(jerk_limits)
         self.check = self.order >= 3 and bool(np.isfinite(self.limit).any())
+        self.applied_limit = self.limit if self.check else np.full(len(names), math.inf)  # none without jerk
         m = min(self.order, 3)
         self.bounded_orders = tuple(range(1, m + 1))
         self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
         self._jerk_col = 2 if self.order >= 3 else -1
         self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
-        self._capacity = 0
 
     def _resolve_limits(self, jerk_limits) -> np.ndarray:
         """(S,) jerk limit per selected link, m/s³ (inf: none), validated as check_limits does."""
@@ -153,15 +154,13 @@ class Workspace:
         return np.full(len(self.link_names), math.inf) if vec is None else np.array(vec[self.links], dtype=float)
 
     def buffers(self, batch: int) -> dict:
-        """The output arrays for ``batch`` samples (views of buffers grown to the largest batch)."""
-        if batch > self._capacity:
-            cap, s, n, m = max(batch, 2 * self._capacity), len(self.link_names), self.order, len(self.bounded_orders)
-            self._buf = dict(position=np.empty((cap, s, 3)), origin=np.empty((cap, s, n, 3)),
-                             angular=np.zeros((cap, s, 2, 3)), bound=np.empty((cap, s, m)),
-                             point=np.empty((cap, s, m, 3)), exceeded=np.empty((cap, s), np.bool_),
-                             margin=np.empty((cap, s)), finite=np.empty(cap, np.bool_))
-            self._capacity = cap
-        return {k: v[:batch] for k, v in self._buf.items()}
+        """New output arrays for ``batch`` samples (the keyword arguments of LinkOutputs but the
+        fields and the limit)."""
+        s, n, m = len(self.link_names), self.order, len(self.bounded_orders)
+        return dict(position=np.empty((batch, s, 3)), origin=np.empty((batch, s, n, 3)),
+                    angular=np.zeros((batch, s, 2, 3)), bound=np.empty((batch, s, m)),
+                    point=np.empty((batch, s, m, 3)), exceeded=np.empty((batch, s), np.bool_),
+                    margin=np.empty((batch, s)), finite=np.empty(batch, np.bool_))
 
 
 def link_outputs(ws: Workspace, q, derivatives) -> LinkOutputs:
@@ -190,7 +189,7 @@ def link_outputs(ws: Workspace, q, derivatives) -> LinkOutputs:
         else:
             reference_pass(ws, fields.phi, fields.a, fields.pose, buf)
     take = ws._take
-    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, take], fields.a[:, take], limit=ws.limit, **buf)
+    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, take], fields.a[:, take], limit=ws.applied_limit, **buf)
 
 
 def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:

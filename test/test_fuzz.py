@@ -63,7 +63,7 @@ MODELS = {"iiwa": KinematicModel.from_urdf(str(bundled_urdf())),
 CASES = int(os.environ.get("HYPERKIN_FUZZ_EXAMPLES", "12000"))
 MSGS_PER_EXAMPLE = 8  # every example is a stream of this many messages into a fresh handler
 STATS = {"handler_cases": 0, "handler_accepted": 0, "handler_rejected": 0, "node_cases": 0,
-         "dds_cases": 0, "fast_path_cases": 0, "reasons": {}}
+         "dds_cases": 0, "steady_reader_cases": 0, "reasons": {}}
 
 SPECIAL = [math.nan, -math.nan, math.inf, -math.inf]
 HUGE = [1e308, -1e308, 1.7976931348623157e308, 1e200, -1e155]
@@ -412,8 +412,8 @@ def test_fuzz_handler(case):
 
 def test_fuzz_case_count():
     """The handler fuzz above ran at least the configured number of cases (>= 10^4 in CI)."""
-    if STATS["handler_cases"] == 0:
-        pytest.skip("test_fuzz_handler did not run in this session")
+    if STATS["handler_cases"] == 0:  # run on its own (-k): run the fuzz here
+        test_fuzz_handler()
     print(f"\nfuzz: {STATS}")
     assert STATS["handler_cases"] >= min(CASES, 10_000)
     # both paths were exercised substantially
@@ -584,12 +584,12 @@ def test_fuzz_node_callbacks(nodes, case):
             assert node.pub_bounds.last.header.stamp == msg.header.stamp
 
 
-# ============================================================================ the JointJet fast path
+# ============================================================================ the steady JointJet stream
 @st.composite
 def layout_stream(draw, length=24):
     """(model key, order, [CDR bytes]): JointJets that mostly share one layout (names, lengths,
-    frame id) — what takes the node's fast path — with fuzzed values and stamps, and now and then
-    another layout. The first two are clean, so that the fast path is built and used."""
+    frame id) — what the node's steady-stream reader takes — with fuzzed values and stamps, and now and then
+    another layout. The first two are clean, so that the reader is built and used."""
     from rclpy.serialization import serialize_message
 
     model_key = draw(st.sampled_from(sorted(MODELS)))
@@ -630,8 +630,8 @@ def layout_stream(draw, length=24):
 
 @pytest.fixture(scope="module")
 def node_pairs(context):
-    """Per (model, order) two HyperkinNodes, with and without the fast path (markers off: with
-    markers due, every sample takes the general path), publishers replaced by recorders."""
+    """Per (model, order) two HyperkinNodes, with and without the steady-stream reader (markers
+    off), publishers replaced by recorders."""
     made = {}
 
     def get(model_key, order):
@@ -642,7 +642,7 @@ def node_pairs(context):
                 node = _recorded_node(context, f"/fp_{model_key}_{order}_{int(fast)}", model_key, order,
                                       joint_jet_topic="fp_jet", joint_states_topic="", publish_markers=False,
                                       jerk_limit=2.0)
-                node._fast_enabled = node._fast_enabled and fast
+                node.use_steady_reader = fast
                 pair.append(node)
             made[key] = pair
         return made[key]
@@ -655,35 +655,32 @@ def node_pairs(context):
 
 @settings(max_examples=120, **NODE_SETTINGS)
 @given(case=layout_stream())
-def test_fuzz_fast_path_equals_general_path(node_pairs, case):
-    """The same CDR stream into a node with the fast path and one without: after every message the
-    same outcome (accepted, or rejected under the same reason), the same published messages and the
-    same loss and unknown-name accounting; and the fast path really took part."""
-    from hyperkin_ros import _fast_bounds
-    from hyperkin_ros.messages import JointJetDecoder
+def test_fuzz_steady_reader_equals_general_checks(node_pairs, case):
+    """The same CDR stream into a node with the steady-stream reader and one without: after every
+    message the same outcome (accepted, or rejected under the same reason), the same published
+    messages and the same loss and unknown-name accounting; and the reader really took part."""
+    from hyperkin_ros.node.jet_input import JointJetDecoder
 
-    if not _fast_bounds.AVAILABLE:
-        pytest.skip("the fast path needs numba")
     model_key, order, msgs = case
     fast, general = node_pairs(model_key, order)
     for node in (fast, general):  # fresh stream state
         node.handler = InputHandler(MODELS[model_key], node.handler.config, source=node.handler.model_source)
-        node._fast, node._jet_decoder = None, JointJetDecoder()
-    used = fast.fast_published
+        node._reader, node._decoder = None, JointJetDecoder()
+    used = fast.steady_samples
     for data in msgs:
         fast._on_joint_jet(data)
         general._on_joint_jet(data)
         a, b = fast.handler, general.handler
         assert (a.accepted, dict(a.rejected), a.lost_seq, a.seq_restarts, dict(a.suspected_lost), a.stream_gaps,
-                dict(a.unknown_joints), a._last_stamp) == (b.accepted, dict(b.rejected), b.lost_seq, b.seq_restarts,
+                dict(a.unknown_joints), a.last_jet_stamp) == (b.accepted, dict(b.rejected), b.lost_seq, b.seq_restarts,
                                                            dict(b.suspected_lost), b.stream_gaps,
-                                                           dict(b.unknown_joints), b._last_stamp)
+                                                           dict(b.unknown_joints), b.last_jet_stamp)
         for pa, pb in ((fast.pub_fields, general.pub_fields), (fast.pub_bounds, general.pub_bounds)):
             assert pa.count == pb.count and pa.last == pb.last
-        assert fast._last_over == general._last_over and fast.handler.rejected["compute_error"] == 0
-    STATS["fast_path_cases"] += len(msgs)
-    assert fast.fast_published >= used + 1  # (the 2nd message at least)
-    assert general.fast_published == 0
+        assert fast.last_over == general.last_over and fast.handler.rejected["compute_error"] == 0
+    STATS["steady_reader_cases"] += len(msgs)
+    assert fast.steady_samples >= used + 1  # (the 2nd message at least)
+    assert general.steady_samples == 0
 
 
 # ============================================================================ over DDS

@@ -284,7 +284,7 @@ def test_bad_joint_jets_rejected_then_next_good_processed(make):
     h.settle(0.02)
     assert handler.rejected["stamp_backwards"] == before + 1 and len(h.got["fields"]) == n_out + 1
     # /diagnostics carries the counters
-    h.node._publish_diagnostics()
+    h.node.publish_diagnostics()
     assert h.spin_until(lambda: any(s.name.startswith("hyperkin") for a in h.got["diag"] for s in a.status))
     status = [s for a in h.got["diag"] for s in a.status if s.name.startswith("hyperkin")][-1]
     values = {kv.key: kv.value for kv in status.values}
@@ -392,7 +392,7 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     texts = [(URDF / b).read_text() for b in ("broken_not_xml.urdf", "broken_cycle.urdf", "broken_xxe.urdf")]
     for k, text in enumerate(texts + ["<robot name='empty'/>"]):
         pub.publish(String(data=text))  # (keep-last 1 on the latched topic: one at a time)
-        assert h.spin_until(lambda: h.node._models_refused == k + 1), (k, h.node._models_refused)
+        assert h.spin_until(lambda: h.node.models_refused == k + 1), (k, h.node.models_refused)
     assert h.node.handler.model is planar  # old model kept
     h.jet.publish(joint_jet(planar.joint_names, 3, q, d))
     h.wait_outputs(2)
@@ -411,7 +411,7 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q7, d7, 4)
 
 
-# ------------------------------------------------------------------ the JointJet fast path (_FastJet)
+# ------------------------------------------------------------------ the steady JointJet stream (node.jet_input.SteadyJetReader)
 def _raw(names, stamp_ns, q, d, seq=0, frame_id=""):
     from rclpy.serialization import serialize_message
 
@@ -419,9 +419,9 @@ def _raw(names, stamp_ns, q, d, seq=0, frame_id=""):
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
-def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
-    """A stream of one layout (permuted names + an unknown joint) goes through _FastJet after its
-    first sample; every output still equals KinematicModel / bounds to 1e-12, limits included."""
+def test_steady_stream_takes_the_steady_reader_and_matches_model(make, order):
+    """A stream of one layout (permuted names + an unknown joint) goes through the steady reader after
+    its first sample; every output still equals KinematicModel / bounds to 1e-12, limits included."""
     h = make(order=order, publish_markers=False, jerk_limit=4.0)
     rng = np.random.default_rng(20 + order)
     names = list(IIWA.joint_names)
@@ -436,13 +436,10 @@ def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
                                 np.c_[d[:, perm], np.ones(order)], seq=i + 1))
         if i < 12:  # paced, as a robot's stream (a first burst is drained as a batch instead) ...
             h.wait_outputs(i + 1)
-    h.wait_outputs(42)  # ... then a burst of 30, drained by the fast path
+    h.wait_outputs(42)  # ... then a burst of 30, drained by the steady reader
     h.settle()
     assert len(h.got["fields"]) == len(h.got["bounds"]) == 42
-    from hyperkin_ros import _fast_bounds
-
-    # all but the first, which builds it (no fast path without numba / with HYPERKIN_FAST=0)
-    assert h.node.fast_published == (41 if _fast_bounds.AVAILABLE else 0)
+    assert h.node.steady_samples == 41  # all but the first, whose acceptance builds the reader
     for (q, d, stamp), fm, bm in zip(samples, h.got["fields"], h.got["bounds"]):
         check_against_model(fm, bm, q, d, stamp)
         if order >= 3:
@@ -456,7 +453,7 @@ def test_steady_stream_takes_the_fast_path_and_matches_model(make, order):
 
 def _adversarial_stream(rng, order, model=IIWA):
     """(label, CDR bytes or a parameter change) of a JointJet stream that keeps leaving and
-    re-entering the fast path's conditions."""
+    re-entering the steady reader's conditions."""
     names = list(model.joint_names)
     perm = rng.permutation(len(names))
     lay_a = [names[k] for k in perm] + ["gripper"]  # the main layout
@@ -522,25 +519,21 @@ def _adversarial_stream(rng, order, model=IIWA):
 
 def _unknown_position_slot(data: bytes, k: int):
     """Byte range of position[k - 1] (the unknown joint's position) in a JointJet's CDR."""
-    from hyperkin_ros.messages import JointJetDecoder
+    from hyperkin_ros.wire import joint_layout
 
-    lay = JointJetDecoder._parse(data)
-    at = lay.doff + 8 * (lay.slices[0][0] + k - 1)
+    lay = joint_layout(data, "JointJet")
+    at = lay.doff + 8 * (lay.arrays["position"][0] + k - 1)
     return at, at + 8
 
 
 @pytest.mark.parametrize("order, urdf", [(1, None), (3, None), (5, None), (3, "prismatic_rpy.urdf"),
                                          (2, "dual_arm.urdf"), (3, "panda_like.urdf"), (4, "primitives.urdf")])
-def test_fast_path_publishes_what_the_general_path_publishes(context, order, urdf):
-    """Two nodes take the same CDR stream, one with the fast path and one without: the published
+def test_steady_reader_publishes_what_the_general_checks_publish(context, order, urdf):
+    """Two nodes take the same CDR stream, one with the steady reader and one without: the published
     messages (deserialised), /diagnostics counters and loss accounting are the same, sample by
     sample, through rejections, layout changes, seq gaps and restarts and parameter changes."""
     from rclpy.serialization import deserialize_message
 
-    from hyperkin_ros import _fast_bounds
-
-    if not _fast_bounds.AVAILABLE:
-        pytest.skip("the fast path needs numba")
     model = IIWA if urdf is None else KinematicModel.from_urdf(str(URDF / urdf))
     extra = [] if urdf is None else [Parameter("urdf_path", value=str(URDF / urdf))]
     nodes, got = [], []
@@ -549,7 +542,7 @@ def test_fast_path_publishes_what_the_general_path_publishes(context, order, urd
                             parameter_overrides=[Parameter("order", value=order), Parameter("jerk_limit", value=3.0),
                                                  Parameter("joint_jet_topic", value="unused_in")] + extra)
         assert node.handler.model.joint_names == model.joint_names
-        node._fast_enabled = node._fast_enabled and fast
+        node.use_steady_reader = fast
         sink = []
         node.pub_bounds.publish = lambda b, s=sink: s.append((JerkBoundArray, b))
         node.pub_fields.publish = lambda b, s=sink: s.append((MotionFieldArray, b))
@@ -572,12 +565,12 @@ def test_fast_path_publishes_what_the_general_path_publishes(context, order, urd
                 assert ta is tb and deserialize_message(a, ta) == deserialize_message(b, tb), label
             ha, hb = fast.handler, general.handler
             state = lambda node, h: (h.accepted, dict(h.rejected), dict(h.unknown_joints), h.lost_seq,  # noqa: E731
-                                     h.seq_restarts, dict(h.suspected_lost), h.stream_gaps, h._last_stamp,
-                                     dict(h.accepted_by_input), node._published, node._last_over,
-                                     node._inputs_in_period)
+                                     h.seq_restarts, dict(h.suspected_lost), h.stream_gaps, h.last_jet_stamp,
+                                     dict(h.accepted_by_input), node.published, node.last_over,
+                                     node.inputs_in_period)
             assert state(fast, ha) == state(general, hb), label
-        assert general.fast_published == 0
-        assert fast.fast_published >= len([x for x in stream if x[0] == "good"]) // 2  # really exercised
+        assert general.steady_samples == 0
+        assert fast.steady_samples >= len([x for x in stream if x[0] == "good"]) // 2  # really exercised
         assert fast.handler.rejected["stamp_backwards"] == 1 and fast.handler.rejected["non_finite"] == 3
         assert fast.handler.lost_seq == 4 and fast.handler.seq_restarts == 1 and fast.handler.stream_gaps == 1
         assert fast.handler.rejected["bad_stamp"] == 1 and fast.handler.rejected["non_finite_output"] == 1
@@ -599,11 +592,11 @@ def test_marker_subscriber_count_is_asked_once_per_marker_period(context):
             return subs[0]
 
         node.pub_markers.get_subscription_count = count
-        due = [t for t in np.arange(0.0, 1.0, 0.001) if node._markers_due(t)]
+        due = [t for t in np.arange(0.0, 1.0, 0.001) if node.markers_due(t)]
         assert due == [] and 19 <= asked[0] <= 21  # 1000 samples at 1 kHz, 20 Hz markers
         subs[0] = 1
         t0 = 1.0
-        first = next(t for t in np.arange(t0, t0 + 0.2, 0.001) if node._markers_due(t))
+        first = next(t for t in np.arange(t0, t0 + 0.2, 0.001) if node.markers_due(t))
         assert first - t0 <= 0.05 + 1e-9  # within one marker period
     finally:
         node.destroy_node()

@@ -8,6 +8,7 @@ import pytest
 from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.node import REASONS, HandlerConfig, InputHandler, Output, Rejection
 from hyperkin_ros.resources import bundled_urdf
+from hyperkin_ros.wire import JointJetLayout
 
 IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
 messages = pytest.importorskip("hyperkin_ros.messages")
@@ -99,19 +100,35 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
                                  higher=rng.normal(size=(order, 7))[3:].ravel(), sec=123, nanosec=456789))
     out.estimated = True
     ob = messages.OutputBuilder(out.link_names, out.frame_id)
-    rb = messages.RawOutputBuilder(out.link_names, out.frame_id, order)
-    assert rb.ok
     fm, bm = ob.fill(out)
-    assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
-    assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
+    fields, bounds = _published_bytes(out)
+    assert deserialize_message(fields, MotionFieldArray) == fm
+    assert deserialize_message(bounds, JerkBoundArray) == bm
     assert fm.estimated and fm.header.stamp.nanosec == 456789
+
+
+def _published_bytes(out):
+    """The bytes the node publishes for an Output (node.outputs.OutputWriter), fields and bounds."""
+    from hyperkin_ros.node.outputs import OutputWriter
+
+    sent = {}
+
+    class Pub:
+        def __init__(self, key):
+            self.key = key
+
+        def publish(self, data):
+            sent[self.key] = data
+
+    assert OutputWriter(out.link_names, out.frame_id, out.order).write([out], Pub("bounds"), Pub("fields")) == 1
+    return sent["fields"], sent["bounds"]
 
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
 def test_raw_cdr_refilled_in_place_stays_exact(order):
-    """The raw templates are refilled per sample: consecutive samples (limit exceeded or not,
-    estimated or not, no limit → margin inf) each equal rclpy's serialisation of OutputBuilder."""
+    """Consecutive samples (limit exceeded or not, estimated or not, no limit → margin inf) each
+    publish bytes equal to rclpy's serialisation of OutputBuilder's messages."""
     from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
     from rclpy.serialization import deserialize_message
 
@@ -119,7 +136,7 @@ def test_raw_cdr_refilled_in_place_stays_exact(order):
                                                           links=("iiwa_link_3", "iiwa_link_7", "iiwa_link_1"))):
         h = InputHandler(IIWA, cfg)
         rng = np.random.default_rng(10 + order)
-        ob = rb = None
+        ob = None
         for k in range(6):
             s = 0.2 if k % 2 else 3.0  # alternate under / over the limit
             out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *(s * rng.normal(size=(order, 7)))[:3],
@@ -128,93 +145,10 @@ def test_raw_cdr_refilled_in_place_stays_exact(order):
             assert isinstance(out, Output), out
             out.estimated = bool(k % 3 == 1)
             ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
-            rb = rb or messages.RawOutputBuilder(out.link_names, out.frame_id, order)
-            assert rb.ok
             fm, bm = ob.fill(out)
-            assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
-            assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
-
-
-def _adversarial_serialiser(real, old, new):
-    """rclpy's serialiser, except that in messages whose bools are True every byte that would be
-    ``old`` becomes ``new`` (0 → 1: uninitialised CDR padding, and anything else, that looks like a
-    bool slot; 1 → 0: True bools that do not come out as 1)."""
-    def serialize(msg):
-        raw = bytes(real(msg))
-        flag = getattr(msg, "estimated", None)
-        flag = msg.any_exceeded if flag is None else flag
-        return bytes(new if b == old else b for b in raw) if flag else raw
-    return serialize
-
-
-@pytest.mark.parametrize("order", [1, 2, 5])
-def test_raw_cdr_bool_offsets_do_not_depend_on_padding(order, monkeypatch):
-    """The bool offsets come from the CDR structure, not from searching serialised copies: padding
-    bytes that are 0 when the flags are False and 1 when True (the old flake, made certain here) do
-    not make the mapping fail, and the flags are written at exactly the right bytes."""
-    import copy
-
-    import rclpy.serialization
-    from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
-    from rclpy.serialization import deserialize_message
-
-    links = ("iiwa_link_7", "iiwa_link_2", "iiwa_link_4")
-    h = InputHandler(IIWA, HandlerConfig(order=order, jerk_limit=2.0, links=links))
-    rng = np.random.default_rng(20 + order)
-    out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
-                                 higher=rng.normal(size=(order, 7))[3:].ravel(), sec=77, nanosec=4242))
-    assert isinstance(out, Output), out
-    real = rclpy.serialization.serialize_message
-    monkeypatch.setattr(rclpy.serialization, "serialize_message", _adversarial_serialiser(real, 0, 1))
-    rb = messages.RawOutputBuilder(out.link_names, out.frame_id, order)
-    monkeypatch.setattr(rclpy.serialization, "serialize_message", real)
-    assert rb.ok
-    nl = len(out.link_names)
-    fl, bl = rb._fields["flags"], rb._bounds["flags"]
-    assert len(fl) == 1 and len(bl) == nl + 1
-    # structure: estimated right after the uint8 order byte; exceeded right after limit; any_exceeded last
-    ob = messages.OutputBuilder(out.link_names, out.frame_id)
-    out.estimated, out.exceeded, out.any_exceeded = False, np.zeros(nl, bool), False
-    fm, bm = ob.fill(out)
-    fraw, braw = rb.fields(out), rb.bounds(out)
-    assert fraw[fl[0] - 1] == order and bl[-1] == len(braw) - 1 == len(real(bm)) - 1
-    assert len(fraw) == len(real(fm))
-    limit_at = [4 + 8 * int(k) for k in rb._bounds["slots"][:, 4]]
-    assert bl[:-1].tolist() == [a + 8 for a in limit_at]
-    for i in range(nl):
-        assert np.frombuffer(braw, "<f8", count=1, offset=limit_at[i])[0] == bm.links[i].limit
-    assert deserialize_message(fraw, MotionFieldArray) == fm
-    assert deserialize_message(braw, JerkBoundArray) == bm
-    # setting exactly one mapped byte flips exactly that bool (and nothing else)
-    f = bytearray(fraw)
-    f[fl[0]] = 1
-    want = copy.deepcopy(fm)
-    want.estimated = True
-    assert deserialize_message(bytes(f), MotionFieldArray) == want
-    for j, at in enumerate(bl):
-        b = bytearray(braw)
-        b[at] = 1
-        want = copy.deepcopy(bm)
-        if j < nl:
-            want.links[j].exceeded = True
-        else:
-            want.any_exceeded = True
-        assert deserialize_message(bytes(b), JerkBoundArray) == want
-    # and the builder's own output for set flags equals rclpy's message
-    out.estimated, out.exceeded, out.any_exceeded = True, np.array([True, False, True]), True
-    fm, bm = ob.fill(out)
-    assert deserialize_message(rb.fields(out), MotionFieldArray) == fm
-    assert deserialize_message(rb.bounds(out), JerkBoundArray) == bm
-
-
-def test_raw_cdr_refuses_a_layout_whose_bools_do_not_check_out(monkeypatch):
-    """The serialised copies still cross-check the structural offsets: if True is not a 1 at the
-    mapped bytes, the builder is not ok (the node then falls back to rclpy serialisation)."""
-    import rclpy.serialization
-
-    real = rclpy.serialization.serialize_message
-    monkeypatch.setattr(rclpy.serialization, "serialize_message", _adversarial_serialiser(real, 1, 0))
-    assert not messages.RawOutputBuilder(("iiwa_link_7", "iiwa_link_2"), "world", 2).ok
+            fields, bounds = _published_bytes(out)
+            assert deserialize_message(fields, MotionFieldArray) == fm
+            assert deserialize_message(bounds, JerkBoundArray) == bm
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
@@ -269,7 +203,7 @@ def test_raw_joint_jet_encoder():
 
     rng = np.random.default_rng(1)
     for order in (1, 3, 6):
-        enc = messages.RawJointJet(IIWA.joint_names, order)
+        enc = JointJetLayout(IIWA.joint_names, order)
         q, d = rng.normal(size=7), rng.normal(size=(order, 7))
         got = deserialize_message(enc.encode(1_700_000_000_123_456_789, q, d), JointJet)
         assert got == messages.joint_jet(IIWA.joint_names, 1_700_000_000_123_456_789, q, d)
@@ -298,10 +232,7 @@ def test_batch_equals_one_by_one():
         many = b.handle_joint_jets(msgs)
         assert [type(x) for x in one] == [type(x) for x in many]
         assert a.rejected == b.rejected and a.accepted == b.accepted == 9
-        assert b.batch_fallbacks == 0  # really computed as a batch
-        from hyperkin_ros import _fast_bounds
-
-        assert b._plan().fused_ok == _fast_bounds.AVAILABLE  # through the compiled pass when there is one
+        assert len({id(y.batch) for y in many if isinstance(y, Output)}) == 1  # really computed as one batch
         for x, y in zip(one, many):
             if isinstance(x, Rejection):
                 assert x.reason == y.reason
@@ -320,7 +251,7 @@ def test_batch_of_one_valid_sample():
     bad, good = Jet(IIWA.joint_names[:3], [0.0] * 3), Jet(IIWA.joint_names, q, *d)
     r = h.handle_joint_jets([bad, good])
     ref = InputHandler(IIWA, HandlerConfig(order=3)).handle_joint_jet(good)
-    assert isinstance(r[0], Rejection) and h.batch_fallbacks == 0
+    assert isinstance(r[0], Rejection) and isinstance(r[1], Output)
     for name in ("phi", "origin", "pose_origin", "point", "max_jerk"):
         np.testing.assert_allclose(getattr(r[1], name), getattr(ref, name), rtol=0, atol=1e-12)
 
@@ -329,7 +260,7 @@ def test_raw_joint_jet_encoder_seq():
     from hyperkin_msgs.msg import JointJet
     from rclpy.serialization import deserialize_message
 
-    enc = messages.RawJointJet(IIWA.joint_names, 3)
+    enc = JointJetLayout(IIWA.joint_names, 3)
     for seq in (0, 1, 2**64 - 1):
         got = deserialize_message(enc.encode(5 * 10**9, np.zeros(7), np.ones((3, 7)), seq=seq), JointJet)
         assert got.seq == seq
@@ -343,7 +274,9 @@ def test_joint_jet_decoder_equals_rclpy():
     from rclpy.serialization import deserialize_message, serialize_message
 
     rng = np.random.default_rng(7)
-    dec = messages.JointJetDecoder()
+    from hyperkin_ros.node.jet_input import JointJetDecoder
+
+    dec = JointJetDecoder()
     fields = ("position", "velocity", "acceleration", "jerk", "higher")
     for names in (list(IIWA.joint_names), ["ä", "", "x" * 33], ["j"]):
         for order in (1, 2, 3, 4, 6):
@@ -357,7 +290,7 @@ def test_joint_jet_decoder_equals_rclpy():
                                                                             ref.header.stamp.nanosec)
                 for f in fields:
                     np.testing.assert_array_equal(np.asarray(getattr(got, f), float), np.asarray(getattr(ref, f)))
-    assert dec.fast > 0 and dec.slow < dec.fast
+    assert dec.cached > 0 and dec.parsed < dec.cached
     good = bytes(serialize_message(messages.joint_jet(["a"], 0, [1.0], [[2.0]])))
     for bad in (b"", b"\x00\x01\x00\x00", good[:len(good) // 2], b"\x00\x01\x00\x00" + b"\xff" * 40):
         assert dec.decode(bad) is None
@@ -405,71 +338,3 @@ def test_loss_accounting_seq_exact_and_stamp_estimate():
     resets, before = h.estimator_resets, h.suspected_lost["joint_states"]
     h.handle_joint_state(JS(int(stamps[-1]) + 5 * 10**8, q))
     assert h.stream_gaps == 1 and h.suspected_lost["joint_states"] == before and h.estimator_resets == resets + 1
-
-
-@pytest.mark.parametrize("order", [1, 2, 3, 5])
-def test_fused_compiled_pass_equals_the_numpy_expressions(order):
-    """The node's single compiled pass per sample (_fast_bounds.node_outputs: bounds, link-origin
-    fields, ω, ω̇, finite test) against the numpy path it replaces, on the iiwa and on a robot with
-    links without geometry; overflowing inputs are rejected on both."""
-    from hyperkin_ros import _fast_bounds
-
-    if not _fast_bounds.AVAILABLE:
-        pytest.skip("numba not available")
-    from pathlib import Path
-
-    prims = KinematicModel.from_urdf(str(Path(__file__).parent / "urdf" / "primitives.urdf"))
-    rng = np.random.default_rng(order)
-    for model, links in ((IIWA, ()), (IIWA, tuple(IIWA.link_names[i] for i in (5, 2, 8))), (prims, ())):
-        fused = InputHandler(model, HandlerConfig(order=order, jerk_limit=5.0, links=links))
-        plain = InputHandler(model, HandlerConfig(order=order, jerk_limit=5.0, links=links))
-        assert fused._plan().fused_ok
-        plain._plan().fused_ok = False
-        for k in range(20):
-            q, d = rng.uniform(-2, 2, model.dof), rng.normal(size=(order, model.dof)) * 3
-            a = fused._compute(q, d, (1, k), False)
-            b = plain._compute(q, d, (1, k), False)
-            assert isinstance(a, Output) and isinstance(b, Output)
-            for name in ("phi", "a", "pose_origin", "angular_velocity", "max_jerk", "point", "limit",
-                         "exceeded", "margin", "max_speed", "max_acceleration"):
-                x, y = getattr(a, name), getattr(b, name)
-                np.testing.assert_array_equal(x, y, err_msg=name)
-            scale = max(1.0, float(np.abs(b.origin).max()))  # summation order differs: rounding only
-            np.testing.assert_allclose(a.origin, b.origin, rtol=0, atol=1e-14 * scale)
-            if order >= 2:
-                np.testing.assert_array_equal(a.angular_acceleration, b.angular_acceleration)
-            else:
-                assert a.angular_acceleration is None and b.angular_acceleration is None
-        huge = np.full((order, model.dof), 1e300)
-        ra, rb = fused._compute(np.zeros(model.dof), huge, (2, 0), False), plain._compute(np.zeros(model.dof), huge, (2, 0), False)
-        assert isinstance(ra, Rejection) and isinstance(rb, Rejection) and ra.reason == rb.reason == "non_finite_output"
-
-
-def test_numpy_only_path_gives_the_same_outputs(monkeypatch):
-    """Without the compiled bounds (no numba, or HYPERKIN_FAST=0) the node computes the bounds with
-    the numpy block of bounds.field_bounds: the same outputs as the compiled path, to rounding."""
-    from hyperkin_ros import bounds as hb
-
-    rng = np.random.default_rng(11)
-    fast = InputHandler(IIWA, HandlerConfig(order=4, jerk_limit=5.0))
-    monkeypatch.setattr(hb, "_FAST_BOUNDS", [None])
-    plain = InputHandler(IIWA, HandlerConfig(order=4, jerk_limit=5.0))
-    plan = plain._plan()
-    assert plan._block is not None and plan._fast is None and not plan.fused_ok
-    for k in range(10):
-        q, d = rng.uniform(-2, 2, IIWA.dof), rng.normal(size=(4, IIWA.dof)) * 3
-        a, b = fast._compute(q, d, (1, k), False), plain._compute(q, d, (1, k), False)
-        assert isinstance(a, Output) and isinstance(b, Output)
-        for name in ("phi", "a", "pose_origin", "angular_velocity", "angular_acceleration", "limit"):
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-        for name in ("origin", "max_jerk", "max_speed", "max_acceleration", "margin"):
-            x, y = getattr(a, name), getattr(b, name)
-            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * max(1.0, float(np.abs(y).max())), err_msg=name)
-        # the reported points carry the maxima (near-ties between vertices may pick another one);
-        # a link without geometry has bound 0 at its origin on both
-        body = b.max_jerk > 0
-        assert body.sum() == len(body) - 1  # iiwa_link_ee has no geometry
-        val = np.linalg.norm(np.einsum("lab,lb->la", a.phi[:, 2], a.point) + a.a[:, 2], axis=-1)
-        np.testing.assert_allclose(val[body], b.max_jerk[body], rtol=1e-12, atol=1e-12)
-        np.testing.assert_array_equal(a.point[~body], b.point[~body])
-        np.testing.assert_array_equal(a.exceeded, b.exceeded)

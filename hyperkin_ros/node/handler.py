@@ -1,0 +1,506 @@
+"""The node's input handling without ROS: validate a JointJet / JointState, match its joints
+to the model, estimate missing derivatives, and compute the outputs through the one pipeline.
+
+:class:`InputHandler` takes any object with the message's attributes (rclpy messages, the
+raw decoder's :class:`~hyperkin_ros.node.jet_input.DecodedJointJet`, duck-typed test
+objects) and returns an :class:`Output` (all finite) or a :class:`Rejection` with a reason of
+:data:`REASONS`.  Unit tests and fuzzers call it directly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..bounds import Limits, prepare_geometry
+from ..estimator import CausalPolyEstimator
+from ..kinematics import MAX_ORDER, KinematicModel
+from ..pipeline import LinkOutputs, Workspace, link_outputs
+from .loss import LossAccount
+
+__all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "MAX_JOINT_NAMES"]
+
+MAX_JOINT_NAMES = 10_000
+"""Messages with more names than this are rejected outright (bounded work per message)."""
+
+MAX_UNKNOWN_NAMES = 256
+"""Distinct unknown joint names counted by name (more are counted under ``<other>``): bounded memory."""
+
+_MATCH_CACHE_CHARS = 4096
+"""Name lists longer than this (total characters) are matched without caching (bounded memory)."""
+
+REASONS = {
+    "empty": "message has no joint names",
+    "no_model": "no robot model loaded yet (waiting for robot_description_topic)",
+    "too_many_joints": f"more than {MAX_JOINT_NAMES} joint names",
+    "length_mismatch": "array lengths do not match the joint names",
+    "missing_derivatives": "the JointJet carries fewer derivatives than the configured order",
+    "non_finite": "NaN or infinite value in the input",
+    "missing_joint": "a model joint is missing from the message",
+    "duplicate_joint": "a joint name appears more than once",
+    "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
+    "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",
+    "estimator_warmup": "JointState estimator window not filled yet (not an error)",
+    "non_finite_output": "the fields or bounds overflowed (inputs too large)",
+    "compute_error": "the kinematics or bounds computation raised",
+    "malformed": "the message bytes are not a valid JointJet (CDR)",
+}
+"""Every reason a sample can be rejected for, with its meaning (the one table: node, bags, docs)."""
+
+
+@dataclass(frozen=True)
+class HandlerConfig:
+    """Settings of :class:`InputHandler` (mirrors the node parameters)."""
+
+    order: int = 3
+    links: tuple[str, ...] = ()  # () = every link except the root
+    jerk_limit: float = 0.0  # global, m/s^3; <= 0 or inf: none
+    jerk_limits: dict = field(default_factory=dict)  # link -> m/s^3; 0: use jerk_limit; inf: none
+    estimator_window: int = 15
+    estimator_degree: int = 0  # 0: same as order
+    estimator_timeout: float = 0.1  # s
+    estimator_use_velocity: bool = True
+    capsule_radius: float = 0.05  # m, bounds fallback geometry
+
+
+@dataclass(eq=False)
+class Output:
+    """Everything published for one accepted sample (numpy, selected links, world frame, SI):
+    row ``row`` of the pipeline's ``batch``, with the message semantics (``limit`` 0 and
+    ``margin`` inf where there is no limit; ``max_jerk`` 0 and ``point`` the link origin for
+    n < 3; ``angular_acceleration`` None for n < 2)."""
+
+    stamp_sec: int
+    stamp_nanosec: int
+    frame_id: str
+    order: int
+    estimated: bool
+    link_names: tuple[str, ...]
+    phi: np.ndarray  # (L, n, 3, 3)
+    a: np.ndarray  # (L, n, 3)
+    origin: np.ndarray  # (L, n, 3) fields at the link-frame origins
+    pose_origin: np.ndarray  # (L, 3) link-frame origins (world)
+    angular_velocity: np.ndarray  # (L, 3)
+    angular_acceleration: np.ndarray | None  # (L, 3) or None for n < 2
+    max_jerk: np.ndarray  # (L,)
+    point: np.ndarray  # (L, 3)
+    limit: np.ndarray  # (L,)  (0: no limit)
+    exceeded: np.ndarray  # (L,) bool
+    margin: np.ndarray  # (L,)  (inf: no limit; the wire layer publishes DBL_MAX)
+    max_speed: np.ndarray  # (L,)
+    max_acceleration: np.ndarray  # (L,)
+    any_exceeded: bool
+    q: np.ndarray  # (dof,) model order
+    derivatives: np.ndarray  # (n, dof) model order (estimated or given)
+    batch: LinkOutputs | None = None  # the pipeline result this output is row ``row`` of
+    row: int = 0
+
+
+def _output(lo: LinkOutputs, b: int, stamp, frame_id: str, estimated: bool, q, d, limit_pub) -> Output:
+    exceeded = lo.exceeded[b]
+    return Output(stamp[0], stamp[1], frame_id, lo.order, estimated, lo.link_names, lo.phi[b], lo.a[b],
+                  lo.origin[b], lo.position[b], lo.angular[b, :, 0],
+                  lo.angular[b, :, 1] if lo.order >= 2 else None, lo.max_jerk[b], lo.jerk_point[b],
+                  limit_pub, exceeded, lo.margin[b], lo.max_speed[b], lo.max_acceleration[b],
+                  bool(exceeded.any()), q, d, lo, b)
+
+
+@dataclass(frozen=True)
+class Rejection:
+    reason: str  # a key of REASONS
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.reason}: {self.detail}"
+
+
+def _as_float_array(value) -> np.ndarray:
+    """A ``float64[]`` field as a 1-D float64 array (a view where possible; NaN for junk)."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 1:
+        return value  # DecodedJointJet: already a float64 view of the received bytes
+    try:
+        if hasattr(value, "typecode") and value.typecode == "d":
+            return np.frombuffer(value, dtype=np.float64) if len(value) else np.zeros(0)
+        return np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return np.full(1, np.nan)
+
+
+class _ModelState:
+    """A loaded model with everything derived from it for one configuration (swapped as one
+    object: atomic): geometry, the pipeline workspace, joint matching caches."""
+
+    def __init__(self, model: KinematicModel, source: str, config: HandlerConfig):
+        self.model, self.source = model, source
+        self.geometry = prepare_geometry(model, capsule_radius=config.capsule_radius, missing_mesh="warn")
+        self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
+        self.match_cache: dict[tuple, object] = {}
+        self.last_match = None  # (names tuple, result) of the last cached match
+        self.configure(config)
+
+    def configure(self, config: HandlerConfig) -> None:
+        """The workspace for ``config`` (validated before): link selection, order, jerk limits
+        with the node's semantics (0 or inf: no limit; a per-link 0 inherits the global one)."""
+        g = float(config.jerk_limit)
+        g = math.inf if g <= 0 else g
+        per = {k: float(v) for k, v in config.jerk_limits.items() if float(v) > 0}
+        limits = Limits(jerk=g, link_jerk=per)
+        self.workspace = Workspace(self.model, config.order, links=config.links or None, jerk_limits=limits,
+                                   geometry=self.geometry)
+        lim = self.workspace.limit
+        self.limit_published = np.where(np.isfinite(lim), lim, 0.0) if self.workspace.check else np.zeros(len(lim))
+
+
+class InputHandler:
+    """Validate + compute, without ROS.  ``handle_joint_jet(msg)`` / ``handle_joint_jets(msgs)`` /
+    ``handle_joint_state(msg)`` return :class:`Output` or :class:`Rejection`; counters in
+    ``accepted``, ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name), losses
+    in ``lost_seq``, ``seq_restarts``, ``suspected_lost``, ``stream_gaps``."""
+
+    def __init__(self, model: KinematicModel | None = None, config: HandlerConfig | None = None,
+                 source: str = "model"):
+        self.config = config or HandlerConfig()
+        self.validate_config(self.config, None)
+        self._state: _ModelState | None = None
+        self.accepted = 0
+        self.accepted_by_input = Counter()
+        self.rejected: Counter = Counter()
+        self.unknown_joints: Counter = Counter()
+        self.loss = LossAccount(self.config.estimator_timeout)
+        self._last_stamp = {"joint_jet": None, "joint_states": None}
+        self._estimator: CausalPolyEstimator | None = None
+        if model is not None:
+            self.set_model(model, source)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def model(self) -> KinematicModel | None:
+        return None if self._state is None else self._state.model
+
+    @property
+    def model_source(self) -> str:
+        return "none" if self._state is None else self._state.source
+
+    @property
+    def workspace(self) -> Workspace | None:
+        return None if self._state is None else self._state.workspace
+
+    @property
+    def estimator_resets(self) -> int:
+        return 0 if self._estimator is None else self._estimator.resets
+
+    lost_seq = property(lambda self: self.loss.lost_seq)
+    seq_restarts = property(lambda self: self.loss.seq_restarts)
+    suspected_lost = property(lambda self: self.loss.suspected_lost)
+    stream_gaps = property(lambda self: self.loss.stream_gaps)
+
+    @staticmethod
+    def validate_config(config: HandlerConfig, model: KinematicModel | None) -> None:
+        """Raise ``ValueError`` with a reason if ``config`` is invalid (for ``model``, if given)."""
+        if not 1 <= int(config.order) <= MAX_ORDER:
+            raise ValueError(f"order must be between 1 and {MAX_ORDER}, got {config.order}")
+        jl = float(config.jerk_limit)
+        if math.isnan(jl) or jl < 0:
+            raise ValueError(f"jerk_limit must be >= 0 (0 or inf: no limit), got {jl}")
+        for link, v in config.jerk_limits.items():
+            v = float(v)
+            if math.isnan(v) or v < 0:
+                raise ValueError(f"jerk_limits.{link} must be >= 0 (0: use jerk_limit; inf: none), got {v}")
+        if len(set(config.links)) != len(config.links):
+            raise ValueError(f"links has duplicates: {list(config.links)}")
+        if any(not isinstance(x, str) or not x for x in config.links):
+            raise ValueError("links entries must be non-empty link names")
+        degree = config.estimator_degree or config.order
+        if config.estimator_degree < 0:
+            raise ValueError(f"estimator.degree must be >= 0 (0: same as order), got {config.estimator_degree}")
+        if config.estimator_window < degree + 1:
+            raise ValueError(f"estimator.window ({config.estimator_window}) must be >= degree + 1 ({degree + 1})")
+        if not config.estimator_timeout > 0:
+            raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
+        if not config.capsule_radius > 0:
+            raise ValueError(f"capsule radius must be > 0, got {config.capsule_radius}")
+        if model is not None:
+            known = set(model.link_names)
+            unknown = [x for x in config.links if x not in known]
+            if unknown:
+                raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+            unknown = [x for x in config.jerk_limits if x not in known]
+            if unknown:
+                raise ValueError(f"jerk_limits for links {unknown} not in the robot model")
+
+    def set_config(self, config: HandlerConfig) -> None:
+        """Apply new settings (``ValueError`` if invalid; then nothing changes)."""
+        self.validate_config(config, self.model)
+        old, st = self.config, self._state
+        if st is not None:
+            if old.capsule_radius != config.capsule_radius:
+                st = _ModelState(st.model, st.source, config)
+            else:
+                st.configure(config)
+        self.config, self._state = config, st
+        estimator_keys = ("order", "estimator_window", "estimator_degree", "estimator_timeout",
+                          "estimator_use_velocity")
+        if any(getattr(old, k) != getattr(config, k) for k in estimator_keys):
+            self._estimator = None
+
+    def set_model(self, model: KinematicModel, source: str = "model", config: HandlerConfig | None = None) -> None:
+        """Swap the robot model (and optionally the config) atomically; ``ValueError`` if the
+        config does not fit the model — then nothing changes."""
+        config = self.config if config is None else config
+        self.validate_config(config, model)
+        state = _ModelState(model, source, config)  # may raise: old model kept
+        self.config, self._state = config, state
+        self._estimator = None
+
+    # ------------------------------------------------------------------ shared checks
+    def reject(self, reason: str, detail: str) -> Rejection:
+        """Count a rejection of ``reason`` (a key of REASONS) and return it."""
+        self.rejected[reason] += 1
+        return Rejection(reason, detail)
+
+    @staticmethod
+    def _stamp(msg):
+        try:
+            st = msg.header.stamp
+            sec, nsec = int(st.sec), int(st.nanosec)
+        except (AttributeError, TypeError, ValueError):
+            return None
+        if not 0 <= nsec < 1_000_000_000:
+            return None
+        return sec, nsec
+
+    def _match(self, names):
+        """Column of every model joint in the message and the unknown names, or (reason, detail);
+        cached per name tuple."""
+        st = self._state
+        last = st.last_match  # a decoded stream repeats one names tuple object: no hashing then
+        if last is not None and last[0] is names:
+            return last[1]
+        key = tuple(names)
+        hit = st.match_cache.get(key)
+        if hit is None:
+            hit = self._match_uncached(key)
+            if sum(map(len, key)) <= _MATCH_CACHE_CHARS:  # hostile name lists are not kept
+                if len(st.match_cache) > 256:
+                    st.match_cache.clear()
+                st.match_cache[key] = hit
+        if key is names:
+            st.last_match = (names, hit)
+        return hit
+
+    def _match_uncached(self, key):
+        model = self._state.model
+        if len(set(key)) != len(key):
+            seen, dup = set(), []
+            for n in key:
+                if n in seen and n not in dup:
+                    dup.append(n)
+                seen.add(n)
+            return "duplicate_joint", f"duplicated joint names {dup[:5]}"
+        pos = {n: i for i, n in enumerate(key)}
+        missing = [n for n in model.joint_names if n not in pos]
+        if missing:
+            return "missing_joint", f"model joints {missing[:5]} missing from the message (it names {list(key)[:8]})"
+        cols = np.array([pos[n] for n in model.joint_names], dtype=np.intp)
+        return cols, tuple(n for n in key if n not in self._state.joint_index)
+
+    def _common(self, msg, stream: str):
+        """Names and stamp: (cols, stamp, n_names, unknown) or a Rejection; loss is tracked here."""
+        if self._state is None:
+            return self.reject("no_model", REASONS["no_model"])
+        names = msg.name
+        if type(names) is not tuple:  # (a tuple is kept as is: the match cache key)
+            try:
+                names = tuple(names)
+            except TypeError:
+                return self.reject("empty", "name is not a list")
+        if not names:
+            return self.reject("empty", "message has no joint names")
+        if len(names) > MAX_JOINT_NAMES:
+            return self.reject("too_many_joints", f"{len(names)} names (max {MAX_JOINT_NAMES})")
+        stamp = self._stamp(msg)
+        if stamp is None:
+            return self.reject("bad_stamp", "header.stamp is not a valid time")
+        seq = 0
+        if stream == "joint_jet":
+            try:
+                seq = int(getattr(msg, "seq", 0) or 0)
+            except (TypeError, ValueError):
+                seq = 0
+        self.loss.track(stream, seq, stamp[0] * 1_000_000_000 + stamp[1])
+        m = self._match(names)
+        if isinstance(m[0], str):
+            return self.reject(m[0], m[1])
+        cols, unknown = m
+        if unknown:
+            self._count_unknown(unknown)
+        return cols, stamp, len(names)
+
+    def _count_unknown(self, unknown) -> None:
+        counts = self.unknown_joints
+        for n in unknown:  # at most MAX_UNKNOWN_NAMES names (each cut to 64 chars) are kept
+            n = n if len(n) <= 64 else n[:61] + "..."
+            counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
+
+    def _check_stamp(self, stream: str, stamp, strict: bool, last=...):
+        last = self._last_stamp[stream] if last is ... else last
+        if last is not None and (stamp < last or (strict and stamp == last)):
+            word = "does not increase" if stamp == last else "goes backwards"
+            return self.reject("stamp_backwards", f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
+                                                  f"(last accepted {last[0]}.{last[1]:09d})")
+        return None
+
+    # ------------------------------------------------------------------ JointJet
+    def handle_joint_jet(self, msg) -> Output | Rejection:
+        """One ``hyperkin_msgs/JointJet`` (exact derivatives)."""
+        return self.handle_joint_jets((msg,))[0]
+
+    def handle_joint_jets(self, msgs) -> list:
+        """JointJets in arrival order (a backlog): one result per message, each as if handled one
+        by one, the valid ones computed as one batch of the pipeline."""
+        results: list = [None] * len(msgs)
+        keep, qs, ds, stamps = [], [], [], []
+        last = self._last_stamp["joint_jet"]
+        for i, msg in enumerate(msgs):
+            p = self._prepare_jet(msg, last)
+            if isinstance(p, Rejection):
+                results[i] = p
+                continue
+            keep.append(i)
+            qs.append(p[0])
+            ds.append(p[1])
+            stamps.append(p[2])
+            last = p[2]  # provisional: a later sample is checked against this one
+        if keep:
+            outs = self.compute(np.stack(qs), np.stack(ds), stamps, estimated=False)
+            for i, out in zip(keep, outs):
+                results[i] = out
+                if isinstance(out, Output):
+                    self._last_stamp["joint_jet"] = (out.stamp_sec, out.stamp_nanosec)
+                    self.accepted_by_input["joint_jet"] += 1
+        return results
+
+    def _prepare_jet(self, msg, last=...):
+        """Validate one JointJet: (q, jet) in model order + stamp, or a Rejection."""
+        c = self._common(msg, "joint_jet")
+        if isinstance(c, Rejection):
+            return c
+        cols, stamp, k = c
+        n = self.config.order
+        try:
+            rows = [_as_float_array(getattr(msg, f)) for f in ("position", "velocity", "acceleration", "jerk")]
+            higher = _as_float_array(msg.higher)
+        except AttributeError as exc:
+            return self.reject("length_mismatch", f"not a JointJet: {exc}")
+        if rows[0].size != k:
+            return self.reject("length_mismatch", f"position has {rows[0].size} entries for {k} names")
+        given = 0
+        for name, r in zip(("velocity", "acceleration", "jerk"), rows[1:]):
+            if r.size == 0:
+                break
+            if r.size != k:
+                return self.reject("length_mismatch", f"{name} has {r.size} entries for {k} names")
+            given += 1
+        if any(r.size for r in rows[1 + given:]) or (higher.size and given < 3):
+            return self.reject("length_mismatch", "derivative arrays must be filled in order "
+                               "(velocity, acceleration, jerk, higher) without gaps")
+        if higher.size % k:
+            return self.reject("length_mismatch", f"higher has {higher.size} entries, not a multiple of {k} names")
+        given += higher.size // k
+        if given < n:
+            return self.reject("missing_derivatives", f"JointJet has derivatives up to order {given}, order is {n}")
+        full = np.empty((n + 1, k))  # rows q, q', ..., q^(n) in message order: one test, one gather
+        for j in range(min(n, 3) + 1):
+            full[j] = rows[j]
+        if n > 3:
+            full[4:] = higher[:(n - 3) * k].reshape(n - 3, k)
+        if not np.isfinite(full).all():
+            return self.reject("non_finite", "position or derivatives contain NaN/inf")
+        bad = self._check_stamp("joint_jet", stamp, strict=False, last=last)
+        if bad is not None:
+            return bad
+        sel = full[:, cols]
+        return sel[0], sel[1:], stamp
+
+    # ------------------------------------------------------------------ JointState
+    def handle_joint_state(self, msg) -> Output | Rejection:
+        """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set)."""
+        c = self._common(msg, "joint_states")
+        if isinstance(c, Rejection):
+            return c
+        cols, stamp, k = c
+        try:
+            pos, vel = _as_float_array(msg.position), _as_float_array(msg.velocity)
+        except AttributeError as exc:
+            return self.reject("length_mismatch", f"not a JointState: {exc}")
+        if pos.size != k:
+            return self.reject("length_mismatch", f"position has {pos.size} entries for {k} names")
+        if vel.size not in (0, k):
+            return self.reject("length_mismatch", f"velocity has {vel.size} entries for {k} names")
+        q = pos[cols]
+        dq = vel[cols] if vel.size else None
+        if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
+            return self.reject("non_finite", "position or velocity contains NaN/inf")
+        bad = self._check_stamp("joint_states", stamp, strict=True)
+        if bad is not None:
+            return bad
+        est = self._estimator_for_model()
+        derivs = est.update(stamp[0] * 1_000_000_000 + stamp[1], q, dq)
+        self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
+        if derivs is None:
+            return self.reject("estimator_warmup", f"{est.count} of the samples needed in the estimator window")
+        if not np.isfinite(derivs).all():
+            est.reset()
+            return self.reject("non_finite_output", "estimated derivatives overflowed")
+        out = self.compute(q[None], derivs[None], [stamp], estimated=True)[0]
+        if isinstance(out, Output):
+            self.accepted_by_input["joint_states"] += 1
+        return out
+
+    def _estimator_for_model(self) -> CausalPolyEstimator:
+        if self._estimator is None:
+            cfg = self.config
+            self._estimator = CausalPolyEstimator(
+                self._state.model.dof, cfg.order, window=cfg.estimator_window, degree=cfg.estimator_degree or None,
+                timeout=cfg.estimator_timeout, use_velocity=cfg.estimator_use_velocity)
+        return self._estimator
+
+    # ------------------------------------------------------------------ compute
+    def compute(self, q, derivs, stamps, estimated: bool) -> list:
+        """The pipeline on validated, finite inputs (q (B, dof), derivs (B, n, dof), stamps
+        [(sec, nanosec)]): an Output per sample, or a Rejection where the outputs overflowed."""
+        st = self._state
+        try:
+            lo = link_outputs(st.workspace, q, derivs)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            return [self.reject("compute_error", str(exc)[:300]) for _ in stamps]
+        root, lim = st.model.root, st.limit_published
+        out = []
+        for b, stamp in enumerate(stamps):
+            if not lo.finite[b]:
+                out.append(self.reject("non_finite_output", "fields or bounds are not finite (inputs too large)"))
+                continue
+            self.accepted += 1
+            out.append(_output(lo, b, stamp, root, estimated, q[b], derivs[b], lim))
+        return out
+
+    def note_jet(self, stamp, seq: int, unknown) -> None:
+        """The per-sample bookkeeping of a JointJet validated by the node's raw reader
+        (:mod:`hyperkin_ros.node.jet_input`) before :meth:`compute`: loss tracking and
+        unknown-name counts, as :meth:`handle_joint_jets` does them."""
+        self.loss.track("joint_jet", seq, stamp[0] * 1_000_000_000 + stamp[1])
+        if unknown:
+            self._count_unknown(unknown)
+
+    def jet_accepted(self, stamp) -> None:
+        """After :meth:`compute` accepted a JointJet of the raw reader: its stamp is the last."""
+        self.accepted_by_input["joint_jet"] += 1
+        self._last_stamp["joint_jet"] = stamp
+
+    @property
+    def last_jet_stamp(self):
+        """(sec, nanosec) of the last accepted JointJet, or None."""
+        return self._last_stamp["joint_jet"]

@@ -1,0 +1,138 @@
+"""JointJet CDR bytes (the node's raw subscription) in: decoded, or read straight into the jet.
+
+A stream repeats one layout (frame id, joint names, array lengths: :func:`hyperkin_ros.wire.
+joint_layout`).  :class:`JointJetDecoder` turns bytes into a :class:`DecodedJointJet` for the
+handler's validation (the layout is parsed once, checked against rclpy's deserialisation, and
+reused while the bytes that define it stay the same).  :class:`SteadyJetReader` is the
+handler's validation of one layout done once: for each later message of that layout it only
+checks the stamp and that every value is finite, and gathers the jet into model order.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+from ..wire import JOINT_ARRAYS, JointLayout, joint_layout
+
+__all__ = ["DecodedJointJet", "JointJetDecoder", "SteadyJetReader"]
+
+_STAMP = struct.Struct("<iI")
+_SEQ = struct.Struct("<Q")
+_ARRAYS = JOINT_ARRAYS["JointJet"]
+
+
+class _Stamp:
+    __slots__ = ("sec", "nanosec")
+
+
+class _Header:
+    __slots__ = ("stamp", "frame_id")
+
+
+class DecodedJointJet:
+    """A JointJet decoded from CDR: the message's attributes, with the ``float64[]`` fields as
+    read-only numpy views into the received bytes (no copy); ``layout`` the wire layout."""
+
+    __slots__ = ("header", "name", "position", "velocity", "acceleration", "jerk", "higher", "seq", "layout")
+
+
+class JointJetDecoder:
+    """CDR bytes of a ``hyperkin_msgs/JointJet`` → :class:`DecodedJointJet` (or rclpy's message
+    where the layout parser disagrees with rclpy), ``None`` for bytes that are not a JointJet."""
+
+    def __init__(self):
+        self.layout: JointLayout | None = None
+        self.cached = 0  # messages decoded through the cached layout
+        self.parsed = 0  # messages parsed field by field
+
+    def decode(self, raw):
+        lay = self.layout
+        if lay is not None and lay.matches(raw):
+            self.cached += 1
+            return self._make(raw, lay)
+        return self._parse(raw)
+
+    @staticmethod
+    def _make(raw, lay: JointLayout) -> DecodedJointJet:
+        m = DecodedJointJet()
+        h = m.header = _Header()
+        st = h.stamp = _Stamp()
+        st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
+        h.frame_id, m.name, m.layout = lay.frame_id, lay.names, lay
+        d = lay.doubles(raw)
+        for name in _ARRAYS:
+            first, count = lay.arrays[name]
+            setattr(m, name, d[first:first + count])
+        m.seq = _SEQ.unpack_from(raw, lay.seq_at)[0]
+        return m
+
+    def _parse(self, raw):
+        from hyperkin_msgs.msg import JointJet
+        from rclpy.serialization import deserialize_message
+
+        self.parsed += 1
+        try:
+            ref = deserialize_message(raw, JointJet)
+        except Exception:
+            return None
+        try:
+            lay = joint_layout(bytes(raw), "JointJet")
+        except (ValueError, struct.error, UnicodeDecodeError):
+            return ref
+        m = self._make(raw, lay)
+        same = (m.name == tuple(ref.name) and m.header.frame_id == ref.header.frame_id and m.seq == ref.seq
+                and (m.header.stamp.sec, m.header.stamp.nanosec) == (ref.header.stamp.sec, ref.header.stamp.nanosec)
+                and all(np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
+                        for f in _ARRAYS))
+        if not same:
+            return ref
+        self.layout = lay
+        return m
+
+
+class SteadyJetReader:
+    """The handler's checks of one JointJet layout, done once for a model state and order:
+    every model joint present (columns), array lengths complete for the order, unknown names.
+    :meth:`read` then takes a message of that layout to (q (dof,), jet (n, dof), stamp, seq), or
+    None when it must take the handler's general path (other layout, bad or backwards stamp,
+    a non-finite value anywhere in the jet rows)."""
+
+    def __init__(self, layout: JointLayout, cols, unknown, order: int, state):
+        self.layout, self.unknown, self.state, self.order = layout, tuple(unknown), state, int(order)
+        k = len(layout.names)
+        first = [layout.arrays[a][0] for a in _ARRAYS[:4]] + \
+                [layout.arrays["higher"][0] + j * k for j in range(max(self.order - 3, 0))]
+        rows = np.array(first[:self.order + 1], dtype=np.intp)[:, None]
+        self._gather = rows + np.asarray(cols, dtype=np.intp)[None, :]  # (n + 1, dof), model order
+        self._rows = rows + np.arange(k)[None, :]  # every joint of the message (unknown ones too)
+
+    def read(self, raw, last):
+        lay = self.layout
+        if not lay.matches(raw):
+            return None
+        stamp = _STAMP.unpack_from(raw, 4)
+        if stamp[1] >= 1_000_000_000 or (last is not None and stamp < last):
+            return None
+        d = lay.doubles(raw)
+        if not np.isfinite(np.add.reduce(d[self._rows], axis=None)):  # finite iff every term is
+            return None
+        jet = d[self._gather]
+        return jet[0], jet[1:], stamp, _SEQ.unpack_from(raw, lay.seq_at)[0]
+
+    @staticmethod
+    def for_message(handler, msg) -> "SteadyJetReader | None":
+        """A reader for the layout of ``msg``, a DecodedJointJet the handler has just accepted."""
+        st = handler._state
+        lay = getattr(msg, "layout", None)
+        if lay is None or st is None:
+            return None
+        match = st.match_cache.get(lay.names)
+        if match is None or isinstance(match[0], str):
+            return None
+        k, n = len(lay.names), handler.config.order
+        sizes = [lay.arrays[a][1] for a in _ARRAYS]
+        if sizes[0] != k or any(s != k for s in sizes[1:min(n, 3) + 1]) or sizes[4] < k * max(n - 3, 0):
+            return None
+        return SteadyJetReader(lay, match[0], match[1], n, st)

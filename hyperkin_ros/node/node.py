@@ -1,0 +1,379 @@
+"""The ``hyperkin`` node: rclpy plumbing around :class:`~hyperkin_ros.node.handler.InputHandler`.
+
+Subscriptions (JointJet raw, JointState, robot_description), parameters (declared and
+validated by :mod:`hyperkin_ros.node.params`), publishers of the two outputs (CDR bytes from
+:mod:`hyperkin_ros.node.outputs`), the lazy ~/markers and /diagnostics
+(:mod:`hyperkin_ros.node.diagnostics`).  Every sample's outputs come from the one pipeline.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from dataclasses import replace
+
+import numpy as np
+import rclpy  # noqa: F401  (the node needs an rclpy install)
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..kinematics import KinematicModel
+from . import params as P
+from .diagnostics import diagnostics_status
+from .handler import HandlerConfig, InputHandler, Output, Rejection
+from .jet_input import JointJetDecoder, SteadyJetReader
+from .outputs import OutputWriter
+
+__all__ = ["HyperkinNode"]
+
+_CACHED = ("publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle")
+
+
+def _qos(reliability: str, depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=ReliabilityPolicy.RELIABLE if reliability == "reliable"
+                      else ReliabilityPolicy.BEST_EFFORT)
+
+
+class HyperkinNode(Node):
+    """The ``hyperkin`` node (see the package docstring and config/hyperkin.yaml)."""
+
+    def __init__(self, node_name: str = "hyperkin", **kwargs):
+        super().__init__(node_name, **kwargs)
+        P.declare(self)
+        self._declare_links()
+        p = self._p
+        self._warn_last: dict[str, float] = {}
+        self.proc_times = deque(maxlen=20_000)
+        self.inputs_in_period = 0
+        self.published = 0
+        self.models_refused = 0
+        self.markers_published = 0
+        self.batches = Counter()  # how many callbacks processed k samples at once
+        self.last_over: list[str] = []
+        self._writer: OutputWriter | None = None
+        self._markers = None
+        self._last_marker = -math.inf
+        self._decoder = JointJetDecoder()
+        self._reader: SteadyJetReader | None = None
+        self.use_steady_reader = True  # False: every JointJet through the handler's general checks (A/B tests)
+        self.steady_samples = 0  # JointJets read by the steady-stream reader
+        self._jet_sub = None
+        # a batch is published as a burst: keep it within the output history
+        self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
+        cfg = HandlerConfig(
+            order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
+            estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
+            estimator_timeout=p("estimator.timeout"), estimator_use_velocity=p("estimator.use_velocity"),
+            capsule_radius=p("bounds.capsule_radius"))
+        self.handler = InputHandler(None, cfg)  # validates cfg (ValueError → refuse to start)
+        desc, path, topic = p("robot_description"), p("urdf_path"), p("robot_description_topic")
+        if desc.strip():
+            self._load_model(desc, "robot_description parameter")
+        elif path.strip():
+            self._load_model(path, f"urdf_path {path}")
+        elif not topic.strip():
+            from ..resources import bundled_urdf
+
+            self._load_model(str(bundled_urdf()), "bundled iiwa7")
+        self._create_endpoints(topic if topic.strip() and not desc.strip() and not path.strip() else "")
+        self._cache = {k: self._p(k) for k in _CACHED}  # read per sample: no get_parameter() then
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+        self.create_timer(p("diagnostics_period"), self.publish_diagnostics)
+
+    def _create_endpoints(self, description_topic: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+        from visualization_msgs.msg import MarkerArray
+
+        p = self._p
+        in_qos = _qos(p("qos.input_reliability"), p("qos.input_depth"))
+        out_qos = _qos(p("qos.output_reliability"), p("qos.output_depth"))
+        self.pub_fields = self.create_publisher(MotionFieldArray, "~/motion_fields", out_qos)
+        self.pub_bounds = self.create_publisher(JerkBoundArray, "~/jerk_bounds", out_qos)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/markers", out_qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.subs = []
+        self.lost = Counter()  # samples the middleware dropped before we saw them (message_lost events)
+        for in_topic, mtype, cb, key in ((p("joint_jet_topic"), JointJet, self._on_joint_jet, "joint_jet"),
+                                         (p("joint_states_topic"), JointState, self._on_joint_state,
+                                          "joint_states")):
+            if in_topic:  # JointJet raw: CDR bytes read with numpy, not rclpy's conversion
+                self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos, raw=key == "joint_jet",
+                                                          event_callbacks=self._lost_events(key)))
+                if key == "joint_jet":
+                    self._jet_sub = self.subs[-1]
+        if description_topic:
+            latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.subs.append(self.create_subscription(String, description_topic, self._on_robot_description, latched))
+            self.get_logger().info(f"waiting for the robot model on {description_topic}")
+
+    # ------------------------------------------------------------------ parameters
+    def _p(self, name):
+        return self.get_parameter(name).value
+
+    def _lost_events(self, key):
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        def on_lost(info):
+            self.lost[key] += int(info.total_count_change)
+
+        return SubscriptionEventCallbacks(message_lost=on_lost)
+
+    def _declare_links(self):
+        """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
+        from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+        from rclpy.parameter import Parameter
+
+        desc = ParameterDescriptor(name="links", type=ParameterType.PARAMETER_STRING_ARRAY,
+                                   description="links to publish (empty: every URDF link except the root)")
+        override = self._parameter_overrides.get("links")
+        if override is not None and override.type_ != Parameter.Type.STRING_ARRAY and not override.value:
+            del self._parameter_overrides["links"]  # e.g. `links: []` in YAML: an empty list of any type
+        try:
+            self.declare_parameter("links", Parameter.Type.STRING_ARRAY, desc)
+        except InvalidParameterTypeException as exc:
+            raise ValueError(f"parameter links must be a list of link names: {exc}") from None
+        try:
+            self.get_parameter("links").value
+        except ParameterUninitializedException:
+            self.set_parameters([Parameter("links", Parameter.Type.STRING_ARRAY, [])])
+
+    def _declare_link_limits(self, model):
+        for link in model.link_names:
+            name = f"jerk_limits.{link}"
+            if not self.has_parameter(name):
+                self.declare_parameter(name, 0.0, ParameterDescriptor(
+                    name=name, type=ParameterType.PARAMETER_DOUBLE,
+                    description=f"jerk limit of link {link}, m/s^3 (0: use jerk_limit; inf: no limit)"))
+                P.validate(name, self._p(name))
+
+    def _link_limits(self, model, overrides=None):
+        out = {}
+        for link in model.link_names:
+            name = f"jerk_limits.{link}"
+            v = overrides[name] if overrides and name in overrides else self._p(name)
+            if float(v) != 0.0:
+                out[link] = float(v)
+        return out
+
+    def _load_model(self, source: str, label: str, config: HandlerConfig | None = None) -> None:
+        """Load a URDF (path or XML) and swap it in; ValueError if refused (old model kept)."""
+        model = KinematicModel.from_urdf(source)
+        if model.dof == 0:
+            raise ValueError("the URDF has no movable joints")
+        cfg = config or self.handler.config
+        self.handler.validate_config(replace(cfg, jerk_limits={}), model)
+        self._declare_link_limits(model)
+        self.handler.set_model(model, label, replace(cfg, jerk_limits=self._link_limits(model)))
+        self._reader = None
+        self._warm_up()
+        self.get_logger().info(f"robot model from {label}: {len(model.link_names)} links, "
+                               f"{model.dof} joints, root {model.root!r}")
+
+    def _warm_up(self):
+        """The pipeline and the output writer once on a zero sample (not published, not counted),
+        so that the first real samples pay for no first-call set-up (compilation, templates)."""
+        h = self.handler
+        accepted = h.accepted
+        n, dof = h.config.order, h.model.dof
+        outs = h.compute(np.zeros((2, dof)), np.zeros((2, n, dof)), [(0, 0), (0, 1)], False)
+        h.accepted = accepted
+        if outs and isinstance(outs[0], Output):
+            self._writer_for(outs[0])
+
+    def _on_robot_description(self, msg):
+        try:
+            self._load_model(msg.data, "robot_description topic")
+        except Exception as exc:  # never let a published string take the node down
+            self.models_refused += 1
+            self.get_logger().error(f"robot_description refused, keeping the previous model: {exc}")
+
+    def _after_set_parameters(self, params):
+        for p in params:
+            if p.name in _CACHED:
+                self._cache[p.name] = p.value
+
+    def _on_set_parameters(self, params):
+        changes = {p.name: p.value for p in params}
+        cfg = self.handler.config
+        try:
+            for name, v in changes.items():
+                P.validate(name, v)
+            if "jerk_limit" in changes:
+                cfg = replace(cfg, jerk_limit=float(changes["jerk_limit"]))
+            if "links" in changes:
+                cfg = replace(cfg, links=tuple(changes["links"] or ()))
+            if any(n.startswith("jerk_limits.") for n in changes) and self.handler.model is not None:
+                cfg = replace(cfg, jerk_limits=self._link_limits(self.handler.model, changes))
+            if "robot_description" in changes or "urdf_path" in changes:
+                desc = changes.get("robot_description", self._p("robot_description"))
+                path = changes.get("urdf_path", self._p("urdf_path"))
+                src, label = (desc, "robot_description parameter") if desc.strip() else (path, f"urdf_path {path}")
+                if src.strip():
+                    self._load_model(src, label, cfg)
+                    return SetParametersResult(successful=True)
+            if cfg is not self.handler.config:
+                self.handler.set_config(cfg)
+                self._reader = None
+        except Exception as exc:
+            return SetParametersResult(successful=False, reason=str(exc)[:500])
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ inputs
+    def _warn(self, rej: Rejection):
+        now = time.monotonic()
+        if now - self._warn_last.get(rej.reason, -math.inf) >= self._cache["warn_throttle"]:
+            self._warn_last[rej.reason] = now
+            text = f"rejected sample ({rej.reason}, {self.handler.rejected[rej.reason]} so far): {rej.detail}"
+            if rej.reason == "estimator_warmup":  # (one call site per severity: rclpy requires it)
+                self.get_logger().info(text)
+            else:
+                self.get_logger().warn(text)
+
+    def _take_jet(self):
+        """The next JointJet waiting in the subscription's queue (CDR bytes), or None."""
+        sub = self._jet_sub
+        try:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:  # (taking what queued up is an optimisation only)
+            return None
+        return None if taken is None else taken[0]
+
+    def _on_joint_jet(self, raw):
+        """One JointJet (CDR bytes, or a message object) and whatever queued up behind it, up to
+        max_batch: under a backlog the executor's per-callback cost is shared."""
+        msgs = [raw]
+        while len(msgs) < self._max_batch:
+            taken = self._take_jet()
+            if taken is None:
+                break
+            msgs.append(taken)
+        self._guarded(self._jets, msgs)
+
+    def _jets(self, msgs):
+        t0 = time.perf_counter()
+        h, reader = self.handler, self._reader
+        if reader is not None and reader.state is not h._state:
+            reader = self._reader = None
+        steady, general = [], []
+        for raw in msgs:
+            r = reader.read(raw, h.last_jet_stamp if not steady else steady[-1][2]) \
+                if reader is not None and type(raw) is bytes and not general else None
+            if r is None:
+                general.append(raw)
+            else:
+                steady.append(r)
+        outs = self._steady(steady, reader) if steady else []
+        if general:
+            outs += self._general_jets(general)
+        self.steady_samples += len(steady)
+        self._finish(outs, len(msgs), t0)
+
+    def _steady(self, reads, reader) -> list:
+        """JointJets read by the steady reader (its layout accepted before): one pipeline batch."""
+        h = self.handler
+        for _, _, stamp, seq in reads:
+            h.note_jet(stamp, seq, reader.unknown)
+        outs = h.compute(np.stack([r[0] for r in reads]), np.stack([r[1] for r in reads]),
+                         [r[2] for r in reads], estimated=False)
+        for out in outs:
+            if isinstance(out, Output):
+                h.jet_accepted((out.stamp_sec, out.stamp_nanosec))
+        return outs
+
+    def _general_jets(self, msgs) -> list:
+        decoded, outs = [], []
+        for m in msgs:
+            d = self._decoder.decode(m) if isinstance(m, (bytes, bytearray, memoryview)) else m
+            if d is None:
+                outs.append(self.handler.reject("malformed", f"{len(m)} bytes that do not deserialise as a "
+                                                             "hyperkin_msgs/JointJet"))
+            else:
+                decoded.append(d)
+        res = self.handler.handle_joint_jets(decoded) if decoded else []
+        if res and isinstance(res[-1], Output) and self.use_steady_reader:
+            self._reader = SteadyJetReader.for_message(self.handler, decoded[-1])
+        return outs + res
+
+    def _on_joint_state(self, msg):
+        t0 = time.perf_counter()
+        self._guarded(lambda m: self._finish([self.handler.handle_joint_state(m)], 1, t0), msg)
+
+    def _guarded(self, fn, arg):
+        try:
+            fn(arg)
+        except Exception as exc:  # never let one sample take the node down
+            self.handler.rejected["compute_error"] += 1
+            self.get_logger().error(f"internal error on a sample (counted as compute_error): {exc!r}")
+
+    def _finish(self, outs, count: int, t0: float) -> None:
+        """Warn about the rejections, publish the outputs, count and time them."""
+        self.inputs_in_period += count
+        self.batches[min(count, 64)] += 1
+        good = []
+        for out in outs:
+            if isinstance(out, Rejection):
+                self._warn(out)
+            else:
+                good.append(out)
+        if not good:
+            return
+        writer = self._writer_for(good[0])
+        self.published += writer.write(good, self.pub_bounds, self.pub_fields)
+        if self._cache["publish_markers"]:
+            for out in good:  # (at most one per marker period: markers_due)
+                self._publish_markers(out)
+        over = [o for o in good if o.any_exceeded]
+        if over:
+            self.last_over = [n for n, e in zip(over[-1].link_names, over[-1].exceeded.tolist()) if e]
+        per = (time.perf_counter() - t0) / len(good)
+        self.proc_times.extend([per] * len(good))
+
+    def _writer_for(self, out) -> OutputWriter:
+        w = self._writer
+        if w is None or not w.matches(out.link_names, out.frame_id, out.order):
+            w = self._writer = OutputWriter(out.link_names, out.frame_id, out.order)
+        return w
+
+    # ------------------------------------------------------------------ markers
+    def _publish_markers(self, out) -> None:
+        now = time.monotonic()
+        if not self.markers_due(now):
+            return
+        self._last_marker = now
+        from ..messages import OutputBuilder, RawMarkerBuilder
+
+        rm = self._markers
+        if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
+            rm = self._markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
+        scale = self._cache["marker_time_scale"]
+        if rm.ok:  # CDR bytes: rclpy's conversion of a MarkerArray costs ~1 ms, this ~30 us
+            self.pub_markers.publish(rm.markers(out, scale))
+        else:
+            self.pub_markers.publish(OutputBuilder(out.link_names, out.frame_id).markers(out, scale))
+        self.markers_published += 1
+
+    def markers_due(self, now: float) -> bool:
+        """A MarkerArray is due (marker_max_rate) and someone subscribes to ~/markers.  Lazily, as
+        image_transport does: nothing is built while no one subscribes; the subscriber count is
+        asked at most once per marker period (a check that finds no one counts as that period's)."""
+        rate = self._cache["marker_max_rate"]
+        if rate > 0 and now - self._last_marker < 1.0 / rate:
+            return False
+        if self.pub_markers.get_subscription_count():
+            return True
+        self._last_marker = now
+        return False
+
+    # ------------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self):
+        """One /diagnostics message for the period since the last one."""
+        self.pub_diag.publish(diagnostics_status(self))

@@ -1,0 +1,117 @@
+"""The node's parameters: declared, described and validated in one place.
+
+:data:`PARAMETERS` lists every parameter with its default, type, description and check;
+:func:`declare` declares them on a node (descriptors, ranges) and validates the start-up
+values with the same checks that :func:`validate` applies to run-time changes, so a bad value
+is refused with the same reason either way.  config/hyperkin.yaml mirrors this table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+__all__ = ["Param", "PARAMETERS", "declare", "validate", "RELIABILITY"]
+
+RELIABILITY = ("reliable", "best_effort")
+
+
+def _ge(lo: float, what: str) -> Callable:
+    def check(v):
+        if v is None or math.isnan(float(v)) or float(v) < lo:
+            raise ValueError(f"{what} must be >= {lo:g}, got {v}")
+    return check
+
+
+def _gt(lo: float, what: str) -> Callable:
+    def check(v):
+        if v is None or math.isnan(float(v)) or not float(v) > lo:
+            raise ValueError(f"{what} must be > {lo:g}, got {v}")
+    return check
+
+
+def _one_of(options, what: str) -> Callable:
+    def check(v):
+        if v not in options:
+            raise ValueError(f"{what} must be one of {', '.join(options)}, got {v!r}")
+    return check
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: Any
+    description: str
+    read_only: bool = True
+    check: Callable | None = None
+    integer_range: tuple[int, int] | None = None
+
+
+PARAMETERS: tuple[Param, ...] = (
+    Param("robot_description", "", "URDF XML string (highest precedence); changing it at run time swaps the "
+          "model (a URDF that does not parse is refused)", read_only=False),
+    Param("urdf_path", "", "path of a URDF file (used when robot_description is empty)", read_only=False),
+    Param("robot_description_topic", "", "std_msgs/String topic (transient local) with the URDF, e.g. "
+          "/robot_description; used when robot_description and urdf_path are empty; later messages "
+          "replace the model between samples"),
+    Param("order", 3, "derivative order n of the fields (1 velocity, 2 +acceleration, 3 +jerk, ...)",
+          integer_range=(1, 32)),
+    Param("joint_jet_topic", "/joint_jet", "hyperkin_msgs/JointJet input ('' disables)"),
+    Param("joint_states_topic", "/joint_states", "sensor_msgs/JointState input, derivatives estimated ('' disables)"),
+    Param("jerk_limit", 0.0, "global jerk limit of every link, m/s^3 (0 or inf: no limit)", read_only=False,
+          check=_ge(0, "jerk_limit")),
+    Param("publish_markers", True, "publish ~/markers (visualization_msgs/MarkerArray arrows)", read_only=False),
+    Param("marker_max_rate", 30.0, "maximum ~/markers rate in Hz (RViz needs no more; 0: one per sample)",
+          read_only=False, check=_ge(0, "marker_max_rate")),
+    Param("marker_time_scale", 0.1, "marker arrow length = |d^j o/dt^j| * scale^j (s)", read_only=False,
+          check=_gt(0, "marker_time_scale")),
+    Param("qos.input_reliability", "reliable", "inputs: reliable | best_effort",
+          check=_one_of(RELIABILITY, "qos.input_reliability")),
+    Param("qos.input_depth", 100, "inputs: keep-last depth", check=_ge(1, "qos.input_depth")),
+    Param("qos.output_reliability", "reliable", "outputs: reliable | best_effort",
+          check=_one_of(RELIABILITY, "qos.output_reliability")),
+    Param("qos.output_depth", 10, "outputs: keep-last depth", check=_ge(1, "qos.output_depth")),
+    Param("estimator.window", 15, "JointState estimator: samples in the causal polynomial fit"),
+    Param("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)"),
+    Param("estimator.timeout", 0.1, "JointState estimator: a gap longer than this (s) restarts the window"),
+    Param("estimator.use_velocity", True, "JointState estimator: fit the message velocities too"),
+    Param("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry"),
+    Param("max_batch", 10, "JointJet samples already queued are taken and computed together, up to this "
+          "many (1: one at a time; capped at qos.output_depth)", integer_range=(1, 1000)),
+    Param("diagnostics_period", 1.0, "period of /diagnostics (s)", check=_gt(0, "diagnostics_period")),
+    Param("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", read_only=False,
+          check=_ge(0, "warn_throttle")),
+    Param("executor", "events", "events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor); "
+          "read by main()", check=_one_of(("events", "single"), "executor")),
+)
+"""Every parameter but ``links`` and the per-link ``jerk_limits.<link>`` (declared by the node:
+``links`` is a string array defaulting to [], the limits follow the loaded model)."""
+
+_BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def validate(name: str, value) -> None:
+    """``ValueError`` with the reason if ``value`` is not acceptable for parameter ``name``."""
+    if name.startswith("jerk_limits."):
+        _ge(0, name)(value)
+        return
+    p = _BY_NAME.get(name)
+    if p is not None and p.check is not None:
+        p.check(value)
+
+
+def declare(node) -> None:
+    """Declare every parameter of :data:`PARAMETERS` on ``node`` and validate its value."""
+    from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    for p in PARAMETERS:
+        extra = {}
+        if p.integer_range is not None:
+            extra["integer_range"] = [IntegerRange(from_value=p.integer_range[0], to_value=p.integer_range[1],
+                                                   step=1)]
+        node.declare_parameter(p.name, p.default, ParameterDescriptor(
+            name=p.name, type=Parameter.Type.from_parameter_value(p.default).value, description=p.description,
+            read_only=p.read_only, **extra))
+        validate(p.name, node.get_parameter(p.name).value)
