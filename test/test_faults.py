@@ -363,8 +363,9 @@ def test_soak_short():
     the node (every sample it received is published, none rejected), nothing lost after it (the
     output writers, depth 10), and every input loss before it seen and reported by the node in
     /diagnostics (never silent).  How many inputs a stall costs is the machine's (and the queue
-    depth's, the field issue's); runs of this test on a saturated machine lost 0-26 % there,
-    every one counted.  Bounds: in-flight backlog (sent after the newest output received)
+    depth's, the field issue's); 20 s runs of HEAD 9475a8b's node on this machine kept at
+    100 % CPU by other work lost 0-229 of 22 000 there, every one counted (a slower work-in-progress
+    node: up to 5164).  Bounds: in-flight backlog (sent after the newest output received)
     within the queues on the way (driver writer 1000 + node input 100 + outputs 10: nothing
     buffered unboundedly), RSS growth over the steady windows < 16 MB, and no creep of the
     node's own per-sample processing time (its /diagnostics processing_p50_ms, which excludes

@@ -627,3 +627,51 @@ def test_urdf_path_at_run_time_swaps_the_model_and_refuses_bad_paths(rig):
     check_outputs(p.got["f"][2], p.got["b"][2], PLANAR, q2, d2, 4 * 10**9)
     p.settle(0.2)
     assert len(p.got["f"]) == 3
+
+
+@pytest.mark.xfail(strict=True, reason="node: under an input flood above its capacity its /diagnostics "
+                   "timer is starved for seconds (the EventsExecutor runs the queued subscription events "
+                   "first); measured 3+ s without a status here, 16 s in a 3 kHz soak")
+def test_diagnostics_keep_coming_while_the_node_is_flooded(context, node_process):
+    """A JointJet flood far above any node's capacity (as fast as this process can publish, about
+    10-20 kHz, for 4 s, every sample valid): the node must keep publishing /diagnostics about once
+    per diagnostics_period (0.5 s), since overload is exactly when they matter.  The gaps are read
+    from the statuses' own header stamps (the node's clock when it published them), so a slow
+    receiver here cannot cause them."""
+    import struct
+
+    from rclpy.serialization import serialize_message
+
+    ns = _name("flood")
+    np_ = node_process(ns, diagnostics_period=0.5)
+    np_.wait_ready()
+    peer = Peer(context, f"/{ns}")
+    peer.node.destroy_subscription(peer.subs.pop("f"))  # keep the peer light: no output subscriptions
+    peer.node.destroy_subscription(peer.subs.pop("b"))
+    try:
+        peer.connected(proc=np_.proc, outputs=())
+        rng = np.random.default_rng(12)
+        data = [bytearray(serialize_message(joint_jet(IIWA.joint_names, 0, *_sample(rng)))) for _ in range(64)]
+        raw = peer.node.create_publisher(JointJet, "jet", 1000)
+        peer.settle(1.0)
+        n0 = len(peer.got["d"])
+        t0 = time.time()
+        k = 0
+        while time.time() - t0 < 4.0:
+            m = data[k % 64]
+            struct.pack_into("<iI", m, 4, *divmod(10**9 + k * 10**5, 10**9))  # stamps 0.1 ms apart
+            raw.publish(bytes(m))
+            k += 1
+            if k % 50 == 0:
+                peer.ex.spin_once(timeout_sec=0)
+        t1 = time.time()
+        peer.settle(4.0)
+        stamps = sorted(a.header.stamp.sec + a.header.stamp.nanosec * 1e-9 for a in peer.got["d"][n0:]
+                        if any(st.name.startswith("hyperkin") for st in a.status))
+        during = [t for t in stamps if t0 <= t <= t1]
+        gaps = np.diff([t0] + during + [t1])
+        print(f"\nflood: {k} samples in {t1 - t0:.1f} s, {len(during)} statuses published during it, "
+              f"max gap {gaps.max():.2f} s")
+        assert gaps.max() < 1.5, (k, len(during), gaps.max())
+    finally:
+        peer.close()
