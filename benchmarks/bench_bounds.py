@@ -42,7 +42,7 @@ def main(argv=None):
     f, fb = model.motion_fields(q, d), model.motion_fields(qb, db)
     ns = dict(model=model, q=q, d=d, qb=qb, db=db, f=f, fb=fb, x=np.ones(8))
     nb = max(1, 20000 // args.batch)
-    compiled = bounds._fast_bounds()
+    compiled = bounds.AVAILABLE  # the compiled pass of the pipeline (numba, unless HYPERKIN_FAST=0)
 
     def bounds_rows(tag):
         return [
@@ -61,13 +61,12 @@ def main(argv=None):
         (f"motion_fields, batch {args.batch} (per sample)",
          best("model.motion_fields(qb, db)", ns, nb, args.repeat) / args.batch),
     ]
-    fast_rows = bounds_rows("compiled") if compiled is not None else []
-    saved = list(bounds._FAST_BOUNDS)
-    bounds._FAST_BOUNDS[:] = [None]  # the numpy path (what HYPERKIN_FAST=0 or no numba gives)
+    fast_rows = bounds_rows("compiled") if compiled else []
+    bounds.AVAILABLE = False  # the numpy reference (what HYPERKIN_FAST=0 or no numba gives), same process
     try:
         numpy_rows = bounds_rows("numpy")
     finally:
-        bounds._FAST_BOUNDS[:] = saved
+        bounds.AVAILABLE = compiled
     print(f"iiwa7: {len(model.link_names)} links, vertices per link {geom.count.tolist()} "
           f"(padded to {geom.vertices_h.shape[-1]} on the numpy path), n = 3; target <= 20 us single sample")
     for name, us in rows + fast_rows + numpy_rows:

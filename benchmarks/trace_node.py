@@ -3,18 +3,16 @@
     scripts/env.sh python benchmarks/trace_node.py [--seconds 20] [-p NAME:=VALUE ...]
 
 Starts ``hyperkin_node`` in a subprocess with thin timing wrappers around its JointJet
-callback, its handler and its publishing (this file, re-run with ``--as-node``), drives it at
+callback, the handler's compute step and the output writer (this file, re-run with ``--as-node``), drives it at
 1 kHz from this process (bench_node's driver, which also subscribes to ``~/motion_fields``),
 and joins the node's timestamps with the driver's receive times by header stamp:
 
-* in: header stamp (the driver's send time) → the node's callback starts (or, for a sample
-  of the fast path, ``HyperkinNode._fast_jet`` starts);
-* handler: callback start → publishing starts (decode, validation, fields, bounds; on the fast
-  path ``_FastJet.step``);
+* in: header stamp (the driver's send time) → the node's callback starts;
+* handler: callback start → publishing starts (decode, validation, the pipeline);
 * publish: both outputs (and markers, when someone subscribes);
 * end-to-end: stamp → ``~/jerk_bounds`` received by the driver;
 
-each as p50/p90/p99 (µs), plus ``handle_joint_jet`` wall and thread-CPU time, the means of
+each as p50/p90/p99 (µs), plus ``InputHandler.compute`` wall and thread-CPU time, the means of
 the slowest 1 % end to end, and the garbage collections since the first sample.  The
 wrappers append one tuple per sample to lists, which is what they cost.
 """
@@ -36,24 +34,11 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
     import gc
 
     import hyperkin_ros.node as N
+    from hyperkin_ros.node.node import HyperkinNode
+    from hyperkin_ros.node.outputs import OutputWriter
 
-    cb, pub, hand, gc_first, fast = [], [], [], [], []
-    on_jet, publish, handle = N.HyperkinNode._on_joint_jet, N.HyperkinNode._publish, N.InputHandler.handle_joint_jet
-    fast_jet, step = N.HyperkinNode._fast_jet, N._FastJet.step
-    step_end = [0]
-
-    def step_timed(self, data, last):
-        r = step(self, data, last)
-        step_end[0] = time.time_ns()
-        return r
-
-    def fast_jet_timed(self, data):
-        t0 = time.time_ns()
-        ok = fast_jet(self, data)
-        if ok:
-            sec, nsec = np.frombuffer(data, "<u4", count=2, offset=4)
-            fast.append((int(sec) * 1_000_000_000 + int(nsec), t0, step_end[0], time.time_ns()))
-        return ok
+    cb, pub, hand, gc_first = [], [], [], []
+    on_jet, write, compute = HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute
 
     def on_jet_timed(self, msg):
         if not gc_first:
@@ -64,26 +49,25 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
             sec, nsec = np.frombuffer(msg, "<u4", count=2, offset=4)
             cb.append((int(sec) * 1_000_000_000 + int(nsec), t0, time.time_ns()))
 
-    def publish_timed(self, out):
+    def write_timed(self, outs, pub_bounds, pub_fields):
         t0 = time.time_ns()
-        publish(self, out)
-        pub.append((out.stamp_sec * 1_000_000_000 + out.stamp_nanosec, t0, time.time_ns()))
+        n = write(self, outs, pub_bounds, pub_fields)
+        t1 = time.time_ns()
+        pub.extend((o.stamp_sec * 1_000_000_000 + o.stamp_nanosec, t0, t1) for o in outs)
+        return n
 
-    def handle_timed(self, msg):
+    def compute_timed(self, q, derivs, stamps, estimated):
         t0, c0 = time.time_ns(), time.thread_time_ns()
-        r = handle(self, msg)
+        r = compute(self, q, derivs, stamps, estimated)
         hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
         return r
 
-    N.HyperkinNode._on_joint_jet, N.HyperkinNode._publish = on_jet_timed, publish_timed
-    N.InputHandler.handle_joint_jet = handle_timed
-    N.HyperkinNode._fast_jet, N._FastJet.step = fast_jet_timed, step_timed
+    HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute = on_jet_timed, write_timed, compute_timed
 
     def dump():
         gc_now = [d["collections"] for d in gc.get_stats()]
         np.savez(os.path.join(out_dir, "node.npz"), cb=np.array(cb, np.int64).reshape(-1, 3),
                  pub=np.array(pub, np.int64).reshape(-1, 3), hand=np.array(hand, np.int64).reshape(-1, 2),
-                 fast=np.array(fast, np.int64).reshape(-1, 4),
                  gc=np.array([b - a for a, b in zip(gc_first[0], gc_now)] if gc_first else [0, 0, 0]))
 
     atexit.register(dump)
@@ -128,19 +112,16 @@ def main(argv=None) -> int:
     s2p = {s: (a, b) for s, a, b in rec["pub"].tolist()}
     rows = [(t0 - s, s2p[s][0] - t0, s2p[s][1] - s2p[s][0], s2r[s] - s)
             for s, t0, _ in rec["cb"].tolist() if s in s2r and s in s2p]
-    # the fast path (HyperkinNode._fast_jet): its own start, step end (= publishing starts) and end
-    rows += [(t0 - s, t1 - t0, t2 - t1, s2r[s] - s) for s, t0, t1, t2 in rec["fast"].tolist() if s in s2r]
     r = np.array(rows, float) * 1e-3
-    print(f"1 kHz for {args.seconds:g} s: delivered {got}/{sent}, {len(r)} samples joined "
-          f"({len(rec['fast'])} through the fast path)")
+    print(f"1 kHz for {args.seconds:g} s: delivered {got}/{sent}, {len(r)} samples joined")
     print(f"{'(µs)':34s} {'p50':>11s} {'p90':>11s} {'p99':>11s}")
     for i, name in enumerate(["in (stamp -> callback)", "handler (callback -> publishing)",
                               "publish (both outputs)", "end-to-end (-> ~/jerk_bounds)"]):
         print(f"{name:34s} {pct(r[:, i])}")
     h = rec["hand"] * 1e-3
-    if len(h) > 10:  # the general path (all samples with HYPERKIN_NODE_FAST=0)
-        print(f"{'handle_joint_jet wall':34s} {pct(h[:, 0])}")
-        print(f"{'handle_joint_jet thread CPU':34s} {pct(h[:, 1])}")
+    if len(h) > 10:  # InputHandler.compute: the pipeline call and the Output rows, per callback
+        print(f"{'compute wall':34s} {pct(h[:, 0])}")
+        print(f"{'compute thread CPU':34s} {pct(h[:, 1])}")
     tail = r[:, 3] > np.percentile(r[:, 3], 99)
     print("slowest 1 % end to end, means: in {:.0f}, handler {:.0f}, publish {:.0f}, end-to-end {:.0f} µs"
           .format(*r[tail].mean(axis=0)))

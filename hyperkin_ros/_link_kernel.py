@@ -180,11 +180,12 @@ _PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def pack(geometry, size: int = CLUSTER_SIZE):
     """The kernel's geometry arrays for a prepared :class:`~hyperkin_ros.bounds.LinkGeometry`
-    (cached per geometry object): verts (3, V) and feats (9, V) link-frame vertices in cluster
+    (cached per geometry object and cluster size): verts (3, V) and feats (9, V) link-frame vertices in cluster
     order, start/count (L,) per link into V, clusters (6, U) (centre x, y, z, radius, first
     vertex, vertex count), cl_start/cl_count (L,) per link into U, vidx (V,) each vertex's index
     within its link, rmax (L,) the largest vertex distance from the link origin (m)."""
-    hit = _PACKED.get(geometry)
+    per_geometry = _PACKED.setdefault(geometry, {})
+    hit = per_geometry.get(size)
     if hit is not None:
         return hit
     vs, idx, cl, cls, clc, rmax, starts, counts = [], [], [], [], [], [], [], []
@@ -210,7 +211,7 @@ def pack(geometry, size: int = CLUSTER_SIZE):
            np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((6, 1)),
            np.array(cls, np.int64), np.array(clc, np.int64),
            np.concatenate(idx).astype(np.int64) if idx else np.zeros(1, np.int64), np.array(rmax, float))
-    _PACKED[geometry] = out  # (writable arrays: a read-only array is another numba signature)
+    per_geometry[size] = out  # (writable arrays: a read-only array is another numba signature)
     return out
 
 

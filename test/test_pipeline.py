@@ -139,3 +139,28 @@ def test_bad_workspace_settings_are_refused_with_a_reason():
     ws = pipeline.Workspace(model, 3)
     with pytest.raises(ValueError, match="3 rows"):
         pipeline.link_outputs(ws, np.zeros(model.dof), np.zeros((2, model.dof)))
+
+
+def test_cluster_pruning_is_exact():
+    """The branch-and-bound vertex search returns exactly what the exhaustive search (one cluster
+    per link) returns, on fields spread over several scales (pruning decides often)."""
+    if not _jit.AVAILABLE:
+        pytest.skip("compiled code is off (HYPERKIN_FAST=0 or no numba): no vertex search to check")
+    from hyperkin_ros import _link_kernel
+
+    model = KinematicModel.from_urdf(ROBOTS["iiwa"])
+    q, d = _sample(model, 3, 600, 11)
+    d *= np.random.default_rng(1).uniform(0.05, 4.0, (600, 1, 1))
+    ws = pipeline.Workspace(model, 3, jerk_limits=3.0)
+    f = model.motion_fields(q, d)
+    results = []
+    for size in (_link_kernel.CLUSTER_SIZE, 10**6):
+        buf = ws.buffers(len(q))
+        _link_kernel.link_pass(f.phi, f.a, f.pose, ws.links, *_link_kernel.pack(ws.geometry, size), ws._bound_col,
+                               ws.limit, ws.check, ws._jerk_col, buf["position"], buf["origin"], buf["angular"],
+                               buf["bound"], buf["point"], buf["exceeded"], buf["margin"], buf["finite"])
+        results.append(buf)
+    pruned, exhaustive = results
+    assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(model.link_names)  # really several clusters
+    for key in pruned:
+        np.testing.assert_array_equal(pruned[key], exhaustive[key], err_msg=key)
