@@ -83,12 +83,12 @@ def read_mcap(bag, names):
 def messages(model, k):
     """Encoded (log times, [rows per topic]) of k samples, and the encoder's parts."""
     links = model.link_names[1:]
-    enc = OutputEncoder(links, 3, model.root, False, np.full(len(links), 5.0), True)
+    enc = OutputEncoder(links, 3, model.root, False, True)
     rng = np.random.default_rng(1)
     rows = []
-    for _, _, tm, _ in enc.parts:
-        r = np.tile(tm.raw, (k, 1))
-        n_dbl = (tm.size - 4) // 8
+    for p in enc.parts:
+        r = np.tile(p.template, (k, 1))
+        n_dbl = (p.size - 4) // 8
         r[:, 12:12 + 8 * min(n_dbl - 2, 64)] = rng.integers(0, 255, (k, 8 * min(n_dbl - 2, 64)), np.uint8)
         rows.append(r)
     return np.arange(k, dtype=np.int64) * 1_000_000 + 1_700_000_000_000_000_000, rows, enc
@@ -97,11 +97,11 @@ def messages(model, k):
 def write_own(path, lt, rows, enc):
     from hyperkin_ros.bag.msgtypes import typestore
 
-    w = McapBagWriter(path, [(topic, mt, tm.size) for topic, mt, tm, _ in enc.parts], typestore())
+    w = McapBagWriter(path, [(p.topic, p.msgtype, p.size, p.width) for p in enc.parts], typestore())
 
     def fill(s, e, views):
         for v, r in zip(views, rows):
-            v[:] = r[s:e]
+            v[:, :r.shape[1]] = r[s:e]
 
     for s in range(0, len(lt), 20000):
         w.write(lt[s:s + 20000], lambda a, b, views, s=s: fill(s + a, s + b, views))
@@ -112,7 +112,7 @@ def write_rosbags(path, lt, rows, enc):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        conns = [w.add_connection(topic, mt, typestore=B.typestore()) for topic, mt, _, _ in enc.parts]
+        conns = [w.add_connection(p.topic, p.msgtype, typestore=B.typestore()) for p in enc.parts]
         times = lt.tolist()
         for s in range(0, len(lt), 20000):  # per batch: all fields, then all bounds (as analyze writes them)
             for c, r in zip(conns, rows):
@@ -129,9 +129,9 @@ def write_mcap(path, lt, rows, enc):
         w = Writer(f, compression=CompressionType.NONE)
         w.start(profile="ros2", library="bench")
         chans = []
-        for topic, mt, _, _ in enc.parts:
-            sid = w.register_schema(mt, "ros2msg", ts.generate_msgdef(mt, ros_version=2)[0].encode())
-            chans.append(w.register_channel(topic, "cdr", sid, {"offered_qos_profiles": "[]"}))
+        for p in enc.parts:
+            sid = w.register_schema(p.msgtype, "ros2msg", ts.generate_msgdef(p.msgtype, ros_version=2)[0].encode())
+            chans.append(w.register_channel(p.topic, "cdr", sid, {"offered_qos_profiles": "[]"}))
         times = lt.tolist()
         for s in range(0, len(lt), 20000):
             for c, r in zip(chans, rows):

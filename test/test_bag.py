@@ -154,6 +154,48 @@ def test_joint_jet_equals_node_and_core(bags, model, tmp_path):
     assert s.violations and all(len(r) == 4 for v in s.violations.values() for r in v)
 
 
+def reference_outputs(model, t, q, d, limit, estimated=False):
+    """What the bag must publish per sample, computed independently of the pipeline: KinematicModel fields,
+    bounds.field_bounds / check_limits, the origin fields a_j + Φ_j t, ω = vee(Φ_1), ω̇ = vee(Φ_2 − Φ_1²)."""
+    from types import SimpleNamespace
+
+    from hyperkin_ros import bounds as hb
+
+    f = model.motion_fields(q, d)
+    b = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=hb.prepare_geometry(model, missing_mesh="warn"))
+    chk = hb.check_limits(b, hb.Limits(jerk=limit))
+    sel = slice(1, None)
+
+    def vee(m):
+        return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+                              axis=-1)
+
+    phi, a = f.phi[:, sel], f.a[:, sel]
+    pos = f.pose[:, sel][..., :3, 3]
+    origin = np.einsum("mljab,mlb->mlja", phi, pos) + a
+    w = vee(phi[:, :, 0])
+    wd = vee(phi[:, :, 1] - phi[:, :, 0] @ phi[:, :, 0])
+    out = []
+    for k in range(len(t)):
+        out.append(SimpleNamespace(
+            stamp_sec=int(t[k]) // 10**9, stamp_nanosec=int(t[k]) % 10**9, frame_id=model.root, order=3,
+            estimated=estimated, link_names=tuple(model.link_names[1:]), phi=phi[k], a=a[k], origin=origin[k],
+            angular_velocity=w[k], angular_acceleration=wd[k], max_jerk=b.norm(3)[k, sel],
+            point=b.argmax[k, sel, 2], limit=np.full(len(model.link_names) - 1, limit),
+            exceeded=chk.exceeded[k, sel], margin=chk.margin[k, sel], max_speed=b.norm(1)[k, sel],
+            max_acceleration=b.norm(2)[k, sel], any_exceeded=bool(chk.exceeded[k, sel].any())))
+    return out
+
+
+def test_joint_jet_equals_independent_reference(bags, model, tmp_path):
+    """Every output of a JointJet bag (all fields of both messages, every sample) equals KinematicModel +
+    bounds.field_bounds + check_limits computed independently, to 1e-12."""
+    out = tmp_path / "out"
+    s = B.analyze_bag(bags["jet"], out=str(out), jerk_limit=LIMIT, chunk=256)
+    assert s.analysed == N
+    compare_with_node(out, reference_outputs(model, bags["t"], bags["q"], bags["d"], LIMIT))
+
+
 def test_joint_state_causal_equals_node(bags, model, tmp_path):
     out = tmp_path / "out"
     s = B.analyze_bag(bags["js"], out=str(out), storage="sqlite3", causal=True, jerk_limit=LIMIT, chunk=100)
@@ -330,39 +372,21 @@ def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
     assert abs(np.median(gaps) - 0.01 / rate) < 0.002
 
 
-def scattered_fields(model, n, seed, noise, scale):
-    """Fields of the multisine trajectory with joint noise and derivative scales drawn per sample
-    (states well away from the smooth path), and the model's bounds geometry."""
-    from hyperkin_ros import bounds as hb
+def analyze_without_compiled_code(bag, **kw):
+    """analyze_bag in a process with HYPERKIN_FAST=0 (the numpy reference everywhere); its summary."""
+    import json
 
-    rng = np.random.default_rng(seed)
-    t, q, d = multisine(n)
-    q = q + rng.normal(0, noise, q.shape)
-    d = d * rng.uniform(*scale, (len(q), 1, 1))
-    return model.motion_fields(q, d), hb.prepare_geometry(model, missing_mesh="warn")
-
-
-def test_fast_bounds_kernel_agrees_with_numpy_bounds(model):
-    """The optional numba bounds kernel (used by analyze) against bounds.field_bounds, the reference."""
-    from hyperkin_ros import _fast_bounds
-    from hyperkin_ros import bounds as hb
-
-    if not _fast_bounds.AVAILABLE:
-        pytest.skip("numba not available")
-    f, g = scattered_fields(model, 400, seed=7, noise=0.5, scale=(0.5, 3.0))
-    ref = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=g)
-    norm, point, origin = _fast_bounds.bounds(f, g, 3)
-    scale = np.maximum(ref.max_norm.max(axis=0), 1e-300)
-    assert np.all(np.abs(norm - ref.max_norm) <= 1e-12 * scale)
-    np.testing.assert_allclose(origin, np.einsum("mljab,mlb->mlja", f.phi, f.pose[:, :, :3, 3]) + f.a,
-                               rtol=0, atol=1e-12)
-    # the reported point carries the maximum (ties between vertices may pick another one)
-    none = [model.link_names.index(n) for n in g.no_geometry]
-    live = [i for i in range(len(model.link_names)) if i not in none]
-    val = np.linalg.norm(np.einsum("mljab,mljb->mlja", f.phi, point) + f.a, axis=-1)
-    assert np.all(np.abs(val - ref.max_norm)[:, live] <= 1e-12 * scale[live])
-    assert np.all(norm[:, none] == 0)
-    np.testing.assert_array_equal(point[:, none], ref.argmax[:, none])
+    code = ("import dataclasses, json, sys; from hyperkin_ros import bag as B; "
+            "s = B.analyze_bag(sys.argv[1], **json.loads(sys.argv[2])); "
+            "from hyperkin_ros._jit import AVAILABLE; assert not AVAILABLE; "
+            "print(json.dumps(dataclasses.asdict(s)))")
+    env = dict(os.environ, HYPERKIN_FAST="0")
+    p = subprocess.run([sys.executable, "-c", code, str(bag), json.dumps(kw)], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout.strip().splitlines()[-1])
+    links = {k: B.LinkStats(**{**v, "violations": [tuple(x) for x in v["violations"]]}) for k, v in d.pop("links").items()}
+    return B.AnalysisSummary(**d, links=links)
 
 
 def public_writer(monkeypatch):
@@ -465,10 +489,10 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
 def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
     """Batches large enough for the two-thread split and several MCAP chunks per batch, with samples whose
     fields overflow (skipped as non_finite_output): the bulk kernels' bytes equal rosbags' per-message
-    output exactly, and the numpy reference path gives the same counts and numbers."""
-    from hyperkin_ros import _fast_bounds
+    output exactly, and the numpy reference (HYPERKIN_FAST=0, another process) gives the same counts and numbers."""
+    from hyperkin_ros._jit import AVAILABLE
 
-    if not _fast_bounds.AVAILABLE:
+    if not AVAILABLE:
         pytest.skip("numba not available")
     names = list(model.joint_names)
     n = 7000
@@ -479,9 +503,10 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
     bag = write_bag(tmp_path / "big", StoragePlugin.MCAP, B.JOINT_JET,
                     ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], d[i])) for i in range(n)))
     runs = {}
-    for name, kw in (("bulk", {}), ("bulk_small", {"chunk": 3001}), ("numpy", {"fast_bounds": False})):
+    for name, kw in (("bulk", {}), ("bulk_small", {"chunk": 3001}), ("numpy", {"numpy": True})):
         out = tmp_path / name
-        s = B.analyze_bag(bag, out=str(out), jerk_limit=LIMIT, chunk=kw.pop("chunk", 5000), **kw)
+        run = analyze_without_compiled_code if kw.pop("numpy", False) else B.analyze_bag
+        s = run(bag, out=str(out), jerk_limit=LIMIT, chunk=kw.pop("chunk", 5000), **kw)
         assert s.skipped == {"non_finite_output": len(bad)} and s.analysed == n - len(bad)
         with Reader(out) as r:
             runs[name] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
@@ -533,37 +558,6 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
         assert [v[:3] for v in la.violations] == [v[:3] for v in lb.violations]
         assert [v[3] for v in la.violations] == pytest.approx([v[3] for v in lb.violations], rel=1e-12)
     assert a.violations
-
-
-def test_analyse_kernel_pruning_is_exact(model, monkeypatch):
-    """_fast_bounds.analyse (cluster branch and bound) returns exactly what the exhaustive search (one cluster
-    per link) returns, and agrees with bounds.field_bounds to 1e-12 of the peak (points: ties allowed)."""
-    from hyperkin_ros import _fast_bounds as fb
-    from hyperkin_ros import bounds as hb
-
-    if not fb.AVAILABLE:
-        pytest.skip("numba not available")
-    f, g = scattered_fields(model, 1500, seed=11, noise=0.7, scale=(0.2, 4.0))
-    sel = np.arange(1, len(model.link_names))
-    lim = np.full(len(sel), 3.0)
-    got = fb.analyse(f.phi, f.a, f.pose, g, sel, 3, lim, True)
-    full = fb.clusters(g, 10**6)
-    monkeypatch.setattr(fb, "clusters", lambda geometry: full)
-    want = fb.analyse(f.phi, f.a, f.pose, g, sel, 3, lim, True)
-    for k in want:
-        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
-    ref = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=g)
-    for k, j in (("speed", 0), ("acc", 1), ("jerk", 2)):
-        r = ref.max_norm[:, sel, j]
-        assert np.all(np.abs(got[k] - r) <= 1e-12 * np.maximum(r.max(axis=0), 1e-300)), k
-    live = np.array([model.link_names[i] not in g.no_geometry for i in sel])
-    val = np.linalg.norm(np.einsum("mlab,mlb->mla", f.phi[:, sel, 2], got["point"]) + f.a[:, sel, 2], axis=-1)
-    r = ref.max_norm[:, sel, 2]
-    assert live.sum() >= 7 and not live.all()
-    assert np.all(np.abs(val - r)[:, live] <= 1e-12 * r.max(axis=0)[live])
-    np.testing.assert_array_equal(got["point"][:, ~live], f.pose[:, sel[~live]][..., :3, 3])  # origin, bound 0
-    assert np.all(got["jerk"][:, ~live] == 0)
-    assert np.array_equal(got["exceeded"], got["jerk"] > 3.0) and got["good"].all()
 
 
 def test_decoder_layouts_of_one_size(model):

@@ -51,7 +51,6 @@ class AnalyzeOptions:
     chunk: int = 20000
     progress: bool | None = None  # None: when stderr is a terminal and the bag is long
     overwrite: bool = False
-    fast_bounds: bool = True  # the compiled bounds kernel when available (False: the numpy reference)
 
 
 def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
@@ -111,12 +110,12 @@ class Analysis:
             self.screen = Screen(jet)
             self.derivatives = derivative_step(jet, model.dof, opts)
             self.summary.estimator = self.derivatives.description
-            self.link_step = LinkStep(model, opts.order, links, limits, geometry, compiled=opts.fast_bounds)
+            self.link_step = LinkStep(model, opts.order, links, limits, geometry)
             total = sum(c.msgcount for c in self.conns)
             self.progress = Progress(total, (sys.stderr.isatty() and total > 50000) if opts.progress is None
                                      else bool(opts.progress))
             if out_path is not None:
-                encoder = OutputEncoder(links, opts.order, model.root, not jet, limits, opts.write_fields)
+                encoder = OutputEncoder(links, opts.order, model.root, not jet, opts.write_fields)
                 self.sinks.append(open_output(out_path, encoder, opts.storage))
                 self.summary.outputs["bag"] = str(out_path)
             if opts.csv:
@@ -167,7 +166,7 @@ class Analysis:
         with self.timer("summary"):
             self.summary.add_results(r)
             if self.envelope is not None:
-                self.envelope.add(r.t, r.max_jerk)
+                self.envelope.add(r.t, r.out.max_jerk)
 
     def close(self, ok: bool) -> None:
         """Close the outputs (complete when ``ok``) and the reader."""

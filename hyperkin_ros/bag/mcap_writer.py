@@ -153,10 +153,11 @@ class _Appender:
 class McapBagWriter:
     """A new rosbag2 bag directory with one MCAP file; every topic's messages have one fixed byte size.
 
-    ``topics``: [(topic, msgtype, message size)]; :meth:`write` takes the bag
-    times of k samples and a ``fill(s, e, views)`` callback that writes the
-    messages of samples [s, e) into ``views`` (one (e - s, size) uint8 view
-    per topic, inside the chunk buffer).  :meth:`close` writes the summary,
+    ``topics``: [(topic, msgtype, message size, view width >= size)]; :meth:`write`
+    takes the bag times of k samples and a ``fill(s, e, views)`` callback that
+    writes the messages of samples [s, e) into ``views`` (one (e - s, width)
+    uint8 view per topic, inside the chunk buffer; the bytes past ``size`` of
+    a row belong to the next record and must not be written).  :meth:`close` writes the summary,
     the footer and metadata.yaml.  ``typestore``: message definitions.
     """
 
@@ -166,17 +167,19 @@ class McapBagWriter:
         self.path = self.dir / f"{self.dir.name}_0.mcap"
         self.topics = list(topics)
         self.schemas, self.channels = [], []
-        for i, (topic, msgtype, _) in enumerate(self.topics, start=1):
+        for i, (topic, msgtype, _, _) in enumerate(self.topics, start=1):
             msgdef, _ = typestore.generate_msgdef(msgtype, ros_version=2)
             enc = "ros2idl" if msgdef.startswith("=" * 80 + "\nIDL: ") else "ros2msg"
             self.schemas.append(_record(0x03, struct.pack("<H", i) + _string(msgtype) + _string(enc)
                                         + struct.pack("<I", len(msgdef.encode())) + msgdef.encode()))
             self.channels.append(_record(0x04, struct.pack("<HH", i, i) + _string(topic) + _string("cdr")
                                          + _str_map({"offered_qos_profiles": "[]"})))
-        self.digests = [typestore.hash_rihs01(m) for _, m, _ in self.topics]
+        self.digests = [typestore.hash_rihs01(m) for _, m, _, _ in self.topics]
         self.cols, col = [], 0
         self.headers = []  # the constant first 15 bytes of each topic's Message records
-        for i, (_, _, size) in enumerate(self.topics, start=1):
+        for i, (_, _, size, width) in enumerate(self.topics, start=1):
+            if not 0 <= width - size <= 15:
+                raise ValueError("view width must be the message size + at most 15 bytes")
             self.cols.append(col)
             self.headers.append(np.frombuffer(struct.pack("<BQHI", 0x05, 22 + size, i, 0), np.uint8))
             col += _MSG_HDR + size
@@ -216,7 +219,7 @@ class McapBagWriter:
 
     def _chunk_bytes(self, k: int) -> int:
         """File bytes of a chunk of k samples with its message indexes."""
-        return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
+        return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)  # (>= 15 bytes after the records)
 
     def _layout(self, lt, start: int, r: int) -> "_Chunk":
         """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r`` bytes long):
@@ -231,11 +234,12 @@ class McapBagWriter:
         rows = buf[r0:r0 + rec_len].reshape(k, self.row)
         ltb = lt.astype("<u8").view(np.uint8).reshape(k, 8)
         views = []
-        for (_, _, size), col, hdr in zip(self.topics, self.cols, self.headers):
+        for (_, _, size, width), col, hdr in zip(self.topics, self.cols, self.headers):
             rows[:, col:col + 15] = hdr
             rows[:, col + 15:col + 23] = ltb
             rows[:, col + 23:col + 31] = ltb
-            views.append(rows[:, col + _MSG_HDR:col + _MSG_HDR + size])
+            # (k, width) rows from the message start; the last row reaches into the message index after them
+            views.append(np.lib.stride_tricks.as_strided(buf[r0 + col + _MSG_HDR:], (k, width), (self.row, 1)))
         return _Chunk(buf, r, lt, start, k, t0, t1, views)
 
     def _index(self, c: "_Chunk") -> None:
@@ -272,7 +276,7 @@ class McapBagWriter:
             "topics_with_message_count": [
                 {"topic_metadata": {"name": topic, "type": msgtype, "serialization_format": "cdr",
                                     "offered_qos_profiles": [], "type_description_hash": digest},
-                 "message_count": self.count} for (topic, msgtype, _), digest in zip(self.topics, self.digests)],
+                 "message_count": self.count} for (topic, msgtype, _, _), digest in zip(self.topics, self.digests)],
             "compression_format": "", "compression_mode": "",
             "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
                        "duration": {"nanoseconds": duration}, "message_count": total}],

@@ -66,7 +66,8 @@ class CsvOutput:
 
     def write(self, r) -> None:
         stamps = [f"{a}.{b:09d}" for a, b in zip((r.t // 1_000_000_000).tolist(), (r.t % 1_000_000_000).tolist())]
-        sp, ac, je, exc = r.max_speed.tolist(), r.max_acceleration.tolist(), r.max_jerk.tolist(), r.exceeded.tolist()
+        o = r.out
+        sp, ac, je, exc = o.max_speed.tolist(), o.max_acceleration.tolist(), o.max_jerk.tolist(), o.exceeded.tolist()
         rows = []
         for k, st in enumerate(stamps):
             s_k, a_k, j_k, e_k = sp[k], ac[k], je[k], exc[k]

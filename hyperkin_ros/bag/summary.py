@@ -129,8 +129,10 @@ class AnalysisSummary:
 
     def add_results(self, r) -> None:
         """Per-link maxima and limit ranges of one batch of Results."""
+        o = r.out
+        speed, acc, jerk = o.max_speed, o.max_acceleration, o.max_jerk
         for i, s in enumerate(self.links.values()):
-            s.add(r.t, r.max_speed[:, i], r.max_acceleration[:, i], r.max_jerk[:, i], r.exceeded[:, i])
+            s.add(r.t, speed[:, i], acc[:, i], jerk[:, i], o.exceeded[:, i])
         if self.first_stamp is None:
             self.first_stamp = int(r.t[0])
         self.last_stamp = int(r.t[-1])

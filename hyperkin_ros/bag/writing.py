@@ -10,11 +10,8 @@ message's bag time.
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 from pathlib import Path
-
-import numpy as np
 
 from .msgtypes import typestore
 
@@ -29,11 +26,6 @@ def prepare_path(out, overwrite: bool) -> Path:
     return p
 
 
-def _part(r, s: int, e: int):
-    """Samples [s, e) of Results ``r``."""
-    return dataclasses.replace(r, **{f.name: getattr(r, f.name)[s:e] for f in dataclasses.fields(r)})
-
-
 class McapOutput:
     """The output bag through :class:`~hyperkin_ros.bag.mcap_writer.McapBagWriter`."""
 
@@ -42,13 +34,13 @@ class McapOutput:
 
         self.encoder = encoder
         try:
-            self.bag = McapBagWriter(path, [(topic, msgtype, tm.size) for topic, msgtype, tm, _ in encoder.parts],
+            self.bag = McapBagWriter(path, [(p.topic, p.msgtype, p.size, p.width) for p in encoder.parts],
                                      typestore())
         except OSError as exc:
             raise ValueError(f"cannot create output bag {str(path)!r}: {exc.strerror or exc}") from None
 
     def write(self, r) -> None:
-        self.bag.write(r.log_times, lambda s, e, views: self.encoder.fill(_part(r, s, e), views, check=s == 0))
+        self.bag.write(r.log_times, lambda s, e, views: self.encoder.fill(r.part(s, e), views, check=s == 0))
 
     def close(self, ok: bool = True) -> None:
         """Summary, footer and metadata.yaml, also after an error (the samples written so far stay readable)."""
@@ -69,12 +61,10 @@ class RosbagsOutput:
         except Exception as exc:
             raise ValueError(f"cannot create output bag {str(path)!r}: {exc}") from None
         ts = typestore()
-        self.conns = [self.writer.add_connection(topic, msgtype, typestore=ts)
-                      for topic, msgtype, _, _ in encoder.parts]
+        self.conns = [self.writer.add_connection(p.topic, p.msgtype, typestore=ts) for p in encoder.parts]
 
     def write(self, r) -> None:
-        rows = [np.empty((len(r), tm.size), np.uint8) for _, _, tm, _ in self.encoder.parts]
-        self.encoder.fill(r, rows)
+        rows = self.encoder.encode(r)
         times = r.log_times.tolist()
         for conn, part in zip(self.conns, rows):
             for lt, row in zip(times, part):
