@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._jit import AVAILABLE, njit
+
 __all__ = ["DBL_MAX", "MotionFieldArrayLayout", "JerkBoundArrayLayout", "JointJetLayout", "JointLayout",
            "joint_layout", "fields_per_link", "BOUNDS_PER_LINK"]
 
@@ -121,6 +123,86 @@ class _Template:
         return [r[:self.size].tobytes() for r in rows]
 
 
+def _put_stamp(u8, b, ns):
+    sec = ns // 1_000_000_000
+    nsec = ns - sec * 1_000_000_000
+    sec &= 0xFFFFFFFF
+    for k in range(4):
+        u8[b, 4 + k] = (sec >> (8 * k)) & 0xFF
+        u8[b, 8 + k] = (nsec >> (8 * k)) & 0xFF
+
+
+_put_stamp = njit(_put_stamp, inline=True)
+
+
+def _fill_fields(u8, f64, slots, est_at, phi, a, origin, angular, stamps, est):
+    """The compiled :meth:`MotionFieldArrayLayout.encode`: per sample the stamp, ``estimated`` and
+    every double of every link in message order (Φ 9n, a 3n, origin v/a/j (0 above n), ω, ω̇)."""
+    batch, ns, n = phi.shape[0], phi.shape[1], phi.shape[2]
+    for b in range(batch):
+        _put_stamp(u8, b, stamps[b])
+        u8[b, est_at] = est[b]
+        for i in range(ns):
+            row = slots[i]
+            c = 0
+            for j in range(n):
+                for r in range(3):
+                    for k in range(3):
+                        f64[b, row[c]] = phi[b, i, j, r, k]
+                        c += 1
+            for j in range(n):
+                for r in range(3):
+                    f64[b, row[c]] = a[b, i, j, r]
+                    c += 1
+            for j in range(3):
+                for r in range(3):
+                    f64[b, row[c]] = origin[b, i, j, r] if j < n else 0.0
+                    c += 1
+            for j in range(2):
+                for r in range(3):
+                    f64[b, row[c]] = angular[b, i, j, r]
+                    c += 1
+
+
+def _fill_bounds(u8, f64, slots, bool_at, bound, point, position, limit, exceeded, margin, stamps, dbl_max):
+    """The compiled :meth:`JerkBoundArrayLayout.encode`: per sample the stamp, per link the eight
+    doubles of BOUNDS_PER_LINK and ``exceeded``, then ``any_exceeded``."""
+    batch, ns, m = bound.shape[0], bound.shape[1], bound.shape[2]
+    for b in range(batch):
+        _put_stamp(u8, b, stamps[b])
+        anyx = False
+        for i in range(ns):
+            row = slots[i]
+            if m >= 3:
+                f64[b, row[0]] = bound[b, i, 2]
+                f64[b, row[1]] = point[b, i, 2, 0]
+                f64[b, row[2]] = point[b, i, 2, 1]
+                f64[b, row[3]] = point[b, i, 2, 2]
+            else:
+                f64[b, row[0]] = 0.0
+                f64[b, row[1]] = position[b, i, 0]
+                f64[b, row[2]] = position[b, i, 1]
+                f64[b, row[3]] = position[b, i, 2]
+            f64[b, row[4]] = limit[i] if np.isfinite(limit[i]) else 0.0
+            mg = margin[b, i]
+            f64[b, row[5]] = mg if np.isfinite(mg) else (dbl_max if mg > 0 else -dbl_max)
+            f64[b, row[6]] = bound[b, i, 0]
+            f64[b, row[7]] = bound[b, i, 1] if m >= 2 else 0.0
+            x = exceeded[b, i]
+            u8[b, bool_at[i]] = 1 if x else 0
+            anyx = anyx or x
+        u8[b, bool_at[ns]] = 1 if anyx else 0
+
+
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    _fill_fields, _fill_bounds = njit(_fill_fields), njit(_fill_bounds)
+
+
+def _stamps_array(stamps_ns) -> np.ndarray:
+    return np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+
+
+
 class MotionFieldArrayLayout(_Template):
     """``hyperkin_msgs/MotionFieldArray`` of the links ``link_names``, order n, frame ``frame_id``."""
 
@@ -153,6 +235,11 @@ class MotionFieldArrayLayout(_Template):
     def encode(self, out, stamps_ns, estimated, rows: np.ndarray | None = None) -> np.ndarray:
         """Rows (B, ≥ size) uint8 of the messages of a LinkOutputs batch (``rows[:, :size]``)."""
         r = self.rows(out.phi.shape[0], rows)
+        if AVAILABLE:
+            est = np.broadcast_to(np.asarray(estimated, dtype=np.uint8), (r.shape[0],))
+            _fill_fields(r, r[:, 4:].view("<f8"), self.slots, self.estimated_at, out.phi, out.a, out.origin,
+                         out.angular, _stamps_array(stamps_ns), np.ascontiguousarray(est))
+            return r
         self._stamps(r, stamps_ns)
         r[:, 4:].view("<f8")[:, self.slots.ravel()] = self.values(out).reshape(r.shape[0], -1)
         r[:, self.estimated_at] = np.asarray(estimated, dtype=np.uint8)
@@ -192,6 +279,10 @@ class JerkBoundArrayLayout(_Template):
     def encode(self, out, stamps_ns, rows: np.ndarray | None = None) -> np.ndarray:
         """Rows (B, ≥ size) uint8 of the messages of a LinkOutputs batch (``rows[:, :size]``)."""
         r = self.rows(out.exceeded.shape[0], rows)
+        if AVAILABLE:
+            _fill_bounds(r, r[:, 4:].view("<f8"), self.slots, self.bool_at, out.bound, out.point, out.position,
+                         out.limit, out.exceeded, out.margin, _stamps_array(stamps_ns), DBL_MAX)
+            return r
         self._stamps(r, stamps_ns)
         r[:, 4:].view("<f8")[:, self.slots.ravel()] = self.values(out).reshape(r.shape[0], -1)
         r[:, self.bool_at[:-1]] = out.exceeded

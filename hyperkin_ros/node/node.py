@@ -282,8 +282,11 @@ class HyperkinNode(Node):
         h = self.handler
         for _, _, stamp, seq in reads:
             h.note_jet(stamp, seq, reader.unknown)
-        outs = h.compute(np.stack([r[0] for r in reads]), np.stack([r[1] for r in reads]),
-                         [r[2] for r in reads], estimated=False)
+        if len(reads) == 1:
+            q, d = reads[0][0][None], reads[0][1][None]
+        else:
+            q, d = np.stack([r[0] for r in reads]), np.stack([r[1] for r in reads])
+        outs = h.compute(q, d, [r[2] for r in reads], estimated=False)
         for out in outs:
             if isinstance(out, Output):
                 h.jet_accepted((out.stamp_sec, out.stamp_nanosec))
