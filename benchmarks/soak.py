@@ -133,7 +133,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
         proc_p50: list[float] = []  # and its p50
         node_diag: dict = {"values": {}, "count": 0}  # the node's latest /diagnostics values
-        got = {"f": 0, "b": 0, "newest": -1}  # newest: index of the newest sample with an output
+        got = {"f": 0, "b": 0, "newest": -1, "primer_f": 0, "primer_b": 0}  # newest: index of the newest sample with an output
 
         # outputs are taken raw (CDR bytes; the stamp read at its fixed offset after the 4-byte
         # encapsulation header): the peer stays light, so that it does not become the bottleneck
@@ -162,6 +162,9 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
 
         def on_bounds(raw):
             stamp = stamp_of(raw)
+            if stamp < 10**9:  # a primer (below)
+                got["primer_b"] += 1
+                return
             got["newest"] = max(got["newest"], (stamp - 10**9) // 1000)
             t = sent_at.pop(stamp, None)
             if t is not None:
@@ -169,6 +172,9 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
             got["b"] += 1
 
         def on_fields(raw):
+            if stamp_of(raw) < 10**9:
+                got["primer_f"] += 1
+                return
             got["f"] += 1
 
         node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True)
@@ -202,6 +208,34 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.01)
+        # primer: samples 20 ms apart (stamps before the stream's) until the node answers one, so
+        # that the stream starts at a node that is processing and has a seq to count gaps from (a
+        # node starved at start-up loses the stream's first samples before it has seen any seq:
+        # uncountable); then the node's counters are read once they settle, and the stream's
+        # figures are the final counters minus these
+        primers, end = 0, time.monotonic() + 60
+        while time.monotonic() < end and not (got["primer_b"] and got["primer_f"]):
+            m = msgs[primers % len(msgs)]
+            _STAMP.pack_into(m, 4, *divmod(5 * 10**8 + primers * 10**6, 10**9))
+            struct.pack_into("<Q", m, seq_at, primers + 1)
+            pub.publish(bytes(m))
+            primers += 1
+            t_next = time.monotonic() + 0.02
+            while time.monotonic() < t_next:
+                ex.spin_once(timeout_sec=0.005)
+        if not got["primer_b"]:
+            raise RuntimeError("the node answered no primer sample in 60 s")
+        base, n_diag, end = None, node_diag["count"], time.monotonic() + 30
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+            v = node_diag["values"]
+            if (node_diag["count"] >= n_diag + 2 and _int(v, "published") == got["primer_b"] == got["primer_f"]
+                    and _int(v, "accepted") is not None):
+                base = {k: _int(v, k) for k in ("published", "accepted", "rejected", "inputs_lost",
+                                                "inputs_lost.joint_jet_seq", "inputs_lost_by_middleware")}
+                break
+        if base is None:
+            raise RuntimeError(f"the node's counters did not settle after the primer: {node_diag['values']}")
         period = 1.0 / rate
         windows = []
         t0 = time.perf_counter()
@@ -227,7 +261,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 m = msgs[i % len(msgs)]
                 stamp = 10**9 + i * 1000
                 _STAMP.pack_into(m, 4, *divmod(stamp, 10**9))
-                struct.pack_into("<Q", m, seq_at, i + 1)
+                struct.pack_into("<Q", m, seq_at, primers + i + 1)
                 burst += 1
                 sent_at[stamp] = time.perf_counter()
                 if echo is not None:
@@ -309,18 +343,19 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                   "windows": windows, "node_alive": proc.poll() is None, "drain_s": round(drain_s, 2),
                   "driver_late_max_ms": max(w["driver_late_max_ms"] for w in windows) if windows else None,
                   "driver_burst_max": max(w["driver_burst_max"] for w in windows) if windows else None}
-        v = node_diag["values"]
-        published, accepted = _int(v, "published"), _int(v, "accepted")
-        rejected, lost_in = _int(v, "rejected"), _int(v, "inputs_lost")
-        if None not in (published, accepted, rejected, lost_in):
-            received = accepted + rejected  # every sample the node took from its input queue
-            result.update(node_counters=True, node_published=published, node_accepted=accepted,
-                          node_rejected=rejected, node_inputs_lost=lost_in,
-                          node_inputs_lost_seq=_int(v, "inputs_lost.joint_jet_seq"),
-                          node_inputs_lost_by_middleware=_int(v, "inputs_lost_by_middleware"),
-                          node_largest_batch=_int(v, "largest_batch"),
-                          lost_before_node=i - received, lost_in_node=received - published,
-                          lost_after_node=published - min(got["f"], got["b"]))
+        # the stream's counters: the node's final ones minus those after the primer
+        v = {k: (_int(node_diag["values"], k), b) for k, b in base.items()}
+        if all(x is not None for x, _ in v.values()):
+            d = {k: x - b for k, (x, b) in v.items()}
+            received = d["accepted"] + d["rejected"]  # every stream sample the node took from its queue
+            result.update(node_counters=True, primers=primers, node_published=d["published"],
+                          node_accepted=d["accepted"], node_rejected=d["rejected"],
+                          node_inputs_lost=d["inputs_lost"], node_inputs_lost_seq=d["inputs_lost.joint_jet_seq"],
+                          node_inputs_lost_by_middleware=d["inputs_lost_by_middleware"],
+                          node_largest_batch=_int(node_diag["values"], "largest_batch"),
+                          lost_before_node=i - received, lost_in_node=received - d["published"],
+                          lost_after_node=d["published"] - min(got["f"], got["b"]),
+                          in_flight_after_drain=i - 1 - got["newest"])
         else:
             result["node_counters"] = False
         proc_w = [w["node_processing_p99_ms"] for w in steady if w["node_processing_p99_ms"] is not None]

@@ -387,12 +387,13 @@ def test_soak_short():
     assert r["node_inputs_lost"] == r["node_inputs_lost_seq"] == r["lost_before_node"], r  # none silent
     assert r["lost"] == r["lost_before_node"] >= 0, r
     assert r["received_fields"] == r["received_bounds"] == r["node_published"], r
-    assert r["in_flight_max"] <= 1000 + 100 + 10, r
+    assert r["in_flight_after_drain"] == 0, r  # the node worked off its backlog to the last sample
     assert r["rss_end_kb"] - r["rss_start_kb"] < 16 * 1024, r
     steady = [w for w in r["windows"] if not w["warmup"]]
     assert len(steady) >= 5, r
     # the node's own view (its /diagnostics) reaches the peer, and the machine figures that tell
     # a node stall from a machine one are there
     assert r["node_processing_p50_last_ms"] < 2 * r["node_processing_p50_first_ms"] + 0.5, r
+    assert r["node_processing_p50_last_ms"] < 1.0, r  # its own work fits the 1 kHz budget
     assert 0.0 < r["node_processing_p99_max_ms"] < 50.0, r
     assert all(0.0 <= w["cpu_busy"] <= 1.0 and 0.0 <= w["cpu_steal"] <= 1.0 for w in steady), r
