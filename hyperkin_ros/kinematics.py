@@ -54,7 +54,7 @@ _KERNEL: list = []
 may set it to compare the paths; HYPERKIN_FAST=0 is the switch, see hyperkin_ros._jit)."""
 _ENTRY: list = []
 _NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
-_FAST_SPECS_MAX = 64  # distinct (q, derivatives) shape pairs remembered per model
+_VALIDATED_SHAPES_MAX = 64  # distinct (q, derivatives) shape pairs remembered per model
 
 
 def _compiled_kernel():
@@ -348,12 +348,12 @@ class KinematicModel:
         self._kernel_floats = self._frozen(np.ascontiguousarray(floats, dtype=np.float64))
         # Caches of the fast path of motion_fields (not model state): (q.shape, derivatives.shape)
         # pairs already validated → (entry point, n, output shapes); the last `out` validated.
-        self._fast_specs: dict = {}
+        self._validated_shapes: dict = {}
         self._out_checked: tuple = (None, None, None, None, None)
 
     @property
-    def _fast_args(self):
-        """(ints, floats): the compiled kernel's model constants (read by node._FastJet)."""
+    def _kernel_args(self):
+        """(ints, floats): the compiled kernel's model constants (see hyperkin_ros._poe_kernel)."""
         return self._kernel_ints, self._kernel_floats
 
     @staticmethod
@@ -561,7 +561,8 @@ class KinematicModel:
         ``order``: n, the rows of the derivatives it will take (1..MAX_ORDER); ``batch``: None
         for one sample (q of shape (dof,)), else N (q of shape (N, dof)).  The arrays (zeros)
         are ``phi`` (L, n, 3, 3), ``a`` (L, n, 3), ``pose`` (L, 4, 4), with a leading N axis
-        when batched; each call overwrites them.
+        when batched; each call overwrites them.  Use one per thread (the model itself is
+        shared and never written).
         """
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
             raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}; got {order!r}")
@@ -586,7 +587,7 @@ class KinematicModel:
         # which validates everything and raises the errors.
         if _KERNEL and _KERNEL[0] is not None and type(q) is _NDARRAY and type(derivatives) is _NDARRAY \
                 and q.dtype is _F64 and derivatives.dtype is _F64:
-            spec = self._fast_specs.get((q.shape, derivatives.shape))
+            spec = self._validated_shapes.get((q.shape, derivatives.shape))
             if spec is not None:
                 qf, df = q.flags, derivatives.flags
                 if qf.c_contiguous and qf.aligned and df.c_contiguous and df.aligned:
@@ -611,11 +612,11 @@ class KinematicModel:
         single = q.ndim == 1
         kernel = _compiled_kernel() if q.dtype == _F64 else None
         if kernel is not None:  # remember the validated shape pair (and out) for the fast path
-            specs = self._fast_specs
+            specs = self._validated_shapes
             lead, nl = q.shape[:-1], len(self.link_names)
             spec = specs.get((q.shape, dq.shape))
             if spec is None:
-                if len(specs) >= _FAST_SPECS_MAX:
+                if len(specs) >= _VALIDATED_SHAPES_MAX:
                     specs.clear()
                 entry = _entry_points(kernel)[0 if single else 1]
                 spec = specs[(q.shape, dq.shape)] = (entry, n, lead + (nl, n, 3, 3), lead + (nl, n, 3),
