@@ -9,7 +9,9 @@ exit 1 with the reason on stderr).
 
 Bounds asserted for each case (input construction excluded):
 
-* time  < ``TIME_BOUND`` = 2 s (wall clock),
+* time  < ``TIME_BOUND`` = 2 s of CPU time (this process, all threads; the wall clock depends
+  on what else the machine runs: 1.0 s of CPU took 4.6-7.9 s of wall time for joints_1e5 at a
+  load average of 7.7 on the shared 2 cores), and < ``WALL_BOUND`` = 30 s of wall time (no hang),
 * memory < ``MEM_BOUND`` = 200 MB of extra peak RSS (VmHWM, reset per case through
   ``/proc/self/clear_refs``, so lxml/C allocations count too).
 
@@ -19,6 +21,7 @@ The worst case over all cases is reported by ``benchmarks/bench_hostile_urdf.py`
 from __future__ import annotations
 
 import gc
+import itertools
 import os
 import re
 import subprocess
@@ -34,7 +37,8 @@ import pytest  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.urdf import MAX_ELEMENTS, MAX_URDF_BYTES  # noqa: E402
 
-TIME_BOUND = 2.0  # s
+TIME_BOUND = 2.0  # s of CPU time
+WALL_BOUND = 30.0  # s of wall time
 MEM_BOUND = 200 * 1024  # kB of extra peak RSS
 MESH = (Path(__file__).parent / "urdf" / "meshes" / "wedge.stl").resolve()
 WORST = {"time": (0.0, ""), "mem": (0, "")}  # worst case seen, read by benchmarks/bench_hostile_urdf.py
@@ -56,22 +60,23 @@ def _reset_peak() -> bool:
 
 
 def measured(label, fn):
-    """Run ``fn``; return (exception or result, seconds, extra peak RSS kB); checks the bounds."""
+    """Run ``fn``; return (exception or result, CPU seconds, extra peak RSS kB); checks the bounds."""
     gc.collect()
     exact = _reset_peak()
     rss0 = _status("VmRSS") if exact else _status("VmHWM")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         result = fn()
     except Exception as exc:  # noqa: BLE001 — the caller checks the type
         result = exc
-    dt = time.perf_counter() - t0
+    dt, wall = time.process_time() - c0, time.perf_counter() - t0
     extra = max(_status("VmHWM") - rss0, 0)
     if dt > WORST["time"][0]:
         WORST["time"] = (dt, label)
     if extra > WORST["mem"][0]:
         WORST["mem"] = (extra, label)
-    assert dt < TIME_BOUND, f"{label}: {dt:.2f} s (bound {TIME_BOUND} s)"
+    assert dt < TIME_BOUND, f"{label}: {dt:.2f} s of CPU (bound {TIME_BOUND} s)"
+    assert wall < WALL_BOUND, f"{label}: {wall:.2f} s of wall time (bound {WALL_BOUND} s)"
     assert extra < MEM_BOUND, f"{label}: {extra / 1024:.0f} MB extra RSS (bound {MEM_BOUND / 1024:.0f} MB)"
     return result, dt, extra
 
@@ -256,15 +261,17 @@ class LogRecorder:
         return lambda text, *a, **k: self.lines.append((level, str(text)))
 
 
+_STAMPS = itertools.count(10**9, 10**6)  # ns, increasing over the module's samples
+
+
 def _still_works(node, model):
     from hyperkin_ros.messages import joint_jet
     from hyperkin_ros.node import Output
 
     assert node.handler.model is model, "the previous model was not kept"
-    node.handler._last_stamp["joint_jet"] = None
-    out = node.handler.handle_joint_jet(joint_jet(model.joint_names, 1, np.zeros(model.dof),
+    out = node.handler.handle_joint_jet(joint_jet(model.joint_names, next(_STAMPS), np.zeros(model.dof),
                                                   np.ones((3, model.dof)) * 0.1))
-    assert isinstance(out, Output)
+    assert isinstance(out, Output), out
 
 
 @pytest.mark.parametrize("name, build, message, stage", CASES, ids=IDS)
@@ -281,7 +288,6 @@ def test_node_refuses(node, name, build, message, stage):
         from hyperkin_ros.resources import bundled_urdf
 
         assert node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0].successful
-        node.handler._state.model = model
     assert not res.successful, f"{name}: a hostile URDF was accepted"
     assert res.reason and (stage == "node" or re.search(message, res.reason, re.IGNORECASE)), res.reason
     assert node.get_parameter("robot_description").value != xml
@@ -290,11 +296,11 @@ def test_node_refuses(node, name, build, message, stage):
     log = LogRecorder()
     node.get_logger = lambda: log  # (instance attribute: this node only)
     try:
-        refused = node._models_refused
+        refused = node.models_refused
         measured(f"node.topic:{name}", lambda: node._on_robot_description(String(data=xml)))
     finally:
         del node.get_logger
-    assert node._models_refused == refused + 1
+    assert node.models_refused == refused + 1
     errors = [t for lvl, t in log.lines if lvl == "error"]
     assert errors and "refused" in errors[0] and "keeping the previous model" in errors[0], log.lines
     assert stage == "node" or re.search(message, errors[0], re.IGNORECASE), errors[0]
