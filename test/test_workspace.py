@@ -27,8 +27,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTION = '## Building in your own ROS 2 Jazzy workspace'
-BUILD_TIMEOUT = 900.0   # s; ~35 s on an idle 2-core machine, 215 s at load 7
-READY_TIMEOUT = 300.0   # s; a fresh install compiles its numba kernels: 20-40 s idle, 95 s at load 7
+BUILD_TIMEOUT = 900.0   # s; 154 s at load 4 on 2 cores, 214 s at load 7
+READY_TIMEOUT = 300.0   # s; a fresh install compiles its numba kernels: 38 s at load 4, 95 s at load 7
 # the only CMake arguments the PyPI wheels need on top of the ROS-install colcon line
 PYPI_CMAKE_ARGS = {
     '-DCMAKE_PROJECT_INCLUDE=$PWD/src/hyperkin_ros/cmake/fix_opt_python.cmake',
