@@ -35,7 +35,7 @@ def generate(path, seconds, rate=1000, kind="state"):
     else:
         template = B.encode_joint_state(t0, names, np.zeros(7), np.zeros(7))
     # fast generation: patch stamps and values into the serialised template
-    lay = B.make_layout(template, 5 if jet else 3)
+    lay = B.make_layout(template, B.JOINT_JET if jet else B.JOINT_STATE)
     offsets = [off for off, cnt in lay.arrays if cnt]
     A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7), np.arange(7) * 0.3
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:

@@ -69,9 +69,10 @@ def _ranges(t, jerk, exceeded, names) -> dict:
 
 def check_trajectory(traj, *, urdf=None, rate=1000.0, order=3, jerk_limit=0.0, link_jerk=None, links=None,
                      chunk=20000) -> TrajectoryCheck:
-    """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it."""
-    from ..bounds import field_bounds, prepare_geometry
+    """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it (the pipeline's)."""
+    from ..bounds import Limits, prepare_geometry
     from ..kinematics import KinematicModel
+    from ..pipeline import Workspace, link_outputs
     from ..resources import bundled_urdf
     from ..trajectory import kind, sample
 
@@ -94,13 +95,13 @@ def check_trajectory(traj, *, urdf=None, rate=1000.0, order=3, jerk_limit=0.0, l
     bad = sorted(set(link_jerk) - set(model.link_names))
     if bad:
         raise ValueError(f"jerk limits for links {bad} not in the robot model")
-    sel = np.array([model.link_names.index(x) for x in names])
     limit = limits_vector(names, jerk_limit, link_jerk)
     t, q, d = sample(traj, rate, order)
-    geometry = prepare_geometry(model, missing_mesh="warn")
+    ws = Workspace(model, order, names, Limits(link_jerk={n: v for n, v in zip(names, limit) if math.isfinite(v)}),
+                   geometry=prepare_geometry(model, missing_mesh="warn"))
     jerk = np.empty((len(t), len(names)))
+    exceeded = np.empty((len(t), len(names)), bool)
     for s in range(0, len(t), chunk):
-        f = model.motion_fields(q[s:s + chunk][:, cols], d[s:s + chunk][:, :, cols])
-        jerk[s:s + chunk] = field_bounds(model, f, orders=[3], geometry=geometry).norm(3)[:, sel]
-    exceeded = jerk > limit
+        out = link_outputs(ws, q[s:s + chunk][:, cols], d[s:s + chunk][:, :, cols])
+        jerk[s:s + chunk], exceeded[s:s + chunk] = out.max_jerk, out.exceeded
     return TrajectoryCheck(kind(traj), t, names, jerk, limit, exceeded, _ranges(t, jerk, exceeded, names), ignored)

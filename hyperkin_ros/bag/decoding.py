@@ -1,8 +1,9 @@
 """Decoding JointState / JointJet CDR into arrays in the model's joint order, vectorised.
 
-All messages of one byte layout (same joint names, array lengths, frame id —
-the normal case in a bag) are decoded with numpy views into one stacked
-buffer; messages with an unusual layout are parsed one by one.  The checks are
+The layout of a message is :func:`hyperkin_ros.wire.joint_layout`'s (the node's
+reader).  All messages of one byte layout (same joint names, array lengths,
+frame id — the normal case in a bag) are decoded with numpy views into one
+stacked buffer; messages with an unusual layout are parsed one by one.  The checks are
 the node's InputHandler's: duplicate / missing joints, array lengths, JointJet
 derivatives filled in order and at least ``order`` of them, nanosec < 1e9.
 """
@@ -15,7 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
-from .msgtypes import JOINT_JET
+from .. import wire
+from .msgtypes import JOINT_JET, JOINT_STATE
 
 # sample status codes; the names are the node's rejection reasons (hyperkin_ros.node.REASONS)
 S_OK, S_MISSING, S_DUPLICATE, S_LENGTH, S_MISSING_DERIVS, S_MALFORMED, S_EMPTY, S_BAD_STAMP = range(8)
@@ -23,63 +25,17 @@ STATUS_REASON = {S_MISSING: "missing_joint", S_DUPLICATE: "duplicate_joint", S_L
                  S_MISSING_DERIVS: "missing_derivatives", S_MALFORMED: "malformed", S_EMPTY: "empty",
                  S_BAD_STAMP: "bad_stamp"}
 _BAD_CDR = (ValueError, struct.error, UnicodeError)
+_KIND = {JOINT_STATE: "JointState", JOINT_JET: "JointJet"}
 
 
-class _Cursor:
-    """Reads XCDR1 little-endian fields of one message (alignment relative to byte 4)."""
-
-    __slots__ = ("b", "o")
-
-    def __init__(self, b: bytes):
-        self.b, self.o = b, 4
-
-    def align(self, n: int) -> None:
-        self.o += (-(self.o - 4)) % n
-
-    def u32(self) -> int:
-        self.align(4)
-        v = struct.unpack_from("<I", self.b, self.o)[0]
-        self.o += 4
-        return v
-
-    def i32(self) -> int:
-        self.align(4)
-        v = struct.unpack_from("<i", self.b, self.o)[0]
-        self.o += 4
-        return v
-
-    def string(self) -> str:
-        n = self.u32()
-        if n == 0 or self.o + n > len(self.b):
-            raise ValueError("bad CDR string")
-        s = self.b[self.o:self.o + n - 1].decode("utf-8", "replace")
-        self.o += n
-        return s
-
-    def f64_array(self) -> tuple[int, int]:
-        n = self.u32()
-        if n:
-            self.align(8)
-        off = self.o
-        self.o += 8 * n
-        if self.o > len(self.b):
-            raise ValueError("CDR array runs past the message end")
-        return off, n
-
-
-def parse_layout(raw: bytes, n_arrays: int):
-    """(sec, nsec, names, [(byte offset, count)] * n_arrays) of a JointState (3 arrays) / JointJet (5)."""
-    if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
-        raise ValueError("not little-endian CDR")
-    c = _Cursor(raw)
-    sec, nsec = c.i32(), c.u32()
-    c.string()  # frame_id
-    n = c.u32()
-    if n > 100000:
-        raise ValueError("implausible name count")
-    names = tuple(c.string() for _ in range(n))
-    arrays = [c.f64_array() for _ in range(n_arrays)]
-    return sec, nsec, names, arrays
+def parse_layout(raw: bytes, msgtype: str):
+    """(sec, nsec, names, [(byte offset, count)] per float64 array) of a JointState (position, velocity,
+    effort) or JointJet (position, velocity, acceleration, jerk, higher), by :func:`hyperkin_ros.wire.joint_layout`."""
+    kind = _KIND[msgtype]
+    lay = wire.joint_layout(raw, kind)
+    sec, nsec = lay.stamp(raw)
+    arrays = [(lay.doff + 8 * lay.arrays[name][0], lay.arrays[name][1]) for name in wire.JOINT_ARRAYS[kind]]
+    return sec, nsec, lay.names, arrays, lay
 
 
 @dataclass
@@ -92,15 +48,13 @@ class Layout:
     template: np.ndarray  # the template message's bytes
 
 
-def make_layout(raw: bytes, n_arrays: int) -> Layout:
-    """The layout of the message ``raw`` (stamp, doubles and a JointJet's seq vary between messages)."""
-    _, _, names, arrays = parse_layout(raw, n_arrays)
-    mask = np.full(len(raw), 0xFF, np.uint8)
-    mask[4:12] = 0
-    for off, cnt in arrays:
-        mask[off:off + 8 * cnt] = 0
-    if n_arrays == 5 and arrays:  # JointJet: its uint64 seq (and any tail bytes) after the arrays vary
-        mask[arrays[-1][0] + 8 * arrays[-1][1]:] = 0
+def make_layout(raw: bytes, msgtype: str) -> Layout:
+    """The layout of the message ``raw``: the bytes that define it are the CDR header and wire's layout
+    bytes (frame id, names, array lengths); stamps, doubles, padding and a JointJet's seq vary."""
+    _, _, names, arrays, lay = parse_layout(raw, msgtype)
+    mask = np.zeros(len(raw), np.uint8)
+    mask[:4] = 0xFF
+    mask[lay.idx] = 0xFF
     return Layout(names, arrays, mask, np.frombuffer(raw, np.uint8))
 
 
@@ -148,7 +102,7 @@ class Decoder:
 
     def __init__(self, msgtype: str, joint_names, order: int):
         self.jet = msgtype == JOINT_JET
-        self.n_arrays = 5 if self.jet else 3
+        self.msgtype = msgtype
         self.joints = tuple(joint_names)
         self.dof = len(self.joints)
         self.order = order
@@ -238,7 +192,7 @@ class Decoder:
 
     def _decode_one(self, i: int, raw: bytes, out: _Target) -> None:
         try:
-            s, ns, names, arrays = parse_layout(raw, self.n_arrays)
+            s, ns, names, arrays, _ = parse_layout(raw, self.msgtype)
         except _BAD_CDR:
             out.status[i] = S_MALFORMED
             return
@@ -254,7 +208,7 @@ class Decoder:
                 break
             first = int(np.flatnonzero(pending)[0])
             try:
-                lay = make_layout(buf[first].tobytes(), self.n_arrays)
+                lay = make_layout(buf[first].tobytes(), self.msgtype)
             except _BAD_CDR:
                 out.status[rows[first]] = S_MALFORMED
                 pending[first] = False
