@@ -142,6 +142,7 @@ class Workspace:
         self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
         self._jerk_col = 2 if self.order >= 3 else -1
         self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
+        self._reused: dict = {}
 
     def _resolve_limits(self, jerk_limits) -> np.ndarray:
         """(S,) jerk limit per selected link, m/s³ (inf: none), validated as check_limits does."""
@@ -153,6 +154,16 @@ class Workspace:
         vec = res.vectors.get(3)
         return np.full(len(self.link_names), math.inf) if vec is None else np.array(vec[self.links], dtype=float)
 
+    def reused(self, batch: int):
+        """(fields data, output buffers) owned by the workspace for ``batch`` samples (kept for the
+        last few batch sizes)."""
+        hit = self._reused.get(batch)
+        if hit is None:
+            if len(self._reused) >= 8:
+                self._reused.clear()
+            hit = self._reused[batch] = (self.model.create_data(self.order, batch), self.buffers(batch))
+        return hit
+
     def buffers(self, batch: int) -> dict:
         """New output arrays for ``batch`` samples (the keyword arguments of LinkOutputs but the
         fields and the limit)."""
@@ -163,14 +174,16 @@ class Workspace:
                     margin=np.empty((batch, s)), finite=np.empty(batch, np.bool_))
 
 
-def link_outputs(ws: Workspace, q, derivatives) -> LinkOutputs:
+def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkOutputs:
     """Fields, origins, ω, ω̇, bounds and the limit test of a batch (see the module docstring).
 
     ``q``: (B, dof) or (dof,) joint positions (rad or m, model ``joint_names`` order);
     ``derivatives``: (B, n, dof) or (n, dof), rows q̇, q̈, q⃛, … with n the workspace's order.
     Outputs always carry the batch axis.  Raises ``ValueError`` on wrong shapes or a
     non-finite input (as ``KinematicModel.motion_fields``); overflowing outputs are not an
-    error: ``finite`` is False for those samples.
+    error: ``finite`` is False for those samples.  ``reuse``: write into the workspace's own
+    arrays for this batch size (no allocation; the result is valid until the next call with
+    ``reuse`` and the same batch size) — for a control loop that consumes each result at once.
     """
     q = np.asarray(q, dtype=float)
     d = np.asarray(derivatives, dtype=float)
@@ -179,8 +192,11 @@ def link_outputs(ws: Workspace, q, derivatives) -> LinkOutputs:
     if d.ndim != 3 or d.shape[1] != ws.order:
         raise ValueError(f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}")
     with np.errstate(all="ignore"):
-        fields = ws.model.motion_fields(q, d)
-        buf = ws.buffers(q.shape[0])
+        if reuse:
+            data, buf = ws.reused(q.shape[0])
+            fields = ws.model.motion_fields(q, d, out=data)
+        else:
+            fields, buf = ws.model.motion_fields(q, d), ws.buffers(q.shape[0])
         if ws._packed is not None:
             _link_kernel.link_pass(fields.phi, fields.a, fields.pose, ws.links, *ws._packed, ws._bound_col,
                                    ws.limit, ws.check, ws._jerk_col, buf["position"], buf["origin"],

@@ -283,15 +283,23 @@ def test_bad_joint_jets_rejected_then_next_good_processed(make):
     h.wait_outputs(n_out + 1)
     h.settle(0.02)
     assert handler.rejected["stamp_backwards"] == before + 1 and len(h.got["fields"]) == n_out + 1
-    # /diagnostics carries the counters
+    # /diagnostics carries the counters (a status published after all of the above)
+    from collections import Counter
+
+    want = Counter(reason for reason, _ in _bad_jets())
+    want["stamp_backwards"] += 1
+    h.got["diag"].clear()
     h.node.publish_diagnostics()
     assert h.spin_until(lambda: any(s.name.startswith("hyperkin") for a in h.got["diag"] for s in a.status))
     status = [s for a in h.got["diag"] for s in a.status if s.name.startswith("hyperkin")][-1]
     values = {kv.key: kv.value for kv in status.values}
-    for key in ("input_rate_hz", "processing_p50_ms", "processing_p99_ms", "links_over_limit",
-                "rejected.non_finite", "rejected.stamp_backwards"):
-        assert key in values
-    assert int(values["rejected.non_finite"]) == 2 and int(values["accepted"]) == n_out + 1
+    for reason, count in want.items():
+        assert int(values[f"rejected.{reason}"]) == count, reason
+    assert int(values["rejected"]) == sum(want.values())
+    assert int(values["accepted"]) == int(values["published"]) == n_out + 1
+    assert values["links_over_limit"] == "" and int(values["inputs_lost"]) == 0
+    assert 0.0 <= float(values["processing_p50_ms"]) <= float(values["processing_p99_ms"]) < 1000.0
+    assert float(values["input_rate_hz"]) >= 0.0 and values["model"] == "bundled iiwa7"
 
 
 def _poly_traj(rng, dof, degree=3):

@@ -66,46 +66,52 @@ class HandlerConfig:
     capsule_radius: float = 0.05  # m, bounds fallback geometry
 
 
-@dataclass(eq=False)
+_ROW_VIEWS = {  # Output attribute -> its value from (LinkOutputs, row), computed on first access
+    "phi": lambda lo, b: lo.phi[b],  # (L, n, 3, 3)
+    "a": lambda lo, b: lo.a[b],  # (L, n, 3)
+    "origin": lambda lo, b: lo.origin[b],  # (L, n, 3) fields at the link-frame origins
+    "pose_origin": lambda lo, b: lo.position[b],  # (L, 3) link-frame origins (world)
+    "angular_velocity": lambda lo, b: lo.angular[b, :, 0],  # (L, 3)
+    "angular_acceleration": lambda lo, b: lo.angular[b, :, 1] if lo.order >= 2 else None,  # (L, 3) | None
+    "max_jerk": lambda lo, b: lo.max_jerk[b],  # (L,) 0 for n < 3
+    "point": lambda lo, b: lo.jerk_point[b],  # (L, 3) the link origin for n < 3
+    "exceeded": lambda lo, b: lo.exceeded[b],  # (L,) bool
+    "margin": lambda lo, b: lo.margin[b],  # (L,) inf without a limit (published as DBL_MAX)
+    "max_speed": lambda lo, b: lo.max_speed[b],  # (L,)
+    "max_acceleration": lambda lo, b: lo.max_acceleration[b],  # (L,) 0 for n < 2
+}
+
+
 class Output:
     """Everything published for one accepted sample (numpy, selected links, world frame, SI):
-    row ``row`` of the pipeline's ``batch``, with the message semantics (``limit`` 0 and
-    ``margin`` inf where there is no limit; ``max_jerk`` 0 and ``point`` the link origin for
-    n < 3; ``angular_acceleration`` None for n < 2)."""
+    row ``row`` of the pipeline result ``batch``, with the message semantics: ``limit`` 0 and
+    ``margin`` inf where there is no limit, ``max_jerk`` 0 and ``point`` the link origin for
+    n < 3, ``angular_acceleration`` None for n < 2.  The per-link arrays (``phi``, ``a``,
+    ``origin``, ``pose_origin``, ``angular_velocity``, ``angular_acceleration``, ``max_jerk``,
+    ``point``, ``exceeded``, ``margin``, ``max_speed``, ``max_acceleration``) are views of the
+    batch, made on first access; ``q``/``derivatives`` (model order) are the inputs."""
 
-    stamp_sec: int
-    stamp_nanosec: int
-    frame_id: str
-    order: int
-    estimated: bool
-    link_names: tuple[str, ...]
-    phi: np.ndarray  # (L, n, 3, 3)
-    a: np.ndarray  # (L, n, 3)
-    origin: np.ndarray  # (L, n, 3) fields at the link-frame origins
-    pose_origin: np.ndarray  # (L, 3) link-frame origins (world)
-    angular_velocity: np.ndarray  # (L, 3)
-    angular_acceleration: np.ndarray | None  # (L, 3) or None for n < 2
-    max_jerk: np.ndarray  # (L,)
-    point: np.ndarray  # (L, 3)
-    limit: np.ndarray  # (L,)  (0: no limit)
-    exceeded: np.ndarray  # (L,) bool
-    margin: np.ndarray  # (L,)  (inf: no limit; the wire layer publishes DBL_MAX)
-    max_speed: np.ndarray  # (L,)
-    max_acceleration: np.ndarray  # (L,)
-    any_exceeded: bool
-    q: np.ndarray  # (dof,) model order
-    derivatives: np.ndarray  # (n, dof) model order (estimated or given)
-    batch: LinkOutputs | None = None  # the pipeline result this output is row ``row`` of
-    row: int = 0
+    def __init__(self, batch: LinkOutputs, row: int, stamp, frame_id: str, estimated: bool, q, derivatives,
+                 limit):
+        self.batch, self.row = batch, row
+        self.stamp_sec, self.stamp_nanosec = stamp
+        self.frame_id, self.order, self.estimated = frame_id, batch.order, estimated
+        self.link_names = batch.link_names
+        self.limit = limit  # (L,) m/s³, 0: no limit
+        self.any_exceeded = bool(batch.exceeded[row].any())
+        self.q, self.derivatives = q, derivatives
+
+    def __getattr__(self, name):  # only for attributes not set yet: the lazy row views
+        view = _ROW_VIEWS.get(name)
+        if view is None:
+            raise AttributeError(f"Output has no attribute {name!r}")
+        value = view(self.batch, self.row)
+        setattr(self, name, value)
+        return value
 
 
 def _output(lo: LinkOutputs, b: int, stamp, frame_id: str, estimated: bool, q, d, limit_pub) -> Output:
-    exceeded = lo.exceeded[b]
-    return Output(stamp[0], stamp[1], frame_id, lo.order, estimated, lo.link_names, lo.phi[b], lo.a[b],
-                  lo.origin[b], lo.position[b], lo.angular[b, :, 0],
-                  lo.angular[b, :, 1] if lo.order >= 2 else None, lo.max_jerk[b], lo.jerk_point[b],
-                  limit_pub, exceeded, lo.margin[b], lo.max_speed[b], lo.max_acceleration[b],
-                  bool(exceeded.any()), q, d, lo, b)
+    return Output(lo, b, stamp, frame_id, estimated, q, d, limit_pub)
 
 
 @dataclass(frozen=True)
@@ -469,12 +475,13 @@ class InputHandler:
         return self._estimator
 
     # ------------------------------------------------------------------ compute
-    def compute(self, q, derivs, stamps, estimated: bool) -> list:
+    def compute(self, q, derivs, stamps, estimated: bool, reuse: bool = False) -> list:
         """The pipeline on validated, finite inputs (q (B, dof), derivs (B, n, dof), stamps
-        [(sec, nanosec)]): an Output per sample, or a Rejection where the outputs overflowed."""
+        [(sec, nanosec)]): an Output per sample, or a Rejection where the outputs overflowed.
+        ``reuse``: the workspace's arrays (valid until the next such call: consume at once)."""
         st = self._state
         try:
-            lo = link_outputs(st.workspace, q, derivs)
+            lo = link_outputs(st.workspace, q, derivs, reuse=reuse)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return [self.reject("compute_error", str(exc)[:300]) for _ in stamps]
         root, lim = st.model.root, st.limit_published

@@ -14,6 +14,7 @@ import struct
 
 import numpy as np
 
+from .._jit import AVAILABLE, njit
 from ..wire import JOINT_ARRAYS, JointLayout, joint_layout
 
 __all__ = ["DecodedJointJet", "JointJetDecoder", "SteadyJetReader"]
@@ -92,12 +93,41 @@ class JointJetDecoder:
         return m
 
 
+def _read_jet(u8, idx, vals, d, rows, gather, q, dq, i):
+    """The bytes u8[idx] equal vals (the layout), every double d[rows] finite: then the jet
+    d[gather] ((n + 1) x dof, model order) is copied into q[i], dq[i] and True returned."""
+    for k in range(idx.shape[0]):
+        if u8[idx[k]] != vals[k]:
+            return False
+    acc = 0.0
+    for r in range(rows.shape[0]):
+        for c in range(rows.shape[1]):
+            acc += d[rows[r, c]]
+    if not np.isfinite(acc):  # a sum is finite iff every term is (or it overflowed: checked below)
+        for r in range(rows.shape[0]):
+            for c in range(rows.shape[1]):
+                if not np.isfinite(d[rows[r, c]]):
+                    return False
+    dof = q.shape[1]
+    for c in range(dof):
+        q[i, c] = d[gather[0, c]]
+    for j in range(dq.shape[1]):
+        for c in range(dof):
+            dq[i, j, c] = d[gather[j + 1, c]]
+    return True
+
+
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    _read_jet = njit(_read_jet)
+
+
 class SteadyJetReader:
     """The handler's checks of one JointJet layout, done once for a model state and order:
     every model joint present (columns), array lengths complete for the order, unknown names.
-    :meth:`read` then takes a message of that layout to (q (dof,), jet (n, dof), stamp, seq), or
-    None when it must take the handler's general path (other layout, bad or backwards stamp,
-    a non-finite value anywhere in the jet rows)."""
+    :meth:`read` then takes a message of that layout into row ``i`` of its ``q`` (B, dof) and
+    ``jet`` (B, n, dof) arrays and returns (stamp, seq), or None when it must take the handler's
+    general path (other layout, bad or backwards stamp, a non-finite value anywhere in the jet
+    rows, unknown joints' columns included)."""
 
     def __init__(self, layout: JointLayout, cols, unknown, order: int, state):
         self.layout, self.unknown, self.state, self.order = layout, tuple(unknown), state, int(order)
@@ -107,19 +137,34 @@ class SteadyJetReader:
         rows = np.array(first[:self.order + 1], dtype=np.intp)[:, None]
         self._gather = rows + np.asarray(cols, dtype=np.intp)[None, :]  # (n + 1, dof), model order
         self._rows = rows + np.arange(k)[None, :]  # every joint of the message (unknown ones too)
+        self._idx = np.ascontiguousarray(layout.idx, dtype=np.int64)
+        self._vals = np.ascontiguousarray(layout.vals, dtype=np.uint8)
+        self._g64, self._r64 = (np.ascontiguousarray(x, dtype=np.int64) for x in (self._gather, self._rows))
+        self.q, self.jet = np.empty((0, len(cols))), np.empty((0, self.order, len(cols)))
 
-    def read(self, raw, last):
+    def reserve(self, batch: int) -> None:
+        """Room for ``batch`` samples in ``q`` and ``jet``."""
+        if self.q.shape[0] < batch:
+            self.q, self.jet = np.empty((batch, self.q.shape[1])), np.empty((batch,) + self.jet.shape[1:])
+
+    def read(self, raw, last, i: int = 0):
         lay = self.layout
-        if not lay.matches(raw):
+        if len(raw) != lay.size:
             return None
         stamp = _STAMP.unpack_from(raw, 4)
         if stamp[1] >= 1_000_000_000 or (last is not None and stamp < last):
             return None
         d = lay.doubles(raw)
-        if not np.isfinite(np.add.reduce(d[self._rows], axis=None)):  # finite iff every term is
-            return None
-        jet = d[self._gather]
-        return jet[0], jet[1:], stamp, _SEQ.unpack_from(raw, lay.seq_at)[0]
+        if AVAILABLE:
+            if not _read_jet(np.frombuffer(raw, np.uint8), self._idx, self._vals, d, self._r64, self._g64,
+                             self.q, self.jet, i):
+                return None
+        else:
+            if not lay.matches(raw) or not np.isfinite(d[self._rows]).all():
+                return None
+            jet = d[self._gather]
+            self.q[i], self.jet[i] = jet[0], jet[1:]
+        return stamp, _SEQ.unpack_from(raw, lay.seq_at)[0]
 
     @staticmethod
     def for_message(handler, msg) -> "SteadyJetReader | None":

@@ -263,30 +263,29 @@ class HyperkinNode(Node):
         h, reader = self.handler, self._reader
         if reader is not None and reader.state is not h._state:
             reader = self._reader = None
-        steady, general = [], []
-        for raw in msgs:
-            r = reader.read(raw, h.last_jet_stamp if not steady else steady[-1][2]) \
-                if reader is not None and type(raw) is bytes and not general else None
-            if r is None:
-                general.append(raw)
-            else:
+        steady = []  # (stamp, seq) of the leading messages the steady reader took, in its rows
+        if reader is not None:
+            reader.reserve(len(msgs))
+            last = h.last_jet_stamp
+            for raw in msgs:
+                r = reader.read(raw, last, len(steady)) if type(raw) is bytes else None
+                if r is None:
+                    break
                 steady.append(r)
+                last = r[0]
         outs = self._steady(steady, reader) if steady else []
-        if general:
-            outs += self._general_jets(general)
+        if len(steady) < len(msgs):
+            outs += self._general_jets(msgs[len(steady):])
         self.steady_samples += len(steady)
         self._finish(outs, len(msgs), t0)
 
     def _steady(self, reads, reader) -> list:
-        """JointJets read by the steady reader (its layout accepted before): one pipeline batch."""
-        h = self.handler
-        for _, _, stamp, seq in reads:
+        """JointJets read by the steady reader (its layout accepted before): one pipeline batch,
+        in the workspace's reused arrays (the outputs are published before the next batch)."""
+        h, k = self.handler, len(reads)
+        for stamp, seq in reads:
             h.note_jet(stamp, seq, reader.unknown)
-        if len(reads) == 1:
-            q, d = reads[0][0][None], reads[0][1][None]
-        else:
-            q, d = np.stack([r[0] for r in reads]), np.stack([r[1] for r in reads])
-        outs = h.compute(q, d, [r[2] for r in reads], estimated=False)
+        outs = h.compute(reader.q[:k], reader.jet[:k], [r[0] for r in reads], estimated=False, reuse=True)
         for out in outs:
             if isinstance(out, Output):
                 h.jet_accepted((out.stamp_sec, out.stamp_nanosec))
