@@ -22,6 +22,21 @@ def _message_class(msgtype: str):
         raise ValueError(f"message type {msgtype} is not available in this ROS environment") from None
 
 
+def _publish_paced(pub, messages, rate: float) -> tuple[int, float]:
+    """Publish (bag time ns, CDR bytes) at the bag timing scaled by ``rate``: (messages, wall seconds)."""
+    n = 0
+    start_wall = start_bag = None
+    for t, raw in messages:
+        if start_wall is None:
+            start_wall, start_bag = time.monotonic(), t
+        delay = start_wall + (t - start_bag) * 1e-9 / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        pub.publish(bytes(raw))
+        n += 1
+    return n, 0.0 if start_wall is None else time.monotonic() - start_wall
+
+
 def replay_bag(bag, *, topic: str | None = None, rate: float = 1.0, out_topic: str | None = None,
                wait_subscribers: int = 0, wait_timeout: float = 10.0, depth: int = 1000, context=None,
                log=print) -> dict:
@@ -62,18 +77,7 @@ def replay_bag(bag, *, topic: str | None = None, rate: float = 1.0, out_topic: s
                 if time.monotonic() > end:
                     raise ValueError(f"no subscriber on {name} after {wait_timeout} s")
                 time.sleep(0.01)
-        n = 0
-        start_wall = start_bag = None
-        for t, raw in iter_raw(reader, conns, bag):
-            if start_wall is None:
-                start_wall, start_bag = time.monotonic(), t
-            due = start_wall + (t - start_bag) * 1e-9 / rate
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            pub.publish(bytes(raw))
-            n += 1
-        duration = 0.0 if start_wall is None else time.monotonic() - start_wall
+        n, duration = _publish_paced(pub, iter_raw(reader, conns, bag), rate)
         log(f"replayed {n} messages on {name} in {duration:.3f} s (rate {rate})")
         time.sleep(0.2)  # let the middleware flush the last reliable samples
         return {"published": n, "duration": duration, "topic": name}
