@@ -103,10 +103,6 @@ class CausalPolyEstimator:
     def count(self) -> int:
         return self._n
 
-    @property
-    def last_stamp_ns(self) -> int | None:
-        return int(self._t[-1]) if self._n else None
-
     def update(self, stamp_ns: int, q, dq=None):
         stamp_ns = int(stamp_ns)
         q = np.asarray(q, dtype=float)

@@ -46,8 +46,3 @@ def find_file(relative: str) -> Path:
 def bundled_urdf(name: str = DEFAULT_URDF) -> Path:
     """Path of a bundled URDF (default: the iiwa 7)."""
     return find_file(f"config/urdf/{name}")
-
-
-def default_params_file() -> Path:
-    """Path of the node's default parameter file ``config/hyperkin.yaml``."""
-    return find_file(f"config/{DEFAULT_PARAMS}")
