@@ -12,7 +12,6 @@ from pathlib import Path
 
 PACKAGE = "hyperkin_ros"
 DEFAULT_URDF = "iiwa7.urdf"
-DEFAULT_PARAMS = "hyperkin.yaml"
 
 _SOURCE_ROOT = Path(__file__).resolve().parent.parent
 
