@@ -1,23 +1,29 @@
-"""The one switch for compiled code: numba's ``njit`` when numba is importable, unless the
+"""The one switch for compiled code: numba's ``njit`` when numba is installed, unless the
 environment sets ``HYPERKIN_FAST=0`` (then every caller takes its numpy reference path).
 
 Every compiled kernel of the package imports ``AVAILABLE`` / ``njit`` from here, so one
-environment variable turns all of them off at once; nothing else is a switch.
+environment variable turns all of them off at once; nothing else is a switch.  Numba itself
+(which imports scipy) is imported only when a kernel is compiled, so the math modules that
+merely ask ``AVAILABLE`` (``bounds``) stay numpy-only at import time.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
-try:  # pragma: no cover - depends on the environment
-    if os.environ.get("HYPERKIN_FAST", "1") == "0":
-        raise ImportError("disabled by HYPERKIN_FAST=0")
-    import numba
-except ImportError:  # pragma: no cover
-    numba = None
+AVAILABLE = os.environ.get("HYPERKIN_FAST", "1") != "0" and importlib.util.find_spec("numba") is not None
+"""True when compiled kernels are used (numba installed and HYPERKIN_FAST != 0)."""
 
-AVAILABLE = numba is not None
-"""True when compiled kernels are used (numba importable and HYPERKIN_FAST != 0)."""
+
+def __getattr__(name):  # ``_jit.numba``: the numba module (imported on first use), or None
+    if name == "numba":
+        if not AVAILABLE:
+            return None
+        import numba
+
+        return numba
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def njit(fn=None, *, inline: bool = False):
@@ -26,6 +32,8 @@ def njit(fn=None, *, inline: bool = False):
     def wrap(f):
         if not AVAILABLE:
             return f
+        import numba
+
         if inline:
             return numba.njit(inline="always", cache=True)(f)
         return numba.njit(cache=True, fastmath=False, nogil=True)(f)

@@ -13,7 +13,6 @@ numpy one); test_compiled_and_numpy_paths_agree compares the two paths' numbers.
 from __future__ import annotations
 
 import gc
-import importlib.util
 import math
 import os
 import re
@@ -821,14 +820,6 @@ def test_flat_mesh_is_exact(tmp_path):
     assert b.max_norm[1, 0] == pytest.approx(1.3 * 0.2, rel=1e-12)  # distance 0.2 from the x axis
 
 
-_NUMBA_ON = os.environ.get("HYPERKIN_FAST", "1") != "0" and importlib.util.find_spec("numba") is not None
-
-
-@pytest.mark.xfail(_NUMBA_ON, strict=True, reason=(
-    "bug in hyperkin_ros/bounds.py since f6dc1c3: it imports _jit.AVAILABLE at module level, "
-    "_jit imports numba at import, and numba imports scipy; fix: read the switch lazily in "
-    "field_bounds, or let _jit decide AVAILABLE by importlib.util.find_spec('numba') and import "
-    "numba on the first njit; remove this mark with the fix"))
 def test_bounds_imports_numpy_only():
     import subprocess
     import sys
