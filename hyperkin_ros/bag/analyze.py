@@ -101,7 +101,7 @@ class Analysis:
         self.summary = AnalysisSummary(order=opts.order, limits=dict(zip(links, limits.tolist())))
         self.summary.links = {n: LinkStats(geometry=n not in geometry.no_geometry) for n in links}
         self.timer = StageTimer(self.summary.timings)
-        self.sinks = []
+        self.sinks, self.link_step = [], None
         self.reader = open_reader(bag)
         try:
             self.conns = joint_connection(self.reader, opts.topic)
@@ -173,7 +173,7 @@ class Analysis:
         with self.timer("write"):
             for sink in self.sinks:
                 sink.close(ok)
-        if hasattr(self, "link_step"):
+        if self.link_step is not None:
             self.link_step.close()
         self.reader.close()
 

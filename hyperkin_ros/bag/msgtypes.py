@@ -7,6 +7,7 @@ checkout): one source of truth.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 from pathlib import Path
 
@@ -80,5 +81,6 @@ def encode_joint_jet(stamp_ns: int, names, position, derivs, frame_id: str = "",
     msg = ts.types[JOINT_JET](header=header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
                               position=np.asarray(position, float), velocity=rows[0], acceleration=rows[1],
                               jerk=rows[2], higher=higher,
-                              **({"seq": int(seq)} if "seq" in ts.types[JOINT_JET].__dataclass_fields__ else {}))
+                              **({"seq": int(seq)} if "seq" in {f.name for f in dataclasses.fields(ts.types[JOINT_JET])}
+                                 else {}))
     return bytes(ts.serialize_cdr(msg, JOINT_JET))
