@@ -30,7 +30,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from .wire import DBL_MAX
 
 __all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder", "RawMarkerBuilder",
-           "diagnostic_array", "DBL_MAX"]
+           "delete_all_markers", "diagnostic_array", "DBL_MAX"]
 
 
 def f64(a) -> array.array:
@@ -101,6 +101,7 @@ class OutputBuilder:
         self.bounds.header.frame_id = frame_id
         self.bounds.links = [JerkBound(link=name) for name in self.link_names]
         self._markers: MarkerArray | None = None
+        self._marker_key = None
 
     def matches(self, link_names, frame_id: str) -> bool:
         return self.link_names == tuple(link_names) and self.frame_id == frame_id
@@ -154,13 +155,17 @@ class OutputBuilder:
             jb.max_acceleration = ma
         return fm, bm
 
-    def markers(self, out, time_scale: float = 0.1, ns: str = "hyperkin") -> MarkerArray:
+    def markers(self, out, time_scale: float = 0.1, ns: str = "hyperkin", lifetime: float = 0.0) -> MarkerArray:
         """Arrows at each link origin for velocity (red), acceleration (green), jerk (blue).
 
         Arrow length = |d^j o/dt^j| · time_scale^j (m), j = 1, 2, 3 (only j ≤ order).
+        ``lifetime`` (s, 0: forever): RViz drops arrows that are not refreshed within it (a node
+        that died leaves nothing behind).
         """
         kinds = min(out.order, 3)
-        if self._markers is None or len(self._markers.markers) != kinds * len(self.link_names):
+        if (self._markers is None or len(self._markers.markers) != kinds * len(self.link_names)
+                or self._marker_key != (ns, lifetime)):
+            self._marker_key = (ns, lifetime)
             ma = MarkerArray()
             colors = ((1.0, 0.2, 0.2), (0.2, 0.9, 0.2), (0.2, 0.4, 1.0))
             for j in range(kinds):
@@ -171,6 +176,8 @@ class OutputBuilder:
                     m.id = i
                     m.type = Marker.ARROW
                     m.action = Marker.ADD
+                    sec = int(lifetime)
+                    m.lifetime.sec, m.lifetime.nanosec = sec, int(round((lifetime - sec) * 1e9))
                     m.pose.orientation.w = 1.0
                     m.scale.x, m.scale.y, m.scale.z = 0.01, 0.02, 0.03
                     m.color.r, m.color.g, m.color.b = colors[j]
@@ -216,12 +223,13 @@ class RawMarkerBuilder:
     ``ok`` is False if the layout could not be mapped (callers then fall back).
     """
 
-    def __init__(self, link_names, frame_id: str, order: int, ns: str = "hyperkin"):
+    def __init__(self, link_names, frame_id: str, order: int, ns: str = "hyperkin", lifetime: float = 0.0):
         from types import SimpleNamespace
 
         from rclpy.serialization import serialize_message
 
         self.link_names, self.frame_id, self.order, self.ns = tuple(link_names), frame_id, int(order), ns
+        self.lifetime = float(lifetime)
         nl, kinds = len(self.link_names), min(int(order), 3)
         self.kinds = kinds
         self.ok = False
@@ -230,7 +238,7 @@ class RawMarkerBuilder:
         try:
             fake = SimpleNamespace(stamp_sec=0, stamp_nanosec=0, order=self.order,
                                    pose_origin=np.zeros((nl, 3)), origin=np.zeros((nl, self.order, 3)))
-            ma = OutputBuilder(self.link_names, frame_id).markers(fake, 0.1, ns)
+            ma = OutputBuilder(self.link_names, frame_id).markers(fake, 0.1, ns, lifetime)
             nm = len(ma.markers)
             sentinels = (np.arange(nm * 6) + 1.0) * np.sqrt(2.0) * 1e-200
             sec, nsec = 0x12345678, 0x0ABCDEF0
@@ -260,8 +268,9 @@ class RawMarkerBuilder:
         except (ValueError, KeyError):
             pass
 
-    def matches(self, link_names, frame_id: str, order: int) -> bool:
-        return self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
+    def matches(self, link_names, frame_id: str, order: int, lifetime: float = 0.0) -> bool:
+        return (self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
+                and self.lifetime == float(lifetime))
 
     def markers(self, out, time_scale: float = 0.1) -> bytes:
         kinds = self.kinds
@@ -274,3 +283,12 @@ class RawMarkerBuilder:
         u[self._sec_at] = out.stamp_sec & 0xFFFFFFFF
         u[self._sec_at + 1] = out.stamp_nanosec
         return bytes(self._buf[:self._size])
+
+
+def delete_all_markers(frame_id: str, ns: str = "hyperkin") -> MarkerArray:
+    """A MarkerArray that removes every marker of namespace ``ns`` and its sub-namespaces from RViz
+    (a single DELETEALL; sent when the link selection changes, markers are switched off, or the
+    node stops)."""
+    m = Marker(action=Marker.DELETEALL)
+    m.header.frame_id = frame_id
+    return MarkerArray(markers=[m])

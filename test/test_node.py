@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
-from visualization_msgs.msg import MarkerArray  # noqa: E402
+from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from hyperkin_ros import bounds  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
@@ -228,7 +228,15 @@ def test_limits_links_and_markers_at_run_time(make):
     check_against_model(fm, bm, q, d, 2000, links=["iiwa_link_6", "iiwa_link_7"])
     j6, j7 = bm.links
     assert (j6.limit, j7.limit) == (1e-3, 1e6) and j6.exceeded and not j7.exceeded
-    assert len(h.got["markers"]) == 1  # markers disabled for the second sample
+    # markers disabled for the second sample: the arrows of the first, then one DELETEALL that
+    # clears them from RViz; arrows carry a lifetime of a few marker periods (a dead node's vanish)
+    assert len(h.got["markers"]) == 2
+    arrows, cleared = h.got["markers"]
+    assert [m.action for m in cleared.markers] == [Marker.DELETEALL]
+    assert {m.action for m in arrows.markers} == {Marker.ADD}
+    lifetime = {m.lifetime.sec + m.lifetime.nanosec * 1e-9 for m in arrows.markers}
+    assert len(lifetime) == 1 and lifetime.pop() == pytest.approx(h.node.marker_lifetime())
+    assert 0 < h.node.marker_lifetime() <= 1.0
 
 
 def _bad_jets():

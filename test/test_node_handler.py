@@ -219,8 +219,8 @@ def test_batch_equals_one_by_one():
         m = Jet(names, q, *d, sec=10 + i)
         if i == 3:
             m.position[2] = math.nan  # invalid
-        if i == 5:
-            m.header.stamp.sec = 1  # backwards
+        if i == 5:  # backwards by 0.5 s (less than time_jump_reset: a bad sample, not a time jump)
+            m.header.stamp.sec, m.header.stamp.nanosec = 13, 500_000_000
         if i == 7:
             m.velocity = [1e300] * 7  # overflows in the fields
             m.acceleration = [1e300] * 7
@@ -338,3 +338,37 @@ def test_loss_accounting_seq_exact_and_stamp_estimate():
     resets, before = h.estimator_resets, h.suspected_lost["joint_states"]
     h.handle_joint_state(JS(int(stamps[-1]) + 5 * 10**8, q))
     assert h.stream_gaps == 1 and h.suspected_lost["joint_states"] == before and h.estimator_resets == resets + 1
+
+
+@pytest.mark.parametrize("stream", ["joint_jet", "joint_states"])
+def test_time_jump_back_restarts_the_stream(stream):
+    """A stamp more than time_jump_reset before the last accepted one (a bag played with --loop, a
+    simulation reset) is a time jump: the stream state restarts (estimator window, stamps, loss
+    trackers), time_jumps counts it, and the samples after it are accepted; a smaller step back
+    stays a stamp_backwards rejection."""
+    rng = np.random.default_rng(8)
+    h = InputHandler(IIWA, HandlerConfig(order=3, estimator_window=8, time_jump_reset=1.0))
+    q, d = rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))
+
+    def send(t_ns):
+        if stream == "joint_jet":
+            return h.handle_joint_jet(Jet(IIWA.joint_names, q, *d, sec=t_ns // 10**9, nanosec=t_ns % 10**9))
+        return h.handle_joint_state(JS(t_ns, q))
+
+    t0 = 100 * 10**9
+    outs = [send(t0 + k * 10**7) for k in range(20)]
+    assert isinstance(outs[-1], Output)
+    last = t0 + 19 * 10**7
+    small = send(last - 5 * 10**8)  # 0.5 s back: rejected
+    assert isinstance(small, Rejection) and small.reason == "stamp_backwards" and h.time_jumps == 0
+    resets = h.estimator_resets
+    after = [send(last - 2 * 10**9 + k * 10**7) for k in range(20)]  # 2 s back: a jump, then a stream
+    assert h.time_jumps == 1 and "before the last accepted" in h.last_time_jump
+    assert h.rejected["stamp_backwards"] == 1
+    if stream == "joint_jet":
+        assert all(isinstance(o, Output) for o in after)
+    else:  # the window starts over: warm-up rejections, then outputs again
+        assert [type(o) for o in after[:3]] == [Rejection] * 3 and all(isinstance(o, Output) for o in after[8:])
+        assert all(o.reason == "estimator_warmup" for o in after if isinstance(o, Rejection))
+    assert h.estimator_resets == resets  # (the restart is the jump's, not a timeout's)
+    assert sum(h.suspected_lost.values()) == 0 and h.lost_seq == 0

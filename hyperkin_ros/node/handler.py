@@ -64,6 +64,8 @@ class HandlerConfig:
     estimator_timeout: float = 0.1  # s
     estimator_use_velocity: bool = True
     capsule_radius: float = 0.05  # m, bounds fallback geometry
+    frame_prefix: str = ""  # prefix of the published frame id (the root link's name)
+    time_jump_reset: float = 1.0  # s: a stamp further back than this restarts the stream state
 
 
 _ROW_VIEWS = {  # Output attribute -> its value from (LinkOutputs, row), computed on first access
@@ -178,6 +180,8 @@ class InputHandler:
         self.loss = LossAccount(self.config.estimator_timeout)
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         self._estimator: CausalPolyEstimator | None = None
+        self.time_jumps = 0
+        self.last_time_jump: str | None = None  # what the last jump was, for the node's log
         if model is not None:
             self.set_model(model, source)
 
@@ -228,6 +232,8 @@ class InputHandler:
             raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
         if not config.capsule_radius > 0:
             raise ValueError(f"capsule radius must be > 0, got {config.capsule_radius}")
+        if not config.time_jump_reset > 0:
+            raise ValueError(f"time_jump_reset must be > 0 s, got {config.time_jump_reset}")
         if model is not None:
             known = set(model.link_names)
             unknown = [x for x in config.links if x not in known]
@@ -351,8 +357,23 @@ class InputHandler:
             n = n if len(n) <= 64 else n[:61] + "..."
             counts[n if n in counts or len(counts) < MAX_UNKNOWN_NAMES else "<other>"] += 1
 
+    def time_jump(self, what: str) -> None:
+        """Time went back (a bag loop, a simulation reset, /clock): forget the stream state — last
+        stamps, the estimator window, the stamp-gap trackers — and count the jump."""
+        self._last_stamp = {"joint_jet": None, "joint_states": None}
+        if self._estimator is not None:
+            self._estimator.reset()
+        self.loss.restart()
+        self.time_jumps += 1
+        self.last_time_jump = what
+
     def _check_stamp(self, stream: str, stamp, strict: bool, last=...):
         last = self._last_stamp[stream] if last is ... else last
+        back = None if last is None else (last[0] - stamp[0]) + (last[1] - stamp[1]) * 1e-9
+        if back is not None and back > self.config.time_jump_reset:
+            self.time_jump(f"{stream} stamp {stamp[0]}.{stamp[1]:09d} is {back:.3f} s before the last "
+                           f"accepted {last[0]}.{last[1]:09d}")
+            return None
         if last is not None and (stamp < last or (strict and stamp == last)):
             word = "does not increase" if stamp == last else "goes backwards"
             return self.reject("stamp_backwards", f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
@@ -484,7 +505,7 @@ class InputHandler:
             lo = link_outputs(st.workspace, q, derivs, reuse=reuse)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return [self.reject("compute_error", str(exc)[:300]) for _ in stamps]
-        root, lim = st.model.root, st.limit_published
+        root, lim = self.config.frame_prefix + st.model.root, st.limit_published
         out = []
         for b, stamp in enumerate(stamps):
             if not lo.finite[b]:

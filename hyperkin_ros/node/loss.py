@@ -83,6 +83,11 @@ class LossAccount:
         if missing:
             self.suspected_lost[stream] += missing
 
+    def restart(self) -> None:
+        """After a time jump: stamp-gap trackers and the seq count start over (nothing was lost)."""
+        self._gaps.clear()
+        self._seq_last = 0
+
     @property
     def stream_gaps(self) -> int:
         return sum(g.gaps for g in self._gaps.values())

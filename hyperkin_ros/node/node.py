@@ -21,14 +21,15 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..kinematics import KinematicModel
 from . import params as P
-from .diagnostics import diagnostics_status
+from .diagnostics import PeriodCounters, diagnostics_status
 from .handler import HandlerConfig, InputHandler, Output, Rejection
 from .jet_input import JointJetDecoder, SteadyJetReader
 from .outputs import OutputWriter
 
 __all__ = ["HyperkinNode"]
 
-_CACHED = ("publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle")
+_CACHED = ("publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle",
+           "diagnostics.warn_reject_ratio", "diagnostics.stale_timeout")
 
 
 def _qos(reliability: str, depth: int) -> QoSProfile:
@@ -67,7 +68,12 @@ class HyperkinNode(Node):
             order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
             estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
             estimator_timeout=p("estimator.timeout"), estimator_use_velocity=p("estimator.use_velocity"),
-            capsule_radius=p("bounds.capsule_radius"))
+            capsule_radius=p("bounds.capsule_radius"), frame_prefix=p("frame_prefix"),
+            time_jump_reset=p("time_jump_reset"))
+        self.qos_incompatible: dict[str, str] = {}  # topic -> the QoS policy that does not match
+        self.period = PeriodCounters()  # what /diagnostics reports per period
+        self.last_rejection: dict[str, str] = {}  # reason -> detail of its last rejection
+        self._time_jumps_logged = 0
         self.handler = InputHandler(None, cfg)  # validates cfg (ValueError → refuse to start)
         desc, path, topic = p("robot_description"), p("urdf_path"), p("robot_description_topic")
         if desc.strip():
@@ -83,6 +89,13 @@ class HyperkinNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(p("diagnostics_period"), self.publish_diagnostics)
+        if p("use_sim_time"):  # /clock going back (a bag loop, a simulation reset) is a time jump too
+            from rclpy.clock import JumpThreshold
+            from rclpy.duration import Duration
+
+            self._jump_handle = self.get_clock().create_jump_handler(
+                JumpThreshold(min_forward=None, min_backward=Duration(seconds=-p("time_jump_reset")),
+                              on_clock_change=True), post_callback=self._on_clock_jump)
 
     def _create_endpoints(self, description_topic: str) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -91,21 +104,26 @@ class HyperkinNode(Node):
         from std_msgs.msg import String
         from visualization_msgs.msg import MarkerArray
 
+        from rclpy.qos_overriding_options import QoSOverridingOptions
+
         p = self._p
-        in_qos = _qos(p("qos.input_reliability"), p("qos.input_depth"))
+        overridable = QoSOverridingOptions.with_default_policies()  # qos_overrides.<topic>.<pub|sub>.*
         out_qos = _qos(p("qos.output_reliability"), p("qos.output_depth"))
-        self.pub_fields = self.create_publisher(MotionFieldArray, "~/motion_fields", out_qos)
-        self.pub_bounds = self.create_publisher(JerkBoundArray, "~/jerk_bounds", out_qos)
-        self.pub_markers = self.create_publisher(MarkerArray, "~/markers", out_qos)
+        self.pub_fields = self._publisher(MotionFieldArray, "~/motion_fields", out_qos, overridable)
+        self.pub_bounds = self._publisher(JerkBoundArray, "~/jerk_bounds", out_qos, overridable)
+        self.pub_markers = self._publisher(MarkerArray, "~/markers", out_qos, overridable)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.subs = []
         self.lost = Counter()  # samples the middleware dropped before we saw them (message_lost events)
-        for in_topic, mtype, cb, key in ((p("joint_jet_topic"), JointJet, self._on_joint_jet, "joint_jet"),
-                                         (p("joint_states_topic"), JointState, self._on_joint_state,
-                                          "joint_states")):
+        # JointJet: reliable by default; JointState: best effort (the sensor-data profile, as
+        # robot_state_publisher), which connects to reliable and best-effort publishers alike
+        inputs = ((p("joint_jet_topic"), JointJet, self._on_joint_jet, "joint_jet", p("qos.input_reliability")),
+                  (p("joint_states_topic"), JointState, self._on_joint_state, "joint_states", "best_effort"))
+        for in_topic, mtype, cb, key, reliability in inputs:
             if in_topic:  # JointJet raw: CDR bytes read with numpy, not rclpy's conversion
-                self.subs.append(self.create_subscription(mtype, in_topic, cb, in_qos, raw=key == "joint_jet",
-                                                          event_callbacks=self._lost_events(key)))
+                self.subs.append(self.create_subscription(
+                    mtype, in_topic, cb, _qos(reliability, p("qos.input_depth")), raw=key == "joint_jet",
+                    event_callbacks=self._input_events(key), qos_overriding_options=overridable))
                 if key == "joint_jet":
                     self._jet_sub = self.subs[-1]
         if description_topic:
@@ -118,13 +136,45 @@ class HyperkinNode(Node):
     def _p(self, name):
         return self.get_parameter(name).value
 
-    def _lost_events(self, key):
+    def _publisher(self, mtype, topic, qos, overridable):
+        from rclpy.event_handler import PublisherEventCallbacks
+
+        return self.create_publisher(mtype, topic, qos, qos_overriding_options=overridable,
+                                     event_callbacks=PublisherEventCallbacks(
+                                         incompatible_qos=lambda info: self._incompatible(topic, info)))
+
+    def _input_events(self, key):
         from rclpy.event_handler import SubscriptionEventCallbacks
 
         def on_lost(info):
             self.lost[key] += int(info.total_count_change)
 
-        return SubscriptionEventCallbacks(message_lost=on_lost)
+        return SubscriptionEventCallbacks(message_lost=on_lost,
+                                          incompatible_qos=lambda info: self._incompatible(key, info))
+
+    def _incompatible(self, topic: str, info) -> None:
+        """A peer on ``topic`` that DDS will not connect: remembered for /diagnostics (ERROR)."""
+        from rclpy.qos import QoSPolicyKind
+
+        try:
+            policy = QoSPolicyKind(info.last_policy_kind).name
+        except ValueError:
+            policy = str(info.last_policy_kind)
+        if self.qos_incompatible.get(topic) != policy:
+            self.get_logger().error(f"incompatible QoS on {topic}: {policy} (a peer that DDS does not connect; "
+                                    f"see qos_overrides.<topic>.*)")
+        self.qos_incompatible[topic] = policy
+
+    def _on_clock_jump(self, jump) -> None:
+        self.handler.time_jump(f"the ROS clock jumped by {jump.delta.nanoseconds * 1e-9:.3f} s")
+        self._log_time_jump()
+
+    def _log_time_jump(self) -> None:
+        h = self.handler
+        if h.time_jumps != self._time_jumps_logged:
+            self._time_jumps_logged = h.time_jumps
+            self.get_logger().warn(f"time jump ({h.last_time_jump}): stream state reset, "
+                                   f"{h.time_jumps} time jump(s) so far")
 
     def _declare_links(self):
         """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
@@ -199,6 +249,8 @@ class HyperkinNode(Node):
         for p in params:
             if p.name in _CACHED:
                 self._cache[p.name] = p.value
+            if p.name == "publish_markers" and not p.value and self._markers is not None:
+                self.delete_markers()
 
     def _on_set_parameters(self, params):
         changes = {p.name: p.value for p in params}
@@ -228,6 +280,7 @@ class HyperkinNode(Node):
 
     # ------------------------------------------------------------------ inputs
     def _warn(self, rej: Rejection):
+        self.last_rejection[rej.reason] = rej.detail
         now = time.monotonic()
         if now - self._warn_last.get(rej.reason, -math.inf) >= self._cache["warn_throttle"]:
             self._warn_last[rej.reason] = now
@@ -318,7 +371,10 @@ class HyperkinNode(Node):
 
     def _finish(self, outs, count: int, t0: float) -> None:
         """Warn about the rejections, publish the outputs, count and time them."""
+        if self.handler.time_jumps != self._time_jumps_logged:
+            self._log_time_jump()
         self.inputs_in_period += count
+        self.period.last_input = time.monotonic()
         self.batches[min(count, 64)] += 1
         good = []
         for out in outs:
@@ -353,15 +409,40 @@ class HyperkinNode(Node):
         self._last_marker = now
         from ..messages import OutputBuilder, RawMarkerBuilder
 
+        lifetime = self.marker_lifetime()
         rm = self._markers
-        if rm is None or not rm.matches(out.link_names, out.frame_id, out.order):
-            rm = self._markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order)
+        if rm is not None and rm.link_names != out.link_names:
+            self.delete_markers()  # the arrows of links no longer published
+        if rm is None or not rm.matches(out.link_names, out.frame_id, out.order, lifetime):
+            rm = self._markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order, lifetime=lifetime)
         scale = self._cache["marker_time_scale"]
         if rm.ok:  # CDR bytes: rclpy's conversion of a MarkerArray costs ~1 ms, this ~30 us
             self.pub_markers.publish(rm.markers(out, scale))
         else:
-            self.pub_markers.publish(OutputBuilder(out.link_names, out.frame_id).markers(out, scale))
+            self.pub_markers.publish(OutputBuilder(out.link_names, out.frame_id).markers(out, scale, lifetime=lifetime))
         self.markers_published += 1
+
+    def marker_lifetime(self) -> float:
+        """Seconds an arrow stays in RViz unless refreshed: three marker periods (1 s for markers on
+        every sample), so that a stopped node's arrows vanish."""
+        rate = self._cache["marker_max_rate"]
+        return 3.0 / rate if rate > 0 else 1.0
+
+    def delete_markers(self) -> None:
+        """One DELETEALL on ~/markers (links changed, markers switched off, the node stops)."""
+        from ..messages import delete_all_markers
+
+        frame = self._markers.frame_id if self._markers is not None else self.handler.config.frame_prefix
+        self.pub_markers.publish(delete_all_markers(frame))
+        self._markers = None
+
+    def destroy_node(self):
+        try:
+            if self._markers is not None:
+                self.delete_markers()
+        except Exception:  # (shutting down: the context may be gone already)
+            pass
+        return super().destroy_node()
 
     def markers_due(self, now: float) -> bool:
         """A MarkerArray is due (marker_max_rate) and someone subscribes to ~/markers.  Lazily, as
@@ -376,6 +457,15 @@ class HyperkinNode(Node):
         return False
 
     # ------------------------------------------------------------------ diagnostics
+    def input_topics(self) -> list[str]:
+        """The resolved names of the input topics subscribed to."""
+        return [s.topic_name for s in self.subs if s.msg_type.__name__ in ("JointJet", "JointState")]
+
+    def model_wait_reason(self) -> str:
+        """Why there is no model yet, in words (for /diagnostics)."""
+        topic = self._p("robot_description_topic")
+        return f"waiting for robot_description on {topic}" if topic.strip() else "none configured"
+
     def publish_diagnostics(self):
         """One /diagnostics message for the period since the last one."""
         self.pub_diag.publish(diagnostics_status(self))

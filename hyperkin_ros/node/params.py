@@ -57,8 +57,14 @@ PARAMETERS: tuple[Param, ...] = (
           "replace the model between samples"),
     Param("order", 3, "derivative order n of the fields (1 velocity, 2 +acceleration, 3 +jerk, ...)",
           integer_range=(1, 32)),
-    Param("joint_jet_topic", "/joint_jet", "hyperkin_msgs/JointJet input ('' disables)"),
-    Param("joint_states_topic", "/joint_states", "sensor_msgs/JointState input, derivatives estimated ('' disables)"),
+    Param("joint_jet_topic", "joint_jet", "hyperkin_msgs/JointJet input, relative to the node's namespace "
+          "('' disables)"),
+    Param("joint_states_topic", "joint_states", "sensor_msgs/JointState input (derivatives estimated), "
+          "relative to the node's namespace ('' disables)"),
+    Param("frame_prefix", "", "prefix of every published frame id (as robot_state_publisher's), e.g. 'robot1/'"),
+    Param("time_jump_reset", 1.0, "a stamp more than this many seconds before the last accepted one is a "
+          "time jump (bag loop, simulation reset): the stream state restarts instead of rejecting",
+          check=_gt(0, "time_jump_reset")),
     Param("jerk_limit", 0.0, "global jerk limit of every link, m/s^3 (0 or inf: no limit)", read_only=False,
           check=_ge(0, "jerk_limit")),
     Param("publish_markers", True, "publish ~/markers (visualization_msgs/MarkerArray arrows)", read_only=False),
@@ -66,8 +72,9 @@ PARAMETERS: tuple[Param, ...] = (
           read_only=False, check=_ge(0, "marker_max_rate")),
     Param("marker_time_scale", 0.1, "marker arrow length = |d^j o/dt^j| * scale^j (s)", read_only=False,
           check=_gt(0, "marker_time_scale")),
-    Param("qos.input_reliability", "reliable", "inputs: reliable | best_effort",
-          check=_one_of(RELIABILITY, "qos.input_reliability")),
+    Param("qos.input_reliability", "reliable", "JointJet input: reliable | best_effort (JointState is "
+          "best effort, which connects to reliable and best-effort publishers alike; override with "
+          "qos_overrides.<topic>.subscription.reliability)", check=_one_of(RELIABILITY, "qos.input_reliability")),
     Param("qos.input_depth", 100, "inputs: keep-last depth", check=_ge(1, "qos.input_depth")),
     Param("qos.output_reliability", "reliable", "outputs: reliable | best_effort",
           check=_one_of(RELIABILITY, "qos.output_reliability")),
@@ -80,6 +87,10 @@ PARAMETERS: tuple[Param, ...] = (
     Param("max_batch", 10, "JointJet samples already queued are taken and computed together, up to this "
           "many (1: one at a time; capped at qos.output_depth)", integer_range=(1, 1000)),
     Param("diagnostics_period", 1.0, "period of /diagnostics (s)", check=_gt(0, "diagnostics_period")),
+    Param("diagnostics.warn_reject_ratio", 0.05, "WARN when more than this share of the period's samples "
+          "were rejected", read_only=False, check=_ge(0, "diagnostics.warn_reject_ratio")),
+    Param("diagnostics.stale_timeout", 1.0, "WARN when input stopped for longer than this (s) after having "
+          "arrived", read_only=False, check=_gt(0, "diagnostics.stale_timeout")),
     Param("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", read_only=False,
           check=_ge(0, "warn_throttle")),
     Param("executor", "events", "events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor); "
