@@ -18,7 +18,16 @@ mesh       convex hull of its (scaled) vertices            0 (exact)
 cylinder   prism over the circumscribed regular 24-gon     1/cos(π/24) − 1 = 0.863 %
 sphere     geodesic polytope (icosahedron, frequency 5)    1/d_min − 1 = 1.160 %
 capsule    hull of two such geodesic polytopes             1.160 %
+point      the link origin (``point_radius`` 0, default)   0 (exact)
+           or the geodesic polytope of that radius         1.160 %
 =========  ==============================================  ======================
+
+"point" is the bound of a link with neither collision nor visual geometry and
+no child joint (a tool, TCP or flange frame, the iiwa's ``iiwa_link_ee``): the
+ball of radius ``point_radius`` (m) about its origin, so with the default 0 its
+bound is the norm of the field at its origin — never 0 for a moving frame.
+Links with child joints but no geometry get the fallback capsule
+(``capsule_radius``).
 
 The bound is never below the true maximum and never above (1 + overshoot) ×
 the true maximum (proof in :mod:`hyperkin_ros.geometry`); ``b.overshoot``
@@ -66,11 +75,12 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from ._jit import AVAILABLE
-from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, SPHERE_OVERSHOOT, LinkShapes,
-                       link_shapes)
+from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, DEFAULT_POINT_RADIUS, SPHERE_OVERSHOOT,
+                       LinkShapes, link_shapes)
 
 __all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "ResolvedLimits", "field_bounds",
-           "prepare_geometry", "check_limits", "resolve_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS"]
+           "prepare_geometry", "check_limits", "resolve_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS",
+           "DEFAULT_POINT_RADIUS"]
 
 _CHUNK_ELEMENTS = 1 << 15  # floats per batch chunk of the (B, L, 3m, K) value array (256 KiB, stays in L2)
 _BUCKET_MIN_BATCH = 8  # batches at least this large use per-bucket padding (less padding, more calls)
@@ -82,16 +92,16 @@ class LinkGeometry:
     """Precomputed vertex sets of one model (built by :func:`prepare_geometry`).
 
     ``vertices_h`` is (L, 4, K): homogeneous link-frame vertices, every link padded
-    to K columns by repeating one of its vertices (lossless for a maximum); links
-    without geometry hold their frame origin and are masked to 0.
+    to K columns by repeating one of its vertices (lossless for a maximum).  Every
+    link has at least one vertex; links in ``no_geometry`` (neither geometry nor
+    child joints) hold their point ball (radius ``point_radius``; 0: the origin).
     """
 
     shapes: LinkShapes
     vertices_h: np.ndarray  # (L, 4, K)
-    has_geometry: np.ndarray  # (L,) bool
+    has_geometry: np.ndarray  # (L,) bool: own geometry or a capsule (False for no_geometry links)
     no_geometry: tuple[str, ...]
-    count: np.ndarray  # (L,) real vertex count per link
-    mask: np.ndarray | None  # (L, 1) 1.0 / 0.0 for links with / without geometry; None if all have
+    count: np.ndarray  # (L,) real vertex count per link (>= 1)
     buckets: tuple[tuple[np.ndarray, np.ndarray], ...]  # (link indices, (l, 4, K_b)) for batches
 
     @property
@@ -113,9 +123,12 @@ class FieldBounds:
     ``orders = (1, …, n)`` so index i is order i + 1; with a subset (e.g.
     ``orders=[3]``) only those are computed and stored, in the given order — use
     :meth:`norm` / :meth:`point` to index by order.  Leading axis N for batches.
-    Links in ``no_geometry`` have bound 0 and their frame origin as argmax.
+    Links in ``no_geometry`` have neither collision nor visual geometry nor a
+    child joint (tool / TCP frames): they are bounded over the ball of radius
+    ``point_radius`` about their origin — with the default 0 the bound is the
+    field's norm at the origin and argmax the origin itself (overshoot 0).
     ``overshoot[l]`` is the worst-case relative overshoot of link l's bound;
-    ``source[l]`` is "collision", "visual", "capsule" or "none".
+    ``source[l]`` is "collision", "visual", "capsule" or "none" (no_geometry).
     """
 
     link_names: tuple[str, ...]
@@ -161,6 +174,14 @@ class FieldBounds:
 _CACHE: "weakref.WeakKeyDictionary[object, dict]" = weakref.WeakKeyDictionary()
 
 
+def _radius_key(value):
+    """A radius as a cache key (validated by link_shapes on a miss; a non-number keys as itself)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return ("raw", repr(value))
+
+
 def _resolver_key(resolver):
     if resolver is None:
         return None
@@ -174,17 +195,21 @@ def _resolver_key(resolver):
 
 
 def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
-                     missing_mesh: str = "error") -> LinkGeometry:
+                     missing_mesh: str = "error", point_radius: float = DEFAULT_POINT_RADIUS) -> LinkGeometry:
     """Vertex sets of ``model``'s links, built once and cached per model and options.
 
-    ``capsule_radius`` (m): radius of the fallback capsule; ``resolver``: dict
+    ``capsule_radius`` (m, > 0): radius of the fallback capsule of links without
+    geometry but with child joints; ``point_radius`` (m, >= 0): radius of the ball
+    about the origin of links with neither geometry nor child joints (0: the
+    origin point); ``resolver``: dict
     package → directory or callable uri → path for ``package://`` meshes (then
     ``AMENT_PREFIX_PATH`` share dirs and ``ROS_PACKAGE_PATH``);
     ``missing_mesh``: "error" (``ValueError``) or "warn" (warning, fallback
     capsule).  Raises ``ValueError`` naming the link and element for malformed
-    geometry.
+    geometry, and for a radius that is not finite or out of range.
     """
-    key = (float(capsule_radius), None if resolver is None else _resolver_key(resolver), missing_mesh)
+    key = (_radius_key(capsule_radius), _radius_key(point_radius),
+           None if resolver is None else _resolver_key(resolver), missing_mesh)
     try:
         per_model = _CACHE.get(model)  # hit: no new weak reference (the per-sample path)
         if per_model is None:
@@ -194,29 +219,27 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
     geom = per_model.get(key)
     if geom is not None:
         return geom
-    shapes = link_shapes(model, capsule_radius=capsule_radius, resolver=resolver, missing_mesh=missing_mesh)
+    shapes = link_shapes(model, capsule_radius=capsule_radius, point_radius=point_radius, resolver=resolver,
+                         missing_mesh=missing_mesh)
     nl = len(shapes.link_names)
-    count = np.array([0 if v is None else len(v) for v in shapes.vertices], dtype=np.intp)
+    count = np.array([len(v) for v in shapes.vertices], dtype=np.intp)
     k = max(1, int(count.max()) if nl else 1)
     vh = np.zeros((nl, 4, k))
     vh[:, 3, :] = 1.0
     for i, v in enumerate(shapes.vertices):
-        if v is None:
-            continue
         vh[i, :3, :len(v)] = v.T
         vh[i, :3, len(v):] = v[0][:, None]
-    has = count > 0
-    mask = has[:, None].astype(float)
-    for arr in (vh, has, count, mask):
+    has = np.array([s != "none" for s in shapes.source], dtype=bool)
+    for arr in (vh, has, count):
         arr.setflags(write=False)
     geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count,
-                        None if has.all() else mask, _buckets(vh, count))
+                        _buckets(vh, count))
     per_model[key] = geom
     return geom
 
 
 def _buckets(vh: np.ndarray, count: np.ndarray):
-    """Group the links with geometry by vertex count (batched path): fewer padded columns.
+    """Group the links by vertex count (batched path): fewer padded columns.
 
     Links sorted by count are split into consecutive groups minimising
     Σ (links × largest count) + _BUCKET_COST per group (dynamic programme).
@@ -284,7 +307,7 @@ def _gather_index(rows: int, m: int):
     return hit
 
 
-def _bounds_block(phi, a, pose, vh, mask):
+def _bounds_block(phi, a, pose, vh):
     """Core evaluation for a block: phi (B, L, m, 3, 3), a (B, L, m, 3), pose (B, L, 4, 4).
 
     One matmul places every vertex in the world (W = g V), one evaluates all
@@ -302,8 +325,6 @@ def _bounds_block(phi, a, pose, vh, mask):
     idx = sq.argmax(axis=-1)
     norm = np.sqrt(sq[flat, idx]).reshape(b, nl, m)
     point = w.reshape(b * nl, 4, k)[rows, :3, idx].reshape(b, nl, m, 3)
-    if mask is not None:
-        norm *= mask
     return norm, point
 
 
@@ -333,7 +354,7 @@ def _compiled_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...]
 
 def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, geometry: LinkGeometry | None = None,
                  capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
-                 missing_mesh: str = "error") -> FieldBounds:
+                 missing_mesh: str = "error", point_radius: float = DEFAULT_POINT_RADIUS) -> FieldBounds:
     """Bounds of every link's motion fields over its geometry (see the module docstring).
 
     ``fields``: :class:`~hyperkin_ros.kinematics.MotionFields` of ``model`` (single
@@ -343,7 +364,7 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     """
     if geometry is None:
         geometry = prepare_geometry(model, capsule_radius=capsule_radius, resolver=resolver,
-                                    missing_mesh=missing_mesh)
+                                    missing_mesh=missing_mesh, point_radius=point_radius)
     if tuple(fields.link_names) != geometry.link_names:
         raise ValueError("fields and model have different links: "
                          f"{len(fields.link_names)} vs {len(geometry.link_names)}")
@@ -373,7 +394,7 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
 
 def numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
     """The numpy reference of :func:`field_bounds` on batched fields (B, L, …) for the orders
-    ``ords``: (norm (B, L, m), point (B, L, m, 3)); links without geometry: 0 at their origin."""
+    ``ords``: (norm (B, L, m), point (B, L, m, 3)); every link, no_geometry ones over their point ball."""
     if ords != tuple(range(1, n + 1)):
         sel = np.asarray(ords) - 1
         if len(sel) == 1:
@@ -382,28 +403,26 @@ def numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n:
         else:
             phi, a = phi[:, :, sel], a[:, :, sel]
     vh = geometry.vertices_h
-    mask = geometry.mask
     batch, nl, m = a.shape[:3]
     per_sample = nl * 3 * m * vh.shape[-1]
     step = max(1, _CHUNK_ELEMENTS // max(per_sample, 1))
-    if batch >= _BUCKET_MIN_BATCH and (len(geometry.buckets) > 1 or mask is not None):
-        norm = np.zeros((batch, nl, m))
+    if batch >= _BUCKET_MIN_BATCH and len(geometry.buckets) > 1:
+        norm = np.empty((batch, nl, m))
         point = np.empty((batch, nl, m, 3))
-        point[...] = pose[:, :, None, :3, 3]  # links without geometry: their origin
-        for idx, sub in geometry.buckets:
+        for idx, sub in geometry.buckets:  # every link is in one bucket
             step = max(1, _CHUNK_ELEMENTS // (len(idx) * 3 * m * sub.shape[-1]))
             for s in range(0, batch, step):
                 e = min(batch, s + step)
                 norm[s:e, idx], point[s:e, idx] = _bounds_block(phi[s:e, idx], a[s:e, idx], pose[s:e, idx],
-                                                                sub, None)
+                                                                sub)
     elif batch <= step:
-        norm, point = _bounds_block(phi, a, pose, vh, mask)
+        norm, point = _bounds_block(phi, a, pose, vh)
     else:
         norm = np.empty((batch, nl, m))
         point = np.empty((batch, nl, m, 3))
         for s in range(0, batch, step):
             norm[s:s + step], point[s:s + step] = _bounds_block(phi[s:s + step], a[s:s + step],
-                                                                pose[s:s + step], vh, mask)
+                                                                pose[s:s + step], vh)
     return norm, point
 
 

@@ -28,6 +28,10 @@ P ⊇ body:
   1/d_min − 1 = 1.160 % for frequency 5 (252 vertices).
 * **capsule** fallback (radius r, a segment): the convex hull of the sphere
   polytope placed at both ends; overshoot ``SPHERE_OVERSHOOT``.
+* **point** (links with neither geometry nor child joints: tool, TCP, flange
+  frames): the ball of radius ``point_radius`` about the link origin; radius 0
+  (the default) is the origin itself, one vertex, exact (the bound is the
+  field's norm at the origin); radius > 0 the sphere polytope above.
 
 Proof of the overshoot figures: a circumscribed polytope P of a body C that is
 centrally symmetric about c0 satisfies P ⊆ c0 + s (C − c0) with s = 1 + overshoot
@@ -51,8 +55,8 @@ from typing import Callable, Mapping
 import numpy as np
 
 __all__ = ["CYLINDER_SIDES", "SPHERE_FREQUENCY", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT",
-           "DEFAULT_CAPSULE_RADIUS", "box_vertices", "cylinder_vertices", "sphere_vertices",
-           "capsule_vertices", "mesh_vertices", "resolve_mesh_uri", "hull_vertices",
+           "DEFAULT_CAPSULE_RADIUS", "DEFAULT_POINT_RADIUS", "box_vertices", "cylinder_vertices", "sphere_vertices",
+           "capsule_vertices", "point_vertices", "mesh_vertices", "resolve_mesh_uri", "hull_vertices",
            "LinkShapes", "link_shapes"]
 
 CYLINDER_SIDES = 24
@@ -62,7 +66,10 @@ SPHERE_FREQUENCY = 5
 """Subdivision frequency of the geodesic (icosahedral) polytope circumscribed about spheres."""
 
 DEFAULT_CAPSULE_RADIUS = 0.05
-"""Radius (m) of the fallback capsule of links without collision or visual geometry."""
+"""Radius (m) of the fallback capsule of links without collision or visual geometry but with child joints."""
+
+DEFAULT_POINT_RADIUS = 0.0
+"""Radius (m) of the ball bounding a link with neither geometry nor child joints (0: its origin point)."""
 
 CYLINDER_OVERSHOOT = 1.0 / math.cos(math.pi / CYLINDER_SIDES) - 1.0
 """Worst-case relative overshoot of a cylinder's bound: 1/cos(π/k) − 1 (0.863 % for k = 24)."""
@@ -149,6 +156,12 @@ def capsule_vertices(p0, p1, radius: float) -> np.ndarray:
     return np.concatenate([sphere_vertices(radius, p0), sphere_vertices(radius, p1)])
 
 
+def point_vertices(radius: float) -> np.ndarray:
+    """Vertices of the ball of ``radius`` (m) about the link origin: radius 0 gives the origin
+    itself, one vertex (exact); radius > 0 the sphere polytope (overshoot ``SPHERE_OVERSHOOT``)."""
+    return np.zeros((1, 3)) if radius == 0 else sphere_vertices(radius)
+
+
 def hull_vertices(points: np.ndarray) -> np.ndarray:
     """Vertices of the convex hull of ``points`` (lossless for maxima of convex functions).
 
@@ -226,8 +239,8 @@ class LinkShapes:
     """Per link: vertices (link frame) whose hull contains the body, where they came from."""
 
     link_names: tuple[str, ...]
-    vertices: tuple[np.ndarray | None, ...]  # (m_l, 3) or None (no geometry)
-    source: tuple[str, ...]  # "collision", "visual", "capsule", "none"
+    vertices: tuple[np.ndarray, ...]  # (m_l, 3), m_l >= 1 for every link
+    source: tuple[str, ...]  # "collision", "visual", "capsule", "none" (no geometry: the point ball)
     overshoot: np.ndarray  # (L,) worst-case relative overshoot of the bound of each link
 
 
@@ -297,7 +310,21 @@ def _joint_anchor(model, i: int) -> np.ndarray:
     return np.zeros(3)
 
 
-def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver: Resolver = None,
+def _check_radius(value, what: str, allow_zero: bool) -> float:
+    """``value`` as a float radius (m): finite and > 0 (>= 0 with ``allow_zero``), else ValueError."""
+    try:
+        if isinstance(value, (bool, np.bool_)):
+            raise TypeError
+        r = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number (m), got {value!r}") from None
+    if not math.isfinite(r) or r < 0 or (r == 0 and not allow_zero):
+        raise ValueError(f"{what} must be finite and {'>=' if allow_zero else '>'} 0 (m), got {value!r}")
+    return r
+
+
+def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+                point_radius: float = DEFAULT_POINT_RADIUS, resolver: Resolver = None,
                 missing_mesh: str = "error") -> LinkShapes:
     """Vertex sets of every link of ``model`` (link frames), see the module docstring.
 
@@ -309,16 +336,18 @@ def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolv
     child's joint axis nearest to the child frame, so the d offsets are
     covered) and, for a link with children, from its own joint anchor to its
     origin (the DH common normal; zero length for URDF joints).  A link with
-    neither geometry nor children has no geometry (bound 0) — for ``from_dh``
-    chains that includes the last link, so a tool there needs a URDF with
-    geometry.  Elements are validated here: ``ValueError`` names the link and
+    neither geometry nor children (a tool or TCP frame; for ``from_dh`` chains
+    the last link) has source "none" and the **point ball** of radius
+    ``point_radius`` (m) about its origin: radius 0 is its origin, one vertex,
+    so its bound is the field's norm there (overshoot 0); radius > 0 the sphere
+    polytope (overshoot ``SPHERE_OVERSHOOT``).  Every link has >= 1 vertex.
+    Elements are validated here: ``ValueError`` names the link and
     the element (``link 'x' collision[2] (cylinder): ...``).
     """
     if missing_mesh not in ("error", "warn"):
         raise ValueError(f"missing_mesh must be 'error' or 'warn', got {missing_mesh!r}")
-    r_caps = float(capsule_radius)
-    if not (math.isfinite(r_caps) and r_caps > 0):
-        raise ValueError(f"capsule_radius must be finite and > 0, got {capsule_radius!r}")
+    r_caps = _check_radius(capsule_radius, "capsule_radius", allow_zero=False)
+    r_point = _check_radius(point_radius, "point_radius", allow_zero=True)
     names = model.link_names
     nl = len(names)
     children: list[list[int]] = [[] for _ in range(nl)]
@@ -363,9 +392,10 @@ def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolv
             source.append(kind)
             continue
         c = capsule(i)
-        if c is None:
-            verts.append(None)
+        if c is None:  # neither geometry nor children: the point ball
+            verts.append(point_vertices(r_point))
             source.append("none")
+            over[i] = 0.0 if r_point == 0 else SPHERE_OVERSHOOT
         else:
             verts.append(hull_vertices(c))
             source.append("capsule")
