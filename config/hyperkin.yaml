@@ -1,9 +1,10 @@
-# Parameters of the hyperkin node (hyperkin_ros/node.py), with their defaults.
+# Parameters of the hyperkin node (hyperkin_ros/node/params.py), with their defaults.
+# The key /** applies them to the node whatever its name and namespace (__ns:=/robot1).
 #   hyperkin_node --ros-args --params-file config/hyperkin.yaml
 #   ros2 run hyperkin_ros hyperkin_node --ros-args --params-file $(ros2 pkg prefix hyperkin_ros)/share/hyperkin_ros/config/hyperkin.yaml
 # "run time" = can be changed with `ros2 param set` / set_parameters while running
 # (invalid values are refused with a reason); the others are read at start-up.
-hyperkin:
+/**:
   ros__parameters:
     # --- robot model, in this order of precedence (run time: robot_description, urdf_path)
     robot_description: ""          # URDF XML string (as robot_state_publisher takes it)
@@ -14,8 +15,10 @@ hyperkin:
     order: 3                       # derivative order n >= 1 (1 velocity, 2 +acceleration, 3 +jerk, ...)
     links: []                      # run time; links to publish; [] = every URDF link except the root
     # --- inputs (remapping with --ros-args -r also works)
-    joint_jet_topic: /joint_jet          # hyperkin_msgs/JointJet; "" disables
-    joint_states_topic: /joint_states    # sensor_msgs/JointState (derivatives estimated); "" disables
+    joint_jet_topic: joint_jet           # hyperkin_msgs/JointJet, relative to the namespace; "" disables
+    joint_states_topic: joint_states     # sensor_msgs/JointState (derivatives estimated); "" disables
+    frame_prefix: ""               # prefix of every published frame id (as robot_state_publisher's)
+    time_jump_reset: 1.0           # [s] a stamp further back than this restarts the stream state (bag loop, sim reset)
     # --- jerk limits [m/s^3], run time
     jerk_limit: 0.0                # global limit for every link; 0 or .inf = no limit
     jerk_limits:                   # per link; 0 = use jerk_limit, .inf = no limit for this link
@@ -33,8 +36,8 @@ hyperkin:
     marker_max_rate: 30.0          # [Hz] at most this many MarkerArrays per second (0: one per sample)
     marker_time_scale: 0.1         # arrow length = |d^j o/dt^j| * scale^j  [s]
     # --- QoS (keep-last)
-    qos:
-      input_reliability: reliable  # reliable | best_effort
+    qos:                           # (also: qos_overrides.<topic>.subscription/publisher.reliability, depth, ...)
+      input_reliability: reliable  # JointJet: reliable | best_effort (JointState is best effort: connects to both)
       input_depth: 100
       output_reliability: reliable
       output_depth: 10
@@ -51,5 +54,8 @@ hyperkin:
     max_batch: 10                  # JointJets already queued are computed together, up to this many
     #                                (capped at qos.output_depth: a batch is published as a burst)
     diagnostics_period: 1.0        # [s] /diagnostics period
+    diagnostics:
+      warn_reject_ratio: 0.05      # WARN when more than this share of a period's samples is rejected (run time)
+      stale_timeout: 1.0           # [s] WARN when input stopped this long after having arrived (run time)
     warn_throttle: 1.0             # [s] min time between two warnings of the same rejection reason (run time)
     executor: events               # events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor)

@@ -59,7 +59,11 @@ def main(args=None) -> int:
     from .node import HyperkinNode
 
     single_threaded_blas()
-    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # e.g. a --params-file that does not exist or does not parse
+        print(f"hyperkin_node: refusing to start: {_one_line(exc)}", file=sys.stderr)
+        return 1
     stop = threading.Event()
 
     def on_signal(signum, frame):  # our own handler: the EventsExecutor ignores SIGINT/SIGTERM
@@ -73,7 +77,7 @@ def main(args=None) -> int:
             node = HyperkinNode()
             executor = make_executor(node.get_parameter("executor").value)
         except Exception as exc:
-            print(f"hyperkin_node: refusing to start: {exc}", file=sys.stderr)
+            print(f"hyperkin_node: refusing to start: {_one_line(exc)}", file=sys.stderr)
             return 1
         executor.add_node(node)
         # everything allocated so far (modules, model, templates) is long-lived: frozen, a full
@@ -90,3 +94,9 @@ def main(args=None) -> int:
         if rclpy.ok():
             rclpy.try_shutdown()
     return 0
+
+
+def _one_line(exc: Exception) -> str:
+    """The first line of an exception's message (rcl errors carry file/line context after it)."""
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0]
