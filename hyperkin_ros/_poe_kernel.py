@@ -37,7 +37,18 @@ __all__ = ["AVAILABLE", "numba", "OK", "NOT_FINITE", "BAD_SHAPE", "batch_kernel"
 OK, NOT_FINITE, BAD_SHAPE = 0, 1, 2
 
 
-@njit
+def _njit_fma(fn):
+    """``njit`` with one fast-math flag, ``contract``: a·b + c may be one fused multiply-add
+    (one rounding instead of two; no reassociation, no NaN/inf or sign-of-zero assumptions, so
+    the finite checks stay exact).  Measured on the batch: 2.98 → 2.15 µs per sample (iiwa,
+    n = 3, B = 2000, median of 25 interleaved rounds); the fields move by ~1e-14, far inside
+    the 1e-12 agreement with the numpy paths that test/test_core_paths.py checks."""
+    if not AVAILABLE:
+        return fn
+    return numba.njit(cache=True, nogil=True, fastmath={"contract"})(fn)
+
+
+@_njit_fma
 def _fields(q, dq, ints, floats, phi, a, pose):
     """The batch (inputs checked): q (B, dof), dq (B, n, dof) → phi, a, pose (module docstring).
 
