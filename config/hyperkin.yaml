@@ -49,7 +49,8 @@
       use_velocity: true           # fit JointState.velocity too (and publish it as the 1st derivative)
     # --- jerk bounds
     bounds:
-      capsule_radius: 0.05         # [m] fallback capsule of links without collision/visual geometry
+      capsule_radius: 0.05         # [m] fallback capsule of links without geometry but with child joints
+      point_radius: 0.0            # [m] ball about the origin of links with neither (tool/TCP frames; 0: the point)
     # --- misc
     max_batch: 10                  # JointJets already queued are computed together, up to this many
     #                                (capped at qos.output_depth: a batch is published as a burst)

@@ -266,3 +266,26 @@ def test_start_up_errors_are_one_line(args, words):
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr and len([x for x in lines if "refusing to start" in x]) == 1, lines
     assert words in proc.stderr, lines
+
+
+def test_a_tool_frame_is_bounded_by_its_origin_not_zero(rig):
+    """iiwa_link_ee has no geometry and no child joint: its bounds are the fields at its origin
+    (bounds.point_radius 0), never 0 for a moving frame (was 0 m/s³ while the origin jerked)."""
+    node = rig.node("/ee", publish_markers=False, links=["iiwa_link_ee", "iiwa_link_7"])
+    out = rig.record(JerkBoundArray, "/ee/hyperkin/jerk_bounds")
+    fields = rig.record(MotionFieldArray, "/ee/hyperkin/motion_fields")
+    pub = rig.peer.create_publisher(JointJet, "/ee/joint_jet", 100)
+    assert rig.spin_until(lambda: pub.get_subscription_count() and node.pub_bounds.get_subscription_count())
+    rng = np.random.default_rng(6)
+    q, d = _jet(rng, IIWA)
+    pub.publish(joint_jet(IIWA.joint_names, 10**9, q, d))
+    assert rig.spin_until(lambda: out and fields)
+    ee, l7 = out[0].links
+    o = IIWA.motion_fields(q, d).origin()[IIWA.link_names.index("iiwa_link_ee")]  # (3, 3): v, a, j
+    assert ee.link == "iiwa_link_ee" and ee.max_jerk > 0.1
+    assert ee.max_jerk == pytest.approx(np.linalg.norm(o[2]), rel=1e-12)
+    assert ee.max_speed == pytest.approx(np.linalg.norm(o[0]), rel=1e-12)
+    assert ee.max_acceleration == pytest.approx(np.linalg.norm(o[1]), rel=1e-12)
+    lj = fields[0].links[0].linear_jerk
+    assert ee.max_jerk == pytest.approx(np.linalg.norm([lj.x, lj.y, lj.z]), rel=1e-12)
+    assert l7.max_jerk > 0

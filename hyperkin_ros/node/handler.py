@@ -63,7 +63,8 @@ class HandlerConfig:
     estimator_degree: int = 0  # 0: same as order
     estimator_timeout: float = 0.1  # s
     estimator_use_velocity: bool = True
-    capsule_radius: float = 0.05  # m, bounds fallback geometry
+    capsule_radius: float = 0.05  # m, fallback capsule of links without geometry but with child joints
+    point_radius: float = 0.0  # m, ball about the origin of links with neither (0: the origin point)
     frame_prefix: str = ""  # prefix of the published frame id (the root link's name)
     time_jump_reset: float = 1.0  # s: a stamp further back than this restarts the stream state
 
@@ -143,7 +144,8 @@ class _ModelState:
 
     def __init__(self, model: KinematicModel, source: str, config: HandlerConfig):
         self.model, self.source = model, source
-        self.geometry = prepare_geometry(model, capsule_radius=config.capsule_radius, missing_mesh="warn")
+        self.geometry = prepare_geometry(model, capsule_radius=config.capsule_radius, point_radius=config.point_radius,
+                                         missing_mesh="warn")
         self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
         self.match_cache: dict[tuple, object] = {}
         self.last_match = None  # (names tuple, result) of the last cached match
@@ -232,6 +234,8 @@ class InputHandler:
             raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
         if not config.capsule_radius > 0:
             raise ValueError(f"capsule radius must be > 0, got {config.capsule_radius}")
+        if not (math.isfinite(config.point_radius) and config.point_radius >= 0):
+            raise ValueError(f"point radius must be >= 0, got {config.point_radius}")
         if not config.time_jump_reset > 0:
             raise ValueError(f"time_jump_reset must be > 0 s, got {config.time_jump_reset}")
         if model is not None:
@@ -248,7 +252,7 @@ class InputHandler:
         self.validate_config(config, self.model)
         old, st = self.config, self._state
         if st is not None:
-            if old.capsule_radius != config.capsule_radius:
+            if (old.capsule_radius, old.point_radius) != (config.capsule_radius, config.point_radius):
                 st = _ModelState(st.model, st.source, config)
             else:
                 st.configure(config)

@@ -68,7 +68,8 @@ class HyperkinNode(Node):
             order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
             estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
             estimator_timeout=p("estimator.timeout"), estimator_use_velocity=p("estimator.use_velocity"),
-            capsule_radius=p("bounds.capsule_radius"), frame_prefix=p("frame_prefix"),
+            capsule_radius=p("bounds.capsule_radius"), point_radius=p("bounds.point_radius"),
+            frame_prefix=p("frame_prefix"),
             time_jump_reset=p("time_jump_reset"))
         self.qos_incompatible: dict[str, str] = {}  # topic -> the QoS policy that does not match
         self.period = PeriodCounters()  # what /diagnostics reports per period

@@ -83,7 +83,10 @@ PARAMETERS: tuple[Param, ...] = (
     Param("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)"),
     Param("estimator.timeout", 0.1, "JointState estimator: a gap longer than this (s) restarts the window"),
     Param("estimator.use_velocity", True, "JointState estimator: fit the message velocities too"),
-    Param("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry"),
+    Param("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry but "
+          "with child joints", check=_gt(0, "bounds.capsule_radius")),
+    Param("bounds.point_radius", 0.0, "radius (m) of the ball bounding links with neither geometry nor child "
+          "joints (tool/TCP frames; 0: their origin point)", check=_ge(0, "bounds.point_radius")),
     Param("max_batch", 10, "JointJet samples already queued are taken and computed together, up to this "
           "many (1: one at a time; capped at qos.output_depth)", integer_range=(1, 1000)),
     Param("diagnostics_period", 1.0, "period of /diagnostics (s)", check=_gt(0, "diagnostics_period")),
