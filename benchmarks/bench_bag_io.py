@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from hyperkin_ros import bag as B
-from hyperkin_ros.bag import analyze, writing
+from hyperkin_ros.bag import steps, writing
 from hyperkin_ros.bag.decoding import Decoder, decode_batches
 from hyperkin_ros.bag.encoding import OutputEncoder
 from hyperkin_ros.bag.mcap_writer import McapBagWriter
@@ -145,12 +145,12 @@ def analyze_own(bag, out):
 
 
 def analyze_rosbags(bag, out):
-    real = analyze.open_output
-    analyze.open_output = lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage)
+    real = steps.open_output
+    steps.open_output = lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage)
     try:
         return B.analyze_bag(bag, out=str(out), jerk_limit=5.0, progress=False).analysed
     finally:
-        analyze.open_output = real
+        steps.open_output = real
 
 
 def analyze_chunks(bag, out):
@@ -158,12 +158,12 @@ def analyze_chunks(bag, out):
 
 
 def analyze_rosbags_reader(bag, out):
-    real = analyze.read_joint_samples
-    analyze.read_joint_samples = lambda *a, **kw: real(*a, **kw, chunk_reader=False)
+    real = steps.read_joint_samples
+    steps.read_joint_samples = lambda *a, **kw: real(*a, **kw, chunk_reader=False)
     try:
         return B.analyze_bag(bag, jerk_limit=5.0, progress=False).analysed
     finally:
-        analyze.read_joint_samples = real
+        steps.read_joint_samples = real
 
 
 def timed(fn, *args):

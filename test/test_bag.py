@@ -257,7 +257,8 @@ def test_bad_samples_are_skipped_and_counted(model, tmp_path):
     for i in range(200):
         nm, qi, stamp = names, q[i], int(t[i])
         if i == 50:
-            qi = q[i].copy(); qi[2] = np.nan  # NaN
+            qi = q[i].copy()
+            qi[2] = np.nan  # NaN
         if i == 80:
             stamp = int(t[10])  # goes backwards
         if i == 120:
@@ -391,9 +392,9 @@ def analyze_without_compiled_code(bag, **kw):
 
 def public_writer(monkeypatch):
     """Make analyze write its output bag through rosbags' public Writer instead of the hand-written one."""
-    from hyperkin_ros.bag import analyze, writing
+    from hyperkin_ros.bag import steps, writing
 
-    monkeypatch.setattr(analyze, "open_output", lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage))
+    monkeypatch.setattr(steps, "open_output", lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage))
 
 
 def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch):

@@ -7,8 +7,6 @@ import pytest
 
 from hyperkin_ros.bag.check import check_trajectory
 from hyperkin_ros.cli import main
-from hyperkin_ros.kinematics import KinematicModel
-from hyperkin_ros.resources import bundled_urdf
 from hyperkin_ros.trajectory import evaluate, from_mapping, kind, sample
 
 NAMES = [f"iiwa_joint_{i}" for i in range(1, 8)]

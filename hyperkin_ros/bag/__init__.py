@@ -16,12 +16,14 @@ topic, iterate messages; :mod:`.mcap_reader` reads whole MCAP chunks),
 :mod:`.decoding` (CDR -> arrays), :mod:`.estimation` (screening and
 derivatives), :mod:`.compute` (the per-link outputs), :mod:`.encoding`
 (outputs -> CDR), :mod:`.writing` (the output bag; :mod:`.mcap_writer`),
-:mod:`.summary` and :mod:`.report` (table, CSV, plot), :mod:`.analyze`
-(the orchestration), :mod:`.replay`, :mod:`.check` (check-trajectory) and
+:mod:`.summary` and :mod:`.report` (table, CSV, plot), :mod:`.options`,
+:mod:`.steps` (the steps built once), :mod:`.analyze` (the orchestration), :mod:`.replay`, :mod:`.check` (check-trajectory) and
 :mod:`.cli` (the command-line verbs).  Nothing here imports rclpy except replay.
 """
 
-from .analyze import Analysis, AnalyzeOptions, analyze_bag
+from .analyze import analyze_bag
+from .options import AnalyzeOptions
+from .steps import Analysis
 from .decoding import STATUS_REASON, Decoder, JointChunk, make_layout, parse_layout, read_joint_samples
 from .encoding import DBL_MAX
 from .msgtypes import (BOUNDS_TOPIC, BOUNDS_TYPE, FIELDS_TOPIC, FIELDS_TYPE, JOINT_JET, JOINT_STATE, JOINT_TYPES,

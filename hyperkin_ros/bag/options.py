@@ -1,0 +1,72 @@
+"""Options of the bag analysis: :class:`AnalyzeOptions`, their validation, and the robot they name."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from .summary import limits_vector
+
+
+@dataclass
+class AnalyzeOptions:
+    """Options of :func:`analyze_bag` (the CLI's ``hyperkin analyze`` options; limits in m/s³, timeout in s)."""
+
+    topic: str | None = None
+    order: int = 3
+    urdf: str | None = None
+    out: str | None = None
+    storage: str = "mcap"
+    csv: str | None = None
+    plot: str | None = None
+    causal: bool = False
+    window: int = 15
+    degree: int | None = None
+    timeout: float = 0.1
+    use_velocity: bool = True
+    jerk_limit: float = math.inf
+    link_jerk: dict = field(default_factory=dict)
+    write_fields: bool = True
+    links: tuple = ()  # () = every link except the root (the node's default)
+    capsule_radius: float = 0.05
+    chunk: int = 20000
+    progress: bool | None = None  # None: when stderr is a terminal and the bag is long
+    overwrite: bool = False
+
+
+def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
+    """A checked copy of ``opts`` with ``overrides`` applied (the caller's object is not changed)."""
+    opts = opts or AnalyzeOptions()
+    unknown = [k for k in overrides if k not in {f.name for f in dataclasses.fields(AnalyzeOptions)}]
+    if unknown:
+        raise TypeError(f"unknown option {unknown[0]}")
+    opts = dataclasses.replace(opts, **overrides)
+    if not 1 <= int(opts.order) <= 32:
+        raise ValueError(f"--order must be between 1 and 32, got {opts.order}")
+    if opts.window < 2:
+        raise ValueError(f"--window must be >= 2, got {opts.window}")
+    if opts.storage not in ("mcap", "sqlite3"):
+        raise ValueError(f"--storage must be mcap or sqlite3, got {opts.storage!r}")
+    if opts.chunk < 1:
+        raise ValueError("chunk must be >= 1")
+    return dataclasses.replace(opts, order=int(opts.order), link_jerk=dict(opts.link_jerk))
+
+
+def robot(opts: AnalyzeOptions):
+    """(model, selected links, their jerk limits, geometry) of the options."""
+    from ..bounds import prepare_geometry
+    from ..kinematics import KinematicModel
+    from ..resources import bundled_urdf
+
+    model = KinematicModel.from_urdf(opts.urdf or bundled_urdf())
+    links = tuple(opts.links) if opts.links else model.link_names[1:]  # the node's default: all but the root
+    unknown = [x for x in links if x not in model.link_names]
+    if unknown:
+        raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+    unknown = sorted(set(opts.link_jerk) - set(model.link_names))
+    if unknown:
+        raise ValueError(f"jerk limits for links {unknown} not in the robot model")
+    limits = limits_vector(links, opts.jerk_limit, opts.link_jerk)
+    geometry = prepare_geometry(model, capsule_radius=opts.capsule_radius, missing_mesh="warn")
+    return model, links, limits, geometry
