@@ -196,7 +196,7 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 for _ in range(64)]
         seq_at = msgs[0].find(sentinel)  # seq: 1, 2, ... (the node counts the gaps exactly)
         assert seq_at > 0 and all(m.find(sentinel) == seq_at for m in msgs)
-        end = time.monotonic() + 30
+        end = time.monotonic() + 300  # (a cold numba cache: the node compiles its kernels first)
         while time.monotonic() < end and not (pub.get_subscription_count() >= (2 if echo else 1)
                                               and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
                                               and (echo is None or node.get_publishers_info_by_topic(f"/{ns}/echo"))):

@@ -218,7 +218,7 @@ class NodeProcess:
         self._fh.flush()
         return self.path.read_text()
 
-    def wait_ready(self, timeout=90.0):
+    def wait_ready(self, timeout=300.0):  # (a cold numba cache compiles the kernels first: minutes)
         end = time.monotonic() + timeout
         while time.monotonic() < end and "ready:" not in self.log():
             assert self.proc.poll() is None, f"node exited with {self.proc.returncode}: {self.log()}"
