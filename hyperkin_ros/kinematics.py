@@ -25,6 +25,7 @@ exp(J_s^ Δq̂_s)) through a scan over the tree.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from math import factorial, isfinite
 from typing import Sequence
@@ -55,6 +56,7 @@ may set it to compare the paths; HYPERKIN_FAST=0 is the switch, see hyperkin_ros
 _ENTRY: list = []
 _NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
 _VALIDATED_SHAPES_MAX = 64  # distinct (q, derivatives) shape pairs remembered per model
+_VALIDATED_OUTS_MAX = 16  # `out` objects remembered per model (one per thread is the use)
 
 
 def _compiled_kernel():
@@ -347,9 +349,12 @@ class KinematicModel:
         self._kernel_ints = self._frozen(np.ascontiguousarray(ints))
         self._kernel_floats = self._frozen(np.ascontiguousarray(floats, dtype=np.float64))
         # Caches of the fast path of motion_fields (not model state): (q.shape, derivatives.shape)
-        # pairs already validated → (entry point, n, output shapes); the last `out` validated.
+        # pairs already validated → (entry point, n, output shapes); id(out) of the `out`s
+        # validated → (weak reference to out, the shape pair's entry).  A validated out's arrays
+        # are trusted to stay what they were (the frozen MotionFields holds them); the kernel
+        # still checks their shapes on every call.
         self._validated_shapes: dict = {}
-        self._out_checked: tuple = (None, None, None, None, None)
+        self._validated_outs: dict = {}
 
     @property
     def _kernel_args(self):
@@ -597,10 +602,9 @@ class KinematicModel:
                         if not kernel(q, derivatives, self._kernel_ints, self._kernel_floats, phi, a, pose):
                             return _new_fields(self.link_names, n, phi, a, pose)
                     else:
-                        seen_out, seen_spec, phi, a, pose = self._out_checked
-                        if out is seen_out and spec is seen_spec and out.phi is phi and out.a is a \
-                                and out.pose is pose and not kernel(q, derivatives, self._kernel_ints,
-                                                                    self._kernel_floats, phi, a, pose):
+                        seen = self._validated_outs.get(id(out))
+                        if seen is not None and seen[0]() is out and seen[1] is spec and not kernel(
+                                q, derivatives, self._kernel_ints, self._kernel_floats, out.phi, out.a, out.pose):
                             return out
         return self._motion_fields_checked(q, derivatives, out)
 
@@ -622,7 +626,10 @@ class KinematicModel:
                 spec = specs[(q.shape, dq.shape)] = (entry, n, lead + (nl, n, 3, 3), lead + (nl, n, 3),
                                                      lead + (nl, 4, 4))
             if out is not None:
-                self._out_checked = (out, spec, out.phi, out.a, out.pose)
+                outs = self._validated_outs
+                if len(outs) >= _VALIDATED_OUTS_MAX:
+                    outs.clear()
+                outs[id(out)] = (weakref.ref(out), spec)
         phi, a, pose = self._evaluate(q[None], dq[None], n) if single else self._evaluate(q, dq, n)
         if single:
             phi, a, pose = phi[0], a[0], pose[0]

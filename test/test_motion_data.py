@@ -158,3 +158,29 @@ def test_plain_results_are_fresh_arrays(path):
     assert type(first) is MotionFields and first.phi.flags.writeable
     with pytest.raises(AttributeError):  # still the frozen dataclass
         first.order = 3
+
+
+def test_validated_outs_take_the_fast_path_and_are_not_kept_alive(monkeypatch):
+    """Two `out`s used in turn (e.g. one per thread) are each checked once; the model holds no
+    strong reference to them."""
+    import gc
+    import weakref
+
+    _compiled_or_skip()
+    model = KinematicModel.from_urdf(IIWA)
+    checked = []
+    full = model._motion_fields_checked
+    monkeypatch.setattr(model, "_motion_fields_checked", lambda *args: checked.append(1) or full(*args))
+    one, many = model.create_data(3), model.create_data(3, batch=6)
+    q, d = _state(model, 3, None, 9)
+    qb, db = _state(model, 3, 6, 10)
+    for _ in range(3):
+        model.motion_fields(q, d, out=one)
+        model.motion_fields(qb, db, out=many)
+    assert len(checked) == 2  # the first call with each out
+    _equal(one, model.motion_fields(q, d))
+    _equal(many, model.motion_fields(qb, db))
+    gone = weakref.ref(many)
+    del many
+    gc.collect()
+    assert gone() is None
