@@ -34,7 +34,7 @@ from .kinematics import MAX_ORDER, KinematicModel
 __all__ = ["Workspace", "LinkOutputs", "link_outputs", "reference_pass"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class LinkOutputs:
     """Per-link outputs of a batch of B samples for the S links ``link_names`` (world frame, SI).
 
@@ -155,13 +155,16 @@ class Workspace:
         return np.full(len(self.link_names), math.inf) if vec is None else np.array(vec[self.links], dtype=float)
 
     def reused(self, batch: int):
-        """(fields data, output buffers) owned by the workspace for ``batch`` samples (kept for the
-        last few batch sizes)."""
+        """(fields data, output buffers, the LinkOutputs over them) owned by the workspace for
+        ``batch`` samples (kept for the last few batch sizes)."""
         hit = self._reused.get(batch)
         if hit is None:
             if len(self._reused) >= 8:
                 self._reused.clear()
-            hit = self._reused[batch] = (self.model.create_data(self.order, batch), self.buffers(batch))
+            data, buf = self.model.create_data(self.order, batch), self.buffers(batch)
+            result = LinkOutputs(self.link_names, self.order, data.phi[:, self._take], data.a[:, self._take],
+                                 limit=self.applied_limit, **buf)
+            hit = self._reused[batch] = (data, buf, result)
         return hit
 
     def buffers(self, batch: int) -> dict:
@@ -191,21 +194,27 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
         q, d = q[None], d[None]
     if d.ndim != 3 or d.shape[1] != ws.order:
         raise ValueError(f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}")
-    with np.errstate(all="ignore"):
-        if reuse:
-            data, buf = ws.reused(q.shape[0])
-            fields = ws.model.motion_fields(q, d, out=data)
-        else:
+    if ws._packed is None:  # the numpy reference (overflow is a finite=False sample, not a warning)
+        with np.errstate(all="ignore"):
             fields, buf = ws.model.motion_fields(q, d), ws.buffers(q.shape[0])
-        if ws._packed is not None:
-            _link_kernel.link_pass(fields.phi, fields.a, fields.pose, ws.links, *ws._packed, ws._bound_col,
-                                   ws.limit, ws.check, ws._jerk_col, buf["position"], buf["origin"],
-                                   buf["angular"], buf["bound"], buf["point"], buf["exceeded"], buf["margin"],
-                                   buf["finite"])
-        else:
             reference_pass(ws, fields.phi, fields.a, fields.pose, buf)
-    take = ws._take
-    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, take], fields.a[:, take], limit=ws.applied_limit, **buf)
+        return LinkOutputs(ws.link_names, ws.order, fields.phi[:, ws._take], fields.a[:, ws._take],
+                           limit=ws.applied_limit, **buf)
+    if reuse:
+        fields, buf, result = ws.reused(q.shape[0])
+        ws.model.motion_fields(q, d, out=fields)
+    else:
+        fields, buf, result = ws.model.motion_fields(q, d), ws.buffers(q.shape[0]), None
+    _link_kernel.link_pass(fields.phi, fields.a, fields.pose, ws.links, *ws._packed, ws._bound_col, ws.limit,
+                           ws.check, ws._jerk_col, buf["position"], buf["origin"], buf["angular"], buf["bound"],
+                           buf["point"], buf["exceeded"], buf["margin"], buf["finite"])
+    if result is not None:
+        if not isinstance(ws._take, slice):  # (a gather of the selected links: refreshed in place)
+            np.take(fields.phi, ws._take, axis=1, out=result.phi)
+            np.take(fields.a, ws._take, axis=1, out=result.a)
+        return result
+    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, ws._take], fields.a[:, ws._take],
+                       limit=ws.applied_limit, **buf)
 
 
 def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:

@@ -109,7 +109,16 @@ class _Template:
         if rows is None or rows.shape[0] < batch or rows.shape[1] != self._width:
             rows = np.empty((batch, self._width), np.uint8)
             rows[:] = self.template
-        return rows[:batch]
+        return rows if rows.shape[0] == batch else rows[:batch]
+
+    def _f64(self, rows: np.ndarray) -> np.ndarray:
+        """The float64 view of rows (offset 4), cached for reused rows."""
+        hit = getattr(self, "_f64_cache", None)
+        if hit is not None and hit[0] is rows:
+            return hit[1]
+        view = rows[:, 4:].view("<f8")
+        self._f64_cache = (rows, view)
+        return view
 
     def _stamps(self, rows: np.ndarray, stamps_ns) -> None:
         ns = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
@@ -236,9 +245,11 @@ class MotionFieldArrayLayout(_Template):
         """Rows (B, ≥ size) uint8 of the messages of a LinkOutputs batch (``rows[:, :size]``)."""
         r = self.rows(out.phi.shape[0], rows)
         if AVAILABLE:
-            est = np.broadcast_to(np.asarray(estimated, dtype=np.uint8), (r.shape[0],))
-            _fill_fields(r, r[:, 4:].view("<f8"), self.slots, self.estimated_at, out.phi, out.a, out.origin,
-                         out.angular, _stamps_array(stamps_ns), np.ascontiguousarray(est))
+            est = np.asarray(estimated, dtype=np.uint8).reshape(-1)
+            if est.shape[0] != r.shape[0]:
+                est = np.full(r.shape[0], est[0], np.uint8)
+            _fill_fields(r, self._f64(r), self.slots, self.estimated_at, out.phi, out.a, out.origin,
+                         out.angular, _stamps_array(stamps_ns), est)
             return r
         self._stamps(r, stamps_ns)
         r[:, 4:].view("<f8")[:, self.slots.ravel()] = self.values(out).reshape(r.shape[0], -1)
@@ -280,7 +291,7 @@ class JerkBoundArrayLayout(_Template):
         """Rows (B, ≥ size) uint8 of the messages of a LinkOutputs batch (``rows[:, :size]``)."""
         r = self.rows(out.exceeded.shape[0], rows)
         if AVAILABLE:
-            _fill_bounds(r, r[:, 4:].view("<f8"), self.slots, self.bool_at, out.bound, out.point, out.position,
+            _fill_bounds(r, self._f64(r), self.slots, self.bool_at, out.bound, out.point, out.position,
                          out.limit, out.exceeded, out.margin, _stamps_array(stamps_ns), DBL_MAX)
             return r
         self._stamps(r, stamps_ns)

@@ -108,7 +108,10 @@ def test_single_sample_equals_its_row_of_a_batch():
     model = KinematicModel.from_urdf(ROBOTS["iiwa"])
     q, d = _sample(model, 3, 9, 3)
     ws = pipeline.Workspace(model, 3, jerk_limits=10.0)
-    batch = {k: np.copy(v) for k, v in vars(pipeline.link_outputs(ws, q, d)).items() if isinstance(v, np.ndarray)}
+    from dataclasses import fields
+
+    res = pipeline.link_outputs(ws, q, d)
+    batch = {f.name: np.copy(getattr(res, f.name)) for f in fields(res) if isinstance(getattr(res, f.name), np.ndarray)}
     for i in (0, 4, 8):
         one = pipeline.link_outputs(ws, q[i], d[i])
         for k, v in batch.items():
@@ -164,3 +167,21 @@ def test_cluster_pruning_is_exact():
     assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(model.link_names)  # really several clusters
     for key in pruned:
         np.testing.assert_array_equal(pruned[key], exhaustive[key], err_msg=key)
+
+
+@pytest.mark.parametrize("links", [None, ["iiwa_link_7", "iiwa_link_2", "iiwa_link_ee"]])
+def test_reused_arrays_equal_fresh_ones(links):
+    """link_outputs(reuse=True) (the workspace's arrays, no allocation) gives what a fresh call
+    gives, call after call, for a contiguous and a gathered link selection."""
+    model = KinematicModel.from_urdf(ROBOTS["iiwa"])
+    ws = pipeline.Workspace(model, 3, links=links, jerk_limits=2.0)
+    from dataclasses import fields
+
+    for seed in range(4):
+        q, d = _sample(model, 3, 2, 20 + seed)
+        fresh = pipeline.link_outputs(ws, q, d)
+        reused = pipeline.link_outputs(ws, q, d, reuse=True)
+        for f in fields(fresh):
+            a, b = getattr(fresh, f.name), getattr(reused, f.name)
+            if isinstance(a, np.ndarray):
+                np.testing.assert_array_equal(a, b, err_msg=f.name)

@@ -26,6 +26,14 @@ class OutputWriter:
     def write(self, outs, pub_bounds, pub_fields) -> int:
         """Publish the :class:`~hyperkin_ros.node.handler.Output` objects ``outs`` (rows of one
         pipeline batch, or of several); returns how many were published."""
+        first = outs[0]
+        if len(outs) == 1 and first.row == 0 and first.batch.finite.shape[0] == 1:  # the steady state
+            stamp = [first.stamp_sec * 1_000_000_000 + first.stamp_nanosec]
+            self._frows = f = self.fields.encode(first.batch, stamp, 1 if first.estimated else 0, rows=self._frows)
+            self._brows = b = self.bounds.encode(first.batch, stamp, rows=self._brows)
+            pub_bounds.publish(b[0, :self.bounds.size].tobytes())
+            pub_fields.publish(f[0, :self.fields.size].tobytes())
+            return 1
         done = 0
         for lo, rows in _by_batch(outs):
             stamps = [o.stamp_sec * 1_000_000_000 + o.stamp_nanosec for o in rows]
