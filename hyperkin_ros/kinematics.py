@@ -655,8 +655,8 @@ class KinematicModel:
             if type(arr) is not _NDARRAY or arr.shape != want:
                 got = arr.shape if isinstance(arr, np.ndarray) else type(arr).__name__
                 raise ValueError(f"out.{name} has shape {got} but q of shape {q.shape} needs {want}; use {hint}")
-            if arr.dtype != _F64 or not arr.flags.c_contiguous or not arr.flags.writeable:
-                raise ValueError(f"out.{name} must be a writeable C-contiguous float64 array; use {hint}")
+            if arr.dtype != _F64 or not (arr.flags.c_contiguous and arr.flags.writeable and arr.flags.aligned):
+                raise ValueError(f"out.{name} must be a writeable, aligned, C-contiguous float64 array; use {hint}")
 
     # Three evaluation paths give the same numbers (test/test_core_paths.py checks 1e-12):
     #  * _evaluate_small  (float, few samples): minimal numpy call count; log-depth "jump" scan,
