@@ -361,6 +361,8 @@ class KinematicModel:
         """(ints, floats): the compiled kernel's model constants (see hyperkin_ros._poe_kernel)."""
         return self._kernel_ints, self._kernel_floats
 
+    _fast_args = _kernel_args  # old name (node.py's _FastJet read it; no user left in the repo)
+
     @staticmethod
     def _frozen(a: np.ndarray) -> np.ndarray:
         a.setflags(write=False)
