@@ -519,18 +519,27 @@ class InputHandler:
             out.append(_output(lo, b, stamp, root, estimated, q[b], derivs[b], lim))
         return out
 
-    def note_jet(self, stamp, seq: int, unknown) -> None:
-        """The per-sample bookkeeping of a JointJet validated by the node's raw reader
-        (:mod:`hyperkin_ros.node.jet_input`) before :meth:`compute`: loss tracking and
-        unknown-name counts, as :meth:`handle_joint_jets` does them."""
-        self.loss.track("joint_jet", seq, stamp[0] * 1_000_000_000 + stamp[1])
-        if unknown:
-            self._count_unknown(unknown)
+    def steady_jets(self, stamps, seqs, unknown, finite) -> None:
+        """The bookkeeping of JointJets that the node's steady reader (:mod:`hyperkin_ros.node.jet_input`)
+        validated and the pipeline computed as one batch (``finite``: its flags), exactly as
+        :meth:`handle_joint_jets` and :meth:`compute` do it: loss tracking, unknown names, the
+        accepted counters and last stamp, or a non_finite_output rejection."""
+        track, count = self.loss.track, self._count_unknown
+        for stamp, seq, ok in zip(stamps, seqs, finite.tolist()):
+            track("joint_jet", seq, stamp[0] * 1_000_000_000 + stamp[1])
+            if unknown:
+                count(unknown)
+            if ok:
+                self.accepted += 1
+                self.accepted_by_input["joint_jet"] += 1
+                self._last_stamp["joint_jet"] = stamp
+            else:
+                self.reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
 
-    def jet_accepted(self, stamp) -> None:
-        """After :meth:`compute` accepted a JointJet of the raw reader: its stamp is the last."""
-        self.accepted_by_input["joint_jet"] += 1
-        self._last_stamp["joint_jet"] = stamp
+    @property
+    def frame_id(self) -> str:
+        """The published frame id: frame_prefix + the model's root link."""
+        return self.config.frame_prefix + self._state.model.root
 
     @property
     def last_jet_stamp(self):

@@ -20,6 +20,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..kinematics import KinematicModel
+from ..pipeline import link_outputs
 from . import params as P
 from .diagnostics import PeriodCounters, diagnostics_status
 from .handler import HandlerConfig, InputHandler, Output, Rejection
@@ -315,35 +316,51 @@ class HyperkinNode(Node):
     def _jets(self, msgs):
         t0 = time.perf_counter()
         h, reader = self.handler, self._reader
-        if reader is not None and reader.state is not h._state:
-            reader = self._reader = None
-        steady = []  # (stamp, seq) of the leading messages the steady reader took, in its rows
-        if reader is not None:
-            reader.reserve(len(msgs))
-            last = h.last_jet_stamp
-            for raw in msgs:
-                r = reader.read(raw, last, len(steady)) if type(raw) is bytes else None
-                if r is None:
-                    break
-                steady.append(r)
-                last = r[0]
-        outs = self._steady(steady, reader) if steady else []
-        if len(steady) < len(msgs):
-            outs += self._general_jets(msgs[len(steady):])
-        self.steady_samples += len(steady)
-        self._finish(outs, len(msgs), t0)
+        if reader is not None and reader.state is h._state:
+            stamps, seqs = reader.read_leading(msgs, h.last_jet_stamp)
+            if stamps:
+                self._steady(reader, stamps, seqs, t0)
+                if len(stamps) == len(msgs):
+                    return
+                msgs = msgs[len(stamps):]
+        elif reader is not None:
+            self._reader = None
+        self._finish(self._general_jets(msgs), len(msgs), t0)
 
-    def _steady(self, reads, reader) -> list:
-        """JointJets read by the steady reader (its layout accepted before): one pipeline batch,
-        in the workspace's reused arrays (the outputs are published before the next batch)."""
-        h, k = self.handler, len(reads)
-        for stamp, seq in reads:
-            h.note_jet(stamp, seq, reader.unknown)
-        outs = h.compute(reader.q[:k], reader.jet[:k], [r[0] for r in reads], estimated=False, reuse=True)
-        for out in outs:
-            if isinstance(out, Output):
-                h.jet_accepted((out.stamp_sec, out.stamp_nanosec))
-        return outs
+    def _steady(self, reader, stamps, seqs, t0: float) -> None:
+        """JointJets the steady reader took (its layout accepted before): one pipeline batch in the
+        workspace's reused arrays, bookkeeping and both outputs straight from it (no Output objects)."""
+        h, k = self.handler, len(stamps)
+        try:
+            lo = link_outputs(h.workspace, reader.q[:k], reader.jet[:k], reuse=True)
+        except ValueError as exc:  # (validated inputs: not expected) every sample gets its reason
+            for _ in stamps:
+                self._warn(h.reject("compute_error", str(exc)[:300]))
+            return
+        h.steady_jets(stamps, seqs, reader.unknown, lo.finite)
+        self.steady_samples += k
+        self.inputs_in_period += k
+        self.batches[min(k, 64)] += 1
+        self.period.last_input = time.monotonic()
+        rows = np.flatnonzero(lo.finite)
+        if len(rows) < k:
+            self._warn(Rejection("non_finite_output", "fields or bounds are not finite (inputs too large)"))
+        if not len(rows):
+            return
+        writer = self._writer
+        if writer is None or not writer.matches(lo.link_names, h.frame_id, lo.order):
+            writer = self._writer = OutputWriter(lo.link_names, h.frame_id, lo.order)
+        stamps_ns = [stamps[i][0] * 1_000_000_000 + stamps[i][1] for i in rows.tolist()]
+        self.published += writer.write_rows(lo, rows if len(rows) < k else None, stamps_ns, 0,
+                                            self.pub_bounds, self.pub_fields)
+        exceeded = lo.exceeded[rows[-1]]
+        if exceeded.any():
+            self.last_over = [n for n, e in zip(lo.link_names, exceeded.tolist()) if e]
+        if self._cache["publish_markers"]:  # (with marker_max_rate 0 every sample, else at most the last)
+            for b in (rows.tolist() if self._cache["marker_max_rate"] <= 0 else [int(rows[-1])]):
+                self._publish_markers(Output(lo, b, stamps[b], h.frame_id, False, None, None, None))
+        per = (time.perf_counter() - t0) / len(rows)
+        self.proc_times.extend([per] * len(rows))
 
     def _general_jets(self, msgs) -> list:
         decoded, outs = [], []
@@ -403,9 +420,9 @@ class HyperkinNode(Node):
         return w
 
     # ------------------------------------------------------------------ markers
-    def _publish_markers(self, out) -> None:
+    def _publish_markers(self, out, checked: bool = False) -> None:
         now = time.monotonic()
-        if not self.markers_due(now):
+        if not checked and not self.markers_due(now):
             return
         self._last_marker = now
         from ..messages import OutputBuilder, RawMarkerBuilder
