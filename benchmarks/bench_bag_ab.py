@@ -22,14 +22,17 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RUN = """
-import json, sys, time
+import json, resource, sys, time
 from hyperkin_ros import bag as B
 bag, warm, out = sys.argv[1], sys.argv[2], sys.argv[3] or None
 B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False)  # compiles the kernels
+r0 = resource.getrusage(resource.RUSAGE_SELF)
 t = time.perf_counter()
 s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False)
 wall = time.perf_counter() - t
-print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "timings": s.timings}))
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
+print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "cpu": cpu, "timings": s.timings}))
 """
 
 
@@ -78,15 +81,18 @@ def main():
                         r = run(root, bag, warm[kind], tmp / "out" if with_out else None)
                         rate = r["analysed"] / r["wall"]
                         results.setdefault((kind, with_out, name), []).append(rate)
+                        results.setdefault((kind, with_out, name, "cpu"), []).append(r["analysed"] / r["cpu"])
                         stages = ", ".join(f"{k} {v:.2f}" for k, v in r["timings"].items())
                         print(f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} {name}: "
-                              f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s; {stages})", flush=True)
-        print("\nmedian samples/s      old        new    new/old")
+                              f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
+                              flush=True)
+        print("\nmedian samples/s (wall)   old        new  new/old | samples per CPU-second   old        new  new/old")
         for kind in bags:
             for with_out in (False, True):
-                o = statistics.median(results[(kind, with_out, "old")])
-                nw = statistics.median(results[(kind, with_out, "new")])
-                print(f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>10,.0f} {nw:>10,.0f} {nw / o:9.2f}")
+                o, nw = (statistics.median(results[(kind, with_out, x)]) for x in ("old", "new"))
+                oc, nc = (statistics.median(results[(kind, with_out, x, "cpu")]) for x in ("old", "new"))
+                print(f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>14,.0f} {nw:>10,.0f} {nw / o:8.2f} |"
+                      f" {oc:>32,.0f} {nc:>10,.0f} {nc / oc:8.2f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

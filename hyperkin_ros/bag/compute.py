@@ -3,8 +3,9 @@
 The computation is :func:`hyperkin_ros.pipeline.link_outputs` (the node's, so the
 numbers agree by construction); :class:`LinkStep` holds two workspaces (large
 batches are evaluated in two halves on two threads: the compiled pass releases
-the GIL) and keeps the samples whose outputs are all finite (``dropped`` counts
-the others, reason ``non_finite_output``).
+the GIL; the halves stay two results, in order, so nothing is copied) and keeps the
+samples whose outputs are all finite (``dropped`` counts the others, reason
+``non_finite_output``).
 """
 
 from __future__ import annotations
@@ -43,10 +44,6 @@ def _take(out: LinkOutputs, rows) -> LinkOutputs:
     return dataclasses.replace(out, **{k: getattr(out, k)[rows] for k in _PER_SAMPLE})
 
 
-def _concat(outs) -> LinkOutputs:
-    return dataclasses.replace(outs[0], **{k: np.concatenate([getattr(o, k) for o in outs]) for k in _PER_SAMPLE})
-
-
 class LinkStep:
     """The pipeline's outputs of the links ``links`` (jerk limits ``limits`` (S,) m/s³, inf: none) for batches."""
 
@@ -57,21 +54,27 @@ class LinkStep:
         self.workspaces = [Workspace(model, order, links, lim, geometry=geometry) for _ in range(2)]
         self.pool = None
 
-    def __call__(self, t, log_times, q, derivs) -> tuple[Results | None, int]:
-        """(results of the finite samples or None, samples dropped for non-finite outputs)."""
+    def __call__(self, t, log_times, q, derivs) -> tuple[list[Results], int]:
+        """(results of the finite samples, in order (one or two parts), samples dropped for non-finite outputs)."""
         m = len(t)
         if m < self.SPLIT:
-            return self._kept(t, log_times, [link_outputs(self.workspaces[0], q, derivs)])
-        if self.pool is None:
-            self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
-        h = m // 2
-        halves = list(self.pool.map(lambda ws, s: link_outputs(ws, q[s], derivs[s]), self.workspaces,
-                                    (slice(0, h), slice(h, m))))
-        return self._kept(t, log_times, halves)
+            parts = [(slice(0, m), link_outputs(self.workspaces[0], q, derivs))]
+        else:
+            if self.pool is None:
+                self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
+            spans = (slice(0, m // 2), slice(m // 2, m))
+            parts = list(zip(spans, self.pool.map(lambda ws, s: link_outputs(ws, q[s], derivs[s]), self.workspaces,
+                                                  spans)))
+        results, dropped = [], 0
+        for s, out in parts:
+            r, k = self._kept(t[s], log_times[s], out)
+            dropped += k
+            if r is not None:
+                results.append(r)
+        return results, dropped
 
     @staticmethod
-    def _kept(t, log_times, outs) -> tuple[Results | None, int]:
-        out = outs[0] if len(outs) == 1 else _concat(outs)
+    def _kept(t, log_times, out) -> tuple[Results | None, int]:
         good = out.finite
         if good.all():
             return Results(t, log_times, out), 0

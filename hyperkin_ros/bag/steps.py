@@ -87,17 +87,16 @@ class Analysis:
         if not len(batch.t):
             return
         with self.timer("links"):
-            r, dropped = self.link_step(batch.t, batch.log_times, batch.q, batch.derivs)
+            results, dropped = self.link_step(batch.t, batch.log_times, batch.q, batch.derivs)
         self.summary.skip("non_finite_output", dropped)
-        if r is None:
-            return
-        with self.timer("write"):
-            for sink in self.sinks:
-                sink.write(r)
-        with self.timer("summary"):
-            self.summary.add_results(r)
-            if self.envelope is not None:
-                self.envelope.add(r.t, r.out.max_jerk)
+        for r in results:
+            with self.timer("write"):
+                for sink in self.sinks:
+                    sink.write(r)
+            with self.timer("summary"):
+                self.summary.add_results(r)
+                if self.envelope is not None:
+                    self.envelope.add(r.t, r.out.max_jerk)
 
     def close(self, ok: bool) -> None:
         """Close the outputs (complete when ``ok``) and the reader."""
