@@ -137,8 +137,9 @@ def test_api_shapes_and_no_geometry(iiwa):
     assert b.argmax.shape == (len(iiwa.link_names), 3, 3)
     assert b.orders == (1, 2, 3)
     assert b.no_geometry == ("iiwa_link_ee",)
-    ee = iiwa.link_names.index("iiwa_link_ee")
-    assert np.all(b.max_norm[ee] == 0.0)
+    ee = iiwa.link_names.index("iiwa_link_ee")  # no geometry, no child joint: its origin point
+    np.testing.assert_allclose(b.max_norm[ee], np.linalg.norm(f.origin()[ee], axis=-1), rtol=1e-12)
+    assert np.all(b.max_norm[ee] > 0)
     assert b.source[ee] == "none" and b.source[1] == "collision"
     assert np.all(b.max_norm[0] == 0.0)  # the root never moves
     assert np.all(b.max_norm[1:ee] > 0)
@@ -227,7 +228,9 @@ def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
             p1, p2 = bucketed.argmax[s, l, j], padded.argmax[s, l, j]
             v1 = np.linalg.norm(fb.phi[s, l, bucketed.orders[j] - 1] @ p1 + fb.a[s, l, bucketed.orders[j] - 1])
             assert v1 == pytest.approx(padded.max_norm[s, l, j], rel=1e-12, abs=1e-300)
-        assert np.all(bucketed.max_norm[:, none] == 0)
+        ords = np.asarray(bucketed.orders) - 1  # links without geometry: the field at their origin
+        at_origin = np.linalg.norm(fb.origin()[:, none][:, :, ords], axis=-1)
+        np.testing.assert_allclose(bucketed.max_norm[:, none], at_origin, rtol=1e-12, atol=1e-300)
         np.testing.assert_array_equal(bucketed.argmax[:, none], padded.argmax[:, none])
 
 
@@ -249,7 +252,7 @@ def test_compiled_and_numpy_paths_agree(tmp_path):
     """The compiled pass against the numpy evaluation, switched by HYPERKIN_FAST only (the other
     path runs in a subprocess): the same maxima to 1e-12 relative on three robots, orders
     all / [3] / [5, 1] / 2, batched and single, points that carry them (on near-exact ties the
-    two may pick different vertices), zero at links without geometry, NaN from NaN fields."""
+    two may pick different vertices), the field at the origin of links without geometry, NaN from NaN fields."""
     import importlib.util
 
     from hyperkin_ros import _jit
@@ -286,8 +289,9 @@ def test_compiled_and_numpy_paths_agree(tmp_path):
                                                    f_pt[..., j, :]) + fields.a[..., order - 1, :], axis=-1)
                     np.testing.assert_allclose(val[..., live], r_norm[..., live, j], rtol=1e-12,
                                                atol=1e-12 * scale, err_msg=key)
-                np.testing.assert_array_equal(f_norm[..., none, :], 0.0)
-                np.testing.assert_array_equal(r_norm[..., none, :], 0.0)
+                at_origin = np.linalg.norm(fields.origin()[..., none, :, :][..., orders - 1, :], axis=-1)
+                np.testing.assert_allclose(f_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale)
+                np.testing.assert_allclose(r_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale)
                 origin = np.broadcast_to(fields.pose[..., :3, 3][..., none, :][..., None, :], f_pt[..., none, :, :].shape)
                 for pts in (f_pt, r_pt):  # links without geometry: their frame origin (the fields of
                     # each process, which round differently)
