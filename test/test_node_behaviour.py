@@ -424,8 +424,8 @@ def _bad_jet(reason, stamp):
         return joint_jet(names[:-1], stamp, q[:-1], d[:, :-1])
     if reason == "non_finite":
         return joint_jet(names, stamp, np.r_[np.nan, q[1:]], d)
-    if reason == "stamp_backwards":
-        return joint_jet(names, 10**6, q, d)  # before every good sample
+    if reason == "stamp_backwards":  # 5 ms before the last good sample (a reordering, not a time jump)
+        return joint_jet(names, 10**9 + 6 * 10**6, q, d)
     if reason == "missing_derivatives":
         return joint_jet(names, stamp, q, d[:2])
     if reason == "duplicate_joint":
@@ -447,9 +447,10 @@ def _bad_jet(reason, stamp):
 
 def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
     """OK while outputs flow; the counters equal what the test caused (accepted, published,
-    rejected and rejected.<reason> for eight reasons; rejections do not raise the level); WARN
-    naming exactly the links over their jerk limit after a sample exceeds it (limits chosen so
-    that some links exceed and some do not), OK again in the next period."""
+    rejected and rejected.<reason> for eight reasons), ERROR "all N samples rejected" for a period
+    of rejections only; WARN naming exactly the links over their jerk limit after a sample
+    exceeds it (limits chosen so that some links exceed and some do not); OK again for the next
+    sample within its limits."""
     p = rig(diagnostics_period=0.2)
     rng = np.random.default_rng(6)
     k = 0
@@ -468,7 +469,7 @@ def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
             p.settle(0.003)
     total = sum(BAD.values())
     level, message, values = p.diag(lambda v: v["rejected"] == str(total))
-    assert level == 0 and message == f"ok ({total} samples rejected in total)", message
+    assert level == 2 and re.match(r"all \d+ samples rejected: \w+", message), message
     assert values["accepted"] == "12" and values["published"] == "12"
     for reason in BAD:
         assert values[f"rejected.{reason}"] == str(BAD[reason]), (reason, values)
@@ -486,25 +487,28 @@ def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
     over = [n for i, n in enumerate(IIWA.link_names) if i and b.norm(3)[i] > limits.get(n, 1e-9)]
     assert len(over) >= 4 and "iiwa_link_6" not in over and "iiwa_link_7" not in over, over
     assert [jb.link for jb in p.got["b"][-1].links if jb.exceeded] == over
-    seen = len(statuses(p.got["d"]))
     level, message, values = p.diag(lambda v: v["published"] == "13")
     assert level == 1 and message == "links over their jerk limit: " + ", ".join(over), message
     assert values["links_over_limit"] == ",".join(over)
-    assert p.spin_until(lambda: len(statuses(p.got["d"])) > seen + 3)
-    level, message, values = statuses(p.got["d"])[-1]
-    assert level == 0 and values["links_over_limit"] == "" and values["published"] == "13", message
+    for name in ("jerk_limit", "jerk_limits.iiwa_link_7", "jerk_limits.iiwa_link_6"):  # no limits again
+        assert p.hk.set_parameters([Parameter(name, value=0.0)])[0].successful, name
+    p.jet.publish(joint_jet(IIWA.joint_names, stamp + 2 * 10**6, *_sample(rng)))
+    p.outputs(14)
+    level, message, values = p.diag(lambda v: v["published"] == "14")
+    assert level == 0 and message.startswith("ok") and values["links_over_limit"] == "", message
 
 
-def test_diagnostics_warn_no_robot_model_while_the_topic_is_silent(rig):
-    """robot_description_topic set and nothing published on it: WARN "no robot model yet", and
-    every JointJet is rejected as no_model (counted, nothing published)."""
+def test_diagnostics_error_no_robot_model_while_the_topic_is_silent(rig):
+    """robot_description_topic set and nothing published on it: ERROR "no robot model: waiting
+    for robot_description on <topic>" (issue 13: ERROR, was WARN), and every JointJet is
+    rejected as no_model (counted, nothing published)."""
     p = rig(connect=False, diagnostics_period=0.2, robot_description_topic="robot_description_silent")
     p.connected()
     for k in range(4):
         p.jet.publish(joint_jet(IIWA.joint_names, 10**9 + k, np.zeros(7), np.ones((3, 7))))
         p.settle(0.003)
     level, message, values = p.diag(lambda v: v["rejected"] == "4")
-    assert level == 1 and "no robot model" in message, message
+    assert level == 2 and message.startswith("no robot model") and "robot_description_silent" in message, message
     assert values["rejected.no_model"] == "4" and values["accepted"] == "0" and values["published"] == "0"
     p.settle(0.3)
     assert p.got["f"] == [] and p.got["b"] == []
