@@ -52,23 +52,40 @@ from visualization_msgs.msg import MarkerArray  # noqa: E402
 from hyperkin_ros.estimator import min_samples  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.messages import OutputBuilder, f64  # noqa: E402
-from hyperkin_ros.node import (MAX_JOINT_NAMES, REASONS, HandlerConfig, InputHandler,  # noqa: E402
-                               Output, Rejection)
+from hyperkin_ros.node import (  # noqa: E402
+    MAX_JOINT_NAMES,
+    REASONS,
+    HandlerConfig,
+    InputHandler,
+    Output,
+    Rejection,
+)
 from hyperkin_ros.resources import bundled_urdf  # noqa: E402
 
 URDF = Path(__file__).parent / "urdf"
-MODELS = {"iiwa": KinematicModel.from_urdf(str(bundled_urdf())),
-          "prismatic": KinematicModel.from_urdf(URDF / "prismatic_rpy.urdf")}
+MODELS = {
+    "iiwa": KinematicModel.from_urdf(str(bundled_urdf())),
+    "prismatic": KinematicModel.from_urdf(URDF / "prismatic_rpy.urdf"),
+}
 
 CASES = int(os.environ.get("HYPERKIN_FUZZ_EXAMPLES", "12000"))
 MSGS_PER_EXAMPLE = 8  # every example is a stream of this many messages into a fresh handler
-STATS = {"handler_cases": 0, "handler_accepted": 0, "handler_rejected": 0, "node_cases": 0,
-         "dds_cases": 0, "steady_reader_cases": 0, "reasons": {}}
+STATS = {
+    "handler_cases": 0,
+    "handler_accepted": 0,
+    "handler_rejected": 0,
+    "node_cases": 0,
+    "dds_cases": 0,
+    "steady_reader_cases": 0,
+    "reasons": {},
+}
 
 SPECIAL = [math.nan, -math.nan, math.inf, -math.inf]
 HUGE = [1e308, -1e308, 1.7976931348623157e308, 1e200, -1e155]
 TINY = [5e-324, -5e-324, 2.2250738585072014e-308, 1e-310, 0.0, -0.0]
-HUGE_ABS = 1e100  # a message with a used value above this may overflow the fields (non_finite_output)
+HUGE_ABS = (
+    1e100  # a message with a used value above this may overflow the fields (non_finite_output)
+)
 
 
 # ============================================================================ generation
@@ -78,17 +95,19 @@ def _stamp_strategy():
 
 
 _STAMPS = st.one_of(
-    st.tuples(st.just("step"), st.integers(1, 2_000_000), st.just(0)),           # 1 ns .. 2 ms
-    st.tuples(st.just("step"), st.integers(2_000_000, 400_000_000), st.just(0)),  # up to 0.4 s (gaps)
+    st.tuples(st.just("step"), st.integers(1, 2_000_000), st.just(0)),  # 1 ns .. 2 ms
+    st.tuples(
+        st.just("step"), st.integers(2_000_000, 400_000_000), st.just(0)
+    ),  # up to 0.4 s (gaps)
     st.tuples(st.just("same"), st.just(0), st.just(0)),
     st.tuples(st.just("back"), st.integers(1, 10**9), st.just(0)),
     st.tuples(st.just("zero"), st.just(0), st.just(0)),
-    st.tuples(st.just("abs"), st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1)),
+    st.tuples(st.just("abs"), st.integers(-(2**31), 2**31 - 1), st.integers(0, 2**32 - 1)),
 )
 
 
 def _apply_stamp(prev_ns: int, mode) -> tuple[int, int, int]:
-    """Returns (sec, nanosec, new prev_ns) within the int32/uint32 ranges of builtin_interfaces/Time."""
+    """(sec, nanosec, new prev_ns) within the int32/uint32 ranges of builtin_interfaces/Time."""
     kind, a, b = mode
     if kind == "abs":
         sec, nsec = a, b
@@ -102,8 +121,22 @@ def _apply_stamp(prev_ns: int, mode) -> tuple[int, int, int]:
 
 # strange names (unicode, empty, whitespace, NUL, near-misses of real joint names); hypothesis
 # adds arbitrary text on top
-NAME_POOL = ["", " ", "gripper_finger", "iiwa_joint_1 ", "IIWA_JOINT_1", "j1_rev\x00", "ĵ1_rev", "😀",
-             "名前", "\u202eiiwa_joint_2", "a" * 300, "\t", "iiwa_joint_", "j2_prism\n"]
+NAME_POOL = [
+    "",
+    " ",
+    "gripper_finger",
+    "iiwa_joint_1 ",
+    "IIWA_JOINT_1",
+    "j1_rev\x00",
+    "ĵ1_rev",
+    "😀",
+    "名前",
+    "\u202eiiwa_joint_2",
+    "a" * 300,
+    "\t",
+    "iiwa_joint_",
+    "j2_prism\n",
+]
 _text_name = st.text(max_size=10)
 _value = st.one_of(st.sampled_from(SPECIAL), st.sampled_from(HUGE), st.sampled_from(TINY))
 _corruptions = st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _value), max_size=3)
@@ -112,7 +145,10 @@ _corruptions = st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _val
 def _names(draw, rng, model, mode):
     """Joint names: the model's (any order) with mutations, or something unrelated."""
     base = [model.joint_names[i] for i in rng.permutation(model.dof)]
-    extra = [NAME_POOL[i] for i in rng.choice(len(NAME_POOL), size=int(rng.integers(1, 4)), replace=False)]
+    extra = [
+        NAME_POOL[i]
+        for i in rng.choice(len(NAME_POOL), size=int(rng.integers(1, 4)), replace=False)
+    ]
     if mode == "extra_text":
         extra.append(draw(_text_name))
     if mode == "empty":
@@ -138,8 +174,13 @@ LENGTH_MODES = ["ok", "minus", "plus", "zero", "random"]
 
 
 def _length(rng, k, mode):
-    return {"ok": k, "minus": max(k - 1, 0), "plus": k + 1, "zero": 0,
-            "random": int(rng.integers(0, 2 * k + 3))}[mode]
+    return {
+        "ok": k,
+        "minus": max(k - 1, 0),
+        "plus": k + 1,
+        "zero": 0,
+        "random": int(rng.integers(0, 2 * k + 3)),
+    }[mode]
 
 
 @st.composite
@@ -156,28 +197,58 @@ def message(draw, kind, model, order):
     k = len(names)
     len_mode = "ok" if clean else draw(st.sampled_from(LENGTH_MODES * 3 + ["ok"] * 6))
     if kind == "jet":
-        given = order if clean else draw(st.sampled_from(
-            [order] * 4 + [max(order - 1, 0), order + 1, order + 2, 0, int(rng.integers(0, 7))]))
-        lens = [_length(rng, k, len_mode)] + [k if j < given else 0 for j in range(3)] + [max(given - 3, 0) * k]
-        if not clean and draw(st.integers(0, 4)) == 0:  # structural mutation of one derivative array
+        given = (
+            order
+            if clean
+            else draw(
+                st.sampled_from(
+                    [order] * 4
+                    + [max(order - 1, 0), order + 1, order + 2, 0, int(rng.integers(0, 7))]
+                )
+            )
+        )
+        lens = (
+            [_length(rng, k, len_mode)]
+            + [k if j < given else 0 for j in range(3)]
+            + [max(given - 3, 0) * k]
+        )
+        if (
+            not clean and draw(st.integers(0, 4)) == 0
+        ):  # structural mutation of one derivative array
             i = draw(st.integers(1, 4))
             lens[i] = draw(st.sampled_from([0, max(lens[i] - 1, 0), lens[i] + 1, k]))
     else:
-        lens = [_length(rng, k, len_mode), k if rng.random() < 0.6 else 0, int(rng.choice([0, k, 3]))]
+        lens = [
+            _length(rng, k, len_mode),
+            k if rng.random() < 0.6 else 0,
+            int(rng.choice([0, k, 3])),
+        ]
         if not clean and draw(st.integers(0, 4)) == 0:
             lens[1] = _length(rng, k, draw(st.sampled_from(LENGTH_MODES)))
     arrays = [rng.uniform(-3, 3, size=n) for n in lens]
     if rng.random() < 0.3:  # large but sane magnitudes
         arrays = [x * 10.0 ** rng.integers(0, 4) for x in arrays]
-    edits = draw(_corruptions) if not clean else [
-        (ai, sel, v) for ai, sel, v in draw(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6),
-                                                             st.sampled_from(TINY)), max_size=2))]
+    edits = (
+        draw(_corruptions)
+        if not clean
+        else [
+            (ai, sel, v)
+            for ai, sel, v in draw(
+                st.lists(
+                    st.tuples(st.integers(0, 4), st.integers(0, 10**6), st.sampled_from(TINY)),
+                    max_size=2,
+                )
+            )
+        ]
+    )
     for ai, sel, v in edits:
         if ai < len(arrays) and arrays[ai].size:
             arrays[ai][sel % arrays[ai].size] = v
     if kind == "jet":
         msg = JointJet()
-        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (f64(x) for x in arrays)
+        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (
+            f64(x) for x in arrays
+        )
     else:
         msg = JointState()
         msg.position, msg.velocity, msg.effort = (f64(x) for x in arrays)
@@ -196,10 +267,14 @@ def stream(draw, with_jet=True, with_state=True, length=MSGS_PER_EXAMPLE, fixed=
         model_key = draw(st.sampled_from(sorted(MODELS)))
         order = draw(st.sampled_from([1, 2, 3, 3, 3, 4, 5]))
         degree = draw(st.sampled_from([0, 0, 0, 1, 2, 3]))
-        cfg = HandlerConfig(order=order, estimator_window=draw(st.integers(max(degree, order) + 1, 8)),
-                            estimator_degree=degree, estimator_timeout=draw(st.sampled_from([0.01, 0.1])),
-                            estimator_use_velocity=draw(st.booleans()),
-                            jerk_limit=draw(st.sampled_from([0.0, 1.0, math.inf])))
+        cfg = HandlerConfig(
+            order=order,
+            estimator_window=draw(st.integers(max(degree, order) + 1, 8)),
+            estimator_degree=degree,
+            estimator_timeout=draw(st.sampled_from([0.01, 0.1])),
+            estimator_use_velocity=draw(st.booleans()),
+            jerk_limit=draw(st.sampled_from([0.0, 1.0, math.inf])),
+        )
     model = MODELS[model_key]
     kinds = [k for k, on in (("jet", with_jet), ("state", with_state)) if on]
     msgs = []
@@ -207,7 +282,11 @@ def stream(draw, with_jet=True, with_state=True, length=MSGS_PER_EXAMPLE, fixed=
     for _ in range(length):
         kind = draw(st.sampled_from(kinds))
         msg, clean = draw(message(kind, model, order))
-        mode = ("step", draw(st.integers(100_000, 3_000_000)), 0) if clean else draw(_stamp_strategy())
+        mode = (
+            ("step", draw(st.integers(100_000, 3_000_000)), 0)
+            if clean
+            else draw(_stamp_strategy())
+        )
         sec, nsec, prev = _apply_stamp(prev, mode)
         msg.header.stamp = Time(sec=sec, nanosec=nsec)
         msgs.append((kind, msg))
@@ -271,15 +350,19 @@ class Oracle:
             given = 0
             while given < 3 and sizes[given]:
                 given += 1
-            if any(s != k for s in sizes[:given]) or any(sizes[given:]) or (higher.size and given < 3) \
-                    or higher.size % k:
+            if (
+                any(s != k for s in sizes[:given])
+                or any(sizes[given:])
+                or (higher.size and given < 3)
+                or higher.size % k
+            ):
                 ok = False
             if not ok:
                 reasons.add("length_mismatch")
             elif given + higher.size // k < n:
                 reasons.add("missing_derivatives")
             else:
-                used = np.concatenate([pos] + rows[:min(n, 3)] + [higher[:max(n - 3, 0) * k]])
+                used = np.concatenate([pos] + rows[: min(n, 3)] + [higher[: max(n - 3, 0) * k]])
                 if not np.isfinite(used).all():
                     reasons.add("non_finite")
                 huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
@@ -336,12 +419,25 @@ def _all_finite_msg(fm, bm, markers):
     vals = []
     for lm in fm.links:
         vals += list(lm.phi) + list(lm.a)
-        for v in (lm.linear_velocity, lm.linear_acceleration, lm.linear_jerk, lm.angular_velocity,
-                  lm.angular_acceleration):
+        for v in (
+            lm.linear_velocity,
+            lm.linear_acceleration,
+            lm.linear_jerk,
+            lm.angular_velocity,
+            lm.angular_acceleration,
+        ):
             vals += [v.x, v.y, v.z]
     for jb in bm.links:
-        vals += [jb.max_jerk, jb.limit, jb.margin, jb.max_speed, jb.max_acceleration,
-                 jb.point.x, jb.point.y, jb.point.z]
+        vals += [
+            jb.max_jerk,
+            jb.limit,
+            jb.margin,
+            jb.max_speed,
+            jb.max_acceleration,
+            jb.point.x,
+            jb.point.y,
+            jb.point.z,
+        ]
     if markers is not None:
         for m in markers.markers:
             vals += [c for p in m.points for c in (p.x, p.y, p.z)]
@@ -349,8 +445,20 @@ def _all_finite_msg(fm, bm, markers):
 
 
 def check_output(out: Output, kind, msg, cfg: HandlerConfig, model: KinematicModel):
-    arrays = [out.phi, out.a, out.origin, out.pose_origin, out.angular_velocity, out.max_jerk, out.point,
-              out.limit, out.max_speed, out.max_acceleration, out.q, out.derivatives]
+    arrays = [
+        out.phi,
+        out.a,
+        out.origin,
+        out.pose_origin,
+        out.angular_velocity,
+        out.max_jerk,
+        out.point,
+        out.limit,
+        out.max_speed,
+        out.max_acceleration,
+        out.q,
+        out.derivatives,
+    ]
     if out.angular_acceleration is not None:
         arrays.append(out.angular_acceleration)
     for a in arrays:
@@ -372,7 +480,9 @@ def run_stream(model_key, cfg, msgs, stats_key="handler"):
     for kind, msg in msgs:
         reasons, outcome = oracle.expect(kind, msg)
         before_rej, before_acc = sum(h.rejected.values()), h.accepted
-        result = (h.handle_joint_jet if kind == "jet" else h.handle_joint_state)(msg)  # must not raise
+        result = (h.handle_joint_jet if kind == "jet" else h.handle_joint_state)(
+            msg
+        )  # must not raise
         oracle.observed(kind, msg, isinstance(result, Output), getattr(result, "reason", None), h)
         STATS[f"{stats_key}_cases"] += 1
         if isinstance(result, Output):
@@ -388,19 +498,37 @@ def run_stream(model_key, cfg, msgs, stats_key="handler"):
             if reasons:
                 assert result.reason in reasons, (kind, result, reasons)
             else:
-                assert result.reason in outcome and result.reason != "accept", (kind, result, outcome)
+                assert result.reason in outcome and result.reason != "accept", (
+                    kind,
+                    result,
+                    outcome,
+                )
             assert sum(h.rejected.values()) == before_rej + 1 and h.accepted == before_acc
     assert h.rejected["compute_error"] == 0
     return h
 
 
-NODE_SETTINGS = dict(deadline=None, database=None, derandomize=True,  # the node-level fuzz tests
-                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                            HealthCheck.function_scoped_fixture])
-PROFILE = settings(max_examples=max(1, -(-CASES // MSGS_PER_EXAMPLE)), deadline=None, database=None,
-                   derandomize="HYPERKIN_FUZZ_EXAMPLES" not in os.environ,
-                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                          HealthCheck.filter_too_much])
+NODE_SETTINGS = dict(
+    deadline=None,
+    database=None,
+    derandomize=True,  # the node-level fuzz tests
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.function_scoped_fixture,
+    ],
+)
+PROFILE = settings(
+    max_examples=max(1, -(-CASES // MSGS_PER_EXAMPLE)),
+    deadline=None,
+    database=None,
+    derandomize="HYPERKIN_FUZZ_EXAMPLES" not in os.environ,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+    ],
+)
 
 
 # ============================================================================ handler
@@ -419,8 +547,17 @@ def test_fuzz_case_count():
     # both paths were exercised substantially
     assert STATS["handler_accepted"] >= 0.1 * STATS["handler_cases"]
     assert STATS["handler_rejected"] >= 0.2 * STATS["handler_cases"]
-    for reason in ("empty", "length_mismatch", "missing_derivatives", "non_finite", "missing_joint",
-                   "duplicate_joint", "bad_stamp", "stamp_backwards", "estimator_warmup"):
+    for reason in (
+        "empty",
+        "length_mismatch",
+        "missing_derivatives",
+        "non_finite",
+        "missing_joint",
+        "duplicate_joint",
+        "bad_stamp",
+        "stamp_backwards",
+        "estimator_warmup",
+    ):
         assert STATS["reasons"].get(reason, 0) > 0, reason
 
 
@@ -482,7 +619,9 @@ class Recorder:
         self.msg_type, self.count, self.last = msg_type, 0, None
 
     def publish(self, msg):
-        if isinstance(msg, (bytes, bytearray, memoryview)):  # publish(serialised bytes) is allowed too
+        if isinstance(
+            msg, (bytes, bytearray, memoryview)
+        ):  # publish(serialised bytes) is allowed too
             from rclpy.serialization import deserialize_message
 
             msg = deserialize_message(bytes(msg), self.msg_type)
@@ -519,7 +658,9 @@ def node_step(node, oracle, kind, msg, send):
 def _node_cfg(node, cfg):
     from dataclasses import replace
 
-    return replace(cfg, jerk_limit=node.handler.config.jerk_limit, jerk_limits=node.handler.config.jerk_limits)
+    return replace(
+        cfg, jerk_limit=node.handler.config.jerk_limit, jerk_limits=node.handler.config.jerk_limits
+    )
 
 
 def _recorded_node(context, namespace, model_key, order, **params):
@@ -532,8 +673,11 @@ def _recorded_node(context, namespace, model_key, order, **params):
     params = {"order": order, "warn_throttle": 3600.0, **params}
     if model_key != "iiwa":
         params["urdf_path"] = str(URDF / "prismatic_rpy.urdf")
-    node = HyperkinNode(context=context, namespace=namespace,
-                        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    node = HyperkinNode(
+        context=context,
+        namespace=namespace,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+    )
     node.pub_fields = Recorder(MotionFieldArray)
     node.pub_bounds = Recorder(JerkBoundArray)
     node.pub_markers = Recorder(MarkerArray)
@@ -548,8 +692,15 @@ def nodes(context):
     def get(model_key, order):
         key = (model_key, order)
         if key not in made:  # markers: one per sample, not throttled
-            made[key] = _recorded_node(context, f"/fuzz_{model_key}_{order}", model_key, order,
-                                       joint_jet_topic="fz_jet", joint_states_topic="fz_js", marker_max_rate=0.0)
+            made[key] = _recorded_node(
+                context,
+                f"/fuzz_{model_key}_{order}",
+                model_key,
+                order,
+                joint_jet_topic="fz_jet",
+                joint_states_topic="fz_js",
+                marker_max_rate=0.0,
+            )
         return made[key]
 
     yield get
@@ -577,18 +728,21 @@ def test_fuzz_node_callbacks(nodes, case):
         counts = [p.count for p in pubs]
         accepted = node_step(node, oracle, kind, msg, send)
         STATS["node_cases"] += 1
-        assert [p.count - c for p, c in zip(pubs, counts)] == ([1, 1, 1] if accepted else [0, 0, 0])
+        assert [p.count - c for p, c in zip(pubs, counts)] == (
+            [1, 1, 1] if accepted else [0, 0, 0]
+        )
         if accepted:
             assert _all_finite_msg(*(p.last for p in pubs))
             assert node.pub_fields.last.header.stamp == msg.header.stamp
             assert node.pub_bounds.last.header.stamp == msg.header.stamp
 
 
-# ============================================================================ the steady JointJet stream
+# ====================================================================== the steady JointJet stream
 @st.composite
 def layout_stream(draw, length=24):
     """(model key, order, [CDR bytes]): JointJets that mostly share one layout (names, lengths,
-    frame id) — what the node's steady-stream reader takes — with fuzzed values and stamps, and now and then
+    frame id) — what the node's steady-stream reader takes — with fuzzed values and stamps, and
+    now and then
     another layout. The first two are clean, so that the reader is built and used."""
     from rclpy.serialization import serialize_message
 
@@ -604,7 +758,9 @@ def layout_stream(draw, length=24):
     out = []
     for i in range(length):
         layout = names
-        if i >= 2 and draw(st.integers(0, 11)) == 0:  # another layout: a name more or less, swapped
+        if (
+            i >= 2 and draw(st.integers(0, 11)) == 0
+        ):  # another layout: a name more or less, swapped
             layout = draw(st.sampled_from([names + ["extra"], names[:-1], names[::-1]]))
         k = len(layout)
         arrays = [rng.uniform(-3, 3, k) for _ in range(1 + min(order, 3))]
@@ -612,16 +768,28 @@ def layout_stream(draw, length=24):
         if rng.random() < 0.3:
             arrays = [x * 10.0 ** rng.integers(0, 4) for x in arrays]
         if i >= 2:
-            for ai, at, v in draw(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _value), max_size=2)):
+            for ai, at, v in draw(
+                st.lists(st.tuples(st.integers(0, 4), st.integers(0, 10**6), _value), max_size=2)
+            ):
                 if arrays[ai].size and draw(st.integers(0, 3)) == 0:
                     arrays[ai][at % arrays[ai].size] = v
         msg = JointJet()
-        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (f64(x) for x in arrays)
+        msg.position, msg.velocity, msg.acceleration, msg.jerk, msg.higher = (
+            f64(x) for x in arrays
+        )
         msg.name = layout
         msg.header.frame_id = frame
         msg.seq = i + 1 if draw(st.integers(0, 7)) else int(draw(st.integers(0, 40)))
-        mode = ("step", 1_000_000, 0) if i < 2 else draw(st.one_of(
-            st.tuples(st.just("step"), st.integers(100_000, 3_000_000), st.just(0)), _stamp_strategy()))
+        mode = (
+            ("step", 1_000_000, 0)
+            if i < 2
+            else draw(
+                st.one_of(
+                    st.tuples(st.just("step"), st.integers(100_000, 3_000_000), st.just(0)),
+                    _stamp_strategy(),
+                )
+            )
+        )
         sec, nsec, prev = _apply_stamp(prev, mode)
         msg.header.stamp = Time(sec=sec, nanosec=nsec)
         out.append(bytes(serialize_message(msg)))
@@ -639,9 +807,16 @@ def node_pairs(context):
         if key not in made:
             pair = []
             for fast in (True, False):
-                node = _recorded_node(context, f"/fp_{model_key}_{order}_{int(fast)}", model_key, order,
-                                      joint_jet_topic="fp_jet", joint_states_topic="", publish_markers=False,
-                                      jerk_limit=2.0)
+                node = _recorded_node(
+                    context,
+                    f"/fp_{model_key}_{order}_{int(fast)}",
+                    model_key,
+                    order,
+                    joint_jet_topic="fp_jet",
+                    joint_states_topic="",
+                    publish_markers=False,
+                    jerk_limit=2.0,
+                )
                 node.use_steady_reader = fast
                 pair.append(node)
             made[key] = pair
@@ -664,18 +839,38 @@ def test_fuzz_steady_reader_equals_general_checks(node_pairs, case):
     model_key, order, msgs = case
     fast, general = node_pairs(model_key, order)
     for node in (fast, general):  # fresh stream state
-        node.handler = InputHandler(MODELS[model_key], node.handler.config, source=node.handler.model_source)
+        node.handler = InputHandler(
+            MODELS[model_key], node.handler.config, source=node.handler.model_source
+        )
         node._reader, node._decoder = None, JointJetDecoder()
     used = fast.steady_samples
     for data in msgs:
         fast._on_joint_jet(data)
         general._on_joint_jet(data)
         a, b = fast.handler, general.handler
-        assert (a.accepted, dict(a.rejected), a.lost_seq, a.seq_restarts, dict(a.suspected_lost), a.stream_gaps,
-                dict(a.unknown_joints), a.last_jet_stamp) == (b.accepted, dict(b.rejected), b.lost_seq, b.seq_restarts,
-                                                           dict(b.suspected_lost), b.stream_gaps,
-                                                           dict(b.unknown_joints), b.last_jet_stamp)
-        for pa, pb in ((fast.pub_fields, general.pub_fields), (fast.pub_bounds, general.pub_bounds)):
+        assert (
+            a.accepted,
+            dict(a.rejected),
+            a.lost_seq,
+            a.seq_restarts,
+            dict(a.suspected_lost),
+            a.stream_gaps,
+            dict(a.unknown_joints),
+            a.last_jet_stamp,
+        ) == (
+            b.accepted,
+            dict(b.rejected),
+            b.lost_seq,
+            b.seq_restarts,
+            dict(b.suspected_lost),
+            b.stream_gaps,
+            dict(b.unknown_joints),
+            b.last_jet_stamp,
+        )
+        for pa, pb in (
+            (fast.pub_fields, general.pub_fields),
+            (fast.pub_bounds, general.pub_bounds),
+        ):
             assert pa.count == pb.count and pa.last == pb.last
         assert fast.last_over == general.last_over and fast.handler.rejected["compute_error"] == 0
     STATS["steady_reader_cases"] += len(msgs)
@@ -692,31 +887,44 @@ def dds(context):
     from hyperkin_ros.node import HyperkinNode, make_executor
 
     ns = f"/fuzzdds{os.getpid()}"
-    node = HyperkinNode(context=context, namespace=ns, parameter_overrides=[
-        Parameter("joint_jet_topic", value="jet"), Parameter("joint_states_topic", value="js"),
-        Parameter("warn_throttle", value=3600.0), Parameter("marker_max_rate", value=0.0)])
+    node = HyperkinNode(
+        context=context,
+        namespace=ns,
+        parameter_overrides=[
+            Parameter("joint_jet_topic", value="jet"),
+            Parameter("joint_states_topic", value="js"),
+            Parameter("warn_throttle", value=3600.0),
+            Parameter("marker_max_rate", value=0.0),
+        ],
+    )
     peer = rclpy.create_node("fuzz_peer", namespace=ns, context=context)
     got = {"f": [], "b": [], "m": []}
     peer.create_subscription(MotionFieldArray, "hyperkin/motion_fields", got["f"].append, 1000)
     peer.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", got["b"].append, 1000)
     peer.create_subscription(MarkerArray, "hyperkin/markers", got["m"].append, 1000)
-    pubs = {"jet": peer.create_publisher(JointJet, "jet", 1000),
-            "state": peer.create_publisher(JointState, "js", 1000)}
+    pubs = {
+        "jet": peer.create_publisher(JointJet, "jet", 1000),
+        "state": peer.create_publisher(JointState, "js", 1000),
+    }
     ex = make_executor("events", context=context)
     ex.add_node(node)
     ex.add_node(peer)
     end = time.monotonic() + 10
-    while time.monotonic() < end and not (all(p.get_subscription_count() for p in pubs.values())
-                                          and node.pub_fields.get_subscription_count()
-                                          and node.pub_bounds.get_subscription_count()
-                                          and node.pub_markers.get_subscription_count()):
+    while time.monotonic() < end and not (
+        all(p.get_subscription_count() for p in pubs.values())
+        and node.pub_fields.get_subscription_count()
+        and node.pub_bounds.get_subscription_count()
+        and node.pub_markers.get_subscription_count()
+    ):
         ex.spin_once(timeout_sec=0.01)
     yield node, pubs, got, ex
     node.destroy_node()
     peer.destroy_node()
 
 
-DDS_CFG = HandlerConfig()  # the node's defaults: iiwa, order 3, window 15, timeout 0.1 s, velocity fitted
+DDS_CFG = (
+    HandlerConfig()
+)  # the node's defaults: iiwa, order 3, window 15, timeout 0.1 s, velocity fitted
 
 
 @settings(max_examples=40, **NODE_SETTINGS)
@@ -727,7 +935,9 @@ def test_fuzz_sample_over_dds(dds, case):
     receives exactly one message per output topic per accepted sample, all finite."""
     node, pubs, got, ex = dds
     _, cfg, msgs = case
-    node.handler = InputHandler(MODELS["iiwa"], _node_cfg(node, cfg), source=node.handler.model_source)
+    node.handler = InputHandler(
+        MODELS["iiwa"], _node_cfg(node, cfg), source=node.handler.model_source
+    )
     oracle = Oracle(MODELS["iiwa"], node.handler.config)
     for v in got.values():
         v.clear()

@@ -40,9 +40,15 @@ class Harness:
     def __init__(self, context, overrides=(), ns=None):
         COUNT[0] += 1
         self.ns = ns or f"/t{COUNT[0]}"  # every harness in its own namespace: no cross-talk
-        overrides = [("joint_jet_topic", "joint_jet"), ("joint_states_topic", "joint_states")] + list(overrides)
-        self.node = HyperkinNode(context=context, namespace=self.ns,
-                                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides])
+        overrides = [
+            ("joint_jet_topic", "joint_jet"),
+            ("joint_states_topic", "joint_states"),
+        ] + list(overrides)
+        self.node = HyperkinNode(
+            context=context,
+            namespace=self.ns,
+            parameter_overrides=[Parameter(k, value=v) for k, v in overrides],
+        )
         self.peer = rclpy.create_node(f"peer{COUNT[0]}", namespace=self.ns, context=context)
         self.got = {"fields": [], "bounds": [], "markers": [], "diag": []}
         sub = self.peer.create_subscription
@@ -55,10 +61,16 @@ class Harness:
         self.ex = make_executor("events", context=context)
         self.ex.add_node(self.node)
         self.ex.add_node(self.peer)
-        self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
-                        and self.node.pub_bounds.get_subscription_count()
-                        and self.node.pub_fields.get_subscription_count()
-                        and self.node.pub_markers.get_subscription_count(), 5)
+        self.spin_until(
+            lambda: (
+                self.jet.get_subscription_count()
+                and self.js.get_subscription_count()
+                and self.node.pub_bounds.get_subscription_count()
+                and self.node.pub_fields.get_subscription_count()
+                and self.node.pub_markers.get_subscription_count()
+            ),
+            5,
+        )
 
     def spin_until(self, pred, timeout=5.0):
         end = time.monotonic() + timeout
@@ -74,7 +86,9 @@ class Harness:
             self.ex.spin_once(timeout_sec=0.005)
 
     def wait_outputs(self, n, timeout=5.0):
-        ok = self.spin_until(lambda: len(self.got["fields"]) >= n and len(self.got["bounds"]) >= n, timeout)
+        ok = self.spin_until(
+            lambda: len(self.got["fields"]) >= n and len(self.got["bounds"]) >= n, timeout
+        )
         assert ok, f"expected {n} outputs, got {len(self.got['fields'])}/{len(self.got['bounds'])}"
 
     def close(self):
@@ -99,14 +113,17 @@ def make(context):
 
 def random_jet(rng, n, model=IIWA):
     # (a joint without limits, continuous or prismatic, is drawn in [-pi, pi])
-    q = rng.uniform(np.where(np.isfinite(model.lower), model.lower, -np.pi),
-                    np.where(np.isfinite(model.upper), model.upper, np.pi))
+    q = rng.uniform(
+        np.where(np.isfinite(model.lower), model.lower, -np.pi),
+        np.where(np.isfinite(model.upper), model.upper, np.pi),
+    )
     d = rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0, 40.0][:n])[:, None]
     return q, d
 
 
-def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimated=False, rtol=0.0,
-                        atol=1e-12):
+def check_against_model(
+    fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimated=False, rtol=0.0, atol=1e-12
+):
     """Compare every published number with KinematicModel / bounds (1e-12 by default)."""
     n = d.shape[0]
     f = model.motion_fields(q, d)
@@ -123,7 +140,9 @@ def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimate
     dw = f.angular_acceleration() if n >= 2 else np.zeros_like(w)
 
     def close(got, want):
-        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=rtol, atol=atol)
+        np.testing.assert_allclose(
+            np.asarray(got, float), np.asarray(want, float), rtol=rtol, atol=atol
+        )
 
     for lm, jb in zip(fm.links, bm.links):
         i = model.link_names.index(lm.link)
@@ -145,12 +164,22 @@ def check_against_model(fm, bm, q, d, stamp_ns, model=IIWA, links=None, estimate
                 close(p, f.pose[i, :3, 3])
             elif rtol == 0:
                 close(p, b.point(3)[i])
-            elif lm.link not in b.no_geometry:  # near-ties between vertices may pick another maximiser: check it is one
+            elif (
+                lm.link not in b.no_geometry
+            ):  # near-ties between vertices may pick another maximiser: check it is one
                 close([np.linalg.norm(f.at(lm.link, p)[2])], [b.norm(3)[i]])
         else:
             assert jb.max_jerk == 0.0 and not jb.exceeded
-        for x in (jb.max_jerk, jb.limit, jb.margin, jb.max_speed, jb.max_acceleration,
-                  jb.point.x, jb.point.y, jb.point.z):
+        for x in (
+            jb.max_jerk,
+            jb.limit,
+            jb.margin,
+            jb.max_speed,
+            jb.max_acceleration,
+            jb.point.x,
+            jb.point.y,
+            jb.point.z,
+        ):
             assert np.isfinite(x)
     assert bm.any_exceeded == any(jb.exceeded for jb in bm.links)
 
@@ -165,8 +194,12 @@ def test_joint_jet_fields_match_model(make, order):
         stamp = 1_700_000_000 * 10**9 + i * 1_000_123
         names = list(IIWA.joint_names)
         perm = rng.permutation(len(names))  # any joint order, plus a joint the model does not know
-        msg = joint_jet([names[k] for k in perm] + ["gripper_finger"], stamp,
-                        np.r_[q[perm], 0.02], np.c_[d[:, perm], np.zeros(order)])
+        msg = joint_jet(
+            [names[k] for k in perm] + ["gripper_finger"],
+            stamp,
+            np.r_[q[perm], 0.02],
+            np.c_[d[:, perm], np.zeros(order)],
+        )
         samples.append((q, d, stamp))
         h.jet.publish(msg)
     h.wait_outputs(4)
@@ -183,7 +216,9 @@ def test_markers_are_built_only_while_someone_subscribes(make):
     """~/markers is lazy (as image_transport is): with no subscriber nothing is built or
     published; once one subscribes, every sample (marker_max_rate 0) gets its MarkerArray."""
     h = make(order=3, marker_max_rate=0.0)
-    h.peer.destroy_subscription([s for s in h.peer.subscriptions if s.topic_name.endswith("/markers")][0])
+    h.peer.destroy_subscription(
+        [s for s in h.peer.subscriptions if s.topic_name.endswith("/markers")][0]
+    )
     assert h.spin_until(lambda: h.node.pub_markers.get_subscription_count() == 0)
     rng = np.random.default_rng(5)
     for i in range(3):
@@ -212,14 +247,24 @@ def test_limits_links_and_markers_at_run_time(make):
         assert jb.margin == pytest.approx(1.0 - jb.max_jerk, abs=1e-12)
     assert bm.any_exceeded
     # invalid values are refused with a reason, valid ones apply to the next sample
-    bad = [("jerk_limit", -2.0), ("links", ["no_such_link"]), ("links", ["iiwa_link_7", "iiwa_link_7"]),
-           ("jerk_limits.iiwa_link_7", float("nan")), ("marker_time_scale", 0.0)]
+    bad = [
+        ("jerk_limit", -2.0),
+        ("links", ["no_such_link"]),
+        ("links", ["iiwa_link_7", "iiwa_link_7"]),
+        ("jerk_limits.iiwa_link_7", float("nan")),
+        ("marker_time_scale", 0.0),
+    ]
     for name, value in bad:
         r = h.node.set_parameters([Parameter(name, value=value)])[0]
         assert not r.successful and r.reason, (name, r)
     assert h.node.set_parameters([Parameter("order", value=4)])[0].successful is False  # read-only
-    for name, value in [("jerk_limit", 0.0), ("jerk_limits.iiwa_link_7", 1e6), ("jerk_limits.iiwa_link_6", 1e-3),
-                        ("links", ["iiwa_link_6", "iiwa_link_7"]), ("publish_markers", False)]:
+    for name, value in [
+        ("jerk_limit", 0.0),
+        ("jerk_limits.iiwa_link_7", 1e6),
+        ("jerk_limits.iiwa_link_6", 1e-3),
+        ("links", ["iiwa_link_6", "iiwa_link_7"]),
+        ("publish_markers", False),
+    ]:
         assert h.node.set_parameters([Parameter(name, value=value)])[0].successful, name
     h.jet.publish(joint_jet(IIWA.joint_names, 2000, q, d))
     h.wait_outputs(2)
@@ -282,7 +327,9 @@ def test_bad_joint_jets_rejected_then_next_good_processed(make):
         h.wait_outputs(n_out)
         h.settle(0.02)
         assert handler.rejected[reason] == before + 1, reason
-        assert len(h.got["fields"]) == len(h.got["bounds"]) == n_out, reason  # nothing for the bad one
+        assert len(h.got["fields"]) == len(h.got["bounds"]) == n_out, (
+            reason
+        )  # nothing for the bad one
         check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q, d, stamp)
     # stamps going backwards
     before = handler.rejected["stamp_backwards"]
@@ -298,7 +345,9 @@ def test_bad_joint_jets_rejected_then_next_good_processed(make):
     want["stamp_backwards"] += 1
     h.got["diag"].clear()
     h.node.publish_diagnostics()
-    assert h.spin_until(lambda: any(s.name.startswith("hyperkin") for a in h.got["diag"] for s in a.status))
+    assert h.spin_until(
+        lambda: any(s.name.startswith("hyperkin") for a in h.got["diag"] for s in a.status)
+    )
     status = [s for a in h.got["diag"] for s in a.status if s.name.startswith("hyperkin")][-1]
     values = {kv.key: kv.value for kv in status.values}
     for reason, count in want.items():
@@ -311,11 +360,13 @@ def test_bad_joint_jets_rejected_then_next_good_processed(make):
 
 
 def _poly_traj(rng, dof, degree=3):
-    coef = rng.normal(size=(degree + 1, dof)) * np.array([1.0, 0.5, 0.5, 0.5])[:degree + 1, None]
+    coef = rng.normal(size=(degree + 1, dof)) * np.array([1.0, 0.5, 0.5, 0.5])[: degree + 1, None]
     from math import factorial
 
     def at(t, k=0):
-        return sum(coef[j] * t ** (j - k) * factorial(j) / factorial(j - k) for j in range(k, degree + 1))
+        return sum(
+            coef[j] * t ** (j - k) * factorial(j) / factorial(j - k) for j in range(k, degree + 1)
+        )
 
     return at
 
@@ -327,7 +378,9 @@ def test_joint_states_estimated_on_polynomial_at_irregular_stamps(make, with_vel
     at = _poly_traj(rng, IIWA.dof)
     t0 = 1_700_000_000 * 10**9
     stamps = t0 + np.cumsum(rng.integers(600_000, 1_400_000, size=40))
-    warm = 3 if with_velocity else 3  # min samples: degree + 1 = 4 (pos), 2 (pos + vel) → rejected before
+    warm = (
+        3 if with_velocity else 3
+    )  # min samples: degree + 1 = 4 (pos), 2 (pos + vel) → rejected before
     for s in stamps:
         t = (s - t0) * 1e-9
         msg = JointState()
@@ -346,7 +399,7 @@ def test_joint_states_estimated_on_polynomial_at_irregular_stamps(make, with_vel
     del warm
     # Stated tolerance: derivatives come from a degree-3 fit of a cubic (exact up to rounding
     # amplified by ~(2/h)^3, h ≈ 10 ms): compare at 1e-6 relative + 1e-6 absolute.
-    for s, fm, bm in list(zip(stamps[need - 1:], h.got["fields"], h.got["bounds"]))[12:]:
+    for s, fm, bm in list(zip(stamps[need - 1 :], h.got["fields"], h.got["bounds"]))[12:]:
         t = (s - t0) * 1e-9
         d = np.array([at(t, k) for k in (1, 2, 3)])
         check_against_model(fm, bm, at(t), d, int(s), estimated=True, rtol=1e-6, atol=1e-6)
@@ -371,10 +424,16 @@ def test_joint_state_bad_inputs(make):
         h.js.publish(js())
     h.wait_outputs(1)
     n = len(h.got["fields"])
-    cases = [("length_mismatch", js(pos=[0.0] * 5)), ("length_mismatch", js(vel=[0.0] * 3)),
-             ("non_finite", js(pos=[float("nan")] * 7)), ("missing_joint", js(name=names[1:] + ["x"])),
-             ("duplicate_joint", js(name=names[:-1] + names[:1])), ("empty", JointState()),
-             ("stamp_backwards", js(dt=-5 * 10**6)), ("stamp_backwards", js(dt=0))]
+    cases = [
+        ("length_mismatch", js(pos=[0.0] * 5)),
+        ("length_mismatch", js(vel=[0.0] * 3)),
+        ("non_finite", js(pos=[float("nan")] * 7)),
+        ("missing_joint", js(name=names[1:] + ["x"])),
+        ("duplicate_joint", js(name=names[:-1] + names[:1])),
+        ("empty", JointState()),
+        ("stamp_backwards", js(dt=-5 * 10**6)),
+        ("stamp_backwards", js(dt=0)),
+    ]
     t[0] += 10 * 10**6  # later than every bad stamp
     for reason, bad in cases:
         before = handler.rejected[reason]
@@ -390,8 +449,11 @@ def test_joint_state_bad_inputs(make):
 
 def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context):
     h = make(robot_description_topic="robot_description")
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    latched = QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
     pub = h.peer.create_publisher(String, "robot_description", latched)
     assert h.node.handler.model is None
     h.jet.publish(joint_jet(IIWA.joint_names, 1, np.zeros(7), np.zeros((3, 7))))
@@ -405,7 +467,10 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     h.jet.publish(joint_jet(planar.joint_names, 2, q, d))
     h.wait_outputs(1)
     check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q, d, 2, model=planar)
-    texts = [(URDF / b).read_text() for b in ("broken_not_xml.urdf", "broken_cycle.urdf", "broken_xxe.urdf")]
+    texts = [
+        (URDF / b).read_text()
+        for b in ("broken_not_xml.urdf", "broken_cycle.urdf", "broken_xxe.urdf")
+    ]
     for k, text in enumerate(texts + ["<robot name='empty'/>"]):
         pub.publish(String(data=text))  # (keep-last 1 on the latched topic: one at a time)
         assert h.spin_until(lambda: h.node.models_refused == k + 1), (k, h.node.models_refused)
@@ -417,7 +482,9 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     assert not r.successful and "URDF" in r.reason
     assert h.node.set_parameters([Parameter("jerk_limits.link2", value=5.0)])[0].successful
     assert h.node.handler.config.jerk_limits == {"link2": 5.0}
-    r = h.node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[0]
+    r = h.node.set_parameters([Parameter("robot_description", value=bundled_urdf().read_text())])[
+        0
+    ]
     assert r.successful, r.reason
     assert h.node.handler.model.joint_names == IIWA.joint_names
     assert h.node.handler.config.jerk_limits == {}  # the planar link's limit does not carry over
@@ -427,7 +494,7 @@ def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context)
     check_against_model(h.got["fields"][-1], h.got["bounds"][-1], q7, d7, 4)
 
 
-# ------------------------------------------------------------------ the steady JointJet stream (node.jet_input.SteadyJetReader)
+# ------------------------------------------ the steady JointJet stream (jet_input.SteadyJetReader)
 def _raw(names, stamp_ns, q, d, seq=0, frame_id=""):
     from rclpy.serialization import serialize_message
 
@@ -436,8 +503,9 @@ def _raw(names, stamp_ns, q, d, seq=0, frame_id=""):
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
 def test_steady_stream_takes_the_steady_reader_and_matches_model(make, order):
-    """A stream of one layout (permuted names + an unknown joint) goes through the steady reader after
-    its first sample; every output still equals KinematicModel / bounds to 1e-12, limits included."""
+    """A stream of one layout (permuted names + an unknown joint) goes through the steady reader
+    after its first sample; every output still equals KinematicModel / bounds to 1e-12, limits
+    included."""
     h = make(order=order, publish_markers=False, jerk_limit=4.0)
     rng = np.random.default_rng(20 + order)
     names = list(IIWA.joint_names)
@@ -448,8 +516,15 @@ def test_steady_stream_takes_the_steady_reader_and_matches_model(make, order):
         d *= 0.2 if i % 3 else 2.0  # some samples under, some over the limit
         stamp = 1_700_000_000 * 10**9 + i * 1_000_003
         samples.append((q, d, stamp))
-        h.jet.publish(joint_jet([names[k] for k in perm] + ["gripper"], stamp, np.r_[q[perm], 0.1],
-                                np.c_[d[:, perm], np.ones(order)], seq=i + 1))
+        h.jet.publish(
+            joint_jet(
+                [names[k] for k in perm] + ["gripper"],
+                stamp,
+                np.r_[q[perm], 0.1],
+                np.c_[d[:, perm], np.ones(order)],
+                seq=i + 1,
+            )
+        )
         if i < 12:  # paced, as a robot's stream (a first burst is drained as a batch instead) ...
             h.wait_outputs(i + 1)
     h.wait_outputs(42)  # ... then a burst of 30, drained by the steady reader
@@ -462,9 +537,15 @@ def test_steady_stream_takes_the_steady_reader_and_matches_model(make, order):
             for jb in bm.links:
                 assert jb.limit == 4.0 and jb.exceeded == (jb.max_jerk > 4.0)
     if order >= 3:
-        assert any(bm.any_exceeded for bm in h.got["bounds"]) and not all(bm.any_exceeded for bm in h.got["bounds"])
+        assert any(bm.any_exceeded for bm in h.got["bounds"]) and not all(
+            bm.any_exceeded for bm in h.got["bounds"]
+        )
     handler = h.node.handler
-    assert handler.unknown_joints["gripper"] == 42 and handler.accepted == 42 and handler.lost_seq == 0
+    assert (
+        handler.unknown_joints["gripper"] == 42
+        and handler.accepted == 42
+        and handler.lost_seq == 0
+    )
 
 
 def _adversarial_stream(rng, order, model=IIWA):
@@ -474,12 +555,13 @@ def _adversarial_stream(rng, order, model=IIWA):
     perm = rng.permutation(len(names))
     lay_a = [names[k] for k in perm] + ["gripper"]  # the main layout
 
-    dof = len(names)
     t = 5 * 10**9
     seq = 0
     out = []
 
-    def jet(layout=lay_a, scale=1.0, dt=10**6, q=None, d=None, seq_step=1, frame_id="", patch=None):
+    def jet(
+        layout=lay_a, scale=1.0, dt=10**6, q=None, d=None, seq_step=1, frame_id="", patch=None
+    ):
         nonlocal t, seq
         t += dt
         seq += seq_step
@@ -507,14 +589,30 @@ def _adversarial_stream(rng, order, model=IIWA):
     q, d = random_jet(rng, order, model)
     d[-1, 0] = np.inf
     out.append(("inf derivative", jet(q=q, d=d)))
-    out.append(("nan unknown joint", jet(patch=lambda b: b.__setitem__(
-        slice(*_unknown_position_slot(bytes(b), len(lay_a))), np.array([np.nan]).tobytes()))))
+    out.append(
+        (
+            "nan unknown joint",
+            jet(
+                patch=lambda b: b.__setitem__(
+                    slice(*_unknown_position_slot(bytes(b), len(lay_a))),
+                    np.array([np.nan]).tobytes(),
+                )
+            ),
+        )
+    )
     out.append(("good", jet()))
     out.append(("overflow", jet(scale=1e300)))
     out.append(("seq gap", jet(seq_step=5)))
     out.append(("seq restart", jet(seq_step=-20)))
     out.append(("long pause", jet(dt=3 * 10**9)))
-    out.append(("bad nanosec", jet(patch=lambda b: b.__setitem__(slice(8, 12), (1_500_000_000).to_bytes(4, "little")))))
+    out.append(
+        (
+            "bad nanosec",
+            jet(
+                patch=lambda b: b.__setitem__(slice(8, 12), (1_500_000_000).to_bytes(4, "little"))
+            ),
+        )
+    )
     out.append(("other layout", jet(layout=names)))
     out.append(("back to the main layout", jet()))
     out.append(("another frame_id", jet(frame_id="world")))
@@ -542,10 +640,20 @@ def _unknown_position_slot(data: bytes, k: int):
     return at, at + 8
 
 
-@pytest.mark.parametrize("order, urdf", [(1, None), (3, None), (5, None), (3, "prismatic_rpy.urdf"),
-                                         (2, "dual_arm.urdf"), (3, "panda_like.urdf"), (4, "primitives.urdf")])
+@pytest.mark.parametrize(
+    "order, urdf",
+    [
+        (1, None),
+        (3, None),
+        (5, None),
+        (3, "prismatic_rpy.urdf"),
+        (2, "dual_arm.urdf"),
+        (3, "panda_like.urdf"),
+        (4, "primitives.urdf"),
+    ],
+)
 def test_steady_reader_publishes_what_the_general_checks_publish(context, order, urdf):
-    """Two nodes take the same CDR stream, one with the steady reader and one without: the published
+    """Two nodes take the same CDR stream, one with the steady reader and one without: the
     messages (deserialised), /diagnostics counters and loss accounting are the same, sample by
     sample, through rejections, layout changes, seq gaps and restarts and parameter changes."""
     from rclpy.serialization import deserialize_message
@@ -554,9 +662,16 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
     extra = [] if urdf is None else [Parameter("urdf_path", value=str(URDF / urdf))]
     nodes, got = [], []
     for k, fast in enumerate((True, False)):
-        node = HyperkinNode(context=context, namespace=f"/fastab{order}{k}{(urdf or 'iiwa').split('.')[0]}",
-                            parameter_overrides=[Parameter("order", value=order), Parameter("jerk_limit", value=3.0),
-                                                 Parameter("joint_jet_topic", value="unused_in")] + extra)
+        node = HyperkinNode(
+            context=context,
+            namespace=f"/fastab{order}{k}{(urdf or 'iiwa').split('.')[0]}",
+            parameter_overrides=[
+                Parameter("order", value=order),
+                Parameter("jerk_limit", value=3.0),
+                Parameter("joint_jet_topic", value="unused_in"),
+            ]
+            + extra,
+        )
         assert node.handler.model.joint_names == model.joint_names
         node.use_steady_reader = fast
         sink = []
@@ -571,8 +686,11 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
         for label, item in stream:
             for node in nodes:
                 if label == "param":
-                    param = (Parameter(item[0], Parameter.Type.STRING_ARRAY, item[1]) if isinstance(item[1], list)
-                             else Parameter(item[0], value=item[1]))
+                    param = (
+                        Parameter(item[0], Parameter.Type.STRING_ARRAY, item[1])
+                        if isinstance(item[1], list)
+                        else Parameter(item[0], value=item[1])
+                    )
                     assert node.set_parameters([param])[0].successful, item
                 else:
                     node._on_joint_jet(item)
@@ -580,16 +698,38 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
             for (ta, a), (tb, b) in zip(got[0][-2:], got[1][-2:]):
                 assert ta is tb and deserialize_message(a, ta) == deserialize_message(b, tb), label
             ha, hb = fast.handler, general.handler
-            state = lambda node, h: (h.accepted, dict(h.rejected), dict(h.unknown_joints), h.lost_seq,  # noqa: E731
-                                     h.seq_restarts, dict(h.suspected_lost), h.stream_gaps, h.last_jet_stamp,
-                                     dict(h.accepted_by_input), node.published, node.last_over,
-                                     node.inputs_in_period)
+            state = lambda node, h: (  # noqa: E731
+                h.accepted,
+                dict(h.rejected),
+                dict(h.unknown_joints),
+                h.lost_seq,
+                h.seq_restarts,
+                dict(h.suspected_lost),
+                h.stream_gaps,
+                h.last_jet_stamp,
+                dict(h.accepted_by_input),
+                node.published,
+                node.last_over,
+                node.inputs_in_period,
+            )
             assert state(fast, ha) == state(general, hb), label
         assert general.steady_samples == 0
-        assert fast.steady_samples >= len([x for x in stream if x[0] == "good"]) // 2  # really exercised
-        assert fast.handler.rejected["stamp_backwards"] == 1 and fast.handler.rejected["non_finite"] == 3
-        assert fast.handler.lost_seq == 4 and fast.handler.seq_restarts == 1 and fast.handler.stream_gaps == 1
-        assert fast.handler.rejected["bad_stamp"] == 1 and fast.handler.rejected["non_finite_output"] == 1
+        assert (
+            fast.steady_samples >= len([x for x in stream if x[0] == "good"]) // 2
+        )  # really exercised
+        assert (
+            fast.handler.rejected["stamp_backwards"] == 1
+            and fast.handler.rejected["non_finite"] == 3
+        )
+        assert (
+            fast.handler.lost_seq == 4
+            and fast.handler.seq_restarts == 1
+            and fast.handler.stream_gaps == 1
+        )
+        assert (
+            fast.handler.rejected["bad_stamp"] == 1
+            and fast.handler.rejected["non_finite_output"] == 1
+        )
     finally:
         for node in nodes:
             node.destroy_node()
@@ -598,8 +738,11 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
 def test_marker_subscriber_count_is_asked_once_per_marker_period(context):
     """With no ~/markers subscriber the count is asked at most once per marker period (not per
     sample); a subscriber that appears gets a MarkerArray from the next period on."""
-    node = HyperkinNode(context=context, namespace="/markerdue",
-                        parameter_overrides=[Parameter("marker_max_rate", value=20.0)])
+    node = HyperkinNode(
+        context=context,
+        namespace="/markerdue",
+        parameter_overrides=[Parameter("marker_max_rate", value=20.0)],
+    )
     try:
         subs, asked = [0], [0]
 

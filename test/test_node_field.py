@@ -48,8 +48,11 @@ class Rig:
         self.nodes, self.got = [], {}
 
     def node(self, ns, **params):
-        n = HyperkinNode(context=self.ctx, namespace=ns,
-                         parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+        n = HyperkinNode(
+            context=self.ctx,
+            namespace=ns,
+            parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+        )
         self.ex.add_node(n)
         self.nodes.append(n)
         return n
@@ -105,7 +108,9 @@ def _level(status) -> int:
     return _byte(status.level)
 
 
-OK, WARN, ERROR = (_byte(x) for x in (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR))
+OK, WARN, ERROR = (
+    _byte(x) for x in (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
+)
 
 
 def _jet(rng, model):
@@ -116,9 +121,14 @@ def test_best_effort_joint_states_connect_by_default(rig):
     """A best-effort JointState publisher (many drivers and simulators) is answered by default."""
     node = rig.node("/be", publish_markers=False, urdf_path=str(bundled_urdf()))
     out = rig.record(JerkBoundArray, "/be/hyperkin/jerk_bounds")
-    pub = rig.peer.create_publisher(JointState, "/be/joint_states",
-                                    QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-    assert rig.spin_until(lambda: pub.get_subscription_count() > 0 and node.pub_bounds.get_subscription_count())
+    pub = rig.peer.create_publisher(
+        JointState,
+        "/be/joint_states",
+        QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
+    )
+    assert rig.spin_until(
+        lambda: pub.get_subscription_count() > 0 and node.pub_bounds.get_subscription_count()
+    )
     t0 = 10**10
     for i in range(40):
         msg = JointState(name=list(IIWA.joint_names), position=list(0.01 * i * np.ones(7)))
@@ -136,8 +146,11 @@ def test_incompatible_qos_is_an_error_naming_the_policy(rig):
     """A best-effort JointJet publisher cannot reach the reliable JointJet subscription: DDS does
     not connect them; /diagnostics says ERROR and names RELIABILITY."""
     node = rig.node("/incompat", publish_markers=False)
-    pub = rig.peer.create_publisher(JointJet, "/incompat/joint_jet",
-                                    QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    pub = rig.peer.create_publisher(
+        JointJet,
+        "/incompat/joint_jet",
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
+    )
     assert rig.spin_until(lambda: "joint_jet" in node.qos_incompatible, 15)
     status, values = rig.status(node)
     assert _level(status) == ERROR
@@ -151,11 +164,22 @@ def test_two_robots_in_two_namespaces(rig):
     own joint_jet and publish under their own namespace, frame ids prefixed by frame_prefix."""
     planar = KinematicModel.from_urdf(str(URDF / "planar_2r.urdf"))
     a = rig.node("/r1", publish_markers=False, frame_prefix="r1/", urdf_path=str(bundled_urdf()))
-    b = rig.node("/r2", publish_markers=False, frame_prefix="r2/", urdf_path=str(URDF / "planar_2r.urdf"))
-    got = {ns: rig.record(MotionFieldArray, f"/{ns}/hyperkin/motion_fields") for ns in ("r1", "r2")}
-    pubs = {ns: rig.peer.create_publisher(JointJet, f"/{ns}/joint_jet", 100) for ns in ("r1", "r2")}
-    assert rig.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values())
-                          and a.pub_fields.get_subscription_count() and b.pub_fields.get_subscription_count())
+    b = rig.node(
+        "/r2", publish_markers=False, frame_prefix="r2/", urdf_path=str(URDF / "planar_2r.urdf")
+    )
+    got = {
+        ns: rig.record(MotionFieldArray, f"/{ns}/hyperkin/motion_fields") for ns in ("r1", "r2")
+    }
+    pubs = {
+        ns: rig.peer.create_publisher(JointJet, f"/{ns}/joint_jet", 100) for ns in ("r1", "r2")
+    }
+    assert rig.spin_until(
+        lambda: (
+            all(p.get_subscription_count() for p in pubs.values())
+            and a.pub_fields.get_subscription_count()
+            and b.pub_fields.get_subscription_count()
+        )
+    )
     rng = np.random.default_rng(3)
     sent = {}
     for i in range(5):
@@ -179,16 +203,23 @@ def test_time_jump_back_resets_instead_of_rejecting_forever(rig):
     node = rig.node("/jump", publish_markers=False)
     out = rig.record(JerkBoundArray, "/jump/hyperkin/jerk_bounds")
     pub = rig.peer.create_publisher(JointJet, "/jump/joint_jet", 1000)
-    assert rig.spin_until(lambda: pub.get_subscription_count() and node.pub_bounds.get_subscription_count())
+    assert rig.spin_until(
+        lambda: pub.get_subscription_count() and node.pub_bounds.get_subscription_count()
+    )
     rng = np.random.default_rng(4)
-    stamps = [5 * 10**9 + i * 10**7 for i in range(100)] + [3 * 10**9 + i * 10**7 for i in range(100)]
+    stamps = [5 * 10**9 + i * 10**7 for i in range(100)] + [
+        3 * 10**9 + i * 10**7 for i in range(100)
+    ]
     for i, t in enumerate(stamps):
         pub.publish(joint_jet(IIWA.joint_names, t, *_jet(rng, IIWA), seq=i + 1))
         if i % 20 == 0:
             rig.settle(0.01)
     assert rig.spin_until(lambda: len(out) >= 200)
     rig.settle(0.1)
-    assert len(out) == 200 and [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in out] == stamps
+    assert (
+        len(out) == 200
+        and [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in out] == stamps
+    )
     _, values = rig.status(node)
     assert int(values["time_jumps"]) == 1 and int(values["rejected.stamp_backwards"]) == 0
 
@@ -201,8 +232,14 @@ def test_diagnostics_say_what_is_wrong(rig):
     assert _level(status) == WARN and status.message.startswith("no input yet on /diag/joint_")
     pub = rig.peer.create_publisher(JointState, "/diag/joint_states", 100)
     assert rig.spin_until(lambda: pub.get_subscription_count() > 0)
-    ur5 = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-           "wrist_3_joint"]
+    ur5 = [
+        "shoulder_pan_joint",
+        "shoulder_lift_joint",
+        "elbow_joint",
+        "wrist_1_joint",
+        "wrist_2_joint",
+        "wrist_3_joint",
+    ]
     for i in range(30):
         msg = JointState(name=ur5, position=[0.1] * 6)
         msg.header.stamp = ns_to_stamp(10**9 + i * 10**7)
@@ -210,7 +247,9 @@ def test_diagnostics_say_what_is_wrong(rig):
     assert rig.spin_until(lambda: node.handler.rejected["missing_joint"] == 30)
     status, values = rig.status(node)
     assert _level(status) == ERROR
-    assert status.message.startswith("all 30 samples rejected: missing_joint (model joints ['iiwa_joint_1'")
+    assert status.message.startswith(
+        "all 30 samples rejected: missing_joint (model joints ['iiwa_joint_1'"
+    )
     assert status.hardware_id == "iiwa7" and int(values["rejected.missing_joint"]) == 30
     jet = rig.peer.create_publisher(JointJet, "/diag/joint_jet", 100)
     assert rig.spin_until(lambda: jet.get_subscription_count() > 0)
@@ -233,7 +272,9 @@ def test_parameter_file_applies_in_any_namespace(rig, tmp_path):
     doc["/**"]["ros__parameters"]["order"] = 2
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(doc))
-    node = HyperkinNode(context=rig.ctx, namespace="/robot1", cli_args=["--ros-args", "--params-file", str(path)])
+    node = HyperkinNode(
+        context=rig.ctx, namespace="/robot1", cli_args=["--ros-args", "--params-file", str(path)]
+    )
     rig.nodes.append(node)
     assert node.get_parameter("order").value == 2 and node.handler.config.order == 2
 
@@ -253,18 +294,28 @@ def test_config_file_mirrors_the_declared_parameters():
     assert doc["links"] == []
 
 
-@pytest.mark.parametrize("args, words", [
-    (["-p", "executor:=multi"], "executor must be one of events, single, got 'multi'"),
-    (["-p", "qos.input_depth:=0"], "qos.input_depth must be >= 1, got 0"),
-    (["--params-file", "/nonexistent/hyperkin.yaml"], "/nonexistent/hyperkin.yaml"),
-    (["-p", "urdf_path:=/nonexistent.urdf"], "/nonexistent.urdf"),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["-p", "executor:=multi"], "executor must be one of events, single, got 'multi'"),
+        (["-p", "qos.input_depth:=0"], "qos.input_depth must be >= 1, got 0"),
+        (["--params-file", "/nonexistent/hyperkin.yaml"], "/nonexistent/hyperkin.yaml"),
+        (["-p", "urdf_path:=/nonexistent.urdf"], "/nonexistent.urdf"),
+    ],
+)
 def test_start_up_errors_are_one_line(args, words):
-    proc = subprocess.run(node_command() + ["--ros-args"] + args, capture_output=True, text=True, timeout=120,
-                          env=dict(os.environ, ROS_DOMAIN_ID=str(90 + os.getpid() % 9)))
+    proc = subprocess.run(
+        node_command() + ["--ros-args"] + args,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, ROS_DOMAIN_ID=str(90 + os.getpid() % 9)),
+    )
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
     assert proc.returncode == 1, proc.stderr
-    assert "Traceback" not in proc.stderr and len([x for x in lines if "refusing to start" in x]) == 1, lines
+    assert (
+        "Traceback" not in proc.stderr and len([x for x in lines if "refusing to start" in x]) == 1
+    ), lines
     assert words in proc.stderr, lines
 
 
@@ -275,7 +326,9 @@ def test_a_tool_frame_is_bounded_by_its_origin_not_zero(rig):
     out = rig.record(JerkBoundArray, "/ee/hyperkin/jerk_bounds")
     fields = rig.record(MotionFieldArray, "/ee/hyperkin/motion_fields")
     pub = rig.peer.create_publisher(JointJet, "/ee/joint_jet", 100)
-    assert rig.spin_until(lambda: pub.get_subscription_count() and node.pub_bounds.get_subscription_count())
+    assert rig.spin_until(
+        lambda: pub.get_subscription_count() and node.pub_bounds.get_subscription_count()
+    )
     rng = np.random.default_rng(6)
     q, d = _jet(rng, IIWA)
     pub.publish(joint_jet(IIWA.joint_names, 10**9, q, d))

@@ -25,7 +25,9 @@ class Header:
 
 
 class Jet:  # duck-typed JointJet: the handler needs no ROS message classes
-    def __init__(self, name, position, velocity=(), acceleration=(), jerk=(), higher=(), sec=1, nanosec=0):
+    def __init__(
+        self, name, position, velocity=(), acceleration=(), jerk=(), higher=(), sec=1, nanosec=0
+    ):
         self.header = Header(sec, nanosec)
         self.name, self.position, self.velocity = list(name), list(position), list(velocity)
         self.acceleration, self.jerk, self.higher = list(acceleration), list(jerk), list(higher)
@@ -44,9 +46,14 @@ def test_handler_accepts_duck_typed_and_matches_model():
 
 
 def test_config_validation_reasons():
-    for bad in (HandlerConfig(order=0), HandlerConfig(jerk_limit=-1), HandlerConfig(jerk_limit=math.nan),
-                HandlerConfig(links=("a", "a")), HandlerConfig(estimator_window=2),
-                HandlerConfig(jerk_limits={"iiwa_link_1": -3.0})):
+    for bad in (
+        HandlerConfig(order=0),
+        HandlerConfig(jerk_limit=-1),
+        HandlerConfig(jerk_limit=math.nan),
+        HandlerConfig(links=("a", "a")),
+        HandlerConfig(estimator_window=2),
+        HandlerConfig(jerk_limits={"iiwa_link_1": -3.0}),
+    ):
         with pytest.raises(ValueError):
             InputHandler(IIWA, bad)
     h = InputHandler(IIWA)
@@ -64,7 +71,11 @@ def test_fuzz_handler_invariants():
     accepted = 0
     for i in range(3000):
         k = int(rng.integers(0, 10))
-        nm = [names[j % 7] if rng.random() < 0.9 else f"x{j}" for j in rng.permutation(k)] if k else []
+        nm = (
+            [names[j % 7] if rng.random() < 0.9 else f"x{j}" for j in rng.permutation(k)]
+            if k
+            else []
+        )
         if rng.random() < 0.5:
             nm = list(rng.permutation(names)) + (["extra"] if rng.random() < 0.3 else [])
         ln = len(nm)
@@ -73,18 +84,36 @@ def test_fuzz_handler_invariants():
             if rng.random() < p_empty:
                 return []
             m = ln if rng.random() < 0.9 else int(rng.integers(0, 12))
-            return [float(pool[int(rng.integers(0, len(pool)))]) if rng.random() < 0.05 else float(x)
-                    for x in rng.normal(size=m)]
+            return [
+                float(pool[int(rng.integers(0, len(pool)))]) if rng.random() < 0.05 else float(x)
+                for x in rng.normal(size=m)
+            ]
 
-        msg = Jet(nm, arr(0.02), arr(), arr(), arr(), arr(0.7), sec=int(rng.integers(-5, 5)) + i,
-                  nanosec=int(rng.integers(0, 10**9)) if rng.random() < 0.98 else 10**9 + 5)
+        msg = Jet(
+            nm,
+            arr(0.02),
+            arr(),
+            arr(),
+            arr(),
+            arr(0.7),
+            sec=int(rng.integers(-5, 5)) + i,
+            nanosec=int(rng.integers(0, 10**9)) if rng.random() < 0.98 else 10**9 + 5,
+        )
         out = h.handle_joint_jet(msg)
         if isinstance(out, Rejection):
             assert out.reason in REASONS
         else:
             accepted += 1
-            for x in (out.phi, out.a, out.origin, out.max_jerk, out.point, out.limit, out.max_speed,
-                      out.max_acceleration):
+            for x in (
+                out.phi,
+                out.a,
+                out.origin,
+                out.max_jerk,
+                out.point,
+                out.limit,
+                out.max_speed,
+                out.max_acceleration,
+            ):
                 assert np.isfinite(x).all()
     assert accepted > 50 and sum(h.rejected.values()) + accepted == 3000
 
@@ -94,10 +123,20 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
     from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
     from rclpy.serialization import deserialize_message
 
-    h = InputHandler(IIWA, HandlerConfig(order=order, jerk_limit=2.0, links=("iiwa_link_7", "iiwa_link_2")))
+    h = InputHandler(
+        IIWA, HandlerConfig(order=order, jerk_limit=2.0, links=("iiwa_link_7", "iiwa_link_2"))
+    )
     rng = np.random.default_rng(order)
-    out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
-                                 higher=rng.normal(size=(order, 7))[3:].ravel(), sec=123, nanosec=456789))
+    out = h.handle_joint_jet(
+        Jet(
+            IIWA.joint_names,
+            rng.normal(size=7),
+            *rng.normal(size=(order, 7))[:3],
+            higher=rng.normal(size=(order, 7))[3:].ravel(),
+            sec=123,
+            nanosec=456789,
+        )
+    )
     out.estimated = True
     ob = messages.OutputBuilder(out.link_names, out.frame_id)
     fm, bm = ob.fill(out)
@@ -108,7 +147,7 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
 
 
 def _published_bytes(out):
-    """The bytes the node publishes for an Output (node.outputs.OutputWriter), fields and bounds."""
+    """The bytes the node publishes for an Output (node.outputs.OutputWriter): fields, bounds."""
     from hyperkin_ros.node.outputs import OutputWriter
 
     sent = {}
@@ -120,9 +159,13 @@ def _published_bytes(out):
         def publish(self, data):
             sent[self.key] = data
 
-    assert OutputWriter(out.link_names, out.frame_id, out.order).write([out], Pub("bounds"), Pub("fields")) == 1
+    assert (
+        OutputWriter(out.link_names, out.frame_id, out.order).write(
+            [out], Pub("bounds"), Pub("fields")
+        )
+        == 1
+    )
     return sent["fields"], sent["bounds"]
-
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 5])
@@ -132,16 +175,27 @@ def test_raw_cdr_refilled_in_place_stays_exact(order):
     from hyperkin_msgs.msg import JerkBoundArray, MotionFieldArray
     from rclpy.serialization import deserialize_message
 
-    for cfg in (HandlerConfig(order=order), HandlerConfig(order=order, jerk_limit=3.0,
-                                                          links=("iiwa_link_3", "iiwa_link_7", "iiwa_link_1"))):
+    for cfg in (
+        HandlerConfig(order=order),
+        HandlerConfig(
+            order=order, jerk_limit=3.0, links=("iiwa_link_3", "iiwa_link_7", "iiwa_link_1")
+        ),
+    ):
         h = InputHandler(IIWA, cfg)
         rng = np.random.default_rng(10 + order)
         ob = None
         for k in range(6):
             s = 0.2 if k % 2 else 3.0  # alternate under / over the limit
-            out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *(s * rng.normal(size=(order, 7)))[:3],
-                                         higher=(s * rng.normal(size=(order, 7)))[3:].ravel(), sec=50 + k,
-                                         nanosec=1000 + k))
+            out = h.handle_joint_jet(
+                Jet(
+                    IIWA.joint_names,
+                    rng.normal(size=7),
+                    *(s * rng.normal(size=(order, 7)))[:3],
+                    higher=(s * rng.normal(size=(order, 7)))[3:].ravel(),
+                    sec=50 + k,
+                    nanosec=1000 + k,
+                )
+            )
             assert isinstance(out, Output), out
             out.estimated = bool(k % 3 == 1)
             ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
@@ -161,9 +215,16 @@ def test_raw_markers_equal_rclpy_serialisation(order):
         rng = np.random.default_rng(order)
         ob = rb = None
         for k in range(3):  # the template is refilled in place: every sample must be complete
-            out = h.handle_joint_jet(Jet(IIWA.joint_names, rng.normal(size=7), *rng.normal(size=(order, 7))[:3],
-                                         higher=rng.normal(size=(order, 7))[3:].ravel(), sec=100 + k,
-                                         nanosec=456789 + k))
+            out = h.handle_joint_jet(
+                Jet(
+                    IIWA.joint_names,
+                    rng.normal(size=7),
+                    *rng.normal(size=(order, 7))[:3],
+                    higher=rng.normal(size=(order, 7))[3:].ravel(),
+                    sec=100 + k,
+                    nanosec=456789 + k,
+                )
+            )
             ob = ob or messages.OutputBuilder(out.link_names, out.frame_id)
             rb = rb or messages.RawMarkerBuilder(out.link_names, out.frame_id, order)
             assert rb.ok and rb.matches(out.link_names, out.frame_id, order)
@@ -171,30 +232,41 @@ def test_raw_markers_equal_rclpy_serialisation(order):
                 want = ob.markers(out, scale)
                 assert len(want.markers) == min(order, 3) * len(out.link_names)
                 # (compared after a round trip: colours are float32 on the wire)
-                assert deserialize_message(rb.markers(out, scale), MarkerArray) == \
-                    deserialize_message(serialize_message(want), MarkerArray)
+                assert deserialize_message(
+                    rb.markers(out, scale), MarkerArray
+                ) == deserialize_message(serialize_message(want), MarkerArray)
                 got = deserialize_message(rb.markers(out, scale), MarkerArray)
-                assert all((m.header.stamp.sec, m.header.stamp.nanosec) == (100 + k, 456789 + k)
-                           for m in got.markers)
+                assert all(
+                    (m.header.stamp.sec, m.header.stamp.nanosec) == (100 + k, 456789 + k)
+                    for m in got.markers
+                )
 
 
 def test_limits_follow_bounds_check_limits():
     from hyperkin_ros import bounds
 
-    per = {"iiwa_link_7": 3.0, "iiwa_link_3": math.inf, "iiwa_link_5": 0.0}  # 0: inherit the global 1.5
+    per = {
+        "iiwa_link_7": 3.0,
+        "iiwa_link_3": math.inf,
+        "iiwa_link_5": 0.0,
+    }  # 0: inherit the global 1.5
     h = InputHandler(IIWA, HandlerConfig(order=3, jerk_limit=1.5, jerk_limits=per))
     rng = np.random.default_rng(9)
     for _ in range(20):
         q, d = rng.normal(size=7), rng.normal(size=(3, 7)) * 2
         out = h.handle_joint_jet(Jet(IIWA.joint_names, q, *d, sec=_ + 1))
         f = IIWA.motion_fields(q, d)
-        chk = bounds.check_limits(bounds.field_bounds(IIWA, f),
-                                  bounds.Limits(jerk=1.5, link_jerk={"iiwa_link_7": 3.0, "iiwa_link_3": math.inf}))
+        chk = bounds.check_limits(
+            bounds.field_bounds(IIWA, f),
+            bounds.Limits(jerk=1.5, link_jerk={"iiwa_link_7": 3.0, "iiwa_link_3": math.inf}),
+        )
         np.testing.assert_array_equal(out.exceeded, chk.exceeded[1:])
         np.testing.assert_allclose(out.margin, chk.margin[1:], rtol=0, atol=1e-12)
         assert out.any_exceeded == bool(chk.exceeded[1:].any())
         lim = dict(zip(out.link_names, out.limit))
-        assert lim["iiwa_link_7"] == 3.0 and lim["iiwa_link_3"] == 0.0 and lim["iiwa_link_5"] == 1.5
+        assert (
+            lim["iiwa_link_7"] == 3.0 and lim["iiwa_link_3"] == 0.0 and lim["iiwa_link_5"] == 1.5
+        )
 
 
 def test_raw_joint_jet_encoder():
@@ -225,23 +297,44 @@ def test_batch_equals_one_by_one():
             m.velocity = [1e300] * 7  # overflows in the fields
             m.acceleration = [1e300] * 7
         msgs.append(m)
-    for order_cfg in (HandlerConfig(order=3, jerk_limit=2.0), HandlerConfig(order=3),
-                      HandlerConfig(order=2, links=("iiwa_link_ee", "iiwa_link_3"))):
+    for order_cfg in (
+        HandlerConfig(order=3, jerk_limit=2.0),
+        HandlerConfig(order=3),
+        HandlerConfig(order=2, links=("iiwa_link_ee", "iiwa_link_3")),
+    ):
         a, b = InputHandler(IIWA, order_cfg), InputHandler(IIWA, order_cfg)
         one = [a.handle_joint_jet(m) for m in msgs]
         many = b.handle_joint_jets(msgs)
         assert [type(x) for x in one] == [type(x) for x in many]
         assert a.rejected == b.rejected and a.accepted == b.accepted == 9
-        assert len({id(y.batch) for y in many if isinstance(y, Output)}) == 1  # really computed as one batch
+        assert (
+            len({id(y.batch) for y in many if isinstance(y, Output)}) == 1
+        )  # really computed as one batch
         for x, y in zip(one, many):
             if isinstance(x, Rejection):
                 assert x.reason == y.reason
                 continue
-            for name in ("phi", "a", "origin", "max_jerk", "point", "limit", "margin", "max_speed",
-                         "max_acceleration", "angular_velocity", "angular_acceleration"):
-                np.testing.assert_allclose(getattr(y, name), getattr(x, name), rtol=1e-12, atol=1e-12)
-            assert (x.stamp_sec, x.exceeded.tolist(), x.any_exceeded) == (y.stamp_sec, y.exceeded.tolist(),
-                                                                          y.any_exceeded)
+            for name in (
+                "phi",
+                "a",
+                "origin",
+                "max_jerk",
+                "point",
+                "limit",
+                "margin",
+                "max_speed",
+                "max_acceleration",
+                "angular_velocity",
+                "angular_acceleration",
+            ):
+                np.testing.assert_allclose(
+                    getattr(y, name), getattr(x, name), rtol=1e-12, atol=1e-12
+                )
+            assert (x.stamp_sec, x.exceeded.tolist(), x.any_exceeded) == (
+                y.stamp_sec,
+                y.exceeded.tolist(),
+                y.any_exceeded,
+            )
 
 
 def test_batch_of_one_valid_sample():
@@ -262,12 +355,14 @@ def test_raw_joint_jet_encoder_seq():
 
     enc = JointJetLayout(IIWA.joint_names, 3)
     for seq in (0, 1, 2**64 - 1):
-        got = deserialize_message(enc.encode(5 * 10**9, np.zeros(7), np.ones((3, 7)), seq=seq), JointJet)
+        got = deserialize_message(
+            enc.encode(5 * 10**9, np.zeros(7), np.ones((3, 7)), seq=seq), JointJet
+        )
         assert got.seq == seq
 
 
 def test_joint_jet_decoder_equals_rclpy():
-    """The raw-subscription decoder gives the fields rclpy's deserialisation gives (orders 1..6, any
+    """The raw-subscription decoder gives the fields rclpy's deserialisation gives (orders 1..6,
     names, seq), through the cached layout after the first message; bytes that are not a JointJet
     give None (the node rejects them as 'malformed')."""
     from hyperkin_msgs.msg import JointJet
@@ -281,18 +376,33 @@ def test_joint_jet_decoder_equals_rclpy():
     for names in (list(IIWA.joint_names), ["ä", "", "x" * 33], ["j"]):
         for order in (1, 2, 3, 4, 6):
             for k in range(3):
-                msg = messages.joint_jet(names, int(rng.integers(0, 2**62)), rng.normal(size=len(names)),
-                                         rng.normal(size=(order, len(names))), frame_id="w" * order, seq=k * 1000)
+                msg = messages.joint_jet(
+                    names,
+                    int(rng.integers(0, 2**62)),
+                    rng.normal(size=len(names)),
+                    rng.normal(size=(order, len(names))),
+                    frame_id="w" * order,
+                    seq=k * 1000,
+                )
                 raw = bytes(serialize_message(msg))
                 got, ref = dec.decode(raw), deserialize_message(raw, JointJet)
                 assert tuple(got.name) == tuple(ref.name) and got.seq == ref.seq
-                assert (got.header.stamp.sec, got.header.stamp.nanosec) == (ref.header.stamp.sec,
-                                                                            ref.header.stamp.nanosec)
+                assert (got.header.stamp.sec, got.header.stamp.nanosec) == (
+                    ref.header.stamp.sec,
+                    ref.header.stamp.nanosec,
+                )
                 for f in fields:
-                    np.testing.assert_array_equal(np.asarray(getattr(got, f), float), np.asarray(getattr(ref, f)))
+                    np.testing.assert_array_equal(
+                        np.asarray(getattr(got, f), float), np.asarray(getattr(ref, f))
+                    )
     assert dec.cached > 0 and dec.parsed < dec.cached
     good = bytes(serialize_message(messages.joint_jet(["a"], 0, [1.0], [[2.0]])))
-    for bad in (b"", b"\x00\x01\x00\x00", good[:len(good) // 2], b"\x00\x01\x00\x00" + b"\xff" * 40):
+    for bad in (
+        b"",
+        b"\x00\x01\x00\x00",
+        good[: len(good) // 2],
+        b"\x00\x01\x00\x00" + b"\xff" * 40,
+    ):
         assert dec.decode(bad) is None
 
 
@@ -305,7 +415,8 @@ class JS:  # duck-typed JointState
 def test_loss_accounting_seq_exact_and_stamp_estimate():
     """seq gaps count exactly (a seq that does not increase is a restart, not loss); without seq,
     stamp gaps against the median period estimate the missing samples (exact for uniform stamps,
-    within 2 % + 2 under ±10 % jitter); a gap longer than estimator.timeout is a pause (stream_gaps)
+    within 2 % + 2 under ±10 % jitter); a gap longer than estimator.timeout is a pause
+    (stream_gaps)
     and the JointState estimator resets across it."""
     rng = np.random.default_rng(5)
     h = InputHandler(IIWA, HandlerConfig(order=3, estimator_timeout=0.1))
@@ -326,18 +437,25 @@ def test_loss_accounting_seq_exact_and_stamp_estimate():
     t0 = 10**9
     for i in np.flatnonzero(keep):
         h.handle_joint_state(JS(t0 + int(i) * 10**6, q))
-    assert h.suspected_lost["joint_states"] == int((~keep[:np.flatnonzero(keep)[-1]]).sum())
+    assert h.suspected_lost["joint_states"] == int((~keep[: np.flatnonzero(keep)[-1]]).sum())
     # jittered stamps: an estimate
     h = InputHandler(IIWA, HandlerConfig(order=3, estimator_timeout=0.1))
     stamps = t0 + (np.arange(2000) * 1e6 + rng.uniform(-1e5, 1e5, 2000)).astype(np.int64)
     for i in np.flatnonzero(keep):
         h.handle_joint_state(JS(int(stamps[i]), q))
-    true = int((~keep[:np.flatnonzero(keep)[-1]]).sum())
-    assert abs(h.suspected_lost["joint_states"] - true) <= 0.02 * true + 2, (h.suspected_lost, true)
+    true = int((~keep[: np.flatnonzero(keep)[-1]]).sum())
+    assert abs(h.suspected_lost["joint_states"] - true) <= 0.02 * true + 2, (
+        h.suspected_lost,
+        true,
+    )
     # a long pause: not loss, and the estimator window restarts
     resets, before = h.estimator_resets, h.suspected_lost["joint_states"]
     h.handle_joint_state(JS(int(stamps[-1]) + 5 * 10**8, q))
-    assert h.stream_gaps == 1 and h.suspected_lost["joint_states"] == before and h.estimator_resets == resets + 1
+    assert (
+        h.stream_gaps == 1
+        and h.suspected_lost["joint_states"] == before
+        and h.estimator_resets == resets + 1
+    )
 
 
 @pytest.mark.parametrize("stream", ["joint_jet", "joint_states"])
@@ -352,7 +470,9 @@ def test_time_jump_back_restarts_the_stream(stream):
 
     def send(t_ns):
         if stream == "joint_jet":
-            return h.handle_joint_jet(Jet(IIWA.joint_names, q, *d, sec=t_ns // 10**9, nanosec=t_ns % 10**9))
+            return h.handle_joint_jet(
+                Jet(IIWA.joint_names, q, *d, sec=t_ns // 10**9, nanosec=t_ns % 10**9)
+            )
         return h.handle_joint_state(JS(t_ns, q))
 
     t0 = 100 * 10**9
@@ -362,13 +482,17 @@ def test_time_jump_back_restarts_the_stream(stream):
     small = send(last - 5 * 10**8)  # 0.5 s back: rejected
     assert isinstance(small, Rejection) and small.reason == "stamp_backwards" and h.time_jumps == 0
     resets = h.estimator_resets
-    after = [send(last - 2 * 10**9 + k * 10**7) for k in range(20)]  # 2 s back: a jump, then a stream
+    after = [
+        send(last - 2 * 10**9 + k * 10**7) for k in range(20)
+    ]  # 2 s back: a jump, then a stream
     assert h.time_jumps == 1 and "before the last accepted" in h.last_time_jump
     assert h.rejected["stamp_backwards"] == 1
     if stream == "joint_jet":
         assert all(isinstance(o, Output) for o in after)
     else:  # the window starts over: warm-up rejections, then outputs again
-        assert [type(o) for o in after[:3]] == [Rejection] * 3 and all(isinstance(o, Output) for o in after[8:])
+        assert [type(o) for o in after[:3]] == [Rejection] * 3 and all(
+            isinstance(o, Output) for o in after[8:]
+        )
         assert all(o.reason == "estimator_warmup" for o in after if isinstance(o, Rejection))
     assert h.estimator_resets == resets  # (the restart is the jump's, not a timeout's)
     assert sum(h.suspected_lost.values()) == 0 and h.lost_seq == 0

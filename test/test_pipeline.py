@@ -18,8 +18,12 @@ from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.resources import bundled_urdf
 
 URDF = Path(__file__).parent / "urdf"
-ROBOTS = {"iiwa": str(bundled_urdf()), "primitives": str(URDF / "primitives.urdf"),
-          "prismatic_rpy": str(URDF / "prismatic_rpy.urdf"), "dual_arm": str(URDF / "dual_arm.urdf")}
+ROBOTS = {
+    "iiwa": str(bundled_urdf()),
+    "primitives": str(URDF / "primitives.urdf"),
+    "prismatic_rpy": str(URDF / "prismatic_rpy.urdf"),
+    "dual_arm": str(URDF / "dual_arm.urdf"),
+}
 
 
 RESOLVER = {"hyperkin_test": str(URDF)}  # package:// meshes of the test robots
@@ -33,7 +37,9 @@ def robot(request):
 
 
 def _workspace(model, order, **kw):
-    return pipeline.Workspace(model, order, geometry=prepare_geometry(model, resolver=RESOLVER), **kw)
+    return pipeline.Workspace(
+        model, order, geometry=prepare_geometry(model, resolver=RESOLVER), **kw
+    )
 
 
 def _sample(model, order, batch, seed):
@@ -64,19 +70,29 @@ def test_outputs_equal_an_independent_computation(robot, order):
     np.testing.assert_array_equal(out.position, t)
     origin = np.einsum("bljxy,bly->bljx", f.phi[:, sel], t) + f.a[:, sel]
     np.testing.assert_allclose(out.origin, origin, rtol=1e-12, atol=1e-14 * np.abs(origin).max())
-    np.testing.assert_allclose(out.angular_velocity, f.angular_velocity()[:, sel], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(
+        out.angular_velocity, f.angular_velocity()[:, sel], rtol=0, atol=1e-14
+    )
     if order >= 2:
-        np.testing.assert_allclose(out.angular_acceleration, f.angular_acceleration()[:, sel], rtol=0, atol=1e-13)
+        np.testing.assert_allclose(
+            out.angular_acceleration, f.angular_acceleration()[:, sel], rtol=0, atol=1e-13
+        )
     else:
         assert not out.angular_acceleration.any()
     m = min(order, 3)
     b = field_bounds(robot, f, orders=tuple(range(1, m + 1)), geometry=ws.geometry)
     np.testing.assert_allclose(out.bound, b.max_norm[:, sel], rtol=1e-12, atol=1e-14)
     # the reported point carries the maximum (ties between vertices may pick another vertex)
-    val = np.linalg.norm(np.einsum("bljxy,bljy->bljx", f.phi[:, sel, :m], out.point) + f.a[:, sel, :m], axis=-1)
-    body = np.array([x not in b.no_geometry for x in links])  # links without geometry: 0 at the origin
+    val = np.linalg.norm(
+        np.einsum("bljxy,bljy->bljx", f.phi[:, sel, :m], out.point) + f.a[:, sel, :m], axis=-1
+    )
+    body = np.array(
+        [x not in b.no_geometry for x in links]
+    )  # links without geometry: 0 at the origin
     np.testing.assert_allclose(val[:, body], out.bound[:, body], rtol=1e-12, atol=1e-14)
-    np.testing.assert_array_equal(out.point[:, ~body], np.broadcast_to(t[:, ~body, None], out.point[:, ~body].shape))
+    np.testing.assert_array_equal(
+        out.point[:, ~body], np.broadcast_to(t[:, ~body, None], out.point[:, ~body].shape)
+    )
     if order >= 3:
         chk = check_limits(b, _limits(robot))
         np.testing.assert_array_equal(out.exceeded, chk.exceeded[:, sel])
@@ -99,7 +115,9 @@ def test_compiled_pass_equals_numpy_reference(robot, order):
     f = robot.motion_fields(q, d)
     pipeline.reference_pass(ws, f.phi, f.a, f.pose, ref)
     for key in ("position", "origin", "angular", "bound", "margin"):
-        np.testing.assert_allclose(getattr(out, key), ref[key], rtol=1e-12, atol=1e-12, err_msg=key)
+        np.testing.assert_allclose(
+            getattr(out, key), ref[key], rtol=1e-12, atol=1e-12, err_msg=key
+        )
     for key in ("exceeded", "finite"):
         np.testing.assert_array_equal(getattr(out, key), ref[key], err_msg=key)
 
@@ -111,12 +129,18 @@ def test_single_sample_equals_its_row_of_a_batch():
     from dataclasses import fields
 
     res = pipeline.link_outputs(ws, q, d)
-    batch = {f.name: np.copy(getattr(res, f.name)) for f in fields(res) if isinstance(getattr(res, f.name), np.ndarray)}
+    batch = {
+        f.name: np.copy(getattr(res, f.name))
+        for f in fields(res)
+        if isinstance(getattr(res, f.name), np.ndarray)
+    }
     for i in (0, 4, 8):
         one = pipeline.link_outputs(ws, q[i], d[i])
         for k, v in batch.items():
             got = getattr(one, k)
-            np.testing.assert_array_equal(got if k == "limit" else got[0], v if k == "limit" else v[i], err_msg=k)
+            np.testing.assert_array_equal(
+                got if k == "limit" else got[0], v if k == "limit" else v[i], err_msg=k
+            )
 
 
 def test_overflow_is_not_finite_and_never_raises():
@@ -148,7 +172,9 @@ def test_cluster_pruning_is_exact():
     """The branch-and-bound vertex search returns exactly what the exhaustive search (one cluster
     per link) returns, on fields spread over several scales (pruning decides often)."""
     if not _jit.AVAILABLE:
-        pytest.skip("compiled code is off (HYPERKIN_FAST=0 or no numba): no vertex search to check")
+        pytest.skip(
+            "compiled code is off (HYPERKIN_FAST=0 or no numba): no vertex search to check"
+        )
     from hyperkin_ros import _link_kernel
 
     model = KinematicModel.from_urdf(ROBOTS["iiwa"])
@@ -159,12 +185,30 @@ def test_cluster_pruning_is_exact():
     results = []
     for size in (_link_kernel.CLUSTER_SIZE, 10**6):
         buf = ws.buffers(len(q))
-        _link_kernel.link_pass(f.phi, f.a, f.pose, ws.links, *_link_kernel.pack(ws.geometry, size), ws._bound_col,
-                               ws.limit, ws.check, ws._jerk_col, buf["position"], buf["origin"], buf["angular"],
-                               buf["bound"], buf["point"], buf["exceeded"], buf["margin"], buf["finite"])
+        _link_kernel.link_pass(
+            f.phi,
+            f.a,
+            f.pose,
+            ws.links,
+            *_link_kernel.pack(ws.geometry, size),
+            ws._bound_col,
+            ws.limit,
+            ws.check,
+            ws._jerk_col,
+            buf["position"],
+            buf["origin"],
+            buf["angular"],
+            buf["bound"],
+            buf["point"],
+            buf["exceeded"],
+            buf["margin"],
+            buf["finite"],
+        )
         results.append(buf)
     pruned, exhaustive = results
-    assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(model.link_names)  # really several clusters
+    assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(
+        model.link_names
+    )  # really several clusters
     for key in pruned:
         np.testing.assert_array_equal(pruned[key], exhaustive[key], err_msg=key)
 

@@ -14,8 +14,18 @@ See ``config/hyperkin.yaml`` for every parameter.
 from .handler import MAX_JOINT_NAMES, REASONS, HandlerConfig, InputHandler, Output, Rejection
 from .main import main, make_executor, spin_until
 
-__all__ = ["HandlerConfig", "InputHandler", "Output", "Rejection", "REASONS", "MAX_JOINT_NAMES",
-           "HyperkinNode", "main", "make_executor", "spin_until"]
+__all__ = [
+    "HandlerConfig",
+    "InputHandler",
+    "Output",
+    "Rejection",
+    "REASONS",
+    "MAX_JOINT_NAMES",
+    "HyperkinNode",
+    "main",
+    "make_executor",
+    "spin_until",
+]
 
 
 def __getattr__(name):  # HyperkinNode needs rclpy: imported on first use only

@@ -1,4 +1,4 @@
-"""The node's /diagnostics status: counters, rates, latency, losses, and a level that tells the truth.
+"""The node's /diagnostics status: counters, rates, latency, losses, and a truthful level.
 
 Level and message, first match wins (each period is the time since the last status):
 
@@ -39,7 +39,9 @@ def _robot_name(model) -> str:
     return str(name) if name else model.root
 
 
-def _level_and_message(node, period, inputs, rejected, published, new_loss, lost_total, suspected, over, now):
+def _level_and_message(
+    node, period, inputs, rejected, published, new_loss, lost_total, suspected, over, now
+):
     from diagnostic_msgs.msg import DiagnosticStatus as S
 
     h, p = node.handler, node._cache
@@ -56,20 +58,31 @@ def _level_and_message(node, period, inputs, rejected, published, new_loss, lost
     if over:
         return S.WARN, f"links over their jerk limit: {', '.join(over)}"
     if new_loss > 0:
-        return S.WARN, (f"{new_loss} input samples lost (or suspected lost) in the last period; {lost_total} lost, "
-                        f"{suspected} suspected in total")
+        return S.WARN, (
+            f"{new_loss} input samples lost (or suspected lost) in the last period; "
+            f"{lost_total} lost, "
+            f"{suspected} suspected in total"
+        )
     n_rej = sum(real.values())
     if inputs and n_rej > p["diagnostics.warn_reject_ratio"] * inputs:
         reason = max(real.items(), key=lambda kv: kv[1])[0]
-        return S.WARN, f"{n_rej} of {inputs} samples rejected in the last period, most for {reason}"
+        return (
+            S.WARN,
+            f"{n_rej} of {inputs} samples rejected in the last period, most for {reason}",
+        )
     if period.last_input is None:
         topics = node.input_topics()
-        return S.WARN, ("no input yet on " + " or ".join(topics)) if topics else \
-            "no input topic (joint_jet_topic and joint_states_topic are both empty)"
+        return S.WARN, (
+            "no input yet on " + " or ".join(topics)
+        ) if topics else "no input topic (joint_jet_topic and joint_states_topic are both empty)"
     idle = now - period.last_input
     if idle > p["diagnostics.stale_timeout"]:
         return S.WARN, f"no input for {idle:.1f} s (stream stopped?)"
-    return S.OK, f"ok: {published} outputs in the last period ({sum(h.rejected.values())} samples rejected in total)"
+    return (
+        S.OK,
+        f"ok: {published} outputs in the last period "
+        f"({sum(h.rejected.values())} samples rejected in total)",
+    )
 
 
 def diagnostics_status(node):
@@ -85,12 +98,18 @@ def diagnostics_status(node):
     published = node.published - period.published
     times = np.array(node.proc_times) * 1e3
     node.proc_times.clear()
-    p50, p99 = (np.percentile(times, [50, 99]) if times.size else (0.0, 0.0))
+    p50, p99 = np.percentile(times, [50, 99]) if times.size else (0.0, 0.0)
     over, node.last_over = node.last_over, []
-    values = {"input_rate_hz": f"{inputs / dt:.1f}", "processing_p50_ms": f"{p50:.3f}",
-              "processing_p99_ms": f"{p99:.3f}", "accepted": h.accepted, "published": node.published,
-              "markers_published": node.markers_published, "steady_reader_samples": node.steady_samples,
-              "rejected": sum(h.rejected.values())}
+    values = {
+        "input_rate_hz": f"{inputs / dt:.1f}",
+        "processing_p50_ms": f"{p50:.3f}",
+        "processing_p99_ms": f"{p99:.3f}",
+        "accepted": h.accepted,
+        "published": node.published,
+        "markers_published": node.markers_published,
+        "steady_reader_samples": node.steady_samples,
+        "rejected": sum(h.rejected.values()),
+    }
     for reason in REASONS:
         values[f"rejected.{reason}"] = h.rejected.get(reason, 0)
     values["links_over_limit"] = ",".join(over)
@@ -108,14 +127,17 @@ def diagnostics_status(node):
     suspected = sum(h.suspected_lost.values())
     new_loss = lost_total + suspected - period.lost_reported
     values["largest_batch"] = max(node.batches) if node.batches else 0
-    values["unknown_joints"] = ",".join(f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20])
+    values["unknown_joints"] = ",".join(
+        f"{k}:{v}" for k, v in sorted(h.unknown_joints.items())[:20]
+    )
     values["model"] = h.model_source
     values["models_refused"] = node.models_refused
     values["order"] = h.config.order
     values["estimator_resets"] = h.estimator_resets
     values["qos_incompatible"] = ",".join(f"{t}:{pol}" for t, pol in node.qos_incompatible.items())
-    level, message = _level_and_message(node, period, inputs, rejected, published, new_loss, lost_total,
-                                        suspected, over, now)
+    level, message = _level_and_message(
+        node, period, inputs, rejected, published, new_loss, lost_total, suspected, over, now
+    )
     last_input = period.last_input
     node.period = nxt = PeriodCounters()
     nxt.start, nxt.rejected, nxt.published = now, Counter(h.rejected), node.published
@@ -123,5 +145,11 @@ def diagnostics_status(node):
     node.inputs_in_period = 0
     level = int.from_bytes(level, "little") if isinstance(level, bytes) else int(level)
     hardware = _robot_name(h.model) if h.model is not None else "none"
-    return diagnostic_array(node.get_clock().now().to_msg(), f"{node.get_name()}: motion fields", hardware,
-                            level, message, values)
+    return diagnostic_array(
+        node.get_clock().now().to_msg(),
+        f"{node.get_name()}: motion fields",
+        hardware,
+        level,
+        message,
+        values,
+    )

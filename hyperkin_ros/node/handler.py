@@ -27,7 +27,7 @@ MAX_JOINT_NAMES = 10_000
 """Messages with more names than this are rejected outright (bounded work per message)."""
 
 MAX_UNKNOWN_NAMES = 256
-"""Distinct unknown joint names counted by name (more are counted under ``<other>``): bounded memory."""
+"""Distinct unknown joint names counted by name (more under ``<other>``): bounded memory."""
 
 _MATCH_CACHE_CHARS = 4096
 """Name lists longer than this (total characters) are matched without caching (bounded memory)."""
@@ -48,7 +48,7 @@ REASONS = {
     "compute_error": "the kinematics or bounds computation raised",
     "malformed": "the message bytes are not a valid JointJet (CDR)",
 }
-"""Every reason a sample can be rejected for, with its meaning (the one table: node, bags, docs)."""
+"""Every reason a sample can be rejected for, with its meaning (the one table of them)."""
 
 
 @dataclass(frozen=True)
@@ -63,8 +63,12 @@ class HandlerConfig:
     estimator_degree: int = 0  # 0: same as order
     estimator_timeout: float = 0.1  # s
     estimator_use_velocity: bool = True
-    capsule_radius: float = 0.05  # m, fallback capsule of links without geometry but with child joints
-    point_radius: float = 0.0  # m, ball about the origin of links with neither (0: the origin point)
+    capsule_radius: float = (
+        0.05  # m, fallback capsule of links without geometry but with child joints
+    )
+    point_radius: float = (
+        0.0  # m, ball about the origin of links with neither (0: the origin point)
+    )
     frame_prefix: str = ""  # prefix of the published frame id (the root link's name)
     time_jump_reset: float = 1.0  # s: a stamp further back than this restarts the stream state
 
@@ -75,7 +79,9 @@ _ROW_VIEWS = {  # Output attribute -> its value from (LinkOutputs, row), compute
     "origin": lambda lo, b: lo.origin[b],  # (L, n, 3) fields at the link-frame origins
     "pose_origin": lambda lo, b: lo.position[b],  # (L, 3) link-frame origins (world)
     "angular_velocity": lambda lo, b: lo.angular[b, :, 0],  # (L, 3)
-    "angular_acceleration": lambda lo, b: lo.angular[b, :, 1] if lo.order >= 2 else None,  # (L, 3) | None
+    "angular_acceleration": lambda lo, b: (
+        lo.angular[b, :, 1] if lo.order >= 2 else None
+    ),  # (L, 3) | None
     "max_jerk": lambda lo, b: lo.max_jerk[b],  # (L,) 0 for n < 3
     "point": lambda lo, b: lo.jerk_point[b],  # (L, 3) the link origin for n < 3
     "exceeded": lambda lo, b: lo.exceeded[b],  # (L,) bool
@@ -94,8 +100,17 @@ class Output:
     ``point``, ``exceeded``, ``margin``, ``max_speed``, ``max_acceleration``) are views of the
     batch, made on first access; ``q``/``derivatives`` (model order) are the inputs."""
 
-    def __init__(self, batch: LinkOutputs, row: int, stamp, frame_id: str, estimated: bool, q, derivatives,
-                 limit):
+    def __init__(
+        self,
+        batch: LinkOutputs,
+        row: int,
+        stamp,
+        frame_id: str,
+        estimated: bool,
+        q,
+        derivatives,
+        limit,
+    ):
         self.batch, self.row = batch, row
         self.stamp_sec, self.stamp_nanosec = stamp
         self.frame_id, self.order, self.estimated = frame_id, batch.order, estimated
@@ -113,7 +128,9 @@ class Output:
         return value
 
 
-def _output(lo: LinkOutputs, b: int, stamp, frame_id: str, estimated: bool, q, d, limit_pub) -> Output:
+def _output(
+    lo: LinkOutputs, b: int, stamp, frame_id: str, estimated: bool, q, d, limit_pub
+) -> Output:
     return Output(lo, b, stamp, frame_id, estimated, q, d, limit_pub)
 
 
@@ -144,8 +161,12 @@ class _ModelState:
 
     def __init__(self, model: KinematicModel, source: str, config: HandlerConfig):
         self.model, self.source = model, source
-        self.geometry = prepare_geometry(model, capsule_radius=config.capsule_radius, point_radius=config.point_radius,
-                                         missing_mesh="warn")
+        self.geometry = prepare_geometry(
+            model,
+            capsule_radius=config.capsule_radius,
+            point_radius=config.point_radius,
+            missing_mesh="warn",
+        )
         self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
         self.match_cache: dict[tuple, object] = {}
         self.last_match = None  # (names tuple, result) of the last cached match
@@ -158,10 +179,17 @@ class _ModelState:
         g = math.inf if g <= 0 else g
         per = {k: float(v) for k, v in config.jerk_limits.items() if float(v) > 0}
         limits = Limits(jerk=g, link_jerk=per)
-        self.workspace = Workspace(self.model, config.order, links=config.links or None, jerk_limits=limits,
-                                   geometry=self.geometry)
+        self.workspace = Workspace(
+            self.model,
+            config.order,
+            links=config.links or None,
+            jerk_limits=limits,
+            geometry=self.geometry,
+        )
         lim = self.workspace.limit
-        self.limit_published = np.where(np.isfinite(lim), lim, 0.0) if self.workspace.check else np.zeros(len(lim))
+        self.limit_published = (
+            np.where(np.isfinite(lim), lim, 0.0) if self.workspace.check else np.zeros(len(lim))
+        )
 
 
 class InputHandler:
@@ -170,8 +198,12 @@ class InputHandler:
     ``accepted``, ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name), losses
     in ``lost_seq``, ``seq_restarts``, ``suspected_lost``, ``stream_gaps``."""
 
-    def __init__(self, model: KinematicModel | None = None, config: HandlerConfig | None = None,
-                 source: str = "model"):
+    def __init__(
+        self,
+        model: KinematicModel | None = None,
+        config: HandlerConfig | None = None,
+        source: str = "model",
+    ):
         self.config = config or HandlerConfig()
         self.validate_config(self.config, None)
         self._state: _ModelState | None = None
@@ -211,7 +243,7 @@ class InputHandler:
 
     @staticmethod
     def validate_config(config: HandlerConfig, model: KinematicModel | None) -> None:
-        """Raise ``ValueError`` with a reason if ``config`` is invalid (for ``model``, if given)."""
+        """``ValueError`` with a reason if ``config`` is invalid (for ``model``, if given)."""
         if not 1 <= int(config.order) <= MAX_ORDER:
             raise ValueError(f"order must be between 1 and {MAX_ORDER}, got {config.order}")
         jl = float(config.jerk_limit)
@@ -220,16 +252,23 @@ class InputHandler:
         for link, v in config.jerk_limits.items():
             v = float(v)
             if math.isnan(v) or v < 0:
-                raise ValueError(f"jerk_limits.{link} must be >= 0 (0: use jerk_limit; inf: none), got {v}")
+                raise ValueError(
+                    f"jerk_limits.{link} must be >= 0 (0: use jerk_limit; inf: none), got {v}"
+                )
         if len(set(config.links)) != len(config.links):
             raise ValueError(f"links has duplicates: {list(config.links)}")
         if any(not isinstance(x, str) or not x for x in config.links):
             raise ValueError("links entries must be non-empty link names")
         degree = config.estimator_degree or config.order
         if config.estimator_degree < 0:
-            raise ValueError(f"estimator.degree must be >= 0 (0: same as order), got {config.estimator_degree}")
+            raise ValueError(
+                f"estimator.degree must be >= 0 (0: same as order), got {config.estimator_degree}"
+            )
         if config.estimator_window < degree + 1:
-            raise ValueError(f"estimator.window ({config.estimator_window}) must be >= degree + 1 ({degree + 1})")
+            raise ValueError(
+                f"estimator.window ({config.estimator_window}) must be >= degree + 1 "
+                f"({degree + 1})"
+            )
         if not config.estimator_timeout > 0:
             raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
         if not config.capsule_radius > 0:
@@ -242,7 +281,10 @@ class InputHandler:
             known = set(model.link_names)
             unknown = [x for x in config.links if x not in known]
             if unknown:
-                raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+                raise ValueError(
+                    f"links {unknown} are not in the robot model; "
+                    f"known: {', '.join(model.link_names)}"
+                )
             unknown = [x for x in config.jerk_limits if x not in known]
             if unknown:
                 raise ValueError(f"jerk_limits for links {unknown} not in the robot model")
@@ -252,17 +294,27 @@ class InputHandler:
         self.validate_config(config, self.model)
         old, st = self.config, self._state
         if st is not None:
-            if (old.capsule_radius, old.point_radius) != (config.capsule_radius, config.point_radius):
+            if (old.capsule_radius, old.point_radius) != (
+                config.capsule_radius,
+                config.point_radius,
+            ):
                 st = _ModelState(st.model, st.source, config)
             else:
                 st.configure(config)
         self.config, self._state = config, st
-        estimator_keys = ("order", "estimator_window", "estimator_degree", "estimator_timeout",
-                          "estimator_use_velocity")
+        estimator_keys = (
+            "order",
+            "estimator_window",
+            "estimator_degree",
+            "estimator_timeout",
+            "estimator_use_velocity",
+        )
         if any(getattr(old, k) != getattr(config, k) for k in estimator_keys):
             self._estimator = None
 
-    def set_model(self, model: KinematicModel, source: str = "model", config: HandlerConfig | None = None) -> None:
+    def set_model(
+        self, model: KinematicModel, source: str = "model", config: HandlerConfig | None = None
+    ) -> None:
         """Swap the robot model (and optionally the config) atomically; ``ValueError`` if the
         config does not fit the model — then nothing changes."""
         config = self.config if config is None else config
@@ -319,12 +371,15 @@ class InputHandler:
         pos = {n: i for i, n in enumerate(key)}
         missing = [n for n in model.joint_names if n not in pos]
         if missing:
-            return "missing_joint", f"model joints {missing[:5]} missing from the message (it names {list(key)[:8]})"
+            return (
+                "missing_joint",
+                f"model joints {missing[:5]} missing from the message (it names {list(key)[:8]})",
+            )
         cols = np.array([pos[n] for n in model.joint_names], dtype=np.intp)
         return cols, tuple(n for n in key if n not in self._state.joint_index)
 
     def _common(self, msg, stream: str):
-        """Names and stamp: (cols, stamp, n_names, unknown) or a Rejection; loss is tracked here."""
+        """Names and stamp: (cols, stamp, n_names) or a Rejection; loss is tracked here."""
         if self._state is None:
             return self.reject("no_model", REASONS["no_model"])
         names = msg.name
@@ -375,13 +430,18 @@ class InputHandler:
         last = self._last_stamp[stream] if last is ... else last
         back = None if last is None else (last[0] - stamp[0]) + (last[1] - stamp[1]) * 1e-9
         if back is not None and back > self.config.time_jump_reset:
-            self.time_jump(f"{stream} stamp {stamp[0]}.{stamp[1]:09d} is {back:.3f} s before the last "
-                           f"accepted {last[0]}.{last[1]:09d}")
+            self.time_jump(
+                f"{stream} stamp {stamp[0]}.{stamp[1]:09d} is {back:.3f} s before the last "
+                f"accepted {last[0]}.{last[1]:09d}"
+            )
             return None
         if last is not None and (stamp < last or (strict and stamp == last)):
             word = "does not increase" if stamp == last else "goes backwards"
-            return self.reject("stamp_backwards", f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
-                                                  f"(last accepted {last[0]}.{last[1]:09d})")
+            return self.reject(
+                "stamp_backwards",
+                f"{stream} stamp {stamp[0]}.{stamp[1]:09d} {word} "
+                f"(last accepted {last[0]}.{last[1]:09d})",
+            )
         return None
 
     # ------------------------------------------------------------------ JointJet
@@ -422,12 +482,17 @@ class InputHandler:
         cols, stamp, k = c
         n = self.config.order
         try:
-            rows = [_as_float_array(getattr(msg, f)) for f in ("position", "velocity", "acceleration", "jerk")]
+            rows = [
+                _as_float_array(getattr(msg, f))
+                for f in ("position", "velocity", "acceleration", "jerk")
+            ]
             higher = _as_float_array(msg.higher)
         except AttributeError as exc:
             return self.reject("length_mismatch", f"not a JointJet: {exc}")
         if rows[0].size != k:
-            return self.reject("length_mismatch", f"position has {rows[0].size} entries for {k} names")
+            return self.reject(
+                "length_mismatch", f"position has {rows[0].size} entries for {k} names"
+            )
         given = 0
         for name, r in zip(("velocity", "acceleration", "jerk"), rows[1:]):
             if r.size == 0:
@@ -435,19 +500,29 @@ class InputHandler:
             if r.size != k:
                 return self.reject("length_mismatch", f"{name} has {r.size} entries for {k} names")
             given += 1
-        if any(r.size for r in rows[1 + given:]) or (higher.size and given < 3):
-            return self.reject("length_mismatch", "derivative arrays must be filled in order "
-                               "(velocity, acceleration, jerk, higher) without gaps")
+        if any(r.size for r in rows[1 + given :]) or (higher.size and given < 3):
+            return self.reject(
+                "length_mismatch",
+                "derivative arrays must be filled in order "
+                "(velocity, acceleration, jerk, higher) without gaps",
+            )
         if higher.size % k:
-            return self.reject("length_mismatch", f"higher has {higher.size} entries, not a multiple of {k} names")
+            return self.reject(
+                "length_mismatch", f"higher has {higher.size} entries, not a multiple of {k} names"
+            )
         given += higher.size // k
         if given < n:
-            return self.reject("missing_derivatives", f"JointJet has derivatives up to order {given}, order is {n}")
-        full = np.empty((n + 1, k))  # rows q, q', ..., q^(n) in message order: one test, one gather
+            return self.reject(
+                "missing_derivatives",
+                f"JointJet has derivatives up to order {given}, order is {n}",
+            )
+        full = np.empty(
+            (n + 1, k)
+        )  # rows q, q', ..., q^(n) in message order: one test, one gather
         for j in range(min(n, 3) + 1):
             full[j] = rows[j]
         if n > 3:
-            full[4:] = higher[:(n - 3) * k].reshape(n - 3, k)
+            full[4:] = higher[: (n - 3) * k].reshape(n - 3, k)
         if not np.isfinite(full).all():
             return self.reject("non_finite", "position or derivatives contain NaN/inf")
         bad = self._check_stamp("joint_jet", stamp, strict=False, last=last)
@@ -482,7 +557,9 @@ class InputHandler:
         derivs = est.update(stamp[0] * 1_000_000_000 + stamp[1], q, dq)
         self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
         if derivs is None:
-            return self.reject("estimator_warmup", f"{est.count} of the samples needed in the estimator window")
+            return self.reject(
+                "estimator_warmup", f"{est.count} of the samples needed in the estimator window"
+            )
         if not np.isfinite(derivs).all():
             est.reset()
             return self.reject("non_finite_output", "estimated derivatives overflowed")
@@ -495,8 +572,13 @@ class InputHandler:
         if self._estimator is None:
             cfg = self.config
             self._estimator = CausalPolyEstimator(
-                self._state.model.dof, cfg.order, window=cfg.estimator_window, degree=cfg.estimator_degree or None,
-                timeout=cfg.estimator_timeout, use_velocity=cfg.estimator_use_velocity)
+                self._state.model.dof,
+                cfg.order,
+                window=cfg.estimator_window,
+                degree=cfg.estimator_degree or None,
+                timeout=cfg.estimator_timeout,
+                use_velocity=cfg.estimator_use_velocity,
+            )
         return self._estimator
 
     # ------------------------------------------------------------------ compute
@@ -513,14 +595,18 @@ class InputHandler:
         out = []
         for b, stamp in enumerate(stamps):
             if not lo.finite[b]:
-                out.append(self.reject("non_finite_output", "fields or bounds are not finite (inputs too large)"))
+                out.append(
+                    self.reject(
+                        "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                    )
+                )
                 continue
             self.accepted += 1
             out.append(_output(lo, b, stamp, root, estimated, q[b], derivs[b], lim))
         return out
 
     def steady_jets(self, stamps, seqs, unknown, finite) -> None:
-        """The bookkeeping of JointJets that the node's steady reader (:mod:`hyperkin_ros.node.jet_input`)
+        """The bookkeeping of JointJets that the node's steady reader (``node.jet_input``)
         validated and the pipeline computed as one batch (``finite``: its flags), exactly as
         :meth:`handle_joint_jets` and :meth:`compute` do it: loss tracking, unknown names, the
         accepted counters and last stamp, or a non_finite_output rejection."""
@@ -534,7 +620,9 @@ class InputHandler:
                 self.accepted_by_input["joint_jet"] += 1
                 self._last_stamp["joint_jet"] = stamp
             else:
-                self.reject("non_finite_output", "fields or bounds are not finite (inputs too large)")
+                self.reject(
+                    "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                )
 
     @property
     def frame_id(self) -> str:

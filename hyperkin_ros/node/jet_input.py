@@ -36,7 +36,17 @@ class DecodedJointJet:
     """A JointJet decoded from CDR: the message's attributes, with the ``float64[]`` fields as
     read-only numpy views into the received bytes (no copy); ``layout`` the wire layout."""
 
-    __slots__ = ("header", "name", "position", "velocity", "acceleration", "jerk", "higher", "seq", "layout")
+    __slots__ = (
+        "header",
+        "name",
+        "position",
+        "velocity",
+        "acceleration",
+        "jerk",
+        "higher",
+        "seq",
+        "layout",
+    )
 
 
 class JointJetDecoder:
@@ -65,7 +75,7 @@ class JointJetDecoder:
         d = lay.doubles(raw)
         for name in _ARRAYS:
             first, count = lay.arrays[name]
-            setattr(m, name, d[first:first + count])
+            setattr(m, name, d[first : first + count])
         m.seq = _SEQ.unpack_from(raw, lay.seq_at)[0]
         return m
 
@@ -83,10 +93,17 @@ class JointJetDecoder:
         except (ValueError, struct.error, UnicodeDecodeError):
             return ref
         m = self._make(raw, lay)
-        same = (m.name == tuple(ref.name) and m.header.frame_id == ref.header.frame_id and m.seq == ref.seq
-                and (m.header.stamp.sec, m.header.stamp.nanosec) == (ref.header.stamp.sec, ref.header.stamp.nanosec)
-                and all(np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
-                        for f in _ARRAYS))
+        same = (
+            m.name == tuple(ref.name)
+            and m.header.frame_id == ref.header.frame_id
+            and m.seq == ref.seq
+            and (m.header.stamp.sec, m.header.stamp.nanosec)
+            == (ref.header.stamp.sec, ref.header.stamp.nanosec)
+            and all(
+                np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
+                for f in _ARRAYS
+            )
+        )
         if not same:
             return ref
         self.layout = lay
@@ -130,26 +147,37 @@ class SteadyJetReader:
     rows, unknown joints' columns included)."""
 
     def __init__(self, layout: JointLayout, cols, unknown, order: int, state):
-        self.layout, self.unknown, self.state, self.order = layout, tuple(unknown), state, int(order)
+        self.layout, self.unknown, self.state, self.order = (
+            layout,
+            tuple(unknown),
+            state,
+            int(order),
+        )
         k = len(layout.names)
-        first = [layout.arrays[a][0] for a in _ARRAYS[:4]] + \
-                [layout.arrays["higher"][0] + j * k for j in range(max(self.order - 3, 0))]
-        rows = np.array(first[:self.order + 1], dtype=np.intp)[:, None]
+        first = [layout.arrays[a][0] for a in _ARRAYS[:4]] + [
+            layout.arrays["higher"][0] + j * k for j in range(max(self.order - 3, 0))
+        ]
+        rows = np.array(first[: self.order + 1], dtype=np.intp)[:, None]
         self._gather = rows + np.asarray(cols, dtype=np.intp)[None, :]  # (n + 1, dof), model order
         self._rows = rows + np.arange(k)[None, :]  # every joint of the message (unknown ones too)
         self._idx = np.ascontiguousarray(layout.idx, dtype=np.int64)
         self._vals = np.ascontiguousarray(layout.vals, dtype=np.uint8)
-        self._g64, self._r64 = (np.ascontiguousarray(x, dtype=np.int64) for x in (self._gather, self._rows))
+        self._g64, self._r64 = (
+            np.ascontiguousarray(x, dtype=np.int64) for x in (self._gather, self._rows)
+        )
         self.q, self.jet = np.empty((0, len(cols))), np.empty((0, self.order, len(cols)))
 
     def reserve(self, batch: int) -> None:
         """Room for ``batch`` samples in ``q`` and ``jet``."""
         if self.q.shape[0] < batch:
-            self.q, self.jet = np.empty((batch, self.q.shape[1])), np.empty((batch,) + self.jet.shape[1:])
+            self.q, self.jet = (
+                np.empty((batch, self.q.shape[1])),
+                np.empty((batch,) + self.jet.shape[1:]),
+            )
 
     def read_leading(self, msgs, last) -> tuple[list, list]:
         """The leading messages of ``msgs`` this reader takes, into rows 0.. of ``q``/``jet``:
-        their (stamps, seqs); the rest (from the first it does not take) is for the general path."""
+        their (stamps, seqs); the rest (from the first it does not take) is for thechecks."""
         self.reserve(len(msgs))
         stamps, seqs = [], []
         for raw in msgs:
@@ -170,8 +198,17 @@ class SteadyJetReader:
             return None
         d = lay.doubles(raw)
         if AVAILABLE:
-            if not _read_jet(np.frombuffer(raw, np.uint8), self._idx, self._vals, d, self._r64, self._g64,
-                             self.q, self.jet, i):
+            if not _read_jet(
+                np.frombuffer(raw, np.uint8),
+                self._idx,
+                self._vals,
+                d,
+                self._r64,
+                self._g64,
+                self.q,
+                self.jet,
+                i,
+            ):
                 return None
         else:
             if not lay.matches(raw) or not np.isfinite(d[self._rows]).all():
@@ -192,6 +229,10 @@ class SteadyJetReader:
             return None
         k, n = len(lay.names), handler.config.order
         sizes = [lay.arrays[a][1] for a in _ARRAYS]
-        if sizes[0] != k or any(s != k for s in sizes[1:min(n, 3) + 1]) or sizes[4] < k * max(n - 3, 0):
+        if (
+            sizes[0] != k
+            or any(s != k for s in sizes[1 : min(n, 3) + 1])
+            or sizes[4] < k * max(n - 3, 0)
+        ):
             return None
         return SteadyJetReader(lay, match[0], match[1], n, st)

@@ -1,4 +1,4 @@
-"""Samples that never reached the node: exact from JointJet ``seq`` gaps, estimated from stamp gaps."""
+"""Samples that never reached the node: exact from JointJet ``seq`` gaps, else from stamp gaps."""
 
 from __future__ import annotations
 
@@ -31,7 +31,9 @@ class GapTracker:
     def observe(self, t_ns: int, count: bool = True) -> int:
         """Suspected lost samples between the last stamp and ``t_ns`` (0 unless ``count``)."""
         last = self.last
-        if last is None or t_ns <= last:  # first sample, or backwards/repeated (rejected or harmless)
+        if (
+            last is None or t_ns <= last
+        ):  # first sample, or backwards/repeated (rejected or harmless)
             if last is None:
                 self.last = t_ns
             return 0
@@ -84,7 +86,7 @@ class LossAccount:
             self.suspected_lost[stream] += missing
 
     def restart(self) -> None:
-        """After a time jump: stamp-gap trackers and the seq count start over (nothing was lost)."""
+        """After a time jump: the stamp-gap trackers and the seq count start over (no loss)."""
         self._gaps.clear()
         self._seq_last = 0
 

@@ -38,13 +38,19 @@ def single_threaded_blas() -> bool:
 
     import numpy as np
 
-    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")):
+    for lib in glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")
+    ):
         try:
             handle = ctypes.CDLL(lib)
         except OSError:
             continue
-        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
+        for name in (
+            "scipy_openblas_set_num_threads64_",
+            "scipy_openblas_set_num_threads",
+            "openblas_set_num_threads64_",
+            "openblas_set_num_threads",
+        ):
             fn = getattr(handle, name, None)
             if fn is not None:
                 fn(1)
@@ -60,7 +66,10 @@ def main(args=None) -> int:
 
     single_threaded_blas()
     try:
-        rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            args=args if args is not None else sys.argv,
+            signal_handler_options=SignalHandlerOptions.NO,
+        )
     except Exception as exc:  # e.g. a --params-file that does not exist or does not parse
         print(f"hyperkin_node: refusing to start: {_one_line(exc)}", file=sys.stderr)
         return 1
@@ -84,8 +93,10 @@ def main(args=None) -> int:
         # collection no longer walks it (a multi-ms pause otherwise)
         gc.collect()
         gc.freeze()
-        node.get_logger().info(f"ready: order {node.handler.config.order}, model {node.handler.model_source}, "
-                               f"executor {node.get_parameter('executor').value}")
+        node.get_logger().info(
+            f"ready: order {node.handler.config.order}, model {node.handler.model_source}, "
+            f"executor {node.get_parameter('executor').value}"
+        )
         spin_until(executor, stop)
         executor.shutdown(timeout_sec=0.5)
     finally:

@@ -29,14 +29,24 @@ from .outputs import OutputWriter
 
 __all__ = ["HyperkinNode"]
 
-_CACHED = ("publish_markers", "marker_max_rate", "marker_time_scale", "warn_throttle",
-           "diagnostics.warn_reject_ratio", "diagnostics.stale_timeout")
+_CACHED = (
+    "publish_markers",
+    "marker_max_rate",
+    "marker_time_scale",
+    "warn_throttle",
+    "diagnostics.warn_reject_ratio",
+    "diagnostics.stale_timeout",
+)
 
 
 def _qos(reliability: str, depth: int) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
-                      reliability=ReliabilityPolicy.RELIABLE if reliability == "reliable"
-                      else ReliabilityPolicy.BEST_EFFORT)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=int(depth),
+        reliability=ReliabilityPolicy.RELIABLE
+        if reliability == "reliable"
+        else ReliabilityPolicy.BEST_EFFORT,
+    )
 
 
 class HyperkinNode(Node):
@@ -60,18 +70,27 @@ class HyperkinNode(Node):
         self._last_marker = -math.inf
         self._decoder = JointJetDecoder()
         self._reader: SteadyJetReader | None = None
-        self.use_steady_reader = True  # False: every JointJet through the handler's general checks (A/B tests)
+        self.use_steady_reader = (
+            True  # False: every JointJet through the handler's general checks (A/B tests)
+        )
         self.steady_samples = 0  # JointJets read by the steady-stream reader
         self._jet_sub = None
         # a batch is published as a burst: keep it within the output history
         self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
         cfg = HandlerConfig(
-            order=p("order"), links=tuple(p("links")), jerk_limit=p("jerk_limit"), jerk_limits={},
-            estimator_window=p("estimator.window"), estimator_degree=p("estimator.degree"),
-            estimator_timeout=p("estimator.timeout"), estimator_use_velocity=p("estimator.use_velocity"),
-            capsule_radius=p("bounds.capsule_radius"), point_radius=p("bounds.point_radius"),
+            order=p("order"),
+            links=tuple(p("links")),
+            jerk_limit=p("jerk_limit"),
+            jerk_limits={},
+            estimator_window=p("estimator.window"),
+            estimator_degree=p("estimator.degree"),
+            estimator_timeout=p("estimator.timeout"),
+            estimator_use_velocity=p("estimator.use_velocity"),
+            capsule_radius=p("bounds.capsule_radius"),
+            point_radius=p("bounds.point_radius"),
             frame_prefix=p("frame_prefix"),
-            time_jump_reset=p("time_jump_reset"))
+            time_jump_reset=p("time_jump_reset"),
+        )
         self.qos_incompatible: dict[str, str] = {}  # topic -> the QoS policy that does not match
         self.period = PeriodCounters()  # what /diagnostics reports per period
         self.last_rejection: dict[str, str] = {}  # reason -> detail of its last rejection
@@ -86,18 +105,27 @@ class HyperkinNode(Node):
             from ..resources import bundled_urdf
 
             self._load_model(str(bundled_urdf()), "bundled iiwa7")
-        self._create_endpoints(topic if topic.strip() and not desc.strip() and not path.strip() else "")
+        self._create_endpoints(
+            topic if topic.strip() and not desc.strip() and not path.strip() else ""
+        )
         self._cache = {k: self._p(k) for k in _CACHED}  # read per sample: no get_parameter() then
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(p("diagnostics_period"), self.publish_diagnostics)
-        if p("use_sim_time"):  # /clock going back (a bag loop, a simulation reset) is a time jump too
+        if p(
+            "use_sim_time"
+        ):  # /clock going back (a bag loop, a simulation reset) is a time jump too
             from rclpy.clock import JumpThreshold
             from rclpy.duration import Duration
 
             self._jump_handle = self.get_clock().create_jump_handler(
-                JumpThreshold(min_forward=None, min_backward=Duration(seconds=-p("time_jump_reset")),
-                              on_clock_change=True), post_callback=self._on_clock_jump)
+                JumpThreshold(
+                    min_forward=None,
+                    min_backward=Duration(seconds=-p("time_jump_reset")),
+                    on_clock_change=True,
+                ),
+                post_callback=self._on_clock_jump,
+            )
 
     def _create_endpoints(self, description_topic: str) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -109,29 +137,65 @@ class HyperkinNode(Node):
         from rclpy.qos_overriding_options import QoSOverridingOptions
 
         p = self._p
-        overridable = QoSOverridingOptions.with_default_policies()  # qos_overrides.<topic>.<pub|sub>.*
+        overridable = (
+            QoSOverridingOptions.with_default_policies()
+        )  # qos_overrides.<topic>.<pub|sub>.*
         out_qos = _qos(p("qos.output_reliability"), p("qos.output_depth"))
-        self.pub_fields = self._publisher(MotionFieldArray, "~/motion_fields", out_qos, overridable)
+        self.pub_fields = self._publisher(
+            MotionFieldArray, "~/motion_fields", out_qos, overridable
+        )
         self.pub_bounds = self._publisher(JerkBoundArray, "~/jerk_bounds", out_qos, overridable)
         self.pub_markers = self._publisher(MarkerArray, "~/markers", out_qos, overridable)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.subs = []
-        self.lost = Counter()  # samples the middleware dropped before we saw them (message_lost events)
+        self.lost = (
+            Counter()
+        )  # samples the middleware dropped before we saw them (message_lost events)
         # JointJet: reliable by default; JointState: best effort (the sensor-data profile, as
         # robot_state_publisher), which connects to reliable and best-effort publishers alike
-        inputs = ((p("joint_jet_topic"), JointJet, self._on_joint_jet, "joint_jet", p("qos.input_reliability")),
-                  (p("joint_states_topic"), JointState, self._on_joint_state, "joint_states", "best_effort"))
+        inputs = (
+            (
+                p("joint_jet_topic"),
+                JointJet,
+                self._on_joint_jet,
+                "joint_jet",
+                p("qos.input_reliability"),
+            ),
+            (
+                p("joint_states_topic"),
+                JointState,
+                self._on_joint_state,
+                "joint_states",
+                "best_effort",
+            ),
+        )
         for in_topic, mtype, cb, key, reliability in inputs:
             if in_topic:  # JointJet raw: CDR bytes read with numpy, not rclpy's conversion
-                self.subs.append(self.create_subscription(
-                    mtype, in_topic, cb, _qos(reliability, p("qos.input_depth")), raw=key == "joint_jet",
-                    event_callbacks=self._input_events(key), qos_overriding_options=overridable))
+                self.subs.append(
+                    self.create_subscription(
+                        mtype,
+                        in_topic,
+                        cb,
+                        _qos(reliability, p("qos.input_depth")),
+                        raw=key == "joint_jet",
+                        event_callbacks=self._input_events(key),
+                        qos_overriding_options=overridable,
+                    )
+                )
                 if key == "joint_jet":
                     self._jet_sub = self.subs[-1]
         if description_topic:
-            latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.subs.append(self.create_subscription(String, description_topic, self._on_robot_description, latched))
+            latched = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=1,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+            )
+            self.subs.append(
+                self.create_subscription(
+                    String, description_topic, self._on_robot_description, latched
+                )
+            )
             self.get_logger().info(f"waiting for the robot model on {description_topic}")
 
     # ------------------------------------------------------------------ parameters
@@ -141,9 +205,15 @@ class HyperkinNode(Node):
     def _publisher(self, mtype, topic, qos, overridable):
         from rclpy.event_handler import PublisherEventCallbacks
 
-        return self.create_publisher(mtype, topic, qos, qos_overriding_options=overridable,
-                                     event_callbacks=PublisherEventCallbacks(
-                                         incompatible_qos=lambda info: self._incompatible(topic, info)))
+        return self.create_publisher(
+            mtype,
+            topic,
+            qos,
+            qos_overriding_options=overridable,
+            event_callbacks=PublisherEventCallbacks(
+                incompatible_qos=lambda info: self._incompatible(topic, info)
+            ),
+        )
 
     def _input_events(self, key):
         from rclpy.event_handler import SubscriptionEventCallbacks
@@ -151,8 +221,9 @@ class HyperkinNode(Node):
         def on_lost(info):
             self.lost[key] += int(info.total_count_change)
 
-        return SubscriptionEventCallbacks(message_lost=on_lost,
-                                          incompatible_qos=lambda info: self._incompatible(key, info))
+        return SubscriptionEventCallbacks(
+            message_lost=on_lost, incompatible_qos=lambda info: self._incompatible(key, info)
+        )
 
     def _incompatible(self, topic: str, info) -> None:
         """A peer on ``topic`` that DDS will not connect: remembered for /diagnostics (ERROR)."""
@@ -163,8 +234,10 @@ class HyperkinNode(Node):
         except ValueError:
             policy = str(info.last_policy_kind)
         if self.qos_incompatible.get(topic) != policy:
-            self.get_logger().error(f"incompatible QoS on {topic}: {policy} (a peer that DDS does not connect; "
-                                    f"see qos_overrides.<topic>.*)")
+            self.get_logger().error(
+                f"incompatible QoS on {topic}: {policy} (a peer that DDS does not connect; "
+                f"see qos_overrides.<topic>.*)"
+            )
         self.qos_incompatible[topic] = policy
 
     def _on_clock_jump(self, jump) -> None:
@@ -175,19 +248,30 @@ class HyperkinNode(Node):
         h = self.handler
         if h.time_jumps != self._time_jumps_logged:
             self._time_jumps_logged = h.time_jumps
-            self.get_logger().warn(f"time jump ({h.last_time_jump}): stream state reset, "
-                                   f"{h.time_jumps} time jump(s) so far")
+            self.get_logger().warn(
+                f"time jump ({h.last_time_jump}): stream state reset, "
+                f"{h.time_jumps} time jump(s) so far"
+            )
 
     def _declare_links(self):
         """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
         from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
         from rclpy.parameter import Parameter
 
-        desc = ParameterDescriptor(name="links", type=ParameterType.PARAMETER_STRING_ARRAY,
-                                   description="links to publish (empty: every URDF link except the root)")
+        desc = ParameterDescriptor(
+            name="links",
+            type=ParameterType.PARAMETER_STRING_ARRAY,
+            description="links to publish (empty: every URDF link except the root)",
+        )
         override = self._parameter_overrides.get("links")
-        if override is not None and override.type_ != Parameter.Type.STRING_ARRAY and not override.value:
-            del self._parameter_overrides["links"]  # e.g. `links: []` in YAML: an empty list of any type
+        if (
+            override is not None
+            and override.type_ != Parameter.Type.STRING_ARRAY
+            and not override.value
+        ):
+            del self._parameter_overrides[
+                "links"
+            ]  # e.g. `links: []` in YAML: an empty list of any type
         try:
             self.declare_parameter("links", Parameter.Type.STRING_ARRAY, desc)
         except InvalidParameterTypeException as exc:
@@ -201,9 +285,16 @@ class HyperkinNode(Node):
         for link in model.link_names:
             name = f"jerk_limits.{link}"
             if not self.has_parameter(name):
-                self.declare_parameter(name, 0.0, ParameterDescriptor(
-                    name=name, type=ParameterType.PARAMETER_DOUBLE,
-                    description=f"jerk limit of link {link}, m/s^3 (0: use jerk_limit; inf: no limit)"))
+                self.declare_parameter(
+                    name,
+                    0.0,
+                    ParameterDescriptor(
+                        name=name,
+                        type=ParameterType.PARAMETER_DOUBLE,
+                        description=f"jerk limit of link {link}, m/s^3 "
+                        "(0: use jerk_limit; inf: no limit)",
+                    ),
+                )
                 P.validate(name, self._p(name))
 
     def _link_limits(self, model, overrides=None):
@@ -226,8 +317,10 @@ class HyperkinNode(Node):
         self.handler.set_model(model, label, replace(cfg, jerk_limits=self._link_limits(model)))
         self._reader = None
         self._warm_up()
-        self.get_logger().info(f"robot model from {label}: {len(model.link_names)} links, "
-                               f"{model.dof} joints, root {model.root!r}")
+        self.get_logger().info(
+            f"robot model from {label}: {len(model.link_names)} links, "
+            f"{model.dof} joints, root {model.root!r}"
+        )
 
     def _warm_up(self):
         """The pipeline and the output writer once on a zero sample (not published, not counted),
@@ -245,7 +338,9 @@ class HyperkinNode(Node):
             self._load_model(msg.data, "robot_description topic")
         except Exception as exc:  # never let a published string take the node down
             self.models_refused += 1
-            self.get_logger().error(f"robot_description refused, keeping the previous model: {exc}")
+            self.get_logger().error(
+                f"robot_description refused, keeping the previous model: {exc}"
+            )
 
     def _after_set_parameters(self, params):
         for p in params:
@@ -264,12 +359,19 @@ class HyperkinNode(Node):
                 cfg = replace(cfg, jerk_limit=float(changes["jerk_limit"]))
             if "links" in changes:
                 cfg = replace(cfg, links=tuple(changes["links"] or ()))
-            if any(n.startswith("jerk_limits.") for n in changes) and self.handler.model is not None:
+            if (
+                any(n.startswith("jerk_limits.") for n in changes)
+                and self.handler.model is not None
+            ):
                 cfg = replace(cfg, jerk_limits=self._link_limits(self.handler.model, changes))
             if "robot_description" in changes or "urdf_path" in changes:
                 desc = changes.get("robot_description", self._p("robot_description"))
                 path = changes.get("urdf_path", self._p("urdf_path"))
-                src, label = (desc, "robot_description parameter") if desc.strip() else (path, f"urdf_path {path}")
+                src, label = (
+                    (desc, "robot_description parameter")
+                    if desc.strip()
+                    else (path, f"urdf_path {path}")
+                )
                 if src.strip():
                     self._load_model(src, label, cfg)
                     return SetParametersResult(successful=True)
@@ -286,7 +388,8 @@ class HyperkinNode(Node):
         now = time.monotonic()
         if now - self._warn_last.get(rej.reason, -math.inf) >= self._cache["warn_throttle"]:
             self._warn_last[rej.reason] = now
-            text = f"rejected sample ({rej.reason}, {self.handler.rejected[rej.reason]} so far): {rej.detail}"
+            count = self.handler.rejected[rej.reason]
+            text = f"rejected sample ({rej.reason}, {count} so far): {rej.detail}"
             if rej.reason == "estimator_warmup":  # (one call site per severity: rclpy requires it)
                 self.get_logger().info(text)
             else:
@@ -322,14 +425,14 @@ class HyperkinNode(Node):
                 self._steady(reader, stamps, seqs, t0)
                 if len(stamps) == len(msgs):
                     return
-                msgs = msgs[len(stamps):]
+                msgs = msgs[len(stamps) :]
         elif reader is not None:
             self._reader = None
         self._finish(self._general_jets(msgs), len(msgs), t0)
 
     def _steady(self, reader, stamps, seqs, t0: float) -> None:
         """JointJets the steady reader took (its layout accepted before): one pipeline batch in the
-        workspace's reused arrays, bookkeeping and both outputs straight from it (no Output objects)."""
+        workspace's reused arrays, bookkeeping and both outputs straight from it (no Outputs)."""
         h, k = self.handler, len(stamps)
         try:
             lo = link_outputs(h.workspace, reader.q[:k], reader.jet[:k], reuse=True)
@@ -344,21 +447,30 @@ class HyperkinNode(Node):
         self.period.last_input = time.monotonic()
         rows = np.flatnonzero(lo.finite)
         if len(rows) < k:
-            self._warn(Rejection("non_finite_output", "fields or bounds are not finite (inputs too large)"))
+            self._warn(
+                Rejection(
+                    "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                )
+            )
         if not len(rows):
             return
         writer = self._writer
         if writer is None or not writer.matches(lo.link_names, h.frame_id, lo.order):
             writer = self._writer = OutputWriter(lo.link_names, h.frame_id, lo.order)
         stamps_ns = [stamps[i][0] * 1_000_000_000 + stamps[i][1] for i in rows.tolist()]
-        self.published += writer.write_rows(lo, rows if len(rows) < k else None, stamps_ns, 0,
-                                            self.pub_bounds, self.pub_fields)
+        self.published += writer.write_rows(
+            lo, rows if len(rows) < k else None, stamps_ns, 0, self.pub_bounds, self.pub_fields
+        )
         exceeded = lo.exceeded[rows[-1]]
         if exceeded.any():
             self.last_over = [n for n, e in zip(lo.link_names, exceeded.tolist()) if e]
-        if self._cache["publish_markers"]:  # (with marker_max_rate 0 every sample, else at most the last)
-            for b in (rows.tolist() if self._cache["marker_max_rate"] <= 0 else [int(rows[-1])]):
-                self._publish_markers(Output(lo, b, stamps[b], h.frame_id, False, None, None, None))
+        if self._cache[
+            "publish_markers"
+        ]:  # (with marker_max_rate 0 every sample, else at most the last)
+            for b in rows.tolist() if self._cache["marker_max_rate"] <= 0 else [int(rows[-1])]:
+                self._publish_markers(
+                    Output(lo, b, stamps[b], h.frame_id, False, None, None, None)
+                )
         per = (time.perf_counter() - t0) / len(rows)
         self.proc_times.extend([per] * len(rows))
 
@@ -367,8 +479,12 @@ class HyperkinNode(Node):
         for m in msgs:
             d = self._decoder.decode(m) if isinstance(m, (bytes, bytearray, memoryview)) else m
             if d is None:
-                outs.append(self.handler.reject("malformed", f"{len(m)} bytes that do not deserialise as a "
-                                                             "hyperkin_msgs/JointJet"))
+                outs.append(
+                    self.handler.reject(
+                        "malformed",
+                        f"{len(m)} bytes that do not deserialise as a hyperkin_msgs/JointJet",
+                    )
+                )
             else:
                 decoded.append(d)
         res = self.handler.handle_joint_jets(decoded) if decoded else []
@@ -385,7 +501,9 @@ class HyperkinNode(Node):
             fn(arg)
         except Exception as exc:  # never let one sample take the node down
             self.handler.rejected["compute_error"] += 1
-            self.get_logger().error(f"internal error on a sample (counted as compute_error): {exc!r}")
+            self.get_logger().error(
+                f"internal error on a sample (counted as compute_error): {exc!r}"
+            )
 
     def _finish(self, outs, count: int, t0: float) -> None:
         """Warn about the rejections, publish the outputs, count and time them."""
@@ -409,7 +527,9 @@ class HyperkinNode(Node):
                 self._publish_markers(out)
         over = [o for o in good if o.any_exceeded]
         if over:
-            self.last_over = [n for n, e in zip(over[-1].link_names, over[-1].exceeded.tolist()) if e]
+            self.last_over = [
+                n for n, e in zip(over[-1].link_names, over[-1].exceeded.tolist()) if e
+            ]
         per = (time.perf_counter() - t0) / len(good)
         self.proc_times.extend([per] * len(good))
 
@@ -432,16 +552,20 @@ class HyperkinNode(Node):
         if rm is not None and rm.link_names != out.link_names:
             self.delete_markers()  # the arrows of links no longer published
         if rm is None or not rm.matches(out.link_names, out.frame_id, out.order, lifetime):
-            rm = self._markers = RawMarkerBuilder(out.link_names, out.frame_id, out.order, lifetime=lifetime)
+            rm = self._markers = RawMarkerBuilder(
+                out.link_names, out.frame_id, out.order, lifetime=lifetime
+            )
         scale = self._cache["marker_time_scale"]
         if rm.ok:  # CDR bytes: rclpy's conversion of a MarkerArray costs ~1 ms, this ~30 us
             self.pub_markers.publish(rm.markers(out, scale))
         else:
-            self.pub_markers.publish(OutputBuilder(out.link_names, out.frame_id).markers(out, scale, lifetime=lifetime))
+            self.pub_markers.publish(
+                OutputBuilder(out.link_names, out.frame_id).markers(out, scale, lifetime=lifetime)
+            )
         self.markers_published += 1
 
     def marker_lifetime(self) -> float:
-        """Seconds an arrow stays in RViz unless refreshed: three marker periods (1 s for markers on
+        """Seconds an arrow stays in RViz unless refreshed: three marker periods (1 s for markers
         every sample), so that a stopped node's arrows vanish."""
         rate = self._cache["marker_max_rate"]
         return 3.0 / rate if rate > 0 else 1.0
@@ -450,7 +574,11 @@ class HyperkinNode(Node):
         """One DELETEALL on ~/markers (links changed, markers switched off, the node stops)."""
         from ..messages import delete_all_markers
 
-        frame = self._markers.frame_id if self._markers is not None else self.handler.config.frame_prefix
+        frame = (
+            self._markers.frame_id
+            if self._markers is not None
+            else self.handler.config.frame_prefix
+        )
         self.pub_markers.publish(delete_all_markers(frame))
         self._markers = None
 
@@ -465,7 +593,7 @@ class HyperkinNode(Node):
     def markers_due(self, now: float) -> bool:
         """A MarkerArray is due (marker_max_rate) and someone subscribes to ~/markers.  Lazily, as
         image_transport does: nothing is built while no one subscribes; the subscriber count is
-        asked at most once per marker period (a check that finds no one counts as that period's)."""
+        asked at most once per marker period (a check finding no one counts as that period's)."""
         rate = self._cache["marker_max_rate"]
         if rate > 0 and now - self._last_marker < 1.0 / rate:
             return False
@@ -477,7 +605,9 @@ class HyperkinNode(Node):
     # ------------------------------------------------------------------ diagnostics
     def input_topics(self) -> list[str]:
         """The resolved names of the input topics subscribed to."""
-        return [s.topic_name for s in self.subs if s.msg_type.__name__ in ("JointJet", "JointState")]
+        return [
+            s.topic_name for s in self.subs if s.msg_type.__name__ in ("JointJet", "JointState")
+        ]
 
     def model_wait_reason(self) -> str:
         """Why there is no model yet, in words (for /diagnostics)."""

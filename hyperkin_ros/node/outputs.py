@@ -24,7 +24,7 @@ class OutputWriter:
         return self.key == (tuple(link_names), frame_id, int(order))
 
     def write_rows(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields) -> int:
-        """Publish the samples ``rows`` (None: all) of a LinkOutputs batch, with their stamps (ns)."""
+        """Publish the samples ``rows`` (None: all) of a LinkOutputs batch, stamps in ns."""
         sub = lo if rows is None else _rows_of(lo, rows)
         self._frows = f = self.fields.encode(sub, stamps_ns, estimated, rows=self._frows)
         self._brows = b = self.bounds.encode(sub, stamps_ns, rows=self._brows)
@@ -38,12 +38,16 @@ class OutputWriter:
         """Publish the :class:`~hyperkin_ros.node.handler.Output` objects ``outs`` (rows of one
         pipeline batch, or of several); returns how many were published."""
         first = outs[0]
-        if len(outs) == 1 and first.row == 0 and first.batch.finite.shape[0] == 1:  # the steady state
+        if (
+            len(outs) == 1 and first.row == 0 and first.batch.finite.shape[0] == 1
+        ):  # the steady state
             stamp = [first.stamp_sec * 1_000_000_000 + first.stamp_nanosec]
-            self._frows = f = self.fields.encode(first.batch, stamp, 1 if first.estimated else 0, rows=self._frows)
+            self._frows = f = self.fields.encode(
+                first.batch, stamp, 1 if first.estimated else 0, rows=self._frows
+            )
             self._brows = b = self.bounds.encode(first.batch, stamp, rows=self._brows)
-            pub_bounds.publish(b[0, :self.bounds.size].tobytes())
-            pub_fields.publish(f[0, :self.fields.size].tobytes())
+            pub_bounds.publish(b[0, : self.bounds.size].tobytes())
+            pub_fields.publish(f[0, : self.fields.size].tobytes())
             return 1
         done = 0
         for lo, rows in _by_batch(outs):
@@ -79,6 +83,16 @@ def _rows_of(lo, idx):
     from dataclasses import replace
 
     i = np.asarray(idx, dtype=np.intp)
-    return replace(lo, phi=lo.phi[i], a=lo.a[i], position=lo.position[i], origin=lo.origin[i],
-                   angular=lo.angular[i], bound=lo.bound[i], point=lo.point[i], exceeded=lo.exceeded[i],
-                   margin=lo.margin[i], finite=lo.finite[i])
+    return replace(
+        lo,
+        phi=lo.phi[i],
+        a=lo.a[i],
+        position=lo.position[i],
+        origin=lo.origin[i],
+        angular=lo.angular[i],
+        bound=lo.bound[i],
+        point=lo.point[i],
+        exceeded=lo.exceeded[i],
+        margin=lo.margin[i],
+        finite=lo.finite[i],
+    )

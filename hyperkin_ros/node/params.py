@@ -21,6 +21,7 @@ def _ge(lo: float, what: str) -> Callable:
     def check(v):
         if v is None or math.isnan(float(v)) or float(v) < lo:
             raise ValueError(f"{what} must be >= {lo:g}, got {v}")
+
     return check
 
 
@@ -28,6 +29,7 @@ def _gt(lo: float, what: str) -> Callable:
     def check(v):
         if v is None or math.isnan(float(v)) or not float(v) > lo:
             raise ValueError(f"{what} must be > {lo:g}, got {v}")
+
     return check
 
 
@@ -35,6 +37,7 @@ def _one_of(options, what: str) -> Callable:
     def check(v):
         if v not in options:
             raise ValueError(f"{what} must be one of {', '.join(options)}, got {v!r}")
+
     return check
 
 
@@ -49,55 +52,157 @@ class Param:
 
 
 PARAMETERS: tuple[Param, ...] = (
-    Param("robot_description", "", "URDF XML string (highest precedence); changing it at run time swaps the "
-          "model (a URDF that does not parse is refused)", read_only=False),
-    Param("urdf_path", "", "path of a URDF file (used when robot_description is empty)", read_only=False),
-    Param("robot_description_topic", "", "std_msgs/String topic (transient local) with the URDF, e.g. "
-          "/robot_description; used when robot_description and urdf_path are empty; later messages "
-          "replace the model between samples"),
-    Param("order", 3, "derivative order n of the fields (1 velocity, 2 +acceleration, 3 +jerk, ...)",
-          integer_range=(1, 32)),
-    Param("joint_jet_topic", "joint_jet", "hyperkin_msgs/JointJet input, relative to the node's namespace "
-          "('' disables)"),
-    Param("joint_states_topic", "joint_states", "sensor_msgs/JointState input (derivatives estimated), "
-          "relative to the node's namespace ('' disables)"),
-    Param("frame_prefix", "", "prefix of every published frame id (as robot_state_publisher's), e.g. 'robot1/'"),
-    Param("time_jump_reset", 1.0, "a stamp more than this many seconds before the last accepted one is a "
-          "time jump (bag loop, simulation reset): the stream state restarts instead of rejecting",
-          check=_gt(0, "time_jump_reset")),
-    Param("jerk_limit", 0.0, "global jerk limit of every link, m/s^3 (0 or inf: no limit)", read_only=False,
-          check=_ge(0, "jerk_limit")),
-    Param("publish_markers", True, "publish ~/markers (visualization_msgs/MarkerArray arrows)", read_only=False),
-    Param("marker_max_rate", 30.0, "maximum ~/markers rate in Hz (RViz needs no more; 0: one per sample)",
-          read_only=False, check=_ge(0, "marker_max_rate")),
-    Param("marker_time_scale", 0.1, "marker arrow length = |d^j o/dt^j| * scale^j (s)", read_only=False,
-          check=_gt(0, "marker_time_scale")),
-    Param("qos.input_reliability", "reliable", "JointJet input: reliable | best_effort (JointState is "
-          "best effort, which connects to reliable and best-effort publishers alike; override with "
-          "qos_overrides.<topic>.subscription.reliability)", check=_one_of(RELIABILITY, "qos.input_reliability")),
+    Param(
+        "robot_description",
+        "",
+        "URDF XML string (highest precedence); changing it at run time swaps the "
+        "model (a URDF that does not parse is refused)",
+        read_only=False,
+    ),
+    Param(
+        "urdf_path",
+        "",
+        "path of a URDF file (used when robot_description is empty)",
+        read_only=False,
+    ),
+    Param(
+        "robot_description_topic",
+        "",
+        "std_msgs/String topic (transient local) with the URDF, e.g. "
+        "/robot_description; used when robot_description and urdf_path are empty; later messages "
+        "replace the model between samples",
+    ),
+    Param(
+        "order",
+        3,
+        "derivative order n of the fields (1 velocity, 2 +acceleration, 3 +jerk, ...)",
+        integer_range=(1, 32),
+    ),
+    Param(
+        "joint_jet_topic",
+        "joint_jet",
+        "hyperkin_msgs/JointJet input, relative to the node's namespace ('' disables)",
+    ),
+    Param(
+        "joint_states_topic",
+        "joint_states",
+        "sensor_msgs/JointState input (derivatives estimated), "
+        "relative to the node's namespace ('' disables)",
+    ),
+    Param(
+        "frame_prefix",
+        "",
+        "prefix of every published frame id (as robot_state_publisher's), e.g. 'robot1/'",
+    ),
+    Param(
+        "time_jump_reset",
+        1.0,
+        "a stamp more than this many seconds before the last accepted one is a "
+        "time jump (bag loop, simulation reset): the stream state restarts instead of rejecting",
+        check=_gt(0, "time_jump_reset"),
+    ),
+    Param(
+        "jerk_limit",
+        0.0,
+        "global jerk limit of every link, m/s^3 (0 or inf: no limit)",
+        read_only=False,
+        check=_ge(0, "jerk_limit"),
+    ),
+    Param(
+        "publish_markers",
+        True,
+        "publish ~/markers (visualization_msgs/MarkerArray arrows)",
+        read_only=False,
+    ),
+    Param(
+        "marker_max_rate",
+        30.0,
+        "maximum ~/markers rate in Hz (RViz needs no more; 0: one per sample)",
+        read_only=False,
+        check=_ge(0, "marker_max_rate"),
+    ),
+    Param(
+        "marker_time_scale",
+        0.1,
+        "marker arrow length = |d^j o/dt^j| * scale^j (s)",
+        read_only=False,
+        check=_gt(0, "marker_time_scale"),
+    ),
+    Param(
+        "qos.input_reliability",
+        "reliable",
+        "JointJet input: reliable | best_effort (JointState is "
+        "best effort, which connects to reliable and best-effort publishers alike; override with "
+        "qos_overrides.<topic>.subscription.reliability)",
+        check=_one_of(RELIABILITY, "qos.input_reliability"),
+    ),
     Param("qos.input_depth", 100, "inputs: keep-last depth", check=_ge(1, "qos.input_depth")),
-    Param("qos.output_reliability", "reliable", "outputs: reliable | best_effort",
-          check=_one_of(RELIABILITY, "qos.output_reliability")),
+    Param(
+        "qos.output_reliability",
+        "reliable",
+        "outputs: reliable | best_effort",
+        check=_one_of(RELIABILITY, "qos.output_reliability"),
+    ),
     Param("qos.output_depth", 10, "outputs: keep-last depth", check=_ge(1, "qos.output_depth")),
     Param("estimator.window", 15, "JointState estimator: samples in the causal polynomial fit"),
     Param("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)"),
-    Param("estimator.timeout", 0.1, "JointState estimator: a gap longer than this (s) restarts the window"),
+    Param(
+        "estimator.timeout",
+        0.1,
+        "JointState estimator: a gap longer than this (s) restarts the window",
+    ),
     Param("estimator.use_velocity", True, "JointState estimator: fit the message velocities too"),
-    Param("bounds.capsule_radius", 0.05, "radius (m) of the fallback capsule of links without geometry but "
-          "with child joints", check=_gt(0, "bounds.capsule_radius")),
-    Param("bounds.point_radius", 0.0, "radius (m) of the ball bounding links with neither geometry nor child "
-          "joints (tool/TCP frames; 0: their origin point)", check=_ge(0, "bounds.point_radius")),
-    Param("max_batch", 10, "JointJet samples already queued are taken and computed together, up to this "
-          "many (1: one at a time; capped at qos.output_depth)", integer_range=(1, 1000)),
-    Param("diagnostics_period", 1.0, "period of /diagnostics (s)", check=_gt(0, "diagnostics_period")),
-    Param("diagnostics.warn_reject_ratio", 0.05, "WARN when more than this share of the period's samples "
-          "were rejected", read_only=False, check=_ge(0, "diagnostics.warn_reject_ratio")),
-    Param("diagnostics.stale_timeout", 1.0, "WARN when input stopped for longer than this (s) after having "
-          "arrived", read_only=False, check=_gt(0, "diagnostics.stale_timeout")),
-    Param("warn_throttle", 1.0, "minimum seconds between two warnings of the same reason", read_only=False,
-          check=_ge(0, "warn_throttle")),
-    Param("executor", "events", "events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor); "
-          "read by main()", check=_one_of(("events", "single"), "executor")),
+    Param(
+        "bounds.capsule_radius",
+        0.05,
+        "radius (m) of the fallback capsule of links without geometry but with child joints",
+        check=_gt(0, "bounds.capsule_radius"),
+    ),
+    Param(
+        "bounds.point_radius",
+        0.0,
+        "radius (m) of the ball bounding links with neither geometry nor child "
+        "joints (tool/TCP frames; 0: their origin point)",
+        check=_ge(0, "bounds.point_radius"),
+    ),
+    Param(
+        "max_batch",
+        10,
+        "JointJet samples already queued are taken and computed together, up to this "
+        "many (1: one at a time; capped at qos.output_depth)",
+        integer_range=(1, 1000),
+    ),
+    Param(
+        "diagnostics_period", 1.0, "period of /diagnostics (s)", check=_gt(0, "diagnostics_period")
+    ),
+    Param(
+        "diagnostics.warn_reject_ratio",
+        0.05,
+        "WARN when more than this share of the period's samples were rejected",
+        read_only=False,
+        check=_ge(0, "diagnostics.warn_reject_ratio"),
+    ),
+    Param(
+        "diagnostics.stale_timeout",
+        1.0,
+        "WARN when input stopped for longer than this (s) after having arrived",
+        read_only=False,
+        check=_gt(0, "diagnostics.stale_timeout"),
+    ),
+    Param(
+        "warn_throttle",
+        1.0,
+        "minimum seconds between two warnings of the same reason",
+        read_only=False,
+        check=_ge(0, "warn_throttle"),
+    ),
+    Param(
+        "executor",
+        "events",
+        "events (rclpy.experimental.EventsExecutor) | single (SingleThreadedExecutor); "
+        "read by main()",
+        check=_one_of(("events", "single"), "executor"),
+    ),
 )
 """Every parameter but ``links`` and the per-link ``jerk_limits.<link>`` (declared by the node:
 ``links`` is a string array defaulting to [], the limits follow the loaded model)."""
@@ -123,9 +228,18 @@ def declare(node) -> None:
     for p in PARAMETERS:
         extra = {}
         if p.integer_range is not None:
-            extra["integer_range"] = [IntegerRange(from_value=p.integer_range[0], to_value=p.integer_range[1],
-                                                   step=1)]
-        node.declare_parameter(p.name, p.default, ParameterDescriptor(
-            name=p.name, type=Parameter.Type.from_parameter_value(p.default).value, description=p.description,
-            read_only=p.read_only, **extra))
+            extra["integer_range"] = [
+                IntegerRange(from_value=p.integer_range[0], to_value=p.integer_range[1], step=1)
+            ]
+        node.declare_parameter(
+            p.name,
+            p.default,
+            ParameterDescriptor(
+                name=p.name,
+                type=Parameter.Type.from_parameter_value(p.default).value,
+                description=p.description,
+                read_only=p.read_only,
+                **extra,
+            ),
+        )
         validate(p.name, node.get_parameter(p.name).value)
