@@ -12,7 +12,9 @@ from __future__ import annotations
 import importlib.util
 import os
 
-AVAILABLE = os.environ.get("HYPERKIN_FAST", "1") != "0" and importlib.util.find_spec("numba") is not None
+AVAILABLE = (
+    os.environ.get("HYPERKIN_FAST", "1") != "0" and importlib.util.find_spec("numba") is not None
+)
 """True when compiled kernels are used (numba installed and HYPERKIN_FAST != 0)."""
 
 
@@ -29,6 +31,7 @@ def __getattr__(name):  # ``_jit.numba``: the numba module (imported on first us
 def njit(fn=None, *, inline: bool = False):
     """``numba.njit(cache=True, nogil=True, fastmath=False)`` of ``fn`` (``inline``: inlined into
     its callers), or ``fn`` itself when compiled code is off."""
+
     def wrap(f):
         if not AVAILABLE:
             return f

@@ -53,17 +53,34 @@ def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, s
     q01 = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
     q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
     q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
-    mf = np.sqrt(m00 * m00 + m01 * m01 + m02 * m02 + m10 * m10 + m11 * m11 + m12 * m12
-                 + m20 * m20 + m21 * m21 + m22 * m22)
+    mf = np.sqrt(
+        m00 * m00
+        + m01 * m01
+        + m02 * m02
+        + m10 * m10
+        + m11 * m11
+        + m12 * m12
+        + m20 * m20
+        + m21 * m21
+        + m22 * m22
+    )
     cn2 = c0 * c0 + c1 * c1 + c2 * c2
     sc = np.sqrt(cn2) + mf * rmax
     tol = 1e-9 * sc * sc
     best, bi, bpos = -np.inf, -1, -1
     if start_pos >= 0:  # the previous sample's maximum: usually (near) this one's, a strong start
         v = start_pos
-        best = (f0 * feats[0, v] + f1 * feats[1, v] + f2 * feats[2, v] + q00 * feats[3, v]
-                + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
-                + q12 * feats[8, v])
+        best = (
+            f0 * feats[0, v]
+            + f1 * feats[1, v]
+            + f2 * feats[2, v]
+            + q00 * feats[3, v]
+            + q11 * feats[4, v]
+            + q22 * feats[5, v]
+            + q01 * feats[6, v]
+            + q02 * feats[7, v]
+            + q12 * feats[8, v]
+        )
         bi, bpos = vidx[v], v
     for u in range(u0, u0 + nu):
         x0 = c0 + m00 * clu[0, u] + m01 * clu[1, u] + m02 * clu[2, u]
@@ -73,17 +90,33 @@ def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, s
         if ub * ub - cn2 < best - tol:
             continue
         for v in range(int(clu[4, u]), int(clu[4, u]) + int(clu[5, u])):
-            val = (f0 * feats[0, v] + f1 * feats[1, v] + f2 * feats[2, v] + q00 * feats[3, v]
-                   + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
-                   + q12 * feats[8, v])
+            val = (
+                f0 * feats[0, v]
+                + f1 * feats[1, v]
+                + f2 * feats[2, v]
+                + q00 * feats[3, v]
+                + q11 * feats[4, v]
+                + q22 * feats[5, v]
+                + q01 * feats[6, v]
+                + q02 * feats[7, v]
+                + q12 * feats[8, v]
+            )
             if val > best or (val == best and vidx[v] < bi):
                 best, bi, bpos = val, vidx[v], v
     if not np.isfinite(best):  # overflow: the exhaustive search, no cluster bound trusted
         best, bi, bpos = -np.inf, -1, -1
         for v in range(s0, s0 + k):
-            val = (f0 * feats[0, v] + f1 * feats[1, v] + f2 * feats[2, v] + q00 * feats[3, v]
-                   + q11 * feats[4, v] + q22 * feats[5, v] + q01 * feats[6, v] + q02 * feats[7, v]
-                   + q12 * feats[8, v])
+            val = (
+                f0 * feats[0, v]
+                + f1 * feats[1, v]
+                + f2 * feats[2, v]
+                + q00 * feats[3, v]
+                + q11 * feats[4, v]
+                + q22 * feats[5, v]
+                + q01 * feats[6, v]
+                + q02 * feats[7, v]
+                + q12 * feats[8, v]
+            )
             if val > best or (val == best and vidx[v] < bi):
                 best, bi, bpos = val, vidx[v], v
         if bpos < 0:
@@ -108,15 +141,41 @@ def _finite_link(p_all, a_all, g):
         acc += a_all[j, 0] + a_all[j, 1] + a_all[j, 2]
         for r in range(3):
             acc += p_all[j, r, 0] + p_all[j, r, 1] + p_all[j, r, 2]
-    return np.isfinite(acc)  # a sum is finite iff every term is (or it overflowed: not usable either)
+    return np.isfinite(
+        acc
+    )  # a sum is finite iff every term is (or it overflowed: not usable either)
 
 
 _finite_link = njit(_finite_link, inline=True)
 
 
-def link_pass(phi, a, pose, sel, verts, feats, start, count, clu, cl_start, cl_count, vidx, rmax,
-              bound_col, lim, check, jerk_col,
-              position, origin, angular, bound, point, exceeded, margin, finite):
+def link_pass(
+    phi,
+    a,
+    pose,
+    sel,
+    verts,
+    feats,
+    start,
+    count,
+    clu,
+    cl_start,
+    cl_count,
+    vidx,
+    rmax,
+    bound_col,
+    lim,
+    check,
+    jerk_col,
+    position,
+    origin,
+    angular,
+    bound,
+    point,
+    exceeded,
+    margin,
+    finite,
+):
     """The pass of the module docstring on batched fields phi (B, L, n, 3, 3), a (B, L, n, 3),
     pose (B, L, 4, 4); geometry arrays of :func:`pack` indexed by model link; bound_col (n,):
     output column of each order's bound (−1: not bounded); lim (S,): jerk limit (inf: none),
@@ -154,8 +213,24 @@ def link_pass(phi, a, pose, sel, verts, feats, start, count, clu, cl_start, cl_c
                 elif not live:
                     val, x0, x1, x2 = np.nan, t0, t1, t2
                 else:
-                    val, x0, x1, x2, pos = _bound(p, aj, g, c0, c1, c2, verts, feats, clu, cl_start[l],
-                                                  cl_count[l], start[l], k, vidx, rmax[l], prev[i, j])
+                    val, x0, x1, x2, pos = _bound(
+                        p,
+                        aj,
+                        g,
+                        c0,
+                        c1,
+                        c2,
+                        verts,
+                        feats,
+                        clu,
+                        cl_start[l],
+                        cl_count[l],
+                        start[l],
+                        k,
+                        vidx,
+                        rmax[l],
+                        prev[i, j],
+                    )
                     prev[i, j] = pos
                 bound[b, i, col] = val
                 point[b, i, col, 0], point[b, i, col, 1], point[b, i, col, 2] = x0, x1, x2
@@ -180,10 +255,11 @@ _PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def pack(geometry, size: int = CLUSTER_SIZE):
     """The kernel's geometry arrays for a prepared :class:`~hyperkin_ros.bounds.LinkGeometry`
-    (cached per geometry object and cluster size): verts (3, V) and feats (9, V) link-frame vertices in cluster
-    order, start/count (L,) per link into V, clusters (6, U) (centre x, y, z, radius, first
-    vertex, vertex count), cl_start/cl_count (L,) per link into U, vidx (V,) each vertex's index
-    within its link, rmax (L,) the largest vertex distance from the link origin (m)."""
+    (cached per geometry object and cluster size): verts (3, V) and feats (9, V) link-frame
+    vertices in cluster order, start/count (L,) per link into V, clusters (6, U) (centre x, y,
+    z, radius, first vertex, vertex count), cl_start/cl_count (L,) per link into U, vidx (V,)
+    each vertex's index within its link, rmax (L,) the largest vertex distance from the link
+    origin (m)."""
     per_geometry = _PACKED.setdefault(geometry, {})
     hit = per_geometry.get(size)
     if hit is not None:
@@ -195,7 +271,7 @@ def pack(geometry, size: int = CLUSTER_SIZE):
         starts.append(nv)
         counts.append(len(pts))
         cls.append(len(cl))
-        rmax.append(float(np.sqrt((pts ** 2).sum(axis=1)).max()) if len(pts) else 0.0)
+        rmax.append(float(np.sqrt((pts**2).sum(axis=1)).max()) if len(pts) else 0.0)
         for group in _split(pts, size):
             centre = pts[group].mean(axis=0)
             rad = float(np.sqrt(((pts[group] - centre) ** 2).sum(axis=1)).max()) * (1 + 1e-12)
@@ -207,10 +283,17 @@ def pack(geometry, size: int = CLUSTER_SIZE):
     verts = np.ascontiguousarray(np.concatenate(vs).T) if vs else np.zeros((3, 1))
     x, y, z = verts
     feats = np.ascontiguousarray(np.stack([x, y, z, x * x, y * y, z * z, x * y, x * z, y * z]))
-    out = (verts, feats, np.array(starts, np.int64), np.array(counts, np.int64),
-           np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((6, 1)),
-           np.array(cls, np.int64), np.array(clc, np.int64),
-           np.concatenate(idx).astype(np.int64) if idx else np.zeros(1, np.int64), np.array(rmax, float))
+    out = (
+        verts,
+        feats,
+        np.array(starts, np.int64),
+        np.array(counts, np.int64),
+        np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((6, 1)),
+        np.array(cls, np.int64),
+        np.array(clc, np.int64),
+        np.concatenate(idx).astype(np.int64) if idx else np.zeros(1, np.int64),
+        np.array(rmax, float),
+    )
     per_geometry[size] = out  # (writable arrays: a read-only array is another numba signature)
     return out
 
@@ -225,5 +308,5 @@ def _split(pts, size: int):
             continue
         ax = int(np.argmax(np.ptp(pts[g], axis=0)))
         o = g[np.argsort(pts[g, ax], kind="stable")]
-        todo += [o[len(o) // 2:], o[:len(o) // 2]]
+        todo += [o[len(o) // 2 :], o[: len(o) // 2]]
     return groups

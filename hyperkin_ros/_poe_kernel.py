@@ -17,10 +17,11 @@ topological order:
 5. Φ_j = j! [ε^j] Φ̂_s, a_j = j! [ε^j] â_s (eq. 56–57).
 
 Two entry points with the same arguments ``(q, dq, ints, floats, phi, a, pose)`` (model
-constants ``KinematicModel._kernel_args``): :func:`batch_kernel` for q (B, dof), dq (B, n, dof), phi
-(B, L, n, 3, 3), a (B, L, n, 3), pose (B, L, 4, 4), and :func:`single_kernel` for one sample
-(no batch axis).  Both first check every input value is finite and the output shapes, and
-return a status (:data:`OK`, :data:`NOT_FINITE`: nothing written, :data:`BAD_SHAPE`).
+constants ``KinematicModel._kernel_args``): :func:`batch_kernel` for q (B, dof), dq (B, n,
+dof), phi (B, L, n, 3, 3), a (B, L, n, 3), pose (B, L, 4, 4), and :func:`single_kernel` for
+one sample (no batch axis).  Both first check every input value is finite and the output
+shapes, and return a status (:data:`OK`, :data:`NOT_FINITE`: nothing written,
+:data:`BAD_SHAPE`).
 :func:`entry_points` gives the compiled functions for the exact argument types the model's
 fast path passes, so that call skips numba's per-call type dispatch.
 """
@@ -31,8 +32,17 @@ import numpy as np
 
 from ._jit import AVAILABLE, njit, numba
 
-__all__ = ["AVAILABLE", "numba", "OK", "NOT_FINITE", "BAD_SHAPE", "batch_kernel",
-           "single_kernel", "entry_points", "evaluate"]
+__all__ = [
+    "AVAILABLE",
+    "numba",
+    "OK",
+    "NOT_FINITE",
+    "BAD_SHAPE",
+    "batch_kernel",
+    "single_kernel",
+    "entry_points",
+    "evaluate",
+]
 
 OK, NOT_FINITE, BAD_SHAPE = 0, 1, 2
 
@@ -64,17 +74,23 @@ def _fields(q, dq, ints, floats, phi, a, pose):
     phi_rows = phi.reshape((batch * nl * n, 9))  # views: flat rows, fewer index products
     a_rows = a.reshape((batch * nl * n, 3))
     pose_rows = pose.reshape((batch * nl, 16))
-    buf = np.empty(nl * 12 + nl * w * 12 + w * 12 + 24 + 6 * w)  # every entry written before it is read
-    g = buf[:nl * 12].reshape((nl, 12))  # pose of each link (top 3×4)
+    buf = np.empty(
+        nl * 12 + nl * w * 12 + w * 12 + 24 + 6 * w
+    )  # every entry written before it is read
+    g = buf[: nl * 12].reshape((nl, 12))  # pose of each link (top 3×4)
     at = nl * 12
-    h = buf[at:at + nl * w * 12].reshape((nl, w, 12))  # ĥ_l coefficients 1..n (0 unused: I)
+    h = buf[at : at + nl * w * 12].reshape((nl, w, 12))  # ĥ_l coefficients 1..n (0 unused: I)
     at += nl * w * 12
-    e = buf[at:at + w * 12].reshape((w, 12))  # E_l coefficients 1..n
+    e = buf[at : at + w * 12].reshape((w, 12))  # E_l coefficients 1..n
     at += w * 12
-    x1, x2 = buf[at:at + 12], buf[at + 12:at + 24]  # local factor, then J^; J^²
+    x1, x2 = buf[at : at + 12], buf[at + 12 : at + 24]  # local factor, then J^; J^²
     at += 24
-    delta, sn, cs = buf[at:at + w], buf[at + w:at + 2 * w], buf[at + 2 * w:at + 3 * w]
-    fact, inv_fact, inv_k = buf[at + 3 * w:at + 4 * w], buf[at + 4 * w:at + 5 * w], buf[at + 5 * w:at + 6 * w]
+    delta, sn, cs = buf[at : at + w], buf[at + w : at + 2 * w], buf[at + 2 * w : at + 3 * w]
+    fact, inv_fact, inv_k = (
+        buf[at + 3 * w : at + 4 * w],
+        buf[at + 4 * w : at + 5 * w],
+        buf[at + 5 * w : at + 6 * w],
+    )
     fact[0] = inv_fact[0] = inv_k[0] = 1.0
     for j in range(1, w):
         fact[j] = fact[j - 1] * j
@@ -162,7 +178,11 @@ def _fields(q, dq, ints, floats, phi, a, pose):
                             for r in range(3):
                                 h0, h1, h2 = h[p, m, 4 * r], h[p, m, 4 * r + 1], h[p, m, 4 * r + 2]
                                 for cc in range(4):
-                                    h[l, k, 4 * r + cc] += h0 * e[k - m, cc] + h1 * e[k - m, 4 + cc] + h2 * e[k - m, 8 + cc]
+                                    h[l, k, 4 * r + cc] += (
+                                        h0 * e[k - m, cc]
+                                        + h1 * e[k - m, 4 + cc]
+                                        + h2 * e[k - m, 8 + cc]
+                                    )
             # 5. coefficient extraction, eq. (56)-(57)
             for k in range(1, w):
                 fk = fact[k]
@@ -185,8 +205,13 @@ def _all_finite(x):
 def batch_kernel(q, dq, ints, floats, phi, a, pose):
     """Fields of a batch (shapes in the module docstring); returns OK, NOT_FINITE or BAD_SHAPE."""
     batch, nl, n = q.shape[0], ints.shape[0], dq.shape[1]
-    if (dq.shape[0] != batch or dq.shape[2] != q.shape[1] or phi.shape != (batch, nl, n, 3, 3)
-            or a.shape != (batch, nl, n, 3) or pose.shape != (batch, nl, 4, 4)):
+    if (
+        dq.shape[0] != batch
+        or dq.shape[2] != q.shape[1]
+        or phi.shape != (batch, nl, n, 3, 3)
+        or a.shape != (batch, nl, n, 3)
+        or pose.shape != (batch, nl, 4, 4)
+    ):
         return BAD_SHAPE
     if not (_all_finite(q) and _all_finite(dq)):
         return NOT_FINITE
@@ -196,14 +221,27 @@ def batch_kernel(q, dq, ints, floats, phi, a, pose):
 
 @njit
 def single_kernel(q, dq, ints, floats, phi, a, pose):
-    """Fields of one sample: q (dof,), dq (n, dof), phi (L, n, 3, 3), a (L, n, 3), pose (L, 4, 4)."""
+    """Fields of one sample: q (dof,), dq (n, dof), phi (L, n, 3, 3), a (L, n, 3),
+    pose (L, 4, 4)."""
     nl, n, dof = ints.shape[0], dq.shape[0], q.shape[0]
-    if dq.shape[1] != dof or phi.shape != (nl, n, 3, 3) or a.shape != (nl, n, 3) or pose.shape != (nl, 4, 4):
+    if (
+        dq.shape[1] != dof
+        or phi.shape != (nl, n, 3, 3)
+        or a.shape != (nl, n, 3)
+        or pose.shape != (nl, 4, 4)
+    ):
         return BAD_SHAPE
     if not (_all_finite(q) and _all_finite(dq)):
         return NOT_FINITE
-    _fields(q.reshape((1, dof)), dq.reshape((1, n, dof)), ints, floats, phi.reshape((1, nl, n, 3, 3)),
-            a.reshape((1, nl, n, 3)), pose.reshape((1, nl, 4, 4)))
+    _fields(
+        q.reshape((1, dof)),
+        dq.reshape((1, n, dof)),
+        ints,
+        floats,
+        phi.reshape((1, nl, n, 3, 3)),
+        a.reshape((1, nl, n, 3)),
+        pose.reshape((1, nl, 4, 4)),
+    )
     return OK
 
 
@@ -216,10 +254,12 @@ def entry_points():
     def arr(dtype, ndim):
         return numba.types.Array(dtype, ndim, "C")
 
-    single = single_kernel.compile((arr(f8, 1), arr(f8, 2), arr(i8, 2), arr(f8, 2), arr(f8, 4), arr(f8, 3),
-                                    arr(f8, 3)))
-    batch = batch_kernel.compile((arr(f8, 2), arr(f8, 3), arr(i8, 2), arr(f8, 2), arr(f8, 5), arr(f8, 4),
-                                  arr(f8, 4)))
+    single = single_kernel.compile(
+        (arr(f8, 1), arr(f8, 2), arr(i8, 2), arr(f8, 2), arr(f8, 4), arr(f8, 3), arr(f8, 3))
+    )
+    batch = batch_kernel.compile(
+        (arr(f8, 2), arr(f8, 3), arr(i8, 2), arr(f8, 2), arr(f8, 5), arr(f8, 4), arr(f8, 4))
+    )
     return single, batch
 
 
@@ -230,8 +270,15 @@ def evaluate(model, q, dq, n):
     a = np.empty((batch, nl, n, 3))
     pose = np.empty((batch, nl, 4, 4))
     ints, floats = model._kernel_args
-    status = batch_kernel(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(dq, dtype=np.float64),
-                          ints, floats, phi, a, pose)
+    status = batch_kernel(
+        np.ascontiguousarray(q, dtype=np.float64),
+        np.ascontiguousarray(dq, dtype=np.float64),
+        ints,
+        floats,
+        phi,
+        a,
+        pose,
+    )
     if status != OK:
         raise ValueError("non-finite input" if status == NOT_FINITE else "inconsistent shapes")
     return phi, a, pose

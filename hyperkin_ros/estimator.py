@@ -41,7 +41,8 @@ def min_samples(degree: int, with_velocity: bool) -> int:
 
 
 def _design(tau: np.ndarray, degree: int, with_velocity: bool) -> np.ndarray:
-    """Rows [τ^k] (positions) and, with velocities, [k τ^(k-1)] (velocities × h): (..., m·(1|2), d+1)."""
+    """Rows [τ^k] (positions) and, with velocities, [k τ^(k-1)] (velocities × h):
+    (..., m·(1|2), d+1)."""
     k = np.arange(degree + 1)
     pos = tau[..., None] ** k
     if not with_velocity:
@@ -56,7 +57,7 @@ def _derivative_scale(order: int, degree: int, h) -> np.ndarray:
     j = np.arange(1, order + 1)
     fact = np.array([float(factorial(int(x))) for x in j])
     h = np.asarray(h, dtype=float)[..., None]
-    return np.where(j <= degree, fact / h ** j, 0.0)
+    return np.where(j <= degree, fact / h**j, 0.0)
 
 
 class CausalPolyEstimator:
@@ -70,15 +71,27 @@ class CausalPolyEstimator:
     first row returned is the measured velocity itself.
     """
 
-    def __init__(self, dof: int, order: int, *, window: int = 15, degree: int | None = None,
-                 timeout: float = 0.1, use_velocity: bool = True):
+    def __init__(
+        self,
+        dof: int,
+        order: int,
+        *,
+        window: int = 15,
+        degree: int | None = None,
+        timeout: float = 0.1,
+        use_velocity: bool = True,
+    ):
         degree = order if not degree else int(degree)
         if dof < 1 or order < 1:
-            raise ValueError(f"estimator needs dof >= 1 and order >= 1, got dof={dof}, order={order}")
+            raise ValueError(
+                f"estimator needs dof >= 1 and order >= 1, got dof={dof}, order={order}"
+            )
         if degree < 1:
             raise ValueError(f"estimator degree must be >= 1, got {degree}")
         if window < degree + 1:
-            raise ValueError(f"estimator window ({window}) must be at least degree + 1 ({degree + 1})")
+            raise ValueError(
+                f"estimator window ({window}) must be at least degree + 1 ({degree + 1})"
+            )
         if not timeout > 0:
             raise ValueError(f"estimator timeout must be > 0 s, got {timeout}")
         self.dof, self.order, self.degree, self.window = int(dof), int(order), degree, int(window)
@@ -92,8 +105,12 @@ class CausalPolyEstimator:
         self.resets = 0
         # d^j/dx^j of x^k at x = 1: k!/(k-j)! (k >= j), rows j = 1..degree
         kk = np.arange(self.degree + 1)
-        self._endpoint = np.array([[factorial(k) / factorial(k - j) if k >= j else 0.0 for k in kk]
-                                   for j in range(1, self.degree + 1)])
+        self._endpoint = np.array(
+            [
+                [factorial(k) / factorial(k - j) if k >= j else 0.0 for k in kk]
+                for j in range(1, self.degree + 1)
+            ]
+        )
 
     def reset(self) -> None:
         self._n = 0
@@ -161,8 +178,16 @@ class CausalPolyEstimator:
         return out
 
 
-def centered_derivatives(stamps_ns, q, order: int, *, window: int = 15, degree: int | None = None,
-                         timeout: float = 0.1, dq=None) -> tuple[np.ndarray, np.ndarray]:
+def centered_derivatives(
+    stamps_ns,
+    q,
+    order: int,
+    *,
+    window: int = 15,
+    degree: int | None = None,
+    timeout: float = 0.1,
+    dq=None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Offline centred local polynomial derivatives for a whole recording.
 
     ``stamps_ns`` (N,) integer nanoseconds, strictly increasing; ``q`` (N, dof);
@@ -218,7 +243,7 @@ def centered_derivatives(stamps_ns, q, order: int, *, window: int = 15, degree: 
         a = _design(dt / h[:, None], degree, with_v)  # (U, m·k, d+1)
         qm, rm = np.linalg.qr(a)  # batched reduced QR
         top = min(order, degree)
-        filt = np.linalg.solve(rm, np.swapaxes(qm, -1, -2))[:, 1:top + 1]  # (U, top, m·k)
+        filt = np.linalg.solve(rm, np.swapaxes(qm, -1, -2))[:, 1 : top + 1]  # (U, top, m·k)
         filt = filt * _derivative_scale(top, degree, h)[:, :, None]
         if with_v:
             filt[:, :, m:] *= h[:, None, None]  # velocity rows enter scaled by h

@@ -38,7 +38,12 @@ from .urdf import ParsedURDF, load_urdf
 __all__ = ["KinematicModel", "MotionFields", "FIXED", "REVOLUTE", "PRISMATIC"]
 
 FIXED, REVOLUTE, PRISMATIC = 0, 1, 2
-_JOINT_KIND = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC}
+_JOINT_KIND = {
+    "fixed": FIXED,
+    "revolute": REVOLUTE,
+    "continuous": REVOLUTE,
+    "prismatic": PRISMATIC,
+}
 
 MAX_ORDER = 32
 """Highest derivative order accepted (coefficients are scaled by j!; 32! is still finite)."""
@@ -139,7 +144,7 @@ def _multidual_mul(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
     out = a + b
     for i in range(1, n):
         ai = a[:, i - 1]  # A_i, multiplies B_1..B_{n−i} into C_{i+1}..C_n
-        bj = b[:, :n - i]
+        bj = b[:, : n - i]
         out[:, i:] += ai[:, None, :, 0, None] * bj[:, :, None, 0]
         out[:, i:] += ai[:, None, :, 1, None] * bj[:, :, None, 1]
         out[:, i:] += ai[:, None, :, 2, None] * bj[:, :, None, 2]
@@ -157,8 +162,10 @@ def _skew(w: np.ndarray) -> np.ndarray:
 
 def _vee(m: np.ndarray) -> np.ndarray:
     """Inverse of :func:`_skew` applied to the skew part of m (..., 3, 3)."""
-    return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                           m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+    return 0.5 * np.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+        axis=-1,
+    )
 
 
 def _twist_matrix(w: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -208,12 +215,16 @@ class MotionFields:
         """Index of a link given by name or index."""
         if isinstance(link, (int, np.integer)):
             if not -len(self.link_names) <= link < len(self.link_names):
-                raise ValueError(f"link index {link} out of range for {len(self.link_names)} links")
+                raise ValueError(
+                    f"link index {link} out of range for {len(self.link_names)} links"
+                )
             return int(link) % len(self.link_names)
         try:
             return self.link_names.index(link)
         except ValueError:
-            raise ValueError(f"unknown link {link!r}; known: {', '.join(self.link_names)}") from None
+            raise ValueError(
+                f"unknown link {link!r}; known: {', '.join(self.link_names)}"
+            ) from None
 
     def at(self, link, r) -> np.ndarray:
         """Field values a_j + Φ_j r, j = 1..n, of ``link`` at world point(s) r (m).
@@ -230,7 +241,8 @@ class MotionFields:
         return np.einsum("...jab,...b->...ja", phi, r) + a
 
     def origin(self) -> np.ndarray:
-        """Fields at each link-frame origin: linear velocity, acceleration, jerk, … (…, L, n, 3)."""
+        """Fields at each link-frame origin: linear velocity, acceleration, jerk, …
+        (…, L, n, 3)."""
         t = self.pose[..., :3, 3]
         return np.einsum("...ljab,...lb->...lja", self.phi, t) + self.a
 
@@ -255,9 +267,24 @@ class KinematicModel:
     ±inf where the URDF gives none).
     """
 
-    def __init__(self, *, link_names, joint_names, parent, origin, twist, kind, q_index,
-                 multiplier, offset, lower=None, upper=None, velocity_limit=None,
-                 link_joint_names=None, urdf: ParsedURDF | None = None):
+    def __init__(
+        self,
+        *,
+        link_names,
+        joint_names,
+        parent,
+        origin,
+        twist,
+        kind,
+        q_index,
+        multiplier,
+        offset,
+        lower=None,
+        upper=None,
+        velocity_limit=None,
+        link_joint_names=None,
+        urdf: ParsedURDF | None = None,
+    ):
         self.link_names: tuple[str, ...] = tuple(link_names)
         self.joint_names: tuple[str, ...] = tuple(joint_names)
         self.root = self.link_names[0]
@@ -265,7 +292,9 @@ class KinematicModel:
         nl, dof = len(self.link_names), len(self.joint_names)
         self.dof = dof
         self.parent = self._frozen(np.asarray(parent, dtype=np.intp))
-        self.origin = self._frozen(np.asarray(origin, dtype=float))  # (L, 4, 4) parent → joint frame
+        self.origin = self._frozen(
+            np.asarray(origin, dtype=float)
+        )  # (L, 4, 4) parent → joint frame
         self.twist = self._frozen(np.asarray(twist, dtype=float))  # (L, 6) local screw (w, v)
         self.kind = self._frozen(np.asarray(kind, dtype=np.intp))
         self.q_index = self._frozen(np.asarray(q_index, dtype=np.intp))
@@ -275,8 +304,9 @@ class KinematicModel:
         inf = np.full(dof, np.inf)
         self.lower = self._frozen(np.asarray(-inf if lower is None else lower, dtype=float))
         self.upper = self._frozen(np.asarray(inf if upper is None else upper, dtype=float))
-        self.velocity_limit = self._frozen(np.asarray(inf if velocity_limit is None else velocity_limit,
-                                                      dtype=float))
+        self.velocity_limit = self._frozen(
+            np.asarray(inf if velocity_limit is None else velocity_limit, dtype=float)
+        )
         if self.parent[0] != 0 or np.any(self.parent[1:] >= np.arange(1, nl)):
             raise ValueError("links must be in topological order, root first")
         # Local factor A(θ) = M (I + α K̂ + β K̂²): α, β = sin θ, 1 − cos θ (revolute) or θ, 0.
@@ -300,24 +330,44 @@ class KinematicModel:
         sel[moving, self.q_index[moving]] = self.multiplier[moving]
         self._sel_t = self._frozen(sel)  # θ_l = Σ_k sel[l, k] q_k (exact: one non-zero per row)
         # Top 3×4 rows of [M, MK̂, MK̂²] as columns: A_top = basis @ [1, α, β].
-        self._local_basis = self._frozen(np.stack([self.origin[:, :3].reshape(nl, 12), mk[:, :3].reshape(nl, 12),
-                                                   mk2[:, :3].reshape(nl, 12)], axis=-1))
+        self._local_basis = self._frozen(
+            np.stack(
+                [
+                    self.origin[:, :3].reshape(nl, 12),
+                    mk[:, :3].reshape(nl, 12),
+                    mk2[:, :3].reshape(nl, 12),
+                ],
+                axis=-1,
+            )
+        )
         # [u; R v] = screw_map @ g_top (flattened row-major 3×4): u = R w (eq. 43–44).
         screw_map = np.zeros((nl, 6, 12))
         for r in range(3):
-            screw_map[:, r, 4 * r:4 * r + 3] = self.twist[:, :3]
-            screw_map[:, 3 + r, 4 * r:4 * r + 3] = self.twist[:, 3:]
+            screw_map[:, r, 4 * r : 4 * r + 3] = self.twist[:, :3]
+            screw_map[:, 3 + r, 4 * r : 4 * r + 3] = self.twist[:, 3:]
         self._screw_map = self._frozen(screw_map)
         hat_map = np.zeros((12, 6))  # J^ top rows [ũ | u₀] (eq. 45) from (u, u₀)
-        for r, cc, comp, sign in ((0, 1, 2, -1), (0, 2, 1, 1), (1, 0, 2, 1), (1, 2, 0, -1),
-                                  (2, 0, 1, -1), (2, 1, 0, 1)):
+        for r, cc, comp, sign in (
+            (0, 1, 2, -1),
+            (0, 2, 1, 1),
+            (1, 0, 2, 1),
+            (1, 2, 0, -1),
+            (2, 0, 1, -1),
+            (2, 1, 0, 1),
+        ):
             hat_map[4 * r + cc, comp] = sign
         for r in range(3):
             hat_map[4 * r + 3, 3 + r] = 1.0
         self._hat_map = self._frozen(hat_map)
         hat_cols = np.zeros((3, 3, 4, 4))  # [u, R v, t] (rows x, y, z) → [ũ | R v] (eq. 45)
-        for (r, cc), (comp, sign) in {(0, 1): (2, -1), (0, 2): (1, 1), (1, 0): (2, 1), (1, 2): (0, -1),
-                                      (2, 0): (1, -1), (2, 1): (0, 1)}.items():
+        for (r, cc), (comp, sign) in {
+            (0, 1): (2, -1),
+            (0, 2): (1, 1),
+            (1, 0): (2, 1),
+            (1, 2): (0, -1),
+            (2, 0): (1, -1),
+            (2, 1): (0, 1),
+        }.items():
             hat_cols[comp, 0, r, cc] = sign
         for r in range(3):
             hat_cols[r, 1, r, 3] = 1.0
@@ -338,14 +388,29 @@ class KinematicModel:
             keep = src != 0 if fixed[0] else np.ones(len(dst), bool)
             mov, fix = keep & ~fixed[dst], keep & fixed[dst]
             if mov.any() or fix.any():
-                mdd.append((_as_index(dst[mov]) if mov.any() else None, _as_index(src[mov]) if mov.any() else None,
-                            _as_index(dst[fix]) if fix.any() else None, _as_index(src[fix]) if fix.any() else None))
+                mdd.append(
+                    (
+                        _as_index(dst[mov]) if mov.any() else None,
+                        _as_index(src[mov]) if mov.any() else None,
+                        _as_index(dst[fix]) if fix.any() else None,
+                        _as_index(src[fix]) if fix.any() else None,
+                    )
+                )
         self._depth_fk, self._depth_md = tuple(fk), tuple(mdd)
         # Constant arguments of the compiled kernel (hyperkin_ros._poe_kernel): ints[l] = parent,
         # kind, column of q; floats[l] = multiplier, offset, M, MK̂, MK̂² (top 3×4 rows), w, v.
         ints = np.stack([self.parent, self.kind, self.q_index], axis=1).astype(np.int64)
-        floats = np.concatenate([self.multiplier[:, None], self.offset[:, None], self.origin[:, :3].reshape(nl, 12),
-                                 mk[:, :3].reshape(nl, 12), mk2[:, :3].reshape(nl, 12), self.twist], axis=1)
+        floats = np.concatenate(
+            [
+                self.multiplier[:, None],
+                self.offset[:, None],
+                self.origin[:, :3].reshape(nl, 12),
+                mk[:, :3].reshape(nl, 12),
+                mk2[:, :3].reshape(nl, 12),
+                self.twist,
+            ],
+            axis=1,
+        )
         self._kernel_ints = self._frozen(np.ascontiguousarray(ints))
         self._kernel_floats = self._frozen(np.ascontiguousarray(floats, dtype=np.float64))
         # Caches of the fast path of motion_fields (not model state): (q.shape, derivatives.shape)
@@ -423,7 +488,9 @@ class KinematicModel:
             kind[i] = _JOINT_KIND[joint.type]
             if kind[i] == FIXED:
                 continue
-            axis = np.array([1.0, 0.0, 0.0]) if joint.axis is None else np.asarray(joint.axis, float)
+            axis = (
+                np.array([1.0, 0.0, 0.0]) if joint.axis is None else np.asarray(joint.axis, float)
+            )
             axis = axis / np.linalg.norm(axis)
             twist[i] = np.r_[axis, 0, 0, 0] if kind[i] == REVOLUTE else np.r_[0, 0, 0, axis]
             q_index[i], multiplier[i], offset[i] = resolve(joint.name)
@@ -436,15 +503,35 @@ class KinematicModel:
                     lower[c], upper[c] = lim.lower, lim.upper
             if lim is not None and lim.velocity:
                 vel[c] = lim.velocity
-        return cls(link_names=order, joint_names=active, parent=parent, origin=origin, twist=twist,
-                   kind=kind, q_index=q_index, multiplier=multiplier, offset=offset, lower=lower,
-                   upper=upper, velocity_limit=vel, link_joint_names=link_joint, urdf=parsed)
+        return cls(
+            link_names=order,
+            joint_names=active,
+            parent=parent,
+            origin=origin,
+            twist=twist,
+            kind=kind,
+            q_index=q_index,
+            multiplier=multiplier,
+            offset=offset,
+            lower=lower,
+            upper=upper,
+            velocity_limit=vel,
+            link_joint_names=link_joint,
+            urdf=parsed,
+        )
 
     @classmethod
-    def from_dh(cls, a: Sequence[float], alpha: Sequence[float], d: Sequence[float],
-                theta_offset: Sequence[float] | None = None, *, prismatic: Sequence[bool] | None = None,
-                link_names: Sequence[str] | None = None, joint_names: Sequence[str] | None = None
-                ) -> "KinematicModel":
+    def from_dh(
+        cls,
+        a: Sequence[float],
+        alpha: Sequence[float],
+        d: Sequence[float],
+        theta_offset: Sequence[float] | None = None,
+        *,
+        prismatic: Sequence[bool] | None = None,
+        link_names: Sequence[str] | None = None,
+        joint_names: Sequence[str] | None = None,
+    ) -> "KinematicModel":
         """Serial chain from a standard-DH table (paper, Algorithm 1, step 1).
 
         Link i's frame is ``T_{i-1} Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)`` with
@@ -455,8 +542,10 @@ class KinematicModel:
         a, alpha, d = (np.asarray(x, dtype=float) for x in (a, alpha, d))
         m = len(a)
         if not (len(alpha) == len(d) == m) or m == 0:
-            raise ValueError(f"DH table columns must have one equal, non-zero length; got "
-                             f"a={len(a)}, alpha={len(alpha)}, d={len(d)}")
+            raise ValueError(
+                f"DH table columns must have one equal, non-zero length; got "
+                f"a={len(a)}, alpha={len(alpha)}, d={len(d)}"
+            )
         theta0 = np.zeros(m) if theta_offset is None else np.asarray(theta_offset, dtype=float)
         pris = np.zeros(m, bool) if prismatic is None else np.asarray(prismatic, dtype=bool)
         if theta0.shape != (m,) or pris.shape != (m,):
@@ -465,7 +554,11 @@ class KinematicModel:
             if not np.all(np.isfinite(col)):
                 raise ValueError(f"DH column {name} has non-finite values")
         links = list(link_names) if link_names is not None else [f"link_{i}" for i in range(m + 1)]
-        joints = list(joint_names) if joint_names is not None else [f"joint_{i}" for i in range(1, m + 1)]
+        joints = (
+            list(joint_names)
+            if joint_names is not None
+            else [f"joint_{i}" for i in range(1, m + 1)]
+        )
         if len(links) != m + 1 or len(joints) != m:
             raise ValueError(f"need {m + 1} link names and {m} joint names")
 
@@ -481,9 +574,11 @@ class KinematicModel:
         for i in range(m):
             # Rz(θ0) Tz(d) Tx(a) Rx(α) = D, and Rz(q) D = D · exp(Ad_{D⁻¹} ẑ q).
             dmat = np.eye(4)
-            dmat[:3, :3] = [[ct[i], -st[i] * ca[i], st[i] * sa[i]],
-                            [st[i], ct[i] * ca[i], -ct[i] * sa[i]],
-                            [0.0, sa[i], ca[i]]]
+            dmat[:3, :3] = [
+                [ct[i], -st[i] * ca[i], st[i] * sa[i]],
+                [st[i], ct[i] * ca[i], -ct[i] * sa[i]],
+                [0.0, sa[i], ca[i]],
+            ]
             dmat[:3, 3] = [a[i] * ct[i], a[i] * st[i], d[i]]
             origin[i + 1] = dmat
             rt, p = dmat[:3, :3].T, dmat[:3, 3]
@@ -492,10 +587,18 @@ class KinematicModel:
                 twist[i + 1] = np.r_[0, 0, 0, rt @ z]
             else:  # Ad_{D⁻¹}(z, 0): w = Rᵀz, v = −Rᵀ(p × z)... = Rᵀ(z × p)
                 twist[i + 1] = np.r_[rt @ z, rt @ np.cross(z, p)]
-        return cls(link_names=links, joint_names=joints, parent=np.r_[0, np.arange(m)], origin=origin,
-                   twist=twist, kind=np.r_[FIXED, np.where(pris, PRISMATIC, REVOLUTE)],
-                   q_index=np.r_[0, np.arange(m)], multiplier=np.r_[0.0, np.ones(m)], offset=np.zeros(nl),
-                   link_joint_names=[None] + joints)
+        return cls(
+            link_names=links,
+            joint_names=joints,
+            parent=np.r_[0, np.arange(m)],
+            origin=origin,
+            twist=twist,
+            kind=np.r_[FIXED, np.where(pris, PRISMATIC, REVOLUTE)],
+            q_index=np.r_[0, np.arange(m)],
+            multiplier=np.r_[0.0, np.ones(m)],
+            offset=np.zeros(nl),
+            link_joint_names=[None] + joints,
+        )
 
     def _depth_schedule(self):
         depth = np.zeros(len(self.link_names), dtype=np.intp)
@@ -529,8 +632,12 @@ class KinematicModel:
 
     # ------------------------------------------------------------------ evaluation
     def _check_inputs(self, q, derivatives):
-        if type(q) is np.ndarray and type(derivatives) is np.ndarray and q.dtype == np.float64 \
-                and derivatives.dtype == np.float64:  # the common case: no conversion needed
+        if (
+            type(q) is np.ndarray
+            and type(derivatives) is np.ndarray
+            and q.dtype == np.float64
+            and derivatives.dtype == np.float64
+        ):  # the common case: no conversion needed
             dtype, dq = float, derivatives
         else:
             q_in, d_in = np.asarray(q), np.asarray(derivatives)
@@ -542,24 +649,33 @@ class KinematicModel:
                 raise ValueError(f"q and derivatives must be numeric arrays: {exc}") from None
         dof = self.dof
         if q.ndim not in (1, 2) or q.shape[-1] != dof:
-            raise ValueError(f"q must have shape ({dof},) or (N, {dof}) for joints "
-                             f"{list(self.joint_names)}; got {q.shape}")
+            raise ValueError(
+                f"q must have shape ({dof},) or (N, {dof}) for joints "
+                f"{list(self.joint_names)}; got {q.shape}"
+            )
         if dq.ndim != q.ndim + 1 or dq.shape[-1] != dof or dq.shape[:-2] != q.shape[:-1]:
             want = f"(n, {dof})" if q.ndim == 1 else f"({q.shape[0]}, n, {dof})"
-            raise ValueError(f"derivatives must have shape {want} (rows q', q'', q''', ...) "
-                             f"to match q of shape {q.shape}; got {dq.shape}")
+            raise ValueError(
+                f"derivatives must have shape {want} (rows q', q'', q''', ...) "
+                f"to match q of shape {q.shape}; got {dq.shape}"
+            )
         n = dq.shape[-2]
         if not 1 <= n <= MAX_ORDER:
-            raise ValueError(f"order n = {n} (rows of derivatives) must be between 1 and {MAX_ORDER}")
+            raise ValueError(
+                f"order n = {n} (rows of derivatives) must be between 1 and {MAX_ORDER}"
+            )
         # One reduction decides "all finite" (a NaN/inf anywhere makes the sum non-finite); only
         # a non-finite sum (or a finite-overflowing one) pays for the element-wise search.
-        if dtype is float and not (isfinite(np.add.reduce(q, axis=None))
-                                   and isfinite(np.add.reduce(dq, axis=None))):
+        if dtype is float and not (
+            isfinite(np.add.reduce(q, axis=None)) and isfinite(np.add.reduce(dq, axis=None))
+        ):
             for name, arr in (("q", q), ("derivatives", dq)):
                 if not np.all(np.isfinite(arr)):
                     bad = np.argwhere(~np.isfinite(arr))[0]
-                    raise ValueError(f"{name} has a non-finite value at index {tuple(int(b) for b in bad)} "
-                                     f"(joint {self.joint_names[bad[-1]]!r})")
+                    raise ValueError(
+                        f"{name} has a non-finite value at index {tuple(int(b) for b in bad)} "
+                        f"(joint {self.joint_names[bad[-1]]!r})"
+                    )
         return q, dq, n
 
     def create_data(self, order: int, batch: int | None = None) -> MotionFields:
@@ -571,13 +687,24 @@ class KinematicModel:
         when batched; each call overwrites them.  Use one per thread (the model itself is
         shared and never written).
         """
-        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
+        if (
+            isinstance(order, bool)
+            or not isinstance(order, (int, np.integer))
+            or not 1 <= order <= MAX_ORDER
+        ):
             raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}; got {order!r}")
-        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 0):
+        if batch is not None and (
+            isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 0
+        ):
             raise ValueError(f"batch must be None (one sample) or an integer >= 0; got {batch!r}")
         lead, nl, n = (() if batch is None else (int(batch),)), len(self.link_names), int(order)
-        return MotionFields(self.link_names, n, np.zeros(lead + (nl, n, 3, 3)), np.zeros(lead + (nl, n, 3)),
-                            np.zeros(lead + (nl, 4, 4)))
+        return MotionFields(
+            self.link_names,
+            n,
+            np.zeros(lead + (nl, n, 3, 3)),
+            np.zeros(lead + (nl, n, 3)),
+            np.zeros(lead + (nl, 4, 4)),
+        )
 
     def motion_fields(self, q, derivatives, *, out: MotionFields | None = None) -> MotionFields:
         """Φ_j, a_j (j = 1..n) and the pose of every link.
@@ -592,8 +719,14 @@ class KinematicModel:
         # Fast path: compiled kernel, float64 C-contiguous arrays of a shape pair validated
         # before; anything else (or a kernel status other than OK) takes the general path,
         # which validates everything and raises the errors.
-        if _KERNEL and _KERNEL[0] is not None and type(q) is _NDARRAY and type(derivatives) is _NDARRAY \
-                and q.dtype is _F64 and derivatives.dtype is _F64:
+        if (
+            _KERNEL
+            and _KERNEL[0] is not None
+            and type(q) is _NDARRAY
+            and type(derivatives) is _NDARRAY
+            and q.dtype is _F64
+            and derivatives.dtype is _F64
+        ):
             spec = self._validated_shapes.get((q.shape, derivatives.shape))
             if spec is not None:
                 qf, df = q.flags, derivatives.flags
@@ -601,12 +734,26 @@ class KinematicModel:
                     kernel, n, phi_shape, a_shape, pose_shape = spec
                     if out is None:
                         phi, a, pose = np.empty(phi_shape), np.empty(a_shape), np.empty(pose_shape)
-                        if not kernel(q, derivatives, self._kernel_ints, self._kernel_floats, phi, a, pose):
+                        if not kernel(
+                            q, derivatives, self._kernel_ints, self._kernel_floats, phi, a, pose
+                        ):
                             return _new_fields(self.link_names, n, phi, a, pose)
                     else:
                         seen = self._validated_outs.get(id(out))
-                        if seen is not None and seen[0]() is out and seen[1] is spec and not kernel(
-                                q, derivatives, self._kernel_ints, self._kernel_floats, out.phi, out.a, out.pose):
+                        if (
+                            seen is not None
+                            and seen[0]() is out
+                            and seen[1] is spec
+                            and not kernel(
+                                q,
+                                derivatives,
+                                self._kernel_ints,
+                                self._kernel_floats,
+                                out.phi,
+                                out.a,
+                                out.pose,
+                            )
+                        ):
                             return out
         return self._motion_fields_checked(q, derivatives, out)
 
@@ -625,8 +772,13 @@ class KinematicModel:
                 if len(specs) >= _VALIDATED_SHAPES_MAX:
                     specs.clear()
                 entry = _entry_points(kernel)[0 if single else 1]
-                spec = specs[(q.shape, dq.shape)] = (entry, n, lead + (nl, n, 3, 3), lead + (nl, n, 3),
-                                                     lead + (nl, 4, 4))
+                spec = specs[(q.shape, dq.shape)] = (
+                    entry,
+                    n,
+                    lead + (nl, n, 3, 3),
+                    lead + (nl, n, 3),
+                    lead + (nl, 4, 4),
+                )
             if out is not None:
                 outs = self._validated_outs
                 if len(outs) >= _VALIDATED_OUTS_MAX:
@@ -643,22 +795,40 @@ class KinematicModel:
     def _check_out(self, out, q, n):
         """ValueError naming the problem unless ``out`` fits q (its batch) and order n."""
         if type(out) is not MotionFields:
-            raise ValueError(f"out must be the MotionFields of model.create_data(order, batch); got {type(out).__name__}")
+            raise ValueError(
+                "out must be the MotionFields of model.create_data(order, batch); "
+                f"got {type(out).__name__}"
+            )
         if out.link_names != self.link_names:
-            raise ValueError("out was made for other links than this model's (use this model's create_data)")
+            raise ValueError(
+                "out was made for other links than this model's (use this model's create_data)"
+            )
         if q.dtype == object:
             raise ValueError("out= takes float inputs only (symbolic inputs return new fields)")
         lead, nl = q.shape[:-1], len(self.link_names)
         hint = f"model.create_data({n}{'' if not lead else f', batch={lead[0]}'})"
         if out.order != n:
-            raise ValueError(f"out has order {out.order} but derivatives have n = {n} rows; use {hint}")
-        for name, want in (("phi", lead + (nl, n, 3, 3)), ("a", lead + (nl, n, 3)), ("pose", lead + (nl, 4, 4))):
+            raise ValueError(
+                f"out has order {out.order} but derivatives have n = {n} rows; use {hint}"
+            )
+        for name, want in (
+            ("phi", lead + (nl, n, 3, 3)),
+            ("a", lead + (nl, n, 3)),
+            ("pose", lead + (nl, 4, 4)),
+        ):
             arr = getattr(out, name)
             if type(arr) is not _NDARRAY or arr.shape != want:
                 got = arr.shape if isinstance(arr, np.ndarray) else type(arr).__name__
-                raise ValueError(f"out.{name} has shape {got} but q of shape {q.shape} needs {want}; use {hint}")
-            if arr.dtype != _F64 or not (arr.flags.c_contiguous and arr.flags.writeable and arr.flags.aligned):
-                raise ValueError(f"out.{name} must be a writeable, aligned, C-contiguous float64 array; use {hint}")
+                raise ValueError(
+                    f"out.{name} has shape {got} but q of shape {q.shape} needs {want}; use {hint}"
+                )
+            if arr.dtype != _F64 or not (
+                arr.flags.c_contiguous and arr.flags.writeable and arr.flags.aligned
+            ):
+                raise ValueError(
+                    f"out.{name} must be a writeable, aligned, C-contiguous float64 array; "
+                    f"use {hint}"
+                )
 
     # Three evaluation paths give the same numbers (test/test_core_paths.py checks 1e-12):
     #  * _evaluate_small  (float, few samples): minimal numpy call count; log-depth "jump" scan,
@@ -702,7 +872,9 @@ class KinematicModel:
         weights[0, self.kind == PRISMATIC, 0, 0] = 1.0
         # Toeplitz gather: E (…, n+1, 16) flattened → T(Ê), block (i, k) = E_{k−i}; the zero blocks
         # (k < i) read E_0[0, 1], which is exactly zero (E_0 = I).
-        i, b, k, c = np.meshgrid(np.arange(w), np.arange(4), np.arange(w), np.arange(4), indexing="ij")
+        i, b, k, c = np.meshgrid(
+            np.arange(w), np.arange(4), np.arange(w), np.arange(4), indexing="ij"
+        )
         toe = np.where(k >= i, 16 * (k - i) + 4 * b + c, 1).reshape(4 * w, 4 * w)
         fact = np.array([factorial(j) for j in range(1, n + 1)], dtype=float)
         cached = (gmap.reshape(w * dof, -1), weights, toe, fact)
@@ -745,7 +917,9 @@ class KinematicModel:
         #    ([ũ | R v] · [[I, −t], [0, 1]] = [ũ | R v − ũ t]).
         cols = (g[:, :, :3, :] @ self._screw_cols).reshape(batch, nl, 9)
         x1 = (cols @ self._hat_cols).reshape(batch, nl, 4, 4) @ (self._eye4 - g * self._t_mask)
-        x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(batch, nl, 2, 16)  # rows of J^ then of J^²
+        x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(
+            batch, nl, 2, 16
+        )  # rows of J^ then of J^²
 
         # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
         #    E = exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² (eq. 48 factors), coefficients 0..n.
@@ -767,14 +941,18 @@ class KinematicModel:
 
         # 5. Coefficient extraction, eq. (53)–(57): Φ_j = j! [ε^j] Φ̂, a_j = j! [ε^j] â
         #    (first block row of T(ĥ) = [ĥ_0 … ĥ_n]).
-        blocks = np.multiply(h[:, :, :3, 4:].reshape(batch, nl, 3, n, 4).transpose(0, 1, 3, 2, 4),
-                             fact[:, None, None], order="C")  # (B, L, n, 3, 4)
+        blocks = np.multiply(
+            h[:, :, :3, 4:].reshape(batch, nl, 3, n, 4).transpose(0, 1, 3, 2, 4),
+            fact[:, None, None],
+            order="C",
+        )  # (B, L, n, 3, 4)
         phi, a = blocks[..., :3], blocks[..., 3]
         return phi, a, g
 
     # ---------------------------------------------------------------- large batches
     def _evaluate_wide(self, q, dq, n):
-        """Batch-last evaluation in chunks of _WIDE_CHUNK samples (inner loops run over samples)."""
+        """Batch-last evaluation in chunks of _WIDE_CHUNK samples (inner loops run over
+        samples)."""
         batch, nl = q.shape[0], len(self.link_names)
         phi = np.empty((batch, nl, n, 3, 3))
         a = np.empty((batch, nl, n, 3))
@@ -798,12 +976,20 @@ class KinematicModel:
         sel = self._sel_t  # (L, dof): θ_l = multiplier_l q_{index_l}
         inv_fact = np.array([1.0 / factorial(j) for j in range(1, n + 1)])
         theta = sel @ q.T + self.offset[:, None]  # (L, B)
-        delta = (sel @ dq.transpose(1, 2, 0)) * inv_fact[:, None, None]  # (n, L, B): Δq̂ coefficients
+        delta = (sel @ dq.transpose(1, 2, 0)) * inv_fact[
+            :, None, None
+        ]  # (n, L, B): Δq̂ coefficients
 
         # 1. Real POE, top 3×4 rows g (L, 3, 4, B): local factors M + α MK̂ + β MK̂² as one
         #    stacked matmul, then g_s = g_parent · A_s depth by depth.
-        feat = np.stack((np.ones_like(theta), np.where(self._revolute[:, None], np.sin(theta), theta),
-                         1.0 - np.cos(theta)), axis=1)  # (L, 3, B)
+        feat = np.stack(
+            (
+                np.ones_like(theta),
+                np.where(self._revolute[:, None], np.sin(theta), theta),
+                1.0 - np.cos(theta),
+            ),
+            axis=1,
+        )  # (L, 3, B)
         g = (self._local_basis @ feat).reshape(nl, 3, 4, -1)
         for dst, src in self._depth_fk:
             g[dst] = _affine_mul(g[src], g[dst])
@@ -869,7 +1055,11 @@ class KinematicModel:
             delta = md.jet(None, rates)  # Δq̂ (B, n+1), eq. (46)
             if self.kind[s] == REVOLUTE:
                 sin0, cos0 = md._real_sin_cos(theta)
-                local = m + sin0[:, None, None] * (m @ k_hat[s]) + (1 - cos0)[:, None, None] * (m @ k_hat[s] @ k_hat[s])
+                local = (
+                    m
+                    + sin0[:, None, None] * (m @ k_hat[s])
+                    + (1 - cos0)[:, None, None] * (m @ k_hat[s] @ k_hat[s])
+                )
                 alpha, beta = md.sin_cos_nilpotent(delta)
             elif self.kind[s] == PRISMATIC:
                 local = m + theta[:, None, None] * (m @ k_hat[s])
@@ -879,7 +1069,10 @@ class KinematicModel:
                 alpha = beta = np.zeros_like(delta)
             g[:, s] = local if s == 0 else g[:, self.parent[s]] @ local
             j_hat = g[:, s] @ k_hat[s] @ _inverse_transform(g[:, s])  # eq. (43)-(45)
-            factor = (alpha[:, :, None, None] * j_hat[:, None] + beta[:, :, None, None] * (j_hat @ j_hat)[:, None])
+            factor = (
+                alpha[:, :, None, None] * j_hat[:, None]
+                + beta[:, :, None, None] * (j_hat @ j_hat)[:, None]
+            )
             factor[:, 0] = factor[:, 0] + eye
             h[:, s] = factor if s == 0 else md.matmul(h[:, self.parent[s]], factor)
         deriv = md.derivatives(h, elem_ndim=2)  # (B, L, n, 4, 4): j! [ε^j] ĥ

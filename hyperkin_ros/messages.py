@@ -23,14 +23,29 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 from std_msgs.msg import Header
-from hyperkin_msgs.msg import (JerkBound, JerkBoundArray, JointJet, LinkMotionField,
-                               MotionFieldArray)
+from hyperkin_msgs.msg import (
+    JerkBound,
+    JerkBoundArray,
+    JointJet,
+    LinkMotionField,
+    MotionFieldArray,
+)
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .wire import DBL_MAX
 
-__all__ = ["f64", "as_array", "stamp_to_ns", "ns_to_stamp", "joint_jet", "OutputBuilder", "RawMarkerBuilder",
-           "delete_all_markers", "diagnostic_array", "DBL_MAX"]
+__all__ = [
+    "f64",
+    "as_array",
+    "stamp_to_ns",
+    "ns_to_stamp",
+    "joint_jet",
+    "OutputBuilder",
+    "RawMarkerBuilder",
+    "delete_all_markers",
+    "diagnostic_array",
+    "DBL_MAX",
+]
 
 
 def f64(a) -> array.array:
@@ -41,7 +56,8 @@ def f64(a) -> array.array:
 
 
 def as_array(field) -> np.ndarray:
-    """A received ``float64[]`` field as a read-only float64 numpy view (no copy for array.array)."""
+    """A received ``float64[]`` field as a read-only float64 numpy view (no copy for
+    array.array)."""
     if isinstance(field, array.array) and field.typecode == "d":
         return np.frombuffer(field, dtype=np.float64) if len(field) else np.zeros(0)
     return np.asarray(field, dtype=np.float64).reshape(-1)
@@ -57,7 +73,8 @@ def ns_to_stamp(ns: int) -> Time:
 
 
 def joint_jet(names, stamp_ns: int, q, derivs, frame_id: str = "", seq: int = 0) -> JointJet:
-    """A JointJet from q (dof,) and derivatives (n, dof) (rows q̇, q̈, q⃛, q⁽⁴⁾, …); ``seq``: 0 = not set."""
+    """A JointJet from q (dof,) and derivatives (n, dof) (rows q̇, q̈, q⃛, q⁽⁴⁾, …);
+    ``seq``: 0 = not set."""
     q = np.asarray(q, dtype=float)
     d = np.asarray(derivs, dtype=float).reshape(-1, q.shape[0])
     msg = JointJet()
@@ -141,9 +158,15 @@ class OutputBuilder:
         bm = self.bounds
         bm.header.stamp = stamp
         bm.any_exceeded = bool(out.any_exceeded)
-        cols = zip(out.max_jerk.tolist(), out.point.tolist(), out.limit.tolist(),
-                   out.exceeded.tolist(), _finite_or_max(out.margin).tolist(),
-                   out.max_speed.tolist(), out.max_acceleration.tolist())
+        cols = zip(
+            out.max_jerk.tolist(),
+            out.point.tolist(),
+            out.limit.tolist(),
+            out.exceeded.tolist(),
+            _finite_or_max(out.margin).tolist(),
+            out.max_speed.tolist(),
+            out.max_acceleration.tolist(),
+        )
         for jb, (mj, (px, py, pz), lim, exc, marg, ms, ma) in zip(bm.links, cols):
             jb.max_jerk = mj
             p = jb.point
@@ -155,7 +178,9 @@ class OutputBuilder:
             jb.max_acceleration = ma
         return fm, bm
 
-    def markers(self, out, time_scale: float = 0.1, ns: str = "hyperkin", lifetime: float = 0.0) -> MarkerArray:
+    def markers(
+        self, out, time_scale: float = 0.1, ns: str = "hyperkin", lifetime: float = 0.0
+    ) -> MarkerArray:
         """Arrows at each link origin for velocity (red), acceleration (green), jerk (blue).
 
         Arrow length = |d^j o/dt^j| · time_scale^j (m), j = 1, 2, 3 (only j ≤ order).
@@ -163,8 +188,11 @@ class OutputBuilder:
         that died leaves nothing behind).
         """
         kinds = min(out.order, 3)
-        if (self._markers is None or len(self._markers.markers) != kinds * len(self.link_names)
-                or self._marker_key != (ns, lifetime)):
+        if (
+            self._markers is None
+            or len(self._markers.markers) != kinds * len(self.link_names)
+            or self._marker_key != (ns, lifetime)
+        ):
             self._marker_key = (ns, lifetime)
             ma = MarkerArray()
             colors = ((1.0, 0.2, 0.2), (0.2, 0.9, 0.2), (0.2, 0.4, 1.0))
@@ -200,11 +228,16 @@ class OutputBuilder:
         return self._markers
 
 
-def diagnostic_array(stamp, name: str, hardware_id: str, level: int, message: str,
-                     values: dict) -> DiagnosticArray:
-    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                              hardware_id=hardware_id,
-                              values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+def diagnostic_array(
+    stamp, name: str, hardware_id: str, level: int, message: str, values: dict
+) -> DiagnosticArray:
+    status = DiagnosticStatus(
+        level=bytes([level]),
+        name=name,
+        message=message,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()],
+    )
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
 
 
@@ -223,12 +256,19 @@ class RawMarkerBuilder:
     ``ok`` is False if the layout could not be mapped (callers then fall back).
     """
 
-    def __init__(self, link_names, frame_id: str, order: int, ns: str = "hyperkin", lifetime: float = 0.0):
+    def __init__(
+        self, link_names, frame_id: str, order: int, ns: str = "hyperkin", lifetime: float = 0.0
+    ):
         from types import SimpleNamespace
 
         from rclpy.serialization import serialize_message
 
-        self.link_names, self.frame_id, self.order, self.ns = tuple(link_names), frame_id, int(order), ns
+        self.link_names, self.frame_id, self.order, self.ns = (
+            tuple(link_names),
+            frame_id,
+            int(order),
+            ns,
+        )
         self.lifetime = float(lifetime)
         nl, kinds = len(self.link_names), min(int(order), 3)
         self.kinds = kinds
@@ -236,8 +276,13 @@ class RawMarkerBuilder:
         if nl == 0:
             return
         try:
-            fake = SimpleNamespace(stamp_sec=0, stamp_nanosec=0, order=self.order,
-                                   pose_origin=np.zeros((nl, 3)), origin=np.zeros((nl, self.order, 3)))
+            fake = SimpleNamespace(
+                stamp_sec=0,
+                stamp_nanosec=0,
+                order=self.order,
+                pose_origin=np.zeros((nl, 3)),
+                origin=np.zeros((nl, self.order, 3)),
+            )
             ma = OutputBuilder(self.link_names, frame_id).markers(fake, 0.1, ns, lifetime)
             nm = len(ma.markers)
             sentinels = (np.arange(nm * 6) + 1.0) * np.sqrt(2.0) * 1e-200
@@ -245,7 +290,7 @@ class RawMarkerBuilder:
             for k, m in enumerate(ma.markers):
                 m.header.stamp = Time(sec=sec, nanosec=nsec)
                 p0, p1 = m.points
-                p0.x, p0.y, p0.z, p1.x, p1.y, p1.z = sentinels[6 * k:6 * k + 6].tolist()
+                p0.x, p0.y, p0.z, p1.x, p1.y, p1.z = sentinels[6 * k : 6 * k + 6].tolist()
             raw = bytes(serialize_message(ma))
             if raw[:2] != b"\x00\x01":
                 raise ValueError("not little-endian CDR")
@@ -269,20 +314,26 @@ class RawMarkerBuilder:
             pass
 
     def matches(self, link_names, frame_id: str, order: int, lifetime: float = 0.0) -> bool:
-        return (self.link_names == tuple(link_names) and self.frame_id == frame_id and self.order == order
-                and self.lifetime == float(lifetime))
+        return (
+            self.link_names == tuple(link_names)
+            and self.frame_id == frame_id
+            and self.order == order
+            and self.lifetime == float(lifetime)
+        )
 
     def markers(self, out, time_scale: float = 0.1) -> bytes:
         kinds = self.kinds
         start = out.pose_origin  # (L, 3), as OutputBuilder.markers
         scale = np.asarray([time_scale ** (j + 1) for j in range(kinds)])
         ends = start[None] + out.origin[:, :kinds].transpose(1, 0, 2) * scale[:, None, None]
-        vals = np.concatenate([np.broadcast_to(start[None], ends.shape), ends], axis=2).reshape(self._nm, 6)
+        vals = np.concatenate([np.broadcast_to(start[None], ends.shape), ends], axis=2).reshape(
+            self._nm, 6
+        )
         self._view[self._slots] = vals
         u = self._u32
         u[self._sec_at] = out.stamp_sec & 0xFFFFFFFF
         u[self._sec_at + 1] = out.stamp_nanosec
-        return bytes(self._buf[:self._size])
+        return bytes(self._buf[: self._size])
 
 
 def delete_all_markers(frame_id: str, ns: str = "hyperkin") -> MarkerArray:

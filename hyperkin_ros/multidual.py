@@ -117,8 +117,13 @@ def jet(value, derivs, elem_ndim: int = 0) -> np.ndarray:
         scale = np.array([_rational(1, factorial(j)) for j in range(1, n + 1)], dtype=object)
     scale = scale.reshape((n,) + (1,) * elem_ndim)
     coefs = derivs * scale
-    zeroth = np.zeros_like(np.take(coefs, [0], axis=axis)) if value is None else np.expand_dims(
-        np.broadcast_to(np.asarray(value), np.take(coefs, 0, axis=axis).shape), axis)
+    zeroth = (
+        np.zeros_like(np.take(coefs, [0], axis=axis))
+        if value is None
+        else np.expand_dims(
+            np.broadcast_to(np.asarray(value), np.take(coefs, 0, axis=axis).shape), axis
+        )
+    )
     return np.concatenate([zeroth.astype(coefs.dtype), coefs], axis=axis)
 
 

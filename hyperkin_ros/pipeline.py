@@ -28,7 +28,13 @@ import numpy as np
 
 from . import _link_kernel
 from ._jit import AVAILABLE
-from .bounds import DEFAULT_CAPSULE_RADIUS, LinkGeometry, numpy_bounds, prepare_geometry, resolve_limits
+from .bounds import (
+    DEFAULT_CAPSULE_RADIUS,
+    LinkGeometry,
+    numpy_bounds,
+    prepare_geometry,
+    resolve_limits,
+)
 from .kinematics import MAX_ORDER, KinematicModel
 
 __all__ = ["Workspace", "LinkOutputs", "link_outputs", "reference_pass"]
@@ -113,30 +119,55 @@ class Workspace:
     Everything is resolved once here; per call only the output arrays are allocated.
     """
 
-    def __init__(self, model: KinematicModel, order: int = 3, links=None, jerk_limits=None, *,
-                 geometry: LinkGeometry | None = None, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
-                 missing_mesh: str = "error"):
-        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
+    def __init__(
+        self,
+        model: KinematicModel,
+        order: int = 3,
+        links=None,
+        jerk_limits=None,
+        *,
+        geometry: LinkGeometry | None = None,
+        capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+        missing_mesh: str = "error",
+    ):
+        if (
+            isinstance(order, bool)
+            or not isinstance(order, (int, np.integer))
+            or not 1 <= order <= MAX_ORDER
+        ):
             raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}, got {order!r}")
         self.model, self.order = model, int(order)
-        self.geometry = geometry if geometry is not None else prepare_geometry(
-            model, capsule_radius=capsule_radius, missing_mesh=missing_mesh)
+        self.geometry = (
+            geometry
+            if geometry is not None
+            else prepare_geometry(model, capsule_radius=capsule_radius, missing_mesh=missing_mesh)
+        )
         if self.geometry.link_names != tuple(model.link_names):
             raise ValueError("geometry was prepared for another model (different links)")
         names = tuple(model.link_names[1:]) if links is None else tuple(links)
         index = {name: i for i, name in enumerate(model.link_names)}
         unknown = [x for x in names if x not in index]
         if unknown:
-            raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+            raise ValueError(
+                f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}"
+            )
         if len(set(names)) != len(names):
             raise ValueError(f"links has duplicates: {list(names)}")
         self.link_names = names
         self.links = np.array([index[x] for x in names], dtype=np.int64)
-        contiguous = len(names) > 0 and np.array_equal(self.links, np.arange(self.links[0], self.links[0] + len(names)))
-        self._take = slice(int(self.links[0]), int(self.links[0]) + len(names)) if contiguous else self.links
+        contiguous = len(names) > 0 and np.array_equal(
+            self.links, np.arange(self.links[0], self.links[0] + len(names))
+        )
+        self._take = (
+            slice(int(self.links[0]), int(self.links[0]) + len(names))
+            if contiguous
+            else self.links
+        )
         self.limit = self._resolve_limits(jerk_limits)
         self.check = self.order >= 3 and bool(np.isfinite(self.limit).any())
-        self.applied_limit = self.limit if self.check else np.full(len(names), math.inf)  # none without jerk
+        self.applied_limit = (
+            self.limit if self.check else np.full(len(names), math.inf)
+        )  # none without jerk
         m = min(self.order, 3)
         self.bounded_orders = tuple(range(1, m + 1))
         self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
@@ -150,9 +181,16 @@ class Workspace:
             return np.full(len(self.link_names), math.inf)
         res = resolve_limits(jerk_limits, self.model.link_names)
         if set(res.vectors) - {3}:
-            raise ValueError("the pipeline tests jerk limits only (speed/acceleration limits: bounds.check_limits)")
+            raise ValueError(
+                "the pipeline tests jerk limits only "
+                "(speed/acceleration limits: bounds.check_limits)"
+            )
         vec = res.vectors.get(3)
-        return np.full(len(self.link_names), math.inf) if vec is None else np.array(vec[self.links], dtype=float)
+        return (
+            np.full(len(self.link_names), math.inf)
+            if vec is None
+            else np.array(vec[self.links], dtype=float)
+        )
 
     def reused(self, batch: int):
         """(fields data, output buffers, the LinkOutputs over them) owned by the workspace for
@@ -162,8 +200,14 @@ class Workspace:
             if len(self._reused) >= 8:
                 self._reused.clear()
             data, buf = self.model.create_data(self.order, batch), self.buffers(batch)
-            result = LinkOutputs(self.link_names, self.order, data.phi[:, self._take], data.a[:, self._take],
-                                 limit=self.applied_limit, **buf)
+            result = LinkOutputs(
+                self.link_names,
+                self.order,
+                data.phi[:, self._take],
+                data.a[:, self._take],
+                limit=self.applied_limit,
+                **buf,
+            )
             hit = self._reused[batch] = (data, buf, result)
         return hit
 
@@ -171,10 +215,16 @@ class Workspace:
         """New output arrays for ``batch`` samples (the keyword arguments of LinkOutputs but the
         fields and the limit)."""
         s, n, m = len(self.link_names), self.order, len(self.bounded_orders)
-        return dict(position=np.empty((batch, s, 3)), origin=np.empty((batch, s, n, 3)),
-                    angular=np.zeros((batch, s, 2, 3)), bound=np.empty((batch, s, m)),
-                    point=np.empty((batch, s, m, 3)), exceeded=np.empty((batch, s), np.bool_),
-                    margin=np.empty((batch, s)), finite=np.empty(batch, np.bool_))
+        return dict(
+            position=np.empty((batch, s, 3)),
+            origin=np.empty((batch, s, n, 3)),
+            angular=np.zeros((batch, s, 2, 3)),
+            bound=np.empty((batch, s, m)),
+            point=np.empty((batch, s, m, 3)),
+            exceeded=np.empty((batch, s), np.bool_),
+            margin=np.empty((batch, s)),
+            finite=np.empty(batch, np.bool_),
+        )
 
 
 def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkOutputs:
@@ -193,28 +243,60 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
     if q.ndim == 1:
         q, d = q[None], d[None]
     if d.ndim != 3 or d.shape[1] != ws.order:
-        raise ValueError(f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}")
-    if ws._packed is None:  # the numpy reference (overflow is a finite=False sample, not a warning)
+        raise ValueError(
+            f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}"
+        )
+    if (
+        ws._packed is None
+    ):  # the numpy reference (overflow is a finite=False sample, not a warning)
         with np.errstate(all="ignore"):
             fields, buf = ws.model.motion_fields(q, d), ws.buffers(q.shape[0])
             reference_pass(ws, fields.phi, fields.a, fields.pose, buf)
-        return LinkOutputs(ws.link_names, ws.order, fields.phi[:, ws._take], fields.a[:, ws._take],
-                           limit=ws.applied_limit, **buf)
+        return LinkOutputs(
+            ws.link_names,
+            ws.order,
+            fields.phi[:, ws._take],
+            fields.a[:, ws._take],
+            limit=ws.applied_limit,
+            **buf,
+        )
     if reuse:
         fields, buf, result = ws.reused(q.shape[0])
         ws.model.motion_fields(q, d, out=fields)
     else:
         fields, buf, result = ws.model.motion_fields(q, d), ws.buffers(q.shape[0]), None
-    _link_kernel.link_pass(fields.phi, fields.a, fields.pose, ws.links, *ws._packed, ws._bound_col, ws.limit,
-                           ws.check, ws._jerk_col, buf["position"], buf["origin"], buf["angular"], buf["bound"],
-                           buf["point"], buf["exceeded"], buf["margin"], buf["finite"])
+    _link_kernel.link_pass(
+        fields.phi,
+        fields.a,
+        fields.pose,
+        ws.links,
+        *ws._packed,
+        ws._bound_col,
+        ws.limit,
+        ws.check,
+        ws._jerk_col,
+        buf["position"],
+        buf["origin"],
+        buf["angular"],
+        buf["bound"],
+        buf["point"],
+        buf["exceeded"],
+        buf["margin"],
+        buf["finite"],
+    )
     if result is not None:
         if not isinstance(ws._take, slice):  # (a gather of the selected links: refreshed in place)
             np.take(fields.phi, ws._take, axis=1, out=result.phi)
             np.take(fields.a, ws._take, axis=1, out=result.a)
         return result
-    return LinkOutputs(ws.link_names, ws.order, fields.phi[:, ws._take], fields.a[:, ws._take],
-                       limit=ws.applied_limit, **buf)
+    return LinkOutputs(
+        ws.link_names,
+        ws.order,
+        fields.phi[:, ws._take],
+        fields.a[:, ws._take],
+        limit=ws.applied_limit,
+        **buf,
+    )
 
 
 def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:
@@ -222,14 +304,24 @@ def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:
     ``out`` (the arrays of :meth:`Workspace.buffers`) written.  Plain numpy expressions of the
     module docstring's formulas; the bounds are :func:`hyperkin_ros.bounds.numpy_bounds`."""
     take, n = ws._take, ws.order
-    phi_s, a_s, t = phi[:, take], a[:, take], pose[:, take][..., :3, 3]  # (not [:, take, :3, 3]: mixed indexing)
+    phi_s, a_s, t = (
+        phi[:, take],
+        a[:, take],
+        pose[:, take][..., :3, 3],
+    )  # (not [:, take, :3, 3]: mixed indexing)
     out["position"][...] = t
     out["origin"][...] = np.einsum("bljxy,bly->bljx", phi_s, t) + a_s
     out["angular"][...] = 0.0
     for j in range(min(n, 2)):
         m = phi_s[:, :, j]
-        out["angular"][:, :, j] = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                                                  m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+        out["angular"][:, :, j] = 0.5 * np.stack(
+            [
+                m[..., 2, 1] - m[..., 1, 2],
+                m[..., 0, 2] - m[..., 2, 0],
+                m[..., 1, 0] - m[..., 0, 1],
+            ],
+            axis=-1,
+        )
     norm, point = numpy_bounds(phi, a, pose, ws.geometry, ws.bounded_orders, n)
     out["bound"][...] = norm[:, take]
     out["point"][...] = point[:, take]

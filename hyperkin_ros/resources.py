@@ -38,8 +38,10 @@ def find_file(relative: str) -> Path:
         tried.append(str(p))
         if p.is_file():
             return p
-    raise FileNotFoundError(f"{relative!r} not found in the hyperkin_ros share directory or the "
-                            f"source checkout (tried: {', '.join(tried) or 'nothing found'})")
+    raise FileNotFoundError(
+        f"{relative!r} not found in the hyperkin_ros share directory or the "
+        f"source checkout (tried: {', '.join(tried) or 'nothing found'})"
+    )
 
 
 def bundled_urdf(name: str = DEFAULT_URDF) -> Path:

@@ -31,29 +31,53 @@ class DHTable:
     unit: str
 
     def model(self) -> KinematicModel:
-        return KinematicModel.from_dh(a=[float(x) for x in self.a],
-                                      alpha=[float(x) * pi for x in self.alpha_over_pi],
-                                      d=[float(x) for x in self.d])
+        return KinematicModel.from_dh(
+            a=[float(x) for x in self.a],
+            alpha=[float(x) * pi for x in self.alpha_over_pi],
+            d=[float(x) for x in self.d],
+        )
 
 
-_IIWA_ALPHA = (sp.Rational(-1, 2), sp.Rational(1, 2), sp.Rational(1, 2), sp.Rational(-1, 2),
-               sp.Rational(-1, 2), sp.Rational(1, 2), 0)
+_IIWA_ALPHA = (
+    sp.Rational(-1, 2),
+    sp.Rational(1, 2),
+    sp.Rational(1, 2),
+    sp.Rational(-1, 2),
+    sp.Rational(-1, 2),
+    sp.Rational(1, 2),
+    0,
+)
 
 DH_TABLES = {
     # The paper's printed example (Section VI): joint-2 axis 380 mm above the base, in mm.
-    "paper": DHTable(a=(0,) * 7, alpha_over_pi=_IIWA_ALPHA, d=(380, 0, 400, 0, 400, 0, 126), unit="mm"),
+    "paper": DHTable(
+        a=(0,) * 7, alpha_over_pi=_IIWA_ALPHA, d=(380, 0, 400, 0, 400, 0, 126), unit="mm"
+    ),
     # KUKA LBR iiwa 7 R800 as built: 340 / 400 / 400 / 126 mm, here in metres.
-    "iiwa7": DHTable(a=(0,) * 7, alpha_over_pi=_IIWA_ALPHA,
-                     d=(sp.Rational(34, 100), 0, sp.Rational(4, 10), 0, sp.Rational(4, 10), 0,
-                        sp.Rational(126, 1000)), unit="m"),
+    "iiwa7": DHTable(
+        a=(0,) * 7,
+        alpha_over_pi=_IIWA_ALPHA,
+        d=(
+            sp.Rational(34, 100),
+            0,
+            sp.Rational(4, 10),
+            0,
+            sp.Rational(4, 10),
+            0,
+            sp.Rational(126, 1000),
+        ),
+        unit="m",
+    ),
 }
 
 
 def jet_symbols(joints: int, order: int):
     """Symbols q_k and their derivatives: ``q[k]`` and ``d[j-1][k]`` = q_k^(j) (k from 1)."""
     q = tuple(sp.Symbol(f"q{k}", real=True) for k in range(1, joints + 1))
-    d = [tuple(sp.Symbol(f"q{'d' * j}{k}", real=True) for k in range(1, joints + 1))
-         for j in range(1, order + 1)]
+    d = [
+        tuple(sp.Symbol(f"q{'d' * j}{k}", real=True) for k in range(1, joints + 1))
+        for j in range(1, order + 1)
+    ]
     return q, d
 
 
@@ -63,7 +87,8 @@ def _clean(expr):
 
 
 def hypercomplex_fields(table: DHTable, link: int, order: int):
-    """Φ_j, a_j (j = 1..order) of DH link ``link`` from the multidual core on symbols (eq. 48, 56–57).
+    """Φ_j, a_j (j = 1..order) of DH link ``link`` from the multidual core on symbols
+    (eq. 48, 56–57).
 
     Returns ``(phi, a, q, d)``: lists of sympy matrices, and the symbols used.
     """
@@ -75,8 +100,9 @@ def hypercomplex_fields(table: DHTable, link: int, order: int):
     q, d = jet_symbols(model.dof, order)
     # joints after `link` do not move it: give them zeros to keep the expressions small
     zero_tail = lambda row: [s if k < link else 0 for k, s in enumerate(row)]  # noqa: E731
-    fields = model.motion_fields(np.array(zero_tail(q), dtype=object),
-                                 np.array([zero_tail(r) for r in d], dtype=object))
+    fields = model.motion_fields(
+        np.array(zero_tail(q), dtype=object), np.array([zero_tail(r) for r in d], dtype=object)
+    )
     i = model.link_names.index(f"link_{link}")
     phi = [sp.Matrix(3, 3, [_clean(x) for x in fields.phi[i, j].ravel()]) for j in range(order)]
     a = [sp.Matrix(3, 1, [_clean(x) for x in fields.a[i, j]]) for j in range(order)]
@@ -95,11 +121,23 @@ def direct_fields(table: DHTable, link: int, order: int):
     g = sp.eye(4)
     for k in range(link):
         th, al = funcs[k], sp.pi * table.alpha_over_pi[k]
-        rz = sp.Matrix([[sp.cos(th), -sp.sin(th), 0, 0], [sp.sin(th), sp.cos(th), 0, 0],
-                        [0, 0, 1, 0], [0, 0, 0, 1]])
+        rz = sp.Matrix(
+            [
+                [sp.cos(th), -sp.sin(th), 0, 0],
+                [sp.sin(th), sp.cos(th), 0, 0],
+                [0, 0, 1, 0],
+                [0, 0, 0, 1],
+            ]
+        )
         tzx = sp.Matrix([[1, 0, 0, table.a[k]], [0, 1, 0, 0], [0, 0, 1, table.d[k]], [0, 0, 0, 1]])
-        rx = sp.Matrix([[1, 0, 0, 0], [0, sp.cos(al), -sp.sin(al), 0],
-                        [0, sp.sin(al), sp.cos(al), 0], [0, 0, 0, 1]])
+        rx = sp.Matrix(
+            [
+                [1, 0, 0, 0],
+                [0, sp.cos(al), -sp.sin(al), 0],
+                [0, sp.sin(al), sp.cos(al), 0],
+                [0, 0, 0, 1],
+            ]
+        )
         g = g * rz * tzx * rx
     subs = {}
     for k in range(link):

@@ -34,7 +34,8 @@ about 0.1 s and evaluates in under 1 ms, while 4096 took tens of seconds."""
 SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
 
 MAX_GEOMETRY_SIZE = 1e6
-"""Largest accepted box size, cylinder/sphere dimension and |mesh scale| (larger ones overflow the bounds)."""
+"""Largest accepted box size, cylinder/sphere dimension and |mesh scale| (larger ones overflow
+the bounds)."""
 
 _DOCTYPE = re.compile(rb"<!DOCTYPE|<!ENTITY", re.IGNORECASE)
 
@@ -68,14 +69,23 @@ def _read(source) -> tuple[bytes, str]:
 
 def _parse_xml(data: bytes, where: str) -> etree._Element:
     if len(data) > MAX_URDF_BYTES:
-        raise ValueError(f"URDF {where} is {len(data)} bytes, more than the {MAX_URDF_BYTES} accepted")
+        raise ValueError(
+            f"URDF {where} is {len(data)} bytes, more than the {MAX_URDF_BYTES} accepted"
+        )
     if _DOCTYPE.search(data):
         raise ValueError(
             f"URDF {where} declares a DOCTYPE or XML entities; entity expansion is refused "
-            "(external entities and entity bombs are never resolved)")
-    parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False,
-                             dtd_validation=False, huge_tree=False, remove_blank_text=True,
-                             remove_comments=True)
+            "(external entities and entity bombs are never resolved)"
+        )
+    parser = etree.XMLParser(
+        resolve_entities=False,
+        no_network=True,
+        load_dtd=False,
+        dtd_validation=False,
+        huge_tree=False,
+        remove_blank_text=True,
+        remove_comments=True,
+    )
     try:
         root = etree.fromstring(data, parser=parser)
     except etree.XMLSyntaxError as exc:
@@ -107,7 +117,8 @@ def _floats(text: str | None, count: int, what: str) -> None:
 
 
 def _check_link_numbers(link, name: str) -> None:
-    """Origins of <visual>/<collision>/<inertial> finite; geometry sizes and mesh scales not enormous."""
+    """Origins of <visual>/<collision>/<inertial> finite; geometry sizes and mesh scales not
+    enormous."""
     for tag in ("visual", "collision", "inertial"):
         for k, elem in enumerate(link.findall(tag)):
             what = f"link {name!r} <{tag}>[{k}]"
@@ -116,8 +127,13 @@ def _check_link_numbers(link, name: str) -> None:
                 _floats(origin.get("xyz"), 3, f"{what} origin xyz")
                 _floats(origin.get("rpy"), 3, f"{what} origin rpy")
             geom = elem.find("geometry")
-            for shape, attr in (("box", "size"), ("cylinder", "radius"), ("cylinder", "length"),
-                                ("sphere", "radius"), ("mesh", "scale")):
+            for shape, attr in (
+                ("box", "size"),
+                ("cylinder", "radius"),
+                ("cylinder", "length"),
+                ("sphere", "radius"),
+                ("mesh", "scale"),
+            ):
                 for g in () if geom is None else geom.findall(shape):
                     # signs, zeros and counts are checked with the geometry (bounds); here only
                     # magnitudes that would overflow every bound
@@ -126,8 +142,10 @@ def _check_link_numbers(link, name: str) -> None:
                     except ValueError:
                         continue
                     if np.any(v > MAX_GEOMETRY_SIZE):
-                        raise ValueError(f"URDF {what}: {shape} {attr} {g.get(attr)!r} is larger than "
-                                         f"{MAX_GEOMETRY_SIZE:g} in magnitude")
+                        raise ValueError(
+                            f"URDF {what}: {shape} {attr} {g.get(attr)!r} is larger than "
+                            f"{MAX_GEOMETRY_SIZE:g} in magnitude"
+                        )
 
 
 def _check_structure(root: etree._Element, where: str) -> None:
@@ -135,7 +153,9 @@ def _check_structure(root: etree._Element, where: str) -> None:
     joints = root.findall("joint")
     for kind, elems in (("links", links), ("joints", joints)):
         if len(elems) > MAX_ELEMENTS:
-            raise ValueError(f"URDF {where} has {len(elems)} {kind}; at most {MAX_ELEMENTS} are accepted")
+            raise ValueError(
+                f"URDF {where} has {len(elems)} {kind}; at most {MAX_ELEMENTS} are accepted"
+            )
     if not links:
         raise ValueError(f"URDF {where} has no <link> elements")
     seen: set[str] = set()
@@ -154,7 +174,9 @@ def _check_structure(root: etree._Element, where: str) -> None:
         jseen.add(name)
         jtype = _require(joint, "type", what)
         if jtype not in SUPPORTED_JOINTS:
-            raise ValueError(f"URDF {what} has type {jtype!r}; supported: {', '.join(SUPPORTED_JOINTS)}")
+            raise ValueError(
+                f"URDF {what} has type {jtype!r}; supported: {', '.join(SUPPORTED_JOINTS)}"
+            )
         for tag in ("parent", "child"):
             elem = joint.find(tag)
             if elem is None:
@@ -184,14 +206,18 @@ def _topology(robot: Robot, where: str) -> tuple[str, tuple[str, ...]]:
     children: dict[str, list[str]] = {link.name: [] for link in robot.links}
     for joint in robot.joints:
         if joint.child in parent_joint:
-            raise ValueError(f"URDF {where}: link {joint.child!r} is the child of both joints "
-                             f"{parent_joint[joint.child]!r} and {joint.name!r}")
+            raise ValueError(
+                f"URDF {where}: link {joint.child!r} is the child of both joints "
+                f"{parent_joint[joint.child]!r} and {joint.name!r}"
+            )
         parent_joint[joint.child] = joint.name
         children[joint.parent].append(joint.child)
     roots = [link.name for link in robot.links if link.name not in parent_joint]
     if len(roots) != 1:
         if not roots:
-            raise ValueError(f"URDF {where}: no root link (every link has a parent: the joints form a cycle)")
+            raise ValueError(
+                f"URDF {where}: no root link (every link has a parent: the joints form a cycle)"
+            )
         raise ValueError(f"URDF {where}: {len(roots)} root links {roots[:5]}; a URDF is one tree")
     # Stable topological order (Kahn): URDF document order, each link after its parent.
     doc = {link.name: i for i, link in enumerate(robot.links)}
@@ -204,8 +230,10 @@ def _topology(robot: Robot, where: str) -> tuple[str, tuple[str, ...]]:
             heapq.heappush(heap, (doc[child], child))
     if len(placed) != len(robot.links):
         cyc = sorted(set(children) - set(placed))
-        raise ValueError(f"URDF {where}: links {cyc[:5]} are not reachable from root "
-                         f"{roots[0]!r} (their joints form a cycle)")
+        raise ValueError(
+            f"URDF {where}: links {cyc[:5]} are not reachable from root "
+            f"{roots[0]!r} (their joints form a cycle)"
+        )
     return roots[0], tuple(placed)
 
 
@@ -222,14 +250,18 @@ def load_urdf(source) -> ParsedURDF:
     try:
         robot = URDF._parse_robot(xml_element=root)
     except Exception as exc:  # yourdfpy raises bare KeyError/AttributeError on odd input
-        raise ValueError(f"URDF {where} could not be parsed: {type(exc).__name__}: {exc}") from None
+        raise ValueError(
+            f"URDF {where} could not be parsed: {type(exc).__name__}: {exc}"
+        ) from None
     root_link, order = _topology(robot, where)
     joints = {j.name: j for j in robot.joints}
     for joint in robot.joints:
         if joint.mimic is not None:
             target = joints.get(joint.mimic.joint)
             if target is None:
-                raise ValueError(f"URDF joint {joint.name!r} mimics unknown joint {joint.mimic.joint!r}")
+                raise ValueError(
+                    f"URDF joint {joint.name!r} mimics unknown joint {joint.mimic.joint!r}"
+                )
             if target.type == "fixed":
                 raise ValueError(f"URDF joint {joint.name!r} mimics fixed joint {target.name!r}")
             if joint.type == "fixed":

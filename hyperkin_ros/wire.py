@@ -10,8 +10,9 @@ when empty).  test/test_wire.py checks every layout byte for byte against rclpy'
 serialisers.
 
 * :class:`MotionFieldArrayLayout` / :class:`JerkBoundArrayLayout`: per link selection, order
-  and frame a template; :meth:`encode` writes a batch of :class:`~hyperkin_ros.pipeline.LinkOutputs`
-  as rows of message bytes (numpy fancy assignments, no per-message Python).
+  and frame a template; :meth:`encode` writes a batch of
+  :class:`~hyperkin_ros.pipeline.LinkOutputs` as rows of message bytes (numpy fancy
+  assignments, no per-message Python).
 * :func:`joint_layout`: the layout of one received ``sensor_msgs/JointState`` or
   ``hyperkin_msgs/JointJet`` (names, frame id, the float64 arrays' offsets), so that a stream
   of messages of that layout is read with one ``np.frombuffer`` each.
@@ -28,14 +29,30 @@ import numpy as np
 
 from ._jit import AVAILABLE, njit
 
-__all__ = ["DBL_MAX", "MotionFieldArrayLayout", "JerkBoundArrayLayout", "JointJetLayout", "JointLayout",
-           "joint_layout", "fields_per_link", "BOUNDS_PER_LINK"]
+__all__ = [
+    "DBL_MAX",
+    "MotionFieldArrayLayout",
+    "JerkBoundArrayLayout",
+    "JointJetLayout",
+    "JointLayout",
+    "joint_layout",
+    "fields_per_link",
+    "BOUNDS_PER_LINK",
+]
 
 DBL_MAX = sys.float_info.max
 """Published instead of ±inf (``JerkBound.margin`` without a limit), so outputs stay finite."""
 
-BOUNDS_PER_LINK = ("max_jerk", "point.x", "point.y", "point.z", "limit", "margin", "max_speed",
-                   "max_acceleration")
+BOUNDS_PER_LINK = (
+    "max_jerk",
+    "point.x",
+    "point.y",
+    "point.z",
+    "limit",
+    "margin",
+    "max_speed",
+    "max_acceleration",
+)
 """The float64 fields of one ``JerkBound``, in message order (``exceeded`` is a bool)."""
 
 
@@ -99,13 +116,17 @@ class _Template:
         self.size = len(w.buf)
         self._width = 4 + 8 * ((self.size - 4 + 7) // 8)  # room for whole float64 views
         self.template = np.frombuffer(bytes(w.buf) + bytes(self._width - self.size), np.uint8)
-        self.slots = np.array(w.doubles, dtype=np.intp).reshape(nl, per_link) if nl else np.zeros((0, per_link), np.intp)
+        self.slots = (
+            np.array(w.doubles, dtype=np.intp).reshape(nl, per_link)
+            if nl
+            else np.zeros((0, per_link), np.intp)
+        )
         self.bool_at = np.array(w.bools, dtype=np.intp)
         self.padding = np.array(w.padding, dtype=np.intp)
 
     def rows(self, batch: int, rows: np.ndarray | None = None) -> np.ndarray:
-        """(batch, width) uint8 rows holding the template (``rows``, if given, is reused: the static
-        bytes are never written by :meth:`encode`, so a reused buffer keeps them)."""
+        """(batch, width) uint8 rows holding the template (``rows``, if given, is reused: the
+        static bytes are never written by :meth:`encode`, so a reused buffer keeps them)."""
         if rows is None or rows.shape[0] < batch or rows.shape[1] != self._width:
             rows = np.empty((batch, self._width), np.uint8)
             rows[:] = self.template
@@ -129,7 +150,7 @@ class _Template:
 
     def messages(self, rows: np.ndarray) -> list[bytes]:
         """Each row as the bytes of one message."""
-        return [r[:self.size].tobytes() for r in rows]
+        return [r[: self.size].tobytes() for r in rows]
 
 
 def _put_stamp(u8, b, ns):
@@ -173,7 +194,9 @@ def _fill_fields(u8, f64, slots, est_at, phi, a, origin, angular, stamps, est):
                     c += 1
 
 
-def _fill_bounds(u8, f64, slots, bool_at, bound, point, position, limit, exceeded, margin, stamps, dbl_max):
+def _fill_bounds(
+    u8, f64, slots, bool_at, bound, point, position, limit, exceeded, margin, stamps, dbl_max
+):
     """The compiled :meth:`JerkBoundArrayLayout.encode`: per sample the stamp, per link the eight
     doubles of BOUNDS_PER_LINK and ``exceeded``, then ``any_exceeded``."""
     batch, ns, m = bound.shape[0], bound.shape[1], bound.shape[2]
@@ -211,9 +234,9 @@ def _stamps_array(stamps_ns) -> np.ndarray:
     return np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
 
 
-
 class MotionFieldArrayLayout(_Template):
-    """``hyperkin_msgs/MotionFieldArray`` of the links ``link_names``, order n, frame ``frame_id``."""
+    """``hyperkin_msgs/MotionFieldArray`` of the links ``link_names``, order n, frame
+    ``frame_id``."""
 
     def __init__(self, link_names, order: int, frame_id: str):
         self.link_names, self.order, self.frame_id = tuple(link_names), int(order), frame_id
@@ -235,10 +258,12 @@ class MotionFieldArrayLayout(_Template):
         """(B, S, fields_per_link(n)) float64 of a LinkOutputs, in message order."""
         b, s, n = out.phi.shape[0], len(self.link_names), self.order
         v = np.zeros((b, s, fields_per_link(n)))
-        v[:, :, :9 * n] = out.phi.reshape(b, s, 9 * n)
-        v[:, :, 9 * n:12 * n] = out.a.reshape(b, s, 3 * n)
-        v[:, :, 12 * n:12 * n + 3 * self._lin] = out.origin[:, :, :self._lin].reshape(b, s, 3 * self._lin)
-        v[:, :, 12 * n + 9:] = out.angular.reshape(b, s, 6)
+        v[:, :, : 9 * n] = out.phi.reshape(b, s, 9 * n)
+        v[:, :, 9 * n : 12 * n] = out.a.reshape(b, s, 3 * n)
+        v[:, :, 12 * n : 12 * n + 3 * self._lin] = out.origin[:, :, : self._lin].reshape(
+            b, s, 3 * self._lin
+        )
+        v[:, :, 12 * n + 9 :] = out.angular.reshape(b, s, 6)
         return v
 
     def encode(self, out, stamps_ns, estimated, rows: np.ndarray | None = None) -> np.ndarray:
@@ -248,8 +273,18 @@ class MotionFieldArrayLayout(_Template):
             est = np.asarray(estimated, dtype=np.uint8).reshape(-1)
             if est.shape[0] != r.shape[0]:
                 est = np.full(r.shape[0], est[0], np.uint8)
-            _fill_fields(r, self._f64(r), self.slots, self.estimated_at, out.phi, out.a, out.origin,
-                         out.angular, _stamps_array(stamps_ns), est)
+            _fill_fields(
+                r,
+                self._f64(r),
+                self.slots,
+                self.estimated_at,
+                out.phi,
+                out.a,
+                out.origin,
+                out.angular,
+                _stamps_array(stamps_ns),
+                est,
+            )
             return r
         self._stamps(r, stamps_ns)
         r[:, 4:].view("<f8")[:, self.slots.ravel()] = self.values(out).reshape(r.shape[0], -1)
@@ -291,8 +326,20 @@ class JerkBoundArrayLayout(_Template):
         """Rows (B, ≥ size) uint8 of the messages of a LinkOutputs batch (``rows[:, :size]``)."""
         r = self.rows(out.exceeded.shape[0], rows)
         if AVAILABLE:
-            _fill_bounds(r, self._f64(r), self.slots, self.bool_at, out.bound, out.point, out.position,
-                         out.limit, out.exceeded, out.margin, _stamps_array(stamps_ns), DBL_MAX)
+            _fill_bounds(
+                r,
+                self._f64(r),
+                self.slots,
+                self.bool_at,
+                out.bound,
+                out.point,
+                out.position,
+                out.limit,
+                out.exceeded,
+                out.margin,
+                _stamps_array(stamps_ns),
+                DBL_MAX,
+            )
             return r
         self._stamps(r, stamps_ns)
         r[:, 4:].view("<f8")[:, self.slots.ravel()] = self.values(out).reshape(r.shape[0], -1)
@@ -302,8 +349,10 @@ class JerkBoundArrayLayout(_Template):
 
 
 # ---------------------------------------------------------------------------- joint messages in
-JOINT_ARRAYS = {"JointState": ("position", "velocity", "effort"),
-                "JointJet": ("position", "velocity", "acceleration", "jerk", "higher")}
+JOINT_ARRAYS = {
+    "JointState": ("position", "velocity", "effort"),
+    "JointJet": ("position", "velocity", "acceleration", "jerk", "higher"),
+}
 """The float64[] fields of the joint messages, in message order."""
 
 
@@ -334,7 +383,9 @@ class JointLayout:
         return len(b) == self.size and bool((b[self.idx] == self.vals).all())
 
     def doubles(self, raw) -> np.ndarray:
-        return np.frombuffer(raw, "<f8", count=self.nd, offset=self.doff) if self.nd else np.zeros(0)
+        return (
+            np.frombuffer(raw, "<f8", count=self.nd, offset=self.doff) if self.nd else np.zeros(0)
+        )
 
     def stamp(self, raw) -> tuple[int, int]:
         return struct.unpack_from("<iI", raw, 4)
@@ -361,7 +412,7 @@ def joint_layout(raw: bytes, kind: str) -> JointLayout:
         if n == 0 or o + n > len(raw) or raw[o + n - 1] != 0:
             raise ValueError("bad string")
         keep.append((o, o + n))
-        return raw[o:o + n - 1].decode("utf-8"), o + n
+        return raw[o : o + n - 1].decode("utf-8"), o + n
 
     frame_id, o = string(12)
     count, o = u32(o)
@@ -389,10 +440,23 @@ def joint_layout(raw: bytes, kind: str) -> JointLayout:
     full = [(off, n) for off, n in spans if n]
     doff = full[0][0] if full else 4
     nd = (full[-1][0] + 8 * full[-1][1] - doff) // 8 if full else 0
-    arrays = {name: ((off - doff) // 8, n) if n else (0, 0) for name, (off, n) in zip(JOINT_ARRAYS[kind], spans)}
+    arrays = {
+        name: ((off - doff) // 8, n) if n else (0, 0)
+        for name, (off, n) in zip(JOINT_ARRAYS[kind], spans)
+    }
     idx = np.concatenate([np.arange(a, b) for a, b in keep])
-    return JointLayout(kind, len(raw), frame_id, tuple(names), doff, nd, arrays, seq_at, idx,
-                       np.frombuffer(raw, np.uint8)[idx].copy())
+    return JointLayout(
+        kind,
+        len(raw),
+        frame_id,
+        tuple(names),
+        doff,
+        nd,
+        arrays,
+        seq_at,
+        idx,
+        np.frombuffer(raw, np.uint8)[idx].copy(),
+    )
 
 
 class JointJetLayout(_Template):
@@ -419,5 +483,5 @@ class JointJetLayout(_Template):
         self._row = r
         self._stamps(r, [stamp_ns])
         r[0, 4:].view("<f8")[self.slots[0]] = np.concatenate([np.ravel(q), np.ravel(derivs)])
-        r[0, self.seq_at:self.seq_at + 8] = np.frombuffer(struct.pack("<Q", int(seq)), np.uint8)
-        return r[0, :self.size].tobytes()
+        r[0, self.seq_at : self.seq_at + 8] = np.frombuffer(struct.pack("<Q", int(seq)), np.uint8)
+        return r[0, : self.size].tobytes()
