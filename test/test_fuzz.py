@@ -322,6 +322,18 @@ class Oracle:
             reasons.add("missing_joint")
         return names
 
+    def _time_jump(self, stamp, last) -> bool:
+        """A stamp more than time_jump_reset before the stream's last accepted one: both streams'
+        last stamps and the estimator window restart (the handler's time jump)."""
+        if stamp is None or last is None:
+            return False
+        back = (last[0] - stamp[0]) + (last[1] - stamp[1]) * 1e-9
+        if back <= self.cfg.time_jump_reset:
+            return False
+        self.last = {"jet": None, "state": None}
+        self.win_n, self.win_huge = 0, 0
+        return True
+
     @staticmethod
     def _stamp(msg, reasons):
         s = msg.header.stamp
@@ -366,7 +378,9 @@ class Oracle:
                 if not np.isfinite(used).all():
                     reasons.add("non_finite")
                 huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
-            if stamp is not None and self.last["jet"] is not None and stamp < self.last["jet"]:
+            if not reasons and self._time_jump(stamp, self.last["jet"]):
+                pass  # a jump back: the stream state restarts, the sample is taken
+            elif stamp is not None and self.last["jet"] is not None and stamp < self.last["jet"]:
                 reasons.add("stamp_backwards")
             if reasons:
                 return reasons, None
@@ -380,7 +394,9 @@ class Oracle:
             if not np.isfinite(used).all():
                 reasons.add("non_finite")
             huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
-        if stamp is not None and self.last["state"] is not None and stamp <= self.last["state"]:
+        if not reasons and self._time_jump(stamp, self.last["state"]):
+            pass  # a jump back: the stream state restarts, the sample is taken
+        elif stamp is not None and self.last["state"] is not None and stamp <= self.last["state"]:
             reasons.add("stamp_backwards")
         if reasons:
             return reasons, None
@@ -409,6 +425,7 @@ class Oracle:
             self.last["jet"] = (s.sec, s.nanosec)
         if not accepted and reason == "non_finite_output" and kind == "state":
             est = handler._estimator  # the estimator resets itself after an overflow of its fit
+            # (a reset by a time jump keeps the object: its count is 0 then too)
             self.win_n = 0 if est is None else est.count
             if self.win_n == 0:
                 self.win_huge = 0
