@@ -75,15 +75,35 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from ._jit import AVAILABLE
-from .geometry import (CYLINDER_OVERSHOOT, DEFAULT_CAPSULE_RADIUS, DEFAULT_POINT_RADIUS, SPHERE_OVERSHOOT,
-                       LinkShapes, link_shapes)
+from .geometry import (
+    CYLINDER_OVERSHOOT,
+    DEFAULT_CAPSULE_RADIUS,
+    DEFAULT_POINT_RADIUS,
+    SPHERE_OVERSHOOT,
+    LinkShapes,
+    link_shapes,
+)
 
-__all__ = ["FieldBounds", "LinkGeometry", "Limits", "LimitCheck", "ResolvedLimits", "field_bounds",
-           "prepare_geometry", "check_limits", "resolve_limits", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT", "DEFAULT_CAPSULE_RADIUS",
-           "DEFAULT_POINT_RADIUS"]
+__all__ = [
+    "FieldBounds",
+    "LinkGeometry",
+    "Limits",
+    "LimitCheck",
+    "ResolvedLimits",
+    "field_bounds",
+    "prepare_geometry",
+    "check_limits",
+    "resolve_limits",
+    "CYLINDER_OVERSHOOT",
+    "SPHERE_OVERSHOOT",
+    "DEFAULT_CAPSULE_RADIUS",
+    "DEFAULT_POINT_RADIUS",
+]
 
-_CHUNK_ELEMENTS = 1 << 15  # floats per batch chunk of the (B, L, 3m, K) value array (256 KiB, stays in L2)
-_BUCKET_MIN_BATCH = 8  # batches at least this large use per-bucket padding (less padding, more calls)
+# floats per batch chunk of the (B, L, 3m, K) value array (256 KiB, stays in L2)
+_CHUNK_ELEMENTS = 1 << 15
+# batches at least this large use per-bucket padding (less padding, more calls)
+_BUCKET_MIN_BATCH = 8
 _BUCKET_COST = 96  # padded vertices a bucket must save to be worth its extra numpy calls
 
 
@@ -147,8 +167,10 @@ class FieldBounds:
         try:
             return self.orders.index(int(order))
         except ValueError:
-            raise ValueError(f"order {order} was not computed (orders {self.orders}); "
-                             f"pass orders=[..., {order}] to field_bounds") from None
+            raise ValueError(
+                f"order {order} was not computed (orders {self.orders}); "
+                f"pass orders=[..., {order}] to field_bounds"
+            ) from None
 
     def norm(self, order: int) -> np.ndarray:
         """Bounds of one order for every link: (L,) or (N, L)."""
@@ -175,7 +197,8 @@ _CACHE: "weakref.WeakKeyDictionary[object, dict]" = weakref.WeakKeyDictionary()
 
 
 def _radius_key(value):
-    """A radius as a cache key (validated by link_shapes on a miss; a non-number keys as itself)."""
+    """A radius as a cache key (validated by link_shapes on a miss; a non-number keys as
+    itself)."""
     try:
         return float(value)
     except (TypeError, ValueError):
@@ -194,8 +217,14 @@ def _resolver_key(resolver):
     return ("call", resolver)  # kept alive by the cache, so the key cannot be reused
 
 
-def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
-                     missing_mesh: str = "error", point_radius: float = DEFAULT_POINT_RADIUS) -> LinkGeometry:
+def prepare_geometry(
+    model,
+    *,
+    capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+    resolver=None,
+    missing_mesh: str = "error",
+    point_radius: float = DEFAULT_POINT_RADIUS,
+) -> LinkGeometry:
     """Vertex sets of ``model``'s links, built once and cached per model and options.
 
     ``capsule_radius`` (m, > 0): radius of the fallback capsule of links without
@@ -208,8 +237,12 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
     capsule).  Raises ``ValueError`` naming the link and element for malformed
     geometry, and for a radius that is not finite or out of range.
     """
-    key = (_radius_key(capsule_radius), _radius_key(point_radius),
-           None if resolver is None else _resolver_key(resolver), missing_mesh)
+    key = (
+        _radius_key(capsule_radius),
+        _radius_key(point_radius),
+        None if resolver is None else _resolver_key(resolver),
+        missing_mesh,
+    )
     try:
         per_model = _CACHE.get(model)  # hit: no new weak reference (the per-sample path)
         if per_model is None:
@@ -219,21 +252,32 @@ def prepare_geometry(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS, r
     geom = per_model.get(key)
     if geom is not None:
         return geom
-    shapes = link_shapes(model, capsule_radius=capsule_radius, point_radius=point_radius, resolver=resolver,
-                         missing_mesh=missing_mesh)
+    shapes = link_shapes(
+        model,
+        capsule_radius=capsule_radius,
+        point_radius=point_radius,
+        resolver=resolver,
+        missing_mesh=missing_mesh,
+    )
     nl = len(shapes.link_names)
     count = np.array([len(v) for v in shapes.vertices], dtype=np.intp)
     k = max(1, int(count.max()) if nl else 1)
     vh = np.zeros((nl, 4, k))
     vh[:, 3, :] = 1.0
     for i, v in enumerate(shapes.vertices):
-        vh[i, :3, :len(v)] = v.T
-        vh[i, :3, len(v):] = v[0][:, None]
+        vh[i, :3, : len(v)] = v.T
+        vh[i, :3, len(v) :] = v[0][:, None]
     has = np.array([s != "none" for s in shapes.source], dtype=bool)
     for arr in (vh, has, count):
         arr.setflags(write=False)
-    geom = LinkGeometry(shapes, vh, has, tuple(n for n, h in zip(shapes.link_names, has) if not h), count,
-                        _buckets(vh, count))
+    geom = LinkGeometry(
+        shapes,
+        vh,
+        has,
+        tuple(n for n, h in zip(shapes.link_names, has) if not h),
+        count,
+        _buckets(vh, count),
+    )
     per_model[key] = geom
     return geom
 
@@ -268,7 +312,7 @@ def _buckets(vh: np.ndarray, count: np.ndarray):
     out = []
     for s, e in zip(cut[:-1], cut[1:]):
         idx = np.sort(order[s:e])
-        sub = np.ascontiguousarray(vh[idx, :, :int(count[idx].max())])
+        sub = np.ascontiguousarray(vh[idx, :, : int(count[idx].max())])
         for arr in (idx, sub):
             arr.setflags(write=False)
         out.append((idx, sub))
@@ -302,7 +346,11 @@ def _gather_index(rows: int, m: int):
     if hit is None:
         if len(_INDEX_CACHE) > 64:
             _INDEX_CACHE.clear()
-        hit = (np.arange(rows * m), np.repeat(np.arange(rows), m), np.kron(np.eye(m), np.ones((1, 3))))
+        hit = (
+            np.arange(rows * m),
+            np.repeat(np.arange(rows), m),
+            np.kron(np.eye(m), np.ones((1, 3))),
+        )
         _INDEX_CACHE[key] = hit
     return hit
 
@@ -333,7 +381,8 @@ _BOUND_COLUMNS: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
 
 def _compiled_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
     """The compiled per-link pass of :mod:`hyperkin_ros._link_kernel` (the pipeline's) on
-    batched float64 fields, every link, the orders ``ords``: (norm (B, L, m), point (B, L, m, 3))."""
+    batched float64 fields, every link, the orders ``ords``: (norm (B, L, m), point
+    (B, L, m, 3))."""
     from . import _link_kernel
 
     col = _BOUND_COLUMNS.get((ords, n))
@@ -345,16 +394,39 @@ def _compiled_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...]
         _BOUND_COLUMNS[(ords, n)] = col
     b, nl, m = a.shape[0], a.shape[1], len(ords)
     norm, point = np.empty((b, nl, m)), np.empty((b, nl, m, 3))
-    _link_kernel.link_pass(phi, a, pose, np.arange(nl, dtype=np.int64), *_link_kernel.pack(geometry), col,
-                           np.zeros(nl), False, -1, np.empty((b, nl, 3)), np.empty((b, nl, n, 3)),
-                           np.zeros((b, nl, 2, 3)), norm, point, np.empty((b, nl), np.bool_),
-                           np.empty((b, nl)), np.empty(b, np.bool_))
+    _link_kernel.link_pass(
+        phi,
+        a,
+        pose,
+        np.arange(nl, dtype=np.int64),
+        *_link_kernel.pack(geometry),
+        col,
+        np.zeros(nl),
+        False,
+        -1,
+        np.empty((b, nl, 3)),
+        np.empty((b, nl, n, 3)),
+        np.zeros((b, nl, 2, 3)),
+        norm,
+        point,
+        np.empty((b, nl), np.bool_),
+        np.empty((b, nl)),
+        np.empty(b, np.bool_),
+    )
     return norm, point
 
 
-def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, geometry: LinkGeometry | None = None,
-                 capsule_radius: float = DEFAULT_CAPSULE_RADIUS, resolver=None,
-                 missing_mesh: str = "error", point_radius: float = DEFAULT_POINT_RADIUS) -> FieldBounds:
+def field_bounds(
+    model,
+    fields,
+    orders: Iterable[int] | int | None = None,
+    *,
+    geometry: LinkGeometry | None = None,
+    capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+    resolver=None,
+    missing_mesh: str = "error",
+    point_radius: float = DEFAULT_POINT_RADIUS,
+) -> FieldBounds:
     """Bounds of every link's motion fields over its geometry (see the module docstring).
 
     ``fields``: :class:`~hyperkin_ros.kinematics.MotionFields` of ``model`` (single
@@ -363,11 +435,18 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
     :func:`prepare_geometry` (or pass a prepared ``geometry``).
     """
     if geometry is None:
-        geometry = prepare_geometry(model, capsule_radius=capsule_radius, resolver=resolver,
-                                    missing_mesh=missing_mesh, point_radius=point_radius)
+        geometry = prepare_geometry(
+            model,
+            capsule_radius=capsule_radius,
+            resolver=resolver,
+            missing_mesh=missing_mesh,
+            point_radius=point_radius,
+        )
     if tuple(fields.link_names) != geometry.link_names:
-        raise ValueError("fields and model have different links: "
-                         f"{len(fields.link_names)} vs {len(geometry.link_names)}")
+        raise ValueError(
+            "fields and model have different links: "
+            f"{len(fields.link_names)} vs {len(geometry.link_names)}"
+        )
     n = fields.order
     ords = _normalise_orders(orders, n)
     phi, a, pose = fields.phi, fields.a, fields.pose
@@ -375,7 +454,9 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
         try:
             phi, a, pose = (np.asarray(x, dtype=float) for x in (phi, a, pose))
         except (TypeError, ValueError):
-            raise ValueError("field_bounds needs numeric fields (symbolic entries cannot be bounded)") from None
+            raise ValueError(
+                "field_bounds needs numeric fields (symbolic entries cannot be bounded)"
+            ) from None
     single = a.ndim == 3
     if single:
         phi, a, pose = phi[None], a[None], pose[None]
@@ -388,18 +469,26 @@ def field_bounds(model, fields, orders: Iterable[int] | int | None = None, *, ge
         norm, point = numpy_bounds(phi, a, pose, geometry, ords, n)
     if single:
         norm, point = norm[0], point[0]
-    return FieldBounds(geometry.link_names, ords, norm, point, geometry.no_geometry,
-                       geometry.overshoot, geometry.shapes.source)
+    return FieldBounds(
+        geometry.link_names,
+        ords,
+        norm,
+        point,
+        geometry.no_geometry,
+        geometry.overshoot,
+        geometry.shapes.source,
+    )
 
 
 def numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n: int):
     """The numpy reference of :func:`field_bounds` on batched fields (B, L, …) for the orders
-    ``ords``: (norm (B, L, m), point (B, L, m, 3)); every link, no_geometry ones over their point ball."""
+    ``ords``: (norm (B, L, m), point (B, L, m, 3)); every link, no_geometry ones over their
+    point ball."""
     if ords != tuple(range(1, n + 1)):
         sel = np.asarray(ords) - 1
         if len(sel) == 1:
             s = int(sel[0])
-            phi, a = phi[:, :, s:s + 1], a[:, :, s:s + 1]
+            phi, a = phi[:, :, s : s + 1], a[:, :, s : s + 1]
         else:
             phi, a = phi[:, :, sel], a[:, :, sel]
     vh = geometry.vertices_h
@@ -413,16 +502,18 @@ def numpy_bounds(phi, a, pose, geometry: LinkGeometry, ords: tuple[int, ...], n:
             step = max(1, _CHUNK_ELEMENTS // (len(idx) * 3 * m * sub.shape[-1]))
             for s in range(0, batch, step):
                 e = min(batch, s + step)
-                norm[s:e, idx], point[s:e, idx] = _bounds_block(phi[s:e, idx], a[s:e, idx], pose[s:e, idx],
-                                                                sub)
+                norm[s:e, idx], point[s:e, idx] = _bounds_block(
+                    phi[s:e, idx], a[s:e, idx], pose[s:e, idx], sub
+                )
     elif batch <= step:
         norm, point = _bounds_block(phi, a, pose, vh)
     else:
         norm = np.empty((batch, nl, m))
         point = np.empty((batch, nl, m, 3))
         for s in range(0, batch, step):
-            norm[s:s + step], point[s:s + step] = _bounds_block(phi[s:s + step], a[s:s + step],
-                                                                pose[s:s + step], vh)
+            norm[s : s + step], point[s : s + step] = _bounds_block(
+                phi[s : s + step], a[s : s + step], pose[s : s + step], vh
+            )
     return norm, point
 
 
@@ -489,17 +580,29 @@ def _as_limits(limits) -> Limits:
     if isinstance(limits, (int, float)):
         return Limits(jerk=limits)
     if isinstance(limits, Mapping):
-        aliases = {"per_link_jerk": "link_jerk", "per_link": "link_jerk", "jerk_limits": "link_jerk",
-                   "jerk_limit": "jerk", "max_jerk": "jerk", "velocity": "speed", "speed_limit": "speed",
-                   "link_velocity": "link_speed", "acceleration_limit": "acceleration"}
+        aliases = {
+            "per_link_jerk": "link_jerk",
+            "per_link": "link_jerk",
+            "jerk_limits": "link_jerk",
+            "jerk_limit": "jerk",
+            "max_jerk": "jerk",
+            "velocity": "speed",
+            "speed_limit": "speed",
+            "link_velocity": "link_speed",
+            "acceleration_limit": "acceleration",
+        }
         kw = {}
         for k, v in limits.items():
             k2 = aliases.get(k, k)
             if k2 not in Limits.__dataclass_fields__:
-                raise ValueError(f"unknown limit {k!r}; known: {', '.join(Limits.__dataclass_fields__)}")
+                raise ValueError(
+                    f"unknown limit {k!r}; known: {', '.join(Limits.__dataclass_fields__)}"
+                )
             kw[k2] = v if v is not None else (math.inf if not k2.startswith("link_") else {})
         return Limits(**kw)
-    raise ValueError(f"limits must be a Limits, a mapping or a number, got {type(limits).__name__}")
+    raise ValueError(
+        f"limits must be a Limits, a mapping or a number, got {type(limits).__name__}"
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -525,16 +628,26 @@ def resolve_limits(limits, link_names) -> ResolvedLimits:
     names = tuple(link_names)
     known = set(names)
     vectors = {}
-    for j, (glob, per) in {1: (lim.speed, lim.link_speed), 2: (lim.acceleration, lim.link_acceleration),
-                           3: (lim.jerk, lim.link_jerk)}.items():
+    for j, (glob, per) in {
+        1: (lim.speed, lim.link_speed),
+        2: (lim.acceleration, lim.link_acceleration),
+        3: (lim.jerk, lim.link_jerk),
+    }.items():
         word = _ORDER_NAMES[j]
         g = _limit_value(glob, f"{word} limit")
         per = dict(per or {})
         unknown = sorted(set(per) - known)
         if unknown:
-            raise ValueError(f"per-link {word} limits for unknown links {unknown}; known: {', '.join(names)}")
-        vec = np.array([_limit_value(per[n], f"{word} limit of link {n!r}") if n in per else g for n in names],
-                       dtype=float)
+            raise ValueError(
+                f"per-link {word} limits for unknown links {unknown}; known: {', '.join(names)}"
+            )
+        vec = np.array(
+            [
+                _limit_value(per[n], f"{word} limit of link {n!r}") if n in per else g
+                for n in names
+            ],
+            dtype=float,
+        )
         if np.any(np.isfinite(vec)):
             vec.setflags(write=False)
             vectors[j] = vec
@@ -559,8 +672,10 @@ def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
     margins, exceeded_by, applied = {}, {}, {}
     for j, vec in res.vectors.items():
         if j not in bounds.orders:
-            raise ValueError(f"a {_ORDER_NAMES[j]} limit is set but the bounds have no order {j} "
-                             f"(orders {bounds.orders}); compute them with orders including {j}")
+            raise ValueError(
+                f"a {_ORDER_NAMES[j]} limit is set but the bounds have no order {j} "
+                f"(orders {bounds.orders}); compute them with orders including {j}"
+            )
         value = bounds.norm(j)
         with np.errstate(invalid="ignore"):
             margins[j] = vec - value

@@ -13,7 +13,6 @@ writes a PNG plot of every link's jerk bound over time.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import signal
 import subprocess
@@ -36,8 +35,17 @@ class MultiSine:
     both limits for all t.
     """
 
-    def __init__(self, lower, upper, vmax, *, sines: int = 3, seed: int = 0, margin: float = 0.8,
-                 freq_range=(0.15, 0.8)):
+    def __init__(
+        self,
+        lower,
+        upper,
+        vmax,
+        *,
+        sines: int = 3,
+        seed: int = 0,
+        margin: float = 0.8,
+        freq_range=(0.15, 0.8),
+    ):
         rng = np.random.default_rng(seed)
         lower, upper, vmax = (np.asarray(x, float) for x in (lower, upper, vmax))
         lower = np.where(np.isfinite(lower), lower, -np.pi)
@@ -70,7 +78,8 @@ def node_command() -> list[str]:
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    """Stop a child process like Ctrl-C: SIGINT, wait up to ``timeout`` s, else SIGKILL (and reap it)."""
+    """Stop a child process like Ctrl-C: SIGINT, wait up to ``timeout`` s, else SIGKILL (and
+    reap it)."""
     proc.send_signal(signal.SIGINT)
     try:
         proc.wait(timeout=timeout)
@@ -81,12 +90,20 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
 
 def _parse(argv):
     p = argparse.ArgumentParser(prog="hyperkin_demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--duration", type=float, default=10.0, help="seconds of trajectory (default 10)")
+    p.add_argument(
+        "--duration", type=float, default=10.0, help="seconds of trajectory (default 10)"
+    )
     p.add_argument("--rate", type=float, default=1000.0, help="JointJet rate in Hz (default 1000)")
     p.add_argument("--order", type=int, default=3, help="derivative order (default 3)")
-    p.add_argument("--jerk-limit", type=float, default=20.0, help="global jerk limit m/s^3 (default 20)")
-    p.add_argument("--plot", default="out/hyperkin_demo.png", help="PNG path (default out/hyperkin_demo.png)")
-    p.add_argument("--executor", default="events", choices=["events", "single"], help="node executor")
+    p.add_argument(
+        "--jerk-limit", type=float, default=20.0, help="global jerk limit m/s^3 (default 20)"
+    )
+    p.add_argument(
+        "--plot", default="out/hyperkin_demo.png", help="PNG path (default out/hyperkin_demo.png)"
+    )
+    p.add_argument(
+        "--executor", default="events", choices=["events", "single"], help="node executor"
+    )
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 
@@ -109,12 +126,22 @@ def main(argv=None) -> int:
     assert np.all(qs >= model.lower) and np.all(qs <= model.upper)
     assert np.all(np.abs(vs) <= model.velocity_limit)
 
-    node_cmd = node_command() + ["--ros-args",
-                "-p", f"order:={args.order}", "-p", f"jerk_limit:={args.jerk_limit}",
-                "-p", f"executor:={args.executor}", "-p", "publish_markers:=true"]
+    node_cmd = node_command() + [
+        "--ros-args",
+        "-p",
+        f"order:={args.order}",
+        "-p",
+        f"jerk_limit:={args.jerk_limit}",
+        "-p",
+        f"executor:={args.executor}",
+        "-p",
+        "publish_markers:=true",
+    ]
     proc = subprocess.Popen(node_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
-    threading.Thread(target=lambda: [log_lines.append(x) for x in proc.stdout], daemon=True).start()
+    threading.Thread(
+        target=lambda: [log_lines.append(x) for x in proc.stdout], daemon=True
+    ).start()
 
     rclpy.init()
     stop = threading.Event()
@@ -130,8 +157,14 @@ def main(argv=None) -> int:
         now = time.time_ns()
         if not link_names:
             link_names.extend(jb.link for jb in msg.links)
-        received.append((now, msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec,
-                         [jb.max_jerk for jb in msg.links], msg.any_exceeded))
+        received.append(
+            (
+                now,
+                msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec,
+                [jb.max_jerk for jb in msg.links],
+                msg.any_exceeded,
+            )
+        )
 
     node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, qos)
     ex = make_executor("events")
@@ -142,16 +175,22 @@ def main(argv=None) -> int:
         while not stop.is_set() and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
             if proc.poll() is not None:
-                print("hyperkin_demo: the node exited early:\n" + "".join(log_lines), file=sys.stderr)
+                print(
+                    "hyperkin_demo: the node exited early:\n" + "".join(log_lines), file=sys.stderr
+                )
                 return 1
             if pub.get_subscription_count() and node.count_publishers("/hyperkin/jerk_bounds"):
                 break
         time.sleep(0.5)  # let both matches complete
-        print(f"hyperkin_demo: node up (bundled iiwa7, order {args.order}, jerk limit {args.jerk_limit} "
-              f"m/s^3, {args.executor} executor); publishing JointJet at {args.rate:g} Hz for "
-              f"{args.duration:g} s", flush=True)
+        print(
+            f"hyperkin_demo: node up (bundled iiwa7, order {args.order}, "
+            f"jerk limit {args.jerk_limit} m/s^3, {args.executor} executor); "
+            f"publishing JointJet at {args.rate:g} Hz for {args.duration:g} s",
+            flush=True,
+        )
         sent = [0]
-        encoder = JointJetLayout(model.joint_names, args.order)  # CDR from numpy: keeps this process light
+        # CDR from numpy: keeps this process light
+        encoder = JointJetLayout(model.joint_names, args.order)
 
         def publisher():
             period = 1.0 / args.rate
@@ -165,7 +204,8 @@ def main(argv=None) -> int:
                 if wait > 0:
                     time.sleep(wait)
                 q, d = traj.jet(t, args.order)
-                pub.publish(encoder.encode(time.time_ns(), q, d, seq=k + 1))  # seq: the node counts gaps exactly
+                # seq: the node counts gaps exactly
+                pub.publish(encoder.encode(time.time_ns(), q, d, seq=k + 1))
                 k += 1
                 sent[0] = k
 
@@ -184,20 +224,27 @@ def main(argv=None) -> int:
                 if chunk:
                     lat = np.array([r - s for r, s, _, _ in chunk]) * 1e-6
                     mj = np.array([m for _, _, m, _ in chunk])
-                    li, = np.unravel_index(np.argmax(mj.max(axis=0)), mj.shape[1:])
+                    (li,) = np.unravel_index(np.argmax(mj.max(axis=0)), mj.shape[1:])
                     over = sum(1 for *_, e in chunk if e)
-                    print(f"t={now - start:5.1f}s  rate {len(chunk):5d} Hz  latency p50 "
-                          f"{np.percentile(lat, 50):.2f} ms p99 {np.percentile(lat, 99):.2f} ms  "
-                          f"max jerk bound {link_names[li]} {mj[:, li].max():8.3f} m/s^3  "
-                          f"over limit in {over} samples", flush=True)
+                    print(
+                        f"t={now - start:5.1f}s  rate {len(chunk):5d} Hz  latency p50 "
+                        f"{np.percentile(lat, 50):.2f} ms p99 {np.percentile(lat, 99):.2f} ms  "
+                        f"max jerk bound {link_names[li]} {mj[:, li].max():8.3f} m/s^3  "
+                        f"over limit in {over} samples",
+                        flush=True,
+                    )
                 else:
                     print(f"t={now - start:5.1f}s  rate     0 Hz (no output yet)", flush=True)
                 next_report += 1.0
         th.join(timeout=1)
         n_sent, n_recv = sent[0], len(received)
         lat = np.array([r - s for r, s, _, _ in received]) * 1e-6 if received else np.zeros(1)
-        print(f"hyperkin_demo: sent {n_sent}, received {n_recv} ({100.0 * n_recv / max(n_sent, 1):.2f} %), "
-              f"latency p50 {np.percentile(lat, 50):.2f} ms p99 {np.percentile(lat, 99):.2f} ms", flush=True)
+        print(
+            f"hyperkin_demo: sent {n_sent}, received {n_recv} "
+            f"({100.0 * n_recv / max(n_sent, 1):.2f} %), "
+            f"latency p50 {np.percentile(lat, 50):.2f} ms p99 {np.percentile(lat, 99):.2f} ms",
+            flush=True,
+        )
         if n_recv == 0:
             code = 1
         else:

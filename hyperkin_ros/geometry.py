@@ -54,10 +54,24 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-__all__ = ["CYLINDER_SIDES", "SPHERE_FREQUENCY", "CYLINDER_OVERSHOOT", "SPHERE_OVERSHOOT",
-           "DEFAULT_CAPSULE_RADIUS", "DEFAULT_POINT_RADIUS", "box_vertices", "cylinder_vertices", "sphere_vertices",
-           "capsule_vertices", "point_vertices", "mesh_vertices", "resolve_mesh_uri", "hull_vertices",
-           "LinkShapes", "link_shapes"]
+__all__ = [
+    "CYLINDER_SIDES",
+    "SPHERE_FREQUENCY",
+    "CYLINDER_OVERSHOOT",
+    "SPHERE_OVERSHOOT",
+    "DEFAULT_CAPSULE_RADIUS",
+    "DEFAULT_POINT_RADIUS",
+    "box_vertices",
+    "cylinder_vertices",
+    "sphere_vertices",
+    "capsule_vertices",
+    "point_vertices",
+    "mesh_vertices",
+    "resolve_mesh_uri",
+    "hull_vertices",
+    "LinkShapes",
+    "link_shapes",
+]
 
 CYLINDER_SIDES = 24
 """Sides of the regular polygon circumscribed about a cylinder's discs."""
@@ -66,24 +80,61 @@ SPHERE_FREQUENCY = 5
 """Subdivision frequency of the geodesic (icosahedral) polytope circumscribed about spheres."""
 
 DEFAULT_CAPSULE_RADIUS = 0.05
-"""Radius (m) of the fallback capsule of links without collision or visual geometry but with child joints."""
+"""Radius (m) of the fallback capsule of links without collision or visual geometry but with
+child joints."""
 
 DEFAULT_POINT_RADIUS = 0.0
-"""Radius (m) of the ball bounding a link with neither geometry nor child joints (0: its origin point)."""
+"""Radius (m) of the ball bounding a link with neither geometry nor child joints (0: its
+origin point)."""
 
 CYLINDER_OVERSHOOT = 1.0 / math.cos(math.pi / CYLINDER_SIDES) - 1.0
 """Worst-case relative overshoot of a cylinder's bound: 1/cos(π/k) − 1 (0.863 % for k = 24)."""
 
-_SAFETY = 1e-12  # relative push-out of circumscribed vertices, covers rounding in their construction
+# relative push-out of circumscribed vertices, covers rounding in their construction
+_SAFETY = 1e-12
 
 
 def _icosahedron():
     t = (1.0 + math.sqrt(5.0)) / 2.0
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    v = np.array(
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        float,
+    )
+    f = [
+        (0, 11, 5),
+        (0, 5, 1),
+        (0, 1, 7),
+        (0, 7, 10),
+        (0, 10, 11),
+        (1, 5, 9),
+        (5, 11, 4),
+        (11, 10, 2),
+        (10, 7, 6),
+        (7, 1, 8),
+        (3, 9, 4),
+        (3, 4, 2),
+        (3, 2, 6),
+        (3, 6, 8),
+        (3, 8, 9),
+        (4, 9, 5),
+        (2, 4, 11),
+        (6, 2, 10),
+        (8, 6, 7),
+        (9, 8, 1),
+    ]
     return v / np.linalg.norm(v, axis=1)[:, None], f
 
 
@@ -106,8 +157,11 @@ def _unit_sphere_polytope(frequency: int = SPHERE_FREQUENCY):
     fr = frequency
     for a, b, c in faces:
         pa, pb, pc = base[a], base[b], base[c]
-        idx = {(i, j): add(pa + (pb - pa) * i / fr + (pc - pa) * j / fr)
-               for i in range(fr + 1) for j in range(fr + 1 - i)}
+        idx = {
+            (i, j): add(pa + (pb - pa) * i / fr + (pc - pa) * j / fr)
+            for i in range(fr + 1)
+            for j in range(fr + 1 - i)
+        }
         for i in range(fr):
             for j in range(fr - i):
                 tris.append((idx[i, j], idx[i + 1, j], idx[i, j + 1]))
@@ -200,7 +254,7 @@ def resolve_mesh_uri(uri: str, resolver: Resolver = None, base_dir: str | None =
         if out is not None:
             return os.fspath(out)
     if uri.startswith("package://"):
-        rest = uri[len("package://"):]
+        rest = uri[len("package://") :]
         pkg, _, rel = rest.partition("/")
         candidates = []
         if isinstance(resolver, Mapping) and pkg in resolver:
@@ -216,7 +270,7 @@ def resolve_mesh_uri(uri: str, resolver: Resolver = None, base_dir: str | None =
                 return c
         return candidates[0] if candidates else uri
     if uri.startswith("file://"):
-        return uri[len("file://"):]
+        return uri[len("file://") :]
     if base_dir is not None and not os.path.isabs(uri):
         return os.path.join(base_dir, uri)
     return uri
@@ -240,7 +294,8 @@ class LinkShapes:
 
     link_names: tuple[str, ...]
     vertices: tuple[np.ndarray, ...]  # (m_l, 3), m_l >= 1 for every link
-    source: tuple[str, ...]  # "collision", "visual", "capsule", "none" (no geometry: the point ball)
+    # "collision", "visual", "capsule", "none" (no geometry: the point ball)
+    source: tuple[str, ...]
     overshoot: np.ndarray  # (L,) worst-case relative overshoot of the bound of each link
 
 
@@ -275,22 +330,34 @@ def _element_vertices(elem, where, resolver, base_dir, missing_mesh, fallback):
         fname = g.mesh.filename
         if not fname:
             raise ValueError(f"{where} (mesh): no filename")
-        scale = np.ones(3) if g.mesh.scale is None else np.broadcast_to(
-            np.asarray(g.mesh.scale, dtype=float), (3,))
+        scale = (
+            np.ones(3)
+            if g.mesh.scale is None
+            else np.broadcast_to(np.asarray(g.mesh.scale, dtype=float), (3,))
+        )
         if not np.all(np.isfinite(scale)) or np.any(scale == 0):
-            raise ValueError(f"{where} (mesh {fname!r}): scale must be finite and non-zero, got {g.mesh.scale!r}")
+            raise ValueError(
+                f"{where} (mesh {fname!r}): scale must be finite and non-zero, "
+                f"got {g.mesh.scale!r}"
+            )
         path = resolve_mesh_uri(fname, resolver, base_dir)
         if not os.path.isfile(path):
             msg = f"{where} (mesh): file {fname!r} not found (looked for {path!r})"
             if missing_mesh == "warn":
-                warnings.warn(msg + "; using the fallback capsule instead", RuntimeWarning, stacklevel=4)
+                warnings.warn(
+                    msg + "; using the fallback capsule instead", RuntimeWarning, stacklevel=4
+                )
                 return fallback(), SPHERE_OVERSHOOT, True
-            raise ValueError(msg + "; pass resolver={'pkg': '/path/to/pkg'} or missing_mesh='warn'")
+            raise ValueError(
+                msg + "; pass resolver={'pkg': '/path/to/pkg'} or missing_mesh='warn'"
+            )
         try:
             raw = mesh_vertices(path)
         except Exception as exc:
-            raise ValueError(f"{where} (mesh {fname!r}): unreadable mesh file {path!r}: "
-                             f"{type(exc).__name__}: {exc}") from None
+            raise ValueError(
+                f"{where} (mesh {fname!r}): unreadable mesh file {path!r}: "
+                f"{type(exc).__name__}: {exc}"
+            ) from None
         if not np.all(np.isfinite(raw)):
             raise ValueError(f"{where} (mesh {fname!r}): non-finite vertices in {path!r}")
         v, over = hull_vertices(raw * scale), 0.0
@@ -311,7 +378,8 @@ def _joint_anchor(model, i: int) -> np.ndarray:
 
 
 def _check_radius(value, what: str, allow_zero: bool) -> float:
-    """``value`` as a float radius (m): finite and > 0 (>= 0 with ``allow_zero``), else ValueError."""
+    """``value`` as a float radius (m): finite and > 0 (>= 0 with ``allow_zero``), else
+    ValueError."""
     try:
         if isinstance(value, (bool, np.bool_)):
             raise TypeError
@@ -319,13 +387,20 @@ def _check_radius(value, what: str, allow_zero: bool) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"{what} must be a number (m), got {value!r}") from None
     if not math.isfinite(r) or r < 0 or (r == 0 and not allow_zero):
-        raise ValueError(f"{what} must be finite and {'>=' if allow_zero else '>'} 0 (m), got {value!r}")
+        raise ValueError(
+            f"{what} must be finite and {'>=' if allow_zero else '>'} 0 (m), got {value!r}"
+        )
     return r
 
 
-def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
-                point_radius: float = DEFAULT_POINT_RADIUS, resolver: Resolver = None,
-                missing_mesh: str = "error") -> LinkShapes:
+def link_shapes(
+    model,
+    *,
+    capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
+    point_radius: float = DEFAULT_POINT_RADIUS,
+    resolver: Resolver = None,
+    missing_mesh: str = "error",
+) -> LinkShapes:
     """Vertex sets of every link of ``model`` (link frames), see the module docstring.
 
     Per link: its ``<collision>`` elements; if it has none, its ``<visual>``
@@ -362,8 +437,10 @@ def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
     def capsule(i):
         if not children[i]:
             return None
-        anchors = [model.origin[c][:3, :3] @ _joint_anchor(model, c) + model.origin[c][:3, 3]
-                   for c in children[i]]
+        anchors = [
+            model.origin[c][:3, :3] @ _joint_anchor(model, c) + model.origin[c][:3, 3]
+            for c in children[i]
+        ]
         if i != 0:
             anchors.append(_joint_anchor(model, i))
         zero = np.zeros(3)
@@ -385,7 +462,10 @@ def link_shapes(model, *, capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
                 def fallback(i=i, where=where):
                     c = capsule(i)
                     return sphere_vertices(r_caps) if c is None else c
-                v, o, _ = _element_vertices(elem, where, resolver, base_dir, missing_mesh, fallback)
+
+                v, o, _ = _element_vertices(
+                    elem, where, resolver, base_dir, missing_mesh, fallback
+                )
                 parts.append(v)
                 over[i] = max(over[i], o)
             verts.append(hull_vertices(np.concatenate(parts)))

@@ -27,11 +27,14 @@ from hyperkin_ros.geometry import SPHERE_OVERSHOOT
 from hyperkin_ros.kinematics import KinematicModel
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = {"iiwa": (ROOT / "config" / "urdf" / "iiwa7.urdf", ("iiwa_link_ee",)),
-          "dual_arm": (ROOT / "test" / "urdf" / "dual_arm.urdf", ("left_tool", "right_tool"))}
+ROBOTS = {
+    "iiwa": (ROOT / "config" / "urdf" / "iiwa7.urdf", ("iiwa_link_ee",)),
+    "dual_arm": (ROOT / "test" / "urdf" / "dual_arm.urdf", ("left_tool", "right_tool")),
+}
 RADII = (0.0, 0.01, 0.08)
 REL = 1e-12  # rounding of the field evaluation
-GAP = 1e-4  # 20000 sphere samples fall short of the sphere's true maximum by less than this (relative)
+# 20000 sphere samples fall short of the sphere's true maximum by less than this (relative)
+GAP = 1e-4
 
 
 @pytest.fixture(scope="module", params=sorted(ROBOTS))
@@ -50,13 +53,14 @@ def _state(model, batch=9, order=4, seed=5):
 def _sphere(count=20000):
     k = np.arange(count) + 0.5
     z = 1 - 2 * k / count
-    th = np.pi * (1 + 5 ** 0.5) * k
+    th = np.pi * (1 + 5**0.5) * k
     rr = np.sqrt(1 - z * z)
     return np.stack([rr * np.cos(th), rr * np.sin(th), z], axis=1)
 
 
 def _reference(fields, link: int, radius: float):
-    """(|field at the origin| (B, n), max over dense sphere samples (B, n)) of one link, numpy only."""
+    """(|field at the origin| (B, n), max over dense sphere samples (B, n)) of one link, numpy
+    only."""
     phi, a, t = fields.phi[:, link], fields.a[:, link], fields.pose[:, link, :3, 3]
     origin = np.linalg.norm(np.einsum("bjxy,by->bjx", phi, t) + a, axis=-1)
     if radius == 0:
@@ -80,14 +84,22 @@ def _check(model, fields, tools, radius, norm, point, orders):
         if radius == 0:
             np.testing.assert_allclose(b, origin, rtol=1e-12, atol=0, err_msg=name)
             t = fields.pose[:, l, None, :3, 3]
-            np.testing.assert_allclose(point[:, l], np.broadcast_to(t, point[:, l].shape), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                point[:, l], np.broadcast_to(t, point[:, l].shape), rtol=0, atol=1e-12
+            )
         else:
             assert np.all(b >= dense * (1 - REL)), (name, radius, (b / dense).min())
-            assert np.all(b <= dense * (1 + SPHERE_OVERSHOOT) * (1 + GAP)), (name, radius, (b / dense).max())
+            assert np.all(b <= dense * (1 + SPHERE_OVERSHOOT) * (1 + GAP)), (
+                name,
+                radius,
+                (b / dense).max(),
+            )
             assert np.all(b > origin), (name, radius)  # a bigger ball, a bigger bound
             # the reported point carries the bound and lies on the circumscribed polytope
             p = point[:, l]
-            val = np.linalg.norm(np.einsum("bjxy,bjy->bjx", fields.phi[:, l, sel], p) + fields.a[:, l, sel], axis=-1)
+            val = np.linalg.norm(
+                np.einsum("bjxy,bjy->bjx", fields.phi[:, l, sel], p) + fields.a[:, l, sel], axis=-1
+            )
             np.testing.assert_allclose(val, b, rtol=1e-12, atol=0)
             dist = np.linalg.norm(p - fields.pose[:, l, None, :3, 3], axis=-1)
             assert np.all(dist <= radius * (1 + SPHERE_OVERSHOOT) * (1 + 1e-9))
@@ -97,14 +109,17 @@ def _check(model, fields, tools, radius, norm, point, orders):
 @pytest.mark.parametrize("radius", RADII)
 @pytest.mark.parametrize("orders", [None, (3,), (4, 1)])
 def test_default_path_bounds_tool_links(robot, radius, orders):
-    """field_bounds on this process's path (compiled when numba is importable), batch and single."""
+    """field_bounds on this process's path (compiled when numba is importable), batch and
+    single."""
     model, tools = robot
     q, d = _state(model)
     f = model.motion_fields(q, d)
     b = field_bounds(model, f, orders=orders, point_radius=radius)
     assert b.no_geometry == tools
     _check(model, f, tools, radius, b.max_norm, b.argmax, b.orders)
-    single = field_bounds(model, model.motion_fields(q[0], d[0]), orders=orders, point_radius=radius)
+    single = field_bounds(
+        model, model.motion_fields(q[0], d[0]), orders=orders, point_radius=radius
+    )
     np.testing.assert_allclose(single.max_norm, b.max_norm[0], rtol=1e-13, atol=0)
 
 
@@ -137,13 +152,21 @@ print(json.dumps(out))
 
 
 def test_numpy_path_by_switch_bounds_tool_links(robot):
-    """field_bounds with HYPERKIN_FAST=0 (the numpy path, chosen by the public switch) in a subprocess."""
+    """field_bounds with HYPERKIN_FAST=0 (the numpy path, chosen by the public switch) in a
+    subprocess."""
     model, tools = robot
     q, d = _state(model)
-    arg = json.dumps({"urdf": str(model.urdf.source),
-                      "q": q.tolist(), "d": d.tolist(), "radii": list(RADII)})
-    proc = subprocess.run([sys.executable, "-c", _SUBPROCESS, arg], env=dict(os.environ, HYPERKIN_FAST="0"),
-                          cwd=str(ROOT), capture_output=True, text=True, timeout=600)
+    arg = json.dumps(
+        {"urdf": str(model.urdf.source), "q": q.tolist(), "d": d.tolist(), "radii": list(RADII)}
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", _SUBPROCESS, arg],
+        env=dict(os.environ, HYPERKIN_FAST="0"),
+        cwd=str(ROOT),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["compiled"] is False
@@ -161,7 +184,9 @@ def test_pipeline_passes_the_point_ball_through(robot):
     q, d = _state(model, order=3)
     f = model.motion_fields(q, d)
     for r in (0.0, 0.03):
-        ws = pipeline.Workspace(model, 3, links=tools, geometry=prepare_geometry(model, point_radius=r))
+        ws = pipeline.Workspace(
+            model, 3, links=tools, geometry=prepare_geometry(model, point_radius=r)
+        )
         out = pipeline.link_outputs(ws, q, d)
         sel = [model.link_names.index(x) for x in tools]
         norm = np.zeros((len(q), len(model.link_names), 3))
@@ -180,13 +205,18 @@ def test_shapes_source_overshoot_and_cache(robot):
     for g, over in ((g0, 0.0), (g1, SPHERE_OVERSHOOT)):
         assert g.no_geometry == tools
         assert all(g.shapes.source[i] == "none" for i in idx)
-        assert not g.has_geometry[idx].any() and g.has_geometry.sum() == len(model.link_names) - len(tools)
+        assert not g.has_geometry[idx].any() and g.has_geometry.sum() == len(
+            model.link_names
+        ) - len(tools)
         assert all(g.overshoot[i] == over for i in idx)
-        assert np.all(g.count >= 1)  # every link has a vertex: the kernel's count-0 case is never used
+        # every link has a vertex: the kernel's count-0 case is never used
+        assert np.all(g.count >= 1)
     for i in idx:
         np.testing.assert_array_equal(g0.shapes.vertices[i], np.zeros((1, 3)))
         v = g1.shapes.vertices[i]
-        assert len(v) > 100 and np.allclose(np.linalg.norm(v, axis=1), 0.02 * (1 + SPHERE_OVERSHOOT), rtol=1e-9)
+        assert len(v) > 100 and np.allclose(
+            np.linalg.norm(v, axis=1), 0.02 * (1 + SPHERE_OVERSHOOT), rtol=1e-9
+        )
     # the links with children keep their geometry whatever the point radius
     other = [i for i in range(len(model.link_names)) if i not in idx]
     for i in other:
@@ -203,10 +233,14 @@ def test_dh_chain_last_link():
     _check(m, f, ("link_3",), 0.0, b.max_norm, b.argmax, b.orders)
 
 
-@pytest.mark.parametrize("bad", [-0.01, float("nan"), float("inf"), -float("inf"), "x", None, True, [0.1]])
+@pytest.mark.parametrize(
+    "bad", [-0.01, float("nan"), float("inf"), -float("inf"), "x", None, True, [0.1]]
+)
 def test_bad_point_radius_is_one_clear_error(bad):
     m = KinematicModel.from_urdf(str(ROBOTS["iiwa"][0]))
-    with pytest.raises(ValueError, match=r"^point_radius must be (a number|finite and >= 0) \(m\), got "):
+    with pytest.raises(
+        ValueError, match=r"^point_radius must be (a number|finite and >= 0) \(m\), got "
+    ):
         prepare_geometry(m, point_radius=bad)
     with pytest.raises(ValueError, match="point_radius"):
         field_bounds(m, m.motion_fields(np.zeros(m.dof), np.zeros((3, m.dof))), point_radius=bad)
@@ -229,4 +263,6 @@ def test_still_frame_is_zero_and_compiled_matches(robot):
     for r in (0.0, 0.05):
         g = prepare_geometry(model, point_radius=r)
         ref, _ = numpy_bounds(f.phi, f.a, f.pose, g, (1, 2, 3), 3)
-        np.testing.assert_allclose(field_bounds(model, f, geometry=g).max_norm, ref, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(
+            field_bounds(model, f, geometry=g).max_norm, ref, rtol=1e-12, atol=0
+        )
