@@ -15,8 +15,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = {"iiwa": ROOT / "config" / "urdf" / "iiwa7.urdf", "prims": ROOT / "test" / "urdf" / "primitives.urdf",
-          "cases": ROOT / "test" / "urdf" / "bounds_cases.urdf"}
+MODELS = {
+    "iiwa": ROOT / "config" / "urdf" / "iiwa7.urdf",
+    "prims": ROOT / "test" / "urdf" / "primitives.urdf",
+    "cases": ROOT / "test" / "urdf" / "bounds_cases.urdf",
+}
 RESOLVER = {"hyperkin_test": str(ROOT / "test" / "urdf")}
 ORDERS = {"all": None, "3": [3], "5,1": [5, 1], "2": 2}
 
@@ -30,8 +33,9 @@ def states(model):
 
 
 def path_numbers() -> dict[str, np.ndarray]:
-    """{"<robot>/<orders>/<batch|single>/max_norm|argmax|orders": array, "<robot>/nan/max_norm": ...,
-    "compiled": bool}: every case of the comparison, on this process's path."""
+    """{"<robot>/<orders>/<batch|single>/max_norm|argmax|orders": array,
+    "<robot>/nan/max_norm": ..., "compiled": bool}: every case of the comparison, on this
+    process's path."""
     from hyperkin_ros import _jit
     from hyperkin_ros.bounds import prepare_geometry
     from hyperkin_ros.kinematics import KinematicModel, MotionFields
@@ -52,8 +56,9 @@ def path_numbers() -> dict[str, np.ndarray]:
         f = model.motion_fields(q, d)
         phi = f.phi.copy()
         phi[1, 2, 0, 0] = np.nan
-        out[f"{robot}/nan/max_norm"] = model.field_bounds(MotionFields(f.link_names, f.order, phi, f.a, f.pose),
-                                                          geometry=geom).max_norm
+        out[f"{robot}/nan/max_norm"] = model.field_bounds(
+            MotionFields(f.link_names, f.order, phi, f.a, f.pose), geometry=geom
+        ).max_norm
     return out
 
 

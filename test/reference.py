@@ -30,6 +30,7 @@ Public functions: ``RefModel``, ``load``, ``reference_fields``,
 ``reference_pose_derivatives``, ``reference_point_derivatives``,
 ``symbolic_reference_planar_2r``, ``evaluate_planar_2r``.
 """
+
 from __future__ import annotations
 
 import math
@@ -41,7 +42,7 @@ from functools import lru_cache
 import mpmath
 import numpy as np
 
-DPS = 60          # working precision (decimal digits)
+DPS = 60  # working precision (decimal digits)
 EXTRA_POINTS = 12  # stencil half-width = order + EXTRA_POINTS
 STEP_DIVISOR = 128  # h = tau / STEP_DIVISOR, tau = trajectory time scale
 
@@ -53,8 +54,10 @@ SUPPORTED = MOVABLE + ("fixed",)
 # small mpmath linear algebra on nested lists (faster than mpmath.matrix)
 # --------------------------------------------------------------------------
 def _mm3(a, b):
-    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j]
-             for j in range(3)] for i in range(3)]
+    return [
+        [a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)]
+        for i in range(3)
+    ]
 
 
 def _mv3(a, v):
@@ -74,9 +77,11 @@ def _rpy(r, p, y):
     cr, sr = mpmath.cos(r), mpmath.sin(r)
     cp, sp = mpmath.cos(p), mpmath.sin(p)
     cy, sy = mpmath.cos(y), mpmath.sin(y)
-    return [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr]]
+    return [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
 
 
 def _axis_angle(u, theta):
@@ -84,9 +89,11 @@ def _axis_angle(u, theta):
     c, s = mpmath.cos(theta), mpmath.sin(theta)
     v = 1 - c
     x, y, z = u
-    return [[c + x * x * v, x * y * v - z * s, x * z * v + y * s],
-            [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
-            [z * x * v - y * s, z * y * v + x * s, c + z * z * v]]
+    return [
+        [c + x * x * v, x * y * v - z * s, x * z * v + y * s],
+        [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
+        [z * x * v - y * s, z * y * v + x * s, c + z * z * v],
+    ]
 
 
 def _identity():
@@ -144,9 +151,11 @@ class RefJoint:
         mim = el.find("mimic")
         self.mimic = None
         if mim is not None and self.type in MOVABLE:
-            self.mimic = (mim.get("joint"),
-                          mpmath.mpf(mim.get("multiplier", "1")),
-                          mpmath.mpf(mim.get("offset", "0")))
+            self.mimic = (
+                mim.get("joint"),
+                mpmath.mpf(mim.get("multiplier", "1")),
+                mpmath.mpf(mim.get("offset", "0")),
+            )
 
     def motion(self, q):
         if self.type in ("revolute", "continuous"):
@@ -208,7 +217,9 @@ class RefModel:
             if j.mimic is not None:
                 m = self.joint_by_name.get(j.mimic[0])
                 if m is None or m.type not in MOVABLE:
-                    raise ValueError("mimic joint %r follows unknown joint %r" % (j.name, j.mimic[0]))
+                    raise ValueError(
+                        "mimic joint %r follows unknown joint %r" % (j.name, j.mimic[0])
+                    )
         # joint order along the tree (parents before children)
         self.tree_joints = [self.parent_joint[l] for l in order[1:]]
 
@@ -345,18 +356,24 @@ def pose_derivatives_mp(source, q, derivs, links=None, step_divisor=None, extra_
                 qmap[name] = v
             samples.append(model.fk(qmap))
         exact = model.fk({name: q0[i] for i, name in enumerate(model.joint_names)})
-        wts = [None] + [[(k, mpmath.mpf(x.numerator) / x.denominator)
-                         for k, x in enumerate(W[d]) if x != 0] for d in range(1, n + 1)]
+        wts = [None] + [
+            [(k, mpmath.mpf(x.numerator) / x.denominator) for k, x in enumerate(W[d]) if x != 0]
+            for d in range(1, n + 1)
+        ]
         out = {}
         for l in links:
             seq = [exact[l]]
             for d in range(1, n + 1):
                 w = wts[d]
-                hd = h ** d
-                R = [[mpmath.fsum(wk * samples[k][l][0][a][b] for k, wk in w) / hd
-                      for b in range(3)] for a in range(3)]
-                r = [mpmath.fsum(wk * samples[k][l][1][a] for k, wk in w) / hd
-                     for a in range(3)]
+                hd = h**d
+                R = [
+                    [
+                        mpmath.fsum(wk * samples[k][l][0][a][b] for k, wk in w) / hd
+                        for b in range(3)
+                    ]
+                    for a in range(3)
+                ]
+                r = [mpmath.fsum(wk * samples[k][l][1][a] for k, wk in w) / hd for a in range(3)]
                 seq.append((R, r))
             out[l] = seq
     return model, out
@@ -381,8 +398,11 @@ def fields_mp(source, q, derivs, links=None, **kw):
 
 
 def _to_np(x):
-    return np.array([[float(v) for v in row] for row in x]) if isinstance(x[0], list) \
+    return (
+        np.array([[float(v) for v in row] for row in x])
+        if isinstance(x[0], list)
         else np.array([float(v) for v in x])
+    )
 
 
 def reference_fields(urdf, q, derivs, **kw):
@@ -418,8 +438,9 @@ def reference_fields(urdf, q, derivs, **kw):
         for j in range(n):
             phi[i, j] = _to_np(phis[j])
             a[i, j] = _to_np(avs[j])
-    return dict(link_names=list(names), joint_names=list(model.joint_names),
-                phi=phi, a=a, pose=pose)
+    return dict(
+        link_names=list(names), joint_names=list(model.joint_names), phi=phi, a=a, pose=pose
+    )
 
 
 def reference_pose_derivatives(urdf, q, derivs, **kw):
@@ -467,13 +488,20 @@ def symbolic_reference_planar_2r(order):
     them as needed; trig simplification of order >= 3 is slow).
     """
     import sympy as sp
+
     t = sp.Symbol("t", real=True)
     f1, f2 = sp.Function("q1")(t), sp.Function("q2")(t)
     z0, l1, l2 = (sp.Rational(PLANAR_2R[k]) for k in ("z0", "l1", "l2"))
 
     def Rz(a):
-        return sp.Matrix([[sp.cos(a), -sp.sin(a), 0, 0], [sp.sin(a), sp.cos(a), 0, 0],
-                          [0, 0, 1, 0], [0, 0, 0, 1]])
+        return sp.Matrix(
+            [
+                [sp.cos(a), -sp.sin(a), 0, 0],
+                [sp.sin(a), sp.cos(a), 0, 0],
+                [0, 0, 1, 0],
+                [0, 0, 0, 1],
+            ]
+        )
 
     def Tr(x, y, z):
         return sp.Matrix([[1, 0, 0, x], [0, 1, 0, y], [0, 0, 1, z], [0, 0, 0, 1]])
@@ -485,7 +513,7 @@ def symbolic_reference_planar_2r(order):
     q = sp.symbols("q1 q2", real=True)
     dq = [sp.symbols("q1_d%d q2_d%d" % (j, j), real=True) for j in range(1, order + 1)]
     subs = {}
-    for j in range(order, 0, -1):   # highest derivative first
+    for j in range(order, 0, -1):  # highest derivative first
         subs[sp.Derivative(f1, (t, j))] = dq[j - 1][0]
         subs[sp.Derivative(f2, (t, j))] = dq[j - 1][1]
     subs_q = {f1: q[0], f2: q[1]}
@@ -497,7 +525,7 @@ def symbolic_reference_planar_2r(order):
         for j in range(1, order + 1):
             Rd, rd = Rd.diff(t), rd.diff(t)
             Phi = (Rd * R.T).subs(subs).subs(subs_q)
-            av = (rd.subs(subs).subs(subs_q) - Phi * r.subs(subs_q))
+            av = rd.subs(subs).subs(subs_q) - Phi * r.subs(subs_q)
             phis.append(Phi)
             avs.append(av)
         links[name] = dict(pose=G.subs(subs_q), phi=phis, a=avs)
@@ -507,27 +535,30 @@ def symbolic_reference_planar_2r(order):
 @lru_cache(maxsize=8)
 def _planar_2r_lambdas(order):
     import sympy as sp
+
     sym = symbolic_reference_planar_2r(order)
     args = list(sym["q"]) + [s for row in sym["dq"] for s in row]
     out = {}
     for l in sym["link_names"]:
         d = sym["links"][l]
-        out[l] = (sp.lambdify(args, d["pose"], "mpmath"),
-                  [sp.lambdify(args, m, "mpmath") for m in d["phi"]],
-                  [sp.lambdify(args, m, "mpmath") for m in d["a"]])
+        out[l] = (
+            sp.lambdify(args, d["pose"], "mpmath"),
+            [sp.lambdify(args, m, "mpmath") for m in d["phi"]],
+            [sp.lambdify(args, m, "mpmath") for m in d["a"]],
+        )
     return out
 
 
 def evaluate_planar_2r(q, derivs):
     """Numeric evaluation of the sympy closed form (same dict as reference_fields)."""
-    import sympy as sp
     derivs = np.asarray(derivs, dtype=float)
     n = derivs.shape[0]
     sym = symbolic_reference_planar_2r(n)
     names = sym["link_names"]
     fn = _planar_2r_lambdas(n)
-    args = [mpmath.mpf(float(q[0])), mpmath.mpf(float(q[1]))] + \
-        [mpmath.mpf(float(x)) for row in derivs for x in row]
+    args = [mpmath.mpf(float(q[0])), mpmath.mpf(float(q[1]))] + [
+        mpmath.mpf(float(x)) for row in derivs for x in row
+    ]
     L = len(names)
     phi, a, pose = np.zeros((L, n, 3, 3)), np.zeros((L, n, 3)), np.zeros((L, 4, 4))
     with mpmath.workdps(30):

@@ -39,9 +39,13 @@ def _vee(m):
 
 def _rotations(ref, q, d, t):
     """{link: R(t)} (mpf 3×3 lists) along q(t) = q + Σ_j d[j-1] t^j / j!."""
-    qt = {name: mpmath.mpf(q[c]) + sum(mpmath.mpf(d[j, c]) * t ** (j + 1) / mpmath.factorial(j + 1)
-                                       for j in range(d.shape[0]))
-          for c, name in enumerate(ref.joint_names)}
+    qt = {
+        name: mpmath.mpf(q[c])
+        + sum(
+            mpmath.mpf(d[j, c]) * t ** (j + 1) / mpmath.factorial(j + 1) for j in range(d.shape[0])
+        )
+        for c, name in enumerate(ref.joint_names)
+    }
     return {link: pose[0] for link, pose in ref.fk(qt).items()}
 
 
@@ -55,7 +59,7 @@ def _fd_angular(ref, q, d, links):
             m = [mpmath.matrix(r[k][link]) for k in (-2, -1, 0, 1, 2)]
             r0 = m[2]
             r1 = (m[0] - 8 * m[1] + 8 * m[3] - m[4]) / (12 * h)
-            r2 = (-m[0] + 16 * m[1] - 30 * m[2] + 16 * m[3] - m[4]) / (12 * h ** 2)
+            r2 = (-m[0] + 16 * m[1] - 30 * m[2] + 16 * m[3] - m[4]) / (12 * h**2)
             w_hat = r1 * r0.T
             wd_hat = r2 * r0.T + r1 * r1.T
             w.append(_vee(np.array(w_hat.tolist(), dtype=float)))

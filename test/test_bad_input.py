@@ -1,4 +1,5 @@
-"""Bad input to the core: broken or hostile URDFs and wrong arrays raise ValueError naming the problem."""
+"""Bad input to the core: broken or hostile URDFs and wrong arrays raise ValueError naming the
+problem."""
 
 import time
 from pathlib import Path
@@ -14,20 +15,27 @@ IIWA = Path(__file__).parent.parent / "config" / "urdf" / "iiwa7.urdf"
 
 def chain_urdf(joints: int, joint_xml=None) -> str:
     links = "".join(f'<link name="l{i}"/>' for i in range(joints + 1))
-    body = "".join(joint_xml(i) if joint_xml else
-                   f'<joint name="j{i}" type="revolute"><parent link="l{i}"/><child link="l{i + 1}"/>'
-                   f'<origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>'
-                   f'<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>' for i in range(joints))
+    body = "".join(
+        joint_xml(i)
+        if joint_xml
+        else f'<joint name="j{i}" type="revolute"><parent link="l{i}"/><child link="l{i + 1}"/>'
+        f'<origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>'
+        f'<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+        for i in range(joints)
+    )
     return f'<robot name="chain">{links}{body}</robot>'
 
 
-@pytest.mark.parametrize("name, message", [
-    ("broken_missing_parent.urdf", "missing parent link"),
-    ("broken_cycle.urdf", "cycle"),
-    ("broken_floating.urdf", "type 'floating'"),
-    ("broken_xxe.urdf", "entit"),
-    ("broken_not_xml.urdf", "not well-formed XML"),
-])
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("broken_missing_parent.urdf", "missing parent link"),
+        ("broken_cycle.urdf", "cycle"),
+        ("broken_floating.urdf", "type 'floating'"),
+        ("broken_xxe.urdf", "entit"),
+        ("broken_not_xml.urdf", "not well-formed XML"),
+    ],
+)
 def test_broken_urdf_files(name, message):
     with pytest.raises(ValueError, match=message):
         KinematicModel.from_urdf(HERE / name)
@@ -36,16 +44,24 @@ def test_broken_urdf_files(name, message):
 def test_external_entity_is_never_read(tmp_path):
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET")
-    xml = (f'<?xml version="1.0"?><!DOCTYPE robot [<!ENTITY x SYSTEM "file://{secret}">]>'
-           '<robot name="r"><link name="&x;"/></robot>')
+    xml = (
+        f'<?xml version="1.0"?><!DOCTYPE robot [<!ENTITY x SYSTEM "file://{secret}">]>'
+        '<robot name="r"><link name="&x;"/></robot>'
+    )
     with pytest.raises(ValueError) as err:
         KinematicModel.from_urdf(xml)
     assert "TOPSECRET" not in str(err.value)
 
 
 def test_billion_laughs_refused_fast():
-    lol = '<!DOCTYPE lolz [<!ENTITY lol "lol">' + "".join(
-        f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">' for i in range(1, 10)) + "]>"
+    lol = (
+        '<!DOCTYPE lolz [<!ENTITY lol "lol">'
+        + "".join(
+            f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">'
+            for i in range(1, 10)
+        )
+        + "]>"
+    )
     xml = lol + '<robot name="r"><link name="&lol9;"/></robot>'
     start = time.perf_counter()
     with pytest.raises(ValueError, match="entit"):
@@ -61,24 +77,41 @@ def test_absurd_size_fails_fast():
     assert time.perf_counter() - start < 2.0
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (lambda x: x.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>', 1), "zero axis"),
-    (lambda x: x.replace('xyz="0 0 0.1"', 'xyz="0 nan 0.1"', 1), "non-finite"),
-    (lambda x: x.replace('xyz="0 0 0.1"', 'xyz="0 0"', 1), "expected 3 numbers"),
-    (lambda x: x.replace('<link name="l2"/>', '<link name="l1"/>', 1), "duplicate link name 'l1'"),
-    (lambda x: x.replace('name="j1"', 'name="j0"', 1), "duplicate joint name 'j0'"),
-    (lambda x: x.replace('<child link="l2"/>', '<child link="l1"/>', 1), "child of both joints"),
-    (lambda x: x.replace('<robot name="chain">', "<robo>").replace("</robot>", "</robo>"), "<robot>"),
-    (lambda x: x.replace('type="revolute"', 'type="planar"', 1), "type 'planar'"),
-    (lambda x: x.replace('<child link="l3"/>', '<child link="nowhere"/>', 1), "missing child link 'nowhere'"),
-])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda x: x.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>', 1), "zero axis"),
+        (lambda x: x.replace('xyz="0 0 0.1"', 'xyz="0 nan 0.1"', 1), "non-finite"),
+        (lambda x: x.replace('xyz="0 0 0.1"', 'xyz="0 0"', 1), "expected 3 numbers"),
+        (
+            lambda x: x.replace('<link name="l2"/>', '<link name="l1"/>', 1),
+            "duplicate link name 'l1'",
+        ),
+        (lambda x: x.replace('name="j1"', 'name="j0"', 1), "duplicate joint name 'j0'"),
+        (
+            lambda x: x.replace('<child link="l2"/>', '<child link="l1"/>', 1),
+            "child of both joints",
+        ),
+        (
+            lambda x: x.replace('<robot name="chain">', "<robo>").replace("</robot>", "</robo>"),
+            "<robot>",
+        ),
+        (lambda x: x.replace('type="revolute"', 'type="planar"', 1), "type 'planar'"),
+        (
+            lambda x: x.replace('<child link="l3"/>', '<child link="nowhere"/>', 1),
+            "missing child link 'nowhere'",
+        ),
+    ],
+)
 def test_malformed_urdf_strings(mutate, message):
     with pytest.raises(ValueError, match=message):
         KinematicModel.from_urdf(mutate(chain_urdf(3)))
 
 
 def test_mimic_of_unknown_joint():
-    xml = chain_urdf(2).replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><mimic joint="ghost"/>', 1)
+    xml = chain_urdf(2).replace(
+        '<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><mimic joint="ghost"/>', 1
+    )
     with pytest.raises(ValueError, match="mimics unknown joint 'ghost'"):
         KinematicModel.from_urdf(xml)
 

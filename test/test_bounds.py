@@ -16,7 +16,6 @@ import gc
 import math
 import os
 import re
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +33,9 @@ CASES = ROOT / "test" / "urdf" / "bounds_cases.urdf"
 WEDGE = ROOT / "test" / "urdf" / "meshes" / "wedge.stl"
 RESOLVER = {"hyperkin_test": str(ROOT / "test" / "urdf")}
 REL = 1e-12  # floating-point slack of "never exceeds"
-GAP = 1e-4  # dense surface samples of curved shapes fall short of the true maximum by less than this
+GAP = (
+    1e-4  # dense surface samples of curved shapes fall short of the true maximum by less than this
+)
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +54,11 @@ def cases():
 
 
 def read_ascii_stl(path) -> np.ndarray:
-    pts = [[float(x) for x in line.split()[1:4]] for line in open(path) if line.strip().startswith("vertex")]
+    pts = [
+        [float(x) for x in line.split()[1:4]]
+        for line in open(path)
+        if line.strip().startswith("vertex")
+    ]
     return np.unique(np.array(pts), axis=0)
 
 
@@ -93,7 +98,9 @@ def sample_element(elem, count, rng, surface=False):
         rad = np.ones(count) if surface else np.cbrt(rng.uniform(0, 1, count))
         p = u * (rad * g.sphere.radius)[:, None]
     elif g.mesh is not None:
-        scale = np.broadcast_to(np.asarray(g.mesh.scale if g.mesh.scale is not None else 1.0, float), (3,))
+        scale = np.broadcast_to(
+            np.asarray(g.mesh.scale if g.mesh.scale is not None else 1.0, float), (3,)
+        )
         v = read_ascii_stl(WEDGE) * scale  # the test URDFs only use the (convex) wedge
         if surface:
             p = v[rng.integers(0, len(v), count)]
@@ -217,7 +224,7 @@ def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
     for orders in (None, [3], [4, 2]):
         monkeypatch.setattr(hb, "_BUCKET_MIN_BATCH", 1)
         bucketed = model.field_bounds(fb, orders=orders, geometry=g)
-        monkeypatch.setattr(hb, "_BUCKET_MIN_BATCH", 10 ** 9)
+        monkeypatch.setattr(hb, "_BUCKET_MIN_BATCH", 10**9)
         padded = model.field_bounds(fb, orders=orders, geometry=g)
         np.testing.assert_allclose(bucketed.max_norm, padded.max_norm, rtol=1e-14, atol=1e-300)
         none = [model.link_names.index(n) for n in g.no_geometry]
@@ -225,8 +232,10 @@ def test_bucketed_and_padded_batch_paths_agree(which, iiwa, prims, monkeypatch):
         for s, l, j in np.ndindex(*bucketed.max_norm.shape):
             if l in none:
                 continue
-            p1, p2 = bucketed.argmax[s, l, j], padded.argmax[s, l, j]
-            v1 = np.linalg.norm(fb.phi[s, l, bucketed.orders[j] - 1] @ p1 + fb.a[s, l, bucketed.orders[j] - 1])
+            p1 = bucketed.argmax[s, l, j]
+            v1 = np.linalg.norm(
+                fb.phi[s, l, bucketed.orders[j] - 1] @ p1 + fb.a[s, l, bucketed.orders[j] - 1]
+            )
             assert v1 == pytest.approx(padded.max_norm[s, l, j], rel=1e-12, abs=1e-300)
         ords = np.asarray(bucketed.orders) - 1  # links without geometry: the field at their origin
         at_origin = np.linalg.norm(fb.origin()[:, none][:, :, ords], axis=-1)
@@ -241,8 +250,14 @@ def _numbers_in_subprocess(tmp_path, fast: str) -> dict:
 
     out = tmp_path / f"fast{fast}.npz"
     env = dict(os.environ, HYPERKIN_FAST=fast)
-    proc = subprocess.run([sys.executable, str(ROOT / "test" / "bounds_paths.py"), str(out)], env=env,
-                          cwd=str(ROOT), capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "test" / "bounds_paths.py"), str(out)],
+        env=env,
+        cwd=str(ROOT),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     with np.load(out) as data:
         return {k: data[k] for k in data.files}
@@ -252,7 +267,8 @@ def test_compiled_and_numpy_paths_agree(tmp_path):
     """The compiled pass against the numpy evaluation, switched by HYPERKIN_FAST only (the other
     path runs in a subprocess): the same maxima to 1e-12 relative on three robots, orders
     all / [3] / [5, 1] / 2, batched and single, points that carry them (on near-exact ties the
-    two may pick different vertices), the field at the origin of links without geometry, NaN from NaN fields."""
+    two may pick different vertices), the field at the origin of links without geometry, NaN
+    from NaN fields."""
     import importlib.util
 
     from hyperkin_ros import _jit
@@ -283,19 +299,47 @@ def test_compiled_and_numpy_paths_agree(tmp_path):
                 assert f_norm.shape == r_norm.shape and f_pt.shape == r_pt.shape
                 assert f_norm.shape[-2:] == (len(model.link_names), len(orders))
                 scale = np.abs(r_norm).max() + 1e-300
-                np.testing.assert_allclose(f_norm, r_norm, rtol=1e-12, atol=1e-12 * scale, err_msg=key)
+                np.testing.assert_allclose(
+                    f_norm, r_norm, rtol=1e-12, atol=1e-12 * scale, err_msg=key
+                )
                 for j, order in enumerate(orders):
-                    val = np.linalg.norm(np.einsum("...lab,...lb->...la", fields.phi[..., order - 1, :, :],
-                                                   f_pt[..., j, :]) + fields.a[..., order - 1, :], axis=-1)
-                    np.testing.assert_allclose(val[..., live], r_norm[..., live, j], rtol=1e-12,
-                                               atol=1e-12 * scale, err_msg=key)
-                at_origin = np.linalg.norm(fields.origin()[..., none, :, :][..., orders - 1, :], axis=-1)
-                np.testing.assert_allclose(f_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale)
-                np.testing.assert_allclose(r_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale)
-                origin = np.broadcast_to(fields.pose[..., :3, 3][..., none, :][..., None, :], f_pt[..., none, :, :].shape)
-                for pts in (f_pt, r_pt):  # links without geometry: their frame origin (the fields of
+                    val = np.linalg.norm(
+                        np.einsum(
+                            "...lab,...lb->...la",
+                            fields.phi[..., order - 1, :, :],
+                            f_pt[..., j, :],
+                        )
+                        + fields.a[..., order - 1, :],
+                        axis=-1,
+                    )
+                    np.testing.assert_allclose(
+                        val[..., live],
+                        r_norm[..., live, j],
+                        rtol=1e-12,
+                        atol=1e-12 * scale,
+                        err_msg=key,
+                    )
+                at_origin = np.linalg.norm(
+                    fields.origin()[..., none, :, :][..., orders - 1, :], axis=-1
+                )
+                np.testing.assert_allclose(
+                    f_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale
+                )
+                np.testing.assert_allclose(
+                    r_norm[..., none, :], at_origin, rtol=1e-12, atol=1e-12 * scale
+                )
+                origin = np.broadcast_to(
+                    fields.pose[..., :3, 3][..., none, :][..., None, :],
+                    f_pt[..., none, :, :].shape,
+                )
+                for pts in (
+                    f_pt,
+                    r_pt,
+                ):  # links without geometry: their frame origin (the fields of
                     # each process, which round differently)
-                    np.testing.assert_allclose(pts[..., none, :, :], origin, rtol=0, atol=1e-12, err_msg=key)
+                    np.testing.assert_allclose(
+                        pts[..., none, :, :], origin, rtol=0, atol=1e-12, err_msg=key
+                    )
                 checked += f_norm.size
         # non-finite fields give non-finite bounds on both paths (never a finite number from NaN
         # input), the same NaN pattern on both, and the NaN stays on its link.  (The other orders
@@ -319,14 +363,31 @@ def test_this_file_on_the_numpy_path():
     if not _jit.AVAILABLE:
         pytest.skip("this run is the HYPERKIN_FAST=0 (numpy) run")
     env = dict(os.environ, HYPERKIN_FAST="0")
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__,
-                           "-k", "not test_this_file_on_the_numpy_path and not test_compiled_and_numpy_paths_agree"],
-                          env=env, cwd=str(ROOT), capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            __file__,
+            "-k",
+            "not test_this_file_on_the_numpy_path and not test_compiled_and_numpy_paths_agree",
+        ],
+        env=env,
+        cwd=str(ROOT),
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     tail = proc.stdout[-3000:]
     assert proc.returncode == 0, tail + proc.stderr[-2000:]
     summary = proc.stdout.strip().splitlines()[-1]
     # every other test of the file ran and passed: nothing skipped, failed or errored
-    passed = re.fullmatch(r"(\d+) passed, 2 deselected(, \d+ warnings?)? in [\d.]+s( \([\d:]+\))?", summary)
+    passed = re.fullmatch(
+        r"(\d+) passed, 2 deselected(, \d+ warnings?)? in [\d.]+s( \([\d:]+\))?", summary
+    )
     assert passed and int(passed.group(1)) >= 40, tail
 
 
@@ -401,9 +462,12 @@ def test_sphere_polytope_contains_the_ball():
 def test_cylinder_overshoot_is_attained_and_never_exceeded():
     # Pure rotation about the cylinder axis: |v| = ω ρ, maximal at the rim.  The
     # prism's corners sit at R / cos(π/24), so the bound is exactly the stated worst case.
-    urdf = """<robot name="c"><link name="b"/><link name="c"><collision><geometry>
+    urdf = (
+        """<robot name="c"><link name="b"/><link name="c"><collision><geometry>
       <cylinder radius="0.1" length="0.2"/></geometry></collision></link>
-      <joint name="j" type="continuous"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/></joint></robot>"""
+      <joint name="j" type="continuous"><parent link="b"/><child link="c"/>"""
+        '<axis xyz="0 0 1"/></joint></robot>'
+    )
     m = KinematicModel.from_urdf(urdf)
     b = m.field_bounds(m.motion_fields([0.3], [[2.0]]))
     assert b.max_norm[1, 0] == pytest.approx(2.0 * 0.1 * (1 + CYLINDER_OVERSHOOT), rel=1e-11)
@@ -413,9 +477,12 @@ def test_sphere_overshoot_is_attained():
     # Rotation about x through the centre of a sphere: |v| = ω·(distance from the x axis).
     # Every polytope vertex lies at R (1 + SPHERE_OVERSHOOT) and the icosahedron's vertex
     # direction (0, 1, φ) is perpendicular to x, so the bound is exactly the stated worst case.
-    urdf = """<robot name="s"><link name="b"/><link name="s"><collision><geometry>
+    urdf = (
+        """<robot name="s"><link name="b"/><link name="s"><collision><geometry>
       <sphere radius="0.1"/></geometry></collision></link>
-      <joint name="j" type="continuous"><parent link="b"/><child link="s"/><axis xyz="1 0 0"/></joint></robot>"""
+      <joint name="j" type="continuous"><parent link="b"/><child link="s"/>"""
+        '<axis xyz="1 0 0"/></joint></robot>'
+    )
     m = KinematicModel.from_urdf(urdf)
     b = m.field_bounds(m.motion_fields([0.0], [[1.5]]))
     assert b.max_norm[1, 0] == pytest.approx(1.5 * 0.1 * (1 + SPHERE_OVERSHOOT), rel=1e-11)
@@ -451,7 +518,10 @@ def test_primitives_box_and_mesh_link_exact(tmp_path):
     # primitives.urdf link3 without its sphere: a box and the scaled, rotated wedge mesh (the
     # mesh path is relative to the URDF file, so the variant is written beside a copy of it).
     text = PRIMS.read_text()
-    sphere = '<collision>\n      <origin xyz="0.26 0 0.02" rpy="0 0 0"/>\n      <geometry><sphere radius="0.02"/></geometry>\n    </collision>'
+    sphere = (
+        '<collision>\n      <origin xyz="0.26 0 0.02" rpy="0 0 0"/>\n'
+        '      <geometry><sphere radius="0.02"/></geometry>\n    </collision>'
+    )
     assert sphere in text and 'filename="meshes/wedge.stl"' in text
     (tmp_path / "meshes").mkdir()
     (tmp_path / "meshes" / "wedge.stl").write_bytes(WEDGE.read_bytes())
@@ -465,8 +535,11 @@ def test_primitives_box_and_mesh_link_exact(tmp_path):
     verts = []
     for e in link_elements(m, "link3"):
         o = _origin(e)
-        local = (corners * 0.5 * np.asarray(e.geometry.box.size) if e.geometry.box is not None
-                 else read_ascii_stl(WEDGE) * np.asarray(e.geometry.mesh.scale))
+        local = (
+            corners * 0.5 * np.asarray(e.geometry.box.size)
+            if e.geometry.box is not None
+            else read_ascii_stl(WEDGE) * np.asarray(e.geometry.mesh.scale)
+        )
         verts.append(local @ o[:3, :3].T + o[:3, 3])
     verts = np.concatenate(verts)
     assert len(verts) == 14 and b.overshoot[l] == 0.0
@@ -482,17 +555,22 @@ def test_primitives_box_and_mesh_link_exact(tmp_path):
 def test_constant_spin_gives_omega_rho():
     size = np.array([0.3, 0.1, 0.08])
     off = np.array([0.2, 0.05, -0.03])
-    urdf = f"""<robot name="s"><link name="b"/><link name="arm"><collision>
-      <origin xyz="{off[0]} {off[1]} {off[2]}"/><geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>
+    urdf = (
+        f"""<robot name="s"><link name="b"/><link name="arm"><collision>
+      <origin xyz="{off[0]} {off[1]} {off[2]}"/>"""
+        f"""<geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>
       </collision></link><joint name="j" type="continuous"><parent link="b"/><child link="arm"/>
       <origin xyz="0 0 0.5"/><axis xyz="0 0 1"/></joint></robot>"""
+    )
     m = KinematicModel.from_urdf(urdf)
-    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size / 2 + off
+    corners = (
+        np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size / 2 + off
+    )
     rho_max = np.max(np.hypot(corners[:, 0], corners[:, 1]))
     for omega, q0 in ((1.7, 0.0), (-3.0, 1.1)):
         b = m.field_bounds(m.motion_fields([q0], [[omega], [0.0], [0.0]]))
         assert b.max_norm[1, 0] == pytest.approx(abs(omega) * rho_max, rel=1e-13)
-        assert b.max_norm[1, 1] == pytest.approx(omega ** 2 * rho_max, rel=1e-13)
+        assert b.max_norm[1, 1] == pytest.approx(omega**2 * rho_max, rel=1e-13)
         assert b.max_norm[1, 2] == pytest.approx(abs(omega) ** 3 * rho_max, rel=1e-12)
         for j in range(3):  # reached at a farthest point from the axis
             p = b.argmax[1, j]
@@ -500,11 +578,16 @@ def test_constant_spin_gives_omega_rho():
 
 
 def test_pure_translation_same_value_everywhere():
-    urdf = """<robot name="t"><link name="b"/><link name="slider"><collision><origin xyz="0.1 0 0"/>
-      <geometry><sphere radius="0.1"/></geometry></collision><collision><origin xyz="0 0.3 0" rpy="0.4 0 0"/>
+    urdf = (
+        '<robot name="t"><link name="b"/><link name="slider"><collision>'
+        """<origin xyz="0.1 0 0"/>
+      <geometry><sphere radius="0.1"/></geometry></collision><collision>"""
+        """<origin xyz="0 0.3 0" rpy="0.4 0 0"/>
       <geometry><cylinder radius="0.05" length="0.3"/></geometry></collision></link>
-      <joint name="p" type="prismatic"><parent link="b"/><child link="slider"/><axis xyz="0.6 0 0.8"/>
+      <joint name="p" type="prismatic"><parent link="b"/><child link="slider"/>"""
+        """<axis xyz="0.6 0 0.8"/>
       <limit lower="-1" upper="1" velocity="1" effort="1"/></joint></robot>"""
+    )
     m = KinematicModel.from_urdf(urdf)
     rates = np.array([[0.4], [-1.5], [7.0], [2.5]])
     f = m.motion_fields([0.2], rates)
@@ -558,7 +641,9 @@ def test_dh_model_capsules_are_rigorous_and_tight():
         for s in range(4):
             vals = field_norms(f, s, i, to_world(f.pose[s, i], pts))
             assert np.all(vals <= b.max_norm[s, i] * (1 + REL))
-            surf = np.concatenate([p + r * _fib(20000) for seg in segs for p in seg])  # end spheres
+            surf = np.concatenate(
+                [p + r * _fib(20000) for seg in segs for p in seg]
+            )  # end spheres
             dense = field_norms(f, s, i, to_world(f.pose[s, i], surf)).max(axis=0)
             assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense)
 
@@ -566,7 +651,7 @@ def test_dh_model_capsules_are_rigorous_and_tight():
 def _fib(count):
     k = np.arange(count) + 0.5
     z = 1 - 2 * k / count
-    th = np.pi * (1 + 5 ** 0.5) * k
+    th = np.pi * (1 + 5**0.5) * k
     rr = np.sqrt(1 - z * z)
     return np.stack([rr * np.cos(th), rr * np.sin(th), z], axis=1)
 
@@ -597,7 +682,9 @@ def test_capsule_radius_scales_the_bound():
     rng = np.random.default_rng(17)
     q, d = random_state(model, rng, 3, batch=4)
     f = model.motion_fields(q, d)
-    spin = model.motion_fields(np.array([0.3, -0.7]), np.array([[1.5, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    spin = model.motion_fields(
+        np.array([0.3, -0.7]), np.array([[1.5, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    )
     # the far end's world distance from the j1 axis (world y through (0, 0, 0.2)): the spin's field
     p = to_world(spin.pose[arm], end) - np.array([0.0, 0.0, 0.2])
     rho = math.hypot(p[0], p[2])
@@ -611,7 +698,11 @@ def test_capsule_radius_scales_the_bound():
             assert np.all(dense <= b.max_norm[s, arm] * (1 + REL)), (r, s)
             assert np.all(b.max_norm[s, arm] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense), (r, s)
         v = model.field_bounds(spin, capsule_radius=r).max_norm[arm, 0]
-        assert 1.5 * (rho + r) * (1 - REL) <= v <= 1.5 * (rho + r * (1 + SPHERE_OVERSHOOT)) * (1 + REL), (r, v)
+        assert (
+            1.5 * (rho + r) * (1 - REL)
+            <= v
+            <= 1.5 * (rho + r * (1 + SPHERE_OVERSHOOT)) * (1 + REL)
+        ), (r, v)
         assert v > previous
         previous = v
 
@@ -620,19 +711,31 @@ def test_capsule_radius_scales_the_bound():
 
 
 def _robot(geometry: str, tag="collision") -> str:
-    return f"""<robot name="e"><link name="b"/><link name="arm">
+    return (
+        f"""<robot name="e"><link name="b"/><link name="arm">
       <{tag}><geometry><box size="0.1 0.1 0.1"/></geometry></{tag}>
       <{tag}><origin xyz="0.1 0 0"/><geometry>{geometry}</geometry></{tag}></link>
-      <joint name="j" type="continuous"><parent link="b"/><child link="arm"/><axis xyz="0 0 1"/></joint></robot>"""
+      <joint name="j" type="continuous"><parent link="b"/><child link="arm"/>"""
+        '<axis xyz="0 0 1"/></joint></robot>'
+    )
 
 
-@pytest.mark.parametrize("geometry, pattern", [
-    ('<sphere radius="-0.1"/>', r"link 'arm' collision\[1\] \(sphere\).*radius"),
-    ('<cylinder radius="-0.05" length="0.2"/>', r"link 'arm' collision\[1\] \(cylinder\).*radius"),
-    ('<cylinder radius="0.05" length="0"/>', r"link 'arm' collision\[1\] \(cylinder\).*length"),
-    ('<box size="0 0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*size"),
-    ('<box size="0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*3 numbers"),
-])
+@pytest.mark.parametrize(
+    "geometry, pattern",
+    [
+        ('<sphere radius="-0.1"/>', r"link 'arm' collision\[1\] \(sphere\).*radius"),
+        (
+            '<cylinder radius="-0.05" length="0.2"/>',
+            r"link 'arm' collision\[1\] \(cylinder\).*radius",
+        ),
+        (
+            '<cylinder radius="0.05" length="0"/>',
+            r"link 'arm' collision\[1\] \(cylinder\).*length",
+        ),
+        ('<box size="0 0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*size"),
+        ('<box size="0.1 0.1"/>', r"link 'arm' collision\[1\] \(box\).*3 numbers"),
+    ],
+)
 def test_bad_geometry_names_link_and_element(geometry, pattern):
     m = KinematicModel.from_urdf(_robot(geometry))
     f = m.motion_fields([0.0], [[1.0]])
@@ -681,7 +784,8 @@ def test_mesh_scale_and_resolvers(tmp_path, monkeypatch):
     by_call = m.field_bounds(f, resolver=call)
     assert seen == ["package://hyperkin_test/meshes/wedge.stl"]
     np.testing.assert_array_equal(by_dict.max_norm, by_call.max_norm)
-    # farthest point from the z axis: the box corner (0.0707) or the wedge tip at x=0.1+0.2, y=±0.04
+    # farthest point from the z axis: the box corner (0.0707) or the wedge tip at x=0.1+0.2,
+    # y=±0.04
     expect = max(0.05 * math.sqrt(2), math.hypot(0.1 + 2 * 0.1, 2 * 0.02))
     assert by_dict.max_norm[1, 0] == pytest.approx(expect, rel=1e-12)
     # ROS lookups: AMENT_PREFIX_PATH/<prefix>/share/<pkg> and ROS_PACKAGE_PATH/<pkg>
@@ -732,14 +836,18 @@ def test_check_limits_global_and_per_link(iiwa):
     assert not r3.any_exceeded and np.all(np.isinf(r3.margin))
     assert not check_limits(b, {}).any_exceeded
     alias = check_limits(b, {"jerk_limit": limit, "jerk_limits": {worst: math.inf}})
-    np.testing.assert_array_equal(alias.exceeded, (jerk > limit) & (np.array(b.link_names) != worst))
+    np.testing.assert_array_equal(
+        alias.exceeded, (jerk > limit) & (np.array(b.link_names) != worst)
+    )
     assert not check_limits(b, jerk.max()).any_exceeded  # equal is not exceeded
 
 
 def test_check_limits_speed_and_acceleration(iiwa):
     b = _bounds_for_limits(iiwa)
     v, acc = b.norm(1), b.norm(2)
-    r = check_limits(b, Limits(speed=0.25, acceleration=math.inf, link_acceleration={"iiwa_link_7": 0.1}))
+    r = check_limits(
+        b, Limits(speed=0.25, acceleration=math.inf, link_acceleration={"iiwa_link_7": 0.1})
+    )
     np.testing.assert_allclose(r.margins[1], 0.25 - v)
     np.testing.assert_array_equal(r.exceeded_by_order[1], v > 0.25)
     l7 = b.link_names.index("iiwa_link_7")
@@ -773,7 +881,7 @@ def test_check_limits_errors(iiwa):
         check_limits(jerk_only, {"speed": 1.0})
 
 
-# ------------------------------------------------------------------------------ capsule fallback on URDFs
+# ---------------------------------------------------------------- capsule fallback on URDFs
 
 
 @pytest.mark.parametrize("name", ["dual_arm", "panda_like", "planar_2r", "prismatic_rpy"])
@@ -786,8 +894,10 @@ def test_urdf_capsule_fallback_rigorous_and_tight(name):
     q, d = random_state(model, rng, 4, batch=3)
     f = model.motion_fields(q, d)
     b = model.field_bounds(f, capsule_radius=r)
-    children = {i: [c for c in range(1, len(model.link_names)) if model.parent[c] == i]
-                for i in range(len(model.link_names))}
+    children = {
+        i: [c for c in range(1, len(model.link_names)) if model.parent[c] == i]
+        for i in range(len(model.link_names))
+    }
     assert set(b.no_geometry) == {model.link_names[i] for i, c in children.items() if not c}
     for i, kids in children.items():
         if not kids:
@@ -796,7 +906,9 @@ def test_urdf_capsule_fallback_rigorous_and_tight(name):
         ends = [model.origin[c][:3, 3] for c in kids]
         inside = np.concatenate([_capsule_points(np.zeros(3), e, r, 2000, rng) for e in ends])
         # a capsule is the hull of its two end balls: the maximum is on one of their surfaces
-        surf = np.concatenate([np.zeros(3) + r * _fib(20000)] + [e + r * _fib(20000) for e in ends])
+        surf = np.concatenate(
+            [np.zeros(3) + r * _fib(20000)] + [e + r * _fib(20000) for e in ends]
+        )
         for s in range(3):
             vals = field_norms(f, s, i, to_world(f.pose[s, i], inside))
             assert np.all(vals <= b.max_norm[s, i] * (1 + REL) + 1e-300)
@@ -811,11 +923,17 @@ def test_flat_mesh_is_exact(tmp_path):
     # a single triangle: degenerate for a 3-D hull, still exact (its three vertices)
     tri = np.array([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.05, 0.05, 0.0]])
     stl = tmp_path / "tri.stl"
-    stl.write_text("solid t\n facet normal 0 0 1\n  outer loop\n" + "".join(
-        f"   vertex {x} {y} {z}\n" for x, y, z in tri) + "  endloop\n endfacet\nendsolid t\n")
-    urdf = f"""<robot name="t"><link name="b"/><link name="m"><collision><geometry>
+    stl.write_text(
+        "solid t\n facet normal 0 0 1\n  outer loop\n"
+        + "".join(f"   vertex {x} {y} {z}\n" for x, y, z in tri)
+        + "  endloop\n endfacet\nendsolid t\n"
+    )
+    urdf = (
+        f"""<robot name="t"><link name="b"/><link name="m"><collision><geometry>
       <mesh filename="file://{stl}"/></geometry></collision></link>
-      <joint name="j" type="continuous"><parent link="b"/><child link="m"/><axis xyz="1 0 0"/></joint></robot>"""
+      <joint name="j" type="continuous"><parent link="b"/><child link="m"/>"""
+        '<axis xyz="1 0 0"/></joint></robot>'
+    )
     m = KinematicModel.from_urdf(urdf)
     f = m.motion_fields([0.4], [[1.3], [0.2]])
     b = m.field_bounds(f)
@@ -828,10 +946,13 @@ def test_bounds_imports_numpy_only():
     import subprocess
     import sys
 
-    code = ("import sys, hyperkin_ros.bounds, hyperkin_ros.geometry; "
-            "print(sorted(m for m in ('trimesh', 'scipy', 'yourdfpy', 'lxml') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=str(ROOT))
+    code = (
+        "import sys, hyperkin_ros.bounds, hyperkin_ros.geometry; "
+        "print(sorted(m for m in ('trimesh', 'scipy', 'yourdfpy', 'lxml') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(ROOT)
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -851,13 +972,16 @@ def test_resolved_limits_same_result_and_checked(iiwa, prims):
     b = _bounds_for_limits(iiwa, batch=4)
     lim = Limits(jerk=float(np.median(b.norm(3))), link_jerk={"iiwa_link_7": 1.0}, speed=0.3)
     res = hb.resolve_limits(lim, iiwa.link_names)
-    assert set(res.vectors) == {1, 3} and res.vectors[3][iiwa.link_names.index("iiwa_link_7")] == 1.0
+    assert (
+        set(res.vectors) == {1, 3} and res.vectors[3][iiwa.link_names.index("iiwa_link_7")] == 1.0
+    )
     direct, fast = check_limits(b, lim), check_limits(b, res)
     for name in ("exceeded", "margin", "any_exceeded"):
         np.testing.assert_array_equal(getattr(direct, name), getattr(fast, name))
     for j in (1, 3):
         np.testing.assert_array_equal(direct.margins[j], fast.margins[j])
-    other = prims.field_bounds(prims.motion_fields(np.zeros(prims.dof), np.ones((3, prims.dof))),
-                               resolver=RESOLVER)
+    other = prims.field_bounds(
+        prims.motion_fields(np.zeros(prims.dof), np.ones((3, prims.dof))), resolver=RESOLVER
+    )
     with pytest.raises(ValueError, match="other links"):
         check_limits(other, res)

@@ -1,4 +1,5 @@
-"""The ``hyperkin`` command line: numbers equal the library's, user mistakes exit 2 with one line."""
+"""The ``hyperkin`` command line: numbers equal the library's, user mistakes exit 2 with one
+line."""
 
 import json
 import re
@@ -44,11 +45,15 @@ def _printed(text):
             continue
         phi = re.match(r"  Phi_(\d+) \[1/s\^\d+\] = (.*)$", line)
         if phi:
-            out[link][1][int(phi.group(1))] = [np.array(re.findall(_NUMBER, phi.group(2)), float).reshape(3, 3)]
+            out[link][1][int(phi.group(1))] = [
+                np.array(re.findall(_NUMBER, phi.group(2)), float).reshape(3, 3)
+            ]
             continue
         a = re.match(r"  a_(\d+)   \[m/s\^\d+\] = \[(.*)\]   origin \w+: \[(.*)\]$", line)
         if a:
-            out[link][1][int(a.group(1))] += [np.array(re.findall(_NUMBER, g), float) for g in a.groups()[1:]]
+            out[link][1][int(a.group(1))] += [
+                np.array(re.findall(_NUMBER, g), float) for g in a.groups()[1:]
+            ]
     return out
 
 
@@ -71,21 +76,31 @@ def test_fields_text_and_higher_orders(capsys):
         np.testing.assert_allclose(origin, f.pose[i, :3, 3], rtol=0, atol=tol)
         assert sorted(orders) == [1, 2, 3, 4, 5]
         for j, (phi, a, field) in orders.items():
-            np.testing.assert_allclose(phi, f.phi[i, j - 1], rtol=0, atol=tol, err_msg=f"{name} Phi_{j}")
+            np.testing.assert_allclose(
+                phi, f.phi[i, j - 1], rtol=0, atol=tol, err_msg=f"{name} Phi_{j}"
+            )
             np.testing.assert_allclose(a, f.a[i, j - 1], rtol=0, atol=tol, err_msg=f"{name} a_{j}")
-            np.testing.assert_allclose(field, f.a[i, j - 1] + f.phi[i, j - 1] @ f.pose[i, :3, 3], rtol=0,
-                                       atol=tol, err_msg=f"{name} origin field {j}")
+            np.testing.assert_allclose(
+                field,
+                f.a[i, j - 1] + f.phi[i, j - 1] @ f.pose[i, :3, 3],
+                rtol=0,
+                atol=tol,
+                err_msg=f"{name} origin field {j}",
+            )
     ee = f.link_names.index("iiwa_link_ee")
     assert np.abs(f.phi[ee, 4]).max() > 1e-3  # the order-5 row really reached the output
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["fields", "--q", "1,2,3"], "--q has 3 values; the robot has 7 joints"),
-    (["fields", "--q", Q, "--dq", "1,2"], "order 1 has 2 values"),
-    (["fields", "--q", Q, "--urdf", "/no/such.urdf"], "not found"),
-    (["fields", "--q", Q, "--order", "2", "--dddq", DQ], "given but --order is 2"),
-    (["fields", "--q", "0,0,0,0,0,0,nan"], "non-finite"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["fields", "--q", "1,2,3"], "--q has 3 values; the robot has 7 joints"),
+        (["fields", "--q", Q, "--dq", "1,2"], "order 1 has 2 values"),
+        (["fields", "--q", Q, "--urdf", "/no/such.urdf"], "not found"),
+        (["fields", "--q", Q, "--order", "2", "--dddq", DQ], "given but --order is 2"),
+        (["fields", "--q", "0,0,0,0,0,0,nan"], "non-finite"),
+    ],
+)
 def test_user_mistakes_exit_2_with_a_message(capsys, argv, message):
     assert main(argv) == 2
     captured = capsys.readouterr()

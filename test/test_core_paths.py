@@ -20,16 +20,21 @@ from hyperkin_ros.kinematics import KinematicModel
 
 HERE = Path(__file__).resolve().parent
 URDFS = [HERE.parent / "config" / "urdf" / "iiwa7.urdf"] + sorted(
-    p for p in (HERE / "urdf").glob("*.urdf") if not p.name.startswith("broken_"))
+    p for p in (HERE / "urdf").glob("*.urdf") if not p.name.startswith("broken_")
+)
 TOL = 1e-12
 
 
 def _dh_chain():
     rng = np.random.default_rng(7)
     m = 6
-    return KinematicModel.from_dh(rng.uniform(-0.4, 0.4, m), rng.uniform(-np.pi, np.pi, m),
-                                  rng.uniform(-0.4, 0.4, m), rng.uniform(-1, 1, m),
-                                  prismatic=[False, True, False, False, True, False])
+    return KinematicModel.from_dh(
+        rng.uniform(-0.4, 0.4, m),
+        rng.uniform(-np.pi, np.pi, m),
+        rng.uniform(-0.4, 0.4, m),
+        rng.uniform(-1, 1, m),
+        prismatic=[False, True, False, False, True, False],
+    )
 
 
 MODELS = [pytest.param(lambda p=p: KinematicModel.from_urdf(p), id=p.stem) for p in URDFS]
@@ -69,7 +74,9 @@ def test_paths_agree_with_reference(make, n, monkeypatch):
         f = model.motion_fields(qb, db)
         _close((f.phi, f.a, f.pose), rb, f"motion_fields batch {batch}")
     f = model.motion_fields(q[3], d[3])
-    _close((f.phi[None], f.a[None], f.pose[None]), tuple(x[3:4] for x in ref), "motion_fields single")
+    _close(
+        (f.phi[None], f.a[None], f.pose[None]), tuple(x[3:4] for x in ref), "motion_fields single"
+    )
 
 
 @pytest.mark.parametrize("make", MODELS[:1] + MODELS[-1:])
@@ -101,7 +108,9 @@ def test_finite_check_messages_and_overflowing_sums():
         model.motion_fields(q, bad)
     badq = q.copy()
     badq[4] = np.inf
-    with pytest.raises(ValueError, match=r"q has a non-finite value at index \(4,\) \(joint 'iiwa_joint_5'\)"):
+    with pytest.raises(
+        ValueError, match=r"q has a non-finite value at index \(4,\) \(joint 'iiwa_joint_5'\)"
+    ):
         model.motion_fields(badq, d)
     huge = np.full((3, model.dof), 1e308)  # finite values whose sum overflows: still accepted
     with np.errstate(all="ignore"):  # (the fields themselves overflow, as they must)
@@ -110,7 +119,9 @@ def test_finite_check_messages_and_overflowing_sums():
 
 def test_sympy_objects_two_link_dh():
     sympy = pytest.importorskip("sympy")
-    model = KinematicModel.from_dh([0.2, 0.3], [np.pi / 2, 0.0], [0.38, 0.0], prismatic=[False, True])
+    model = KinematicModel.from_dh(
+        [0.2, 0.3], [np.pi / 2, 0.0], [0.38, 0.0], prismatic=[False, True]
+    )
     qs = sympy.symbols("q1 q2")
     ds = sympy.symbols("dq1 dq2 ddq1 ddq2 dddq1 dddq2")
     f = model.motion_fields(np.array(qs, dtype=object), np.array(ds, dtype=object).reshape(3, 2))
@@ -120,7 +131,11 @@ def test_sympy_objects_two_link_dh():
     subs = dict(zip(qs, qv)) | dict(zip(ds, dv.ravel()))
     num = model.motion_fields(qv, dv)
     to_float = np.vectorize(lambda e: float(sympy.sympify(e).subs(subs)))
-    _close((to_float(f.phi), to_float(f.a), to_float(f.pose)), (num.phi, num.a, num.pose), "sympy vs float")
+    _close(
+        (to_float(f.phi), to_float(f.a), to_float(f.pose)),
+        (num.phi, num.a, num.pose),
+        "sympy vs float",
+    )
 
 
 @pytest.mark.parametrize("make", MODELS)
@@ -133,4 +148,8 @@ def test_compiled_path_agrees(make, n):
     model = make()
     for batch in (1, 9):
         q, d = _state(model, n, batch, seed=50 + n)
-        _close(fast.evaluate(model, q, d, n), model._evaluate_reference(q, d, n), f"compiled, batch {batch}")
+        _close(
+            fast.evaluate(model, q, d, n),
+            model._evaluate_reference(q, d, n),
+            f"compiled, batch {batch}",
+        )

@@ -22,9 +22,18 @@ def irregular_stamps(rng, n, lo=0.4e-3, hi=1.6e-3):
     return T0 + np.cumsum(rng.integers(int(lo * 1e9), int(hi * 1e9), size=n))
 
 
-@pytest.mark.parametrize("degree,order,with_v", [(1, 1, False), (2, 2, False), (3, 3, False),
-                                                  (3, 3, True), (4, 4, False), (5, 5, True),
-                                                  (3, 5, False)])
+@pytest.mark.parametrize(
+    "degree,order,with_v",
+    [
+        (1, 1, False),
+        (2, 2, False),
+        (3, 3, False),
+        (3, 3, True),
+        (4, 4, False),
+        (5, 5, True),
+        (3, 5, False),
+    ],
+)
 def test_causal_exact_for_polynomials(degree, order, with_v):
     rng = np.random.default_rng(degree * 10 + order)
     dof = 7
@@ -125,16 +134,16 @@ def _window_reference(stamps, q, order, window, degree, dq=None):
     k = np.arange(degree + 1)
     for i in range(n):
         s = min(max(i - m // 2, 0), n - m)
-        dt = (stamps[s:s + m] - stamps[i]).astype(float) * 1e-9
+        dt = (stamps[s : s + m] - stamps[i]).astype(float) * 1e-9
         h = np.abs(dt).max()
         tau = dt / h
-        a, rhs = tau[:, None] ** k, q[s:s + m]
+        a, rhs = tau[:, None] ** k, q[s : s + m]
         if dq is not None:
             a = np.vstack([a, k * tau[:, None] ** np.maximum(k - 1, 0)])
-            rhs = np.vstack([rhs, dq[s:s + m] * h])
+            rhs = np.vstack([rhs, dq[s : s + m] * h])
         c = np.linalg.lstsq(a, rhs, rcond=None)[0]
         for j in range(1, min(order, degree) + 1):
-            out[i, j - 1] = c[j] * factorial(j) / h ** j
+            out[i, j - 1] = c[j] * factorial(j) / h**j
     return out
 
 
@@ -157,13 +166,13 @@ def test_centered_window_is_centred_on_the_sample(window):
     assert reached.tolist() == holds_k, (reached.tolist(), holds_k)
     assert holds_k == list(range(k - (window - 1 - window // 2), k + window // 2 + 1))
     ts = (stamps - T0) * 1e-9
-    wave = np.stack([np.sin(40 * ts), np.cos(25 * ts) + 3 * ts ** 4], axis=1)
+    wave = np.stack([np.sin(40 * ts), np.cos(25 * ts) + 3 * ts**4], axis=1)
     got, _ = centered_derivatives(stamps, wave, 3, window=window, degree=degree)
     want = _window_reference(stamps, wave, 3, window, degree)
     scale = np.abs(want).max(axis=0)  # per order and joint
     np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-9)  # measured 5e-12
     # with measured velocities (extra rows): the same window
-    vel = np.stack([40 * np.cos(40 * ts), -25 * np.sin(25 * ts) + 12 * ts ** 3], axis=1)
+    vel = np.stack([40 * np.cos(40 * ts), -25 * np.sin(25 * ts) + 12 * ts**3], axis=1)
     got_v, _ = centered_derivatives(stamps, wave, 3, window=window, degree=degree, dq=vel)
     want_v = _window_reference(stamps, wave, 3, window, degree, dq=vel)
     scale = np.abs(want_v).max(axis=0)

@@ -69,7 +69,11 @@ def test_create_data_shapes():
     nl = len(model.link_names)
     one, many = model.create_data(4), model.create_data(2, batch=5)
     assert (one.phi.shape, one.a.shape, one.pose.shape) == ((nl, 4, 3, 3), (nl, 4, 3), (nl, 4, 4))
-    assert (many.phi.shape, many.a.shape, many.pose.shape) == ((5, nl, 2, 3, 3), (5, nl, 2, 3), (5, nl, 4, 4))
+    assert (many.phi.shape, many.a.shape, many.pose.shape) == (
+        (5, nl, 2, 3, 3),
+        (5, nl, 2, 3),
+        (5, nl, 4, 4),
+    )
     assert one.order == 4 and many.order == 2 and many.batched and not one.batched
     assert one.link_names == model.link_names
     for bad in (0, kin.MAX_ORDER + 1, 2.0, True, "3"):
@@ -95,22 +99,54 @@ def test_wrong_out_is_refused_and_left_unchanged(path):
     single, batch = model.create_data(3), model.create_data(3, batch=4)
     model.motion_fields(q, d, out=single)  # validated once: the next checks still hold
     model.motion_fields(qb, db, out=batch)
-    _refused(model, q, d[:2], single, r"out has order 3 but derivatives have n = 2 rows; use model\.create_data\(2\)")
-    _refused(model, qb, db, single, r"out\.phi has shape \(9, 3, 3, 3\) but q of shape \(4, 7\) needs "
-                                    r"\(4, 9, 3, 3, 3\); use model\.create_data\(3, batch=4\)")
-    _refused(model, q, d, batch, r"out\.phi has shape \(4, 9, 3, 3, 3\) but q of shape \(7,\) needs")
-    _refused(model, qb[:3], db[:3], batch, r"needs \(3, 9, 3, 3, 3\); use model\.create_data\(3, batch=3\)")
+    _refused(
+        model,
+        q,
+        d[:2],
+        single,
+        r"out has order 3 but derivatives have n = 2 rows; use model\.create_data\(2\)",
+    )
+    _refused(
+        model,
+        qb,
+        db,
+        single,
+        r"out\.phi has shape \(9, 3, 3, 3\) but q of shape \(4, 7\) needs "
+        r"\(4, 9, 3, 3, 3\); use model\.create_data\(3, batch=4\)",
+    )
+    _refused(
+        model, q, d, batch, r"out\.phi has shape \(4, 9, 3, 3, 3\) but q of shape \(7,\) needs"
+    )
+    _refused(
+        model,
+        qb[:3],
+        db[:3],
+        batch,
+        r"needs \(3, 9, 3, 3, 3\); use model\.create_data\(3, batch=3\)",
+    )
     other = KinematicModel.from_urdf(PANDA).create_data(3)
     _refused(model, q, d, other, "out was made for other links")
     same_size = MotionFields(("x",) * len(model.link_names), 3, single.phi, single.a, single.pose)
     _refused(model, q, d, same_size, "out was made for other links")
-    foreign = MotionFields(model.link_names, 3, single.phi, single.a.astype(np.float32), single.pose)
-    _refused(model, q, d, foreign, r"out\.a must be a writeable, aligned, C-contiguous float64 array")
-    strided = MotionFields(model.link_names, 3, single.phi, single.a, np.zeros((9, 4, 8))[:, :, ::2])
-    _refused(model, q, d, strided, r"out\.pose must be a writeable, aligned, C-contiguous float64 array")
+    foreign = MotionFields(
+        model.link_names, 3, single.phi, single.a.astype(np.float32), single.pose
+    )
+    _refused(
+        model, q, d, foreign, r"out\.a must be a writeable, aligned, C-contiguous float64 array"
+    )
+    strided = MotionFields(
+        model.link_names, 3, single.phi, single.a, np.zeros((9, 4, 8))[:, :, ::2]
+    )
+    _refused(
+        model, q, d, strided, r"out\.pose must be a writeable, aligned, C-contiguous float64 array"
+    )
     raw = np.zeros(single.a.nbytes + 1, dtype=np.uint8)[1:]  # float64 data at an odd address
-    unaligned = MotionFields(model.link_names, 3, single.phi, raw.view(np.float64).reshape(single.a.shape), single.pose)
-    _refused(model, q, d, unaligned, r"out\.a must be a writeable, aligned, C-contiguous float64 array")
+    unaligned = MotionFields(
+        model.link_names, 3, single.phi, raw.view(np.float64).reshape(single.a.shape), single.pose
+    )
+    _refused(
+        model, q, d, unaligned, r"out\.a must be a writeable, aligned, C-contiguous float64 array"
+    )
     locked = model.create_data(3)
     locked.pose.setflags(write=False)
     _refused(model, q, d, locked, r"out\.pose must be a writeable")
@@ -118,10 +154,18 @@ def test_wrong_out_is_refused_and_left_unchanged(path):
         model.motion_fields(q, d, out=(single.phi, single.a, single.pose))
     bad = q.copy()
     bad[2] = np.nan
-    _refused(model, bad, d, single, r"q has a non-finite value at index \(2,\) \(joint 'iiwa_joint_3'\)")
+    _refused(
+        model, bad, d, single, r"q has a non-finite value at index \(2,\) \(joint 'iiwa_joint_3'\)"
+    )
     badb = db.copy()
     badb[3, 1, 6] = -np.inf
-    _refused(model, qb, badb, batch, r"derivatives has a non-finite value at index \(3, 1, 6\) \(joint 'iiwa_joint_7'\)")
+    _refused(
+        model,
+        qb,
+        badb,
+        batch,
+        r"derivatives has a non-finite value at index \(3, 1, 6\) \(joint 'iiwa_joint_7'\)",
+    )
 
 
 def test_reshaped_out_array_is_caught_after_validation():
@@ -173,7 +217,9 @@ def test_validated_outs_take_the_fast_path_and_are_not_kept_alive(monkeypatch):
     model = KinematicModel.from_urdf(IIWA)
     checked = []
     full = model._motion_fields_checked
-    monkeypatch.setattr(model, "_motion_fields_checked", lambda *args: checked.append(1) or full(*args))
+    monkeypatch.setattr(
+        model, "_motion_fields_checked", lambda *args: checked.append(1) or full(*args)
+    )
     one, many = model.create_data(3), model.create_data(3, batch=6)
     q, d = _state(model, 3, None, 9)
     qb, db = _state(model, 3, 6, 10)

@@ -30,7 +30,9 @@ def test_product_with_batch_and_element_axes():
     got = md.mul(a, b, elem_ndim=1)
     for s in range(5):
         for e in range(3):
-            np.testing.assert_allclose(got[s, :, e], poly_mul(a[s, :, e], b[s, :, e], n), atol=1e-14)
+            np.testing.assert_allclose(
+                got[s, :, e], poly_mul(a[s, :, e], b[s, :, e], n), atol=1e-14
+            )
 
 
 def test_matrix_product_matches_coefficientwise_definition():
@@ -81,7 +83,8 @@ def test_sin_cos_match_taylor_of_composite(n):
 
 
 def test_exp_nilpotent_is_exact_and_equals_rodrigues_form():
-    """exp(J^ Δ̂) as the finite series equals I + sin Δ̂ J^ + (1 − cos Δ̂) J^² (unit screw, pitch 0)."""
+    """exp(J^ Δ̂) as the finite series equals I + sin Δ̂ J^ + (1 − cos Δ̂) J^² (unit screw,
+    pitch 0)."""
     n = 5
     w = rng.normal(size=3)
     w /= np.linalg.norm(w)

@@ -16,22 +16,42 @@ def paper_fields(q1, d1, d2, dd1, dd2, ddd1, ddd2, cos, sin):
     c1, s1 = cos(q1), sin(q1)
     phi1 = [[0, -d1, c1 * d2], [d1, 0, s1 * d2], [-c1 * d2, -s1 * d2, 0]]  # (61)
     a1 = [-380 * c1 * d2, -380 * s1 * d2, 0]  # (62)
-    phi2 = [[-c1**2 * d2**2 - d1**2, -c1 * s1 * d2**2 - dd1, c1 * dd2 - 2 * s1 * d1 * d2],  # (63)
-            [-c1 * s1 * d2**2 + dd1, -d1**2 - s1**2 * d2**2, s1 * dd2 + 2 * c1 * d1 * d2],
-            [-c1 * dd2, -s1 * dd2, -d2**2]]
-    a2 = [760 * s1 * d1 * d2 - 380 * c1 * dd2, -380 * s1 * dd2 - 760 * c1 * d1 * d2, 380 * d2**2]  # (64)
-    phi3 = [[-3 * c1**2 * d2 * dd2 + 3 * s1 * c1 * d1 * d2**2 - 3 * d1 * dd1,  # (66)
-             d1**3 + 3 * d1 * d2**2 * s1**2 - 3 * c1 * s1 * d2 * dd2 - ddd1,  # (67)
-             -3 * c1 * d1**2 * d2 - 3 * s1 * d1 * dd2 - c1 * d2**3 - 3 * s1 * dd1 * d2 + c1 * ddd2],  # (68)
-            [-3 * c1**2 * d1 * d2**2 - 3 * s1 * c1 * d2 * dd2 - d1**3 + ddd1,  # (69)
-             -3 * c1 * s1 * d1 * d2**2 - 3 * s1**2 * d2 * dd2 - 3 * d1 * dd1,  # (70)
-             -3 * s1 * d1**2 * d2 + 3 * c1 * d1 * dd2 - s1 * d2**3 + 3 * c1 * dd1 * d2 + s1 * ddd2],  # (71)
-            [c1 * d2**3 - c1 * ddd2, s1 * d2**3 - s1 * ddd2, -3 * d2 * dd2]]  # (72)–(74)
-    a3 = [1140 * c1 * d1**2 * d2 + 1140 * s1 * d1 * dd2 + 380 * c1 * d2**3 + 1140 * s1 * dd1 * d2  # (76)
-          - 380 * c1 * ddd2,
-          1140 * s1 * d1**2 * d2 - 1140 * c1 * d1 * dd2 + 380 * s1 * d2**3 - 1140 * c1 * dd1 * d2  # (77)
-          - 380 * s1 * ddd2,
-          1140 * d2 * dd2]  # (78)
+    phi2 = [
+        [-(c1**2) * d2**2 - d1**2, -c1 * s1 * d2**2 - dd1, c1 * dd2 - 2 * s1 * d1 * d2],  # (63)
+        [-c1 * s1 * d2**2 + dd1, -(d1**2) - s1**2 * d2**2, s1 * dd2 + 2 * c1 * d1 * d2],
+        [-c1 * dd2, -s1 * dd2, -(d2**2)],
+    ]
+    a2 = [
+        760 * s1 * d1 * d2 - 380 * c1 * dd2,
+        -380 * s1 * dd2 - 760 * c1 * d1 * d2,
+        380 * d2**2,
+    ]  # (64)
+    phi3 = [
+        [
+            -3 * c1**2 * d2 * dd2 + 3 * s1 * c1 * d1 * d2**2 - 3 * d1 * dd1,  # (66)
+            d1**3 + 3 * d1 * d2**2 * s1**2 - 3 * c1 * s1 * d2 * dd2 - ddd1,  # (67)
+            -3 * c1 * d1**2 * d2 - 3 * s1 * d1 * dd2 - c1 * d2**3 - 3 * s1 * dd1 * d2 + c1 * ddd2,
+        ],  # (68)
+        [
+            -3 * c1**2 * d1 * d2**2 - 3 * s1 * c1 * d2 * dd2 - d1**3 + ddd1,  # (69)
+            -3 * c1 * s1 * d1 * d2**2 - 3 * s1**2 * d2 * dd2 - 3 * d1 * dd1,  # (70)
+            -3 * s1 * d1**2 * d2 + 3 * c1 * d1 * dd2 - s1 * d2**3 + 3 * c1 * dd1 * d2 + s1 * ddd2,
+        ],  # (71)
+        [c1 * d2**3 - c1 * ddd2, s1 * d2**3 - s1 * ddd2, -3 * d2 * dd2],
+    ]  # (72)–(74)
+    a3 = [
+        1140 * c1 * d1**2 * d2
+        + 1140 * s1 * d1 * dd2
+        + 380 * c1 * d2**3
+        + 1140 * s1 * dd1 * d2  # (76)
+        - 380 * c1 * ddd2,
+        1140 * s1 * d1**2 * d2
+        - 1140 * c1 * d1 * dd2
+        + 380 * s1 * d2**3
+        - 1140 * c1 * dd1 * d2  # (77)
+        - 380 * s1 * ddd2,
+        1140 * d2 * dd2,
+    ]  # (78)
     return [phi1, phi2, phi3], [a1, a2, a3]
 
 
@@ -48,17 +68,22 @@ def test_paper_example_numeric_random_states():
         q = rng.uniform(-2, 2, size=7)
         d = rng.normal(size=(3, 7))
         f = model.motion_fields(q, d)
-        phi, a = paper_fields(q[0], d[0, 0], d[0, 1], d[1, 0], d[1, 1], d[2, 0], d[2, 1], np.cos, np.sin)
+        phi, a = paper_fields(
+            q[0], d[0, 0], d[0, 1], d[1, 0], d[1, 1], d[2, 0], d[2, 1], np.cos, np.sin
+        )
         scale = 1 + np.abs(np.asarray(a[2])).max()
         for j in range(3):
             np.testing.assert_allclose(f.phi[link, j], np.array(phi[j], float), rtol=0, atol=1e-12)
-            np.testing.assert_allclose(f.a[link, j], np.array(a[j], float), rtol=0, atol=1e-12 * scale)
+            np.testing.assert_allclose(
+                f.a[link, j], np.array(a[j], float), rtol=0, atol=1e-12 * scale
+            )
 
 
 def test_paper_example_symbolic_closed_forms_equal_printed_equations():
     phi, a, q, d = hypercomplex_fields(DH_TABLES["paper"], link=2, order=3)
-    want_phi, want_a = paper_fields(q[0], d[0][0], d[0][1], d[1][0], d[1][1], d[2][0], d[2][1],
-                                    sp.cos, sp.sin)
+    want_phi, want_a = paper_fields(
+        q[0], d[0][0], d[0][1], d[1][0], d[1][1], d[2][0], d[2][1], sp.cos, sp.sin
+    )
     for j in range(3):
         assert (phi[j] - sp.Matrix(want_phi[j])).applyfunc(sp.simplify).is_zero_matrix
         assert (a[j] - sp.Matrix(want_a[j])).applyfunc(sp.simplify).is_zero_matrix
@@ -85,14 +110,21 @@ def test_structural_identities_of_step7():
 
 
 def _dh_frames(table, theta, scale=1.0):
-    """World frames 0..7 of a standard-DH table, Rz(θ) Tz(d) Tx(a) Rx(α) (numpy, lengths × scale)."""
+    """World frames 0..7 of a standard-DH table, Rz(θ) Tz(d) Tx(a) Rx(α) (numpy, lengths ×
+    scale)."""
     g, out = np.eye(4), [np.eye(4)]
     for k, th in enumerate(theta):
         al = float(table.alpha_over_pi[k]) * np.pi
         ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
         a, d = float(table.a[k]) * scale, float(table.d[k]) * scale
-        g = g @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
-                          [0, sa, ca, d], [0, 0, 0, 1]])
+        g = g @ np.array(
+            [
+                [ct, -st * ca, st * sa, a * ct],
+                [st, ct * ca, -ct * sa, a * st],
+                [0, sa, ca, d],
+                [0, 0, 0, 1],
+            ]
+        )
         out.append(g)
     return out
 
@@ -104,7 +136,10 @@ def _urdf_axes(refm, q):
 
     with mpmath.workdps(30):
         poses = refm.fk({n: mpmath.mpf(float(v)) for n, v in zip(refm.joint_names, q)})
-    as_np = lambda T: (np.array([[float(x) for x in r] for r in T[0]]), np.array([float(x) for x in T[1]]))  # noqa: E731
+    as_np = lambda T: (  # noqa: E731
+        np.array([[float(x) for x in r] for r in T[0]]),
+        np.array([float(x) for x in T[1]]),
+    )
     axes = []
     for name in refm.joint_names:
         joint = refm.joint_by_name[name]
@@ -139,15 +174,22 @@ def test_iiwa7_dh_matches_bundled_urdf_geometry():
     ee = urdf.link_names.index("iiwa_link_ee")
     rng = np.random.default_rng(7)
     configs = [np.zeros(7), np.array([0.0, 0.5, 0.0, -1.0, 0.0, 0.7, 0.0])] + [
-        rng.uniform(-2.0, 2.0, 7) for _ in range(4)]
+        rng.uniform(-2.0, 2.0, 7) for _ in range(4)
+    ]
     for q in configs:
         axes, flange = _urdf_axes(refm, q)
         frames = _dh_frames(iiwa, q)
         for k, (p, u) in enumerate(axes):
             z, o = frames[k][:3, 2], frames[k][:3, 3]
             np.testing.assert_allclose(z, u, rtol=0, atol=1e-12, err_msg=f"axis {k + 1} direction")
-            assert np.linalg.norm(np.cross(o - p, u)) < 1e-12, f"axis {k + 1}: DH origin off the URDF axis"
-        for k in (2, 4, 6):  # DH frames k-1 and k sit where the URDF puts joint k (shoulder, elbow, wrist)
+            assert np.linalg.norm(np.cross(o - p, u)) < 1e-12, (
+                f"axis {k + 1}: DH origin off the URDF axis"
+            )
+        for k in (
+            2,
+            4,
+            6,
+        ):  # DH frames k-1 and k sit where the URDF puts joint k (shoulder, elbow, wrist)
             np.testing.assert_allclose(frames[k - 1][:3, 3], axes[k - 1][0], rtol=0, atol=1e-12)
             np.testing.assert_allclose(frames[k][:3, 3], axes[k - 1][0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(frames[7], flange, rtol=0, atol=1e-12, err_msg="flange")
@@ -155,13 +197,17 @@ def test_iiwa7_dh_matches_bundled_urdf_geometry():
         f_dh = dh_model.motion_fields(q, np.zeros((1, 7)))
         f_urdf = urdf.motion_fields(q, np.zeros((1, 7)))
         for k in range(8):
-            np.testing.assert_allclose(f_dh.pose[k], frames[k], rtol=0, atol=1e-12, err_msg=f"DH link_{k}")
+            np.testing.assert_allclose(
+                f_dh.pose[k], frames[k], rtol=0, atol=1e-12, err_msg=f"DH link_{k}"
+            )
         np.testing.assert_allclose(f_urdf.pose[ee], flange, rtol=0, atol=1e-12)
         # the paper's table: the same frames 40 mm higher (mm -> m), so off the URDF by 0.040 m
         lifted = _dh_frames(paper, q, scale=1e-3)
         for k in range(1, 8):  # frame 0 is the base for both
             np.testing.assert_allclose(lifted[k][:3, :3], frames[k][:3, :3], rtol=0, atol=1e-12)
-            np.testing.assert_allclose(lifted[k][:3, 3] - frames[k][:3, 3], [0, 0, 0.040], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                lifted[k][:3, 3] - frames[k][:3, 3], [0, 0, 0.040], rtol=0, atol=1e-12
+            )
         assert np.linalg.norm(lifted[7][:3, 3] - flange[:3, 3]) == pytest.approx(0.040, abs=1e-12)
     # the published heights at home: axis 2 at 0.340 m, then 0.400, 0.400, 0.126 m to the flange
     f = dh_model.motion_fields(np.zeros(7), np.zeros((1, 7)))
@@ -171,6 +217,10 @@ def test_iiwa7_dh_matches_bundled_urdf_geometry():
     assert z[6] == pytest.approx(1.140)
     assert z[7] == pytest.approx(1.266)
     home_axes, home_flange = _urdf_axes(refm, np.zeros(7))
-    np.testing.assert_allclose([home_axes[k][0][2] for k in (1, 3, 5)], [0.340, 0.740, 1.140], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        [home_axes[k][0][2] for k in (1, 3, 5)], [0.340, 0.740, 1.140], rtol=0, atol=1e-15
+    )
     assert home_flange[2, 3] == pytest.approx(1.266, abs=1e-15)
-    assert _dh_frames(paper, np.zeros(7))[2][2, 3] == pytest.approx(380.0, abs=1e-12)  # the paper: 380 mm
+    assert _dh_frames(paper, np.zeros(7))[2][2, 3] == pytest.approx(
+        380.0, abs=1e-12
+    )  # the paper: 380 mm

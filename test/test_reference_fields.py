@@ -9,6 +9,7 @@ Conventions assumed (and asserted in test_conventions):
   link name, so the order of the other links is free;
 * world frame = root link frame; Phi_j = R^{(j)} R^T, a_j = r^{(j)} - Phi_j r.
 """
+
 import importlib.util
 import math
 from pathlib import Path
@@ -21,7 +22,7 @@ from hyperkin_ros.kinematics import KinematicModel
 HERE = Path(__file__).resolve().parent
 URDF = HERE / "urdf"
 IIWA = HERE.parent / "config" / "urdf" / "iiwa7.urdf"
-TOL = 1e-10   # max |delta| for Phi, a and pose
+TOL = 1e-10  # max |delta| for Phi, a and pose
 
 
 def _load_reference():
@@ -84,8 +85,11 @@ def _compare(model, f, r, tol=TOL, what=""):
     assert f.order == r["phi"].shape[-3]
     for i, name in enumerate(r["link_names"]):
         k = list(f.link_names).index(name)
-        for key, got, exp in (("phi", f.phi[k], r["phi"][i]), ("a", f.a[k], r["a"][i]),
-                              ("pose", f.pose[k], r["pose"][i])):
+        for key, got, exp in (
+            ("phi", f.phi[k], r["phi"][i]),
+            ("a", f.a[k], r["a"][i]),
+            ("pose", f.pose[k], r["pose"][i]),
+        ):
             err = np.max(np.abs(np.asarray(got) - exp))
             assert err <= tol, "%s %s link %s: max|delta| = %.3e" % (what, key, name, err)
 
@@ -108,9 +112,9 @@ def _check_against_reference(robot, order, seed, scale=2.0):
 def test_conventions(robot):
     model = _model(robot)
     refm = ref.load(ROBOTS[robot])
-    assert list(model.joint_names) == refm.joint_names          # document order, no mimics
+    assert list(model.joint_names) == refm.joint_names  # document order, no mimics
     assert sorted(model.link_names) == sorted(refm.link_names)  # every link
-    assert model.link_names[0] == refm.root                     # root first
+    assert model.link_names[0] == refm.root  # root first
     f = model.motion_fields(np.zeros(refm.dof), np.zeros((2, refm.dof)))
     assert list(f.link_names) == list(model.link_names)
     assert f.order == 2
@@ -123,7 +127,7 @@ def test_expected_names():
     p = _model("panda_like")
     assert "panda_finger_joint2" not in p.joint_names and "hand_camera_joint" not in p.joint_names
     assert len(p.joint_names) == 8
-    assert _model("dual_arm").link_names[0] == "base_link"   # not the first declared link
+    assert _model("dual_arm").link_names[0] == "base_link"  # not the first declared link
 
 
 def test_xml_string_equals_path():
@@ -153,11 +157,14 @@ def test_iiwa_order6_matches_reference():
 def test_iiwa_home_flange():
     f = _model("iiwa7").motion_fields(np.zeros(7), np.zeros((1, 7)))
     k = list(f.link_names).index("iiwa_link_ee")
-    np.testing.assert_allclose(f.pose[k], [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1.266], [0, 0, 0, 1]],
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        f.pose[k], [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1.266], [0, 0, 0, 1]], atol=1e-15
+    )
 
 
-@pytest.mark.parametrize("robot", ["prismatic_rpy", "panda_like", "dual_arm", "planar_2r", "primitives"])
+@pytest.mark.parametrize(
+    "robot", ["prismatic_rpy", "panda_like", "dual_arm", "planar_2r", "primitives"]
+)
 @pytest.mark.parametrize("order", [1, 3, 5])
 def test_other_robots_match_reference(robot, order):
     for seed in (21, 22):
@@ -171,15 +178,21 @@ def test_panda_mimic_joints():
     model = _model("panda_like")
     refm = ref.load(ROBOTS["panda_like"])
     q = np.array([0.3, -0.4, 0.2, -1.8, 0.5, 1.6, -0.7, 0.02])
-    d = np.array([[0.5, -0.3, 0.4, 0.6, -0.8, 1.1, 2.4, 0.15],
-                  [1.0, 2.0, -1.5, 0.3, 0.2, -0.4, -3.0, 0.5],
-                  [-2.0, 1.0, 0.5, 1.5, -1.0, 2.0, 4.0, -1.0]])
+    d = np.array(
+        [
+            [0.5, -0.3, 0.4, 0.6, -0.8, 1.1, 2.4, 0.15],
+            [1.0, 2.0, -1.5, 0.3, 0.2, -0.4, -3.0, 0.5],
+            [-2.0, 1.0, 0.5, 1.5, -1.0, 2.0, 4.0, -1.0],
+        ]
+    )
     r = ref.reference_fields(refm, q, d)
     f = model.motion_fields(*_to_model_order(model, refm, q, d))
     _compare(model, f, r, what="panda mimic")
     # the right finger moves opposite to the left one relative to the hand
     names = list(f.link_names)
-    hand, lf, rf = (names.index(x) for x in ("panda_hand", "panda_leftfinger", "panda_rightfinger"))
+    hand, lf, rf = (
+        names.index(x) for x in ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+    )
     Rh = f.pose[hand, :3, :3]
     rel_l = Rh.T @ (f.pose[lf, :3, 3] - f.pose[hand, :3, 3])
     rel_r = Rh.T @ (f.pose[rf, :3, 3] - f.pose[hand, :3, 3])
@@ -228,8 +241,10 @@ def test_rotational_block_orthogonal_to_order_n(robot):
     P = np.concatenate([np.broadcast_to(np.eye(3), (L, 1, 3, 3)), np.asarray(f.phi)], axis=1)
     for j in range(1, n + 1):
         S = sum(math.comb(j, i) * P[:, i] @ np.swapaxes(P[:, j - i], -1, -2) for i in range(j + 1))
-        scale = 1.0 + max(np.max(np.abs(P[:, i])) * np.max(np.abs(P[:, j - i])) * math.comb(j, i)
-                          for i in range(j + 1))
+        scale = 1.0 + max(
+            np.max(np.abs(P[:, i])) * np.max(np.abs(P[:, j - i])) * math.comb(j, i)
+            for i in range(j + 1)
+        )
         assert np.max(np.abs(S)) <= 1e-13 * scale, "order %d: %.3e" % (j, np.max(np.abs(S)))
 
 
@@ -345,9 +360,18 @@ def test_fixed_child_shares_parent_field():
     q, d = _to_model_order(model, refm, *_random_state(refm, 4, np.random.default_rng(93)))
     f = model.motion_fields(q, d)
     names = list(f.link_names)
-    for parent, child in (("l2", "l2_fixed"), ("l4", "l4_fixed"), ("l4_fixed", "l4_fixed2"), ("l6", "tool")):
-        np.testing.assert_allclose(f.phi[names.index(child)], f.phi[names.index(parent)], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(f.a[names.index(child)], f.a[names.index(parent)], rtol=0, atol=1e-12)
+    for parent, child in (
+        ("l2", "l2_fixed"),
+        ("l4", "l4_fixed"),
+        ("l4_fixed", "l4_fixed2"),
+        ("l6", "tool"),
+    ):
+        np.testing.assert_allclose(
+            f.phi[names.index(child)], f.phi[names.index(parent)], rtol=0, atol=1e-12
+        )
+        np.testing.assert_allclose(
+            f.a[names.index(child)], f.a[names.index(parent)], rtol=0, atol=1e-12
+        )
 
 
 # --------------------------------------------------------------------------
@@ -355,8 +379,14 @@ def test_fixed_child_shares_parent_field():
 # --------------------------------------------------------------------------
 BROKEN = {  # file -> what the ValueError must name (hyperkin_ros/urdf.py words it so)
     "broken_missing_parent": r"^URDF joint 'joint2' refers to missing parent link 'no_such_link'$",
-    "broken_cycle": r"^URDF .*broken_cycle\.urdf: no root link \(every link has a parent: the joints form a cycle\)$",
-    "broken_floating": r"^URDF joint 'float' has type 'floating'; supported: revolute, continuous, prismatic, fixed$",
+    "broken_cycle": (
+        r"^URDF .*broken_cycle\.urdf: no root link "
+        r"\(every link has a parent: the joints form a cycle\)$"
+    ),
+    "broken_floating": (
+        r"^URDF joint 'float' has type 'floating'; "
+        r"supported: revolute, continuous, prismatic, fixed$"
+    ),
     "broken_not_xml": r"^URDF .*broken_not_xml\.urdf is not well-formed XML: ",
 }
 
@@ -369,12 +399,15 @@ def test_broken_urdf_rejected(name):
     assert type(info.value) is ValueError and "\n" not in str(info.value)
 
 
-XXE_REFUSAL = (r"^URDF {where} declares a DOCTYPE or XML entities; entity expansion is refused "
-               r"\(external entities and entity bombs are never resolved\)$")
+XXE_REFUSAL = (
+    r"^URDF {where} declares a DOCTYPE or XML entities; entity expansion is refused "
+    r"\(external entities and entity bombs are never resolved\)$"
+)
 
 
 def _entity_text_absent(message):
-    """Nothing of /etc/passwd (the entity's target) or of an internal entity's value in ``message``."""
+    """Nothing of /etc/passwd (the entity's target) or of an internal entity's value in
+    ``message``."""
     with open("/etc/passwd") as fh:
         passwd = [line.strip() for line in fh if line.strip()]
     assert not any(line in message for line in passwd), message
@@ -388,10 +421,16 @@ def test_xxe_never_expanded():
     text = path.read_text()
     assert '<!ENTITY x SYSTEM "file:///etc/passwd">' in text and 'name="&x;"' in text
     internal = text.replace('SYSTEM "file:///etc/passwd"', '"EXPANDED"')
-    for source, where in ((str(path), ".*broken_xxe\\.urdf"), (text, "<string>"),
-                          (text.encode(), "<string>"), (internal, "<string>")):
+    for source, where in (
+        (str(path), ".*broken_xxe\\.urdf"),
+        (text, "<string>"),
+        (text.encode(), "<string>"),
+        (internal, "<string>"),
+    ):
         with pytest.raises(ValueError, match=XXE_REFUSAL.format(where=where)) as info:
             KinematicModel.from_urdf(source)
         assert type(info.value) is ValueError
-        assert info.value.__cause__ is None and info.value.__context__ is None  # refused, not parsed
+        assert (
+            info.value.__cause__ is None and info.value.__context__ is None
+        )  # refused, not parsed
         _entity_text_absent(str(info.value))

@@ -3,6 +3,7 @@
 These do not touch hyperkin_ros: they establish that the reference is
 trustworthy far below the 1e-10 tolerance used against the core.
 """
+
 import importlib.util
 import math
 from pathlib import Path
@@ -66,9 +67,9 @@ def test_iiwa_home_pose_heights():
     f = ref.reference_fields(IIWA, np.zeros(7), np.zeros((1, 7)))
     idx = {n: i for i, n in enumerate(f["link_names"])}
     z = {n: f["pose"][i, 2, 3] for n, i in idx.items()}
-    assert z["iiwa_link_2"] == pytest.approx(0.340, abs=1e-15)   # axis 2
-    assert z["iiwa_link_4"] == pytest.approx(0.740, abs=1e-15)   # axis 4
-    assert z["iiwa_link_6"] == pytest.approx(1.140, abs=1e-15)   # axis 6
+    assert z["iiwa_link_2"] == pytest.approx(0.340, abs=1e-15)  # axis 2
+    assert z["iiwa_link_4"] == pytest.approx(0.740, abs=1e-15)  # axis 4
+    assert z["iiwa_link_6"] == pytest.approx(1.140, abs=1e-15)  # axis 6
     assert z["iiwa_link_ee"] == pytest.approx(1.266, abs=1e-15)  # flange
     for i in idx.values():
         np.testing.assert_allclose(f["pose"][i, :3, :3], np.eye(3), atol=0)
@@ -108,16 +109,27 @@ def test_mimic_and_tree_conventions():
     assert m.root == "panda_link0" and m.link_names[0] == "panda_link0"
     d = ref.load(URDF / "dual_arm.urdf")
     assert d.root == "base_link" and d.link_names[0] == "base_link"
-    assert d.joint_names == ["left_shoulder_pan", "waist", "right_shoulder_pan",
-                             "left_shoulder_lift", "right_shoulder_lift",
-                             "left_elbow", "right_elbow"]
+    assert d.joint_names == [
+        "left_shoulder_pan",
+        "waist",
+        "right_shoulder_pan",
+        "left_shoulder_lift",
+        "right_shoulder_lift",
+        "left_elbow",
+        "right_elbow",
+    ]
 
 
 def test_rpy_convention():
     """URDF rpy = Rz(yaw) Ry(pitch) Rx(roll) (fixed axes X, Y, Z)."""
     with mpmath.workdps(30):
         r, p, y = 0.3, -0.7, 1.1
-        R = np.array([[float(v) for v in row] for row in ref._rpy(mpmath.mpf(r), mpmath.mpf(p), mpmath.mpf(y))])
+        R = np.array(
+            [
+                [float(v) for v in row]
+                for row in ref._rpy(mpmath.mpf(r), mpmath.mpf(p), mpmath.mpf(y))
+            ]
+        )
 
     def rx(a):
         return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
@@ -151,6 +163,7 @@ def test_planar_2r_sympy_closed_form_structure():
     """For a planar 2R arm R(t) = Rz(q1 + q2): Phi_1 = (q1' + q2') [e_z]x exactly,
     Phi_2 = (q1''+q2'') [e_z]x - (q1'+q2')^2 diag(1, 1, 0)."""
     import sympy as sp
+
     sym = ref.symbolic_reference_planar_2r(2)
     (d11, d12), (d21, d22) = sym["dq"]
     w, al = d11 + d12, d21 + d22
@@ -158,7 +171,7 @@ def test_planar_2r_sympy_closed_form_structure():
     P = sp.diag(1, 1, 0)
     phi = sym["links"]["link2"]["phi"]
     assert sp.simplify(phi[0] - w * K) == sp.zeros(3, 3)
-    assert sp.simplify(phi[1] - (al * K - w ** 2 * P)) == sp.zeros(3, 3)
+    assert sp.simplify(phi[1] - (al * K - w**2 * P)) == sp.zeros(3, 3)
     # link1 velocity field vanishes on its axis (x = y = 0)
     a1 = sym["links"]["link1"]["a"][0]
     assert sp.simplify(a1) == sp.zeros(3, 1)
@@ -186,23 +199,30 @@ def test_against_mpmath_diff():
     q, d = _random_state(m, n, rng)
     _, pd = ref.pose_derivatives_mp(m, q, d, links=["iiwa_link_ee"])
     with mpmath.workdps(40):
+
         def x_of_t(t):
             qmap = {}
             for i, name in enumerate(m.joint_names):
                 qmap[name] = mpmath.mpf(q[i]) + sum(
-                    mpmath.mpf(d[j, i]) * t ** (j + 1) / mpmath.factorial(j + 1) for j in range(n))
+                    mpmath.mpf(d[j, i]) * t ** (j + 1) / mpmath.factorial(j + 1) for j in range(n)
+                )
             return m.fk(qmap)["iiwa_link_ee"][1][0]
 
         def r01_of_t(t):
             qmap = {}
             for i, name in enumerate(m.joint_names):
                 qmap[name] = mpmath.mpf(q[i]) + sum(
-                    mpmath.mpf(d[j, i]) * t ** (j + 1) / mpmath.factorial(j + 1) for j in range(n))
+                    mpmath.mpf(d[j, i]) * t ** (j + 1) / mpmath.factorial(j + 1) for j in range(n)
+                )
             return m.fk(qmap)["iiwa_link_ee"][0][0][1]
 
         for k in range(1, n + 1):
-            assert abs(mpmath.diff(x_of_t, 0, k) - pd["iiwa_link_ee"][k][1][0]) < mpmath.mpf("1e-30")
-            assert abs(mpmath.diff(r01_of_t, 0, k) - pd["iiwa_link_ee"][k][0][0][1]) < mpmath.mpf("1e-30")
+            assert abs(mpmath.diff(x_of_t, 0, k) - pd["iiwa_link_ee"][k][1][0]) < mpmath.mpf(
+                "1e-30"
+            )
+            assert abs(mpmath.diff(r01_of_t, 0, k) - pd["iiwa_link_ee"][k][0][0][1]) < mpmath.mpf(
+                "1e-30"
+            )
 
 
 def test_polynomial_trajectory_exact_for_prismatic_translation():
@@ -233,7 +253,7 @@ def test_single_revolute_exact_fields():
     K = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 0]])
     P = np.diag([1, 1, 0])
     p0 = np.array([0.4, -0.2, 0.1])
-    exp = [w * K, al * K - w ** 2 * P, (je - w ** 3) * K - 3 * w * al * P]
+    exp = [w * K, al * K - w**2 * P, (je - w**3) * K - 3 * w * al * P]
     for j in range(3):
         np.testing.assert_allclose(f["phi"][i, j], exp[j], atol=1e-14)
         np.testing.assert_allclose(f["a"][i, j], -exp[j] @ p0, atol=1e-14)
@@ -245,11 +265,16 @@ def test_broken_urdfs_rejected_by_reference():
     import xml.etree.ElementTree as ET
 
     for name, kind, pattern in (
-            ("broken_missing_parent", ValueError, r"joint 'joint2' references unknown link 'no_such_link'"),
-            ("broken_cycle", ValueError, r"expected exactly one root link, found \[\]"),
-            ("broken_floating", ValueError, r"unsupported joint type 'floating' \(joint 'float'\)"),
-            ("broken_xxe", ET.ParseError, r"reference to external entity"),
-            ("broken_not_xml", ET.ParseError, r"syntax error")):
+        (
+            "broken_missing_parent",
+            ValueError,
+            r"joint 'joint2' references unknown link 'no_such_link'",
+        ),
+        ("broken_cycle", ValueError, r"expected exactly one root link, found \[\]"),
+        ("broken_floating", ValueError, r"unsupported joint type 'floating' \(joint 'float'\)"),
+        ("broken_xxe", ET.ParseError, r"reference to external entity"),
+        ("broken_not_xml", ET.ParseError, r"syntax error"),
+    ):
         with pytest.raises(kind, match=pattern) as info:
             ref.RefModel(URDF / (name + ".urdf"))
         assert "root:" not in str(info.value)
