@@ -42,39 +42,61 @@ def main(argv=None):
     f, fb = model.motion_fields(q, d), model.motion_fields(qb, db)
     ns = dict(model=model, q=q, d=d, qb=qb, db=db, f=f, fb=fb, x=np.ones(8))
     nb = max(1, 20000 // args.batch)
-    compiled = bounds.AVAILABLE  # the compiled pass of the pipeline (numba, unless HYPERKIN_FAST=0)
+    compiled = (
+        bounds.AVAILABLE
+    )  # the compiled pass of the pipeline (numba, unless HYPERKIN_FAST=0)
 
     def bounds_rows(tag):
         return [
-            (f"field_bounds all orders, single [{tag}]", best("model.field_bounds(f)", ns, args.number, args.repeat)),
-            (f"field_bounds orders=[3], single [{tag}]",
-             best("model.field_bounds(f, orders=[3])", ns, args.number, args.repeat)),
-            (f"field_bounds all orders, batch {args.batch} (per sample) [{tag}]",
-             best("model.field_bounds(fb)", ns, nb, args.repeat) / args.batch),
-            (f"field_bounds orders=[3], batch {args.batch} (per sample) [{tag}]",
-             best("model.field_bounds(fb, orders=[3])", ns, nb, args.repeat) / args.batch),
+            (
+                f"field_bounds all orders, single [{tag}]",
+                best("model.field_bounds(f)", ns, args.number, args.repeat),
+            ),
+            (
+                f"field_bounds orders=[3], single [{tag}]",
+                best("model.field_bounds(f, orders=[3])", ns, args.number, args.repeat),
+            ),
+            (
+                f"field_bounds all orders, batch {args.batch} (per sample) [{tag}]",
+                best("model.field_bounds(fb)", ns, nb, args.repeat) / args.batch,
+            ),
+            (
+                f"field_bounds orders=[3], batch {args.batch} (per sample) [{tag}]",
+                best("model.field_bounds(fb, orders=[3])", ns, nb, args.repeat) / args.batch,
+            ),
         ]
 
     rows = [
         ("numpy yardstick x + 1", best("x + 1", ns, args.number, args.repeat)),
         ("motion_fields, single", best("model.motion_fields(q, d)", ns, args.number, args.repeat)),
-        (f"motion_fields, batch {args.batch} (per sample)",
-         best("model.motion_fields(qb, db)", ns, nb, args.repeat) / args.batch),
+        (
+            f"motion_fields, batch {args.batch} (per sample)",
+            best("model.motion_fields(qb, db)", ns, nb, args.repeat) / args.batch,
+        ),
     ]
     fast_rows = bounds_rows("compiled") if compiled else []
-    bounds.AVAILABLE = False  # the numpy reference (what HYPERKIN_FAST=0 or no numba gives), same process
+    bounds.AVAILABLE = (
+        False  # the numpy reference (what HYPERKIN_FAST=0 or no numba gives), same process
+    )
     try:
         numpy_rows = bounds_rows("numpy")
     finally:
         bounds.AVAILABLE = compiled
-    print(f"iiwa7: {len(model.link_names)} links, vertices per link {geom.count.tolist()} "
-          f"(padded to {geom.vertices_h.shape[-1]} on the numpy path), n = 3; target <= 20 us single sample")
+    print(
+        f"iiwa7: {len(model.link_names)} links, vertices per link {geom.count.tolist()} "
+        f"(padded to {geom.vertices_h.shape[-1]} on the numpy path), n = 3; "
+        "target <= 20 us single sample"
+    )
     for name, us in rows + fast_rows + numpy_rows:
         print(f"{name:<66s} {us:9.2f} us")
     if fast_rows:
-        print("numpy / compiled, same run: " + ", ".join(
-            f"{n.split(' [')[0].replace('field_bounds ', '')} {u / c:.1f}x"
-            for (n, c), (_, u) in zip(fast_rows, numpy_rows)))
+        print(
+            "numpy / compiled, same run: "
+            + ", ".join(
+                f"{n.split(' [')[0].replace('field_bounds ', '')} {u / c:.1f}x"
+                for (n, c), (_, u) in zip(fast_rows, numpy_rows)
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -54,7 +54,10 @@ sys.path.insert(0, str(ROOT))
 import hyperkin_ros.kinematics as kin  # noqa: E402
 from hyperkin_ros.kinematics import FIXED, KinematicModel  # noqa: E402
 
-ROBOTS = {"iiwa7": ROOT / "config" / "urdf" / "iiwa7.urdf", "panda_like": ROOT / "test" / "urdf" / "panda_like.urdf"}
+ROBOTS = {
+    "iiwa7": ROOT / "config" / "urdf" / "iiwa7.urdf",
+    "panda_like": ROOT / "test" / "urdf" / "panda_like.urdf",
+}
 TIMER = time.process_time
 
 
@@ -69,7 +72,9 @@ class PinRobot:
         self.pin = pin
         self.model = pin.buildModelFromUrdf(str(path))
         self.data = self.model.createData()
-        self.frames = [self.model.getFrameId(name, pin.FrameType.BODY) for name in model.link_names]
+        self.frames = [
+            self.model.getFrameId(name, pin.FrameType.BODY) for name in model.link_names
+        ]
         # Every movable URDF joint (mimic joints included: Pinocchio sees them as independent
         # joints, driven here by multiplier · q_master + offset and its derivatives).
         self.map = []
@@ -78,8 +83,16 @@ class PinRobot:
                 continue
             jid = self.model.getJointId(model.link_joint_names[l])
             j = self.model.joints[jid]
-            self.map.append((j.idx_q, j.nq, j.idx_v, int(model.q_index[l]), float(model.multiplier[l]),
-                             float(model.offset[l])))
+            self.map.append(
+                (
+                    j.idx_q,
+                    j.nq,
+                    j.idx_v,
+                    int(model.q_index[l]),
+                    float(model.multiplier[l]),
+                    float(model.offset[l]),
+                )
+            )
         self.rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
     def state(self, q, d):
@@ -89,7 +102,7 @@ class PinRobot:
         for iq, nq, iv, col, mult, off in self.map:
             th = mult * q[col] + off
             if nq == 2:  # continuous: (cos θ, sin θ)
-                qp[iq:iq + 2] = np.cos(th), np.sin(th)
+                qp[iq : iq + 2] = np.cos(th), np.sin(th)
             else:
                 qp[iq] = th
             vp[iv], ap[iv], jp[iv] = mult * d[0, col], mult * d[1, col], mult * d[2, col]
@@ -102,7 +115,12 @@ class PinRobot:
         pin.updateFramePlacements(m, data)
         out = []
         for f in self.frames:
-            out.append((pin.getFrameVelocity(m, data, f, self.rf), pin.getFrameClassicalAcceleration(m, data, f, self.rf)))
+            out.append(
+                (
+                    pin.getFrameVelocity(m, data, f, self.rf),
+                    pin.getFrameClassicalAcceleration(m, data, f, self.rf),
+                )
+            )
         return out
 
     def jerk(self, qp, vp, ap, jp):
@@ -127,13 +145,13 @@ class PinRobot:
         pts = []
         for k in (-2, -1, 0, 1, 2):
             t = k * h
-            qt = q + d[0] * t + d[1] * t * t / 2 + d[2] * t ** 3 / 6
+            qt = q + d[0] * t + d[1] * t * t / 2 + d[2] * t**3 / 6
             pin.framesForwardKinematics(m, data, self.state(qt, d)[0])
             pts.append(np.array([data.oMf[f].translation for f in self.frames]))
         pm2, pm1, p0, p1, p2 = pts
         vel = (pm2 - 8 * pm1 + 8 * p1 - p2) / (12 * h)
         acc = (-pm2 + 16 * pm1 - 30 * p0 + 16 * p1 - p2) / (12 * h * h)
-        jerk = (-pm2 + 2 * pm1 - 2 * p1 + p2) / (2 * h ** 3)
+        jerk = (-pm2 + 2 * pm1 - 2 * p1 + p2) / (2 * h**3)
         return vel, acc, jerk
 
 
@@ -173,12 +191,17 @@ def ratio_rounds(model, pr, q, d, states, rounds):
         for qi, di in singles:
             mf(qi, di, out=data)
 
-    methods = [("pinocchio FK+frames+vel+classical acc", pin12, loops), ("motion_fields(q, d)", plain, loops)]
+    methods = [
+        ("pinocchio FK+frames+vel+classical acc", pin12, loops),
+        ("motion_fields(q, d)", plain, loops),
+    ]
     if data is not None:
         methods.append(("motion_fields(q, d, out=data)", reused, loops))
     methods.append((f"motion_fields batched N={len(q)}", lambda: mf(q, d), len(q)))
     if data is not None:
-        methods.append((f"motion_fields batched N={len(q)}, out=", lambda: mf(q, d, out=data_b), len(q)))
+        methods.append(
+            (f"motion_fields batched N={len(q)}, out=", lambda: mf(q, d, out=data_b), len(q))
+        )
     for _label, fn, _count in methods:  # warm caches and compiled code
         fn()
     times = {label: [] for label, _fn, _count in methods}
@@ -193,8 +216,10 @@ def ratio_rounds(model, pr, q, d, states, rounds):
 def print_ratios(name, times):
     pin_label = next(iter(times))
     pin_med, pin_min = np.median(times[pin_label]), min(times[pin_label])
-    print(f"\n{name}, n=3, all links: ratios to Pinocchio's orders-1-2 call, {len(times[pin_label])} "
-          "interleaved rounds (process CPU time)")
+    print(
+        f"\n{name}, n=3, all links: ratios to Pinocchio's orders-1-2 call, "
+        f"{len(times[pin_label])} interleaved rounds (process CPU time)"
+    )
     print(f"{'method':44s} {'median µs':>10s} {'min µs':>8s} {'/pin med':>9s} {'/pin min':>9s}")
     for label, ts in times.items():
         med, lo = np.median(ts), min(ts)
@@ -228,8 +253,12 @@ def run_robot(pin, name, path, big, loops, rep, rng, ratios=False):
             da3 = max(da3, np.abs(a3 - f.a[i, l, 2]).max())
         if i < 20:
             vel, acc, jerk = pr.fd_origins(q[i], d[i])
-            dfd = max(dfd, np.abs(vel - ours[i, :, 0]).max(), np.abs(acc - ours[i, :, 1]).max(),
-                      np.abs(jerk - ours[i, :, 2]).max())
+            dfd = max(
+                dfd,
+                np.abs(vel - ours[i, :, 0]).max(),
+                np.abs(acc - ours[i, :, 1]).max(),
+                np.abs(jerk - ours[i, :, 2]).max(),
+            )
     # the orders-1–2 path gives the same velocity/acceleration as the derivative path
     for (v_sp, a_cl), (v_o, a_o, *_rest) in zip(pr.fields12(*states[0][:3]), pr.jerk(*states[0])):
         assert np.allclose(v_sp.linear, v_o) and np.allclose(a_cl.linear, a_o)
@@ -242,9 +271,18 @@ def run_robot(pin, name, path, big, loops, rep, rng, ratios=False):
     for label, module in _paths():
         kin._KERNEL[:] = [module]
         model.motion_fields(q[:2], d[:2])  # compile / warm caches
-        ours_rows.append((f"hyperkin [{label}] n=3, single sample", _time_per_call(lambda: model.motion_fields(q1, d1), 300, rep)))
-        ours_rows.append((f"hyperkin [{label}] n=3, batched N={big}",
-                          _time_per_call(lambda: model.motion_fields(q, d), 1, max(3, rep // 2)) / big))
+        ours_rows.append(
+            (
+                f"hyperkin [{label}] n=3, single sample",
+                _time_per_call(lambda: model.motion_fields(q1, d1), 300, rep),
+            )
+        )
+        ours_rows.append(
+            (
+                f"hyperkin [{label}] n=3, batched N={big}",
+                _time_per_call(lambda: model.motion_fields(q, d), 1, max(3, rep // 2)) / big,
+            )
+        )
     kin._KERNEL.clear()  # back to the default (HYPERKIN_FAST) choice
 
     def pin12():
@@ -262,7 +300,12 @@ def run_robot(pin, name, path, big, loops, rep, rng, ratios=False):
     t_pin = _time_per_call(pin12, 1, rep) / loops
     t_pinj = _time_per_call(pinjerk, 1, rep) / loops
     t_fd = _time_per_call(naive, 1, rep) / 20
-    t_pin_fk = _time_per_call(lambda: [pin.forwardKinematics(pr.model, pr.data, *s[:3]) for s in states], 1, rep) / loops
+    t_pin_fk = (
+        _time_per_call(
+            lambda: [pin.forwardKinematics(pr.model, pr.data, *s[:3]) for s in states], 1, rep
+        )
+        / loops
+    )
 
     print(f"\n{name}: dof={model.dof}, links={len(model.link_names)}, pinocchio {pin.__version__}")
     print(f"{'method':58s} {'µs/sample':>10s} {'/ pin(1-2)':>10s}")
@@ -274,8 +317,10 @@ def run_robot(pin, name, path, big, loops, rep, rng, ratios=False):
     ]
     for label, t in rows:
         print(f"{label:58s} {t:10.2f} {t / t_pin:10.2f}")
-    print(f"max |Δ| vs hyperkin over {loops} states: velocity {dv:.2e}, acceleration {da:.2e}, "
-          f"jerk {dj:.2e} (m/s^j); Φ_3 {dphi3:.2e}, a_3 {da3:.2e}; finite differences {dfd:.2e}")
+    print(
+        f"max |Δ| vs hyperkin over {loops} states: velocity {dv:.2e}, acceleration {da:.2e}, "
+        f"jerk {dj:.2e} (m/s^j); Φ_3 {dphi3:.2e}, a_3 {da3:.2e}; finite differences {dfd:.2e}"
+    )
     return rows
 
 
@@ -293,7 +338,10 @@ def main(argv=None):
     rep = 3 if args.quick else 7
     rng = np.random.default_rng(2026)
     fast = _kernel_module()
-    print("compiled path: " + (f"numba {fast.numba.__version__}" if fast else "not available (numba not installed)"))
+    print(
+        "compiled path: "
+        + (f"numba {fast.numba.__version__}" if fast else "not available (numba not installed)")
+    )
     print(f"numpy {np.__version__}; times are process CPU time per sample (min of {rep} repeats)")
     for name, path in ROBOTS.items():
         run_robot(pin, name, path, big, loops, rep, rng, ratios=name == "iiwa7")

@@ -24,14 +24,21 @@ from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 def main() -> int:
     for name, build, _, stage in hostile.CASES:
         xml = build()
-        res, dt, extra = hostile.measured(f"from_urdf:{name}", lambda: KinematicModel.from_urdf(xml))
+        res, dt, extra = hostile.measured(
+            f"from_urdf:{name}", lambda: KinematicModel.from_urdf(xml)
+        )
         if stage == "geometry":
-            _, dt2, extra2 = hostile.measured(f"prepare_geometry:{name}", lambda: prepare_geometry(res))
+            _, dt2, extra2 = hostile.measured(
+                f"prepare_geometry:{name}", lambda: prepare_geometry(res)
+            )
             dt, extra = dt + dt2, max(extra, extra2)
         print(f"{name:32s} {stage:9s} {dt * 1e3:9.1f} ms CPU {extra / 1024:8.1f} MB")
     (t, tl), (m, ml) = hostile.WORST["time"], hostile.WORST["mem"]
-    print(f"hostile URDF worst CPU time {t:.3f} s ({tl}), worst extra RSS {m / 1024:.1f} MB ({ml}); "
-          f"bounds {hostile.TIME_BOUND} s, {hostile.MEM_BOUND / 1024:.0f} MB; {len(hostile.CASES)} cases")
+    print(
+        f"hostile URDF worst CPU time {t:.3f} s ({tl}), worst extra RSS {m / 1024:.1f} MB ({ml}); "
+        f"bounds {hostile.TIME_BOUND} s, {hostile.MEM_BOUND / 1024:.0f} MB; "
+        f"{len(hostile.CASES)} cases"
+    )
     return 0
 
 

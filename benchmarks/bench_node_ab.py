@@ -1,6 +1,7 @@
-"""The node's per-sample cost in-process, this checkout against another one, side by side (not a test).
+"""The node's per-sample cost in-process, this checkout against another one, side by side (not a
+test).
 
-    scripts/env.sh python benchmarks/bench_node_ab.py --other /path/to/old/checkout [--samples 3000]
+  scripts/env.sh python benchmarks/bench_node_ab.py --other /path/to/old/checkout [--samples 3000]
 
 Each checkout runs in fresh processes (its own ``hyperkin_ros`` first on sys.path), alternating,
 ``--rounds`` times: a HyperkinNode (bundled iiwa, order 3, jerk limit set, markers off, no
@@ -32,12 +33,15 @@ from hyperkin_ros.node import HyperkinNode
 from hyperkin_ros.messages import joint_jet
 n_samples = int(sys.argv[2])
 rclpy.init()
-node = HyperkinNode(parameter_overrides=[Parameter("jerk_limit", value=5.0), Parameter("publish_markers", value=False),
+node = HyperkinNode(parameter_overrides=[Parameter("jerk_limit", value=5.0),
+                                         Parameter("publish_markers", value=False),
                                          Parameter("joint_jet_topic", value="ab_unused")])
 model = node.handler.model
 rng = np.random.default_rng(0)
-raws = [bytes(serialize_message(joint_jet(model.joint_names, 10**9 + i * 10**6, rng.uniform(-1, 1, 7),
-                                          rng.normal(size=(3, 7)), seq=i + 1))) for i in range(2 * n_samples + 50)]
+raws = [bytes(serialize_message(joint_jet(model.joint_names, 10**9 + i * 10**6,
+                                          rng.uniform(-1, 1, 7), rng.normal(size=(3, 7)),
+                                          seq=i + 1)))
+        for i in range(2 * n_samples + 50)]
 cb = node._on_joint_jet
 for r in raws[:50]:
     cb(r)
@@ -62,15 +66,20 @@ rclpy.shutdown()
 
 def run(checkout: str, samples: int) -> dict:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    out = subprocess.run([sys.executable, "-c", CHILD, os.path.abspath(checkout), str(samples)], env=env,
-                         capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, os.path.abspath(checkout), str(samples)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if out.returncode:
         raise SystemExit(f"{checkout}: {out.stderr.strip().splitlines()[-1]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--other", required=True, help="the other checkout (its root directory)")
     ap.add_argument("--samples", type=int, default=3000)
     ap.add_argument("--rounds", type=int, default=3)
@@ -80,17 +89,27 @@ def main(argv=None) -> int:
     for _ in range(args.rounds):
         for key, path in (("other", args.other), ("this", here)):
             res[key].append(run(path, args.samples))
-    print(f"per JointJet sample in the node's callback (µs, median of {args.rounds} rounds, "
-          f"{args.samples} samples each; {time.strftime('%Y-%m-%d %H:%M')})")
+    print(
+        f"per JointJet sample in the node's callback (µs, median of {args.rounds} rounds, "
+        f"{args.samples} samples each; {time.strftime('%Y-%m-%d %H:%M')})"
+    )
     print(f"{'':14s} {'hot':>8s} {'1 ms apart p50':>15s} {'p99':>8s}")
     med = {}
     for key in ("other", "this"):
         rows = res[key]
-        med[key] = {k: sorted(r[k] for r in rows)[len(rows) // 2] for k in ("hot", "paced_p50", "paced_p99")}
+        med[key] = {
+            k: sorted(r[k] for r in rows)[len(rows) // 2]
+            for k in ("hot", "paced_p50", "paced_p99")
+        }
         m = med[key]
         print(f"{key:14s} {m['hot']:8.1f} {m['paced_p50']:15.1f} {m['paced_p99']:8.1f}")
-    print("this / other:  " + "  ".join(f"{k} {med['this'][k] / med['other'][k]:.2f}x"
-                                        for k in ("hot", "paced_p50", "paced_p99")))
+    print(
+        "this / other:  "
+        + "  ".join(
+            f"{k} {med['this'][k] / med['other'][k]:.2f}x"
+            for k in ("hot", "paced_p50", "paced_p99")
+        )
+    )
     return 0
 
 
