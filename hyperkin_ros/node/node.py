@@ -4,6 +4,10 @@ Subscriptions (JointJet raw, JointState, robot_description), parameters (declare
 validated by :mod:`hyperkin_ros.node.params`), publishers of the two outputs (CDR bytes from
 :mod:`hyperkin_ros.node.outputs`), the lazy ~/markers and /diagnostics
 (:mod:`hyperkin_ros.node.diagnostics`).  Every sample's outputs come from the one pipeline.
+
+(Longer than the ~500-line guide: it is the one class that owns the node's state — endpoints,
+parameter callbacks, the steady JointJet path, markers — and splitting it would scatter that
+state over several objects that all need the node.)
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 import rclpy  # noqa: F401  (the node needs an rclpy install)
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -55,7 +59,7 @@ class HyperkinNode(Node):
     def __init__(self, node_name: str = "hyperkin", **kwargs):
         super().__init__(node_name, **kwargs)
         P.declare(self)
-        self._declare_links()
+        P.declare_links(self)
         p = self._p
         self._warn_last: dict[str, float] = {}
         self.proc_times = deque(maxlen=20_000)
@@ -253,59 +257,6 @@ class HyperkinNode(Node):
                 f"{h.time_jumps} time jump(s) so far"
             )
 
-    def _declare_links(self):
-        """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
-        from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
-        from rclpy.parameter import Parameter
-
-        desc = ParameterDescriptor(
-            name="links",
-            type=ParameterType.PARAMETER_STRING_ARRAY,
-            description="links to publish (empty: every URDF link except the root)",
-        )
-        override = self._parameter_overrides.get("links")
-        if (
-            override is not None
-            and override.type_ != Parameter.Type.STRING_ARRAY
-            and not override.value
-        ):
-            del self._parameter_overrides[
-                "links"
-            ]  # e.g. `links: []` in YAML: an empty list of any type
-        try:
-            self.declare_parameter("links", Parameter.Type.STRING_ARRAY, desc)
-        except InvalidParameterTypeException as exc:
-            raise ValueError(f"parameter links must be a list of link names: {exc}") from None
-        try:
-            self.get_parameter("links").value
-        except ParameterUninitializedException:
-            self.set_parameters([Parameter("links", Parameter.Type.STRING_ARRAY, [])])
-
-    def _declare_link_limits(self, model):
-        for link in model.link_names:
-            name = f"jerk_limits.{link}"
-            if not self.has_parameter(name):
-                self.declare_parameter(
-                    name,
-                    0.0,
-                    ParameterDescriptor(
-                        name=name,
-                        type=ParameterType.PARAMETER_DOUBLE,
-                        description=f"jerk limit of link {link}, m/s^3 "
-                        "(0: use jerk_limit; inf: no limit)",
-                    ),
-                )
-                P.validate(name, self._p(name))
-
-    def _link_limits(self, model, overrides=None):
-        out = {}
-        for link in model.link_names:
-            name = f"jerk_limits.{link}"
-            v = overrides[name] if overrides and name in overrides else self._p(name)
-            if float(v) != 0.0:
-                out[link] = float(v)
-        return out
-
     def _load_model(self, source: str, label: str, config: HandlerConfig | None = None) -> None:
         """Load a URDF (path or XML) and swap it in; ValueError if refused (old model kept)."""
         model = KinematicModel.from_urdf(source)
@@ -313,8 +264,8 @@ class HyperkinNode(Node):
             raise ValueError("the URDF has no movable joints")
         cfg = config or self.handler.config
         self.handler.validate_config(replace(cfg, jerk_limits={}), model)
-        self._declare_link_limits(model)
-        self.handler.set_model(model, label, replace(cfg, jerk_limits=self._link_limits(model)))
+        P.declare_link_limits(self, model)
+        self.handler.set_model(model, label, replace(cfg, jerk_limits=P.link_limits(self, model)))
         self._reader = None
         self._warm_up()
         self.get_logger().info(
@@ -363,7 +314,7 @@ class HyperkinNode(Node):
                 any(n.startswith("jerk_limits.") for n in changes)
                 and self.handler.model is not None
             ):
-                cfg = replace(cfg, jerk_limits=self._link_limits(self.handler.model, changes))
+                cfg = replace(cfg, jerk_limits=P.link_limits(self, self.handler.model, changes))
             if "robot_description" in changes or "urdf_path" in changes:
                 desc = changes.get("robot_description", self._p("robot_description"))
                 path = changes.get("urdf_path", self._p("urdf_path"))

@@ -12,7 +12,16 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
-__all__ = ["Param", "PARAMETERS", "declare", "validate", "RELIABILITY"]
+__all__ = [
+    "Param",
+    "PARAMETERS",
+    "declare",
+    "declare_links",
+    "declare_link_limits",
+    "link_limits",
+    "validate",
+    "RELIABILITY",
+]
 
 RELIABILITY = ("reliable", "best_effort")
 
@@ -243,3 +252,63 @@ def declare(node) -> None:
             ),
         )
         validate(p.name, node.get_parameter(p.name).value)
+
+
+def declare_links(node) -> None:
+    """``links`` as a STRING_ARRAY defaulting to [] (a bare [] would be typed BYTE_ARRAY)."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+    from rclpy.parameter import Parameter
+
+    desc = ParameterDescriptor(
+        name="links",
+        type=ParameterType.PARAMETER_STRING_ARRAY,
+        description="links to publish (empty: every URDF link except the root)",
+    )
+    override = node._parameter_overrides.get("links")
+    if (
+        override is not None
+        and override.type_ != Parameter.Type.STRING_ARRAY
+        and not override.value
+    ):
+        # e.g. `links: []` in YAML: an empty list of any type
+        del node._parameter_overrides["links"]
+    try:
+        node.declare_parameter("links", Parameter.Type.STRING_ARRAY, desc)
+    except InvalidParameterTypeException as exc:
+        raise ValueError(f"parameter links must be a list of link names: {exc}") from None
+    try:
+        node.get_parameter("links").value
+    except ParameterUninitializedException:
+        node.set_parameters([Parameter("links", Parameter.Type.STRING_ARRAY, [])])
+
+
+def declare_link_limits(node, model) -> None:
+    """``jerk_limits.<link>`` for every link of ``model`` not declared yet (0.0: the global)."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+
+    for link in model.link_names:
+        name = f"jerk_limits.{link}"
+        if not node.has_parameter(name):
+            node.declare_parameter(
+                name,
+                0.0,
+                ParameterDescriptor(
+                    name=name,
+                    type=ParameterType.PARAMETER_DOUBLE,
+                    description=f"jerk limit of link {link}, m/s^3 "
+                    "(0: use jerk_limit; inf: no limit)",
+                ),
+            )
+            validate(name, node.get_parameter(name).value)
+
+
+def link_limits(node, model, overrides=None) -> dict:
+    """{link: limit} of the non-zero ``jerk_limits.<link>`` (``overrides``: pending changes)."""
+    out = {}
+    for link in model.link_names:
+        name = f"jerk_limits.{link}"
+        v = overrides[name] if overrides and name in overrides else node.get_parameter(name).value
+        if float(v) != 0.0:
+            out[link] = float(v)
+    return out
