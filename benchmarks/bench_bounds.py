@@ -42,9 +42,8 @@ def main(argv=None):
     f, fb = model.motion_fields(q, d), model.motion_fields(qb, db)
     ns = dict(model=model, q=q, d=d, qb=qb, db=db, f=f, fb=fb, x=np.ones(8))
     nb = max(1, 20000 // args.batch)
-    compiled = (
-        bounds.AVAILABLE
-    )  # the compiled pass of the pipeline (numba, unless HYPERKIN_FAST=0)
+    # the compiled pass of the pipeline (numba, unless HYPERKIN_FAST=0)
+    compiled = bounds.AVAILABLE
 
     def bounds_rows(tag):
         return [

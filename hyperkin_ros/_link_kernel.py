@@ -141,9 +141,8 @@ def _finite_link(p_all, a_all, g):
         acc += a_all[j, 0] + a_all[j, 1] + a_all[j, 2]
         for r in range(3):
             acc += p_all[j, r, 0] + p_all[j, r, 1] + p_all[j, r, 2]
-    return np.isfinite(
-        acc
-    )  # a sum is finite iff every term is (or it overflowed: not usable either)
+    # a sum is finite iff every term is (or it overflowed: not usable either)
+    return np.isfinite(acc)
 
 
 _finite_link = njit(_finite_link, inline=True)

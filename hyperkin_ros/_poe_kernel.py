@@ -74,9 +74,8 @@ def _fields(q, dq, ints, floats, phi, a, pose):
     phi_rows = phi.reshape((batch * nl * n, 9))  # views: flat rows, fewer index products
     a_rows = a.reshape((batch * nl * n, 3))
     pose_rows = pose.reshape((batch * nl, 16))
-    buf = np.empty(
-        nl * 12 + nl * w * 12 + w * 12 + 24 + 6 * w
-    )  # every entry written before it is read
+    # every entry written before it is read
+    buf = np.empty(nl * 12 + nl * w * 12 + w * 12 + 24 + 6 * w)
     g = buf[: nl * 12].reshape((nl, 12))  # pose of each link (top 3×4)
     at = nl * 12
     h = buf[at : at + nl * w * 12].reshape((nl, w, 12))  # ĥ_l coefficients 1..n (0 unused: I)

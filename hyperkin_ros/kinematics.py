@@ -292,9 +292,8 @@ class KinematicModel:
         nl, dof = len(self.link_names), len(self.joint_names)
         self.dof = dof
         self.parent = self._frozen(np.asarray(parent, dtype=np.intp))
-        self.origin = self._frozen(
-            np.asarray(origin, dtype=float)
-        )  # (L, 4, 4) parent → joint frame
+        # (L, 4, 4) parent → joint frame
+        self.origin = self._frozen(np.asarray(origin, dtype=float))
         self.twist = self._frozen(np.asarray(twist, dtype=float))  # (L, 6) local screw (w, v)
         self.kind = self._frozen(np.asarray(kind, dtype=np.intp))
         self.q_index = self._frozen(np.asarray(q_index, dtype=np.intp))
@@ -917,9 +916,8 @@ class KinematicModel:
         #    ([ũ | R v] · [[I, −t], [0, 1]] = [ũ | R v − ũ t]).
         cols = (g[:, :, :3, :] @ self._screw_cols).reshape(batch, nl, 9)
         x1 = (cols @ self._hat_cols).reshape(batch, nl, 4, 4) @ (self._eye4 - g * self._t_mask)
-        x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(
-            batch, nl, 2, 16
-        )  # rows of J^ then of J^²
+        # rows of J^ then of J^²
+        x = np.concatenate((x1, x1 @ x1), axis=-2).reshape(batch, nl, 2, 16)
 
         # 3. α̂, β̂ from the powers (Δq̂)^m (rows of U^m, exact finite series), then
         #    E = exp(J^ Δq̂) = I + α̂ J^ + β̂ J^² (eq. 48 factors), coefficients 0..n.
@@ -976,9 +974,8 @@ class KinematicModel:
         sel = self._sel_t  # (L, dof): θ_l = multiplier_l q_{index_l}
         inv_fact = np.array([1.0 / factorial(j) for j in range(1, n + 1)])
         theta = sel @ q.T + self.offset[:, None]  # (L, B)
-        delta = (sel @ dq.transpose(1, 2, 0)) * inv_fact[
-            :, None, None
-        ]  # (n, L, B): Δq̂ coefficients
+        # (n, L, B): Δq̂ coefficients
+        delta = (sel @ dq.transpose(1, 2, 0)) * inv_fact[:, None, None]
 
         # 1. Real POE, top 3×4 rows g (L, 3, 4, B): local factors M + α MK̂ + β MK̂² as one
         #    stacked matmul, then g_s = g_parent · A_s depth by depth.

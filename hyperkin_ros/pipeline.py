@@ -165,9 +165,8 @@ class Workspace:
         )
         self.limit = self._resolve_limits(jerk_limits)
         self.check = self.order >= 3 and bool(np.isfinite(self.limit).any())
-        self.applied_limit = (
-            self.limit if self.check else np.full(len(names), math.inf)
-        )  # none without jerk
+        # none without jerk
+        self.applied_limit = self.limit if self.check else np.full(len(names), math.inf)
         m = min(self.order, 3)
         self.bounded_orders = tuple(range(1, m + 1))
         self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
@@ -304,11 +303,8 @@ def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:
     ``out`` (the arrays of :meth:`Workspace.buffers`) written.  Plain numpy expressions of the
     module docstring's formulas; the bounds are :func:`hyperkin_ros.bounds.numpy_bounds`."""
     take, n = ws._take, ws.order
-    phi_s, a_s, t = (
-        phi[:, take],
-        a[:, take],
-        pose[:, take][..., :3, 3],
-    )  # (not [:, take, :3, 3]: mixed indexing)
+    # (not [:, take, :3, 3]: mixed indexing)
+    phi_s, a_s, t = phi[:, take], a[:, take], pose[:, take][..., :3, 3]
     out["position"][...] = t
     out["origin"][...] = np.einsum("bljxy,bly->bljx", phi_s, t) + a_s
     out["angular"][...] = 0.0

@@ -641,9 +641,8 @@ def test_dh_model_capsules_are_rigorous_and_tight():
         for s in range(4):
             vals = field_norms(f, s, i, to_world(f.pose[s, i], pts))
             assert np.all(vals <= b.max_norm[s, i] * (1 + REL))
-            surf = np.concatenate(
-                [p + r * _fib(20000) for seg in segs for p in seg]
-            )  # end spheres
+            # end spheres
+            surf = np.concatenate([p + r * _fib(20000) for seg in segs for p in seg])
             dense = field_norms(f, s, i, to_world(f.pose[s, i], surf)).max(axis=0)
             assert np.all(b.max_norm[s, i] <= (1 + SPHERE_OVERSHOOT) * (1 + GAP) * dense)
 

@@ -170,9 +170,8 @@ def test_primitives_urdf_loads_its_mesh():
     shapes = geom.shapes
     l3 = model.link_names.index("link3")
     assert shapes.source[l3] == "collision"
-    assert (
-        shapes.overshoot[l3] == SPHERE_OVERSHOOT
-    )  # from its sphere; the box and the mesh are exact
+    # from its sphere; the box and the mesh are exact
+    assert shapes.overshoot[l3] == SPHERE_OVERSHOOT
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * [
         0.12,
         0.025,

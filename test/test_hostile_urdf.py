@@ -41,10 +41,8 @@ TIME_BOUND = 2.0  # s of CPU time
 WALL_BOUND = 30.0  # s of wall time
 MEM_BOUND = 200 * 1024  # kB of extra peak RSS
 MESH = (Path(__file__).parent / "urdf" / "meshes" / "wedge.stl").resolve()
-WORST = {
-    "time": (0.0, ""),
-    "mem": (0, ""),
-}  # worst case seen, read by benchmarks/bench_hostile_urdf.py
+# worst case seen, read by benchmarks/bench_hostile_urdf.py
+WORST = {"time": (0.0, ""), "mem": (0, "")}
 
 
 # ============================================================================ measuring
@@ -364,9 +362,8 @@ def test_core_refuses(name, build, message, stage):
         assert type(res) is ValueError, (
             f"{name}: expected ValueError from prepare_geometry, got {res!r}"
         )
-        assert str(res).startswith("link 'b' collision[0] ("), (
-            f"{name}: {res}"
-        )  # names link and element
+        # names link and element
+        assert str(res).startswith("link 'b' collision[0] ("), f"{name}: {res}"
     assert re.search(message, str(res), re.IGNORECASE), f"{name}: {res}"
     assert "\n" not in str(res), f"{name}: one line expected: {res}"
     assert "root:x:0:0" not in str(res)  # nothing of /etc/passwd ever leaks into a message

@@ -221,6 +221,5 @@ def test_iiwa7_dh_matches_bundled_urdf_geometry():
         [home_axes[k][0][2] for k in (1, 3, 5)], [0.340, 0.740, 1.140], rtol=0, atol=1e-15
     )
     assert home_flange[2, 3] == pytest.approx(1.266, abs=1e-15)
-    assert _dh_frames(paper, np.zeros(7))[2][2, 3] == pytest.approx(
-        380.0, abs=1e-12
-    )  # the paper: 380 mm
+    # the paper: 380 mm
+    assert _dh_frames(paper, np.zeros(7))[2][2, 3] == pytest.approx(380.0, abs=1e-12)

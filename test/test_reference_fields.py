@@ -430,7 +430,6 @@ def test_xxe_never_expanded():
         with pytest.raises(ValueError, match=XXE_REFUSAL.format(where=where)) as info:
             KinematicModel.from_urdf(source)
         assert type(info.value) is ValueError
-        assert (
-            info.value.__cause__ is None and info.value.__context__ is None
-        )  # refused, not parsed
+        # refused, not parsed
+        assert info.value.__cause__ is None and info.value.__context__ is None
         _entity_text_absent(str(info.value))
