@@ -43,13 +43,23 @@ def _statuses(arrays):
     for arr in arrays:
         for st in arr.status:
             if st.name.startswith("hyperkin"):
-                level = st.level if isinstance(st.level, int) else int.from_bytes(st.level, "little")
+                level = (
+                    st.level if isinstance(st.level, int) else int.from_bytes(st.level, "little")
+                )
                 out.append((level, st.message, {kv.key: kv.value for kv in st.values}))
     return out
 
 
-COUNTERS = ("accepted", "published", "rejected", "inputs_lost", "inputs_lost_by_middleware",
-            "inputs_suspected_lost.joint_jet", "inputs_suspected_lost.joint_states", "estimator_resets")
+COUNTERS = (
+    "accepted",
+    "published",
+    "rejected",
+    "inputs_lost",
+    "inputs_lost_by_middleware",
+    "inputs_suspected_lost.joint_jet",
+    "inputs_suspected_lost.joint_states",
+    "estimator_resets",
+)
 
 
 class Rig:
@@ -58,15 +68,27 @@ class Rig:
     def __init__(self, context, **params):
         N[0] += 1
         self.ctx, self.ns = context, f"/faults{os.getpid()}_{N[0]}"
-        over = {"joint_jet_topic": "jet", "joint_states_topic": "js", "publish_markers": False,
-                "warn_throttle": 3600.0, "diagnostics_period": 0.1, **params}
-        self.node = HyperkinNode(context=context, namespace=self.ns,
-                                 parameter_overrides=[Parameter(k, value=v) for k, v in over.items()])
+        over = {
+            "joint_jet_topic": "jet",
+            "joint_states_topic": "js",
+            "publish_markers": False,
+            "warn_throttle": 3600.0,
+            "diagnostics_period": 0.1,
+            **params,
+        }
+        self.node = HyperkinNode(
+            context=context,
+            namespace=self.ns,
+            parameter_overrides=[Parameter(k, value=v) for k, v in over.items()],
+        )
         self.sink = rclpy.create_node(f"sink{N[0]}", namespace=self.ns, context=context)
         self.got = {"f": [], "b": [], "d": []}
-        self.sub_f = self.sink.create_subscription(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append,
-                                                   1000)
-        self.sub_b = self.sink.create_subscription(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, 1000)
+        self.sub_f = self.sink.create_subscription(
+            MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append, 1000
+        )
+        self.sub_b = self.sink.create_subscription(
+            JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, 1000
+        )
         self.sink.create_subscription(DiagnosticArray, "/diagnostics", self.got["d"].append, 1000)
         self.ex = make_executor("events", context=context)
         self.ex.add_node(self.node)
@@ -80,8 +102,14 @@ class Rig:
         self.jet = self.peer.create_publisher(JointJet, "jet", 100)
         self.js = self.peer.create_publisher(JointState, "js", 100)
         self.ex.add_node(self.peer)
-        assert self.spin_until(lambda: self.jet.get_subscription_count() and self.js.get_subscription_count()
-                               and self.sub_b.get_publisher_count() and self.sub_f.get_publisher_count())
+        assert self.spin_until(
+            lambda: (
+                self.jet.get_subscription_count()
+                and self.js.get_subscription_count()
+                and self.sub_b.get_publisher_count()
+                and self.sub_f.get_publisher_count()
+            )
+        )
 
     def kill_publisher(self):
         self.ex.remove_node(self.peer)
@@ -171,7 +199,8 @@ def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
     for _ in range(20):
         r.ex.spin_once(timeout_sec=0.005)
     r.start_publisher()
-    t1 = t0 + 29 * 10**6 + 500 * 10**6  # 0.5 s gap; the position jumps too (a different trajectory)
+    # 0.5 s gap; the position jumps too (a different trajectory)
+    t1 = t0 + 29 * 10**6 + 500 * 10**6
     fresh = CausalPolyEstimator(7, 3, window=8, timeout=0.1, use_velocity=False)
     expect = None
     post = []
@@ -182,15 +211,23 @@ def test_publisher_dies_and_restarts_estimator_resets_across_the_gap(rig):
         expect = d if expect is None and d is not None else expect
         r.js.publish(_js(t1 + i * 10**6, q))
         sent += 1
-    assert r.spin_until(lambda: r.handled() == sent and len(r.got["f"]) == before + 10 - (need - 1))
+    assert r.spin_until(
+        lambda: r.handled() == sent and len(r.got["f"]) == before + 10 - (need - 1)
+    )
     v = r.values()
     assert v["estimator_resets"] == "1"
-    assert v["rejected.estimator_warmup"] == str(2 * (need - 1)) and v["rejected"] == str(2 * (need - 1))
+    assert v["rejected.estimator_warmup"] == str(2 * (need - 1)) and v["rejected"] == str(
+        2 * (need - 1)
+    )
     first_new = r.got["f"][before]
-    assert (first_new.header.stamp.sec, first_new.header.stamp.nanosec) == divmod(t1 + (need - 1) * 10**6, 10**9)
+    assert (first_new.header.stamp.sec, first_new.header.stamp.nanosec) == divmod(
+        t1 + (need - 1) * 10**6, 10**9
+    )
     f = IIWA.motion_fields(post[need - 1], expect)
     i7 = IIWA.link_names.index("iiwa_link_7")
-    np.testing.assert_allclose(np.asarray(first_new.links[i7 - 1].phi), f.phi[i7].reshape(-1), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(first_new.links[i7 - 1].phi), f.phi[i7].reshape(-1), rtol=1e-9, atol=1e-9
+    )
     # JointJet resumes with the first new sample
     n0 = len(r.got["b"])
     r.jet.publish(joint_jet(IIWA.joint_names, t1 + 10**9, np.zeros(7), np.ones((3, 7))))
@@ -202,7 +239,10 @@ def _burst(r, seq: bool, seconds=1.0, rate=10_000):
     ``seq``) from the in-process publisher, then one more sample after the burst (so that samples
     lost at the burst's end are followed by a received one).  Returns how many were sent."""
     rng = np.random.default_rng(0)
-    msgs = [joint_jet(IIWA.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7))) for _ in range(32)]
+    msgs = [
+        joint_jet(IIWA.joint_names, 0, rng.uniform(-1, 1, 7), rng.normal(size=(3, 7)))
+        for _ in range(32)
+    ]
     period = 10**9 // rate
     t0 = time.perf_counter()
     sent = 0
@@ -219,21 +259,38 @@ def _burst(r, seq: bool, seconds=1.0, rate=10_000):
     for _ in range(50):
         r.ex.spin_once(timeout_sec=0.005)
     n0 = len(r.got["b"])
-    last = joint_jet(IIWA.joint_names, 10**9 + sent * period, np.zeros(7), np.ones((3, 7)),
-                     seq=sent + 1 if seq else 0)
+    last = joint_jet(
+        IIWA.joint_names,
+        10**9 + sent * period,
+        np.zeros(7),
+        np.ones((3, 7)),
+        seq=sent + 1 if seq else 0,
+    )
     r.jet.publish(last)
     sent += 1
     # the node processes the next sample normally
-    assert r.spin_until(lambda: len(r.got["b"]) > n0 and r.sub_b.get_publisher_count()
-                        and r.got["b"][-1].header.stamp.sec == last.header.stamp.sec
-                        and r.got["b"][-1].header.stamp.nanosec == last.header.stamp.nanosec, timeout=10)
+    assert r.spin_until(
+        lambda: (
+            len(r.got["b"]) > n0
+            and r.sub_b.get_publisher_count()
+            and r.got["b"][-1].header.stamp.sec == last.header.stamp.sec
+            and r.got["b"][-1].header.stamp.nanosec == last.header.stamp.nanosec
+        ),
+        timeout=10,
+    )
     return sent
 
 
 def _lost(values: dict) -> int:
     """Inputs the node counts as lost or suspected lost (its /diagnostics values)."""
-    return sum(int(values.get(k, 0)) for k in ("inputs_lost", "inputs_suspected_lost.joint_jet",
-                                                 "inputs_suspected_lost.joint_states"))
+    return sum(
+        int(values.get(k, 0))
+        for k in (
+            "inputs_lost",
+            "inputs_suspected_lost.joint_jet",
+            "inputs_suspected_lost.joint_states",
+        )
+    )
 
 
 def test_burst_10x_rate_losses_counted_never_silent(rig):
@@ -245,9 +302,14 @@ def test_burst_10x_rate_losses_counted_never_silent(rig):
     n0 = len(r.got["d"])
     sent = _burst(r, seq=True)
     v = r.settled()
-    accepted, rejected, lost_seq = int(v["accepted"]), int(v["rejected"]), int(v["inputs_lost.joint_jet_seq"])
+    accepted, rejected, lost_seq = (
+        int(v["accepted"]),
+        int(v["rejected"]),
+        int(v["inputs_lost.joint_jet_seq"]),
+    )
     middleware = int(v["inputs_lost_by_middleware"])
-    assert v["rejected.compute_error"] == "0" and _lost(v) == lost_seq + middleware  # nothing merely suspected
+    # nothing merely suspected
+    assert v["rejected.compute_error"] == "0" and _lost(v) == lost_seq + middleware
     assert int(v["published"]) == accepted  # every accepted sample published (each topic, once)
     # (the in-process sink itself cannot keep up with a 10 kHz burst of outputs: not counted here)
     assert accepted + rejected + lost_seq + middleware == sent, (sent, v)
@@ -255,8 +317,11 @@ def test_burst_10x_rate_losses_counted_never_silent(rig):
     if lost_seq + middleware:  # the loss raised the level in the period(s) it happened
         warned = [m for level, m, _ in _statuses(r.got["d"][n0:]) if level == 1]
         assert any("lost" in m for m in warned), warned
-    print(f"\nburst (seq): sent {sent} in 1 s, accepted {accepted}, lost (exact, reported) {lost_seq}, "
-          f"middleware {middleware}, largest batch {v['largest_batch']}")
+    print(
+        f"\nburst (seq): sent {sent} in 1 s, accepted {accepted}, "
+        f"lost (exact, reported) {lost_seq}, "
+        f"middleware {middleware}, largest batch {v['largest_batch']}"
+    )
 
 
 def test_burst_10x_rate_without_seq_losses_estimated_from_stamps(rig):
@@ -273,9 +338,16 @@ def test_burst_10x_rate_without_seq_losses_estimated_from_stamps(rig):
     middleware = int(v["inputs_lost_by_middleware"])
     assert v["inputs_lost.joint_jet_seq"] == "0" and v["published"] == v["accepted"]
     seen = int(v["accepted"]) + int(v["rejected"])
-    assert abs(seen + suspected + middleware - sent) <= 0.01 * sent + 10, (sent, seen, suspected, middleware)
-    print(f"\nburst (stamps): sent {sent}, seen {seen}, suspected lost {suspected} "
-          f"(true {sent - seen - middleware})")
+    assert abs(seen + suspected + middleware - sent) <= 0.01 * sent + 10, (
+        sent,
+        seen,
+        suspected,
+        middleware,
+    )
+    print(
+        f"\nburst (stamps): sent {sent}, seen {seen}, suspected lost {suspected} "
+        f"(true {sent - seen - middleware})"
+    )
 
 
 def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
@@ -287,8 +359,14 @@ def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
         r.jet.publish(joint_jet(IIWA.joint_names, 10**9 + i * 10**6, q, d))
         sent += 1
         if i == 100:
-            for name, value in (("jerk_limit", -1.0), ("jerk_limit", float("nan")), ("links", ["nope"]),
-                                ("marker_time_scale", -1.0), ("order", 5), ("robot_description", "<robot")):
+            for name, value in (
+                ("jerk_limit", -1.0),
+                ("jerk_limit", float("nan")),
+                ("links", ["nope"]),
+                ("marker_time_scale", -1.0),
+                ("order", 5),
+                ("robot_description", "<robot"),
+            ):
                 res = r.node.set_parameters([Parameter(name, value=value)])[0]
                 assert not res.successful and res.reason, name
         r.ex.spin_once(timeout_sec=0.0005)
@@ -296,7 +374,10 @@ def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
     v = r.settled()
     assert v["rejected"] == "0" and v["accepted"] == v["published"] == str(sent)
     assert all(jb.limit == 5.0 for bm in r.got["b"] for jb in bm.links)
-    assert r.node.get_parameter("jerk_limit").value == 5.0 and r.node.get_parameter("order").value == 3
+    assert (
+        r.node.get_parameter("jerk_limit").value == 5.0
+        and r.node.get_parameter("order").value == 3
+    )
     assert v["order"] == "3"
 
 
@@ -334,8 +415,11 @@ def test_node_killed_and_restarted_comes_back_with_its_params(tmp_path):
                 got.clear()
                 end = time.monotonic() + 300  # (minutes when a cold numba cache compiles first)
                 k = 0
-                while time.monotonic() < end and not got:  # publish until the restarted node answers
-                    pub.publish(joint_jet(IIWA.joint_names, 10**9 + k, np.zeros(7), np.ones((2, 7))))
+                # publish until the restarted node answers
+                while time.monotonic() < end and not got:
+                    pub.publish(
+                        joint_jet(IIWA.joint_names, 10**9 + k, np.zeros(7), np.ones((2, 7)))
+                    )
                     k += 1
                     ex.spin_once(timeout_sec=0.1)
                     assert proc.poll() is None
@@ -381,11 +465,11 @@ def test_soak_short():
     print(f"\nsoak: { {k: v for k, v in r.items() if k != 'windows'} }")
     assert r["node_alive"]
     assert r["node_counters"], "no /diagnostics from the node after the drain"
-    sent = r["sent"]
     assert r["node_rejected"] == 0, r
     assert r["lost_in_node"] == 0, r  # every sample the node received was published
     assert r["lost_after_node"] == 0, r  # and every published one arrived
-    assert r["node_inputs_lost"] == r["node_inputs_lost_seq"] == r["lost_before_node"], r  # none silent
+    # none silent
+    assert r["node_inputs_lost"] == r["node_inputs_lost_seq"] == r["lost_before_node"], r
     assert r["lost"] == r["lost_before_node"] >= 0, r
     assert r["received_fields"] == r["received_bounds"] == r["node_published"], r
     assert r["in_flight_after_drain"] == 0, r  # the node worked off its backlog to the last sample

@@ -56,8 +56,10 @@ def _name(prefix: str) -> str:
 
 
 def _sample(rng, n=3, model=IIWA):
-    q = rng.uniform(np.where(np.isfinite(model.lower), model.lower, -np.pi),
-                    np.where(np.isfinite(model.upper), model.upper, np.pi))
+    q = rng.uniform(
+        np.where(np.isfinite(model.lower), model.lower, -np.pi),
+        np.where(np.isfinite(model.upper), model.upper, np.pi),
+    )
     return q, rng.normal(size=(n, model.dof)) * np.array([1.0, 2.0, 5.0, 10.0, 20.0][:n])[:, None]
 
 
@@ -80,7 +82,9 @@ def check_outputs(fm, bm, model, q, d, stamp_ns, links=None, limit=0.0):
     w = f.angular_velocity()
 
     def close(got, want):
-        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(got, float), np.asarray(want, float), rtol=1e-12, atol=1e-12
+        )
 
     for lm, jb in zip(fm.links, bm.links):
         i = model.link_names.index(lm.link)
@@ -105,7 +109,9 @@ def statuses(got_d):
     for arr in got_d:
         for st in arr.status:
             if st.name.startswith("hyperkin"):
-                level = st.level if isinstance(st.level, int) else int.from_bytes(st.level, "little")
+                level = (
+                    st.level if isinstance(st.level, int) else int.from_bytes(st.level, "little")
+                )
                 out.append((level, st.message, {kv.key: kv.value for kv in st.values}))
     return out
 
@@ -119,10 +125,12 @@ class Peer:
         self.node = rclpy.create_node(_name("peer"), namespace=ns, context=context)
         self.got = {"f": [], "b": [], "m": [], "d": []}
         sub = self.node.create_subscription
-        self.subs = {"f": sub(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append, out_qos),
-                     "b": sub(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, out_qos),
-                     "m": sub(MarkerArray, "hyperkin/markers", self.got["m"].append, out_qos),
-                     "d": sub(DiagnosticArray, "/diagnostics", self.got["d"].append, 100)}
+        self.subs = {
+            "f": sub(MotionFieldArray, "hyperkin/motion_fields", self.got["f"].append, out_qos),
+            "b": sub(JerkBoundArray, "hyperkin/jerk_bounds", self.got["b"].append, out_qos),
+            "m": sub(MarkerArray, "hyperkin/markers", self.got["m"].append, out_qos),
+            "d": sub(DiagnosticArray, "/diagnostics", self.got["d"].append, 100),
+        }
         self.jet = self.node.create_publisher(JointJet, "jet", jet_qos or QoSProfile(depth=100))
         self.ex = make_executor("events", context=context)
         self.ex.add_node(self.node)
@@ -146,15 +154,24 @@ class Peer:
 
     def connected(self, timeout=20.0, proc=None, outputs=("f", "b")):
         """Wait until the jet publisher and the output subscriptions have matched the node."""
-        ok = self.spin_until(lambda: self.jet.get_subscription_count() >= 1
-                             and all(self.subs[k].get_publisher_count() >= 1 for k in outputs),
-                             timeout, proc)
+        ok = self.spin_until(
+            lambda: (
+                self.jet.get_subscription_count() >= 1
+                and all(self.subs[k].get_publisher_count() >= 1 for k in outputs)
+            ),
+            timeout,
+            proc,
+        )
         assert ok, "the peer never matched the node's endpoints"
         self.settle(0.2)
 
     def outputs(self, n, timeout=20.0, proc=None):
-        ok = self.spin_until(lambda: len(self.got["f"]) >= n and len(self.got["b"]) >= n, timeout, proc)
-        assert ok, f"expected {n} outputs, got {len(self.got['f'])} fields / {len(self.got['b'])} bounds"
+        ok = self.spin_until(
+            lambda: len(self.got["f"]) >= n and len(self.got["b"]) >= n, timeout, proc
+        )
+        assert ok, (
+            f"expected {n} outputs, got {len(self.got['f'])} fields / {len(self.got['b'])} bounds"
+        )
 
     def diag(self, pred, timeout=20.0, proc=None):
         """The first hyperkin status (level, message, values) for which ``pred(values)`` holds."""
@@ -164,7 +181,9 @@ class Peer:
             found[:] = [s for s in statuses(self.got["d"]) if pred(s[2])][:1]
             return bool(found)
 
-        assert self.spin_until(look, timeout, proc), f"no such /diagnostics status; last: {statuses(self.got['d'])[-1:]}"
+        assert self.spin_until(look, timeout, proc), (
+            f"no such /diagnostics status; last: {statuses(self.got['d'])[-1:]}"
+        )
         return found[0]
 
     def close(self):
@@ -184,9 +203,17 @@ def rig(context):
 
     def make(out_qos=RELIABLE, jet_qos=None, connect=True, **params):
         ns = "/" + _name("beh")
-        over = {"joint_jet_topic": "jet", "joint_states_topic": "", "publish_markers": False, **params}
-        node = HyperkinNode(context=context, namespace=ns,
-                            parameter_overrides=[Parameter(k, value=v) for k, v in over.items()])
+        over = {
+            "joint_jet_topic": "jet",
+            "joint_states_topic": "",
+            "publish_markers": False,
+            **params,
+        }
+        node = HyperkinNode(
+            context=context,
+            namespace=ns,
+            parameter_overrides=[Parameter(k, value=v) for k, v in over.items()],
+        )
         p = Peer(context, ns, node, out_qos=out_qos, jet_qos=jet_qos)
         made.append(p)
         if connect:
@@ -203,25 +230,42 @@ class NodeProcess:
     (the log) goes to a file, read with :meth:`log`."""
 
     def __init__(self, tmp_path, ns, **params):
-        over = {"joint_jet_topic": "jet", "joint_states_topic": "''", "publish_markers": "false", **params}
+        over = {
+            "joint_jet_topic": "jet",
+            "joint_states_topic": "''",
+            "publish_markers": "false",
+            **params,
+        }
         args = ["--ros-args", "-r", f"__ns:=/{ns}"]
         for k, v in over.items():
             args += ["-p", f"{k}:={v}"]
         self.path = tmp_path / f"{ns}.log"
         self._fh = open(self.path, "w")
-        env = dict(os.environ, RCUTILS_COLORIZED_OUTPUT="0", RCUTILS_LOGGING_BUFFERED_STREAM="0",
-                   PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(node_command() + args, stdout=self._fh, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, env=env)
+        env = dict(
+            os.environ,
+            RCUTILS_COLORIZED_OUTPUT="0",
+            RCUTILS_LOGGING_BUFFERED_STREAM="0",
+            PYTHONUNBUFFERED="1",
+        )
+        self.proc = subprocess.Popen(
+            node_command() + args,
+            stdout=self._fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
 
     def log(self) -> str:
         self._fh.flush()
         return self.path.read_text()
 
-    def wait_ready(self, timeout=300.0):  # (a cold numba cache compiles the kernels first: minutes)
+    def wait_ready(self, timeout=300.0):
+        # (a cold numba cache compiles the kernels first: minutes)
         end = time.monotonic() + timeout
         while time.monotonic() < end and "ready:" not in self.log():
-            assert self.proc.poll() is None, f"node exited with {self.proc.returncode}: {self.log()}"
+            assert self.proc.poll() is None, (
+                f"node exited with {self.proc.returncode}: {self.log()}"
+            )
             time.sleep(0.05)
         assert "ready:" in self.log(), self.log()
 
@@ -254,14 +298,18 @@ def node_process(tmp_path):
 
 
 # ============================================================ process: signals and executors
-@pytest.mark.parametrize("executor, sig", [("events", signal.SIGTERM), ("single", signal.SIGINT),
-                                           ("single", signal.SIGTERM)],
-                         ids=["events-SIGTERM", "single-SIGINT", "single-SIGTERM"])
-def test_process_answers_every_sample_once_and_stops_on_signal(context, node_process, executor, sig):
-    """The node process with ``executor: events`` and ``single``: K paced JointJets give exactly K
-    outputs on each topic (same stamps, same order, numbers = KinematicModel/bounds), /diagnostics
-    counts K accepted and K published; then SIGTERM (or SIGINT) stops it within 5 s with exit code 0
-    and no traceback.  (events + SIGINT: test_node_process.py.)"""
+@pytest.mark.parametrize(
+    "executor, sig",
+    [("events", signal.SIGTERM), ("single", signal.SIGINT), ("single", signal.SIGTERM)],
+    ids=["events-SIGTERM", "single-SIGINT", "single-SIGTERM"],
+)
+def test_process_answers_every_sample_once_and_stops_on_signal(
+    context, node_process, executor, sig
+):
+    """The node process with ``executor: events`` and ``single``: K paced JointJets give
+    exactly K outputs on each topic (same stamps, same order, numbers = KinematicModel/bounds),
+    /diagnostics counts K accepted and K published; then SIGTERM (or SIGINT) stops it within
+    5 s with exit code 0 and no traceback.  (events + SIGINT: test_node_process.py.)"""
     ns = _name("sig")
     np_ = node_process(ns, executor=executor, diagnostics_period=0.2)
     np_.wait_ready()
@@ -280,11 +328,19 @@ def test_process_answers_every_sample_once_and_stops_on_signal(context, node_pro
         peer.outputs(40, proc=np_.proc)
         peer.settle(0.5)  # nothing more arrives
         assert len(peer.got["f"]) == 40 and len(peer.got["b"]) == 40
-        assert [_stamp_ns(m) for m in peer.got["f"]] == [s[0] for s in sent] == [_stamp_ns(m) for m in peer.got["b"]]
+        assert (
+            [_stamp_ns(m) for m in peer.got["f"]]
+            == [s[0] for s in sent]
+            == [_stamp_ns(m) for m in peer.got["b"]]
+        )
         for fm, bm, (stamp, q, d) in zip(peer.got["f"], peer.got["b"], sent):
             check_outputs(fm, bm, IIWA, q, d, stamp)
         _, _, values = peer.diag(lambda v: v["published"] == "40", proc=np_.proc)
-        assert values["accepted"] == "40" and values["rejected"] == "0" and values["inputs_lost"] == "0"
+        assert (
+            values["accepted"] == "40"
+            and values["rejected"] == "0"
+            and values["inputs_lost"] == "0"
+        )
     finally:
         peer.close()
     rc, took = np_.stop(sig)
@@ -318,7 +374,9 @@ def test_qos_input_reliable_default_ignores_a_best_effort_publisher(rig):
     """qos.input_reliability reliable (the default): a best-effort publisher never matches and its
     samples get no output; a reliable publisher on the same topic is answered (the control)."""
     p = rig(diagnostics_period=0.2)
-    be_pub = p.node.create_publisher(JointJet, "jet", QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    be_pub = p.node.create_publisher(
+        JointJet, "jet", QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+    )
     p.settle(1.0)
     assert be_pub.get_subscription_count() == 0 and p.jet.get_subscription_count() == 1
     rng = np.random.default_rng(2)
@@ -343,7 +401,9 @@ def test_qos_output_best_effort_seen_on_the_output_endpoints(rig):
     for topic in ("motion_fields", "jerk_bounds", "markers"):
         infos = p.node.get_publishers_info_by_topic(f"{p.ns}/hyperkin/{topic}")
         assert [i.qos_profile.reliability for i in infos] == [ReliabilityPolicy.BEST_EFFORT], topic
-    strict = p.node.create_subscription(MotionFieldArray, "hyperkin/motion_fields", lambda m: None, RELIABLE)
+    strict = p.node.create_subscription(
+        MotionFieldArray, "hyperkin/motion_fields", lambda m: None, RELIABLE
+    )
     p.settle(0.5)
     assert strict.get_publisher_count() == 0 and p.subs["f"].get_publisher_count() == 1
     rng = np.random.default_rng(3)
@@ -369,7 +429,9 @@ def test_qos_depth_below_one_refused_at_start_with_one_line(tmp_path, node_proce
         lines = [ln for ln in log.splitlines() if ln.strip()]
         assert rc == 1, log
         assert len(lines) == 1, log
-        assert name in lines[0] and f"got {value}" in lines[0] and "refusing to start" in lines[0], log
+        assert (
+            name in lines[0] and f"got {value}" in lines[0] and "refusing to start" in lines[0]
+        ), log
         assert "Traceback" not in log
 
 
@@ -413,8 +475,14 @@ def test_max_batch_burst_outputs_equal_one_by_one_outputs(rig):
 
 # ============================================================ /diagnostics
 BAD = {  # reason -> how many samples of it the test sends
-    "missing_joint": 3, "non_finite": 2, "stamp_backwards": 1, "missing_derivatives": 2,
-    "duplicate_joint": 1, "length_mismatch": 1, "empty": 1, "bad_stamp": 1,
+    "missing_joint": 3,
+    "non_finite": 2,
+    "stamp_backwards": 1,
+    "missing_derivatives": 2,
+    "duplicate_joint": 1,
+    "length_mismatch": 1,
+    "empty": 1,
+    "bad_stamp": 1,
 }
 
 
@@ -424,7 +492,8 @@ def _bad_jet(reason, stamp):
         return joint_jet(names[:-1], stamp, q[:-1], d[:, :-1])
     if reason == "non_finite":
         return joint_jet(names, stamp, np.r_[np.nan, q[1:]], d)
-    if reason == "stamp_backwards":  # 5 ms before the last good sample (a reordering, not a time jump)
+    if reason == "stamp_backwards":
+        # 5 ms before the last good sample (a reordering, not a time jump)
         return joint_jet(names, 10**9 + 6 * 10**6, q, d)
     if reason == "missing_derivatives":
         return joint_jet(names, stamp, q, d[:2])
@@ -460,7 +529,11 @@ def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
     p.outputs(12)
     level, message, values = p.diag(lambda v: v["published"] == "12")
     assert level == 0 and message.startswith("ok"), message
-    assert values["accepted"] == "12" and values["rejected"] == "0" and values["links_over_limit"] == ""
+    assert (
+        values["accepted"] == "12"
+        and values["rejected"] == "0"
+        and values["links_over_limit"] == ""
+    )
     stamp = 2 * 10**9
     for reason, count in BAD.items():
         for _ in range(count):  # (stamps 1 ms apart, as the good ones: no gap to count as loss)
@@ -476,8 +549,11 @@ def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
     assert sum(int(v) for key, v in values.items() if key.startswith("rejected.")) == total
     assert len(p.got["f"]) == 12
     # jerk limits: every link over 1e-9 except iiwa_link_7 (no limit) and iiwa_link_6 (huge limit)
-    for name, value in (("jerk_limit", 1e-9), ("jerk_limits.iiwa_link_7", math.inf),
-                        ("jerk_limits.iiwa_link_6", 1e12)):
+    for name, value in (
+        ("jerk_limit", 1e-9),
+        ("jerk_limits.iiwa_link_7", math.inf),
+        ("jerk_limits.iiwa_link_6", 1e12),
+    ):
         assert p.hk.set_parameters([Parameter(name, value=value)])[0].successful, name
     q, d = _sample(rng)
     p.jet.publish(joint_jet(IIWA.joint_names, stamp + 10**6, q, d))
@@ -490,7 +566,8 @@ def test_diagnostics_ok_counts_and_jerk_limit_warning(rig):
     level, message, values = p.diag(lambda v: v["published"] == "13")
     assert level == 1 and message == "links over their jerk limit: " + ", ".join(over), message
     assert values["links_over_limit"] == ",".join(over)
-    for name in ("jerk_limit", "jerk_limits.iiwa_link_7", "jerk_limits.iiwa_link_6"):  # no limits again
+    # no limits again
+    for name in ("jerk_limit", "jerk_limits.iiwa_link_7", "jerk_limits.iiwa_link_6"):
         assert p.hk.set_parameters([Parameter(name, value=0.0)])[0].successful, name
     p.jet.publish(joint_jet(IIWA.joint_names, stamp + 2 * 10**6, *_sample(rng)))
     p.outputs(14)
@@ -502,14 +579,24 @@ def test_diagnostics_error_no_robot_model_while_the_topic_is_silent(rig):
     """robot_description_topic set and nothing published on it: ERROR "no robot model: waiting
     for robot_description on <topic>" (issue 13: ERROR, was WARN), and every JointJet is
     rejected as no_model (counted, nothing published)."""
-    p = rig(connect=False, diagnostics_period=0.2, robot_description_topic="robot_description_silent")
+    p = rig(
+        connect=False, diagnostics_period=0.2, robot_description_topic="robot_description_silent"
+    )
     p.connected()
     for k in range(4):
         p.jet.publish(joint_jet(IIWA.joint_names, 10**9 + k, np.zeros(7), np.ones((3, 7))))
         p.settle(0.003)
     level, message, values = p.diag(lambda v: v["rejected"] == "4")
-    assert level == 2 and message.startswith("no robot model") and "robot_description_silent" in message, message
-    assert values["rejected.no_model"] == "4" and values["accepted"] == "0" and values["published"] == "0"
+    assert (
+        level == 2
+        and message.startswith("no robot model")
+        and "robot_description_silent" in message
+    ), message
+    assert (
+        values["rejected.no_model"] == "4"
+        and values["accepted"] == "0"
+        and values["published"] == "0"
+    )
     p.settle(0.3)
     assert p.got["f"] == [] and p.got["b"] == []
 
@@ -532,7 +619,9 @@ def test_markers_contents_and_marker_time_scale(rig, order):
 
     def arrows(scale, stamp):
         p.jet.publish(joint_jet(IIWA.joint_names, stamp, q, d))
-        assert p.spin_until(lambda: any(_stamp_ns(ma.markers[0]) == stamp for ma in p.got["m"] if ma.markers))
+        assert p.spin_until(
+            lambda: any(_stamp_ns(ma.markers[0]) == stamp for ma in p.got["m"] if ma.markers)
+        )
         ma = [ma for ma in p.got["m"] if ma.markers and _stamp_ns(ma.markers[0]) == stamp][0]
         assert len(ma.markers) == kinds * len(links)
         seen, out = set(), {}
@@ -546,7 +635,9 @@ def test_markers_contents_and_marker_time_scale(rig, order):
             p0 = np.array([m.points[0].x, m.points[0].y, m.points[0].z])
             p1 = np.array([m.points[1].x, m.points[1].y, m.points[1].z])
             np.testing.assert_allclose(p0, start[i], rtol=0, atol=1e-9)
-            np.testing.assert_allclose(p1, start[i] + field[i, j] * scale ** (j + 1), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(
+                p1, start[i] + field[i, j] * scale ** (j + 1), rtol=0, atol=1e-9
+            )
             out[(j, m.text)] = p1 - p0
         assert seen == {(j, n) for j in range(kinds) for n in links}
         return out
@@ -555,8 +646,12 @@ def test_markers_contents_and_marker_time_scale(rig, order):
     assert p.hk.set_parameters([Parameter("marker_time_scale", value=0.25)])[0].successful
     after = arrows(0.25, 2 * 10**9)
     for (j, link), v in before.items():
-        np.testing.assert_allclose(np.linalg.norm(after[(j, link)]), np.linalg.norm(v) * 2.5 ** (j + 1),
-                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            np.linalg.norm(after[(j, link)]),
+            np.linalg.norm(v) * 2.5 ** (j + 1),
+            rtol=1e-9,
+            atol=1e-12,
+        )
 
 
 # ============================================================ warn_throttle
@@ -622,7 +717,10 @@ def test_urdf_path_at_run_time_swaps_the_model_and_refuses_bad_paths(rig):
     p.jet.publish(joint_jet(IIWA.joint_names, 3 * 10**9, q, d))  # the old robot's joints
     _, _, values = p.diag(lambda v: v["rejected.missing_joint"] == "1")
     assert values["published"] == "2" and path in values["model"], values
-    for bad, words in (("/nonexistent/robot.urdf", "not found"), (str(URDF / "broken_not_xml.urdf"), "XML")):
+    for bad, words in (
+        ("/nonexistent/robot.urdf", "not found"),
+        (str(URDF / "broken_not_xml.urdf"), "XML"),
+    ):
         r = p.hk.set_parameters([Parameter("urdf_path", value=bad)])[0]
         assert not r.successful and words in r.reason and bad in r.reason, r.reason
         assert p.hk.get_parameter("urdf_path").value == path
@@ -633,9 +731,12 @@ def test_urdf_path_at_run_time_swaps_the_model_and_refuses_bad_paths(rig):
     assert len(p.got["f"]) == 3
 
 
-@pytest.mark.xfail(strict=True, reason="node: under an input flood above its capacity its /diagnostics "
-                   "timer is starved for seconds (the EventsExecutor runs the queued subscription events "
-                   "first); measured 3+ s without a status here, 16 s in a 3 kHz soak")
+@pytest.mark.xfail(
+    strict=True,
+    reason="node: under an input flood above its capacity its /diagnostics "
+    "timer is starved for seconds (the EventsExecutor runs the queued subscription events "
+    "first); measured 3+ s without a status here, 16 s in a 3 kHz soak",
+)
 def test_diagnostics_keep_coming_while_the_node_is_flooded(context, node_process):
     """A JointJet flood far above any node's capacity (as fast as this process can publish, about
     10-20 kHz, for 4 s, every sample valid): the node must keep publishing /diagnostics about once
@@ -650,12 +751,16 @@ def test_diagnostics_keep_coming_while_the_node_is_flooded(context, node_process
     np_ = node_process(ns, diagnostics_period=0.5)
     np_.wait_ready()
     peer = Peer(context, f"/{ns}")
-    peer.node.destroy_subscription(peer.subs.pop("f"))  # keep the peer light: no output subscriptions
+    # keep the peer light: no output subscriptions
+    peer.node.destroy_subscription(peer.subs.pop("f"))
     peer.node.destroy_subscription(peer.subs.pop("b"))
     try:
         peer.connected(proc=np_.proc, outputs=())
         rng = np.random.default_rng(12)
-        data = [bytearray(serialize_message(joint_jet(IIWA.joint_names, 0, *_sample(rng)))) for _ in range(64)]
+        data = [
+            bytearray(serialize_message(joint_jet(IIWA.joint_names, 0, *_sample(rng))))
+            for _ in range(64)
+        ]
         raw = peer.node.create_publisher(JointJet, "jet", 1000)
         peer.settle(1.0)
         n0 = len(peer.got["d"])
@@ -670,12 +775,18 @@ def test_diagnostics_keep_coming_while_the_node_is_flooded(context, node_process
                 peer.ex.spin_once(timeout_sec=0)
         t1 = time.time()
         peer.settle(4.0)
-        stamps = sorted(a.header.stamp.sec + a.header.stamp.nanosec * 1e-9 for a in peer.got["d"][n0:]
-                        if any(st.name.startswith("hyperkin") for st in a.status))
+        stamps = sorted(
+            a.header.stamp.sec + a.header.stamp.nanosec * 1e-9
+            for a in peer.got["d"][n0:]
+            if any(st.name.startswith("hyperkin") for st in a.status)
+        )
         during = [t for t in stamps if t0 <= t <= t1]
         gaps = np.diff([t0] + during + [t1])
-        print(f"\nflood: {k} samples in {t1 - t0:.1f} s, {len(during)} statuses published during it, "
-              f"max gap {gaps.max():.2f} s")
+        print(
+            f"\nflood: {k} samples in {t1 - t0:.1f} s, "
+            f"{len(during)} statuses published during it, "
+            f"max gap {gaps.max():.2f} s"
+        )
         assert gaps.max() < 1.5, (k, len(during), gaps.max())
     finally:
         peer.close()

@@ -39,8 +39,12 @@ def test_console_script_with_params_file(tmp_path):
     params = tmp_path / "params.yaml"
     params.write_text(PARAMS.format(ns=ns))
     cmd = node_command()
-    proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", str(params)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        cmd + ["--ros-args", "--params-file", str(params)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("proc_peer", context=ctx)
@@ -58,9 +62,10 @@ def test_console_script_with_params_file(tmp_path):
     q, d = rng.uniform(-1, 1, 7), rng.normal(size=(4, 7)) * 3
     try:
         end = time.monotonic() + 20
-        while time.monotonic() < end and not (pub.get_subscription_count()
-                                              and len(node.get_publishers_info_by_topic(
-                                                  "/hyperkin/jerk_bounds"))):
+        while time.monotonic() < end and not (
+            pub.get_subscription_count()
+            and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
+        ):
             ex.spin_once(timeout_sec=0.05)
             assert proc.poll() is None, proc.stdout.read()
         time.sleep(0.3)  # let the subscriptions match both ways
@@ -76,12 +81,18 @@ def test_console_script_with_params_file(tmp_path):
         assert [lm.link for lm in fm.links] == ["iiwa_link_5", "iiwa_link_7"]
         f = model.motion_fields(q, d)
         i7 = model.link_names.index("iiwa_link_7")
-        np.testing.assert_allclose(np.asarray(fm.links[1].phi), f.phi[i7].reshape(-1), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(fm.links[1].phi), f.phi[i7].reshape(-1), rtol=0, atol=1e-12
+        )
         assert [jb.limit for jb in bm.links] == [0.5, 1000.0]
         assert bm.links[0].exceeded == (bm.links[0].max_jerk > 0.5)
         end = time.monotonic() + 5  # /diagnostics at 1 Hz from the node's timer (EventsExecutor)
-        while time.monotonic() < end and not any(int(dict((kv.key, kv.value) for kv in st.values).get(
-                "accepted", 0)) == 3 for a in got["d"] for st in a.status if st.name.startswith("hyperkin")):
+        while time.monotonic() < end and not any(
+            int(dict((kv.key, kv.value) for kv in st.values).get("accepted", 0)) == 3
+            for a in got["d"]
+            for st in a.status
+            if st.name.startswith("hyperkin")
+        ):
             ex.spin_once(timeout_sec=0.05)
         status = [st for a in got["d"] for st in a.status if st.name.startswith("hyperkin")]
         assert status, "no /diagnostics from the node"
