@@ -67,7 +67,10 @@ class Driver:
         self.rclpy = rclpy
         self.node = rclpy.create_node("bench_driver")
         self.qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.pubs = {t: self.node.create_publisher(JointJet, t, self.qos) for t in ("/joint_jet", ECHO_INPUT)}
+        self.pubs = {
+            t: self.node.create_publisher(JointJet, t, self.qos)
+            for t in ("/joint_jet", ECHO_INPUT)
+        }
         self.pub = self.pubs["/joint_jet"]
         model = KinematicModel.from_urdf(str(bundled_urdf()))
         rng = np.random.default_rng(0)
@@ -83,9 +86,13 @@ class Driver:
         # would: the node pays for delivering both outputs
         self.fields_got = [0]
         if fields:
-            self.node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields",
-                                          lambda raw: self.fields_got.__setitem__(0, self.fields_got[0] + 1),
-                                          self.qos, raw=True)
+            self.node.create_subscription(
+                MotionFieldArray,
+                "/hyperkin/motion_fields",
+                lambda raw: self.fields_got.__setitem__(0, self.fields_got[0] + 1),
+                self.qos,
+                raw=True,
+            )
         # the node's own counters (1 Hz): where samples are lost in the rate search
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -118,20 +125,26 @@ class Driver:
             sec, nsec = np.frombuffer(raw, "<u4", count=2, offset=4)
             recv.append((time.time_ns(), int(sec) * 1_000_000_000 + int(nsec)))
 
-        self.subs[topic] = self.node.create_subscription(self.types[type_name], topic, cb, self.qos, raw=True)
+        self.subs[topic] = self.node.create_subscription(
+            self.types[type_name], topic, cb, self.qos, raw=True
+        )
 
     def wait_matched(self, topic: str, timeout=30.0, input_topic: str = "/joint_jet") -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.ex.spin_once(timeout_sec=0.05)
-            if self.pubs[input_topic].get_subscription_count() and self.node.count_publishers(topic):
+            if self.pubs[input_topic].get_subscription_count() and self.node.count_publishers(
+                topic
+            ):
                 time.sleep(0.5)
                 for _ in range(20):
                     self.ex.spin_once(timeout_sec=0.01)
                 return True
         return False
 
-    def run(self, rate: float, duration: float, drain: float = 2.0, input_topic: str = "/joint_jet"):
+    def run(
+        self, rate: float, duration: float, drain: float = 2.0, input_topic: str = "/joint_jet"
+    ):
         """Publish at ``rate`` for ``duration`` s; returns (sent, received, latencies_ms)."""
         self.recv.clear()
         sent = [0]
@@ -187,16 +200,21 @@ def measure(driver, name, cmd, topic, rate, duration):
     try:
         driver.listen(topic, "JointJet" if topic.startswith("/echo") else "JerkBoundArray")
         if not driver.wait_matched(topic):
-            print(f"{name}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}")
+            print(
+                f"{name}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}"
+            )
             return None
         driver.run(rate, 1.0)  # 1 s warm-up, not counted (first DDS/Python-path calls)
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
         sent, got, lat = driver.run(rate, duration)
         cpu = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
-        p50, p99 = (np.percentile(lat, [50, 99]) if lat.size else (np.nan, np.nan))
-        print(f"{name:<34s} {rate:6.0f} Hz x {duration:4.0f} s: delivered {got}/{sent} "
-              f"({100.0 * got / max(sent, 1):.2f} %), latency p50 {p50:.3f} ms p99 {p99:.3f} ms, "
-              f"CPU {100 * cpu:.0f} %", flush=True)
+        p50, p99 = np.percentile(lat, [50, 99]) if lat.size else (np.nan, np.nan)
+        print(
+            f"{name:<34s} {rate:6.0f} Hz x {duration:4.0f} s: delivered {got}/{sent} "
+            f"({100.0 * got / max(sent, 1):.2f} %), latency p50 {p50:.3f} ms p99 {p99:.3f} ms, "
+            f"CPU {100 * cpu:.0f} %",
+            flush=True,
+        )
         return {"sent": sent, "got": got, "p50": p50, "p99": p99, "cpu": cpu}
     finally:
         stop(proc)
@@ -208,17 +226,24 @@ def interleaved(driver, node_cmd, rounds, seconds, rate=1000):
     nothing (no input).  Returns per-kind pooled latencies, per-round p99s and CPU."""
     echo = start([sys.executable, "-c", ECHO, ECHO_INPUT])
     node = start(node_cmd)
-    kinds = {"echo": (echo, "/echo/jerk_bounds", "JointJet", ECHO_INPUT),
-             "node": (node, "/hyperkin/jerk_bounds", "JerkBoundArray", "/joint_jet")}
+    kinds = {
+        "echo": (echo, "/echo/jerk_bounds", "JointJet", ECHO_INPUT),
+        "node": (node, "/hyperkin/jerk_bounds", "JerkBoundArray", "/joint_jet"),
+    }
     try:
         driver.listen("/echo/jerk_bounds", "JointJet")
         driver.listen("/hyperkin/jerk_bounds", "JerkBoundArray", keep=True)
         for kind, (proc, topic, _, inp) in kinds.items():
             if not driver.wait_matched(topic, input_topic=inp):
-                print(f"{kind}: did not come up: {proc.stderr.read() if proc.poll() is not None else ''}")
+                print(
+                    f"{kind}: did not come up: "
+                    f"{proc.stderr.read() if proc.poll() is not None else ''}"
+                )
                 return None
             driver.run(rate, 1.0, input_topic=inp)  # warm-up, not counted
-        res = {k: {"lat": [], "p99": [], "sent": 0, "got": 0, "cpu": 0.0, "wall": 0.0} for k in kinds}
+        res = {
+            k: {"lat": [], "p99": [], "sent": 0, "got": 0, "cpu": 0.0, "wall": 0.0} for k in kinds
+        }
         for r in range(rounds):
             for kind, (proc, topic, _, inp) in kinds.items():
                 c0, w0 = cpu_seconds(proc.pid), time.monotonic()
@@ -231,7 +256,10 @@ def interleaved(driver, node_cmd, rounds, seconds, rate=1000):
                 d["lat"].append(lat)
                 d["p99"].append(np.percentile(lat, 99) if lat.size else np.nan)
             e, n = res["echo"]["p99"][-1], res["node"]["p99"][-1]
-            print(f"  round {r + 1}/{rounds}: p99 echo {e:.3f} ms, node {n:.3f} ms ({n - e:+.3f})", flush=True)
+            print(
+                f"  round {r + 1}/{rounds}: p99 echo {e:.3f} ms, node {n:.3f} ms ({n - e:+.3f})",
+                flush=True,
+            )
         for d in res.values():
             d["lat"] = np.concatenate(d["lat"])
         return res
@@ -240,9 +268,18 @@ def interleaved(driver, node_cmd, rounds, seconds, rate=1000):
         stop(echo)
 
 
-def max_rate(driver, cmd, topic, rates, step, type_name="JerkBoundArray", input_topic="/joint_jet", node=True):
-    """Highest rate of ``rates`` delivered without loss over ``step`` s (``node``: the hyperkin node,
-    whose /diagnostics count says whether a loss is on its input or its output side)."""
+def max_rate(
+    driver,
+    cmd,
+    topic,
+    rates,
+    step,
+    type_name="JerkBoundArray",
+    input_topic="/joint_jet",
+    node=True,
+):
+    """Highest rate of ``rates`` delivered without loss over ``step`` s (``node``: the hyperkin
+    node, whose /diagnostics count says whether a loss is on its input or its output side)."""
     proc = start(cmd)
     best = 0
     try:
@@ -258,11 +295,16 @@ def max_rate(driver, cmd, topic, rates, step, type_name="JerkBoundArray", input_
             ok = got == sent
             where = ""
             if not ok and before is not None and after is not None:  # the node's count tells where
-                where = (f" (the node published {after - before}, the driver received {got} bounds and "
-                         f"{driver.fields_got[0] - f0} fields)")
-            print(f"  {rate:6.0f} Hz x {step:g} s: delivered {got}/{sent}, p99 "
-                  f"{np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms {'ok' if ok else 'LOSS'}{where}",
-                  flush=True)
+                where = (
+                    f" (the node published {after - before}, the driver received {got} bounds and "
+                    f"{driver.fields_got[0] - f0} fields)"
+                )
+            print(
+                f"  {rate:6.0f} Hz x {step:g} s: delivered {got}/{sent}, p99 "
+                f"{np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms "
+                f"{'ok' if ok else 'LOSS'}{where}",
+                flush=True,
+            )
             if not ok:
                 break
             best = rate
@@ -273,15 +315,28 @@ def max_rate(driver, cmd, topic, rates, step, type_name="JerkBoundArray", input_
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--duration", type=float, default=30.0, help="seconds per 1 kHz run (default 30)")
+    p.add_argument(
+        "--duration", type=float, default=30.0, help="seconds per 1 kHz run (default 30)"
+    )
     p.add_argument("--quick", action="store_true", help="5 s runs, short rate search")
-    p.add_argument("--rounds", type=int, default=10, help="alternating echo/node segments (default 10)")
+    p.add_argument(
+        "--rounds", type=int, default=10, help="alternating echo/node segments (default 10)"
+    )
     p.add_argument("--no-rate", action="store_true", help="skip the max-rate search")
     p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor runs")
-    p.add_argument("--no-fields-subscriber", action="store_true",
-                   help="do not subscribe to ~/motion_fields (the node then delivers ~/jerk_bounds only)")
-    p.add_argument("-p", dest="params", action="append", default=[], metavar="NAME:=VALUE",
-                   help="extra node parameter (repeatable), e.g. -p publish_markers:=false")
+    p.add_argument(
+        "--no-fields-subscriber",
+        action="store_true",
+        help="do not subscribe to ~/motion_fields (the node then delivers ~/jerk_bounds only)",
+    )
+    p.add_argument(
+        "-p",
+        dest="params",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="extra node parameter (repeatable), e.g. -p publish_markers:=false",
+    )
     args = p.parse_args(argv)
     dur = 5.0 if args.quick else args.duration
     driver = Driver(fields=not args.no_fields_subscriber)
@@ -289,38 +344,76 @@ def main(argv=None):
     node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
     for extra in args.params:
         node += ["-p", extra]
-    print(f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; {os.cpu_count()} CPUs; "
-          f"load {os.getloadavg()[0]:.2f}", flush=True)
+    print(
+        f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; {os.cpu_count()} CPUs; "
+        f"load {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
     try:
         seg = dur / args.rounds
-        print(f"1 kHz, {args.rounds} rounds of {seg:.1f} s echo then {seg:.1f} s hyperkin (EventsExecutor), "
-              "both processes up throughout:", flush=True)
+        print(
+            f"1 kHz, {args.rounds} rounds of {seg:.1f} s echo then {seg:.1f} s hyperkin "
+            "(EventsExecutor), both processes up throughout:",
+            flush=True,
+        )
         res = interleaved(driver, node + ["-p", "executor:=events"], args.rounds, seg)
         if res:
-            for kind, label in (("echo", "echo node (floor, EventsExecutor)"), ("node", "hyperkin node, EventsExecutor")):
+            for kind, label in (
+                ("echo", "echo node (floor, EventsExecutor)"),
+                ("node", "hyperkin node, EventsExecutor"),
+            ):
                 d = res[kind]
                 p50, p99 = np.percentile(d["lat"], [50, 99]) if d["lat"].size else (np.nan, np.nan)
-                print(f"{label:<34s} delivered {d['got']}/{d['sent']} ({100.0 * d['got'] / max(d['sent'], 1):.2f} %), "
-                      f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms, CPU {100 * d['cpu'] / max(d['wall'], 1e-9):.0f} %",
-                      flush=True)
+                print(
+                    f"{label:<34s} delivered {d['got']}/{d['sent']} "
+                    f"({100.0 * d['got'] / max(d['sent'], 1):.2f} %), "
+                    f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms, "
+                    f"CPU {100 * d['cpu'] / max(d['wall'], 1e-9):.0f} %",
+                    flush=True,
+                )
             diff = np.array(res["node"]["p99"]) - np.array(res["echo"]["p99"])
             pooled = np.percentile(res["node"]["lat"], 99) - np.percentile(res["echo"]["lat"], 99)
-            print(f"p99 above the echo floor: {pooled:+.3f} ms pooled; per round median {np.median(diff):+.3f} ms "
-                  f"(min {diff.min():+.3f}, max {diff.max():+.3f}); target +0.5 ms")
-        st = None if args.no_single else measure(driver, "hyperkin node, SingleThreadedExecutor",
-                                                  node + ["-p", "executor:=single"], "/hyperkin/jerk_bounds",
-                                                  1000, min(dur, 10.0))
+            print(
+                f"p99 above the echo floor: {pooled:+.3f} ms pooled; "
+                f"per round median {np.median(diff):+.3f} ms "
+                f"(min {diff.min():+.3f}, max {diff.max():+.3f}); target +0.5 ms"
+            )
+        if not args.no_single:
+            measure(
+                driver,
+                "hyperkin node, SingleThreadedExecutor",
+                node + ["-p", "executor:=single"],
+                "/hyperkin/jerk_bounds",
+                1000,
+                min(dur, 10.0),
+            )
         if args.no_rate:
             return
         rates = [1000, 2000, 3000, 4000, 5000, 6000, 8000]
         step = 2.0 if args.quick else 3.0
         for kind in ("events",) if args.no_single else ("events", "single"):
-            print(f"max sustained rate, {kind} executor (zero loss over {step:g} s steps):", flush=True)
-            best = max_rate(driver, node + ["-p", f"executor:={kind}"], "/hyperkin/jerk_bounds", rates, step)
+            print(
+                f"max sustained rate, {kind} executor (zero loss over {step:g} s steps):",
+                flush=True,
+            )
+            best = max_rate(
+                driver, node + ["-p", f"executor:={kind}"], "/hyperkin/jerk_bounds", rates, step
+            )
             print(f"  => {best} Hz", flush=True)
-        print(f"max sustained rate, echo node (one output; zero loss over {step:g} s steps):", flush=True)
-        best = max_rate(driver, [py, "-c", ECHO, ECHO_INPUT], "/echo/jerk_bounds", rates, step, "JointJet",
-                        ECHO_INPUT, node=False)
+        print(
+            f"max sustained rate, echo node (one output; zero loss over {step:g} s steps):",
+            flush=True,
+        )
+        best = max_rate(
+            driver,
+            [py, "-c", ECHO, ECHO_INPUT],
+            "/echo/jerk_bounds",
+            rates,
+            step,
+            "JointJet",
+            ECHO_INPUT,
+            node=False,
+        )
         print(f"  => {best} Hz", flush=True)
     finally:
         driver.close()

@@ -61,7 +61,8 @@ hyperkin:
 """
 
 
-_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time in little-endian CDR: int32 sec, uint32 nanosec
+# builtin_interfaces/Time in little-endian CDR: int32 sec, uint32 nanosec
+_STAMP = struct.Struct("<iI")
 
 
 def _rss_kb(pid: int) -> int:
@@ -93,8 +94,16 @@ def _int(values: dict, key: str):
         return None
 
 
-def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, warmup: float = 2.0,
-             verbose: bool = True, floor: bool = False, drain: float = 60.0, max_burst: int = 50) -> dict:
+def run_soak(
+    seconds: float = 20.0,
+    rate: float = 1000.0,
+    window: float = 5.0,
+    warmup: float = 2.0,
+    verbose: bool = True,
+    floor: bool = False,
+    drain: float = 60.0,
+    max_burst: int = 50,
+) -> dict:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -116,13 +125,21 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
     proc = echo = node = ctx = None  # (cleaned up in the finally below, whatever fails first)
     result: dict = {}
     try:
-        proc = subprocess.Popen(cmd + ["--ros-args", "--params-file", params],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            cmd + ["--ros-args", "--params-file", params],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         if floor:
             from _echo import ECHO  # (not from bench_node: importing that one sets ROS_DOMAIN_ID)
 
-            echo = subprocess.Popen([sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            echo = subprocess.Popen(
+                [sys.executable, "-c", ECHO, f"/{ns}/jet", f"/{ns}/echo"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
         ctx = rclpy.Context()
         rclpy.init(context=ctx)
         node = rclpy.create_node("soak_peer", namespace=f"/{ns}", context=ctx)
@@ -133,7 +150,8 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         proc_p99: list[float] = []  # the node's processing p99 (ms) of each diagnostics period
         proc_p50: list[float] = []  # and its p50
         node_diag: dict = {"values": {}, "count": 0}  # the node's latest /diagnostics values
-        got = {"f": 0, "b": 0, "newest": -1, "primer_f": 0, "primer_b": 0}  # newest: index of the newest sample with an output
+        # newest: index of the newest sample with an output
+        got = {"f": 0, "b": 0, "newest": -1, "primer_f": 0, "primer_b": 0}
 
         # outputs are taken raw (CDR bytes; the stamp read at its fixed offset after the 4-byte
         # encapsulation header): the peer stays light, so that it does not become the bottleneck
@@ -153,7 +171,10 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                     node_diag["values"] = {kv.key: kv.value for kv in st.values}
                     node_diag["count"] += 1
                     for kv in st.values:
-                        for key, into in (("processing_p99_ms", proc_p99), ("processing_p50_ms", proc_p50)):
+                        for key, into in (
+                            ("processing_p99_ms", proc_p99),
+                            ("processing_p50_ms", proc_p50),
+                        ):
                             if kv.key == key:
                                 try:
                                     into.append(float(kv.value))
@@ -177,8 +198,12 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 return
             got["f"] += 1
 
-        node.create_subscription(MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True)
-        node.create_subscription(JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000, raw=True)
+        node.create_subscription(
+            MotionFieldArray, "/hyperkin/motion_fields", on_fields, 1000, raw=True
+        )
+        node.create_subscription(
+            JerkBoundArray, "/hyperkin/jerk_bounds", on_bounds, 1000, raw=True
+        )
         node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
         if echo is not None:
             node.create_subscription(JointJet, "echo", on_echo, 1000, raw=True)
@@ -191,15 +216,28 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
 
         # pre-serialised inputs, the stamp patched in place (as bench_node's driver)
         sentinel = struct.pack("<Q", 0x0123456789ABCDEF)
-        msgs = [bytearray(serialize_message(joint_jet(model.joint_names, 0, rng.uniform(-1, 1, 7),
-                                                      rng.normal(size=(3, 7)), seq=0x0123456789ABCDEF)))
-                for _ in range(64)]
+        msgs = [
+            bytearray(
+                serialize_message(
+                    joint_jet(
+                        model.joint_names,
+                        0,
+                        rng.uniform(-1, 1, 7),
+                        rng.normal(size=(3, 7)),
+                        seq=0x0123456789ABCDEF,
+                    )
+                )
+            )
+            for _ in range(64)
+        ]
         seq_at = msgs[0].find(sentinel)  # seq: 1, 2, ... (the node counts the gaps exactly)
         assert seq_at > 0 and all(m.find(sentinel) == seq_at for m in msgs)
         end = time.monotonic() + 300  # (a cold numba cache: the node compiles its kernels first)
-        while time.monotonic() < end and not (pub.get_subscription_count() >= (2 if echo else 1)
-                                              and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
-                                              and (echo is None or node.get_publishers_info_by_topic(f"/{ns}/echo"))):
+        while time.monotonic() < end and not (
+            pub.get_subscription_count() >= (2 if echo else 1)
+            and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
+            and (echo is None or node.get_publishers_info_by_topic(f"/{ns}/echo"))
+        ):
             ex.spin_once(timeout_sec=0.05)
             if proc.poll() is not None:
                 raise RuntimeError(f"node exited: {proc.stderr.read()}")
@@ -229,13 +267,27 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         while time.monotonic() < end:
             ex.spin_once(timeout_sec=0.01)
             v = node_diag["values"]
-            if (node_diag["count"] >= n_diag + 2 and _int(v, "published") == got["primer_b"] == got["primer_f"]
-                    and _int(v, "accepted") is not None):
-                base = {k: _int(v, k) for k in ("published", "accepted", "rejected", "inputs_lost",
-                                                "inputs_lost.joint_jet_seq", "inputs_lost_by_middleware")}
+            if (
+                node_diag["count"] >= n_diag + 2
+                and _int(v, "published") == got["primer_b"] == got["primer_f"]
+                and _int(v, "accepted") is not None
+            ):
+                base = {
+                    k: _int(v, k)
+                    for k in (
+                        "published",
+                        "accepted",
+                        "rejected",
+                        "inputs_lost",
+                        "inputs_lost.joint_jet_seq",
+                        "inputs_lost_by_middleware",
+                    )
+                }
                 break
         if base is None:
-            raise RuntimeError(f"the node's counters did not settle after the primer: {node_diag['values']}")
+            raise RuntimeError(
+                f"the node's counters did not settle after the primer: {node_diag['values']}"
+            )
         period = 1.0 / rate
         windows = []
         t0 = time.perf_counter()
@@ -275,35 +327,61 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
                 in_window = [x[1] for x in lat[win_lat_from:]]
                 win_lat_from = len(lat)
                 e_window, win_echo_from = echo_lat[win_echo_from:], len(echo_lat)
-                pp, pp50, win_proc_from = proc_p99[win_proc_from:], proc_p50[win_proc_from:], len(proc_p99)
+                pp, pp50, win_proc_from = (
+                    proc_p99[win_proc_from:],
+                    proc_p50[win_proc_from:],
+                    len(proc_p99),
+                )
                 t_now = _cpu_ticks()
                 dt = max(t_now[2] - ticks[2], 1)
-                w = {"t": round(now - t0, 2), "rss_kb": _rss_kb(proc.pid), "sent": i,
-                     "received": got["b"], "backlog": i - got["b"], "in_flight": i - 1 - got["newest"],
-                     "p50_ms": _p(in_window, 50), "p99_ms": _p(in_window, 99),
-                     "cpu_busy": (t_now[0] - ticks[0]) / dt, "cpu_steal": (t_now[1] - ticks[1]) / dt,
-                     "node_processing_p99_ms": max(pp) if pp else None,
-                     "node_processing_p50_ms": float(np.median(pp50)) if pp50 else None,
-                     "driver_late_max_ms": win_late * 1e3, "driver_burst_max": win_burst,
-                     # the node's counters as of its last /diagnostics (up to a period old)
-                     "node_published": _int(node_diag["values"], "published"),
-                     "node_inputs_lost": _int(node_diag["values"], "inputs_lost"),
-                     "warmup": now - t0 < warmup + 1e-9}
+                w = {
+                    "t": round(now - t0, 2),
+                    "rss_kb": _rss_kb(proc.pid),
+                    "sent": i,
+                    "received": got["b"],
+                    "backlog": i - got["b"],
+                    "in_flight": i - 1 - got["newest"],
+                    "p50_ms": _p(in_window, 50),
+                    "p99_ms": _p(in_window, 99),
+                    "cpu_busy": (t_now[0] - ticks[0]) / dt,
+                    "cpu_steal": (t_now[1] - ticks[1]) / dt,
+                    "node_processing_p99_ms": max(pp) if pp else None,
+                    "node_processing_p50_ms": float(np.median(pp50)) if pp50 else None,
+                    "driver_late_max_ms": win_late * 1e3,
+                    "driver_burst_max": win_burst,
+                    # the node's counters as of its last /diagnostics (up to a period old)
+                    "node_published": _int(node_diag["values"], "published"),
+                    "node_inputs_lost": _int(node_diag["values"], "inputs_lost"),
+                    "warmup": now - t0 < warmup + 1e-9,
+                }
                 ticks, win_late, win_burst = t_now, 0.0, 0
                 if echo is not None:
                     w.update(echo_p50_ms=_p(e_window, 50), echo_p99_ms=_p(e_window, 99))
-                    w["above_floor_p99_ms"] = (w["p99_ms"] - w["echo_p99_ms"]
-                                               if w["p99_ms"] is not None and w["echo_p99_ms"] is not None else None)
+                    w["above_floor_p99_ms"] = (
+                        w["p99_ms"] - w["echo_p99_ms"]
+                        if w["p99_ms"] is not None and w["echo_p99_ms"] is not None
+                        else None
+                    )
                 windows.append(w)
                 win_start = now
                 if verbose:
-                    extra = (f" | echo p50={w['echo_p50_ms'] or 0:.3f} p99={w['echo_p99_ms'] or 0:.3f} ms"
-                             if echo is not None else "")
-                    print(f"t={w['t']:7.1f}s rss={w['rss_kb'] / 1024:7.1f} MB sent={w['sent']} "
-                          f"backlog={w['backlog']} p50={w['p50_ms'] or 0:.3f} ms p99={w['p99_ms'] or 0:.3f} ms"
-                          f"{extra} | node processing p99={w['node_processing_p99_ms'] or 0:.3f} ms | "
-                          f"cpu {100 * w['cpu_busy']:.0f}% steal {100 * w['cpu_steal']:.1f}% | driver late "
-                          f"{w['driver_late_max_ms']:.1f} ms (burst {w['driver_burst_max']})", flush=True)
+                    extra = (
+                        f" | echo p50={w['echo_p50_ms'] or 0:.3f} "
+                        f"p99={w['echo_p99_ms'] or 0:.3f} ms"
+                        if echo is not None
+                        else ""
+                    )
+                    print(
+                        f"t={w['t']:7.1f}s rss={w['rss_kb'] / 1024:7.1f} MB sent={w['sent']} "
+                        f"backlog={w['backlog']} p50={w['p50_ms'] or 0:.3f} ms "
+                        f"p99={w['p99_ms'] or 0:.3f} ms"
+                        f"{extra} | node processing "
+                        f"p99={w['node_processing_p99_ms'] or 0:.3f} ms | "
+                        f"cpu {100 * w['cpu_busy']:.0f}% steal {100 * w['cpu_steal']:.1f}% | "
+                        f"driver late "
+                        f"{w['driver_late_max_ms']:.1f} ms (burst {w['driver_burst_max']})",
+                        flush=True,
+                    )
         # drain: until every output arrived, or nothing moves any more (the node's published and
         # received counts, this peer's counts) for two of the node's /diagnostics periods
         t_drain = time.monotonic()
@@ -311,7 +389,13 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         while time.monotonic() - t_drain < drain and (got["b"] < i or got["f"] < i):
             ex.spin_once(timeout_sec=0.01)
             v = node_diag["values"]
-            now_state = (got["b"], got["f"], v.get("published"), v.get("accepted"), v.get("inputs_lost"))
+            now_state = (
+                got["b"],
+                got["f"],
+                v.get("published"),
+                v.get("accepted"),
+                v.get("inputs_lost"),
+            )
             if now_state != state:
                 state, changed_at, diag_at_change = now_state, time.monotonic(), node_diag["count"]
             elif node_diag["count"] >= diag_at_change + 2 and time.monotonic() - changed_at > 1.0:
@@ -327,58 +411,114 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
         slope = float(np.polyfit(ts, rss, 1)[0]) if len(steady) >= 2 else 0.0
         backlog = [w["backlog"] for w in steady]
         p99 = [w["p99_ms"] for w in steady if w["p99_ms"] is not None]
-        result = {"seconds": seconds, "rate_hz": rate, "sent": i, "received_fields": got["f"],
-                  "received_bounds": got["b"], "lost": i - min(got["f"], got["b"]),
-                  "rss_start_kb": int(rss[0]), "rss_end_kb": int(rss[-1]), "rss_slope_kb_per_min": slope,
-                  "backlog_first": backlog[0], "backlog_max": max(backlog), "backlog_last": backlog[-1],
-                  "in_flight_first": steady[0]["in_flight"], "in_flight_last": steady[-1]["in_flight"],
-                  "in_flight_max": max(w["in_flight"] for w in steady), "driver_skipped": skipped,
-                  "p99_first_ms": p99[0] if p99 else None, "p99_last_ms": p99[-1] if p99 else None,
-                  "p99_drift_ms": (p99[-1] - p99[0]) if p99 else None,
-                  # creep shows as a slope; the window-to-window spread is the noise to read it against
-                  "p99_slope_ms_per_min": (float(np.polyfit([w["t"] / 60.0 for w in steady if w["p99_ms"] is not None],
-                                                            p99, 1)[0]) if len(p99) >= 2 else None),
-                  "p99_min_ms": min(p99) if p99 else None, "p99_max_ms": max(p99) if p99 else None,
-                  "p50_ms": float(np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])),
-                  "windows": windows, "node_alive": proc.poll() is None, "drain_s": round(drain_s, 2),
-                  "driver_late_max_ms": max(w["driver_late_max_ms"] for w in windows) if windows else None,
-                  "driver_burst_max": max(w["driver_burst_max"] for w in windows) if windows else None}
+        result = {
+            "seconds": seconds,
+            "rate_hz": rate,
+            "sent": i,
+            "received_fields": got["f"],
+            "received_bounds": got["b"],
+            "lost": i - min(got["f"], got["b"]),
+            "rss_start_kb": int(rss[0]),
+            "rss_end_kb": int(rss[-1]),
+            "rss_slope_kb_per_min": slope,
+            "backlog_first": backlog[0],
+            "backlog_max": max(backlog),
+            "backlog_last": backlog[-1],
+            "in_flight_first": steady[0]["in_flight"],
+            "in_flight_last": steady[-1]["in_flight"],
+            "in_flight_max": max(w["in_flight"] for w in steady),
+            "driver_skipped": skipped,
+            "p99_first_ms": p99[0] if p99 else None,
+            "p99_last_ms": p99[-1] if p99 else None,
+            "p99_drift_ms": (p99[-1] - p99[0]) if p99 else None,
+            # creep shows as a slope; the window-to-window spread is the noise to read it against
+            "p99_slope_ms_per_min": (
+                float(
+                    np.polyfit([w["t"] / 60.0 for w in steady if w["p99_ms"] is not None], p99, 1)[
+                        0
+                    ]
+                )
+                if len(p99) >= 2
+                else None
+            ),
+            "p99_min_ms": min(p99) if p99 else None,
+            "p99_max_ms": max(p99) if p99 else None,
+            "p50_ms": float(
+                np.median([w["p50_ms"] for w in steady if w["p50_ms"] is not None] or [0])
+            ),
+            "windows": windows,
+            "node_alive": proc.poll() is None,
+            "drain_s": round(drain_s, 2),
+            "driver_late_max_ms": max(w["driver_late_max_ms"] for w in windows)
+            if windows
+            else None,
+            "driver_burst_max": max(w["driver_burst_max"] for w in windows) if windows else None,
+        }
         # the stream's counters: the node's final ones minus those after the primer
         v = {k: (_int(node_diag["values"], k), b) for k, b in base.items()}
         if all(x is not None for x, _ in v.values()):
             d = {k: x - b for k, (x, b) in v.items()}
-            received = d["accepted"] + d["rejected"]  # every stream sample the node took from its queue
-            result.update(node_counters=True, primers=primers, node_published=d["published"],
-                          node_accepted=d["accepted"], node_rejected=d["rejected"],
-                          node_inputs_lost=d["inputs_lost"], node_inputs_lost_seq=d["inputs_lost.joint_jet_seq"],
-                          node_inputs_lost_by_middleware=d["inputs_lost_by_middleware"],
-                          node_largest_batch=_int(node_diag["values"], "largest_batch"),
-                          lost_before_node=i - received, lost_in_node=received - d["published"],
-                          lost_after_node=d["published"] - min(got["f"], got["b"]),
-                          in_flight_after_drain=i - 1 - got["newest"])
+            # every stream sample the node took from its queue
+            received = d["accepted"] + d["rejected"]
+            result.update(
+                node_counters=True,
+                primers=primers,
+                node_published=d["published"],
+                node_accepted=d["accepted"],
+                node_rejected=d["rejected"],
+                node_inputs_lost=d["inputs_lost"],
+                node_inputs_lost_seq=d["inputs_lost.joint_jet_seq"],
+                node_inputs_lost_by_middleware=d["inputs_lost_by_middleware"],
+                node_largest_batch=_int(node_diag["values"], "largest_batch"),
+                lost_before_node=i - received,
+                lost_in_node=received - d["published"],
+                lost_after_node=d["published"] - min(got["f"], got["b"]),
+                in_flight_after_drain=i - 1 - got["newest"],
+            )
         else:
             result["node_counters"] = False
-        proc_w = [w["node_processing_p99_ms"] for w in steady if w["node_processing_p99_ms"] is not None]
+        proc_w = [
+            w["node_processing_p99_ms"] for w in steady if w["node_processing_p99_ms"] is not None
+        ]
         if proc_w:
-            result.update(node_processing_p99_first_ms=proc_w[0], node_processing_p99_last_ms=proc_w[-1],
-                          node_processing_p99_max_ms=max(proc_w))
-        proc_w = [w["node_processing_p50_ms"] for w in steady if w["node_processing_p50_ms"] is not None]
+            result.update(
+                node_processing_p99_first_ms=proc_w[0],
+                node_processing_p99_last_ms=proc_w[-1],
+                node_processing_p99_max_ms=max(proc_w),
+            )
+        proc_w = [
+            w["node_processing_p50_ms"] for w in steady if w["node_processing_p50_ms"] is not None
+        ]
         if proc_w:
-            result.update(node_processing_p50_first_ms=proc_w[0], node_processing_p50_last_ms=proc_w[-1])
+            result.update(
+                node_processing_p50_first_ms=proc_w[0], node_processing_p50_last_ms=proc_w[-1]
+            )
         if echo is not None:
-            above = [w["above_floor_p99_ms"] for w in steady if w.get("above_floor_p99_ms") is not None]
+            above = [
+                w["above_floor_p99_ms"] for w in steady if w.get("above_floor_p99_ms") is not None
+            ]
             ep99 = [w["echo_p99_ms"] for w in steady if w.get("echo_p99_ms") is not None]
             if above:
-                result.update(above_floor_p99_first_ms=above[0], above_floor_p99_last_ms=above[-1],
-                              above_floor_p99_drift_ms=above[-1] - above[0],
-                              above_floor_p99_median_ms=float(np.median(above)),
-                              echo_p99_first_ms=ep99[0], echo_p99_last_ms=ep99[-1], echo_p99_max_ms=max(ep99))
+                result.update(
+                    above_floor_p99_first_ms=above[0],
+                    above_floor_p99_last_ms=above[-1],
+                    above_floor_p99_drift_ms=above[-1] - above[0],
+                    above_floor_p99_median_ms=float(np.median(above)),
+                    echo_p99_first_ms=ep99[0],
+                    echo_p99_last_ms=ep99[-1],
+                    echo_p99_max_ms=max(ep99),
+                )
             # how much of the node's p99 swing the machine (the echo, same instants) shares
-            pair = [(w["p99_ms"], w["echo_p99_ms"]) for w in steady
-                    if w.get("echo_p99_ms") is not None and w["p99_ms"] is not None]
+            pair = [
+                (w["p99_ms"], w["echo_p99_ms"])
+                for w in steady
+                if w.get("echo_p99_ms") is not None and w["p99_ms"] is not None
+            ]
             if len(pair) >= 3:
                 x = np.log(np.array(pair))
-                result["p99_log_correlation_node_echo"] = float(np.corrcoef(x[:, 0], x[:, 1])[0, 1])
+                result["p99_log_correlation_node_echo"] = float(
+                    np.corrcoef(x[:, 0], x[:, 1])[0, 1]
+                )
     finally:
         for child in (proc, echo):
             if child is not None:
@@ -393,16 +533,31 @@ def run_soak(seconds: float = 20.0, rate: float = 1000.0, window: float = 5.0, w
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--minutes", type=float, default=None, help="soak length in minutes (default: --seconds)")
+    ap.add_argument(
+        "--minutes", type=float, default=None, help="soak length in minutes (default: --seconds)"
+    )
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=1000.0, help="JointJet rate in Hz")
-    ap.add_argument("--window", type=float, default=None, help="report window in s (default 5 s, 60 s for --minutes)")
+    ap.add_argument(
+        "--window",
+        type=float,
+        default=None,
+        help="report window in s (default 5 s, 60 s for --minutes)",
+    )
     ap.add_argument("--max-slope", type=float, default=1024.0, help="allowed RSS slope in kB/min")
     ap.add_argument("--json", default=None, help="write the result as JSON here")
-    ap.add_argument("--no-floor", dest="floor", action="store_false",
-                    help="no echo node alongside (the latency floor of the machine per window)")
-    ap.add_argument("--max-burst", type=int, default=50,
-                    help="after a stall of its own the driver sends at most this many samples at once")
+    ap.add_argument(
+        "--no-floor",
+        dest="floor",
+        action="store_false",
+        help="no echo node alongside (the latency floor of the machine per window)",
+    )
+    ap.add_argument(
+        "--max-burst",
+        type=int,
+        default=50,
+        help="after a stall of its own the driver sends at most this many samples at once",
+    )
     args = ap.parse_args(argv)
     seconds = args.minutes * 60 if args.minutes else args.seconds
     window = args.window or (60.0 if args.minutes and args.minutes >= 2 else 5.0)
@@ -412,8 +567,12 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(r, fh, indent=1)
-    ok = (r["lost"] == 0 and r["rss_slope_kb_per_min"] < args.max_slope and r["node_alive"]
-          and r["in_flight_last"] <= max(r["in_flight_first"], 0) + 200)
+    ok = (
+        r["lost"] == 0
+        and r["rss_slope_kb_per_min"] < args.max_slope
+        and r["node_alive"]
+        and r["in_flight_last"] <= max(r["in_flight_first"], 0) + 200
+    )
     print("soak: " + ("OK" if ok else "FAILED"))
     return 0 if ok else 1
 

@@ -3,9 +3,10 @@
     scripts/env.sh python benchmarks/trace_node.py [--seconds 20] [-p NAME:=VALUE ...]
 
 Starts ``hyperkin_node`` in a subprocess with thin timing wrappers around its JointJet
-callback, the handler's compute step and the output writer (this file, re-run with ``--as-node``), drives it at
-1 kHz from this process (bench_node's driver, which also subscribes to ``~/motion_fields``),
-and joins the node's timestamps with the driver's receive times by header stamp:
+callback, the handler's compute step and the output writer (this file, re-run with
+``--as-node``), drives it at 1 kHz from this process (bench_node's driver, which also
+subscribes to ``~/motion_fields``), and joins the node's timestamps with the driver's
+receive times by header stamp:
 
 * in: header stamp (the driver's send time) → the node's callback starts;
 * handler: callback start → publishing starts (decode, validation, the pipeline);
@@ -62,13 +63,21 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
         hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
         return r
 
-    HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute = on_jet_timed, write_timed, compute_timed
+    HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute = (
+        on_jet_timed,
+        write_timed,
+        compute_timed,
+    )
 
     def dump():
         gc_now = [d["collections"] for d in gc.get_stats()]
-        np.savez(os.path.join(out_dir, "node.npz"), cb=np.array(cb, np.int64).reshape(-1, 3),
-                 pub=np.array(pub, np.int64).reshape(-1, 3), hand=np.array(hand, np.int64).reshape(-1, 2),
-                 gc=np.array([b - a for a, b in zip(gc_first[0], gc_now)] if gc_first else [0, 0, 0]))
+        np.savez(
+            os.path.join(out_dir, "node.npz"),
+            cb=np.array(cb, np.int64).reshape(-1, 3),
+            pub=np.array(pub, np.int64).reshape(-1, 3),
+            hand=np.array(hand, np.int64).reshape(-1, 2),
+            gc=np.array([b - a for a, b in zip(gc_first[0], gc_now)] if gc_first else [0, 0, 0]),
+        )
 
     atexit.register(dump)
     sys.argv = ["hyperkin_node", "--ros-args"] + ros_args
@@ -110,23 +119,36 @@ def main(argv=None) -> int:
     rec = np.load(os.path.join(out, "node.npz"))
     s2r = dict(zip(recv[:, 1].tolist(), recv[:, 0].tolist()))
     s2p = {s: (a, b) for s, a, b in rec["pub"].tolist()}
-    rows = [(t0 - s, s2p[s][0] - t0, s2p[s][1] - s2p[s][0], s2r[s] - s)
-            for s, t0, _ in rec["cb"].tolist() if s in s2r and s in s2p]
+    rows = [
+        (t0 - s, s2p[s][0] - t0, s2p[s][1] - s2p[s][0], s2r[s] - s)
+        for s, t0, _ in rec["cb"].tolist()
+        if s in s2r and s in s2p
+    ]
     r = np.array(rows, float) * 1e-3
     print(f"1 kHz for {args.seconds:g} s: delivered {got}/{sent}, {len(r)} samples joined")
     print(f"{'(µs)':34s} {'p50':>11s} {'p90':>11s} {'p99':>11s}")
-    for i, name in enumerate(["in (stamp -> callback)", "handler (callback -> publishing)",
-                              "publish (both outputs)", "end-to-end (-> ~/jerk_bounds)"]):
+    for i, name in enumerate(
+        [
+            "in (stamp -> callback)",
+            "handler (callback -> publishing)",
+            "publish (both outputs)",
+            "end-to-end (-> ~/jerk_bounds)",
+        ]
+    ):
         print(f"{name:34s} {pct(r[:, i])}")
     h = rec["hand"] * 1e-3
     if len(h) > 10:  # InputHandler.compute: the pipeline call and the Output rows, per callback
         print(f"{'compute wall':34s} {pct(h[:, 0])}")
         print(f"{'compute thread CPU':34s} {pct(h[:, 1])}")
     tail = r[:, 3] > np.percentile(r[:, 3], 99)
-    print("slowest 1 % end to end, means: in {:.0f}, handler {:.0f}, publish {:.0f}, end-to-end {:.0f} µs"
-          .format(*r[tail].mean(axis=0)))
-    print(f"garbage collections since the first sample (gen 0, 1, 2): {rec['gc'].tolist()} "
-          "(the wrappers' own records cause most of them)")
+    print(
+        "slowest 1 % end to end, means: in {:.0f}, handler {:.0f}, publish {:.0f}, "
+        "end-to-end {:.0f} µs".format(*r[tail].mean(axis=0))
+    )
+    print(
+        f"garbage collections since the first sample (gen 0, 1, 2): {rec['gc'].tolist()} "
+        "(the wrappers' own records cause most of them)"
+    )
     return 0
 
 
