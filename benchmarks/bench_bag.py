@@ -39,8 +39,11 @@ def generate(path, seconds, rate=1000, kind="state"):
     offsets = [off for off, cnt in lay.arrays if cnt]
     A, w, ph = np.linspace(0.3, 0.6, 7), np.linspace(1.0, 2.2, 7), np.arange(7) * 0.3
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:
-        c = wr.add_connection("/joint_jet" if jet else "/joint_states", B.JOINT_JET if jet else B.JOINT_STATE,
-                              typestore=B.typestore())
+        c = wr.add_connection(
+            "/joint_jet" if jet else "/joint_states",
+            B.JOINT_JET if jet else B.JOINT_STATE,
+            typestore=B.typestore(),
+        )
         for s0 in range(0, n, 50000):
             k = np.arange(s0, min(n, s0 + 50000))
             t = t0 + k * (10**9 // rate)
@@ -48,9 +51,11 @@ def generate(path, seconds, rate=1000, kind="state"):
             buf = np.tile(np.frombuffer(template, np.uint8), (len(k), 1))
             buf[:, 4:8] = (t // 10**9).astype("<i4").view(np.uint8).reshape(-1, 4)
             buf[:, 8:12] = (t % 10**9).astype("<u4").view(np.uint8).reshape(-1, 4)
-            for j, off in enumerate(offsets):  # q, dq (, ddq, dddq): the j-th derivative of the multisine
+            for j, off in enumerate(
+                offsets
+            ):  # q, dq (, ddq, dddq): the j-th derivative of the multisine
                 v = A * w**j * np.sin(w * s + ph + j * np.pi / 2)
-                buf[:, off:off + 56] = v.view(np.uint8).reshape(-1, 56)
+                buf[:, off : off + 56] = v.view(np.uint8).reshape(-1, 56)
             for ti, row in zip(t.tolist(), buf):
                 wr.write(c, ti, row.tobytes())
     return n
@@ -68,8 +73,10 @@ def main():
     try:
         t = time.perf_counter()
         n = generate(tmp / "in", args.seconds, kind=args.kind)
-        print(f"generated {n} {'JointJet' if args.kind == 'jet' else 'JointState'} samples "
-              f"in {time.perf_counter() - t:.1f} s")
+        print(
+            f"generated {n} {'JointJet' if args.kind == 'jet' else 'JointState'} samples "
+            f"in {time.perf_counter() - t:.1f} s"
+        )
         load = os.getloadavg()[0]
         r0 = resource.getrusage(resource.RUSAGE_SELF)
         t = time.perf_counter()
@@ -80,15 +87,23 @@ def main():
         cpu_u, cpu_s = r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
         print(s.table().splitlines()[-1])
-        print(f"analyze end to end: {s.analysed} samples in {wall:.2f} s = {s.analysed / wall:,.0f} samples/s "
-              f"(target >= 100,000)")
+        print(
+            f"analyze end to end: {s.analysed} samples in {wall:.2f} s = {s.analysed / wall:,.0f} samples/s "
+            f"(target >= 100,000)"
+        )
         print(f"peak RSS {rss:.0f} MiB (target < 1024)")
-        print(f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
-              f"(load average before the run {load:.2f}: other processes share the machine)")
-        print("  stage wall times (read/estimate on the main thread overlap links/write of the previous "
-              "batch on the stage thread, so they add up to more than the wall time):")
+        print(
+            f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
+            f"(load average before the run {load:.2f}: other processes share the machine)"
+        )
+        print(
+            "  stage wall times (read/estimate on the main thread overlap links/write of the previous "
+            "batch on the stage thread, so they add up to more than the wall time):"
+        )
         for k, v in s.timings.items():
-            print(f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s")
+            print(
+                f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s"
+            )
         if out:
             size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20
             print(f"output bag {size:.0f} MiB")

@@ -42,8 +42,14 @@ def run(root: Path, bag: Path, warm: Path, out: Path | None) -> dict:
     if out is not None:
         shutil.rmtree(out, ignore_errors=True)
         shutil.rmtree(f"{out}_warm", ignore_errors=True)
-    p = subprocess.run([sys.executable, "-c", RUN, str(bag), str(warm), str(out or "")], env=env, capture_output=True,
-                       text=True, check=True, cwd=tempfile.gettempdir())
+    p = subprocess.run(
+        [sys.executable, "-c", RUN, str(bag), str(warm), str(out or "")],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tempfile.gettempdir(),
+    )
     res = json.loads(p.stdout.strip().splitlines()[-1])
     if not res["file"].startswith(str(root)):
         raise RuntimeError(f"{root}: imported {res['file']}")
@@ -70,29 +76,44 @@ def main():
         for kind, p in bags.items():
             n = generate(p, args.seconds, kind=kind)
             generate(warm[kind], 3.0, kind=kind)
-        print(f"{n} samples per bag; old = {args.old}, new = {args.new}; load average {os.getloadavg()[0]:.2f}")
+        print(
+            f"{n} samples per bag; old = {args.old}, new = {args.new}; load average {os.getloadavg()[0]:.2f}"
+        )
         results = {}
         for rnd in range(args.rounds):
             for kind, bag in bags.items():
                 for with_out in (False, True):
-                    order = (("old", args.old), ("new", args.new)) if rnd % 2 == 0 else \
-                        (("new", args.new), ("old", args.old))
+                    order = (
+                        (("old", args.old), ("new", args.new))
+                        if rnd % 2 == 0
+                        else (("new", args.new), ("old", args.old))
+                    )
                     for name, root in order:
                         r = run(root, bag, warm[kind], tmp / "out" if with_out else None)
                         rate = r["analysed"] / r["wall"]
                         results.setdefault((kind, with_out, name), []).append(rate)
-                        results.setdefault((kind, with_out, name, "cpu"), []).append(r["analysed"] / r["cpu"])
+                        results.setdefault((kind, with_out, name, "cpu"), []).append(
+                            r["analysed"] / r["cpu"]
+                        )
                         stages = ", ".join(f"{k} {v:.2f}" for k, v in r["timings"].items())
-                        print(f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} {name}: "
-                              f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
-                              flush=True)
-        print("\nmedian samples/s (wall)   old        new  new/old | samples per CPU-second   old        new  new/old")
+                        print(
+                            f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} {name}: "
+                            f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
+                            flush=True,
+                        )
+        print(
+            "\nmedian samples/s (wall)   old        new  new/old | samples per CPU-second   old        new  new/old"
+        )
         for kind in bags:
             for with_out in (False, True):
                 o, nw = (statistics.median(results[(kind, with_out, x)]) for x in ("old", "new"))
-                oc, nc = (statistics.median(results[(kind, with_out, x, "cpu")]) for x in ("old", "new"))
-                print(f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>14,.0f} {nw:>10,.0f} {nw / o:8.2f} |"
-                      f" {oc:>32,.0f} {nc:>10,.0f} {nc / oc:8.2f}")
+                oc, nc = (
+                    statistics.median(results[(kind, with_out, x, "cpu")]) for x in ("old", "new")
+                )
+                print(
+                    f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>14,.0f} {nw:>10,.0f} {nw / o:8.2f} |"
+                    f" {oc:>32,.0f} {nc:>10,.0f} {nc / oc:8.2f}"
+                )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -44,7 +44,10 @@ def read_chunks(bag, names):
     r = B.open_reader(bag)
     try:
         conns = B.joint_connection(r)
-        return sum(len(ch.stamps) for ch in B.read_joint_samples(r, conns, names, chunk_reader=True, path=bag))
+        return sum(
+            len(ch.stamps)
+            for ch in B.read_joint_samples(r, conns, names, chunk_reader=True, path=bag)
+        )
     finally:
         r.close()
 
@@ -53,7 +56,10 @@ def read_rosbags(bag, names):
     r = B.open_reader(bag)
     try:
         conns = B.joint_connection(r)
-        return sum(len(ch.stamps) for ch in B.read_joint_samples(r, conns, names, chunk_reader=False, path=bag))
+        return sum(
+            len(ch.stamps)
+            for ch in B.read_joint_samples(r, conns, names, chunk_reader=False, path=bag)
+        )
     finally:
         r.close()
 
@@ -61,7 +67,7 @@ def read_rosbags(bag, names):
 def read_mcap(bag, names):
     from mcap.reader import make_reader
 
-    f, = Path(bag).glob("*.mcap")
+    (f,) = Path(bag).glob("*.mcap")
 
     def batches(it, size=20000):
         times, raws = [], []
@@ -89,7 +95,9 @@ def messages(model, k):
     for p in enc.parts:
         r = np.tile(p.template, (k, 1))
         n_dbl = (p.size - 4) // 8
-        r[:, 12:12 + 8 * min(n_dbl - 2, 64)] = rng.integers(0, 255, (k, 8 * min(n_dbl - 2, 64)), np.uint8)
+        r[:, 12 : 12 + 8 * min(n_dbl - 2, 64)] = rng.integers(
+            0, 255, (k, 8 * min(n_dbl - 2, 64)), np.uint8
+        )
         rows.append(r)
     return np.arange(k, dtype=np.int64) * 1_000_000 + 1_700_000_000_000_000_000, rows, enc
 
@@ -97,14 +105,16 @@ def messages(model, k):
 def write_own(path, lt, rows, enc):
     from hyperkin_ros.bag.msgtypes import typestore
 
-    w = McapBagWriter(path, [(p.topic, p.msgtype, p.size, p.width) for p in enc.parts], typestore())
+    w = McapBagWriter(
+        path, [(p.topic, p.msgtype, p.size, p.width) for p in enc.parts], typestore()
+    )
 
     def fill(s, e, views):
         for v, r in zip(views, rows):
-            v[:, :r.shape[1]] = r[s:e]
+            v[:, : r.shape[1]] = r[s:e]
 
     for s in range(0, len(lt), 20000):
-        w.write(lt[s:s + 20000], lambda a, b, views, s=s: fill(s + a, s + b, views))
+        w.write(lt[s : s + 20000], lambda a, b, views, s=s: fill(s + a, s + b, views))
     w.close()
 
 
@@ -114,9 +124,11 @@ def write_rosbags(path, lt, rows, enc):
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         conns = [w.add_connection(p.topic, p.msgtype, typestore=B.typestore()) for p in enc.parts]
         times = lt.tolist()
-        for s in range(0, len(lt), 20000):  # per batch: all fields, then all bounds (as analyze writes them)
+        for s in range(
+            0, len(lt), 20000
+        ):  # per batch: all fields, then all bounds (as analyze writes them)
             for c, r in zip(conns, rows):
-                for t, row in zip(times[s:s + 20000], r[s:s + 20000]):
+                for t, row in zip(times[s : s + 20000], r[s : s + 20000]):
                     w.write(c, t, row.data)
 
 
@@ -130,12 +142,14 @@ def write_mcap(path, lt, rows, enc):
         w.start(profile="ros2", library="bench")
         chans = []
         for p in enc.parts:
-            sid = w.register_schema(p.msgtype, "ros2msg", ts.generate_msgdef(p.msgtype, ros_version=2)[0].encode())
+            sid = w.register_schema(
+                p.msgtype, "ros2msg", ts.generate_msgdef(p.msgtype, ros_version=2)[0].encode()
+            )
             chans.append(w.register_channel(p.topic, "cdr", sid, {"offered_qos_profiles": "[]"}))
         times = lt.tolist()
         for s in range(0, len(lt), 20000):
             for c, r in zip(chans, rows):
-                for t, row in zip(times[s:s + 20000], r[s:s + 20000]):
+                for t, row in zip(times[s : s + 20000], r[s : s + 20000]):
                     w.add_message(c, t, row.tobytes(), t)
         w.finish()
 
@@ -189,29 +203,48 @@ def main():
         mb = sum(r.nbytes for r in rows) / 2**20
         t = {}
         for rnd in range(args.rounds):
-            for name, fn in (("read: chunk reader", read_chunks), ("read: rosbags Reader", read_rosbags),
-                             ("read: mcap reader", read_mcap)):
+            for name, fn in (
+                ("read: chunk reader", read_chunks),
+                ("read: rosbags Reader", read_rosbags),
+                ("read: mcap reader", read_mcap),
+            ):
                 t.setdefault(name, []).append(timed(fn, tmp / "in", names))
-            for name, fn in (("write: own writer", write_own), ("write: rosbags Writer", write_rosbags),
-                             ("write: mcap Writer", write_mcap)):
+            for name, fn in (
+                ("write: own writer", write_own),
+                ("write: rosbags Writer", write_rosbags),
+                ("write: mcap Writer", write_mcap),
+            ):
                 shutil.rmtree(tmp / "w", ignore_errors=True)
                 t.setdefault(name, []).append(timed(fn, tmp / "w", lt, rows, enc))
-            for name, fn in (("analyze --out: own writer", analyze_own),
-                             ("analyze --out: rosbags Writer", analyze_rosbags),
-                             ("analyze: chunk reader", analyze_chunks),
-                             ("analyze: rosbags Reader", analyze_rosbags_reader)):
+            for name, fn in (
+                ("analyze --out: own writer", analyze_own),
+                ("analyze --out: rosbags Writer", analyze_rosbags),
+                ("analyze: chunk reader", analyze_chunks),
+                ("analyze: rosbags Reader", analyze_rosbags_reader),
+            ):
                 shutil.rmtree(tmp / "a", ignore_errors=True)
                 t.setdefault(name, []).append(timed(fn, tmp / "in", tmp / "a"))
-            print(f"round {rnd}: " + ", ".join(f"{k_} {v[-1]:.2f} s" for k_, v in t.items()), flush=True)
+            print(
+                f"round {rnd}: " + ", ".join(f"{k_} {v[-1]:.2f} s" for k_, v in t.items()),
+                flush=True,
+            )
         med = {k_: statistics.median(v) for k_, v in t.items()}
-        print(f"\nread: {n} JointJet messages; write: {2 * k} messages ({mb:.0f} MiB); analyze: {n} samples "
-              f"(median of {args.rounds} rounds)")
-        for group, base in (("read", "read: chunk reader"), ("write", "write: own writer"),
-                            ("analyze --out", "analyze --out: own writer"), ("analyze:", "analyze: chunk reader")):
+        print(
+            f"\nread: {n} JointJet messages; write: {2 * k} messages ({mb:.0f} MiB); analyze: {n} samples "
+            f"(median of {args.rounds} rounds)"
+        )
+        for group, base in (
+            ("read", "read: chunk reader"),
+            ("write", "write: own writer"),
+            ("analyze --out", "analyze --out: own writer"),
+            ("analyze:", "analyze: chunk reader"),
+        ):
             for k_, v in med.items():
                 if k_.startswith(group):
                     count = n if group != "write" else 2 * k
-                    print(f"  {k_:<32}{v:8.2f} s {count / v:>12,.0f} /s   {v / med[base]:5.2f}x the hand-written")
+                    print(
+                        f"  {k_:<32}{v:8.2f} s {count / v:>12,.0f} /s   {v / med[base]:5.2f}x the hand-written"
+                    )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

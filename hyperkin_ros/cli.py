@@ -57,7 +57,9 @@ def _derivative_rows(args, dof: int) -> np.ndarray:
         if values is None:
             continue
         if values.shape != (dof,):
-            raise ValueError(f"derivative of order {j} has {values.size} values; the robot has {dof} joints")
+            raise ValueError(
+                f"derivative of order {j} has {values.size} values; the robot has {dof} joints"
+            )
         out[j - 1] = values
     return out
 
@@ -67,15 +69,28 @@ def _cmd_fields(args) -> int:
 
     model = KinematicModel.from_urdf(args.urdf or _default_urdf())
     if args.q.shape != (model.dof,):
-        raise ValueError(f"--q has {args.q.size} values; the robot has {model.dof} joints "
-                         f"({', '.join(model.joint_names)})")
+        raise ValueError(
+            f"--q has {args.q.size} values; the robot has {model.dof} joints "
+            f"({', '.join(model.joint_names)})"
+        )
     fields = model.motion_fields(args.q, _derivative_rows(args, model.dof))
     origin = fields.origin()
     if args.json:
-        out = {"frame": model.root, "order": fields.order, "joint_names": list(model.joint_names),
-               "links": [{"link": name, "phi": fields.phi[i].tolist(), "a": fields.a[i].tolist(),
-                          "pose": fields.pose[i].tolist(), "origin": origin[i].tolist()}
-                         for i, name in enumerate(fields.link_names)]}
+        out = {
+            "frame": model.root,
+            "order": fields.order,
+            "joint_names": list(model.joint_names),
+            "links": [
+                {
+                    "link": name,
+                    "phi": fields.phi[i].tolist(),
+                    "a": fields.a[i].tolist(),
+                    "pose": fields.pose[i].tolist(),
+                    "origin": origin[i].tolist(),
+                }
+                for i, name in enumerate(fields.link_names)
+            ],
+        }
         json.dump(out, sys.stdout, indent=1)
         print()
         return 0
@@ -88,7 +103,9 @@ def _cmd_fields(args) -> int:
             label = labels[j] if j < len(labels) else f"order {j + 1}"
             rows = np.array2string(fields.phi[i, j], separator=", ").replace("\n", "")
             print(f"  Phi_{j + 1} [1/s^{j + 1}] = {rows}")
-            print(f"  a_{j + 1}   [m/s^{j + 1}] = {fields.a[i, j]}   origin {label}: {origin[i, j]}")
+            print(
+                f"  a_{j + 1}   [m/s^{j + 1}] = {fields.a[i, j]}   origin {label}: {origin[i, j]}"
+            )
     return 0
 
 
@@ -100,7 +117,9 @@ def _cmd_symbolic(args) -> int:
     table = DH_TABLES[args.dh]
     phi, a, _, _ = hypercomplex_fields(table, args.link, args.order)
     printer = sp.latex if args.latex else sp.sstr
-    print(f"# DH table {args.dh!r} (lengths in {table.unit}), link {args.link}, order {args.order}")
+    print(
+        f"# DH table {args.dh!r} (lengths in {table.unit}), link {args.link}, order {args.order}"
+    )
     print("# symbols: q<k> joint k, qd<k> its first derivative, qdd<k> second, qddd<k> third, …")
     for j in range(args.order):
         print(f"Phi_{j + 1} = {printer(phi[j])}")
@@ -113,8 +132,10 @@ def _cmd_symbolic(args) -> int:
             res_a = (a[j] - a_d[j]).applyfunc(sp.simplify)
             zero = res_phi.is_zero_matrix and res_a.is_zero_matrix
             worst.append(zero)
-            print(f"# eq. (79) residuals, order {j + 1}: Phi {sp.sstr(res_phi)}, a {sp.sstr(res_a.T)}"
-                  f" -> {'identically zero' if zero else 'NOT ZERO'}")
+            print(
+                f"# eq. (79) residuals, order {j + 1}: Phi {sp.sstr(res_phi)}, a {sp.sstr(res_a.T)}"
+                f" -> {'identically zero' if zero else 'NOT ZERO'}"
+            )
         return 0 if all(worst) else 1
     return 0
 
@@ -125,23 +146,44 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fields", help="print Φ_j and a_j of every link at one state")
     p.add_argument("--urdf", help="URDF file (default: the bundled KUKA LBR iiwa 7 R800)")
-    p.add_argument("--q", type=_numbers, required=True, help="joint positions, rad or m (comma/space separated)")
+    p.add_argument(
+        "--q",
+        type=_numbers,
+        required=True,
+        help="joint positions, rad or m (comma/space separated)",
+    )
     p.add_argument("--dq", type=_numbers, help="joint velocities")
     p.add_argument("--ddq", type=_numbers, help="joint accelerations")
     p.add_argument("--dddq", type=_numbers, help="joint jerks")
-    p.add_argument("--d", type=_higher, action="append", metavar="J=v1,v2,...",
-                   help="derivative of any order J (repeatable), e.g. --d 4=0,0,1,0,0,0,0")
-    p.add_argument("--order", type=int, help="field order n (default: highest derivative given, at least 3)")
+    p.add_argument(
+        "--d",
+        type=_higher,
+        action="append",
+        metavar="J=v1,v2,...",
+        help="derivative of any order J (repeatable), e.g. --d 4=0,0,1,0,0,0,0",
+    )
+    p.add_argument(
+        "--order", type=int, help="field order n (default: highest derivative given, at least 3)"
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(run=_cmd_fields)
 
-    p = sub.add_parser("symbolic", help="closed-form fields from the same core run on sympy symbols")
-    p.add_argument("--dh", choices=["paper", "iiwa7"], default="paper",
-                   help="DH table: 'paper' (the printed example, mm) or 'iiwa7' (as built, m)")
+    p = sub.add_parser(
+        "symbolic", help="closed-form fields from the same core run on sympy symbols"
+    )
+    p.add_argument(
+        "--dh",
+        choices=["paper", "iiwa7"],
+        default="paper",
+        help="DH table: 'paper' (the printed example, mm) or 'iiwa7' (as built, m)",
+    )
     p.add_argument("--link", type=int, default=2)
     p.add_argument("--order", type=int, default=3)
-    p.add_argument("--check", action="store_true",
-                   help="also differentiate the DH map directly and print the residuals (eq. 79)")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="also differentiate the DH map directly and print the residuals (eq. 79)",
+    )
     p.add_argument("--latex", action="store_true")
     p.set_defaults(run=_cmd_symbolic)
 
@@ -155,8 +197,11 @@ def _extensions():
     from importlib import import_module
     from importlib.util import find_spec
 
-    return [import_module(f"{__package__}.{name}").register
-            for name in ("bag.cli",) if find_spec(f"{__package__}.{name}") is not None]
+    return [
+        import_module(f"{__package__}.{name}").register
+        for name in ("bag.cli",)
+        if find_spec(f"{__package__}.{name}") is not None
+    ]
 
 
 def main(argv=None) -> int:

@@ -95,8 +95,13 @@ def from_mapping(d) -> Trajectory:
         raise ValueError("time_from_start must be >= 0")
     has_v = all(v.size for v in vel)
     has_a = has_v and all(a.size for a in acc)
-    return Trajectory(tuple(names), t, np.array(pos), np.array(vel) if has_v else None,
-                      np.array(acc) if has_a else None)
+    return Trajectory(
+        tuple(names),
+        t,
+        np.array(pos),
+        np.array(vel) if has_v else None,
+        np.array(acc) if has_a else None,
+    )
 
 
 def load_trajectory(path) -> Trajectory:
@@ -127,13 +132,17 @@ def _coefficients(T, p0, p1, v0=None, v1=None, a0=None, a1=None) -> np.ndarray:
         return c
     if a0 is None:  # cubic (as the controller's spline)
         c[1] = v0
-        c[2] = (-3.0 * p0 + 3.0 * p1 - 2.0 * T * v0 - T * v1) / T ** 2
-        c[3] = (2.0 * p0 - 2.0 * p1 + T * v0 + T * v1) / T ** 3
+        c[2] = (-3.0 * p0 + 3.0 * p1 - 2.0 * T * v0 - T * v1) / T**2
+        c[3] = (2.0 * p0 - 2.0 * p1 + T * v0 + T * v1) / T**3
         return c
     c[1], c[2] = v0, 0.5 * a0  # quintic
-    T2, T3, T4, T5 = T ** 2, T ** 3, T ** 4, T ** 5
-    c[3] = (-20.0 * p0 + 20.0 * p1 - 3.0 * a0 * T2 + a1 * T2 - 12.0 * v0 * T - 8.0 * v1 * T) / (2.0 * T3)
-    c[4] = (30.0 * p0 - 30.0 * p1 + 3.0 * a0 * T2 - 2.0 * a1 * T2 + 16.0 * v0 * T + 14.0 * v1 * T) / (2.0 * T4)
+    T2, T3, T4, T5 = T**2, T**3, T**4, T**5
+    c[3] = (-20.0 * p0 + 20.0 * p1 - 3.0 * a0 * T2 + a1 * T2 - 12.0 * v0 * T - 8.0 * v1 * T) / (
+        2.0 * T3
+    )
+    c[4] = (
+        30.0 * p0 - 30.0 * p1 + 3.0 * a0 * T2 - 2.0 * a1 * T2 + 16.0 * v0 * T + 14.0 * v1 * T
+    ) / (2.0 * T4)
     c[5] = (-12.0 * p0 + 12.0 * p1 - a0 * T2 + a1 * T2 - 6.0 * v0 * T - 6.0 * v1 * T) / (2.0 * T5)
     return c
 
@@ -144,18 +153,35 @@ def segments(traj: Trajectory) -> np.ndarray:
     out = np.zeros((max(P - 1, 0), 6, len(traj.joint_names)))
     for i in range(P - 1):
         T = traj.times[i + 1] - traj.times[i]
-        v = (None, None) if traj.velocities is None else (traj.velocities[i], traj.velocities[i + 1])
-        a = (None, None) if traj.accelerations is None else (traj.accelerations[i], traj.accelerations[i + 1])
+        v = (
+            (None, None)
+            if traj.velocities is None
+            else (traj.velocities[i], traj.velocities[i + 1])
+        )
+        a = (
+            (None, None)
+            if traj.accelerations is None
+            else (traj.accelerations[i], traj.accelerations[i + 1])
+        )
         out[i] = _coefficients(T, traj.positions[i], traj.positions[i + 1], *v, *a)
     return out
 
 
 def kind(traj: Trajectory) -> str:
-    return "linear" if traj.velocities is None else ("cubic" if traj.accelerations is None else "quintic")
+    return (
+        "linear"
+        if traj.velocities is None
+        else ("cubic" if traj.accelerations is None else "quintic")
+    )
 
 
-def sample(traj: Trajectory, rate: float, order: int = 3, t_start: float | None = None,
-           t_end: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample(
+    traj: Trajectory,
+    rate: float,
+    order: int = 3,
+    t_start: float | None = None,
+    t_end: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (N,), q (N, J), derivatives (N, order, J)) at ``rate`` Hz from the first to the last point."""
     if not rate > 0 or not math.isfinite(rate):
         raise ValueError(f"rate must be > 0 Hz, got {rate}")

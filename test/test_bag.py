@@ -76,10 +76,18 @@ def bags(tmp_path_factory, model):
     d = tmp_path_factory.mktemp("bags")
     names = list(model.joint_names)
     t, q, dq = multisine()
-    jet = write_bag(d / "jet", StoragePlugin.MCAP, B.JOINT_JET,
-                    ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], dq[i])) for i in range(N)))
-    js = write_bag(d / "js", StoragePlugin.SQLITE3, B.JOINT_STATE,
-                   ((t[i] + 5, B.encode_joint_state(int(t[i]), names, q[i], dq[i, 0])) for i in range(N)))
+    jet = write_bag(
+        d / "jet",
+        StoragePlugin.MCAP,
+        B.JOINT_JET,
+        ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], dq[i])) for i in range(N)),
+    )
+    js = write_bag(
+        d / "js",
+        StoragePlugin.SQLITE3,
+        B.JOINT_STATE,
+        ((t[i] + 5, B.encode_joint_state(int(t[i]), names, q[i], dq[i, 0])) for i in range(N)),
+    )
     return {"dir": d, "jet": jet, "js": js, "t": t, "q": q, "d": dq}
 
 
@@ -96,24 +104,39 @@ def compare_with_node(out_bag, outputs):
     for (_, fm), (_, bm), o in zip(fields, bounds, outputs):
         assert (fm.header.stamp.sec, fm.header.stamp.nanosec) == (o.stamp_sec, o.stamp_nanosec)
         assert (bm.header.stamp.sec, bm.header.stamp.nanosec) == (o.stamp_sec, o.stamp_nanosec)
-        assert fm.header.frame_id == o.frame_id and fm.order == o.order and fm.estimated == o.estimated
+        assert (
+            fm.header.frame_id == o.frame_id
+            and fm.order == o.order
+            and fm.estimated == o.estimated
+        )
         assert [lm.link for lm in fm.links] == list(o.link_names) == [jb.link for jb in bm.links]
         for i, lm in enumerate(fm.links):
             np.testing.assert_allclose(lm.phi, o.phi[i].reshape(-1), rtol=0, atol=1e-12)
             np.testing.assert_allclose(lm.a, o.a[i].reshape(-1), rtol=0, atol=1e-12)
-            v = [[x.x, x.y, x.z] for x in (lm.linear_velocity, lm.linear_acceleration, lm.linear_jerk)]
+            v = [
+                [x.x, x.y, x.z]
+                for x in (lm.linear_velocity, lm.linear_acceleration, lm.linear_jerk)
+            ]
             np.testing.assert_allclose(v, o.origin[i, :3], rtol=0, atol=1e-12)
-            np.testing.assert_allclose([lm.angular_velocity.x, lm.angular_velocity.y, lm.angular_velocity.z],
-                                       o.angular_velocity[i], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                [lm.angular_velocity.x, lm.angular_velocity.y, lm.angular_velocity.z],
+                o.angular_velocity[i],
+                rtol=0,
+                atol=1e-12,
+            )
             aa = lm.angular_acceleration
-            np.testing.assert_allclose([aa.x, aa.y, aa.z], o.angular_acceleration[i], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                [aa.x, aa.y, aa.z], o.angular_acceleration[i], rtol=0, atol=1e-12
+            )
         for i, jb in enumerate(bm.links):
             assert jb.max_jerk == pytest.approx(o.max_jerk[i], abs=1e-12)
             p = np.array([jb.point.x, jb.point.y, jb.point.z])
             if not np.allclose(p, o.point[i], rtol=0, atol=1e-12):
                 # a tie between geometry vertices (equal |jerk| to rounding): the batched argmax may
                 # pick the other one; it must reach the same maximum
-                assert np.linalg.norm(o.phi[i, 2] @ p + o.a[i, 2]) == pytest.approx(o.max_jerk[i], abs=1e-12)
+                assert np.linalg.norm(o.phi[i, 2] @ p + o.a[i, 2]) == pytest.approx(
+                    o.max_jerk[i], abs=1e-12
+                )
             assert jb.limit == o.limit[i] and jb.exceeded == bool(o.exceeded[i])
             marg = o.margin[i] if math.isfinite(o.margin[i]) else sys.float_info.max
             assert jb.margin == pytest.approx(marg, abs=1e-12)
@@ -125,7 +148,7 @@ def compare_with_node(out_bag, outputs):
 
 def node_outputs(handler, in_bag, joint_state=False):
     _, msgs = read_bag(in_bag)
-    (topic, rows), = msgs.items()
+    ((topic, rows),) = msgs.items()
     from hyperkin_ros.node import Output
 
     outs = []
@@ -162,13 +185,21 @@ def reference_outputs(model, t, q, d, limit, estimated=False):
     from hyperkin_ros import bounds as hb
 
     f = model.motion_fields(q, d)
-    b = hb.field_bounds(model, f, orders=(1, 2, 3), geometry=hb.prepare_geometry(model, missing_mesh="warn"))
+    b = hb.field_bounds(
+        model, f, orders=(1, 2, 3), geometry=hb.prepare_geometry(model, missing_mesh="warn")
+    )
     chk = hb.check_limits(b, hb.Limits(jerk=limit))
     sel = slice(1, None)
 
     def vee(m):
-        return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
-                              axis=-1)
+        return 0.5 * np.stack(
+            [
+                m[..., 2, 1] - m[..., 1, 2],
+                m[..., 0, 2] - m[..., 2, 0],
+                m[..., 1, 0] - m[..., 0, 1],
+            ],
+            axis=-1,
+        )
 
     phi, a = f.phi[:, sel], f.a[:, sel]
     pos = f.pose[:, sel][..., :3, 3]
@@ -177,13 +208,29 @@ def reference_outputs(model, t, q, d, limit, estimated=False):
     wd = vee(phi[:, :, 1] - phi[:, :, 0] @ phi[:, :, 0])
     out = []
     for k in range(len(t)):
-        out.append(SimpleNamespace(
-            stamp_sec=int(t[k]) // 10**9, stamp_nanosec=int(t[k]) % 10**9, frame_id=model.root, order=3,
-            estimated=estimated, link_names=tuple(model.link_names[1:]), phi=phi[k], a=a[k], origin=origin[k],
-            angular_velocity=w[k], angular_acceleration=wd[k], max_jerk=b.norm(3)[k, sel],
-            point=b.argmax[k, sel, 2], limit=np.full(len(model.link_names) - 1, limit),
-            exceeded=chk.exceeded[k, sel], margin=chk.margin[k, sel], max_speed=b.norm(1)[k, sel],
-            max_acceleration=b.norm(2)[k, sel], any_exceeded=bool(chk.exceeded[k, sel].any())))
+        out.append(
+            SimpleNamespace(
+                stamp_sec=int(t[k]) // 10**9,
+                stamp_nanosec=int(t[k]) % 10**9,
+                frame_id=model.root,
+                order=3,
+                estimated=estimated,
+                link_names=tuple(model.link_names[1:]),
+                phi=phi[k],
+                a=a[k],
+                origin=origin[k],
+                angular_velocity=w[k],
+                angular_acceleration=wd[k],
+                max_jerk=b.norm(3)[k, sel],
+                point=b.argmax[k, sel, 2],
+                limit=np.full(len(model.link_names) - 1, limit),
+                exceeded=chk.exceeded[k, sel],
+                margin=chk.margin[k, sel],
+                max_speed=b.norm(1)[k, sel],
+                max_acceleration=b.norm(2)[k, sel],
+                any_exceeded=bool(chk.exceeded[k, sel].any()),
+            )
+        )
     return out
 
 
@@ -198,7 +245,9 @@ def test_joint_jet_equals_independent_reference(bags, model, tmp_path):
 
 def test_joint_state_causal_equals_node(bags, model, tmp_path):
     out = tmp_path / "out"
-    s = B.analyze_bag(bags["js"], out=str(out), storage="sqlite3", causal=True, jerk_limit=LIMIT, chunk=100)
+    s = B.analyze_bag(
+        bags["js"], out=str(out), storage="sqlite3", causal=True, jerk_limit=LIMIT, chunk=100
+    )
     outs = node_outputs(node_handler(model), bags["js"], joint_state=True)
     assert s.analysed == len(outs) == N - s.skipped["estimator_warmup"]
     compare_with_node(out, outs)
@@ -222,7 +271,9 @@ def test_joint_state_centred_within_tolerance(bags, model, tmp_path):
     assert np.all(edge[scale > 0] < EDGE_TOL), edge
     assert all(m.estimated for _, m in msgs[B.FIELDS_TOPIC])
     # stamps like the input; one chunk size or another gives the same numbers
-    assert [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) for _, m in msgs[B.FIELDS_TOPIC]] == list(bags["t"])
+    assert [
+        (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) for _, m in msgs[B.FIELDS_TOPIC]
+    ] == list(bags["t"])
     out2 = tmp_path / "out2"
     B.analyze_bag(bags["js"], out=str(out2), jerk_limit=LIMIT, chunk=100000, write_fields=False)
     _, msgs2 = read_bag(out2)
@@ -235,7 +286,10 @@ def test_joint_state_centred_within_tolerance(bags, model, tmp_path):
     nl = len(model.link_names) - 1
     assert len(lines) == 1 + N * nl
     row = lines[1 + 5 * nl + 6].split(",")
-    assert row[0] == f"{bags['t'][5] // 10**9}.{bags['t'][5] % 10**9:09d}" and row[1] == model.link_names[7]
+    assert (
+        row[0] == f"{bags['t'][5] // 10**9}.{bags['t'][5] % 10**9:09d}"
+        and row[1] == model.link_names[7]
+    )
     assert float(row[4]) == got[5, 6] and float(row[5]) == LIMIT and row[6] in "01"
 
 
@@ -284,8 +338,23 @@ def test_bad_samples_are_skipped_and_counted(model, tmp_path):
 
 def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
     out = tmp_path / "cli_out"
-    assert main(["analyze", str(bags["js"]), "--out", str(out), "--jerk-limit", str(LIMIT),
-                 "--csv", str(tmp_path / "c.csv"), "--plot", str(tmp_path / "c.png")]) == 0
+    assert (
+        main(
+            [
+                "analyze",
+                str(bags["js"]),
+                "--out",
+                str(out),
+                "--jerk-limit",
+                str(LIMIT),
+                "--csv",
+                str(tmp_path / "c.csv"),
+                "--plot",
+                str(tmp_path / "c.png"),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "iiwa_link_7" in text and "violations" in text and "wrote bag" in text
     types, msgs = read_bag(out)
@@ -300,12 +369,12 @@ def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
         w.write(c, 1, ts.serialize_cdr(String(data="hi"), "std_msgs/msg/String"))
     corrupt = tmp_path / "corrupt"
     shutil.copytree(bags["jet"], corrupt)
-    f, = corrupt.glob("*.mcap")
+    (f,) = corrupt.glob("*.mcap")
     raw = f.read_bytes()
-    f.write_bytes(raw[:len(raw) // 2])
+    f.write_bytes(raw[: len(raw) // 2])
     garbage = tmp_path / "garbage"
     shutil.copytree(bags["jet"], garbage)
-    f, = garbage.glob("*.mcap")
+    (f,) = garbage.glob("*.mcap")
     f.write_bytes(b"\x89MCAP0\r\n" + os.urandom(5000))
     cases = [
         ([str(other)], "no sensor_msgs/msg/JointState or hyperkin_msgs/msg/JointJet topic"),
@@ -320,7 +389,10 @@ def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
     for argv, message in cases:
         assert main(["analyze"] + argv) == 2, argv
         err = capsys.readouterr().err
-        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (argv, err)
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (
+            argv,
+            err,
+        )
 
 
 def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
@@ -332,23 +404,51 @@ def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
     names = list(model.joint_names)
     n, rate = 200, 2.0
     stamps = T0 + np.arange(n, dtype=np.int64) * 10_000_000
-    bag = write_bag(tmp_path / "rp", StoragePlugin.MCAP, B.JOINT_STATE,
-                    ((s, B.encode_joint_state(int(s), names, np.full(7, 0.001 * i))) for i, s in enumerate(stamps)),
-                    topic="/hk_replay_test")
+    bag = write_bag(
+        tmp_path / "rp",
+        StoragePlugin.MCAP,
+        B.JOINT_STATE,
+        (
+            (s, B.encode_joint_state(int(s), names, np.full(7, 0.001 * i)))
+            for i, s in enumerate(stamps)
+        ),
+        topic="/hk_replay_test",
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("replay_test_sub", context=ctx)
     got = []
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    node.create_subscription(JointState, "/hk_replay_test",
-                             lambda m: got.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                                                   time.monotonic())), qos)
+    qos = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE
+    )
+    node.create_subscription(
+        JointState,
+        "/hk_replay_test",
+        lambda m: got.append(
+            (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, time.monotonic())
+        ),
+        qos,
+    )
     from rclpy.executors import SingleThreadedExecutor
 
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "hyperkin_ros.cli", "replay", str(bag), "--rate", str(rate),
-                             "--wait-subscribers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hyperkin_ros.cli",
+            "replay",
+            str(bag),
+            "--rate",
+            str(rate),
+            "--wait-subscribers",
+            "1",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         end = time.monotonic() + 20
         while time.monotonic() < end and (len(got) < n) and (proc.poll() is None or len(got) < n):
@@ -377,16 +477,26 @@ def analyze_without_compiled_code(bag, **kw):
     """analyze_bag in a process with HYPERKIN_FAST=0 (the numpy reference everywhere); its summary."""
     import json
 
-    code = ("import dataclasses, json, sys; from hyperkin_ros import bag as B; "
-            "s = B.analyze_bag(sys.argv[1], **json.loads(sys.argv[2])); "
-            "from hyperkin_ros._jit import AVAILABLE; assert not AVAILABLE; "
-            "print(json.dumps(dataclasses.asdict(s)))")
+    code = (
+        "import dataclasses, json, sys; from hyperkin_ros import bag as B; "
+        "s = B.analyze_bag(sys.argv[1], **json.loads(sys.argv[2])); "
+        "from hyperkin_ros._jit import AVAILABLE; assert not AVAILABLE; "
+        "print(json.dumps(dataclasses.asdict(s)))"
+    )
     env = dict(os.environ, HYPERKIN_FAST="0")
-    p = subprocess.run([sys.executable, "-c", code, str(bag), json.dumps(kw)], env=env, capture_output=True,
-                       text=True, timeout=600)
+    p = subprocess.run(
+        [sys.executable, "-c", code, str(bag), json.dumps(kw)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr
     d = json.loads(p.stdout.strip().splitlines()[-1])
-    links = {k: B.LinkStats(**{**v, "violations": [tuple(x) for x in v["violations"]]}) for k, v in d.pop("links").items()}
+    links = {
+        k: B.LinkStats(**{**v, "violations": [tuple(x) for x in v["violations"]]})
+        for k, v in d.pop("links").items()
+    }
     return B.AnalysisSummary(**d, links=links)
 
 
@@ -394,7 +504,9 @@ def public_writer(monkeypatch):
     """Make analyze write its output bag through rosbags' public Writer instead of the hand-written one."""
     from hyperkin_ros.bag import steps, writing
 
-    monkeypatch.setattr(steps, "open_output", lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage))
+    monkeypatch.setattr(
+        steps, "open_output", lambda path, enc, storage: writing.RosbagsOutput(path, enc, storage)
+    )
 
 
 def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch):
@@ -411,7 +523,7 @@ def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch)
     assert sorted(raw[0]) == sorted(raw[1])
     from mcap.reader import make_reader
 
-    f, = out1.glob("*.mcap")
+    (f,) = out1.glob("*.mcap")
     with open(f, "rb") as fh:
         n = sum(1 for _ in make_reader(fh).iter_messages(log_time_order=True))
     assert n == 2 * N
@@ -437,14 +549,20 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
         c = w.add_connection("/joint_states", B.JOINT_STATE, typestore=ts)
         o = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
         for i in range(n):
-            lt = int(t[i]) + (3000 if i % 17 == 5 else 0)  # some log times later than their neighbours
+            lt = int(t[i]) + (
+                3000 if i % 17 == 5 else 0
+            )  # some log times later than their neighbours
             if i % 23 == 0:
-                raw = B.encode_joint_state(int(t[i]), names + ["extra"], np.r_[q[i], 1.0], np.r_[d[i, 0], 0.0])
+                raw = B.encode_joint_state(
+                    int(t[i]), names + ["extra"], np.r_[q[i], 1.0], np.r_[d[i, 0], 0.0]
+                )
             else:
                 raw = B.encode_joint_state(int(t[i]), names, q[i], d[i, 0])
             w.write(c, lt, raw)
             if i % 7 == 0:
-                w.write(o, lt, ts.serialize_cdr(String(data="x" * (i % 13)), "std_msgs/msg/String"))
+                w.write(
+                    o, lt, ts.serialize_cdr(String(data="x" * (i % 13)), "std_msgs/msg/String")
+                )
 
     from hyperkin_ros.bag import mcap_reader
 
@@ -454,14 +572,19 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
             conns = B.joint_connection(r, None)
             if fast:
                 assert mcap_reader.chunk_batches(path, r.compression_mode, conns, path) is not None
-            return list(B.read_joint_samples(r, conns, model.joint_names, order=3, chunk=chunk, path=path,
-                                             chunk_reader=fast))
+            return list(
+                B.read_joint_samples(
+                    r, conns, model.joint_names, order=3, chunk=chunk, path=path, chunk_reader=fast
+                )
+            )
         finally:
             r.close()
 
     def cat(chunks):
-        return {k: np.concatenate([getattr(ch, k) for ch in chunks])
-                for k in ("stamps", "log_times", "q", "velocity", "has_velocity", "status")}
+        return {
+            k: np.concatenate([getattr(ch, k) for ch in chunks])
+            for k in ("stamps", "log_times", "q", "velocity", "has_velocity", "status")
+        }
 
     ref = run(False, 20000)
     want = cat(ref)
@@ -477,6 +600,7 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
             for k2, v in ch.unknown_names.items():
                 unk[k2] = unk.get(k2, 0) + v
         assert unk == {"extra": len(range(0, n, 23))}
+
     # the record-by-record fallback of a chunk whose index cannot be used
     def refuse(*a):
         raise mcap_reader._Unsupported("test")
@@ -501,8 +625,12 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
     d = d.copy()
     bad = [3, 2500, 4999, 6998]
     d[bad, 2, 3] = 1e300  # finite input, overflowing jerk field
-    bag = write_bag(tmp_path / "big", StoragePlugin.MCAP, B.JOINT_JET,
-                    ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], d[i])) for i in range(n)))
+    bag = write_bag(
+        tmp_path / "big",
+        StoragePlugin.MCAP,
+        B.JOINT_JET,
+        ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], d[i])) for i in range(n)),
+    )
     runs = {}
     for name, kw in (("bulk", {}), ("bulk_small", {"chunk": 3001}), ("numpy", {"numpy": True})):
         out = tmp_path / name
@@ -537,27 +665,56 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
     assert [t_ for topic, t_, _ in plain if topic == B.BOUNDS_TOPIC] == list(t[keep] + 5)
     # against the numpy reference: same stamps and fields; bounds to 1e-12 of the link's peak
     ts = B.typestore()
-    ref = [ts.deserialize_cdr(x, B.BOUNDS_TYPE) for topic, _, x in runs["numpy"] if topic == B.BOUNDS_TOPIC]
-    got = [ts.deserialize_cdr(x, B.BOUNDS_TYPE) for topic, _, x in plain if topic == B.BOUNDS_TOPIC]
-    rj = np.array([[jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin] for m in ref for jb in m.links])
-    gj = np.array([[jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin] for m in got for jb in m.links])
+    ref = [
+        ts.deserialize_cdr(x, B.BOUNDS_TYPE)
+        for topic, _, x in runs["numpy"]
+        if topic == B.BOUNDS_TOPIC
+    ]
+    got = [
+        ts.deserialize_cdr(x, B.BOUNDS_TYPE) for topic, _, x in plain if topic == B.BOUNDS_TOPIC
+    ]
+    rj = np.array(
+        [
+            [jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin]
+            for m in ref
+            for jb in m.links
+        ]
+    )
+    gj = np.array(
+        [
+            [jb.max_jerk, jb.max_speed, jb.max_acceleration, jb.margin]
+            for m in got
+            for jb in m.links
+        ]
+    )
     assert np.all(np.abs(gj - rj) <= 1e-12 * np.maximum(np.abs(rj).max(axis=0), 1e-300))
-    assert [[jb.exceeded for jb in m.links] for m in got] == [[jb.exceeded for jb in m.links] for m in ref]
+    assert [[jb.exceeded for jb in m.links] for m in got] == [
+        [jb.exceeded for jb in m.links] for m in ref
+    ]
     assert [m.any_exceeded for m in got] == [m.any_exceeded for m in ref]
     fr = [x for topic, _, x in runs["numpy"] if topic == B.FIELDS_TOPIC]
     fg = [x for topic, _, x in plain if topic == B.FIELDS_TOPIC]
     assert len(fr) == len(fg)
-    for x, y in zip(fr, fg):  # the fields messages: same layout, doubles to rounding (origin: c = a + Φ t)
+    for x, y in zip(
+        fr, fg
+    ):  # the fields messages: same layout, doubles to rounding (origin: c = a + Φ t)
         assert len(x) == len(y)
         k = (len(x) - 4) // 8
-        np.testing.assert_allclose(np.frombuffer(y, "<f8", k, 4), np.frombuffer(x, "<f8", k, 4), rtol=1e-12,
-                                   atol=1e-12, equal_nan=True)
+        np.testing.assert_allclose(
+            np.frombuffer(y, "<f8", k, 4),
+            np.frombuffer(x, "<f8", k, 4),
+            rtol=1e-12,
+            atol=1e-12,
+            equal_nan=True,
+        )
     a, b = runs["bulk_summary"], runs["numpy_summary"]
     for name in a.links:
         la, lb = a.links[name], b.links[name]
         assert la.max_jerk == pytest.approx(lb.max_jerk, rel=1e-12) and la.t_jerk == lb.t_jerk
         assert [v[:3] for v in la.violations] == [v[:3] for v in lb.violations]
-        assert [v[3] for v in la.violations] == pytest.approx([v[3] for v in lb.violations], rel=1e-12)
+        assert [v[3] for v in la.violations] == pytest.approx(
+            [v[3] for v in lb.violations], rel=1e-12
+        )
     assert a.violations
 
 
@@ -570,15 +727,21 @@ def test_decoder_layouts_of_one_size(model):
     raws = []
     for i in range(40):
         if i % 3 == 1:
-            raws.append(B.encode_joint_state(int(t[i]), [names[k] for k in perm], q[i][perm], d[i, 0][perm]))
+            raws.append(
+                B.encode_joint_state(
+                    int(t[i]), [names[k] for k in perm], q[i][perm], d[i, 0][perm]
+                )
+            )
         elif i % 3 == 2:
             raws.append(B.encode_joint_state(int(t[i]), names, q[i], d[i, 0], frame_id="abc"))
         else:
             raws.append(B.encode_joint_state(int(t[i]), names, q[i], d[i, 0], frame_id="xyz"))
     assert len({len(r) for r in raws}) == 1
     dec = B.Decoder(B.JOINT_STATE, model.joint_names, 3)
-    for ch in (dec.decode(t + 1, raws), dec.decode(t + 1, None, stacked=np.frombuffer(b"".join(raws), np.uint8)
-                                                     .reshape(40, -1))):
+    for ch in (
+        dec.decode(t + 1, raws),
+        dec.decode(t + 1, None, stacked=np.frombuffer(b"".join(raws), np.uint8).reshape(40, -1)),
+    ):
         assert ch.ok.all()
         np.testing.assert_array_equal(ch.q, q)
         np.testing.assert_array_equal(ch.velocity, d[:, 0])
@@ -592,8 +755,12 @@ def test_options_are_not_changed_and_bad_options_are_one_line(bags, tmp_path):
     before = repr(opts)
     s = B.analyze_bag(bags["jet"], opts, order=2, chunk=100)
     assert repr(opts) == before and s.order == 2
-    for kw, text in (({"order": 0}, "--order"), ({"window": 1}, "--window"), ({"storage": "zip"}, "--storage"),
-                     ({"chunk": 0}, "chunk")):
+    for kw, text in (
+        ({"order": 0}, "--order"),
+        ({"window": 1}, "--window"),
+        ({"storage": "zip"}, "--storage"),
+        ({"chunk": 0}, "chunk"),
+    ):
         with pytest.raises(ValueError, match=text):
             B.analyze_bag(bags["jet"], opts, **kw)
     with pytest.raises(TypeError, match="unknown option"):
@@ -614,7 +781,7 @@ def test_mcap_writer_bag_matches_rosbags_writer_bag(bags, tmp_path, monkeypatch)
     meta = []
     for p in (out1, out2):
         info = yaml.safe_load((p / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        f, = p.glob("*.mcap")
+        (f,) = p.glob("*.mcap")
         assert info["relative_file_paths"] == [f.name] and info["files"][0]["path"] == f.name
         for k in ("relative_file_paths", "ros_distro"):
             info.pop(k)
@@ -623,12 +790,19 @@ def test_mcap_writer_bag_matches_rosbags_writer_bag(bags, tmp_path, monkeypatch)
             rd = make_reader(fh)
             summ = rd.get_summary()
             schemas = sorted((s.name, s.encoding, s.data) for s in summ.schemas.values())
-            chans = sorted((c.topic, c.message_encoding, c.metadata["offered_qos_profiles"])
-                           for c in summ.channels.values())
-            counts = sorted((summ.channels[k].topic, v) for k, v in summ.statistics.channel_message_counts.items())
+            chans = sorted(
+                (c.topic, c.message_encoding, c.metadata["offered_qos_profiles"])
+                for c in summ.channels.values()
+            )
+            counts = sorted(
+                (summ.channels[k].topic, v)
+                for k, v in summ.statistics.channel_message_counts.items()
+            )
             fh.seek(0)
-            msgs = [(summ.channels[c.id].topic, m.log_time, m.publish_time, m.data)
-                    for _, c, m in make_reader(fh).iter_messages(log_time_order=True)]
+            msgs = [
+                (summ.channels[c.id].topic, m.log_time, m.publish_time, m.data)
+                for _, c, m in make_reader(fh).iter_messages(log_time_order=True)
+            ]
         meta.append((info, schemas, chans, counts, sorted(msgs)))
     assert meta[0][0] == meta[1][0]
     for a, b in zip(meta[0][1:], meta[1][1:]):

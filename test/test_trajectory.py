@@ -25,7 +25,10 @@ def points_from_poly(coef, times, with_v, with_a):
     pts = []
     for tt in times:
         t = np.array([tt])
-        p = {"positions": poly(coef, t, 0)[0].tolist(), "time_from_start": {"sec": int(tt), "nanosec": int(round((tt % 1) * 1e9))}}
+        p = {
+            "positions": poly(coef, t, 0)[0].tolist(),
+            "time_from_start": {"sec": int(tt), "nanosec": int(round((tt % 1) * 1e9))},
+        }
         if with_v:
             p["velocities"] = poly(coef, t, 1)[0].tolist()
         if with_a:
@@ -34,8 +37,10 @@ def points_from_poly(coef, times, with_v, with_a):
     return {"joint_names": NAMES, "points": pts}
 
 
-@pytest.mark.parametrize("degree, with_v, with_a, expect", [(1, False, False, "linear"), (3, True, False, "cubic"),
-                                                              (5, True, True, "quintic")])
+@pytest.mark.parametrize(
+    "degree, with_v, with_a, expect",
+    [(1, False, False, "linear"), (3, True, False, "cubic"), (5, True, True, "quintic")],
+)
 def test_splines_reproduce_polynomials_of_their_degree(degree, with_v, with_a, expect):
     rng = np.random.default_rng(degree)
     coef = rng.normal(size=(degree + 1, 7)) * 0.3
@@ -50,8 +55,15 @@ def test_splines_reproduce_polynomials_of_their_degree(degree, with_v, with_a, e
 
 def test_knot_continuity_and_hold():
     rng = np.random.default_rng(7)
-    pts = [{"positions": rng.normal(size=7).tolist(), "velocities": rng.normal(size=7).tolist(),
-            "accelerations": rng.normal(size=7).tolist(), "time_from_start": float(i)} for i in range(4)]
+    pts = [
+        {
+            "positions": rng.normal(size=7).tolist(),
+            "velocities": rng.normal(size=7).tolist(),
+            "accelerations": rng.normal(size=7).tolist(),
+            "time_from_start": float(i),
+        }
+        for i in range(4)
+    ]
     traj = from_mapping({"joint_names": NAMES, "points": pts})
     for i, p in enumerate(pts):
         for tt in (i - 1e-9, i + 1e-9):
@@ -67,12 +79,23 @@ def test_knot_continuity_and_hold():
     assert len(t) == 301 and t[-1] == pytest.approx(3.0)
 
 
-@pytest.mark.parametrize("doc, message", [
-    ({"joint_names": NAMES, "points": [{"positions": [0] * 6}]}, "positions has 6 values"),
-    ({"joint_names": NAMES, "points": [{"positions": [0] * 7, "time_from_start": 1.0},
-                                       {"positions": [0] * 7, "time_from_start": 1.0}]}, "increase strictly"),
-    ({"joint_names": [], "points": []}, "joint_names"),
-])
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        ({"joint_names": NAMES, "points": [{"positions": [0] * 6}]}, "positions has 6 values"),
+        (
+            {
+                "joint_names": NAMES,
+                "points": [
+                    {"positions": [0] * 7, "time_from_start": 1.0},
+                    {"positions": [0] * 7, "time_from_start": 1.0},
+                ],
+            },
+            "increase strictly",
+        ),
+        ({"joint_names": [], "points": []}, "joint_names"),
+    ],
+)
 def test_bad_trajectories(doc, message):
     with pytest.raises(ValueError, match=message):
         from_mapping(doc)
@@ -85,10 +108,23 @@ def constructed_violation():
     pts = []
     for t, x in zip(times, q4):
         q = [0.0, 0.3, 0.0, x, 0.0, 0.3, 0.0]
-        pts.append({"positions": q, "velocities": [0.0] * 7, "accelerations": [0.0] * 7, "time_from_start": t})
-    return {"joint_names": NAMES + ["gripper"], "points": [dict(p, positions=p["positions"] + [0.0],
-                                                                velocities=[0.0] * 8, accelerations=[0.0] * 8)
-                                                            for p in pts]}
+        pts.append(
+            {
+                "positions": q,
+                "velocities": [0.0] * 7,
+                "accelerations": [0.0] * 7,
+                "time_from_start": t,
+            }
+        )
+    return {
+        "joint_names": NAMES + ["gripper"],
+        "points": [
+            dict(
+                p, positions=p["positions"] + [0.0], velocities=[0.0] * 8, accelerations=[0.0] * 8
+            )
+            for p in pts
+        ],
+    }
 
 
 def test_check_trajectory_flags_the_violation_at_the_right_time(tmp_path, capsys):
@@ -116,7 +152,10 @@ def test_check_trajectory_flags_the_violation_at_the_right_time(tmp_path, capsys
         assert "quintic interpolation" in out and "iiwa_link_7" in out
         a, b, _ = res.ranges["iiwa_link_7"][0]
         assert f"{a:.3f}-{b:.3f} s" in out
-    assert main(["check-trajectory", str(f), "--rate", "500", "--jerk-limit", str(10 * fast_peak)]) == 0
+    assert (
+        main(["check-trajectory", str(f), "--rate", "500", "--jerk-limit", str(10 * fast_peak)])
+        == 0
+    )
     assert "within limits" in capsys.readouterr().out
 
 
@@ -125,9 +164,12 @@ def test_check_trajectory_mistakes_exit_2(tmp_path, capsys):
     bad.write_text("joint_names: [a, b]\npoints: [{positions: [0, 0]}]\n")
     broken = tmp_path / "broken.yaml"
     broken.write_text("joint_names: [a\n")
-    for argv, msg in (([str(bad)], "does not command URDF joints"), ([str(broken)], "cannot parse"),
-                      ([str(tmp_path / "none.yaml")], "does not exist"),
-                      ([str(bad), "--rate", "0"], "rate")):
+    for argv, msg in (
+        ([str(bad)], "does not command URDF joints"),
+        ([str(broken)], "cannot parse"),
+        ([str(tmp_path / "none.yaml")], "does not exist"),
+        ([str(bad), "--rate", "0"], "rate"),
+    ):
         code = main(["check-trajectory"] + argv)
         err = capsys.readouterr().err
         assert code == 2 and msg in err and "Traceback" not in err, (argv, err)
@@ -140,15 +182,33 @@ def test_check_trajectory_from_a_bag(tmp_path):
     from hyperkin_ros.bag.check import trajectory_from_bag
 
     ts = typestore()
-    JT, JTP = ts.types["trajectory_msgs/msg/JointTrajectory"], ts.types["trajectory_msgs/msg/JointTrajectoryPoint"]
-    Dur, H, T = ts.types["builtin_interfaces/msg/Duration"], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    JT, JTP = (
+        ts.types["trajectory_msgs/msg/JointTrajectory"],
+        ts.types["trajectory_msgs/msg/JointTrajectoryPoint"],
+    )
+    Dur, H, T = (
+        ts.types["builtin_interfaces/msg/Duration"],
+        ts.types["std_msgs/msg/Header"],
+        ts.types["builtin_interfaces/msg/Time"],
+    )
     doc = constructed_violation()
-    msg = JT(header=H(stamp=T(sec=0, nanosec=0), frame_id=""), joint_names=doc["joint_names"],
-             points=[JTP(positions=np.array(p["positions"], float), velocities=np.array(p["velocities"], float),
-                         accelerations=np.array(p["accelerations"], float), effort=np.zeros(0),
-                         time_from_start=Dur(sec=int(p["time_from_start"]),
-                                             nanosec=int(round((p["time_from_start"] % 1) * 1e9))))
-                     for p in doc["points"]])
+    msg = JT(
+        header=H(stamp=T(sec=0, nanosec=0), frame_id=""),
+        joint_names=doc["joint_names"],
+        points=[
+            JTP(
+                positions=np.array(p["positions"], float),
+                velocities=np.array(p["velocities"], float),
+                accelerations=np.array(p["accelerations"], float),
+                effort=np.zeros(0),
+                time_from_start=Dur(
+                    sec=int(p["time_from_start"]),
+                    nanosec=int(round((p["time_from_start"] % 1) * 1e9)),
+                ),
+            )
+            for p in doc["points"]
+        ],
+    )
     with Writer(tmp_path / "tb", version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
         c = w.add_connection("/arm_controller/joint_trajectory", JT.__msgtype__, typestore=ts)
         w.write(c, 1, ts.serialize_cdr(msg, JT.__msgtype__))

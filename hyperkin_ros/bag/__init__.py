@@ -24,15 +24,59 @@ derivatives), :mod:`.compute` (the per-link outputs), :mod:`.encoding`
 from .analyze import analyze_bag
 from .options import AnalyzeOptions
 from .steps import Analysis
-from .decoding import STATUS_REASON, Decoder, JointChunk, make_layout, parse_layout, read_joint_samples
+from .decoding import (
+    STATUS_REASON,
+    Decoder,
+    JointChunk,
+    make_layout,
+    parse_layout,
+    read_joint_samples,
+)
 from .encoding import DBL_MAX
-from .msgtypes import (BOUNDS_TOPIC, BOUNDS_TYPE, FIELDS_TOPIC, FIELDS_TYPE, JOINT_JET, JOINT_STATE, JOINT_TYPES,
-                       encode_joint_jet, encode_joint_state, msg_dir, typestore)
+from .msgtypes import (
+    BOUNDS_TOPIC,
+    BOUNDS_TYPE,
+    FIELDS_TOPIC,
+    FIELDS_TYPE,
+    JOINT_JET,
+    JOINT_STATE,
+    JOINT_TYPES,
+    encode_joint_jet,
+    encode_joint_state,
+    msg_dir,
+    typestore,
+)
 from .reading import iter_raw, joint_connection, message_batches, open_reader
 from .summary import REASON_TEXT, AnalysisSummary, LinkStats, limits_vector
 
-__all__ = ["JOINT_STATE", "JOINT_JET", "JOINT_TYPES", "FIELDS_TOPIC", "BOUNDS_TOPIC", "FIELDS_TYPE", "BOUNDS_TYPE",
-           "typestore", "msg_dir", "open_reader", "joint_connection", "iter_raw", "message_batches",
-           "read_joint_samples", "analyze_bag", "Analysis", "AnalysisSummary", "AnalyzeOptions", "LinkStats",
-           "JointChunk", "Decoder", "make_layout", "parse_layout", "encode_joint_jet", "encode_joint_state",
-           "limits_vector", "REASON_TEXT", "STATUS_REASON", "DBL_MAX"]
+__all__ = [
+    "JOINT_STATE",
+    "JOINT_JET",
+    "JOINT_TYPES",
+    "FIELDS_TOPIC",
+    "BOUNDS_TOPIC",
+    "FIELDS_TYPE",
+    "BOUNDS_TYPE",
+    "typestore",
+    "msg_dir",
+    "open_reader",
+    "joint_connection",
+    "iter_raw",
+    "message_batches",
+    "read_joint_samples",
+    "analyze_bag",
+    "Analysis",
+    "AnalysisSummary",
+    "AnalyzeOptions",
+    "LinkStats",
+    "JointChunk",
+    "Decoder",
+    "make_layout",
+    "parse_layout",
+    "encode_joint_jet",
+    "encode_joint_state",
+    "limits_vector",
+    "REASON_TEXT",
+    "STATUS_REASON",
+    "DBL_MAX",
+]

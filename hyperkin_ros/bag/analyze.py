@@ -19,7 +19,9 @@ class Stage:
 
     def __init__(self, fn, threaded: bool):
         self.fn = fn
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-stage") if threaded else None
+        self.pool = (
+            ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-stage") if threaded else None
+        )
         self.inflight = None
 
     def submit(self, batch) -> None:
@@ -36,7 +38,9 @@ class Stage:
 
     def close(self) -> None:
         if self.pool is not None:
-            self.pool.shutdown(wait=True)  # after an error: the batch in flight ends before the files close
+            self.pool.shutdown(
+                wait=True
+            )  # after an error: the batch in flight ends before the files close
 
 
 def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> AnalysisSummary:

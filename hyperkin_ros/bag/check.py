@@ -46,11 +46,21 @@ def trajectory_from_bag(path, topic, index):
             try:
                 msg = ts.deserialize_cdr(raw, conns[0].msgtype)
             except Exception as exc:
-                raise ValueError(f"cannot decode message {index} of {conns[0].topic}: {exc}") from None
-            pts = [{"positions": list(p.positions), "velocities": list(p.velocities),
+                raise ValueError(
+                    f"cannot decode message {index} of {conns[0].topic}: {exc}"
+                ) from None
+            pts = [
+                {
+                    "positions": list(p.positions),
+                    "velocities": list(p.velocities),
                     "accelerations": list(p.accelerations),
-                    "time_from_start": {"sec": p.time_from_start.sec, "nanosec": p.time_from_start.nanosec}}
-                   for p in msg.points]
+                    "time_from_start": {
+                        "sec": p.time_from_start.sec,
+                        "nanosec": p.time_from_start.nanosec,
+                    },
+                }
+                for p in msg.points
+            ]
             return from_mapping({"joint_names": list(msg.joint_names), "points": pts})
         raise ValueError(f"topic {conns[0].topic} has no message {index}")
     finally:
@@ -63,12 +73,24 @@ def _ranges(t, jerk, exceeded, names) -> dict:
         dd = np.diff(np.r_[0, exceeded[:, i].astype(np.int8), 0])
         starts, ends = np.flatnonzero(dd == 1), np.flatnonzero(dd == -1)
         if len(starts):
-            ranges[name] = [(float(t[a]), float(t[b - 1]), float(jerk[a:b, i].max())) for a, b in zip(starts, ends)]
+            ranges[name] = [
+                (float(t[a]), float(t[b - 1]), float(jerk[a:b, i].max()))
+                for a, b in zip(starts, ends)
+            ]
     return ranges
 
 
-def check_trajectory(traj, *, urdf=None, rate=1000.0, order=3, jerk_limit=0.0, link_jerk=None, links=None,
-                     chunk=20000) -> TrajectoryCheck:
+def check_trajectory(
+    traj,
+    *,
+    urdf=None,
+    rate=1000.0,
+    order=3,
+    jerk_limit=0.0,
+    link_jerk=None,
+    links=None,
+    chunk=20000,
+) -> TrajectoryCheck:
     """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it (the pipeline's)."""
     from ..bounds import Limits, prepare_geometry
     from ..kinematics import KinematicModel
@@ -97,11 +119,18 @@ def check_trajectory(traj, *, urdf=None, rate=1000.0, order=3, jerk_limit=0.0, l
         raise ValueError(f"jerk limits for links {bad} not in the robot model")
     limit = limits_vector(names, jerk_limit, link_jerk)
     t, q, d = sample(traj, rate, order)
-    ws = Workspace(model, order, names, Limits(link_jerk={n: v for n, v in zip(names, limit) if math.isfinite(v)}),
-                   geometry=prepare_geometry(model, missing_mesh="warn"))
+    ws = Workspace(
+        model,
+        order,
+        names,
+        Limits(link_jerk={n: v for n, v in zip(names, limit) if math.isfinite(v)}),
+        geometry=prepare_geometry(model, missing_mesh="warn"),
+    )
     jerk = np.empty((len(t), len(names)))
     exceeded = np.empty((len(t), len(names)), bool)
     for s in range(0, len(t), chunk):
-        out = link_outputs(ws, q[s:s + chunk][:, cols], d[s:s + chunk][:, :, cols])
-        jerk[s:s + chunk], exceeded[s:s + chunk] = out.max_jerk, out.exceeded
-    return TrajectoryCheck(kind(traj), t, names, jerk, limit, exceeded, _ranges(t, jerk, exceeded, names), ignored)
+        out = link_outputs(ws, q[s : s + chunk][:, cols], d[s : s + chunk][:, :, cols])
+        jerk[s : s + chunk], exceeded[s : s + chunk] = out.max_jerk, out.exceeded
+    return TrajectoryCheck(
+        kind(traj), t, names, jerk, limit, exceeded, _ranges(t, jerk, exceeded, names), ignored
+    )

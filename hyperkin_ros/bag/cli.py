@@ -31,48 +31,92 @@ def _link_limit(text: str) -> tuple[str, float]:
 def _common(p, order_help="derivative order n (default 3)"):
     p.add_argument("--urdf", help="URDF file (default: the bundled KUKA LBR iiwa 7 R800)")
     p.add_argument("--order", type=int, default=3, help=order_help)
-    p.add_argument("--jerk-limit", type=float, default=0.0,
-                   help="jerk limit for every link, m/s^3 (0 or inf: none; the node's jerk_limit)")
-    p.add_argument("--link-limit", type=_link_limit, action="append", default=[], metavar="LINK=V",
-                   help="per-link jerk limit, m/s^3 (repeatable; 0: use --jerk-limit, inf: none)")
-    p.add_argument("--links", nargs="+", default=None, help="links to report (default: all but the root)")
+    p.add_argument(
+        "--jerk-limit",
+        type=float,
+        default=0.0,
+        help="jerk limit for every link, m/s^3 (0 or inf: none; the node's jerk_limit)",
+    )
+    p.add_argument(
+        "--link-limit",
+        type=_link_limit,
+        action="append",
+        default=[],
+        metavar="LINK=V",
+        help="per-link jerk limit, m/s^3 (repeatable; 0: use --jerk-limit, inf: none)",
+    )
+    p.add_argument(
+        "--links", nargs="+", default=None, help="links to report (default: all but the root)"
+    )
 
 
 def register(sub) -> None:
-    p = sub.add_parser("analyze", help="motion fields and jerk bounds of a recorded bag (no ROS needed)")
+    p = sub.add_parser(
+        "analyze", help="motion fields and jerk bounds of a recorded bag (no ROS needed)"
+    )
     p.add_argument("bag", help="rosbag2 directory (MCAP or sqlite3)")
     p.add_argument("--topic", help="JointState / JointJet topic (default: the bag's joint topic)")
     _common(p)
-    p.add_argument("--out", help="write a rosbag2 bag with MotionFieldArray and JerkBoundArray topics")
-    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="storage of --out (default mcap)")
-    p.add_argument("--no-fields", action="store_true", help="write only the JerkBoundArray topic to --out")
+    p.add_argument(
+        "--out", help="write a rosbag2 bag with MotionFieldArray and JerkBoundArray topics"
+    )
+    p.add_argument(
+        "--storage",
+        choices=["mcap", "sqlite3"],
+        default="mcap",
+        help="storage of --out (default mcap)",
+    )
+    p.add_argument(
+        "--no-fields", action="store_true", help="write only the JerkBoundArray topic to --out"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out bag")
     p.add_argument("--csv", help="CSV with one row per sample and link")
     p.add_argument("--plot", help="PNG plot of the per-link jerk bound against time")
-    p.add_argument("--causal", action="store_true",
-                   help="estimate JointState derivatives with the node's causal estimator "
-                        "(default: the offline centred fit)")
+    p.add_argument(
+        "--causal",
+        action="store_true",
+        help="estimate JointState derivatives with the node's causal estimator "
+        "(default: the offline centred fit)",
+    )
     p.add_argument("--window", type=int, default=15, help="estimator window, samples (default 15)")
-    p.add_argument("--degree", type=int, default=0, help="estimator polynomial degree (0: the order)")
-    p.add_argument("--timeout", type=float, default=0.1, help="stamp gap that restarts the estimator, s")
-    p.add_argument("--no-velocity", action="store_true", help="ignore JointState velocities in the fit")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: on a terminal for long bags)")
+    p.add_argument(
+        "--degree", type=int, default=0, help="estimator polynomial degree (0: the order)"
+    )
+    p.add_argument(
+        "--timeout", type=float, default=0.1, help="stamp gap that restarts the estimator, s"
+    )
+    p.add_argument(
+        "--no-velocity", action="store_true", help="ignore JointState velocities in the fit"
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: on a terminal for long bags)",
+    )
     p.set_defaults(run=_cmd_analyze)
 
-    p = sub.add_parser("replay", help="publish a bag's joint topic over ROS 2 at the recorded timing")
+    p = sub.add_parser(
+        "replay", help="publish a bag's joint topic over ROS 2 at the recorded timing"
+    )
     p.add_argument("bag")
     p.add_argument("--topic", help="joint topic to replay (default: the bag's joint topic)")
     p.add_argument("--rate", type=float, default=1.0, help="time scale (2 = twice as fast)")
     p.add_argument("--remap", help="publish on this topic instead")
-    p.add_argument("--wait-subscribers", type=int, default=0, help="wait for N subscribers before starting")
+    p.add_argument(
+        "--wait-subscribers", type=int, default=0, help="wait for N subscribers before starting"
+    )
     p.set_defaults(run=_cmd_replay)
 
-    p = sub.add_parser("check-trajectory",
-                       help="jerk bounds along a JointTrajectory interpolated like joint_trajectory_controller")
+    p = sub.add_parser(
+        "check-trajectory",
+        help="jerk bounds along a JointTrajectory interpolated like joint_trajectory_controller",
+    )
     p.add_argument("file", help="JointTrajectory as YAML/JSON, or a bag directory (with --topic)")
     p.add_argument("--topic", help="JointTrajectory topic when FILE is a bag")
-    p.add_argument("--index", type=int, default=0, help="which message of the topic (default: the first)")
+    p.add_argument(
+        "--index", type=int, default=0, help="which message of the topic (default: the first)"
+    )
     p.add_argument("--rate", type=float, default=1000.0, help="evaluation rate, Hz (default 1000)")
     _common(p)
     p.set_defaults(run=_cmd_check_trajectory)
@@ -90,11 +134,26 @@ def _limits(args):
 def _cmd_analyze(args) -> int:
     from .analyze import AnalyzeOptions, analyze_bag
 
-    opts = AnalyzeOptions(topic=args.topic, order=args.order, urdf=args.urdf, out=args.out, storage=args.storage,
-                          csv=args.csv, plot=args.plot, causal=args.causal, window=args.window,
-                          degree=args.degree or None, timeout=args.timeout, use_velocity=not args.no_velocity,
-                          jerk_limit=args.jerk_limit, link_jerk=_limits(args), write_fields=not args.no_fields,
-                          links=tuple(args.links or ()), progress=args.progress, overwrite=args.overwrite)
+    opts = AnalyzeOptions(
+        topic=args.topic,
+        order=args.order,
+        urdf=args.urdf,
+        out=args.out,
+        storage=args.storage,
+        csv=args.csv,
+        plot=args.plot,
+        causal=args.causal,
+        window=args.window,
+        degree=args.degree or None,
+        timeout=args.timeout,
+        use_velocity=not args.no_velocity,
+        jerk_limit=args.jerk_limit,
+        link_jerk=_limits(args),
+        write_fields=not args.no_fields,
+        links=tuple(args.links or ()),
+        progress=args.progress,
+        overwrite=args.overwrite,
+    )
     summary = analyze_bag(args.bag, opts)
     print(summary.table())
     for kind, path in summary.outputs.items():
@@ -105,8 +164,13 @@ def _cmd_analyze(args) -> int:
 def _cmd_replay(args) -> int:
     from .replay import replay_bag
 
-    replay_bag(args.bag, topic=args.topic, rate=args.rate, out_topic=args.remap,
-               wait_subscribers=args.wait_subscribers)
+    replay_bag(
+        args.bag,
+        topic=args.topic,
+        rate=args.rate,
+        out_topic=args.remap,
+        wait_subscribers=args.wait_subscribers,
+    )
     return 0
 
 
@@ -121,10 +185,19 @@ def _cmd_check_trajectory(args) -> int:
         traj = trajectory_from_bag(args.file, args.topic, args.index)
     else:
         traj = load_trajectory(args.file)
-    res = check_trajectory(traj, urdf=args.urdf, rate=args.rate, order=args.order, jerk_limit=args.jerk_limit,
-                           link_jerk=_limits(args), links=args.links)
-    print(f"{len(traj.times)} points, {res.kind} interpolation, {traj.times[-1] - traj.times[0]:.3f} s, "
-          f"sampled at {args.rate:g} Hz ({len(res.t)} samples)")
+    res = check_trajectory(
+        traj,
+        urdf=args.urdf,
+        rate=args.rate,
+        order=args.order,
+        jerk_limit=args.jerk_limit,
+        link_jerk=_limits(args),
+        links=args.links,
+    )
+    print(
+        f"{len(traj.times)} points, {res.kind} interpolation, {traj.times[-1] - traj.times[0]:.3f} s, "
+        f"sampled at {args.rate:g} Hz ({len(res.t)} samples)"
+    )
     if res.ignored_joints:
         print(f"ignored joints not in the URDF: {', '.join(res.ignored_joints)}")
     print(f"{'link':<22}{'max jerk':>12}{'@t [s]':>10}{'limit':>10}  exceeded")
@@ -132,10 +205,12 @@ def _cmd_check_trajectory(args) -> int:
         k = int(np.argmax(res.max_jerk[:, i]))
         lim = res.limit[i]
         rng = res.ranges.get(name, [])
-        print(f"{name:<22}{res.max_jerk[k, i]:12.4g}{res.t[k]:10.3f}"
-              f"{(f'{lim:.4g}' if math.isfinite(lim) else 'none'):>10}  "
-              + (", ".join(f"{a:.3f}-{b:.3f} s (peak {pk:.4g})" for a, b, pk in rng[:5]) or "-")
-              + (f" ... {len(rng) - 5} more" if len(rng) > 5 else ""))
+        print(
+            f"{name:<22}{res.max_jerk[k, i]:12.4g}{res.t[k]:10.3f}"
+            f"{(f'{lim:.4g}' if math.isfinite(lim) else 'none'):>10}  "
+            + (", ".join(f"{a:.3f}-{b:.3f} s (peak {pk:.4g})" for a, b, pk in rng[:5]) or "-")
+            + (f" ... {len(rng) - 5} more" if len(rng) > 5 else "")
+        )
     if res.any_exceeded:
         print("LIMITS EXCEEDED", file=sys.stderr)
         return 1

@@ -20,7 +20,11 @@ import numpy as np
 from ..bounds import Limits
 from ..pipeline import LinkOutputs, Workspace, link_outputs
 
-_PER_SAMPLE = tuple(f.name for f in dataclasses.fields(LinkOutputs) if f.name not in ("link_names", "order", "limit"))
+_PER_SAMPLE = tuple(
+    f.name
+    for f in dataclasses.fields(LinkOutputs)
+    if f.name not in ("link_names", "order", "limit")
+)
 
 
 @dataclass
@@ -50,8 +54,13 @@ class LinkStep:
     SPLIT = 2048  # batches from this size are evaluated in two halves on two threads
 
     def __init__(self, model, order: int, links, limits: np.ndarray, geometry):
-        lim = Limits(jerk=math.inf, link_jerk={n: float(v) for n, v in zip(links, limits) if math.isfinite(v)})
-        self.workspaces = [Workspace(model, order, links, lim, geometry=geometry) for _ in range(2)]
+        lim = Limits(
+            jerk=math.inf,
+            link_jerk={n: float(v) for n, v in zip(links, limits) if math.isfinite(v)},
+        )
+        self.workspaces = [
+            Workspace(model, order, links, lim, geometry=geometry) for _ in range(2)
+        ]
         self.pool = None
 
     def __call__(self, t, log_times, q, derivs) -> tuple[list[Results], int]:
@@ -63,8 +72,14 @@ class LinkStep:
             if self.pool is None:
                 self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
             spans = (slice(0, m // 2), slice(m // 2, m))
-            parts = list(zip(spans, self.pool.map(lambda ws, s: link_outputs(ws, q[s], derivs[s]), self.workspaces,
-                                                  spans)))
+            parts = list(
+                zip(
+                    spans,
+                    self.pool.map(
+                        lambda ws, s: link_outputs(ws, q[s], derivs[s]), self.workspaces, spans
+                    ),
+                )
+            )
         results, dropped = [], 0
         for s, out in parts:
             r, k = self._kept(t[s], log_times[s], out)

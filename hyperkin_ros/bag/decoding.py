@@ -20,10 +20,18 @@ from .. import wire
 from .msgtypes import JOINT_JET, JOINT_STATE
 
 # sample status codes; the names are the node's rejection reasons (hyperkin_ros.node.REASONS)
-S_OK, S_MISSING, S_DUPLICATE, S_LENGTH, S_MISSING_DERIVS, S_MALFORMED, S_EMPTY, S_BAD_STAMP = range(8)
-STATUS_REASON = {S_MISSING: "missing_joint", S_DUPLICATE: "duplicate_joint", S_LENGTH: "length_mismatch",
-                 S_MISSING_DERIVS: "missing_derivatives", S_MALFORMED: "malformed", S_EMPTY: "empty",
-                 S_BAD_STAMP: "bad_stamp"}
+S_OK, S_MISSING, S_DUPLICATE, S_LENGTH, S_MISSING_DERIVS, S_MALFORMED, S_EMPTY, S_BAD_STAMP = (
+    range(8)
+)
+STATUS_REASON = {
+    S_MISSING: "missing_joint",
+    S_DUPLICATE: "duplicate_joint",
+    S_LENGTH: "length_mismatch",
+    S_MISSING_DERIVS: "missing_derivatives",
+    S_MALFORMED: "malformed",
+    S_EMPTY: "empty",
+    S_BAD_STAMP: "bad_stamp",
+}
 _BAD_CDR = (ValueError, struct.error, UnicodeError)
 _KIND = {JOINT_STATE: "JointState", JOINT_JET: "JointJet"}
 
@@ -34,7 +42,10 @@ def parse_layout(raw: bytes, msgtype: str):
     kind = _KIND[msgtype]
     lay = wire.joint_layout(raw, kind)
     sec, nsec = lay.stamp(raw)
-    arrays = [(lay.doff + 8 * lay.arrays[name][0], lay.arrays[name][1]) for name in wire.JOINT_ARRAYS[kind]]
+    arrays = [
+        (lay.doff + 8 * lay.arrays[name][0], lay.arrays[name][1])
+        for name in wire.JOINT_ARRAYS[kind]
+    ]
     return sec, nsec, lay.names, arrays, lay
 
 
@@ -119,8 +130,10 @@ class Decoder:
                 p = (S_MISSING, ())
             else:
                 known = set(self.joints)
-                p = (np.array([pos[j] for j in self.joints], dtype=np.intp),
-                     tuple(n for n in names if n not in known))
+                p = (
+                    np.array([pos[j] for j in self.joints], dtype=np.intp),
+                    tuple(n for n in names if n not in known),
+                )
             if len(self._plans) > 256:
                 self._plans.clear()
             self._plans[names] = p
@@ -181,14 +194,19 @@ class Decoder:
         extra = max(self.order - 3, 0)
         if extra:
             h = get(arrays[4][0], extra * n)
-            out.derivs[rows, 3:3 + extra] = h.reshape(h.shape[0], extra, n)[:, :, idx]
+            out.derivs[rows, 3 : 3 + extra] = h.reshape(h.shape[0], extra, n)[:, :, idx]
 
     def _decode_block(self, rows, block, lay: Layout, out: _Target) -> None:
         """Messages ``block`` (k, size) of the layout ``lay`` into rows ``rows``."""
         out.sec[rows] = block[:, 4:8].copy().view("<i4")[:, 0]
         out.nsec[rows] = block[:, 8:12].copy().view("<u4")[:, 0]
-        self._fill(rows, lay.names, lay.arrays, lambda off, cnt: block[:, off:off + 8 * cnt].copy().view("<f8"),
-                   out)
+        self._fill(
+            rows,
+            lay.names,
+            lay.arrays,
+            lambda off, cnt: block[:, off : off + 8 * cnt].copy().view("<f8"),
+            out,
+        )
 
     def _decode_one(self, i: int, raw: bytes, out: _Target) -> None:
         try:
@@ -197,8 +215,13 @@ class Decoder:
             out.status[i] = S_MALFORMED
             return
         out.sec[i], out.nsec[i] = s, ns
-        self._fill(np.array([i]), names, arrays,
-                   lambda off, cnt: np.frombuffer(raw, "<f8", count=cnt, offset=off)[None], out)
+        self._fill(
+            np.array([i]),
+            names,
+            arrays,
+            lambda off, cnt: np.frombuffer(raw, "<f8", count=cnt, offset=off)[None],
+            out,
+        )
 
     def _decode_size(self, rows, buf, out: _Target) -> None:
         """Messages of one byte size: a few layouts in bulk, the rest one by one."""
@@ -216,7 +239,9 @@ class Decoder:
             sub = np.flatnonzero(pending)
             cand = buf if len(sub) == len(buf) else buf[sub]
             # static bytes equal the template's: (x ^ template) & mask == 0 (elementwise, no gather)
-            match = ~np.any(np.bitwise_and(np.bitwise_xor(cand, lay.template), lay.static_mask), axis=1)
+            match = ~np.any(
+                np.bitwise_and(np.bitwise_xor(cand, lay.template), lay.static_mask), axis=1
+            )
             if not match.all():
                 sub, cand = sub[match], cand[match]
             pending[sub] = False
@@ -228,9 +253,16 @@ class Decoder:
         """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one size)."""
         m = len(raws) if stacked is None else len(stacked)
         dof = self.dof
-        out = _Target(np.full((m, dof), np.nan), None if self.jet else np.full((m, dof), np.nan),
-                      np.zeros((m, self.order, dof)) if self.jet else None, np.zeros(m, dtype=bool),
-                      np.zeros(m, dtype=np.int8), np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64), {})
+        out = _Target(
+            np.full((m, dof), np.nan),
+            None if self.jet else np.full((m, dof), np.nan),
+            np.zeros((m, self.order, dof)) if self.jet else None,
+            np.zeros(m, dtype=bool),
+            np.zeros(m, dtype=np.int8),
+            np.zeros(m, dtype=np.int64),
+            np.zeros(m, dtype=np.int64),
+            {},
+        )
         if stacked is not None:
             if m:
                 self._decode_size(np.arange(m), stacked, out)
@@ -238,11 +270,23 @@ class Decoder:
             lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
             for size in np.unique(lens):
                 rows = np.flatnonzero(lens == size)
-                buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(len(rows), int(size))
+                buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(
+                    len(rows), int(size)
+                )
                 self._decode_size(rows, buf, out)
-        out.status[(out.status == S_OK) & ((out.nsec < 0) | (out.nsec >= 1_000_000_000))] = S_BAD_STAMP
-        return JointChunk(out.sec * 1_000_000_000 + out.nsec, np.asarray(log_times, dtype=np.int64), out.q,
-                          out.velocity, out.derivs, None if self.jet else out.has_velocity, out.status, out.unknown)
+        out.status[(out.status == S_OK) & ((out.nsec < 0) | (out.nsec >= 1_000_000_000))] = (
+            S_BAD_STAMP
+        )
+        return JointChunk(
+            out.sec * 1_000_000_000 + out.nsec,
+            np.asarray(log_times, dtype=np.int64),
+            out.q,
+            out.velocity,
+            out.derivs,
+            None if self.jet else out.has_velocity,
+            out.status,
+            out.unknown,
+        )
 
 
 def _take(pieces, k: int):
@@ -290,10 +334,20 @@ def decode_batches(dec: Decoder, batches, size: int) -> Iterator[JointChunk]:
         yield _decode_pieces(dec, buf)
 
 
-def read_joint_samples(reader, conns, joint_names, *, order: int = 3, chunk: int = 20000, path="bag",
-                       chunk_reader: bool = True) -> Iterator[JointChunk]:
+def read_joint_samples(
+    reader,
+    conns,
+    joint_names,
+    *,
+    order: int = 3,
+    chunk: int = 20000,
+    path="bag",
+    chunk_reader: bool = True,
+) -> Iterator[JointChunk]:
     """Decoded chunks of ``chunk`` samples of the joint topic in bag order."""
     from .reading import message_batches
 
     dec = Decoder(conns[0].msgtype, joint_names, order)
-    return decode_batches(dec, message_batches(reader, conns, path, size=chunk, chunk_reader=chunk_reader), chunk)
+    return decode_batches(
+        dec, message_batches(reader, conns, path, size=chunk, chunk_reader=chunk_reader), chunk
+    )

@@ -25,23 +25,41 @@ def _fields_message(ts, link_names, n, frame, sec, nsec, values, estimated):
     links = []
     for name, r in zip(link_names, values):
         o = 12 * n
-        links.append(ts.types["hyperkin_msgs/msg/LinkMotionField"](
-            link=name, phi=r[:9 * n].copy(), a=r[9 * n:12 * n].copy(),
-            linear_velocity=_vec(ts, r[o:o + 3]), linear_acceleration=_vec(ts, r[o + 3:o + 6]),
-            linear_jerk=_vec(ts, r[o + 6:o + 9]), angular_velocity=_vec(ts, r[o + 9:o + 12]),
-            angular_acceleration=_vec(ts, r[o + 12:o + 15])))
-    return ts.types[FIELDS_TYPE](header=header(ts, sec, nsec, frame), order=n, estimated=bool(estimated),
-                                 links=links)
+        links.append(
+            ts.types["hyperkin_msgs/msg/LinkMotionField"](
+                link=name,
+                phi=r[: 9 * n].copy(),
+                a=r[9 * n : 12 * n].copy(),
+                linear_velocity=_vec(ts, r[o : o + 3]),
+                linear_acceleration=_vec(ts, r[o + 3 : o + 6]),
+                linear_jerk=_vec(ts, r[o + 6 : o + 9]),
+                angular_velocity=_vec(ts, r[o + 9 : o + 12]),
+                angular_acceleration=_vec(ts, r[o + 12 : o + 15]),
+            )
+        )
+    return ts.types[FIELDS_TYPE](
+        header=header(ts, sec, nsec, frame), order=n, estimated=bool(estimated), links=links
+    )
 
 
 def _bounds_message(ts, link_names, frame, sec, nsec, values, exceeded):
     """A rosbags JerkBoundArray from wire-ordered doubles (S, 8) and exceeded (S,)."""
-    links = [ts.types["hyperkin_msgs/msg/JerkBound"](
-        link=name, max_jerk=float(r[0]),
-        point=ts.types["geometry_msgs/msg/Point"](x=float(r[1]), y=float(r[2]), z=float(r[3])),
-        limit=float(r[4]), exceeded=bool(ex), margin=float(r[5]), max_speed=float(r[6]),
-        max_acceleration=float(r[7])) for name, r, ex in zip(link_names, values, exceeded)]
-    return ts.types[BOUNDS_TYPE](header=header(ts, sec, nsec, frame), links=links, any_exceeded=bool(exceeded.any()))
+    links = [
+        ts.types["hyperkin_msgs/msg/JerkBound"](
+            link=name,
+            max_jerk=float(r[0]),
+            point=ts.types["geometry_msgs/msg/Point"](x=float(r[1]), y=float(r[2]), z=float(r[3])),
+            limit=float(r[4]),
+            exceeded=bool(ex),
+            margin=float(r[5]),
+            max_speed=float(r[6]),
+            max_acceleration=float(r[7]),
+        )
+        for name, r, ex in zip(link_names, values, exceeded)
+    ]
+    return ts.types[BOUNDS_TYPE](
+        header=header(ts, sec, nsec, frame), links=links, any_exceeded=bool(exceeded.any())
+    )
 
 
 class _Part:
@@ -51,8 +69,10 @@ class _Part:
         self.topic, self.msgtype, self.layout = topic, msgtype, layout
         self.encode, self.reference = encode, reference
         self.size = layout.size
-        self.width = layout.rows(1).shape[1]  # rows are this wide (whole float64 views); bytes past size unused
-        self.template = layout.rows(1)[0, :self.size].copy()
+        self.width = layout.rows(1).shape[
+            1
+        ]  # rows are this wide (whole float64 views); bytes past size unused
+        self.template = layout.rows(1)[0, : self.size].copy()
 
 
 class OutputEncoder:
@@ -64,31 +84,58 @@ class OutputEncoder:
         self.parts = []
         if write_fields:
             fl = wire.MotionFieldArrayLayout(names, order, frame)
-            self.parts.append(_Part(
-                FIELDS_TOPIC, FIELDS_TYPE, fl, lambda out, t, rows: fl.encode(out, t, estimated, rows),
-                lambda out, t: _fields_message(ts, names, order, frame, int(t) // 10**9, int(t) % 10**9,
-                                               fl.values(out)[0], estimated)))
+            self.parts.append(
+                _Part(
+                    FIELDS_TOPIC,
+                    FIELDS_TYPE,
+                    fl,
+                    lambda out, t, rows: fl.encode(out, t, estimated, rows),
+                    lambda out, t: _fields_message(
+                        ts,
+                        names,
+                        order,
+                        frame,
+                        int(t) // 10**9,
+                        int(t) % 10**9,
+                        fl.values(out)[0],
+                        estimated,
+                    ),
+                )
+            )
         bl = wire.JerkBoundArrayLayout(names, frame)
-        self.parts.append(_Part(
-            BOUNDS_TOPIC, BOUNDS_TYPE, bl, lambda out, t, rows: bl.encode(out, t, rows),
-            lambda out, t: _bounds_message(ts, names, frame, int(t) // 10**9, int(t) % 10**9, bl.values(out)[0],
-                                           out.exceeded[0])))
+        self.parts.append(
+            _Part(
+                BOUNDS_TOPIC,
+                BOUNDS_TYPE,
+                bl,
+                lambda out, t, rows: bl.encode(out, t, rows),
+                lambda out, t: _bounds_message(
+                    ts,
+                    names,
+                    frame,
+                    int(t) // 10**9,
+                    int(t) % 10**9,
+                    bl.values(out)[0],
+                    out.exceeded[0],
+                ),
+            )
+        )
 
     def fill(self, r, views, check: bool = True) -> None:
         """Write the messages of Results ``r`` into ``views`` (per part a (k, width) uint8 view whose first
         ``size`` bytes per row are the message; the bytes past it are not written).  ``check``: compare
         the first with a full rosbags serialisation."""
         for part, rows in zip(self.parts, views):
-            rows[:, :part.size] = part.template
+            rows[:, : part.size] = part.template
             part.encode(r.out, r.t, rows)
             if check:
-                self.check(part, r, rows[0, :part.size])
+                self.check(part, r, rows[0, : part.size])
 
     def encode(self, r) -> list[np.ndarray]:
         """The messages of Results ``r`` as (k, size) rows per part (new arrays)."""
         rows = [np.empty((len(r), p.width), np.uint8) for p in self.parts]
         self.fill(r, rows)
-        return [x[:, :p.size] for x, p in zip(rows, self.parts)]
+        return [x[:, : p.size] for x, p in zip(rows, self.parts)]
 
     @staticmethod
     def check(part: _Part, r, encoded) -> None:

@@ -65,10 +65,14 @@ class Screen:
         idx = idx[mono]
         if len(idx):
             self.last_stamp = int(ch.stamps[idx[-1]])
-        return Accepted(ch.stamps[idx], ch.log_times[idx], ch.q[idx],
-                        None if ch.velocity is None else ch.velocity[idx],
-                        None if ch.has_velocity is None else ch.has_velocity[idx],
-                        None if ch.derivs is None else ch.derivs[idx])
+        return Accepted(
+            ch.stamps[idx],
+            ch.log_times[idx],
+            ch.q[idx],
+            None if ch.velocity is None else ch.velocity[idx],
+            None if ch.has_velocity is None else ch.has_velocity[idx],
+            None if ch.derivs is None else ch.derivs[idx],
+        )
 
 
 class GivenDerivatives:
@@ -86,24 +90,36 @@ class GivenDerivatives:
 class CausalDerivatives:
     """JointState through the node's causal estimator, sample by sample (same numbers as the node)."""
 
-    def __init__(self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool):
+    def __init__(
+        self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool
+    ):
         from ..estimator import CausalPolyEstimator
 
         self.dof, self.order = dof, order
-        self.estimator = CausalPolyEstimator(dof, order, window=window, degree=degree, timeout=timeout,
-                                             use_velocity=use_velocity)
+        self.estimator = CausalPolyEstimator(
+            dof, order, window=window, degree=degree, timeout=timeout, use_velocity=use_velocity
+        )
         self.description = f"causal (node's estimator, window {window})"
 
     def feed(self, a: Accepted, skip) -> list[Batch]:
         keep, rows = [], []
         for k in range(len(a.t)):
-            d = self.estimator.update(int(a.t[k]), a.q[k], a.velocity[k] if a.has_velocity[k] else None)
+            d = self.estimator.update(
+                int(a.t[k]), a.q[k], a.velocity[k] if a.has_velocity[k] else None
+            )
             if d is not None:
                 keep.append(k)
                 rows.append(d)
         skip("estimator_warmup", len(a.t) - len(keep))
         kr = np.asarray(keep, dtype=np.intp)
-        return [Batch(a.t[kr], a.log_times[kr], a.q[kr], np.asarray(rows).reshape(len(kr), self.order, self.dof))]
+        return [
+            Batch(
+                a.t[kr],
+                a.log_times[kr],
+                a.q[kr],
+                np.asarray(rows).reshape(len(kr), self.order, self.dof),
+            )
+        ]
 
     def finish(self, skip) -> list[Batch]:
         return []
@@ -128,8 +144,15 @@ class Centred:
         from ..estimator import centered_derivatives
 
         use_v = v is not None and np.all(np.isfinite(v))
-        return centered_derivatives(t, q, self.order, window=self.window, degree=self.degree,
-                                    timeout=self.timeout, dq=v if use_v else None)
+        return centered_derivatives(
+            t,
+            q,
+            self.order,
+            window=self.window,
+            degree=self.degree,
+            timeout=self.timeout,
+            dq=v if use_v else None,
+        )
 
     def push(self, t, q, v, logt, final=False):
         if len(t):
@@ -148,9 +171,15 @@ class Centred:
         else:
             c, full = 0, cat[:3]
         d, valid = self.estimate(*full)
-        out = (cat[0][:n_emit], d[c:c + n_emit], valid[c:c + n_emit], cat[1][:n_emit], cat[3][:n_emit])
+        out = (
+            cat[0][:n_emit],
+            d[c : c + n_emit],
+            valid[c : c + n_emit],
+            cat[1][:n_emit],
+            cat[3][:n_emit],
+        )
         keep_from = max(0, c + n_emit - w)
-        self.ctx = tuple(full[i][keep_from:c + n_emit] for i in range(3))
+        self.ctx = tuple(full[i][keep_from : c + n_emit] for i in range(3))
         rest = [x[n_emit:] for x in cat]
         self.pend = [tuple(rest)] if len(rest[0]) else []
         return [out]
@@ -159,7 +188,9 @@ class Centred:
 class CentredDerivatives:
     """JointState through the offline centred fit (uses future samples); ``use_velocity``: fit measured ones."""
 
-    def __init__(self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool):
+    def __init__(
+        self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool
+    ):
         self.dof, self.use_velocity = dof, use_velocity
         self.centred = Centred(order, window, degree, timeout)
         self.description = f"centred offline fit (window {window})"
@@ -182,8 +213,12 @@ class CentredDerivatives:
 
     def finish(self, skip) -> list[Batch]:
         empty = np.zeros((0, self.dof))
-        return self._batches(self.centred.push(np.zeros(0, np.int64), empty, empty, np.zeros(0, np.int64),
-                                               final=True), skip)
+        return self._batches(
+            self.centred.push(
+                np.zeros(0, np.int64), empty, empty, np.zeros(0, np.int64), final=True
+            ),
+            skip,
+        )
 
 
 def derivative_step(jet: bool, dof: int, opts):

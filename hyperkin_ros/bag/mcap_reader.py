@@ -37,7 +37,9 @@ def _storage_files(bag_dir: Path):
     import yaml
 
     try:
-        info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())[
+            "rosbag2_bagfile_information"
+        ]
         if info.get("storage_identifier") != "mcap":
             raise _Unsupported("not MCAP storage")
         return [bag_dir / p for p in info["relative_file_paths"]]
@@ -61,17 +63,26 @@ def _plan(bag_dir: Path, compression_mode, conns):
             raise _Unsupported("no MCAP summary") from None
         if summary is None:
             raise _Unsupported("no MCAP summary")
-        ids = sorted(cid for cid, ch in summary.channels.items()
-                     if ch.message_encoding == "cdr" and ch.schema_id in summary.schemas
-                     and (ch.topic, summary.schemas[ch.schema_id].name) in wanted)
+        ids = sorted(
+            cid
+            for cid, ch in summary.channels.items()
+            if ch.message_encoding == "cdr"
+            and ch.schema_id in summary.schemas
+            and (ch.topic, summary.schemas[ch.schema_id].name) in wanted
+        )
         if not ids:
             continue
         if not summary.chunk_indexes:
             raise _Unsupported("unchunked MCAP")
-        chunks = [c for c in summary.chunk_indexes if any(i in c.message_index_offsets for i in ids)]
+        chunks = [
+            c for c in summary.chunk_indexes if any(i in c.message_index_offsets for i in ids)
+        ]
         chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
         plan.append((path, ids, chunks))
-        chunks_all += [(c.message_start_time, c.message_end_time, len(plan), c.chunk_start_offset) for c in chunks]
+        chunks_all += [
+            (c.message_start_time, c.message_end_time, len(plan), c.chunk_start_offset)
+            for c in chunks
+        ]
     chunks_all.sort()
     for a, b in zip(chunks_all, chunks_all[1:]):
         if not (a[1] < b[0] or (a[1] == b[0] and a[2] == b[2] and a[3] < b[3])):
@@ -98,7 +109,13 @@ def _read_plan(plan, path):
                         yield _indexed_messages(bio, data, ids, chunk)
                     except _Unsupported:  # this chunk record by record, as the Reader reads it
                         yield _scanned_messages(data, ids, chunk)
-        except (OSError, ValueError, struct.error, zlib.error, RuntimeError) as exc:  # truncated / corrupt
+        except (
+            OSError,
+            ValueError,
+            struct.error,
+            zlib.error,
+            RuntimeError,
+        ) as exc:  # truncated / corrupt
             raise bag_error(path, exc) from None
 
 
@@ -131,10 +148,15 @@ def _chunk_data(bio, chunk) -> bytes:
     if head[0] != 0x06:
         raise ValueError("chunk index points at no chunk")
     crc = struct.unpack_from("<I", head, 9 + 24)[0]
-    data = _decompress(_read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size),
-                       chunk.compression, chunk.uncompressed_size)
+    data = _decompress(
+        _read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size),
+        chunk.compression,
+        chunk.uncompressed_size,
+    )
     if len(data) != chunk.uncompressed_size:
-        raise ValueError(f"chunk size mismatch: expected {chunk.uncompressed_size} bytes, got {len(data)}")
+        raise ValueError(
+            f"chunk size mismatch: expected {chunk.uncompressed_size} bytes, got {len(data)}"
+        )
     if crc and zlib.crc32(data) != crc:
         raise ValueError("chunk checksum mismatch")
     return data
@@ -166,16 +188,23 @@ def _record_lengths(recs, off, lt, ids):
     if len(off) and (off.min() < 0 or off.max() + _MSG_HDR > n):
         raise _Unsupported("message index offsets outside the chunk")
     step = int(off[1] - off[0]) if len(off) > 1 else 0
-    if len(off) > 1 and step > 0 and np.all(np.diff(off) == step):  # evenly spaced records: a strided view
-        hdr = np.lib.stride_tricks.as_strided(recs[int(off[0]):], (len(off), _MSG_HDR), (step, 1))
+    if (
+        len(off) > 1 and step > 0 and np.all(np.diff(off) == step)
+    ):  # evenly spaced records: a strided view
+        hdr = np.lib.stride_tricks.as_strided(recs[int(off[0]) :], (len(off), _MSG_HDR), (step, 1))
     else:
         hdr = recs[off[:, None] + np.arange(_MSG_HDR)]
     reclen = hdr[:, 1:9].copy().view("<u8")[:, 0].astype(np.int64)
     chan = hdr[:, 9:11].copy().view("<u2")[:, 0]
     rlt = hdr[:, 15:23].copy().view("<u8")[:, 0].astype(np.int64)
     chan_ok = np.all(chan == ids[0]) if len(ids) == 1 else np.all(np.isin(chan, ids))
-    if np.any(hdr[:, 0] != 0x05) or not chan_ok or np.any(rlt != lt) \
-            or np.any(reclen < 22) or np.any(off + 9 + reclen > n):
+    if (
+        np.any(hdr[:, 0] != 0x05)
+        or not chan_ok
+        or np.any(rlt != lt)
+        or np.any(reclen < 22)
+        or np.any(off + 9 + reclen > n)
+    ):
         raise _Unsupported("message index disagrees with the chunk records")
     if len(off) > 1 and np.any(np.diff(off) < 9 + reclen[:-1]):
         raise _Unsupported("overlapping message records")
@@ -187,7 +216,9 @@ def _indexed_messages(bio, data: bytes, ids, chunk):
     recs = np.frombuffer(data, np.uint8)
     off, lt = _index_entries(bio, ids, chunk)
     reclen = _record_lengths(recs, off, lt, ids)
-    keep = (lt >= chunk.message_start_time) & (lt <= chunk.message_end_time)  # the Reader's start/stop filter
+    keep = (lt >= chunk.message_start_time) & (
+        lt <= chunk.message_end_time
+    )  # the Reader's start/stop filter
     if not keep.all():
         off, lt, reclen = off[keep], lt[keep], reclen[keep]
     o = np.argsort(lt, kind="stable")
@@ -195,11 +226,20 @@ def _indexed_messages(bio, data: bytes, ids, chunk):
     size = reclen - 22
     k = len(off)
     if not k or not np.all(size == size[0]):
-        return lt, None, [data[int(a) + _MSG_HDR:int(a) + 9 + int(b)] for a, b in zip(off.tolist(), reclen.tolist())]
+        return (
+            lt,
+            None,
+            [
+                data[int(a) + _MSG_HDR : int(a) + 9 + int(b)]
+                for a, b in zip(off.tolist(), reclen.tolist())
+            ],
+        )
     sz = int(size[0])
     start = off + _MSG_HDR
     if k > 1 and np.all(np.diff(start) == start[1] - start[0]) and start[1] > start[0]:
-        view = np.lib.stride_tricks.as_strided(recs[int(start[0]):], (k, sz), (int(start[1] - start[0]), 1))
+        view = np.lib.stride_tricks.as_strided(
+            recs[int(start[0]) :], (k, sz), (int(start[1] - start[0]), 1)
+        )
         return lt, view.copy(), None
     stacked = np.empty((k, sz), np.uint8)
     for s in range(0, k, 2048):
@@ -222,7 +262,7 @@ def _scanned_messages(data: bytes, ids, chunk):
         if op == 0x05:
             cid, _, lt, _ = struct.unpack_from("<HIQQ", data, p + 9)
             if chunk.message_start_time <= lt <= chunk.message_end_time and cid in ids:
-                msgs.append((lt, data[p + _MSG_HDR:p + 9 + ln]))
+                msgs.append((lt, data[p + _MSG_HDR : p + 9 + ln]))
         p += 9 + ln
     msgs.sort(key=lambda x: x[0])
     return np.array([m[0] for m in msgs], dtype=np.int64), None, [m[1] for m in msgs]

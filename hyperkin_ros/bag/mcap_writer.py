@@ -28,7 +28,9 @@ import numpy as np
 
 MAGIC = b"\x89MCAP0\r\n"
 _MSG_HDR = 31  # Message record: opcode, length, channel id, sequence, log time, publish time
-_CHUNK_HDR = 49  # Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
+_CHUNK_HDR = (
+    49  # Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
+)
 _BLOCK = 4096  # O_DIRECT alignment (file offset, length, memory)
 CHUNK_BYTES = 4 << 20
 
@@ -51,7 +53,7 @@ def aligned_empty(n: int) -> np.ndarray:
     """An uninitialised uint8 buffer of n bytes at a page-aligned address."""
     a = np.empty(n + _BLOCK, np.uint8)
     o = (-a.ctypes.data) % _BLOCK
-    return a[o:o + n]
+    return a[o : o + n]
 
 
 class _Appender:
@@ -106,7 +108,7 @@ class _Appender:
 
     def append(self, data: bytes) -> None:
         buf, r = self.buffer(len(data))
-        buf[r:r + len(data)] = np.frombuffer(data, np.uint8)
+        buf[r : r + len(data)] = np.frombuffer(data, np.uint8)
         self.commit(buf, r + len(data))
 
     def _pwrite(self, buf, n, off):
@@ -120,7 +122,9 @@ class _Appender:
                         done += max(k, 0)
                         break
                     done += k
-            except OSError:  # e.g. EINVAL: the file system refuses direct I/O; buffered from now on
+            except (
+                OSError
+            ):  # e.g. EINVAL: the file system refuses direct I/O; buffered from now on
                 self.fd_direct = None
         while done < n:
             done += os.pwrite(self.fd_plain, mv[done:], off + done)
@@ -170,10 +174,25 @@ class McapBagWriter:
         for i, (topic, msgtype, _, _) in enumerate(self.topics, start=1):
             msgdef, _ = typestore.generate_msgdef(msgtype, ros_version=2)
             enc = "ros2idl" if msgdef.startswith("=" * 80 + "\nIDL: ") else "ros2msg"
-            self.schemas.append(_record(0x03, struct.pack("<H", i) + _string(msgtype) + _string(enc)
-                                        + struct.pack("<I", len(msgdef.encode())) + msgdef.encode()))
-            self.channels.append(_record(0x04, struct.pack("<HH", i, i) + _string(topic) + _string("cdr")
-                                         + _str_map({"offered_qos_profiles": "[]"})))
+            self.schemas.append(
+                _record(
+                    0x03,
+                    struct.pack("<H", i)
+                    + _string(msgtype)
+                    + _string(enc)
+                    + struct.pack("<I", len(msgdef.encode()))
+                    + msgdef.encode(),
+                )
+            )
+            self.channels.append(
+                _record(
+                    0x04,
+                    struct.pack("<HH", i, i)
+                    + _string(topic)
+                    + _string("cdr")
+                    + _str_map({"offered_qos_profiles": "[]"}),
+                )
+            )
         self.digests = [typestore.hash_rihs01(m) for _, m, _, _ in self.topics]
         self.cols, col = [], 0
         self.headers = []  # the constant first 15 bytes of each topic's Message records
@@ -181,14 +200,25 @@ class McapBagWriter:
             if not 0 <= width - size <= 15:
                 raise ValueError("view width must be the message size + at most 15 bytes")
             self.cols.append(col)
-            self.headers.append(np.frombuffer(struct.pack("<BQHI", 0x05, 22 + size, i, 0), np.uint8))
+            self.headers.append(
+                np.frombuffer(struct.pack("<BQHI", 0x05, 22 + size, i, 0), np.uint8)
+            )
             col += _MSG_HDR + size
         self.row = col
         self.rows_per_chunk = max(1, CHUNK_BYTES // self.row)
-        buf_bytes = _CHUNK_HDR + self.rows_per_chunk * (self.row + 16 * len(self.topics)) + 2 * _BLOCK + 4096
+        buf_bytes = (
+            _CHUNK_HDR
+            + self.rows_per_chunk * (self.row + 16 * len(self.topics))
+            + 2 * _BLOCK
+            + 4096
+        )
         self.out = _Appender(self.path, buf_bytes)
-        self.out.append(MAGIC + _record(0x01, _string("ros2") + _string("hyperkin_ros"))
-                        + b"".join(self.schemas) + b"".join(self.channels))
+        self.out.append(
+            MAGIC
+            + _record(0x01, _string("ros2") + _string("hyperkin_ros"))
+            + b"".join(self.schemas)
+            + b"".join(self.channels)
+        )
         self.chunk_indexes = []
         self.fill_pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-fill")
         self.count = 0
@@ -203,8 +233,10 @@ class McapBagWriter:
         logt = np.asarray(log_times, dtype=np.int64)
         chunks, r = [], len(self.out.tail)
         for s in range(0, len(logt), self.rows_per_chunk):
-            chunks.append(self._layout(logt[s:s + self.rows_per_chunk], s, r))
-            r = (r + self._chunk_bytes(chunks[-1].k)) % _BLOCK  # the tail once this chunk is committed
+            chunks.append(self._layout(logt[s : s + self.rows_per_chunk], s, r))
+            r = (
+                r + self._chunk_bytes(chunks[-1].k)
+            ) % _BLOCK  # the tail once this chunk is committed
         if len(chunks) > 1:
             list(self.fill_pool.map(lambda c: fill(c.start, c.start + c.k, c.views), chunks))
         elif chunks:
@@ -219,7 +251,9 @@ class McapBagWriter:
 
     def _chunk_bytes(self, k: int) -> int:
         """File bytes of a chunk of k samples with its message indexes."""
-        return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)  # (>= 15 bytes after the records)
+        return (
+            _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
+        )  # (>= 15 bytes after the records)
 
     def _layout(self, lt, start: int, r: int) -> "_Chunk":
         """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r`` bytes long):
@@ -228,18 +262,23 @@ class McapBagWriter:
         rec_len = k * self.row
         buf, r = self.out.buffer(self._chunk_bytes(k), r)
         t0, t1 = int(lt.min()), int(lt.max())
-        buf[r:r + _CHUNK_HDR] = np.frombuffer(struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0,
-                                                          rec_len), np.uint8)
+        buf[r : r + _CHUNK_HDR] = np.frombuffer(
+            struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0, rec_len), np.uint8
+        )
         r0 = r + _CHUNK_HDR
-        rows = buf[r0:r0 + rec_len].reshape(k, self.row)
+        rows = buf[r0 : r0 + rec_len].reshape(k, self.row)
         ltb = lt.astype("<u8").view(np.uint8).reshape(k, 8)
         views = []
         for (_, _, size, width), col, hdr in zip(self.topics, self.cols, self.headers):
-            rows[:, col:col + 15] = hdr
-            rows[:, col + 15:col + 23] = ltb
-            rows[:, col + 23:col + 31] = ltb
+            rows[:, col : col + 15] = hdr
+            rows[:, col + 15 : col + 23] = ltb
+            rows[:, col + 23 : col + 31] = ltb
             # (k, width) rows from the message start; the last row reaches into the message index after them
-            views.append(np.lib.stride_tricks.as_strided(buf[r0 + col + _MSG_HDR:], (k, width), (self.row, 1)))
+            views.append(
+                np.lib.stride_tricks.as_strided(
+                    buf[r0 + col + _MSG_HDR :], (k, width), (self.row, 1)
+                )
+            )
         return _Chunk(buf, r, lt, start, k, t0, t1, views)
 
     def _index(self, c: "_Chunk") -> None:
@@ -254,15 +293,22 @@ class McapBagWriter:
         index_offsets = []
         for i, col in enumerate(self.cols, start=1):
             index_offsets.append(struct.pack("<HQ", i, chunk_off + (q - c.r)))
-            buf[q:q + 15] = np.frombuffer(struct.pack("<BQHI", 0x07, 6 + 16 * k, i, 16 * k), np.uint8)
+            buf[q : q + 15] = np.frombuffer(
+                struct.pack("<BQHI", 0x07, 6 + 16 * k, i, 16 * k), np.uint8
+            )
             pairs = np.empty((k, 2), "<u8")
             pairs[:, 0] = c.lt
             pairs[:, 1] = col + np.arange(k, dtype=np.int64) * self.row
-            buf[q + 15:q + 15 + 16 * k] = pairs.view(np.uint8).reshape(-1)
+            buf[q + 15 : q + 15 + 16 * k] = pairs.view(np.uint8).reshape(-1)
             q += 15 + 16 * k
-        self.chunk_indexes.append(_record(0x08, struct.pack("<QQQQI", c.t0, c.t1, chunk_off, _CHUNK_HDR + rec_len,
-                                                            10 * nt) + b"".join(index_offsets)
-                                          + struct.pack("<QIQQ", idx_len, 0, rec_len, rec_len)))
+        self.chunk_indexes.append(
+            _record(
+                0x08,
+                struct.pack("<QQQQI", c.t0, c.t1, chunk_off, _CHUNK_HDR + rec_len, 10 * nt)
+                + b"".join(index_offsets)
+                + struct.pack("<QIQQ", idx_len, 0, rec_len, rec_len),
+            )
+        )
         self.out.commit(buf, q)
 
     def _metadata(self) -> dict:
@@ -270,17 +316,37 @@ class McapBagWriter:
         duration = max(0, (self.t_max or 0) - start)
         total = self.count * len(self.topics)
         return {
-            "version": 9, "storage_identifier": "mcap", "relative_file_paths": [self.path.name],
-            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+            "version": 9,
+            "storage_identifier": "mcap",
+            "relative_file_paths": [self.path.name],
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
             "message_count": total,
             "topics_with_message_count": [
-                {"topic_metadata": {"name": topic, "type": msgtype, "serialization_format": "cdr",
-                                    "offered_qos_profiles": [], "type_description_hash": digest},
-                 "message_count": self.count} for (topic, msgtype, _, _), digest in zip(self.topics, self.digests)],
-            "compression_format": "", "compression_mode": "",
-            "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
-                       "duration": {"nanoseconds": duration}, "message_count": total}],
-            "custom_data": None, "ros_distro": "jazzy",
+                {
+                    "topic_metadata": {
+                        "name": topic,
+                        "type": msgtype,
+                        "serialization_format": "cdr",
+                        "offered_qos_profiles": [],
+                        "type_description_hash": digest,
+                    },
+                    "message_count": self.count,
+                }
+                for (topic, msgtype, _, _), digest in zip(self.topics, self.digests)
+            ],
+            "compression_format": "",
+            "compression_mode": "",
+            "files": [
+                {
+                    "path": self.path.name,
+                    "starting_time": {"nanoseconds_since_epoch": start},
+                    "duration": {"nanoseconds": duration},
+                    "message_count": total,
+                }
+            ],
+            "custom_data": None,
+            "ros_distro": "jazzy",
         }
 
     def close(self) -> None:
@@ -289,16 +355,35 @@ class McapBagWriter:
 
         info = self._metadata()
         meta_off = self.out.position
-        meta = _record(0x0C, _string("rosbag2") + _str_map({"serialized_metadata": yaml.safe_dump(info).strip()}))
+        meta = _record(
+            0x0C,
+            _string("rosbag2") + _str_map({"serialized_metadata": yaml.safe_dump(info).strip()}),
+        )
         self.out.append(meta + _record(0x0F, struct.pack("<I", 0)))
         nt = len(self.topics)
-        stats = _record(0x0B, struct.pack("<QHIIIIQQ", self.count * nt, nt, nt, 0, 1, len(self.chunk_indexes),
-                                          self.t_min or 0, self.t_max or 0)
-                        + struct.pack("<I", 10 * nt) + b"".join(struct.pack("<HQ", i, self.count)
-                                                                for i in range(1, nt + 1)))
-        groups = [(0x03, b"".join(self.schemas)), (0x04, b"".join(self.channels)), (0x0B, stats),
-                  (0x08, b"".join(self.chunk_indexes)),
-                  (0x0D, _record(0x0D, struct.pack("<QQ", meta_off, len(meta)) + _string("rosbag2")))]
+        stats = _record(
+            0x0B,
+            struct.pack(
+                "<QHIIIIQQ",
+                self.count * nt,
+                nt,
+                nt,
+                0,
+                1,
+                len(self.chunk_indexes),
+                self.t_min or 0,
+                self.t_max or 0,
+            )
+            + struct.pack("<I", 10 * nt)
+            + b"".join(struct.pack("<HQ", i, self.count) for i in range(1, nt + 1)),
+        )
+        groups = [
+            (0x03, b"".join(self.schemas)),
+            (0x04, b"".join(self.channels)),
+            (0x0B, stats),
+            (0x08, b"".join(self.chunk_indexes)),
+            (0x0D, _record(0x0D, struct.pack("<QQ", meta_off, len(meta)) + _string("rosbag2"))),
+        ]
         summary_start = self.out.position
         pos, offsets = summary_start, []
         for op, body in groups:
@@ -306,11 +391,16 @@ class McapBagWriter:
             pos += len(body)
         self.out.append(b"".join(body for _, body in groups))
         offsets_start = self.out.position
-        self.out.append(b"".join(offsets) + _record(0x02, struct.pack("<QQI", summary_start, offsets_start, 0)) + MAGIC)
+        self.out.append(
+            b"".join(offsets)
+            + _record(0x02, struct.pack("<QQI", summary_start, offsets_start, 0))
+            + MAGIC
+        )
         self.out.close()
         self.fill_pool.shutdown(wait=True)
-        (self.dir / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}))
-
+        (self.dir / "metadata.yaml").write_text(
+            yaml.safe_dump({"rosbag2_bagfile_information": info})
+        )
 
 
 @dataclass

@@ -58,29 +58,47 @@ def typestore():
 
 def header(ts, sec: int, nsec: int, frame: str):
     """A ``std_msgs/Header`` of the typestore ``ts``."""
-    return ts.types["std_msgs/msg/Header"](stamp=ts.types["builtin_interfaces/msg/Time"](sec=int(sec),
-                                                                                       nanosec=int(nsec)),
-                                           frame_id=frame)
+    return ts.types["std_msgs/msg/Header"](
+        stamp=ts.types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nsec)),
+        frame_id=frame,
+    )
 
 
-def encode_joint_state(stamp_ns: int, names, position, velocity=(), effort=(), frame_id: str = "") -> bytes:
+def encode_joint_state(
+    stamp_ns: int, names, position, velocity=(), effort=(), frame_id: str = ""
+) -> bytes:
     """CDR bytes of a sensor_msgs/JointState (for tests, benchmarks and tools); stamp in ns."""
     ts = typestore()
-    msg = ts.types[JOINT_STATE](header=header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
-                                position=np.asarray(position, float), velocity=np.asarray(velocity, float),
-                                effort=np.asarray(effort, float))
+    msg = ts.types[JOINT_STATE](
+        header=header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id),
+        name=list(names),
+        position=np.asarray(position, float),
+        velocity=np.asarray(velocity, float),
+        effort=np.asarray(effort, float),
+    )
     return bytes(ts.serialize_cdr(msg, JOINT_STATE))
 
 
-def encode_joint_jet(stamp_ns: int, names, position, derivs, frame_id: str = "", seq: int = 0) -> bytes:
+def encode_joint_jet(
+    stamp_ns: int, names, position, derivs, frame_id: str = "", seq: int = 0
+) -> bytes:
     """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof) (``seq``: 0 = not set)."""
     ts = typestore()
     d = np.asarray(derivs, float).reshape(-1, len(names))
     rows = [d[j] if j < len(d) else np.zeros(0) for j in range(3)]
     higher = d[3:].reshape(-1) if len(d) > 3 else np.zeros(0)
-    msg = ts.types[JOINT_JET](header=header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id), name=list(names),
-                              position=np.asarray(position, float), velocity=rows[0], acceleration=rows[1],
-                              jerk=rows[2], higher=higher,
-                              **({"seq": int(seq)} if "seq" in {f.name for f in dataclasses.fields(ts.types[JOINT_JET])}
-                                 else {}))
+    msg = ts.types[JOINT_JET](
+        header=header(ts, stamp_ns // 10**9, stamp_ns % 10**9, frame_id),
+        name=list(names),
+        position=np.asarray(position, float),
+        velocity=rows[0],
+        acceleration=rows[1],
+        jerk=rows[2],
+        higher=higher,
+        **(
+            {"seq": int(seq)}
+            if "seq" in {f.name for f in dataclasses.fields(ts.types[JOINT_JET])}
+            else {}
+        ),
+    )
     return bytes(ts.serialize_cdr(msg, JOINT_JET))

@@ -38,7 +38,9 @@ class AnalyzeOptions:
 def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
     """A checked copy of ``opts`` with ``overrides`` applied (the caller's object is not changed)."""
     opts = opts or AnalyzeOptions()
-    unknown = [k for k in overrides if k not in {f.name for f in dataclasses.fields(AnalyzeOptions)}]
+    unknown = [
+        k for k in overrides if k not in {f.name for f in dataclasses.fields(AnalyzeOptions)}
+    ]
     if unknown:
         raise TypeError(f"unknown option {unknown[0]}")
     opts = dataclasses.replace(opts, **overrides)
@@ -60,10 +62,14 @@ def robot(opts: AnalyzeOptions):
     from ..resources import bundled_urdf
 
     model = KinematicModel.from_urdf(opts.urdf or bundled_urdf())
-    links = tuple(opts.links) if opts.links else model.link_names[1:]  # the node's default: all but the root
+    links = (
+        tuple(opts.links) if opts.links else model.link_names[1:]
+    )  # the node's default: all but the root
     unknown = [x for x in links if x not in model.link_names]
     if unknown:
-        raise ValueError(f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}")
+        raise ValueError(
+            f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}"
+        )
     unknown = sorted(set(opts.link_jerk) - set(model.link_names))
     if unknown:
         raise ValueError(f"jerk limits for links {unknown} not in the robot model")

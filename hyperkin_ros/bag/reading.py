@@ -32,7 +32,9 @@ def bag_directory(path) -> Path:
         if (p.parent / "metadata.yaml").is_file():
             p = p.parent
         else:
-            raise ValueError(f"{str(path)!r} is a file, not a rosbag2 bag directory (no metadata.yaml next to it)")
+            raise ValueError(
+                f"{str(path)!r} is a file, not a rosbag2 bag directory (no metadata.yaml next to it)"
+            )
     if not (p / "metadata.yaml").is_file():
         raise ValueError(f"{str(path)!r} is not a rosbag2 bag directory (no metadata.yaml)")
     return p
@@ -61,9 +63,13 @@ def joint_connection(reader, topic: str | None = None, types=JOINT_TYPES):
             raise ValueError(f"topic {topic!r} is not in the bag; topics: {listing}")
         bad = sorted({c.msgtype for c in sel if c.msgtype not in types})
         if bad:
-            raise ValueError(f"topic {topic!r} has type {bad[0]}, expected one of {', '.join(types)}")
+            raise ValueError(
+                f"topic {topic!r} has type {bad[0]}, expected one of {', '.join(types)}"
+            )
         if len({c.msgtype for c in sel}) > 1:
-            raise ValueError(f"topic {topic!r} mixes message types {sorted({c.msgtype for c in sel})}")
+            raise ValueError(
+                f"topic {topic!r} mixes message types {sorted({c.msgtype for c in sel})}"
+            )
         return sel
     cands = sorted({c.topic for c in conns if c.msgtype in types})
     if not cands:
@@ -72,7 +78,9 @@ def joint_connection(reader, topic: str | None = None, types=JOINT_TYPES):
         if pref in cands:
             return [c for c in conns if c.topic == pref]
     if len(cands) > 1:
-        raise ValueError(f"the bag has several joint topics ({', '.join(cands)}); choose one with --topic")
+        raise ValueError(
+            f"the bag has several joint topics ({', '.join(cands)}); choose one with --topic"
+        )
     return [c for c in conns if c.topic == cands[0]]
 
 
@@ -113,7 +121,9 @@ def message_batches(reader, conns, path, *, size: int = 20000, chunk_reader: boo
     if chunk_reader:
         from . import mcap_reader
 
-        batches = mcap_reader.chunk_batches(bag_directory(path), reader.compression_mode, conns, path)
+        batches = mcap_reader.chunk_batches(
+            bag_directory(path), reader.compression_mode, conns, path
+        )
         if batches is not None:
             return batches
     return _public_batches(reader, conns, path, size)

@@ -19,7 +19,9 @@ def _message_class(msgtype: str):
     try:
         return getattr(import_module(f"{pkg}.msg"), name)
     except (ImportError, AttributeError):
-        raise ValueError(f"message type {msgtype} is not available in this ROS environment") from None
+        raise ValueError(
+            f"message type {msgtype} is not available in this ROS environment"
+        ) from None
 
 
 def _publish_paced(pub, messages, rate: float) -> tuple[int, float]:
@@ -37,9 +39,18 @@ def _publish_paced(pub, messages, rate: float) -> tuple[int, float]:
     return n, 0.0 if start_wall is None else time.monotonic() - start_wall
 
 
-def replay_bag(bag, *, topic: str | None = None, rate: float = 1.0, out_topic: str | None = None,
-               wait_subscribers: int = 0, wait_timeout: float = 10.0, depth: int = 1000, context=None,
-               log=print) -> dict:
+def replay_bag(
+    bag,
+    *,
+    topic: str | None = None,
+    rate: float = 1.0,
+    out_topic: str | None = None,
+    wait_subscribers: int = 0,
+    wait_timeout: float = 10.0,
+    depth: int = 1000,
+    context=None,
+    log=print,
+) -> dict:
     """Publish the joint topic of ``bag``; returns {'published', 'duration', 'topic'}.
 
     ``wait_subscribers``: wait (up to ``wait_timeout`` s) until that many
@@ -69,7 +80,9 @@ def replay_bag(bag, *, topic: str | None = None, rate: float = 1.0, out_topic: s
         else:
             ctx = context
         node = rclpy.create_node("hyperkin_replay", context=ctx)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE
+        )
         pub = node.create_publisher(cls, name, qos)
         if wait_subscribers:
             end = time.monotonic() + wait_timeout

@@ -42,7 +42,9 @@ class Progress:
             return
         self.last = now
         frac = min(self.done / self.total, 1.0)
-        sys.stderr.write(f"\ranalyze [{'#' * int(30 * frac):<30}] {100 * frac:5.1f}% {self.done}/{self.total}")
+        sys.stderr.write(
+            f"\ranalyze [{'#' * int(30 * frac):<30}] {100 * frac:5.1f}% {self.done}/{self.total}"
+        )
         sys.stderr.flush()
 
     def close(self) -> None:
@@ -62,17 +64,29 @@ class CsvOutput:
             raise ValueError(f"cannot write CSV {path!r}: {exc.strerror}") from None
         self.f.write(CSV_HEADER)
         self.links = links
-        self.lim = ["" if not math.isfinite(x) else repr(float(x)) for x in np.asarray(limits).tolist()]
+        self.lim = [
+            "" if not math.isfinite(x) else repr(float(x)) for x in np.asarray(limits).tolist()
+        ]
 
     def write(self, r) -> None:
-        stamps = [f"{a}.{b:09d}" for a, b in zip((r.t // 1_000_000_000).tolist(), (r.t % 1_000_000_000).tolist())]
+        stamps = [
+            f"{a}.{b:09d}"
+            for a, b in zip((r.t // 1_000_000_000).tolist(), (r.t % 1_000_000_000).tolist())
+        ]
         o = r.out
-        sp, ac, je, exc = o.max_speed.tolist(), o.max_acceleration.tolist(), o.max_jerk.tolist(), o.exceeded.tolist()
+        sp, ac, je, exc = (
+            o.max_speed.tolist(),
+            o.max_acceleration.tolist(),
+            o.max_jerk.tolist(),
+            o.exceeded.tolist(),
+        )
         rows = []
         for k, st in enumerate(stamps):
             s_k, a_k, j_k, e_k = sp[k], ac[k], je[k], exc[k]
             for i, name in enumerate(self.links):
-                rows.append(f"{st},{name},{s_k[i]!r},{a_k[i]!r},{j_k[i]!r},{self.lim[i]},{int(e_k[i])}\n")
+                rows.append(
+                    f"{st},{name},{s_k[i]!r},{a_k[i]!r},{j_k[i]!r},{self.lim[i]},{int(e_k[i])}\n"
+                )
         self.f.writelines(rows)
 
     def close(self, ok: bool = True) -> None:
@@ -93,7 +107,7 @@ class JerkEnvelope:
             if self.acc_n == 0:
                 self.acc_t, self.acc_v = t[i], np.full(jerk.shape[1], -np.inf)
             take = min(self.block - self.acc_n, m - i)
-            self.acc_v = np.maximum(self.acc_v, jerk[i:i + take].max(axis=0))
+            self.acc_v = np.maximum(self.acc_v, jerk[i : i + take].max(axis=0))
             self.acc_n += take
             i += take
             if self.acc_n == self.block:
@@ -120,14 +134,19 @@ def write_plot(path, env: JerkEnvelope, summary, link_names, limits) -> None:
         t = (np.asarray(env.t) - t0) * 1e-9
         v = np.asarray(env.v)
         for i, name in enumerate(link_names):
-            line, = ax.plot(t, v[:, i], lw=1.0, label=name)
+            (line,) = ax.plot(t, v[:, i], lw=1.0, label=name)
             if math.isfinite(limits[i]):
                 ax.axhline(limits[i], color=line.get_color(), ls="--", lw=0.8)
     drawn = False
     for s in summary.links.values():
         for a, b, k, peak in s.violations:
-            ax.axvspan((a - t0) * 1e-9, max((b - t0) * 1e-9, (a - t0) * 1e-9 + 1e-3), color="red", alpha=0.15,
-                       label=None if drawn else "limit exceeded")
+            ax.axvspan(
+                (a - t0) * 1e-9,
+                max((b - t0) * 1e-9, (a - t0) * 1e-9 + 1e-3),
+                color="red",
+                alpha=0.15,
+                label=None if drawn else "limit exceeded",
+            )
             ax.plot([(a - t0) * 1e-9], [peak], "rx")
             drawn = True
     ax.set_xlabel("time since first sample [s]")

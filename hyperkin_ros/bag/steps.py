@@ -43,8 +43,12 @@ class Analysis:
             self.summary.estimator = self.derivatives.description
             self.link_step = LinkStep(model, opts.order, links, limits, geometry)
             total = sum(c.msgcount for c in self.conns)
-            self.progress = Progress(total, (sys.stderr.isatty() and total > 50000) if opts.progress is None
-                                     else bool(opts.progress))
+            self.progress = Progress(
+                total,
+                (sys.stderr.isatty() and total > 50000)
+                if opts.progress is None
+                else bool(opts.progress),
+            )
             if out_path is not None:
                 encoder = OutputEncoder(links, opts.order, model.root, not jet, opts.write_fields)
                 self.sinks.append(open_output(out_path, encoder, opts.storage))
@@ -64,8 +68,14 @@ class Analysis:
 
     def chunks(self):
         """Decoded chunks of the joint topic, the read time counted."""
-        it = read_joint_samples(self.reader, self.conns, self.model.joint_names, order=self.opts.order,
-                                chunk=self.opts.chunk, path=self.bag)
+        it = read_joint_samples(
+            self.reader,
+            self.conns,
+            self.model.joint_names,
+            order=self.opts.order,
+            chunk=self.opts.chunk,
+            path=self.bag,
+        )
         while True:
             with self.timer("read"):
                 ch = next(it, None)

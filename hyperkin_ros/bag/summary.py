@@ -26,6 +26,7 @@ REASON_TEXT = {
 def limits_vector(link_names, jerk_limit, link_jerk: dict) -> np.ndarray:
     """Jerk limit per link (m/s³) as the node reads its parameters: global ``jerk_limit`` (0 or inf: none),
     per-link ``link_jerk`` (0: use the global one, inf: none).  inf = no limit."""
+
     def num(v, what):
         try:
             v = float(v)
@@ -143,21 +144,31 @@ class AnalysisSummary:
         return {k: v.violations for k, v in self.links.items() if v.violations}
 
     def _link_lines(self, rel, at) -> list[str]:
-        head = f"{'link':<22}{'max speed':>11}{'@t':>9}{'max acc':>11}{'@t':>9}{'max jerk':>12}{'@t':>9}" \
-               f"{'limit':>10}  violations"
+        head = (
+            f"{'link':<22}{'max speed':>11}{'@t':>9}{'max acc':>11}{'@t':>9}{'max jerk':>12}{'@t':>9}"
+            f"{'limit':>10}  violations"
+        )
         lines = [head, "-" * len(head)]
         for name, s in self.links.items():
             lim = self.limits.get(name, math.inf)
-            viol = "-" if not s.violations else f"{len(s.violations)} ranges, {s.exceeded_samples} samples"
+            viol = (
+                "-"
+                if not s.violations
+                else f"{len(s.violations)} ranges, {s.exceeded_samples} samples"
+            )
             if not s.geometry:
                 viol = "(no geometry: bounds are 0)"
-            lines.append(f"{name:<22}{s.max_speed:11.4g}{at(s.t_speed)}{s.max_acceleration:11.4g}"
-                         f"{at(s.t_acceleration)}{s.max_jerk:12.4g}{at(s.t_jerk)}"
-                         f"{(f'{lim:.4g}' if math.isfinite(lim) else 'none'):>10}  {viol}")
+            lines.append(
+                f"{name:<22}{s.max_speed:11.4g}{at(s.t_speed)}{s.max_acceleration:11.4g}"
+                f"{at(s.t_acceleration)}{s.max_jerk:12.4g}{at(s.t_jerk)}"
+                f"{(f'{lim:.4g}' if math.isfinite(lim) else 'none'):>10}  {viol}"
+            )
         for name, s in self.links.items():
             for a, b, k, peak in s.violations[:20]:
-                lines.append(f"  {name}: jerk over {self.limits[name]:.4g} m/s^3 from {rel(a):.4f} to {rel(b):.4f} s"
-                             f" ({k} samples, peak {peak:.4g})")
+                lines.append(
+                    f"  {name}: jerk over {self.limits[name]:.4g} m/s^3 from {rel(a):.4f} to {rel(b):.4f} s"
+                    f" ({k} samples, peak {peak:.4g})"
+                )
             if len(s.violations) > 20:
                 lines.append(f"  {name}: ... {len(s.violations) - 20} more ranges")
         return lines
@@ -175,18 +186,27 @@ class AnalysisSummary:
         def stamp(t):
             return f"{t // 10**9}.{t % 10**9:09d}"
 
-        lines = [f"topic {self.topic} [{self.msgtype}], order {self.order}, derivatives: {self.estimator}",
-                 f"messages {self.messages}, analysed {self.analysed}, skipped "
-                 + (", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items())) or "0")]
+        lines = [
+            f"topic {self.topic} [{self.msgtype}], order {self.order}, derivatives: {self.estimator}",
+            f"messages {self.messages}, analysed {self.analysed}, skipped "
+            + (", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items())) or "0"),
+        ]
         if self.unknown_joints:
-            lines.append("ignored joints not in the URDF: "
-                         + ", ".join(f"{k} ({v} msgs)" for k, v in sorted(self.unknown_joints.items())))
+            lines.append(
+                "ignored joints not in the URDF: "
+                + ", ".join(f"{k} ({v} msgs)" for k, v in sorted(self.unknown_joints.items()))
+            )
         if self.first_stamp is not None:
-            lines.append(f"stamps {stamp(self.first_stamp)} .. {stamp(self.last_stamp)} s "
-                         f"(times below relative to the first, s)")
+            lines.append(
+                f"stamps {stamp(self.first_stamp)} .. {stamp(self.last_stamp)} s "
+                f"(times below relative to the first, s)"
+            )
         lines += self._link_lines(rel, at)
         if self.timings:
             total = sum(self.timings.values())
-            lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
-                         + f" (total {total:.2f} s, {self.analysed / max(total, 1e-9):,.0f} samples/s)")
+            lines.append(
+                "time: "
+                + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
+                + f" (total {total:.2f} s, {self.analysed / max(total, 1e-9):,.0f} samples/s)"
+            )
         return "\n".join(lines)

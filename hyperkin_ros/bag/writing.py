@@ -34,13 +34,18 @@ class McapOutput:
 
         self.encoder = encoder
         try:
-            self.bag = McapBagWriter(path, [(p.topic, p.msgtype, p.size, p.width) for p in encoder.parts],
-                                     typestore())
+            self.bag = McapBagWriter(
+                path, [(p.topic, p.msgtype, p.size, p.width) for p in encoder.parts], typestore()
+            )
         except OSError as exc:
-            raise ValueError(f"cannot create output bag {str(path)!r}: {exc.strerror or exc}") from None
+            raise ValueError(
+                f"cannot create output bag {str(path)!r}: {exc.strerror or exc}"
+            ) from None
 
     def write(self, r) -> None:
-        self.bag.write(r.log_times, lambda s, e, views: self.encoder.fill(r.part(s, e), views, check=s == 0))
+        self.bag.write(
+            r.log_times, lambda s, e, views: self.encoder.fill(r.part(s, e), views, check=s == 0)
+        )
 
     def close(self, ok: bool = True) -> None:
         """Summary, footer and metadata.yaml, also after an error (the samples written so far stay readable)."""
@@ -61,7 +66,9 @@ class RosbagsOutput:
         except Exception as exc:
             raise ValueError(f"cannot create output bag {str(path)!r}: {exc}") from None
         ts = typestore()
-        self.conns = [self.writer.add_connection(p.topic, p.msgtype, typestore=ts) for p in encoder.parts]
+        self.conns = [
+            self.writer.add_connection(p.topic, p.msgtype, typestore=ts) for p in encoder.parts
+        ]
 
     def write(self, r) -> None:
         rows = self.encoder.encode(r)
