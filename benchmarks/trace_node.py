@@ -35,11 +35,13 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
     import gc
 
     import hyperkin_ros.node as N
+    import hyperkin_ros.node.node as node_module
     from hyperkin_ros.node.node import HyperkinNode
     from hyperkin_ros.node.outputs import OutputWriter
 
     cb, pub, hand, gc_first = [], [], [], []
     on_jet, write, compute = HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute
+    write_rows, link_outputs = OutputWriter.write_rows, node_module.link_outputs
 
     def on_jet_timed(self, msg):
         if not gc_first:
@@ -57,9 +59,22 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
         pub.extend((o.stamp_sec * 1_000_000_000 + o.stamp_nanosec, t0, t1) for o in outs)
         return n
 
-    def compute_timed(self, q, derivs, stamps, estimated):
+    def write_rows_timed(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields):
+        t0 = time.time_ns()  # (the steady JointJet path publishes through write_rows)
+        n = write_rows(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields)
+        t1 = time.time_ns()
+        pub.extend((s, t0, t1) for s in stamps_ns)
+        return n
+
+    def compute_timed(self, q, derivs, stamps, estimated, reuse=False):
         t0, c0 = time.time_ns(), time.thread_time_ns()
-        r = compute(self, q, derivs, stamps, estimated)
+        r = compute(self, q, derivs, stamps, estimated, reuse)
+        hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
+        return r
+
+    def link_outputs_timed(ws, q, derivs, *, reuse=False):  # the steady path's pipeline call
+        t0, c0 = time.time_ns(), time.thread_time_ns()
+        r = link_outputs(ws, q, derivs, reuse=reuse)
         hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
         return r
 
@@ -68,6 +83,7 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
         write_timed,
         compute_timed,
     )
+    OutputWriter.write_rows, node_module.link_outputs = write_rows_timed, link_outputs_timed
 
     def dump():
         gc_now = [d["collections"] for d in gc.get_stats()]
@@ -138,8 +154,8 @@ def main(argv=None) -> int:
         print(f"{name:34s} {pct(r[:, i])}")
     h = rec["hand"] * 1e-3
     if len(h) > 10:  # InputHandler.compute: the pipeline call and the Output rows, per callback
-        print(f"{'compute wall':34s} {pct(h[:, 0])}")
-        print(f"{'compute thread CPU':34s} {pct(h[:, 1])}")
+        print(f"{'pipeline call wall':34s} {pct(h[:, 0])}")
+        print(f"{'pipeline call thread CPU':34s} {pct(h[:, 1])}")
     tail = r[:, 3] > np.percentile(r[:, 3], 99)
     print(
         "slowest 1 % end to end, means: in {:.0f}, handler {:.0f}, publish {:.0f}, "
