@@ -48,10 +48,12 @@ class LinkOutputs:
     (B, S, 3) m: link origins; ``origin`` (B, S, n, 3): fields at the origins; ``angular``
     (B, S, 2, 3): ω (rad/s) and ω̇ (rad/s², 0 for n < 2); ``bound`` (B, S, m) and ``point``
     (B, S, m, 3): max |a_j + Φ_j r| over each link's body for j = 1..m, m = min(n, 3), and its
-    world point (0 at the origin for links without geometry); ``limit`` (S,) m/s³, the jerk limit
-    applied (inf: none, and for n < 3);
-    ``exceeded`` (B, S), ``margin`` (B, S) (inf without a limit); ``finite`` (B,): every output
-    of the sample is finite.  The arrays belong to this result (a later call does not touch them).
+    world point (a link with neither geometry nor child joints: over the ball of
+    ``bounds.prepare_geometry``'s ``point_radius``, by default the field at its origin);
+    ``limit`` (S,) m/s³, the jerk limit applied (inf: none, and for n < 3); ``exceeded``
+    (B, S), ``margin`` (B, S) (inf without a limit); ``finite`` (B,): every output of the sample
+    is finite.  The arrays belong to this result (a later call does not touch them) unless
+    ``reuse`` was asked for.
     """
 
     link_names: tuple[str, ...]
