@@ -22,7 +22,8 @@ from hyperkin_ros.resources import bundled_urdf
 
 
 def generate(path, seconds, rate=1000, kind="state"):
-    """A multi-sine JointState (q, dq) or JointJet (q, dq, ddq, dddq) MCAP bag; returns the sample count."""
+    """A multi-sine JointState (q, dq) or JointJet (q, dq, ddq, dddq) MCAP bag; returns the sample
+    count."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     model = KinematicModel.from_urdf(bundled_urdf())
@@ -88,21 +89,24 @@ def main():
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
         print(s.table().splitlines()[-1])
         print(
-            f"analyze end to end: {s.analysed} samples in {wall:.2f} s = {s.analysed / wall:,.0f} samples/s "
+            f"analyze end to end: {s.analysed} samples in {wall:.2f} s = "
+            f"{s.analysed / wall:,.0f} samples/s "
             f"(target >= 100,000)"
         )
         print(f"peak RSS {rss:.0f} MiB (target < 1024)")
         print(
-            f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall on {os.cpu_count()} cores "
+            f"CPU {cpu_u:.2f} s user + {cpu_s:.2f} s system over {wall:.2f} s wall "
+            f"on {os.cpu_count()} cores "
             f"(load average before the run {load:.2f}: other processes share the machine)"
         )
         print(
-            "  stage wall times (read/estimate on the main thread overlap links/write of the previous "
-            "batch on the stage thread, so they add up to more than the wall time):"
+            "  stage wall times (read/estimate on the main thread overlap links/write of the "
+            "previous batch on the stage thread, so they add up to more than the wall time):"
         )
         for k, v in s.timings.items():
             print(
-                f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  {s.analysed / max(v, 1e-9):>12,.0f} samples/s"
+                f"  {k:<9}{v:8.2f} s  {100 * v / wall:5.1f} %  "
+                f"{s.analysed / max(v, 1e-9):>12,.0f} samples/s"
             )
         if out:
             size = sum(f.stat().st_size for f in (tmp / "out").iterdir()) / 2**20

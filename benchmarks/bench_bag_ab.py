@@ -1,4 +1,5 @@
-"""A/B benchmark of ``analyze_bag``: two checkouts of hyperkin_ros side by side in one run, rounds alternating.
+"""A/B benchmark of ``analyze_bag``: two checkouts of hyperkin_ros side by side in one run, rounds
+alternating.
 
     python benchmarks/bench_bag_ab.py OLD_ROOT [NEW_ROOT] [--seconds 600] [--rounds 2]
 
@@ -6,8 +7,8 @@ OLD_ROOT / NEW_ROOT: directories holding a ``hyperkin_ros`` package (e.g. an exp
 older commit: ``git archive COMMIT hyperkin_ros hyperkin_msgs | tar -x -C /tmp/old``;
 NEW_ROOT defaults to this checkout).  Generates a JointState and a JointJet bag once
 (600 000 samples each at the default), then analyses each with and without ``--out``
-(MCAP) in a fresh process per run (after a 3 s bag of the same kind, which compiles the kernels), A and B alternating, and prints samples/s per run
-and the median per configuration.
+(MCAP) in a fresh process per run (after a 3 s bag of the same kind, which compiles the kernels), A
+and B alternating, and prints samples/s per run and the median per configuration.
 """
 
 import argparse
@@ -25,14 +26,16 @@ RUN = """
 import json, resource, sys, time
 from hyperkin_ros import bag as B
 bag, warm, out = sys.argv[1], sys.argv[2], sys.argv[3] or None
-B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False)  # compiles the kernels
+# compiles the kernels
+B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False)
 r0 = resource.getrusage(resource.RUSAGE_SELF)
 t = time.perf_counter()
 s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False)
 wall = time.perf_counter() - t
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
-print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "cpu": cpu, "timings": s.timings}))
+print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "cpu": cpu,
+                  "timings": s.timings}))
 """
 
 
@@ -77,7 +80,8 @@ def main():
             n = generate(p, args.seconds, kind=kind)
             generate(warm[kind], 3.0, kind=kind)
         print(
-            f"{n} samples per bag; old = {args.old}, new = {args.new}; load average {os.getloadavg()[0]:.2f}"
+            f"{n} samples per bag; old = {args.old}, new = {args.new}; "
+            f"load average {os.getloadavg()[0]:.2f}"
         )
         results = {}
         for rnd in range(args.rounds):
@@ -97,12 +101,14 @@ def main():
                         )
                         stages = ", ".join(f"{k} {v:.2f}" for k, v in r["timings"].items())
                         print(
-                            f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} {name}: "
-                            f"{rate:>9,.0f} samples/s ({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
+                            f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} "
+                            f"{name}: {rate:>9,.0f} samples/s "
+                            f"({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
                             flush=True,
                         )
         print(
-            "\nmedian samples/s (wall)   old        new  new/old | samples per CPU-second   old        new  new/old"
+            "\nmedian samples/s (wall)   old        new  new/old |"
+            " samples per CPU-second   old        new  new/old"
         )
         for kind in bags:
             for with_out in (False, True):
@@ -111,7 +117,8 @@ def main():
                     statistics.median(results[(kind, with_out, x, "cpu")]) for x in ("old", "new")
                 )
                 print(
-                    f"{kind:<5} {'--out' if with_out else 'no out':<8} {o:>14,.0f} {nw:>10,.0f} {nw / o:8.2f} |"
+                    f"{kind:<5} {'--out' if with_out else 'no out':<8} "
+                    f"{o:>14,.0f} {nw:>10,.0f} {nw / o:8.2f} |"
                     f" {oc:>32,.0f} {nc:>10,.0f} {nc / oc:8.2f}"
                 )
     finally:

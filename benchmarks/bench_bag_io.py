@@ -1,4 +1,5 @@
-"""The bag's hand-written MCAP reader and writer against the public library paths, side by side in one run.
+"""The bag's hand-written MCAP reader and writer against the public library paths, side by side in
+one run.
 
 hyperkin_ros.bag keeps :mod:`~hyperkin_ros.bag.mcap_reader` and
 :mod:`~hyperkin_ros.bag.mcap_writer` only while each is >= 2x faster end to end than
@@ -15,7 +16,8 @@ the public path; this measures it.
   ``rosbags``' Writer, and ``analyze_bag`` without output, the chunk reader against
   ``rosbags``' Reader (the same steps otherwise).
 
-    python benchmarks/bench_bag_io.py [SECONDS] [--rounds R]     (SECONDS of 1 kHz samples, default 600)
+    python benchmarks/bench_bag_io.py [SECONDS] [--rounds R]
+        (SECONDS of 1 kHz samples, default 600)
 """
 
 import argparse
@@ -230,7 +232,8 @@ def main():
             )
         med = {k_: statistics.median(v) for k_, v in t.items()}
         print(
-            f"\nread: {n} JointJet messages; write: {2 * k} messages ({mb:.0f} MiB); analyze: {n} samples "
+            f"\nread: {n} JointJet messages; write: {2 * k} messages ({mb:.0f} MiB); "
+            f"analyze: {n} samples "
             f"(median of {args.rounds} rounds)"
         )
         for group, base in (
@@ -243,7 +246,8 @@ def main():
                 if k_.startswith(group):
                     count = n if group != "write" else 2 * k
                     print(
-                        f"  {k_:<32}{v:8.2f} s {count / v:>12,.0f} /s   {v / med[base]:5.2f}x the hand-written"
+                        f"  {k_:<32}{v:8.2f} s {count / v:>12,.0f} /s   "
+                        f"{v / med[base]:5.2f}x the hand-written"
                     )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

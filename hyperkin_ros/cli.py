@@ -1,6 +1,7 @@
 """``hyperkin`` command line: motion fields of a URDF at one state, and the paper's closed forms.
 
-    hyperkin fields [--urdf PATH] --q ... --dq ... [--ddq ...] [--dddq ...] [--d 4=...] [--order N] [--json]
+    hyperkin fields [--urdf PATH] --q ... --dq ... [--ddq ...] [--dddq ...] [--d 4=...]
+                    [--order N] [--json]
     hyperkin symbolic --dh paper --link 2 --order 3 [--check]
 
 User mistakes (bad numbers, wrong lengths, broken URDF) print one line on
@@ -133,7 +134,8 @@ def _cmd_symbolic(args) -> int:
             zero = res_phi.is_zero_matrix and res_a.is_zero_matrix
             worst.append(zero)
             print(
-                f"# eq. (79) residuals, order {j + 1}: Phi {sp.sstr(res_phi)}, a {sp.sstr(res_a.T)}"
+                f"# eq. (79) residuals, order {j + 1}: Phi {sp.sstr(res_phi)}, "
+                f"a {sp.sstr(res_a.T)}"
                 f" -> {'identically zero' if zero else 'NOT ZERO'}"
             )
         return 0 if all(worst) else 1

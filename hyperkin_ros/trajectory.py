@@ -1,4 +1,5 @@
-"""``trajectory_msgs/JointTrajectory`` sampled like ros2_control's joint_trajectory_controller (numpy only).
+"""``trajectory_msgs/JointTrajectory`` sampled like ros2_control's joint_trajectory_controller
+(numpy only).
 
 Between consecutive points the controller's spline interpolator uses, per
 segment, depending on what both points carry:
@@ -182,7 +183,8 @@ def sample(
     t_start: float | None = None,
     t_end: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t (N,), q (N, J), derivatives (N, order, J)) at ``rate`` Hz from the first to the last point."""
+    """(t (N,), q (N, J), derivatives (N, order, J)) at ``rate`` Hz from the first to the last
+    point."""
     if not rate > 0 or not math.isfinite(rate):
         raise ValueError(f"rate must be > 0 Hz, got {rate}")
     if order < 1:

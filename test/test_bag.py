@@ -5,7 +5,8 @@ bounds) to 1e-12 (same formulas, batched).  JointState input with the default
 centred fit (window 15, degree 3, 1 kHz multi-sine, measured velocities fitted):
 jerk bounds within 5e-4 of the link's peak jerk where the window is centred
 (measured 5.5e-5; truncation error O(h^2 q^(5))) and within 3e-2 in the first/last
-7 samples of a segment, where the window is one-sided (measured 9e-3).  ``--causal`` equals the node's handler exactly.
+7 samples of a segment, where the window is one-sided (measured 9e-3).  ``--causal`` equals the
+node's handler exactly.
 """
 
 import math
@@ -132,8 +133,8 @@ def compare_with_node(out_bag, outputs):
             assert jb.max_jerk == pytest.approx(o.max_jerk[i], abs=1e-12)
             p = np.array([jb.point.x, jb.point.y, jb.point.z])
             if not np.allclose(p, o.point[i], rtol=0, atol=1e-12):
-                # a tie between geometry vertices (equal |jerk| to rounding): the batched argmax may
-                # pick the other one; it must reach the same maximum
+                # a tie between geometry vertices (equal |jerk| to rounding): the batched argmax
+                # may pick the other one; it must reach the same maximum
                 assert np.linalg.norm(o.phi[i, 2] @ p + o.a[i, 2]) == pytest.approx(
                     o.max_jerk[i], abs=1e-12
                 )
@@ -178,8 +179,9 @@ def test_joint_jet_equals_node_and_core(bags, model, tmp_path):
 
 
 def reference_outputs(model, t, q, d, limit, estimated=False):
-    """What the bag must publish per sample, computed independently of the pipeline: KinematicModel fields,
-    bounds.field_bounds / check_limits, the origin fields a_j + Φ_j t, ω = vee(Φ_1), ω̇ = vee(Φ_2 − Φ_1²)."""
+    """What the bag must publish per sample, computed independently of the pipeline: KinematicModel
+    fields, bounds.field_bounds / check_limits, the origin fields a_j + Φ_j t, ω = vee(Φ_1),
+    ω̇ = vee(Φ_2 − Φ_1²)."""
     from types import SimpleNamespace
 
     from hyperkin_ros import bounds as hb
@@ -235,8 +237,8 @@ def reference_outputs(model, t, q, d, limit, estimated=False):
 
 
 def test_joint_jet_equals_independent_reference(bags, model, tmp_path):
-    """Every output of a JointJet bag (all fields of both messages, every sample) equals KinematicModel +
-    bounds.field_bounds + check_limits computed independently, to 1e-12."""
+    """Every output of a JointJet bag (all fields of both messages, every sample) equals
+    KinematicModel + bounds.field_bounds + check_limits computed independently, to 1e-12."""
     out = tmp_path / "out"
     s = B.analyze_bag(bags["jet"], out=str(out), jerk_limit=LIMIT, chunk=256)
     assert s.analysed == N
@@ -396,7 +398,8 @@ def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
 
 
 def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
-    """200 messages recorded at 100 Hz (2 s) replayed at rate 2: all arrive, in order, in 1 s ± 0.2 s."""
+    """200 messages recorded at 100 Hz (2 s) replayed at rate 2: all arrive, in order, in
+    1 s ± 0.2 s."""
     rclpy = pytest.importorskip("rclpy")
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
@@ -474,7 +477,8 @@ def test_replay_delivers_every_message_in_order_at_rate(model, tmp_path):
 
 
 def analyze_without_compiled_code(bag, **kw):
-    """analyze_bag in a process with HYPERKIN_FAST=0 (the numpy reference everywhere); its summary."""
+    """analyze_bag in a process with HYPERKIN_FAST=0 (the numpy reference everywhere); its
+    summary."""
     import json
 
     code = (
@@ -501,7 +505,8 @@ def analyze_without_compiled_code(bag, **kw):
 
 
 def public_writer(monkeypatch):
-    """Make analyze write its output bag through rosbags' public Writer instead of the hand-written one."""
+    """Make analyze write its output bag through rosbags' public Writer instead of the hand-written
+    one."""
     from hyperkin_ros.bag import steps, writing
 
     monkeypatch.setattr(
@@ -531,9 +536,10 @@ def test_bulk_mcap_output_equals_per_message_output(bags, tmp_path, monkeypatch)
 
 @pytest.mark.parametrize("compression", ["none", "storage"])
 def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch, compression):
-    """The numpy MCAP chunk reader yields what rosbags' per-message iteration yields (order, bytes, status):
-    several chunks (plain and zstd), another topic interleaved, log times out of order inside a chunk,
-    messages of other sizes (an extra joint), and chunkings that split MCAP chunks."""
+    """The numpy MCAP chunk reader yields what rosbags' per-message iteration yields (order, bytes,
+    status): several chunks (plain and zstd), another topic interleaved, log times out of order
+    inside a chunk, messages of other sizes (an extra joint), and chunkings that split MCAP
+    chunks."""
     from rosbags.rosbag2 import CompressionFormat, CompressionMode
 
     names = list(model.joint_names)
@@ -549,9 +555,8 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
         c = w.add_connection("/joint_states", B.JOINT_STATE, typestore=ts)
         o = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
         for i in range(n):
-            lt = int(t[i]) + (
-                3000 if i % 17 == 5 else 0
-            )  # some log times later than their neighbours
+            # some log times later than their neighbours
+            lt = int(t[i]) + (3000 if i % 17 == 5 else 0)
             if i % 23 == 0:
                 raw = B.encode_joint_state(
                     int(t[i]), names + ["extra"], np.r_[q[i], 1.0], np.r_[d[i, 0], 0.0]
@@ -612,9 +617,10 @@ def test_fast_mcap_reader_equals_rosbags_iteration(model, tmp_path, monkeypatch,
 
 
 def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
-    """Batches large enough for the two-thread split and several MCAP chunks per batch, with samples whose
-    fields overflow (skipped as non_finite_output): the bulk kernels' bytes equal rosbags' per-message
-    output exactly, and the numpy reference (HYPERKIN_FAST=0, another process) gives the same counts and numbers."""
+    """Batches large enough for the two-thread split and several MCAP chunks per batch, with
+    samples whose fields overflow (skipped as non_finite_output): the bulk kernels' bytes equal
+    rosbags' per-message output exactly, and the numpy reference (HYPERKIN_FAST=0, another process)
+    gives the same counts and numbers."""
     from hyperkin_ros._jit import AVAILABLE
 
     if not AVAILABLE:
@@ -640,7 +646,8 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
         with Reader(out) as r:
             runs[name] = [(c.topic, t_, bytes(x)) for c, t_, x in r.messages()]
         runs[name + "_summary"] = s
-    # chunk buffers full of garbage (as recycled ones can be): every byte of every message is written
+    # chunk buffers full of garbage (as recycled ones can be): every byte of every message
+    # is written
     from hyperkin_ros.bag import mcap_writer
 
     real_empty = mcap_writer.aligned_empty
@@ -719,8 +726,9 @@ def test_compiled_path_halves_chunks_and_overflow(model, tmp_path, monkeypatch):
 
 
 def test_decoder_layouts_of_one_size(model):
-    """Messages of one byte size with different static bytes (joint order permuted, another frame id of the
-    same length) decode per layout, in the model's joint order, as the per-message parse does."""
+    """Messages of one byte size with different static bytes (joint order permuted, another frame
+    id of the same length) decode per layout, in the model's joint order, as the per-message parse
+    does."""
     names = list(model.joint_names)
     t, q, d = multisine(40)
     perm = [3, 1, 0, 2, 6, 5, 4]
@@ -750,7 +758,8 @@ def test_decoder_layouts_of_one_size(model):
 
 
 def test_options_are_not_changed_and_bad_options_are_one_line(bags, tmp_path):
-    """analyze_bag works on a copy of the caller's options; a bad option is a ValueError naming it."""
+    """analyze_bag works on a copy of the caller's options; a bad option is a ValueError naming
+    it."""
     opts = B.AnalyzeOptions(jerk_limit=LIMIT, chunk=256)
     before = repr(opts)
     s = B.analyze_bag(bags["jet"], opts, order=2, chunk=100)
@@ -769,8 +778,9 @@ def test_options_are_not_changed_and_bad_options_are_one_line(bags, tmp_path):
 
 
 def test_mcap_writer_bag_matches_rosbags_writer_bag(bags, tmp_path, monkeypatch):
-    """The hand-written MCAP output: metadata.yaml as rosbags writes it (but the distro and the file name),
-    and the same schemas, channels, statistics and messages read through the mcap package's reader."""
+    """The hand-written MCAP output: metadata.yaml as rosbags writes it (but the distro and the
+    file name), and the same schemas, channels, statistics and messages read through the mcap
+    package's reader."""
     import yaml
     from mcap.reader import make_reader
 

@@ -1,4 +1,5 @@
-"""JointTrajectory interpolation like joint_trajectory_controller, and ``hyperkin check-trajectory``."""
+"""JointTrajectory interpolation like joint_trajectory_controller, and
+``hyperkin check-trajectory``."""
 
 import json
 
@@ -102,7 +103,8 @@ def test_bad_trajectories(doc, message):
 
 
 def constructed_violation():
-    """Slow quintic motion everywhere except a fast, short swing of joint 4 between 2.0 and 2.4 s."""
+    """Slow quintic motion everywhere except a fast, short swing of joint 4 between 2.0
+    and 2.4 s."""
     times = [0.0, 1.0, 2.0, 2.4, 3.4, 4.4]
     q4 = [0.0, 0.05, 0.1, 0.9, 0.95, 1.0]
     pts = []

@@ -17,8 +17,9 @@ topic, iterate messages; :mod:`.mcap_reader` reads whole MCAP chunks),
 derivatives), :mod:`.compute` (the per-link outputs), :mod:`.encoding`
 (outputs -> CDR), :mod:`.writing` (the output bag; :mod:`.mcap_writer`),
 :mod:`.summary` and :mod:`.report` (table, CSV, plot), :mod:`.options`,
-:mod:`.steps` (the steps built once), :mod:`.analyze` (the orchestration), :mod:`.replay`, :mod:`.check` (check-trajectory) and
-:mod:`.cli` (the command-line verbs).  Nothing here imports rclpy except replay.
+:mod:`.steps` (the steps built once), :mod:`.analyze` (the orchestration),
+:mod:`.replay`, :mod:`.check` (check-trajectory) and :mod:`.cli` (the
+command-line verbs).  Nothing here imports rclpy except replay.
 """
 
 from .analyze import analyze_bag

@@ -1,4 +1,5 @@
-"""``analyze_bag``: the orchestration of the named steps of :class:`~hyperkin_ros.bag.steps.Analysis`.
+"""``analyze_bag``: the orchestration of the named steps of
+:class:`~hyperkin_ros.bag.steps.Analysis`.
 
 Batches go through the link step and the outputs on a stage thread while the main
 thread reads and estimates the next (one batch in flight, in order), except into
@@ -15,7 +16,8 @@ from .summary import AnalysisSummary
 
 
 class Stage:
-    """Runs ``fn`` on batches in order, on one worker thread with one batch in flight (or inline)."""
+    """Runs ``fn`` on batches in order, on one worker thread with one batch in flight (or
+    inline)."""
 
     def __init__(self, fn, threaded: bool):
         self.fn = fn
@@ -38,13 +40,13 @@ class Stage:
 
     def close(self) -> None:
         if self.pool is not None:
-            self.pool.shutdown(
-                wait=True
-            )  # after an error: the batch in flight ends before the files close
+            # after an error: the batch in flight ends before the files close
+            self.pool.shutdown(wait=True)
 
 
 def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> AnalysisSummary:
-    """Analyse the joint topic of ``bag`` (see :mod:`hyperkin_ros.bag`).  User mistakes raise ``ValueError``."""
+    """Analyse the joint topic of ``bag`` (see :mod:`hyperkin_ros.bag`).  User mistakes raise
+    ``ValueError``."""
     an = Analysis(bag, validated(opts, overrides))
     stage = Stage(an.process, an.threaded)
     ok = False

@@ -1,4 +1,5 @@
-"""``check-trajectory``: per-link jerk bounds along a JointTrajectory sampled like joint_trajectory_controller."""
+"""``check-trajectory``: per-link jerk bounds along a JointTrajectory sampled like
+joint_trajectory_controller."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ from .summary import limits_vector
 
 @dataclass
 class TrajectoryCheck:
-    """Jerk bounds along a sampled trajectory: ``t`` (N,) s from its start, ``max_jerk`` / ``exceeded`` (N, L),
-    ``limit`` (L,) m/s³ (inf: none), ``ranges``: link -> [(t0, t1, peak)] over the limit."""
+    """Jerk bounds along a sampled trajectory: ``t`` (N,) s from its start, ``max_jerk`` /
+    ``exceeded`` (N, L), ``limit`` (L,) m/s³ (inf: none), ``ranges``: link -> [(t0, t1, peak)] over
+    the limit."""
 
     kind: str
     t: np.ndarray
@@ -91,7 +93,8 @@ def check_trajectory(
     links=None,
     chunk=20000,
 ) -> TrajectoryCheck:
-    """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it (the pipeline's)."""
+    """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it (the
+    pipeline's)."""
     from ..bounds import Limits, prepare_geometry
     from ..kinematics import KinematicModel
     from ..pipeline import Workspace, link_outputs

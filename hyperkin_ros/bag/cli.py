@@ -1,6 +1,8 @@
-"""CLI verbs for recorded runs: ``hyperkin analyze``, ``hyperkin replay``, ``hyperkin check-trajectory``.
+"""CLI verbs for recorded runs: ``hyperkin analyze``, ``hyperkin replay``,
+``hyperkin check-trajectory``.
 
-Argument parsing and printing only; the work is in :mod:`.analyze`, :mod:`.replay` and :mod:`.check`.
+Argument parsing and printing only; the work is in :mod:`.analyze`, :mod:`.replay` and
+:mod:`.check`.
 
 ``hyperkin_ros.cli`` calls :func:`register` with its sub-parsers.  User
 mistakes raise ``ValueError`` (one stderr line, exit status 2).
@@ -195,7 +197,8 @@ def _cmd_check_trajectory(args) -> int:
         links=args.links,
     )
     print(
-        f"{len(traj.times)} points, {res.kind} interpolation, {traj.times[-1] - traj.times[0]:.3f} s, "
+        f"{len(traj.times)} points, {res.kind} interpolation, "
+        f"{traj.times[-1] - traj.times[0]:.3f} s, "
         f"sampled at {args.rate:g} Hz ({len(res.t)} samples)"
     )
     if res.ignored_joints:

@@ -29,8 +29,9 @@ _PER_SAMPLE = tuple(
 
 @dataclass
 class Results:
-    """Per-link outputs of the kept samples of one batch: stamps ``t`` (k,) ns, bag times (k,) ns, and
-    ``out``, a :class:`~hyperkin_ros.pipeline.LinkOutputs` of k samples (world frame, SI units)."""
+    """Per-link outputs of the kept samples of one batch: stamps ``t`` (k,) ns, bag times (k,) ns,
+    and ``out``, a :class:`~hyperkin_ros.pipeline.LinkOutputs` of k samples (world frame, SI
+    units)."""
 
     t: np.ndarray
     log_times: np.ndarray
@@ -49,7 +50,8 @@ def _take(out: LinkOutputs, rows) -> LinkOutputs:
 
 
 class LinkStep:
-    """The pipeline's outputs of the links ``links`` (jerk limits ``limits`` (S,) m/s³, inf: none) for batches."""
+    """The pipeline's outputs of the links ``links`` (jerk limits ``limits`` (S,) m/s³, inf: none)
+    for batches."""
 
     SPLIT = 2048  # batches from this size are evaluated in two halves on two threads
 
@@ -64,7 +66,8 @@ class LinkStep:
         self.pool = None
 
     def __call__(self, t, log_times, q, derivs) -> tuple[list[Results], int]:
-        """(results of the finite samples, in order (one or two parts), samples dropped for non-finite outputs)."""
+        """(results of the finite samples, in order (one or two parts), samples dropped for
+        non-finite outputs)."""
         m = len(t)
         if m < self.SPLIT:
             parts = [(slice(0, m), link_outputs(self.workspaces[0], q, derivs))]

@@ -37,8 +37,9 @@ _KIND = {JOINT_STATE: "JointState", JOINT_JET: "JointJet"}
 
 
 def parse_layout(raw: bytes, msgtype: str):
-    """(sec, nsec, names, [(byte offset, count)] per float64 array) of a JointState (position, velocity,
-    effort) or JointJet (position, velocity, acceleration, jerk, higher), by :func:`hyperkin_ros.wire.joint_layout`."""
+    """(sec, nsec, names, [(byte offset, count)] per float64 array) of a JointState (position,
+    velocity, effort) or JointJet (position, velocity, acceleration, jerk, higher), by
+    :func:`hyperkin_ros.wire.joint_layout`."""
     kind = _KIND[msgtype]
     lay = wire.joint_layout(raw, kind)
     sec, nsec = lay.stamp(raw)
@@ -51,7 +52,8 @@ def parse_layout(raw: bytes, msgtype: str):
 
 @dataclass
 class Layout:
-    """The byte layout of one message: names, arrays [(offset, count)], bytes every message of it shares."""
+    """The byte layout of one message: names, arrays [(offset, count)], bytes every message of it
+    shares."""
 
     names: tuple[str, ...]
     arrays: list
@@ -60,8 +62,9 @@ class Layout:
 
 
 def make_layout(raw: bytes, msgtype: str) -> Layout:
-    """The layout of the message ``raw``: the bytes that define it are the CDR header and wire's layout
-    bytes (frame id, names, array lengths); stamps, doubles, padding and a JointJet's seq vary."""
+    """The layout of the message ``raw``: the bytes that define it are the CDR header and wire's
+    layout bytes (frame id, names, array lengths); stamps, doubles, padding and a JointJet's seq
+    vary."""
     _, _, names, arrays, lay = parse_layout(raw, msgtype)
     mask = np.zeros(len(raw), np.uint8)
     mask[:4] = 0xFF
@@ -120,7 +123,8 @@ class Decoder:
         self._plans: dict[tuple, tuple] = {}
 
     def plan(self, names):
-        """(message column of every model joint, unknown names) or (status, ()) as the node matches."""
+        """(message column of every model joint, unknown names) or (status, ()) as the node
+        matches."""
         p = self._plans.get(names)
         if p is None:
             pos = {n: i for i, n in enumerate(names)}
@@ -140,7 +144,8 @@ class Decoder:
         return p
 
     def _jet_given(self, arrays, n: int):
-        """Derivative orders a JointJet carries, or None when its array lengths are inconsistent."""
+        """Derivative orders a JointJet carries, or None when its array lengths are
+        inconsistent."""
         given = 0
         for j in range(1, 4):
             cnt = arrays[j][1]
@@ -155,7 +160,8 @@ class Decoder:
         return given + cnt // n
 
     def _fill(self, rows, names, arrays, get, out: _Target) -> None:
-        """Fill rows of ``out`` from arrays [(offset, count)] read through get(offset, count) -> (k, count)."""
+        """Fill rows of ``out`` from arrays [(offset, count)] read through get(offset, count)
+        -> (k, count)."""
         idx, unk = self.plan(names)
         n = len(names)
         if n == 0:
@@ -238,7 +244,8 @@ class Decoder:
                 continue
             sub = np.flatnonzero(pending)
             cand = buf if len(sub) == len(buf) else buf[sub]
-            # static bytes equal the template's: (x ^ template) & mask == 0 (elementwise, no gather)
+            # static bytes equal the template's: (x ^ template) & mask == 0
+            # (elementwise, no gather)
             match = ~np.any(
                 np.bitwise_and(np.bitwise_xor(cand, lay.template), lay.static_mask), axis=1
             )
@@ -250,7 +257,8 @@ class Decoder:
             self._decode_one(int(rows[k]), buf[k].tobytes(), out)
 
     def decode(self, log_times, raws, stacked=None) -> JointChunk:
-        """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one size)."""
+        """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one
+        size)."""
         m = len(raws) if stacked is None else len(stacked)
         dof = self.dof
         out = _Target(
@@ -318,7 +326,8 @@ def _decode_pieces(dec: Decoder, parts) -> JointChunk:
 
 
 def decode_batches(dec: Decoder, batches, size: int) -> Iterator[JointChunk]:
-    """Regroup message batches (log times, stacked or None, raws or None) into decoded chunks of ``size``."""
+    """Regroup message batches (log times, stacked or None, raws or None) into decoded chunks of
+    ``size``."""
     buf: list = []
     have = 0
     for piece in batches:

@@ -69,14 +69,14 @@ class _Part:
         self.topic, self.msgtype, self.layout = topic, msgtype, layout
         self.encode, self.reference = encode, reference
         self.size = layout.size
-        self.width = layout.rows(1).shape[
-            1
-        ]  # rows are this wide (whole float64 views); bytes past size unused
+        # rows are this wide (whole float64 views); bytes past size unused
+        self.width = layout.rows(1).shape[1]
         self.template = layout.rows(1)[0, : self.size].copy()
 
 
 class OutputEncoder:
-    """The output messages of the analysis: a :class:`_Part` per topic (fields optional, bounds always)."""
+    """The output messages of the analysis: a :class:`_Part` per topic (fields optional, bounds
+    always)."""
 
     def __init__(self, link_names, order: int, frame: str, estimated: bool, write_fields: bool):
         ts = typestore()
@@ -122,9 +122,9 @@ class OutputEncoder:
         )
 
     def fill(self, r, views, check: bool = True) -> None:
-        """Write the messages of Results ``r`` into ``views`` (per part a (k, width) uint8 view whose first
-        ``size`` bytes per row are the message; the bytes past it are not written).  ``check``: compare
-        the first with a full rosbags serialisation."""
+        """Write the messages of Results ``r`` into ``views`` (per part a (k, width) uint8 view
+        whose first ``size`` bytes per row are the message; the bytes past it are not written).
+        ``check``: compare the first with a full rosbags serialisation."""
         for part, rows in zip(self.parts, views):
             rows[:, : part.size] = part.template
             part.encode(r.out, r.t, rows)

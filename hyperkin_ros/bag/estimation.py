@@ -1,4 +1,5 @@
-"""The samples that go on, and their joint derivatives: screening, then given / causal / centred derivatives.
+"""The samples that go on, and their joint derivatives: screening, then given / causal / centred
+derivatives.
 
 :class:`Screen` keeps what the node would accept (decoded, finite, stamps
 increasing); the derivative steps turn accepted samples into batches
@@ -19,7 +20,8 @@ from .decoding import STATUS_REASON, JointChunk
 
 @dataclass
 class Batch:
-    """Accepted samples with derivatives: stamps (k,) ns, bag times (k,) ns, q (k, dof), derivs (k, n, dof)."""
+    """Accepted samples with derivatives: stamps (k,) ns, bag times (k,) ns, q (k, dof), derivs
+    (k, n, dof)."""
 
     t: np.ndarray
     log_times: np.ndarray
@@ -29,7 +31,8 @@ class Batch:
 
 @dataclass
 class Accepted:
-    """Screened samples of one chunk: as :class:`Batch`, with JointState velocities instead of derivatives."""
+    """Screened samples of one chunk: as :class:`Batch`, with JointState velocities instead of
+    derivatives."""
 
     t: np.ndarray
     log_times: np.ndarray
@@ -40,7 +43,8 @@ class Accepted:
 
 
 class Screen:
-    """Status, finiteness and stamp order as the node's InputHandler checks them (across chunks)."""
+    """Status, finiteness and stamp order as the node's InputHandler checks them (across
+    chunks)."""
 
     def __init__(self, jet: bool):
         self.jet = jet
@@ -88,7 +92,8 @@ class GivenDerivatives:
 
 
 class CausalDerivatives:
-    """JointState through the node's causal estimator, sample by sample (same numbers as the node)."""
+    """JointState through the node's causal estimator, sample by sample (same numbers as the
+    node)."""
 
     def __init__(
         self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool
@@ -126,7 +131,8 @@ class CausalDerivatives:
 
 
 class Centred:
-    """Streams :func:`centered_derivatives` over chunks with a context of ``window`` samples on each side.
+    """Streams :func:`centered_derivatives` over chunks with a context of ``window`` samples on
+    each side.
 
     Results equal a single call over the whole recording: the centred window of
     a sample (and its segment clipping) only sees ``window // 2`` neighbours, and
@@ -186,7 +192,8 @@ class Centred:
 
 
 class CentredDerivatives:
-    """JointState through the offline centred fit (uses future samples); ``use_velocity``: fit measured ones."""
+    """JointState through the offline centred fit (uses future samples); ``use_velocity``: fit
+    measured ones."""
 
     def __init__(
         self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool

@@ -1,4 +1,5 @@
-"""Whole-chunk MCAP reading with numpy: the joint topic of a rosbag2 MCAP bag as stacked message rows.
+"""Whole-chunk MCAP reading with numpy: the joint topic of a rosbag2 MCAP bag as stacked message
+rows.
 
 Why it exists: ``rosbags``' Reader yields one message at a time through Python
 (a few µs each); this reader decompresses a chunk, takes the message offsets
@@ -91,7 +92,8 @@ def _plan(bag_dir: Path, compression_mode, conns):
 
 
 def chunk_batches(bag_dir: Path, compression_mode, conns, path):
-    """Per MCAP chunk ``(log times (k,), stacked (k, size) uint8 or None, raws or None)``, or None if unsupported."""
+    """Per MCAP chunk ``(log times (k,), stacked (k, size) uint8 or None, raws or None)``, or None
+    if unsupported."""
     try:
         plan = _plan(bag_dir, compression_mode, conns)
     except _Unsupported:
@@ -183,7 +185,8 @@ def _index_entries(bio, ids, chunk):
 
 
 def _record_lengths(recs, off, lt, ids):
-    """Record lengths of the Message records at ``off``, checked against the index (opcode, channel, time)."""
+    """Record lengths of the Message records at ``off``, checked against the index (opcode,
+    channel, time)."""
     n = len(recs)
     if len(off) and (off.min() < 0 or off.max() + _MSG_HDR > n):
         raise _Unsupported("message index offsets outside the chunk")
@@ -212,13 +215,13 @@ def _record_lengths(recs, off, lt, ids):
 
 
 def _indexed_messages(bio, data: bytes, ids, chunk):
-    """(log times, stacked or None, raws or None) of one chunk through its message index, the Reader's order."""
+    """(log times, stacked or None, raws or None) of one chunk through its message index, the
+    Reader's order."""
     recs = np.frombuffer(data, np.uint8)
     off, lt = _index_entries(bio, ids, chunk)
     reclen = _record_lengths(recs, off, lt, ids)
-    keep = (lt >= chunk.message_start_time) & (
-        lt <= chunk.message_end_time
-    )  # the Reader's start/stop filter
+    # the Reader's start/stop filter
+    keep = (lt >= chunk.message_start_time) & (lt <= chunk.message_end_time)
     if not keep.all():
         off, lt, reclen = off[keep], lt[keep], reclen[keep]
     o = np.argsort(lt, kind="stable")

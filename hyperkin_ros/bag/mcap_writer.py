@@ -1,4 +1,5 @@
-"""A rosbag2 MCAP bag of fixed-size, pre-serialised messages, written with numpy (no per-message Python).
+"""A rosbag2 MCAP bag of fixed-size, pre-serialised messages, written with numpy (no per-message
+Python).
 
 Why it exists: ``rosbags``' Writer costs ~10 µs of Python per message and the
 analysis writes two messages per sample; this writer lays whole chunks out
@@ -28,9 +29,8 @@ import numpy as np
 
 MAGIC = b"\x89MCAP0\r\n"
 _MSG_HDR = 31  # Message record: opcode, length, channel id, sequence, log time, publish time
-_CHUNK_HDR = (
-    49  # Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
-)
+# Chunk record: opcode, length, start, end, uncompressed size, crc, compression "", size
+_CHUNK_HDR = 49
 _BLOCK = 4096  # O_DIRECT alignment (file offset, length, memory)
 CHUNK_BYTES = 4 << 20
 
@@ -57,7 +57,8 @@ def aligned_empty(n: int) -> np.ndarray:
 
 
 class _Appender:
-    """Appends bytes to a file: whole pages with O_DIRECT on a writer thread, the unaligned tail kept back."""
+    """Appends bytes to a file: whole pages with O_DIRECT on a writer thread, the unaligned tail
+    kept back."""
 
     def __init__(self, path: Path, buf_bytes: int):
         self.fd_plain = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -72,7 +73,8 @@ class _Appender:
         self.buf_bytes = buf_bytes
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="hyperkin-bag-write")
         self.pending = []  # [(future, buffer)]
-        self.free = []  # recycled page-aligned buffers (fresh pages cost a fault and a zeroing each)
+        # recycled page-aligned buffers (fresh pages cost a fault and a zeroing each)
+        self.free = []
 
     @property
     def position(self) -> int:
@@ -80,8 +82,9 @@ class _Appender:
         return self.written + len(self.tail)
 
     def buffer(self, n: int, r: int | None = None) -> tuple[np.ndarray, int]:
-        """A buffer for n more bytes and the offset in it where they go: after ``r`` bytes, the length the
-        tail will have when the buffer is committed (default: the tail now), which go in front of them."""
+        """A buffer for n more bytes and the offset in it where they go: after ``r`` bytes, the
+        length the tail will have when the buffer is committed (default: the tail now), which go in
+        front of them."""
         r = len(self.tail) if r is None else r
         need = r + n
         for i in range(len(self.free) - 1, -1, -1):
@@ -90,7 +93,8 @@ class _Appender:
         return aligned_empty(max(need, self.buf_bytes)), r
 
     def commit(self, buf: np.ndarray, end: int) -> None:
-        """Append buf[len(tail):end] (buf from :meth:`buffer`): whole pages now, the rest as the new tail."""
+        """Append buf[len(tail):end] (buf from :meth:`buffer`): whole pages now, the rest as the
+        new tail."""
         r = len(self.tail)
         if end < r:
             raise ValueError("buffer committed out of order")
@@ -155,7 +159,8 @@ class _Appender:
 
 
 class McapBagWriter:
-    """A new rosbag2 bag directory with one MCAP file; every topic's messages have one fixed byte size.
+    """A new rosbag2 bag directory with one MCAP file; every topic's messages have one fixed byte
+    size.
 
     ``topics``: [(topic, msgtype, message size, view width >= size)]; :meth:`write`
     takes the bag times of k samples and a ``fill(s, e, views)`` callback that
@@ -225,7 +230,8 @@ class McapBagWriter:
         self.t_min, self.t_max = None, None
 
     def write(self, log_times, fill) -> None:
-        """k samples, one message per topic each: bag times (k,) ns; ``fill(s, e, views)`` writes them.
+        """k samples, one message per topic each: bag times (k,) ns; ``fill(s, e, views)`` writes
+        them.
 
         The chunks of one call are laid out first, then filled on two threads (numpy releases the
         GIL while it copies), then indexed and appended in order.
@@ -251,13 +257,12 @@ class McapBagWriter:
 
     def _chunk_bytes(self, k: int) -> int:
         """File bytes of a chunk of k samples with its message indexes."""
-        return (
-            _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
-        )  # (>= 15 bytes after the records)
+        # (>= 15 bytes after the records)
+        return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
 
     def _layout(self, lt, start: int, r: int) -> "_Chunk":
-        """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r`` bytes long):
-        chunk header, message record headers, views."""
+        """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r``
+        bytes long): chunk header, message record headers, views."""
         k = len(lt)
         rec_len = k * self.row
         buf, r = self.out.buffer(self._chunk_bytes(k), r)
@@ -273,7 +278,8 @@ class McapBagWriter:
             rows[:, col : col + 15] = hdr
             rows[:, col + 15 : col + 23] = ltb
             rows[:, col + 23 : col + 31] = ltb
-            # (k, width) rows from the message start; the last row reaches into the message index after them
+            # (k, width) rows from the message start; the last row reaches into the message index
+            # after them
             views.append(
                 np.lib.stride_tricks.as_strided(
                     buf[r0 + col + _MSG_HDR :], (k, width), (self.row, 1)
@@ -282,7 +288,8 @@ class McapBagWriter:
         return _Chunk(buf, r, lt, start, k, t0, t1, views)
 
     def _index(self, c: "_Chunk") -> None:
-        """The message indexes after the chunk, its chunk index entry; the chunk appended to the file."""
+        """The message indexes after the chunk, its chunk index entry; the chunk appended to the
+        file."""
         nt, k, buf = len(self.topics), c.k, c.buf
         rec_len = k * self.row
         idx_len = nt * (15 + 16 * k)
@@ -405,7 +412,8 @@ class McapBagWriter:
 
 @dataclass
 class _Chunk:
-    """One chunk being written: its buffer (record from ``r``), bag times, samples [start, start + k)."""
+    """One chunk being written: its buffer (record from ``r``), bag times, samples
+    [start, start + k)."""
 
     buf: np.ndarray
     r: int

@@ -1,4 +1,5 @@
-"""Message types of the bag tools: topic and type names, the ``rosbags`` typestore, CDR of joint messages.
+"""Message types of the bag tools: topic and type names, the ``rosbags`` typestore, CDR of joint
+messages.
 
 The ``hyperkin_msgs`` types are registered in the ``rosbags`` typestore from the
 package's ``.msg`` files (share directory when installed, else the source
@@ -25,7 +26,8 @@ _SOURCE_ROOT = Path(__file__).resolve().parent.parent.parent
 
 
 def msg_dir() -> Path:
-    """Directory with the ``hyperkin_msgs`` ``.msg`` files: share dir when installed, else the checkout."""
+    """Directory with the ``hyperkin_msgs`` ``.msg`` files: share dir when installed, else the
+    checkout."""
     tried = []
     try:
         from ament_index_python.packages import get_package_share_directory
@@ -45,7 +47,8 @@ def msg_dir() -> Path:
 
 @lru_cache(maxsize=1)
 def typestore():
-    """A ROS 2 Jazzy ``rosbags`` typestore with the ``hyperkin_msgs`` types registered from their .msg files."""
+    """A ROS 2 Jazzy ``rosbags`` typestore with the ``hyperkin_msgs`` types registered from their
+    .msg files."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -82,7 +85,8 @@ def encode_joint_state(
 def encode_joint_jet(
     stamp_ns: int, names, position, derivs, frame_id: str = "", seq: int = 0
 ) -> bytes:
-    """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof) (``seq``: 0 = not set)."""
+    """CDR bytes of a hyperkin_msgs/JointJet from q (dof,) and derivatives (n, dof) (``seq``:
+    0 = not set)."""
     ts = typestore()
     d = np.asarray(derivs, float).reshape(-1, len(names))
     rows = [d[j] if j < len(d) else np.zeros(0) for j in range(3)]

@@ -1,4 +1,5 @@
-"""Options of the bag analysis: :class:`AnalyzeOptions`, their validation, and the robot they name."""
+"""Options of the bag analysis: :class:`AnalyzeOptions`, their validation, and the robot they
+name."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from .summary import limits_vector
 
 @dataclass
 class AnalyzeOptions:
-    """Options of :func:`analyze_bag` (the CLI's ``hyperkin analyze`` options; limits in m/s³, timeout in s)."""
+    """Options of :func:`analyze_bag` (the CLI's ``hyperkin analyze`` options; limits in m/s³,
+    timeout in s)."""
 
     topic: str | None = None
     order: int = 3
@@ -36,7 +38,8 @@ class AnalyzeOptions:
 
 
 def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
-    """A checked copy of ``opts`` with ``overrides`` applied (the caller's object is not changed)."""
+    """A checked copy of ``opts`` with ``overrides`` applied (the caller's object is not
+    changed)."""
     opts = opts or AnalyzeOptions()
     unknown = [
         k for k in overrides if k not in {f.name for f in dataclasses.fields(AnalyzeOptions)}
@@ -62,9 +65,8 @@ def robot(opts: AnalyzeOptions):
     from ..resources import bundled_urdf
 
     model = KinematicModel.from_urdf(opts.urdf or bundled_urdf())
-    links = (
-        tuple(opts.links) if opts.links else model.link_names[1:]
-    )  # the node's default: all but the root
+    # the node's default: all but the root
+    links = tuple(opts.links) if opts.links else model.link_names[1:]
     unknown = [x for x in links if x not in model.link_names]
     if unknown:
         raise ValueError(

@@ -1,4 +1,5 @@
-"""Reading a rosbag2 bag: open it, find the joint connection, iterate its raw messages in bag order.
+"""Reading a rosbag2 bag: open it, find the joint connection, iterate its raw messages in bag
+order.
 
 Everything here goes through the public ``rosbags`` Reader, except
 :func:`message_batches`, which reads whole MCAP chunks with
@@ -24,7 +25,8 @@ def bag_error(path, exc) -> ValueError:
 
 
 def bag_directory(path) -> Path:
-    """The rosbag2 directory of ``path`` (the directory, or a storage file next to its metadata.yaml)."""
+    """The rosbag2 directory of ``path`` (the directory, or a storage file next to its
+    metadata.yaml)."""
     p = Path(path)
     if not p.exists():
         raise ValueError(f"bag {str(path)!r} does not exist")
@@ -33,7 +35,8 @@ def bag_directory(path) -> Path:
             p = p.parent
         else:
             raise ValueError(
-                f"{str(path)!r} is a file, not a rosbag2 bag directory (no metadata.yaml next to it)"
+                f"{str(path)!r} is a file, not a rosbag2 bag directory "
+                "(no metadata.yaml next to it)"
             )
     if not (p / "metadata.yaml").is_file():
         raise ValueError(f"{str(path)!r} is not a rosbag2 bag directory (no metadata.yaml)")
@@ -111,7 +114,8 @@ def _public_batches(reader, conns, path, size: int):
 
 
 def message_batches(reader, conns, path, *, size: int = 20000, chunk_reader: bool = True):
-    """Batches ``(bag times (k,) int64, stacked (k, bytes) uint8 or None, [bytes] or None)`` in bag order.
+    """Batches ``(bag times (k,) int64, stacked (k, bytes) uint8 or None, [bytes] or None)`` in bag
+    order.
 
     ``stacked`` holds k messages of one byte size row by row; otherwise ``raws``.
     ``chunk_reader``: read MCAP chunks directly where possible (same messages,

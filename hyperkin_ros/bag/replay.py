@@ -1,4 +1,5 @@
-"""``hyperkin replay``: publish a bag's joint topic over ROS 2 at the recorded timing (thin rclpy adapter).
+"""``hyperkin replay``: publish a bag's joint topic over ROS 2 at the recorded timing (thin rclpy
+adapter).
 
 The raw CDR bytes from the bag are published unchanged (``Publisher.publish``
 accepts serialised bytes), paced by the bag receive times scaled by ``rate``
@@ -25,7 +26,8 @@ def _message_class(msgtype: str):
 
 
 def _publish_paced(pub, messages, rate: float) -> tuple[int, float]:
-    """Publish (bag time ns, CDR bytes) at the bag timing scaled by ``rate``: (messages, wall seconds)."""
+    """Publish (bag time ns, CDR bytes) at the bag timing scaled by ``rate``: (messages, wall
+    seconds)."""
     n = 0
     start_wall = start_bag = None
     for t, raw in messages:

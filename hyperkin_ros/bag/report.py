@@ -1,4 +1,5 @@
-"""Outputs for people: the CSV (one row per sample and link), the PNG plot, the progress bar, stage timers."""
+"""Outputs for people: the CSV (one row per sample and link), the PNG plot, the progress bar, stage
+timers."""
 
 from __future__ import annotations
 
@@ -55,7 +56,8 @@ class Progress:
 
 
 class CsvOutput:
-    """The CSV file: stamp (s), link, max speed, acceleration, jerk, limit (empty: none), exceeded (0/1)."""
+    """The CSV file: stamp (s), link, max speed, acceleration, jerk, limit (empty: none), exceeded
+    (0/1)."""
 
     def __init__(self, path: str, links, limits):
         try:

@@ -22,7 +22,8 @@ from .writing import open_output, prepare_path
 
 
 class Analysis:
-    """The steps of one analysis, built once: reader, screen, derivatives, link step, outputs, summary."""
+    """The steps of one analysis, built once: reader, screen, derivatives, link step, outputs,
+    summary."""
 
     def __init__(self, bag, opts: AnalyzeOptions):
         self.bag, self.opts = bag, opts
@@ -63,7 +64,8 @@ class Analysis:
 
     @property
     def threaded(self) -> bool:
-        """Whether batches may go to the stage thread (sqlite3 connections stay on their thread)."""
+        """Whether batches may go to the stage thread (sqlite3 connections stay on their
+        thread)."""
         return not (self.opts.out and self.opts.storage == "sqlite3")
 
     def chunks(self):

@@ -1,4 +1,5 @@
-"""What an analysis found: counts, per-link maxima with their times, ranges over the jerk limit, the table."""
+"""What an analysis found: counts, per-link maxima with their times, ranges over the jerk limit,
+the table."""
 
 from __future__ import annotations
 
@@ -24,8 +25,8 @@ REASON_TEXT = {
 
 
 def limits_vector(link_names, jerk_limit, link_jerk: dict) -> np.ndarray:
-    """Jerk limit per link (m/s³) as the node reads its parameters: global ``jerk_limit`` (0 or inf: none),
-    per-link ``link_jerk`` (0: use the global one, inf: none).  inf = no limit."""
+    """Jerk limit per link (m/s³) as the node reads its parameters: global ``jerk_limit`` (0 or
+    inf: none), per-link ``link_jerk`` (0: use the global one, inf: none).  inf = no limit."""
 
     def num(v, what):
         try:
@@ -71,7 +72,8 @@ class LinkStats:
             self.track_ranges(t, exceeded, jerk)
 
     def track_ranges(self, t, ex, jerk) -> None:
-        """Merge consecutive exceeded samples into [start, end, samples, peak] ranges (across batches)."""
+        """Merge consecutive exceeded samples into [start, end, samples, peak] ranges (across
+        batches)."""
         n = len(t)
         self.exceeded_samples += int(np.count_nonzero(ex))
         i = 0
@@ -101,7 +103,8 @@ class LinkStats:
 
 @dataclass
 class AnalysisSummary:
-    """What :func:`analyze_bag` did: counts, per-link maxima and violation ranges, stage timings."""
+    """What :func:`analyze_bag` did: counts, per-link maxima and violation ranges, stage
+    timings."""
 
     topic: str = ""
     msgtype: str = ""
@@ -145,7 +148,8 @@ class AnalysisSummary:
 
     def _link_lines(self, rel, at) -> list[str]:
         head = (
-            f"{'link':<22}{'max speed':>11}{'@t':>9}{'max acc':>11}{'@t':>9}{'max jerk':>12}{'@t':>9}"
+            f"{'link':<22}{'max speed':>11}{'@t':>9}{'max acc':>11}{'@t':>9}"
+            f"{'max jerk':>12}{'@t':>9}"
             f"{'limit':>10}  violations"
         )
         lines = [head, "-" * len(head)]
@@ -166,7 +170,8 @@ class AnalysisSummary:
         for name, s in self.links.items():
             for a, b, k, peak in s.violations[:20]:
                 lines.append(
-                    f"  {name}: jerk over {self.limits[name]:.4g} m/s^3 from {rel(a):.4f} to {rel(b):.4f} s"
+                    f"  {name}: jerk over {self.limits[name]:.4g} m/s^3 "
+                    f"from {rel(a):.4f} to {rel(b):.4f} s"
                     f" ({k} samples, peak {peak:.4g})"
                 )
             if len(s.violations) > 20:
@@ -174,7 +179,8 @@ class AnalysisSummary:
         return lines
 
     def table(self) -> str:
-        """The human summary printed by ``hyperkin analyze`` (times relative to the first stamp, s)."""
+        """The human summary printed by ``hyperkin analyze`` (times relative to the first
+        stamp, s)."""
         t0 = self.first_stamp or 0
 
         def rel(t):
@@ -187,7 +193,8 @@ class AnalysisSummary:
             return f"{t // 10**9}.{t % 10**9:09d}"
 
         lines = [
-            f"topic {self.topic} [{self.msgtype}], order {self.order}, derivatives: {self.estimator}",
+            f"topic {self.topic} [{self.msgtype}], order {self.order}, "
+            f"derivatives: {self.estimator}",
             f"messages {self.messages}, analysed {self.analysed}, skipped "
             + (", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items())) or "0"),
         ]

@@ -1,4 +1,5 @@
-"""Writing the output bag: MotionFieldArray / JerkBoundArray messages of each batch, stamped like the input.
+"""Writing the output bag: MotionFieldArray / JerkBoundArray messages of each batch, stamped like
+the input.
 
 :class:`McapOutput` (the default storage) writes through the hand-written
 :mod:`hyperkin_ros.bag.mcap_writer`; :class:`RosbagsOutput` through the public
@@ -48,7 +49,8 @@ class McapOutput:
         )
 
     def close(self, ok: bool = True) -> None:
-        """Summary, footer and metadata.yaml, also after an error (the samples written so far stay readable)."""
+        """Summary, footer and metadata.yaml, also after an error (the samples written so far stay
+        readable)."""
         self.bag.close()
 
 
