@@ -54,12 +54,13 @@ $(STAMP_WS): $(STAMP_VENV) $(MSG_SRCS) $(PKG_SRCS) $(SOURCES)
 	$(ENV) python -c "import rclpy, hyperkin_msgs.msg; print('setup ok: rclpy + hyperkin_msgs import')"
 	touch $@
 
-test: setup
+test: setup lint
 	$(ROS_ISOLATION); $(ENV) python -m pytest test -q
 
 # Lint with ruff (pinned in the lock, config in ruff.toml); needs only the venv.
 lint: $(STAMP_VENV)
 	$(ENV) ruff check hyperkin_ros test benchmarks scripts launch
+	$(ENV) ruff format --check --quiet hyperkin_ros test benchmarks scripts launch
 
 demo: setup
 	$(ROS_ISOLATION); $(ENV) hyperkin_demo $(ARGS)
