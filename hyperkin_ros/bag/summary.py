@@ -160,8 +160,8 @@ class AnalysisSummary:
                 if not s.violations
                 else f"{len(s.violations)} ranges, {s.exceeded_samples} samples"
             )
-            if not s.geometry:
-                viol = "(no geometry: bounds are 0)"
+            if not s.geometry:  # (its violations, if any, stay shown: the bound is real)
+                viol += " (no geometry: bounds at its origin)"
             lines.append(
                 f"{name:<22}{s.max_speed:11.4g}{at(s.t_speed)}{s.max_acceleration:11.4g}"
                 f"{at(s.t_acceleration)}{s.max_jerk:12.4g}{at(s.t_jerk)}"
