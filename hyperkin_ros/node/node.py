@@ -415,9 +415,8 @@ class HyperkinNode(Node):
         exceeded = lo.exceeded[rows[-1]]
         if exceeded.any():
             self.last_over = [n for n, e in zip(lo.link_names, exceeded.tolist()) if e]
-        if self._cache[
-            "publish_markers"
-        ]:  # (with marker_max_rate 0 every sample, else at most the last)
+        # markers: with marker_max_rate 0 for every sample, else at most for the last one
+        if self._cache["publish_markers"]:
             for b in rows.tolist() if self._cache["marker_max_rate"] <= 0 else [int(rows[-1])]:
                 self._publish_markers(
                     Output(lo, b, stamps[b], h.frame_id, False, None, None, None)
