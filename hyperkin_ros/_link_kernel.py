@@ -32,6 +32,24 @@ CLUSTER_SIZE = 16
 """Vertices per cluster of the branch-and-bound search."""
 
 
+def _form_value(c, feats, v):
+    """|c + M v|² − |c|² at vertex v: the quadratic form ``c`` (9 coefficients) on its features."""
+    return (
+        c[0] * feats[0, v]
+        + c[1] * feats[1, v]
+        + c[2] * feats[2, v]
+        + c[3] * feats[3, v]
+        + c[4] * feats[4, v]
+        + c[5] * feats[5, v]
+        + c[6] * feats[6, v]
+        + c[7] * feats[7, v]
+        + c[8] * feats[8, v]
+    )
+
+
+_form_value = njit(_form_value, inline=True)
+
+
 def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, start_pos):
     """(value, w0, w1, w2, position) of max |a_j + Φ_j w| over one link's k vertices."""
     t0, t1, t2 = g[0, 3], g[1, 3], g[2, 3]
@@ -53,6 +71,7 @@ def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, s
     q01 = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
     q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
     q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
+    form = (f0, f1, f2, q00, q11, q22, q01, q02, q12)
     mf = np.sqrt(
         m00 * m00
         + m01 * m01
@@ -70,17 +89,7 @@ def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, s
     best, bi, bpos = -np.inf, -1, -1
     if start_pos >= 0:  # the previous sample's maximum: usually (near) this one's, a strong start
         v = start_pos
-        best = (
-            f0 * feats[0, v]
-            + f1 * feats[1, v]
-            + f2 * feats[2, v]
-            + q00 * feats[3, v]
-            + q11 * feats[4, v]
-            + q22 * feats[5, v]
-            + q01 * feats[6, v]
-            + q02 * feats[7, v]
-            + q12 * feats[8, v]
-        )
+        best = _form_value(form, feats, v)
         bi, bpos = vidx[v], v
     for u in range(u0, u0 + nu):
         x0 = c0 + m00 * clu[0, u] + m01 * clu[1, u] + m02 * clu[2, u]
@@ -90,33 +99,13 @@ def _bound(p, aj, g, c0, c1, c2, verts, feats, clu, u0, nu, s0, k, vidx, rmax, s
         if ub * ub - cn2 < best - tol:
             continue
         for v in range(int(clu[4, u]), int(clu[4, u]) + int(clu[5, u])):
-            val = (
-                f0 * feats[0, v]
-                + f1 * feats[1, v]
-                + f2 * feats[2, v]
-                + q00 * feats[3, v]
-                + q11 * feats[4, v]
-                + q22 * feats[5, v]
-                + q01 * feats[6, v]
-                + q02 * feats[7, v]
-                + q12 * feats[8, v]
-            )
+            val = _form_value(form, feats, v)
             if val > best or (val == best and vidx[v] < bi):
                 best, bi, bpos = val, vidx[v], v
     if not np.isfinite(best):  # overflow: the exhaustive search, no cluster bound trusted
         best, bi, bpos = -np.inf, -1, -1
         for v in range(s0, s0 + k):
-            val = (
-                f0 * feats[0, v]
-                + f1 * feats[1, v]
-                + f2 * feats[2, v]
-                + q00 * feats[3, v]
-                + q11 * feats[4, v]
-                + q22 * feats[5, v]
-                + q01 * feats[6, v]
-                + q02 * feats[7, v]
-                + q12 * feats[8, v]
-            )
+            val = _form_value(form, feats, v)
             if val > best or (val == best and vidx[v] < bi):
                 best, bi, bpos = val, vidx[v], v
         if bpos < 0:
