@@ -193,6 +193,29 @@ class Workspace:
             else np.array(vec[self.links], dtype=float)
         )
 
+    def compiled_pass(self, fields, buf: dict, packed=None) -> None:
+        """The compiled pass on ``fields`` (every model link, batched) into ``buf`` (the arrays of
+        :meth:`buffers`); ``packed``: other arrays of :func:`_link_kernel.pack` (tests)."""
+        _link_kernel.link_pass(
+            fields.phi,
+            fields.a,
+            fields.pose,
+            self.links,
+            *(self._packed if packed is None else packed),
+            self._bound_col,
+            self.limit,
+            self.check,
+            self._jerk_col,
+            buf["position"],
+            buf["origin"],
+            buf["angular"],
+            buf["bound"],
+            buf["point"],
+            buf["exceeded"],
+            buf["margin"],
+            buf["finite"],
+        )
+
     def reused(self, batch: int):
         """(fields data, output buffers, the LinkOutputs over them) owned by the workspace for
         ``batch`` samples (kept for the last few batch sizes)."""
@@ -266,25 +289,7 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
         ws.model.motion_fields(q, d, out=fields)
     else:
         fields, buf, result = ws.model.motion_fields(q, d), ws.buffers(q.shape[0]), None
-    _link_kernel.link_pass(
-        fields.phi,
-        fields.a,
-        fields.pose,
-        ws.links,
-        *ws._packed,
-        ws._bound_col,
-        ws.limit,
-        ws.check,
-        ws._jerk_col,
-        buf["position"],
-        buf["origin"],
-        buf["angular"],
-        buf["bound"],
-        buf["point"],
-        buf["exceeded"],
-        buf["margin"],
-        buf["finite"],
-    )
+    ws.compiled_pass(fields, buf)
     if result is not None:
         if not isinstance(ws._take, slice):  # (a gather of the selected links: refreshed in place)
             np.take(fields.phi, ws._take, axis=1, out=result.phi)

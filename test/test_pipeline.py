@@ -185,25 +185,7 @@ def test_cluster_pruning_is_exact():
     results = []
     for size in (_link_kernel.CLUSTER_SIZE, 10**6):
         buf = ws.buffers(len(q))
-        _link_kernel.link_pass(
-            f.phi,
-            f.a,
-            f.pose,
-            ws.links,
-            *_link_kernel.pack(ws.geometry, size),
-            ws._bound_col,
-            ws.limit,
-            ws.check,
-            ws._jerk_col,
-            buf["position"],
-            buf["origin"],
-            buf["angular"],
-            buf["bound"],
-            buf["point"],
-            buf["exceeded"],
-            buf["margin"],
-            buf["finite"],
-        )
+        ws.compiled_pass(f, buf, packed=_link_kernel.pack(ws.geometry, size))
         results.append(buf)
     pruned, exhaustive = results
     assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(
