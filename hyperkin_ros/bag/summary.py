@@ -8,20 +8,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-REASON_TEXT = {
-    "empty": "message has no joint names",
-    "malformed": "message bytes could not be decoded",
-    "missing_joint": "a URDF joint is missing from the message",
-    "duplicate_joint": "a joint name appears more than once",
-    "length_mismatch": "array lengths do not match the joint names",
-    "missing_derivatives": "the JointJet carries fewer derivatives than the order",
-    "non_finite": "NaN or infinite value in the input",
-    "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
-    "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",
-    "estimator_warmup": "causal estimator window not filled yet",
-    "segment_too_short": "too few samples between stamp gaps for the centred fit",
-    "non_finite_output": "the fields or bounds overflowed",
-}
+from ..reasons import BAG_REASONS
+
+REASON_TEXT = BAG_REASONS
+"""Meaning of each reason a sample was skipped for (the node's table plus the offline fit's)."""
 
 
 def limits_vector(link_names, jerk_limit, link_jerk: dict) -> np.ndarray:

@@ -9,35 +9,15 @@ from dataclasses import dataclass, field
 
 from ..kinematics import MAX_ORDER, KinematicModel
 from ..pipeline import LinkOutputs
+from ..reasons import MAX_JOINT_NAMES, REASONS
 
 __all__ = ["HandlerConfig", "Output", "Rejection", "REASONS", "MAX_JOINT_NAMES", "validate_config"]
-
-MAX_JOINT_NAMES = 10_000
-"""Messages with more names than this are rejected outright (bounded work per message)."""
 
 MAX_UNKNOWN_NAMES = 256
 """Distinct unknown joint names counted by name (more under ``<other>``): bounded memory."""
 
 _MATCH_CACHE_CHARS = 4096
 """Name lists longer than this (total characters) are matched without caching (bounded memory)."""
-
-REASONS = {
-    "empty": "message has no joint names",
-    "no_model": "no robot model loaded yet (waiting for robot_description_topic)",
-    "too_many_joints": f"more than {MAX_JOINT_NAMES} joint names",
-    "length_mismatch": "array lengths do not match the joint names",
-    "missing_derivatives": "the JointJet carries fewer derivatives than the configured order",
-    "non_finite": "NaN or infinite value in the input",
-    "missing_joint": "a model joint is missing from the message",
-    "duplicate_joint": "a joint name appears more than once",
-    "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
-    "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",
-    "estimator_warmup": "JointState estimator window not filled yet (not an error)",
-    "non_finite_output": "the fields or bounds overflowed (inputs too large)",
-    "compute_error": "the kinematics or bounds computation raised",
-    "malformed": "the message bytes are not a valid JointJet (CDR)",
-}
-"""Every reason a sample can be rejected for, with its meaning (the one table of them)."""
 
 
 @dataclass(frozen=True)
