@@ -28,7 +28,6 @@ QUANTITIES = (  # (key, y axis title, figure id)
     ("speed", "speed bound [m/s]", "fig-speed"),
     ("acceleration", "acceleration bound [m/s²]", "fig-acceleration"),
 )
-SHADE = "rgba(220, 30, 30, 0.18)"
 CSS = """
 body { font-family: sans-serif; margin: 1.5em; color: #222; }
 table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
@@ -58,6 +57,20 @@ class ReportTraces:
         return self.dec.series(q * self.links + link)
 
 
+def report_traces(path, links: int, total: int | None = None) -> ReportTraces:
+    """:class:`ReportTraces` for a report to be written at ``path``, checked to be writable
+    first (ValueError naming the problem)."""
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise ValueError(f"cannot write report {str(path)!r}: it is a directory")
+    if not folder.is_dir():
+        raise ValueError(f"cannot write report {str(path)!r}: no folder {str(folder)!r}")
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"cannot write report {str(path)!r}: folder not writable")
+    return ReportTraces(links, total)
+
+
 def seconds_over(stats, period: float) -> float:
     """Time a link spent over its limit (s): each range from its first to its last exceeded
     stamp, plus one sample ``period`` (s), summed."""
@@ -78,9 +91,8 @@ def write_bag_report(path, summary, traces: ReportTraces, link_names, limits, ba
     limits = [float(x) for x in limits]
     t0 = summary.first_stamp or 0
     title = f"hyperkin analysis of {Path(str(bag)).name}" if bag else "hyperkin analysis"
-    shading = _merged_ranges(summary, t0)
     figs = [
-        _quantity_figure(q, ytitle, summary, traces, link_names, limits, t0, shading)
+        _quantity_figure(q, ytitle, summary, traces, link_names, limits, t0)
         for q, ytitle, _ in QUANTITIES
     ]
     body = [f"<h1>{_e(title)}</h1>", _bag_facts(summary, bag)]
@@ -89,68 +101,44 @@ def write_bag_report(path, summary, traces: ReportTraces, link_names, limits, ba
     _write_html(path, title, body)
 
 
-def _quantity_figure(q, ytitle, summary, traces, link_names, limits, t0, shading):
+def _quantity_figure(q, ytitle, summary, traces, link_names, limits, t0):
+    """One quantity against time: per link its trace, jerk limit (dashed) and ranges over the
+    limit (shaded), grouped with the link in the legend; each link's peak marked."""
     import plotly.graph_objects as go
     from plotly.colors import qualitative
 
     fig = go.Figure()
-    colours = qualitative.Plotly
     end = ((summary.last_stamp or t0) - t0) * 1e-9
     peaks = ([], [], [])
     for i, name in enumerate(link_names):
-        c = colours[i % len(colours)]
-        t, v = traces.series(q, i)
-        x = (t - t0) * 1e-9
-        fig.add_trace(go.Scatter(x=x, y=v, name=name, mode="lines", line=dict(color=c, width=1)))
-        if q == "jerk" and math.isfinite(limits[i]):
-            fig.add_trace(
-                go.Scatter(
-                    x=[0.0, end],
-                    y=[limits[i], limits[i]],
-                    name=f"{name} limit",
-                    mode="lines",
-                    line=dict(color=c, width=1, dash="dash"),
-                )
-            )
         s = summary.links[name]
-        at = getattr(s, f"t_{q}")
-        if at is not None:
-            peaks[0].append((at - t0) * 1e-9)
+        t, v = traces.series(q, i)
+        limit = limits[i] if q == "jerk" else math.inf
+        colour = qualitative.Plotly[i % len(qualitative.Plotly)]
+        for tr in _link_traces(name, colour, (t - t0) * 1e-9, v, limit, s, t0, end):
+            fig.add_trace(tr)
+        if getattr(s, f"t_{q}") is not None:
+            peaks[0].append((getattr(s, f"t_{q}") - t0) * 1e-9)
             peaks[1].append(getattr(s, f"max_{q}"))
             peaks[2].append(name)
-    if shading:
-        xs, ys = [], []
-        for a, b in shading:
-            xs += [a, a, b, b, a, None]
-            ys += [0, 1, 1, 0, 0, None]
-        fig.add_trace(
-            go.Scatter(
-                x=xs,
-                y=ys,
-                yaxis="y2",
-                fill="toself",
-                fillcolor=SHADE,
-                mode="none",
-                name="limit exceeded",
-                hoverinfo="skip",
-            )
-        )
     fig.add_trace(
         go.Scatter(
             x=peaks[0],
             y=peaks[1],
             text=peaks[2],
             name=f"peak {q}",
+            yaxis="y2",
             mode="markers",
-            marker=dict(symbol="x", size=9, color="black"),
+            marker=dict(symbol="x", size=8, color="black"),
             hovertemplate="%{text}: %{y:.4g} at %{x:.4f} s<extra></extra>",
         )
     )
     fig.update_layout(
-        title=f"per-link {q} bound against time",
-        xaxis_title="time since first sample [s]",
-        yaxis_title=ytitle,
-        yaxis2=dict(overlaying="y", range=[0, 1], visible=False, fixedrange=True),
+        title=f"per-link {q} bound against time (shaded: over the jerk limit)",
+        xaxis=dict(title="time since first sample [s]", range=[0, end] if end > 0 else None),
+        # the shading on the (hidden) base axis, below the lines on the overlaid one
+        yaxis=dict(range=[0, 1], visible=False, fixedrange=True),
+        yaxis2=dict(title=ytitle, overlaying="y", side="left", tickmode="auto"),
         height=430,
         margin=dict(l=60, r=20, t=50, b=50),
         legend=dict(font=dict(size=10)),
@@ -158,16 +146,38 @@ def _quantity_figure(q, ytitle, summary, traces, link_names, limits, t0, shading
     return fig
 
 
-def _merged_ranges(summary, t0) -> list:
-    """The ranges over a limit of all links (s since ``t0``), merged where closer than a
-    plotting bucket and at least a bucket wide, so that each stays visible."""
-    ranges = sorted(r[:2] for s in summary.links.values() for r in s.violations)
-    if not ranges:
-        return []
-    span = max(((summary.last_stamp or t0) - t0) * 1e-9, 1e-9)
-    px = span / BUCKETS
+def _link_traces(name, colour, x, y, limit, stats, t0, end) -> list:
+    """A link's line, its limit (when finite) and its shaded ranges over the limit, one legend
+    group."""
+    import plotly.graph_objects as go
+    from plotly.colors import hex_to_rgb
+
+    line = dict(color=colour, width=1)
+    out = [go.Scatter(x=x, y=y, name=name, mode="lines", legendgroup=name, line=line, yaxis="y2")]
+    group = dict(legendgroup=name, showlegend=False)
+    if math.isfinite(limit):
+        out.append(
+            go.Scatter(x=[0.0, end], y=[limit] * 2, name=f"{name} limit", mode="lines",
+                       line=dict(line, dash="dash"), yaxis="y2", **group)
+        )  # fmt: skip
+    xs, ys = [], []
+    for a, b in _shaded_ranges(stats.violations, t0, end / BUCKETS):
+        xs += [a, a, b, b, a, None]
+        ys += [0, 1, 1, 0, 0, None]
+    if xs:
+        fill = "rgba({}, {}, {}, 0.15)".format(*hex_to_rgb(colour))
+        out.append(
+            go.Scatter(x=xs, y=ys, yaxis="y", fill="toself", fillcolor=fill, mode="none",
+                       name=f"{name} over its limit", hoverinfo="skip", **group)
+        )  # fmt: skip
+    return out
+
+
+def _shaded_ranges(violations, t0, px) -> list:
+    """A link's ranges over its limit (s since ``t0``), merged where closer than a plotting
+    bucket ``px`` (s) and at least ``px`` wide, so that each stays visible."""
     out = []
-    for a, b in ranges:
+    for a, b, _, _ in violations:
         a, b = (a - t0) * 1e-9, (b - t0) * 1e-9
         if b - a < px:
             c = (a + b) / 2

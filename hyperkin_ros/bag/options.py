@@ -22,6 +22,7 @@ class AnalyzeOptions:
     storage: str = "mcap"
     csv: str | None = None
     plot: str | None = None
+    report: str | None = None  # self-contained HTML report (bag.html_report)
     causal: bool = False
     window: int = 15
     degree: int | None = None

@@ -13,6 +13,7 @@ from .compute import LinkStep
 from .decoding import read_joint_samples
 from .encoding import OutputEncoder
 from .estimation import Screen, derivative_step
+from .html_report import report_traces, write_bag_report
 from .msgtypes import JOINT_JET
 from .options import AnalyzeOptions, robot
 from .reading import joint_connection, open_reader
@@ -58,6 +59,7 @@ class Analysis:
                 self.sinks.append(CsvOutput(opts.csv, links, limits))
                 self.summary.outputs["csv"] = opts.csv
             self.envelope = JerkEnvelope(total) if opts.plot else None
+            self.traces = report_traces(opts.report, len(links), total) if opts.report else None
         except BaseException:
             self.close(ok=False)
             raise
@@ -109,6 +111,8 @@ class Analysis:
                 self.summary.add_results(r)
                 if self.envelope is not None:
                     self.envelope.add(r.t, r.out.max_jerk)
+                if self.traces is not None:
+                    self.traces.add(r)
 
     def close(self, ok: bool) -> None:
         """Close the outputs (complete when ``ok``) and the reader."""
@@ -128,3 +132,9 @@ class Analysis:
             with self.timer("plot"):
                 write_plot(self.opts.plot, self.envelope, self.summary, self.links, self.limits)
             self.summary.outputs["plot"] = self.opts.plot
+        if self.opts.report:
+            with self.timer("report"):
+                write_bag_report(
+                    self.opts.report, self.summary, self.traces, self.links, self.limits, self.bag
+                )
+            self.summary.outputs["report"] = self.opts.report
