@@ -43,6 +43,10 @@
        zstandard and lz4 for compressed chunks) -->
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- hyperkin fleet (the setup.py extra "fleet"): Dask's distributed scheduler, and pyarrow for
+       the Parquet summary; rosdistro has no key for either (README: skip-keys) -->
+  <exec_depend>python3-dask</exec_depend>
+  <exec_depend>python3-pyarrow-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -18,6 +18,8 @@ setup(
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
     ],
     install_requires=['setuptools'],
+    # `pip install hyperkin_ros[fleet]`: hyperkin fleet (Dask) and its Parquet summary
+    extras_require={'fleet': ['dask>=2024.1', 'distributed>=2024.1', 'pyarrow>=14']},
     zip_safe=True,
     maintainer='hyperkin_ros maintainers',
     maintainer_email='maintainers@hyperkin-ros.example.com',

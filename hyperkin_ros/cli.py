@@ -201,7 +201,7 @@ def _extensions():
 
     return [
         import_module(f"{__package__}.{name}").register
-        for name in ("bag.cli",)
+        for name in ("bag.cli", "bag.fleet_cli")
         if find_spec(f"{__package__}.{name}") is not None
     ]
 
