@@ -16,6 +16,7 @@ REASONS = {
     "missing_derivatives": "the JointJet carries fewer derivatives than the configured order",
     "non_finite": "NaN or infinite value in the input",
     "missing_joint": "a model joint is missing from the message",
+    "stale_joint": "a model joint's latest JointState is older than joint_states.max_age",
     "duplicate_joint": "a joint name appears more than once",
     "bad_stamp": "header stamp is invalid (nanosec >= 1e9)",
     "stamp_backwards": "header stamp goes backwards (or does not increase, for JointState)",

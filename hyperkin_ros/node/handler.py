@@ -18,6 +18,7 @@ from ..bounds import Limits, prepare_geometry
 from ..estimator import CausalPolyEstimator
 from ..kinematics import KinematicModel
 from ..pipeline import Workspace, link_outputs
+from .joint_merge import JointStateMerger
 from .loss import LossAccount
 from .results import (
     _MATCH_CACHE_CHARS,
@@ -85,7 +86,8 @@ class _ModelState:
 
 class InputHandler:
     """Validate + compute, without ROS.  ``handle_joint_jet(msg)`` / ``handle_joint_jets(msgs)`` /
-    ``handle_joint_state(msg)`` return :class:`Output` or :class:`Rejection`; counters in
+    ``handle_joint_state(msg)`` return :class:`Output` or :class:`Rejection` (JointStates split
+    over several messages: ``handle_joint_state_merged(msg)``, a list); counters in
     ``accepted``, ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name), losses
     in ``lost_seq``, ``seq_restarts``, ``suspected_lost``, ``stream_gaps``."""
 
@@ -105,6 +107,7 @@ class InputHandler:
         self.loss = LossAccount(self.config.estimator_timeout)
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         self._estimator: CausalPolyEstimator | None = None
+        self._merge: JointStateMerger | None = None  # once a JointState names only some joints
         self.time_jumps = 0
         self.last_time_jump: str | None = None  # what the last jump was, for the node's log
         if model is not None:
@@ -125,7 +128,8 @@ class InputHandler:
 
     @property
     def estimator_resets(self) -> int:
-        return 0 if self._estimator is None else self._estimator.resets
+        n = 0 if self._estimator is None else self._estimator.resets
+        return n if self._merge is None else n + self._merge.resets
 
     lost_seq = property(lambda self: self.loss.lost_seq)
     seq_restarts = property(lambda self: self.loss.seq_restarts)
@@ -155,7 +159,9 @@ class InputHandler:
             "estimator_use_velocity",
         )
         if any(getattr(old, k) != getattr(config, k) for k in estimator_keys):
-            self._estimator = None
+            self._estimator = self._merge = None
+        elif old.joint_states_max_age != config.joint_states_max_age:
+            self._merge = None
 
     def set_model(
         self, model: KinematicModel, source: str = "model", config: HandlerConfig | None = None
@@ -166,7 +172,7 @@ class InputHandler:
         self.validate_config(config, model)
         state = _ModelState(model, source, config)  # may raise: old model kept
         self.config, self._state = config, state
-        self._estimator = None
+        self._estimator = self._merge = None
 
     # ------------------------------------------------------------------ shared checks
     def reject(self, reason: str, detail: str) -> Rejection:
@@ -215,13 +221,22 @@ class InputHandler:
             return "duplicate_joint", f"duplicated joint names {dup[:5]}"
         pos = {n: i for i, n in enumerate(key)}
         missing = [n for n in model.joint_names if n not in pos]
+        unknown = tuple(n for n in key if n not in self._state.joint_index)
         if missing:
+            # a JointState may carry a part of the joints (merged): (message positions, model
+            # columns as key and array, unknown names); None when it names no model joint
+            present = [c for c, n in enumerate(model.joint_names) if n in pos]
+            split = None
+            if present:
+                pick = np.array([pos[model.joint_names[c]] for c in present], dtype=np.intp)
+                split = (pick, tuple(present), np.array(present, dtype=np.intp), unknown)
             return (
                 "missing_joint",
                 f"model joints {missing[:5]} missing from the message (it names {list(key)[:8]})",
+                split,
             )
         cols = np.array([pos[n] for n in model.joint_names], dtype=np.intp)
-        return cols, tuple(n for n in key if n not in self._state.joint_index)
+        return cols, unknown
 
     def _common(self, msg, stream: str):
         """Names and stamp: (cols, stamp, n_names) or a Rejection; loss is tracked here."""
@@ -249,6 +264,10 @@ class InputHandler:
         self.loss.track(stream, seq, stamp[0] * 1_000_000_000 + stamp[1])
         m = self._match(names)
         if isinstance(m[0], str):
+            if stream == "joint_states" and len(m) > 2 and m[2] is not None:
+                if m[2][3]:
+                    self._count_unknown(m[2][3])
+                return m[2], stamp, len(names)  # a part of the joints: merged
             return self.reject(m[0], m[1])
         cols, unknown = m
         if unknown:
@@ -267,6 +286,8 @@ class InputHandler:
         self._last_stamp = {"joint_jet": None, "joint_states": None}
         if self._estimator is not None:
             self._estimator.reset()
+        if self._merge is not None:
+            self._merge.reset()
         self.loss.restart()
         self.time_jumps += 1
         self.last_time_jump = what
@@ -377,8 +398,24 @@ class InputHandler:
         return sel[0], sel[1:], stamp
 
     # ------------------------------------------------------------------ JointState
-    def handle_joint_state(self, msg) -> Output | Rejection:
-        """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set)."""
+    def handle_joint_state(self, msg) -> Output | Rejection | None:
+        """One ``sensor_msgs/JointState``: derivatives estimated (``estimated`` set).  Joints split
+        over several messages (:mod:`.joint_merge`): the last result this message completed, None
+        if none (a message may complete none or several: see :meth:`handle_joint_state_merged`)."""
+        r = self._joint_state(msg)
+        if type(r) is list:
+            return r[-1] if r else None
+        return r
+
+    def handle_joint_state_merged(self, msg) -> list:
+        """One ``sensor_msgs/JointState``: every result it completes, in stamp order — one for a
+        message naming every model joint; for joints split over several messages (merged, see
+        :mod:`.joint_merge`) none while its instant waits for other groups, or several."""
+        r = self._joint_state(msg)
+        return r if type(r) is list else [r]
+
+    def _joint_state(self, msg):
+        """A result, or a list of them for the merged path."""
         c = self._common(msg, "joint_states")
         if isinstance(c, Rejection):
             return c
@@ -391,6 +428,8 @@ class InputHandler:
             return self.reject("length_mismatch", f"position has {pos.size} entries for {k} names")
         if vel.size not in (0, k):
             return self.reject("length_mismatch", f"velocity has {vel.size} entries for {k} names")
+        if type(cols) is tuple or self._merge is not None:
+            return self._merged(cols, stamp, pos, vel)
         q = pos[cols]
         dq = vel[cols] if vel.size else None
         if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
@@ -412,6 +451,77 @@ class InputHandler:
         if isinstance(out, Output):
             self.accepted_by_input["joint_states"] += 1
         return out
+
+    def _merged(self, cols, stamp, pos, vel) -> list:
+        """A JointState through the merger: ``cols`` the match's split tuple, or the message
+        positions of every model joint.  Returns the results of the instants it closed."""
+        dof = self._state.model.dof
+        if type(cols) is tuple:
+            pick, key, model_cols = cols[:3]
+        else:  # every joint, in a stream that also has split messages
+            pick, key, model_cols = cols, tuple(range(dof)), np.arange(dof)
+        q = pos[pick]
+        dq = vel[pick] if vel.size else None
+        if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
+            return [self.reject("non_finite", "position or velocity contains NaN/inf")]
+        m = self._merger_for_model()
+        t = stamp[0] * 1_000_000_000 + stamp[1]
+        if m.newest is not None and (m.newest - t) * 1e-9 > self.config.time_jump_reset:
+            s, ns = divmod(m.newest, 1_000_000_000)
+            self.time_jump(
+                f"joint_states stamp {stamp[0]}.{stamp[1]:09d} is {(m.newest - t) * 1e-9:.3f} s "
+                f"before the newest accepted {s}.{ns:09d}"
+            )
+        last = m.last_stamp(key)
+        if last is not None and t <= last:
+            s, ns = divmod(last, 1_000_000_000)
+            word = "does not increase" if t == last else "goes backwards"
+            return [
+                self.reject(
+                    "stamp_backwards",
+                    f"joint_states stamp {stamp[0]}.{stamp[1]:09d} {word} (last of its joints "
+                    f"{s}.{ns:09d})",
+                )
+            ]
+        out = []
+        for t_c, sample in m.add(key, model_cols, t, q, dq):
+            if isinstance(sample[0], str):
+                out.append(self.reject(*sample))
+                continue
+            qs, ds = sample
+            if not (np.isfinite(qs).all() and np.isfinite(ds).all()):
+                out.append(self.reject("non_finite_output", "merged joint values overflowed"))
+                continue
+            r = self.compute(qs[None], ds[None], [divmod(t_c, 1_000_000_000)], estimated=True)[0]
+            if isinstance(r, Output):
+                self.accepted_by_input["joint_states"] += 1
+            out.append(r)
+        self._last_stamp["joint_states"] = divmod(m.newest, 1_000_000_000)
+        return out
+
+    def _merger_for_model(self) -> JointStateMerger:
+        if self._merge is None:
+            cfg = self.config
+            self._merge = JointStateMerger(
+                self._state.model.joint_names,
+                cfg.order,
+                self._group_estimator,
+                cfg.joint_states_max_age,
+            )
+        return self._merge
+
+    def _group_estimator(self, k: int) -> CausalPolyEstimator:
+        """The estimator of one group of ``k`` joints of a split stream (a gap up to max_age is
+        no restart: that old a joint is still merged)."""
+        cfg = self.config
+        return CausalPolyEstimator(
+            k,
+            cfg.order,
+            window=cfg.estimator_window,
+            degree=cfg.estimator_degree or None,
+            timeout=max(cfg.estimator_timeout, cfg.joint_states_max_age),
+            use_velocity=cfg.estimator_use_velocity,
+        )
 
     def _estimator_for_model(self) -> CausalPolyEstimator:
         if self._estimator is None:

@@ -40,6 +40,7 @@ class HandlerConfig:
     )
     frame_prefix: str = ""  # prefix of the published frame id (the root link's name)
     time_jump_reset: float = 1.0  # s: a stamp further back than this restarts the stream state
+    joint_states_max_age: float = 0.1  # s: oldest joint of a split JointState stream merged
 
 
 _ROW_VIEWS = {  # Output attribute -> its value from (LinkOutputs, row), computed on first access
@@ -146,6 +147,9 @@ def validate_config(config: HandlerConfig, model: KinematicModel | None) -> None
         raise ValueError(f"point radius must be >= 0, got {config.point_radius}")
     if not config.time_jump_reset > 0:
         raise ValueError(f"time_jump_reset must be > 0 s, got {config.time_jump_reset}")
+    age = float(config.joint_states_max_age)
+    if not (math.isfinite(age) and age > 0):
+        raise ValueError(f"joint_states.max_age must be > 0 s, got {config.joint_states_max_age}")
     if model is not None:
         known = set(model.link_names)
         unknown = [x for x in config.links if x not in known]

@@ -1,0 +1,220 @@
+"""JointState streams whose joints arrive split over several messages, merged into model samples
+(plain numpy, no ROS).
+
+A robot's joints may come in several JointState messages (arm and wrist or gripper drivers
+apart, several joint_state_broadcasters), as robot_state_publisher merges them.  A *group* is
+the set of model joints one message names; each group has its own derivative estimator and keeps
+its latest jet (q and its derivatives at its latest stamp).  For a message of group G at stamp t
+(after G's previous stamp):
+
+1. An instant still open before t is closed first (a later stamp shows that no more messages
+   will come for it); then G's estimator takes the sample.
+2. A message at or before the last closed instant, or before the open one, only updates G.
+3. A group naming every model joint closes its instant at once.  Otherwise t opens an instant
+   (or joins the open one at t) and it closes as soon as every group *due* at t when it opened
+   has arrived at t.  Due: the group's next stamp, predicted from its last period, is less than
+   half a period (the shorter of its own and the opening group's) from t: it publishes at that
+   instant too, so a slower group (a gripper at a tenth of the arm's rate) is waited for only
+   at its own instants.  Until
+   every model joint has been seen once, only a later stamp closes an instant.
+4. One sample per closed instant t: every model joint's value is that of the freshest group
+   carrying it, Taylor-extrapolated from that group's jet to t; a joint whose group is more than
+   ``max_age`` older than t gives ``stale_joint``, one never seen ``missing_joint``, a group still
+   filling its estimator window ``estimator_warmup``, an overflowed fit ``non_finite_output``.
+"""
+
+from __future__ import annotations
+
+from math import factorial
+
+import numpy as np
+
+__all__ = ["JointStateMerger", "taylor_shift", "MAX_GROUPS"]
+
+MAX_GROUPS = 32
+"""Distinct joint groups kept (bounded memory); beyond it the least recently updated goes."""
+
+
+def taylor_shift(jet: np.ndarray, dt: float) -> np.ndarray:
+    """A jet (rows q, q', …, q^(n), each (k,)) moved ``dt`` s on by its Taylor series:
+    row j = Σ_{m≥j} q^(m) dt^(m-j) / (m-j)! (exact for polynomials of degree ≤ n)."""
+    n1 = jet.shape[0]
+    p = np.arange(n1)
+    shift = p[None, :] - p[:, None]  # m - j
+    coef = np.zeros((n1, n1))
+    up = shift >= 0
+    coef[up] = [dt**s / factorial(s) for s in shift[up].tolist()]
+    return coef @ jet
+
+
+class _Group:
+    __slots__ = ("cols", "estimator", "stamp", "before", "q", "jet", "overflow")
+
+    def __init__(self, cols: np.ndarray, estimator):
+        self.cols, self.estimator = cols, estimator
+        self.stamp = self.before = None  # ns of the latest sample and of the one before
+        self.q = self.jet = None  # latest q (k,) and derivatives (n, k); jet None in warm-up
+        self.overflow = False  # the latest fit was not finite (the estimator restarted)
+
+
+class JointStateMerger:
+    """The rule of the module docstring for one model: ``add`` one message's model columns,
+    stamp (ns), q and optional dq; it returns the instants it closed, each ``(t_ns, sample)``
+    with sample ``(q (dof,), derivatives (n, dof))`` or ``(reason, detail)``."""
+
+    def __init__(self, joint_names, order: int, make_estimator, max_age_s: float):
+        self.names = tuple(joint_names)
+        self.dof, self.order = len(self.names), int(order)
+        self.max_age_ns = int(round(float(max_age_s) * 1e9))
+        self._make = make_estimator  # k joints -> a CausalPolyEstimator of k joints
+        self.groups: dict[tuple, _Group] = {}
+        self.last = None  # ns of the last closed instant
+        self.newest = None  # ns of the newest stamp of any group
+        self._open = None  # ns of the instant still open
+        self._wait: tuple = ()  # groups that instant waits for
+        self._seen = np.zeros(self.dof, dtype=bool)
+        self._all_seen = False
+        self.resets_before = 0  # estimator resets of groups dropped since
+
+    @property
+    def resets(self) -> int:
+        """Estimator resets (timeouts) over every group."""
+        return self.resets_before + sum(g.estimator.resets for g in self.groups.values())
+
+    def reset(self) -> None:
+        """Forget every history and instant (a time jump): the first instant after it waits for
+        every joint again."""
+        for g in self.groups.values():
+            g.estimator.reset()
+            g.stamp = g.before = g.q = g.jet = None
+            g.overflow = False
+        self.last = self.newest = self._open = None
+        self._wait = ()
+        self._seen[:] = False
+        self._all_seen = False
+
+    def last_stamp(self, key: tuple):
+        """ns of the latest sample of the group ``key`` (its model columns), or None."""
+        g = self.groups.get(key)
+        return None if g is None else g.stamp
+
+    def add(self, key: tuple, cols: np.ndarray, t: int, q: np.ndarray, dq) -> list:
+        """One message of group ``key`` == tuple(``cols``) (model columns) at ``t`` ns, after the
+        group's last stamp (the caller checks); ``q``/``dq`` (k,) in the order of ``cols``."""
+        g = self.groups.get(key)
+        if g is None:
+            g = self._new_group(key, cols)
+        done = []
+        if self._open is not None and t > self._open:
+            done.append(self._close(self._open))
+        gap = None if g.stamp is None else t - g.stamp  # this group's period
+        jet = g.estimator.update(t, q, dq)
+        g.overflow = jet is not None and not np.isfinite(jet).all()
+        if g.overflow:
+            g.estimator.reset()
+            jet = None
+        g.before, g.stamp, g.q, g.jet = g.stamp, t, q, jet
+        if not self._all_seen:
+            self._seen[g.cols] = True
+            self._all_seen = bool(self._seen.all())
+        self.newest = t if self.newest is None or t > self.newest else self.newest
+        if (self.last is not None and t <= self.last) or (
+            self._open is not None and t < self._open
+        ):
+            return done  # an instant already closed, or older than the open one: history only
+        if len(cols) == self.dof:
+            done.append(self._close(t))
+            return done
+        if self._open is None:  # this message opens instant t: wait for the groups due at t
+            self._open = t
+            self._wait = tuple(h for h in self.groups.values() if h is not g and _due(h, t, gap))
+        if self._all_seen and all(h.stamp == t for h in self._wait):
+            done.append(self._close(t))
+        return done
+
+    def _new_group(self, key: tuple, cols: np.ndarray) -> _Group:
+        if len(self.groups) >= MAX_GROUPS:  # drop the least recently updated group
+            old = min(self.groups, key=lambda k: self.groups[k].stamp or -(2**63))
+            gone = self.groups.pop(old)
+            self.resets_before += gone.estimator.resets
+            self._wait = tuple(h for h in self._wait if h is not gone)
+            self._seen[:] = False
+            for h in self.groups.values():
+                if h.stamp is not None:
+                    self._seen[h.cols] = True
+            self._all_seen = bool(self._seen.all())
+        g = self.groups[key] = _Group(np.asarray(cols, dtype=np.intp), self._make(len(cols)))
+        return g
+
+    def _close(self, t: int):
+        self._open, self._wait, self.last = None, (), t
+        return t, self._sample(t)
+
+    def _sample(self, t: int):
+        """The model's (q, derivatives) at instant ``t`` from every group's latest jet, or
+        (reason, detail).  Groups are applied oldest first: the freshest carrying a joint wins."""
+        q, d = np.empty(self.dof), np.empty((self.order, self.dof))
+        state = np.zeros(self.dof, dtype=np.int8)  # 0 never seen, 1 ok, 2 stale, 3 warm-up, 4 NaN
+        age_of = np.zeros(self.dof, dtype=np.int64)
+        live = sorted((g for g in self.groups.values() if g.stamp is not None), key=_stamp_of)
+        for g in live:
+            age = t - g.stamp
+            age_of[g.cols] = age
+            if age > self.max_age_ns:
+                state[g.cols] = 2
+            elif g.overflow:
+                state[g.cols] = 4
+            elif g.jet is None:
+                state[g.cols] = 3
+            else:
+                state[g.cols] = 1
+                if age == 0:
+                    q[g.cols], d[:, g.cols] = g.q, g.jet
+                else:
+                    moved = taylor_shift(np.vstack([g.q[None], g.jet]), age * 1e-9)
+                    q[g.cols], d[:, g.cols] = moved[0], moved[1:]
+        if (state == 1).all():
+            return q, d
+        return self._why(state, age_of, live)
+
+    def _why(self, state, age_of, live):
+        names = self.names
+        bad = np.flatnonzero(state == 0).tolist()
+        if bad:
+            return (
+                "missing_joint",
+                f"model joints {[names[i] for i in bad[:5]]} in no JointState message yet",
+            )
+        bad = np.flatnonzero(state == 2).tolist()
+        if bad:
+            return (
+                "stale_joint",
+                f"model joints {[names[i] for i in bad[:5]]} last updated "
+                f"{age_of[bad].min() * 1e-9:.3f} s before the sample "
+                f"(joint_states.max_age {self.max_age_ns * 1e-9:g} s)",
+            )
+        if (state == 4).any():
+            return "non_finite_output", "estimated derivatives overflowed"
+        bad = np.flatnonzero(state == 3)
+        counts = {g.estimator.count for g in live if (state[g.cols] == 3).any()} or {0}
+        return (
+            "estimator_warmup",
+            f"{min(counts)} of the samples needed in the estimator window of joints "
+            f"{[names[i] for i in bad[:5].tolist()]}",
+        )
+
+
+def _stamp_of(g: _Group) -> int:
+    return g.stamp
+
+
+def _due(h: _Group, t: int, gap) -> bool:
+    """Group ``h`` is due at an instant ``t`` opened by a group whose last period is ``gap`` ns
+    (None: unknown): ``h`` has not sent ``t`` yet and its next stamp, predicted from its last
+    period, is within half of the shorter period of ``t``."""
+    if h.before is None or h.stamp >= t:
+        return False
+    period = h.stamp - h.before
+    if gap is not None and gap < period:
+        period = gap
+    return 2 * abs(h.stamp + (h.stamp - h.before) - t) < period
