@@ -25,9 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .reading import bag_error
+from .mcap_files import chunk_records
+from .reading import Damage, bag_error
 
 _MSG_HDR = 31  # Message record: opcode, length, channel id, sequence, log time, publish time
+
+
+class _Corrupt(Exception):
+    """A chunk whose CRC, size or compression is broken."""
 
 
 class _Unsupported(Exception):
@@ -46,6 +51,16 @@ def _storage_files(bag_dir: Path):
         return [bag_dir / p for p in info["relative_file_paths"]]
     except (OSError, KeyError, TypeError, yaml.YAMLError):
         raise _Unsupported("metadata.yaml not understood") from None
+
+
+def file_plan(path: Path, summary, ids):
+    """(file, channel ids, chunk indexes in file order) of one MCAP file with its summary, or
+    None when it has no chunk indexes."""
+    if not summary.chunk_indexes:
+        return None
+    chunks = [c for c in summary.chunk_indexes if any(i in c.message_index_offsets for i in ids)]
+    chunks.sort(key=lambda c: c.chunk_start_offset)
+    return path, ids, chunks
 
 
 def _plan(bag_dir: Path, compression_mode, conns):
@@ -73,12 +88,10 @@ def _plan(bag_dir: Path, compression_mode, conns):
         )
         if not ids:
             continue
-        if not summary.chunk_indexes:
+        one = file_plan(path, summary, ids)
+        if one is None:
             raise _Unsupported("unchunked MCAP")
-        chunks = [
-            c for c in summary.chunk_indexes if any(i in c.message_index_offsets for i in ids)
-        ]
-        chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        chunks = sorted(one[2], key=lambda c: (c.message_start_time, c.chunk_start_offset))
         plan.append((path, ids, chunks))
         chunks_all += [
             (c.message_start_time, c.message_end_time, len(plan), c.chunk_start_offset)
@@ -91,22 +104,37 @@ def _plan(bag_dir: Path, compression_mode, conns):
     return plan
 
 
-def chunk_batches(bag_dir: Path, compression_mode, conns, path):
+def chunk_batches(bag_dir: Path, compression_mode, conns, path, damage=None):
     """Per MCAP chunk ``(log times (k,), stacked (k, size) uint8 or None, raws or None)``, or None
-    if unsupported."""
+    if unsupported.  ``damage``: a list that corrupt chunks are reported in and skipped (None:
+    they raise)."""
     try:
         plan = _plan(bag_dir, compression_mode, conns)
     except _Unsupported:
         return None
-    return _read_plan(plan, path)
+    return read_plan(plan, path, damage)
 
 
-def _read_plan(plan, path):
+def read_plan(plan, path, damage=None):
+    """The batches of a plan, chunk after chunk (see :func:`chunk_batches`)."""
     for file, ids, chunks in plan:
         try:
             with open(file, "rb") as bio:
                 for chunk in chunks:
-                    data = _chunk_data(bio, chunk)
+                    try:
+                        data = _chunk_data(bio, chunk)
+                    except _Corrupt as exc:
+                        if damage is None:
+                            raise ValueError(str(exc)) from None
+                        damage.append(
+                            Damage(
+                                str(file),
+                                chunk.chunk_start_offset,
+                                chunk.chunk_length,
+                                "corrupt chunk",
+                            )
+                        )
+                        continue
                     try:
                         yield _indexed_messages(bio, data, ids, chunk)
                     except _Unsupported:  # this chunk record by record, as the Reader reads it
@@ -129,39 +157,15 @@ def _read_at(bio, off: int, n: int) -> bytes:
     return b
 
 
-def _decompress(data: bytes, compression: str, size: int) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
-
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
 def _chunk_data(bio, chunk) -> bytes:
-    """The decompressed records of a chunk, size and CRC checked."""
-    head_len = 9 + 40 + len(chunk.compression)
-    head = _read_at(bio, chunk.chunk_start_offset, head_len)
-    if head[0] != 0x06:
-        raise ValueError("chunk index points at no chunk")
-    crc = struct.unpack_from("<I", head, 9 + 24)[0]
-    data = _decompress(
-        _read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size),
-        chunk.compression,
-        chunk.uncompressed_size,
-    )
-    if len(data) != chunk.uncompressed_size:
-        raise ValueError(
-            f"chunk size mismatch: expected {chunk.uncompressed_size} bytes, got {len(data)}"
-        )
-    if crc and zlib.crc32(data) != crc:
-        raise ValueError("chunk checksum mismatch")
-    return data
+    """The decompressed records of a chunk, size and CRC checked (_Corrupt if not)."""
+    body = _read_at(bio, chunk.chunk_start_offset, chunk.chunk_length)
+    if body[0] != 0x06:
+        raise _Corrupt("chunk index points at no chunk")
+    try:
+        return chunk_records(body, 9)
+    except (ValueError, struct.error, UnicodeError) as exc:
+        raise _Corrupt(str(exc)) from None
 
 
 def _index_entries(bio, ids, chunk):
