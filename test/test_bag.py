@@ -385,9 +385,12 @@ def test_cli_end_to_end_and_mistakes(bags, tmp_path, capsys):
         ([str(tmp_path / "c.csv")], "not a rosbag2 bag directory"),
         ([str(bags["jet"]), "--out", str(out)], "exists"),
         ([str(bags["jet"]), "--link-limit", "no_such_link=3"], "not in the robot model"),
-        ([str(corrupt)], "cannot read bag"),
-        ([str(garbage)], "cannot read bag"),
     ]
+    # a bag cut in half is analysed up to the cut; garbage after the magic leaves nothing (3)
+    assert main(["analyze", str(corrupt)]) == 0
+    assert "truncated at byte" in capsys.readouterr().err
+    assert main(["analyze", str(garbage)]) == 3
+    assert "topic before the damage" in capsys.readouterr().err
     for argv, message in cases:
         assert main(["analyze"] + argv) == 2, argv
         err = capsys.readouterr().err

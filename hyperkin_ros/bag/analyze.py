@@ -11,6 +11,7 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 
 from .options import AnalyzeOptions, validated
+from .reading import DamagedBag, damage_lines
 from .steps import Analysis
 from .summary import AnalysisSummary
 
@@ -58,6 +59,9 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
         for batch in an.estimate(None):
             stage.submit(batch)
         stage.wait()
+        an.summary.damage = damage_lines(an.reader, an.summary.messages)
+        if an.summary.damage and not an.summary.analysed:
+            raise DamagedBag(f"{an.summary.damage[0]}; nothing could be analysed")
         ok = True
     finally:
         stage.close()

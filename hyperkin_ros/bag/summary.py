@@ -110,6 +110,7 @@ class AnalysisSummary:
     last_stamp: int | None = None
     timings: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
+    damage: list = field(default_factory=list)  # salvage report lines of a damaged bag
 
     def skip(self, reason: str, count: int) -> None:
         if count:
@@ -198,6 +199,7 @@ class AnalysisSummary:
                 f"stamps {stamp(self.first_stamp)} .. {stamp(self.last_stamp)} s "
                 f"(times below relative to the first, s)"
             )
+        lines += [f"damaged bag: {d}" for d in self.damage]
         lines += self._link_lines(rel, at)
         if self.timings:
             total = sum(self.timings.values())
