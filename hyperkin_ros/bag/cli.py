@@ -5,7 +5,8 @@ Argument parsing and printing only; the work is in :mod:`.analyze`, :mod:`.repla
 :mod:`.check`.
 
 ``hyperkin_ros.cli`` calls :func:`register` with its sub-parsers.  User
-mistakes raise ``ValueError`` (one stderr line, exit status 2).
+mistakes raise ``ValueError`` (one stderr line, exit status 2); ``analyze`` exits 3 when a
+damaged bag has nothing that could be analysed.
 ``check-trajectory`` exits 1 when a limit is exceeded, 0 otherwise.
 """
 
@@ -54,9 +55,18 @@ def _common(p, order_help="derivative order n (default 3)"):
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "analyze", help="motion fields and jerk bounds of a recorded bag (no ROS needed)"
+        "analyze",
+        help="motion fields and jerk bounds of a recorded bag (no ROS needed)",
+        epilog="A truncated or corrupt MCAP is analysed up to the damage and reported on stderr "
+        "('truncated at byte B: analysed N messages up to t = T s; M bytes unreadable'). "
+        "Exit status: 0 analysed (also a salvaged part of a damaged bag), 2 a usage or input "
+        "error, 3 a damaged bag of which nothing could be analysed.",
     )
-    p.add_argument("bag", help="rosbag2 directory (MCAP or sqlite3)")
+    p.add_argument(
+        "bag",
+        help="rosbag2 directory (MCAP or sqlite3), a bare .mcap file, or a directory of .mcap "
+        "files without metadata.yaml",
+    )
     p.add_argument("--topic", help="JointState / JointJet topic (default: the bag's joint topic)")
     _common(p)
     p.add_argument(
@@ -156,7 +166,15 @@ def _cmd_analyze(args) -> int:
         progress=args.progress,
         overwrite=args.overwrite,
     )
-    summary = analyze_bag(args.bag, opts)
+    from .reading import EXIT_DAMAGED, DamagedBag
+
+    try:
+        summary = analyze_bag(args.bag, opts)
+    except DamagedBag as exc:
+        print(f"hyperkin analyze: error: {exc}", file=sys.stderr)
+        return EXIT_DAMAGED
+    for line in summary.damage:
+        print(f"hyperkin analyze: warning: {line}", file=sys.stderr)
     print(summary.table())
     for kind, path in summary.outputs.items():
         print(f"wrote {kind}: {path}")
