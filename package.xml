@@ -47,12 +47,18 @@
        the Parquet summary; rosdistro has no key for either (README: skip-keys) -->
   <exec_depend>python3-dask</exec_depend>
   <exec_depend>python3-pyarrow-pip</exec_depend>
+  <!-- the HTML report of hyperkin analyze and fleet embeds plotly.js; rosdistro has
+       no key (README: skip-keys) -->
+  <exec_depend>python3-plotly</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <!-- test/test_workspace.py builds a colcon workspace and reads it as rosdep does -->
   <test_depend>python3-colcon-common-extensions</test_depend>
   <test_depend>python3-catkin-pkg</test_depend>
+  <!-- test/test_report.py drives Debian's chromium with playwright (never a downloaded browser);
+       rosdistro has no key (README: skip-keys) -->
+  <test_depend>python3-playwright-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

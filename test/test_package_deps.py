@@ -70,12 +70,18 @@ ROSDEP_KEYS = {
     "zstandard": "mcap-ros2-support",
     "lz4": "mcap-ros2-support",
     "pyarrow": "python3-pyarrow-pip",  # not in rosdistro; no Debian/Ubuntu package
+    "playwright": "python3-playwright-pip",  # not in rosdistro; test/test_report.py only
 }
 
 # Keys of the table that rosdep's database does not define (yet): `rosdep install` stops on
 # them, so if package.xml declares one, the README's rosdep line must --skip-keys it (and the
 # README says how to install it by hand).
-NOT_IN_ROSDISTRO = {"python3-dask", "python3-plotly", "python3-pyarrow-pip"}
+NOT_IN_ROSDISTRO = {
+    "python3-dask",
+    "python3-plotly",
+    "python3-pyarrow-pip",
+    "python3-playwright-pip",
+}
 
 # Keys that no import needs but a tool does.
 TOOL_KEYS = {
