@@ -17,9 +17,9 @@ from .html_report import report_traces, write_bag_report
 from .msgtypes import JOINT_JET
 from .options import AnalyzeOptions, robot
 from .reading import joint_connection, open_reader
-from .report import CsvOutput, JerkEnvelope, Progress, StageTimer, write_plot
+from .report import JerkEnvelope, Progress, StageTimer, write_plot
 from .summary import AnalysisSummary, LinkStats
-from .writing import open_output, prepare_path
+from .writing import open_csv, open_output, prepare_path, write_staged
 
 
 class Analysis:
@@ -56,7 +56,7 @@ class Analysis:
                 self.sinks.append(open_output(out_path, encoder, opts.storage))
                 self.summary.outputs["bag"] = str(out_path)
             if opts.csv:
-                self.sinks.append(CsvOutput(opts.csv, links, limits))
+                self.sinks.append(open_csv(opts.csv, links, limits))
                 self.summary.outputs["csv"] = opts.csv
             self.envelope = JerkEnvelope(total) if opts.plot else None
             self.traces = report_traces(opts.report, len(links), total) if opts.report else None
@@ -130,7 +130,10 @@ class Analysis:
         self.progress.close()
         if self.opts.plot:
             with self.timer("plot"):
-                write_plot(self.opts.plot, self.envelope, self.summary, self.links, self.limits)
+                write_staged(
+                    self.opts.plot,
+                    lambda p: write_plot(p, self.envelope, self.summary, self.links, self.limits),
+                )
             self.summary.outputs["plot"] = self.opts.plot
         if self.opts.report:
             with self.timer("report"):

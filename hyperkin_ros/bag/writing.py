@@ -1,5 +1,5 @@
-"""Writing the output bag: MotionFieldArray / JerkBoundArray messages of each batch, stamped like
-the input.
+"""Writing the outputs: the output bag (MotionFieldArray / JerkBoundArray messages of each batch,
+stamped like the input), and every output file under a temporary name.
 
 :class:`McapOutput` (the default storage) writes through the hand-written
 :mod:`hyperkin_ros.bag.mcap_writer`; :class:`RosbagsOutput` through the public
@@ -7,24 +7,116 @@ the input.
 comparisons).  Both take Results of :mod:`hyperkin_ros.bag.compute` and an
 :class:`~hyperkin_ros.bag.encoding.OutputEncoder`; bag time = the input
 message's bag time.
+
+Outputs are never half-written under their names (:class:`Staged`): each is
+written as ``NAME.partial/NAME`` and renamed to ``NAME`` when complete
+(replacing an older one only then).  After an error the partial output, closed
+and complete up to the last sample written, stays in ``NAME.partial/``
+(removed if it has no sample).
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 from .msgtypes import typestore
 
 
+def _remove(p: Path) -> None:
+    shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+
+
 def prepare_path(out, overwrite: bool) -> Path:
-    """The output bag path, an existing one removed with ``overwrite`` (else a ValueError)."""
+    """The output bag path; an existing one is an error without ``overwrite`` (it is replaced
+    only when the new bag is complete)."""
     p = Path(out)
-    if p.exists():
-        if not overwrite:
-            raise ValueError(f"output {str(p)!r} exists; remove it or choose another --out")
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    if p.exists() and not overwrite:
+        raise ValueError(f"output {str(p)!r} exists; remove it or choose another --out")
     return p
+
+
+class Staged:
+    """An output ``final`` written as ``final.partial/final`` (``path``) and renamed when
+    complete."""
+
+    def __init__(self, final, what: str = "output", parents: bool = False):
+        self.final = Path(final)
+        self.stage = self.final.with_name(self.final.name + ".partial")
+        self.path = self.stage / self.final.name
+        try:
+            if self.stage.exists() or self.stage.is_symlink():
+                _remove(self.stage)  # left by an earlier run that failed
+            self.stage.mkdir(parents=parents)
+        except OSError as exc:
+            raise ValueError(
+                f"cannot write {what} {str(self.final)!r}: {exc.strerror or exc}"
+            ) from None
+
+    def commit(self) -> None:
+        """Rename the complete output to its name (an older output there is replaced)."""
+        if self.final.is_dir() and not self.final.is_symlink():
+            old = self.stage / (self.final.name + ".old")
+            os.rename(self.final, old)
+            os.rename(self.path, self.final)
+            shutil.rmtree(old)
+        else:
+            os.replace(self.path, self.final)
+        self.stage.rmdir()
+
+    def abandon(self, keep: bool) -> None:
+        """After an error: keep the partial output in ``stage`` (``keep``) or remove it."""
+        if not keep and self.stage.exists():
+            shutil.rmtree(self.stage)
+
+
+class StagedSink:
+    """A sink (``write(results)``, ``close(ok)``) of ``make(path)`` written through
+    :class:`Staged`."""
+
+    def __init__(self, make, final, what: str = "output", parents: bool = False):
+        self.staged = Staged(final, what, parents)
+        try:
+            self.sink = make(self.staged.path)
+        except BaseException:
+            self.staged.abandon(False)
+            raise
+        self.samples = 0
+
+    def write(self, r) -> None:
+        self.sink.write(r)
+        self.samples += len(r)
+
+    def close(self, ok: bool = True) -> None:
+        try:
+            self.sink.close(ok)
+        except BaseException:
+            self.staged.abandon(self.samples > 0)
+            raise
+        if ok:
+            self.staged.commit()
+        else:
+            self.staged.abandon(self.samples > 0)
+
+
+def open_csv(path, links, limits) -> StagedSink:
+    """The CSV output (:class:`~hyperkin_ros.bag.report.CsvOutput`) through :class:`Staged`."""
+    from .report import CsvOutput
+
+    return StagedSink(lambda p: CsvOutput(str(p), links, limits), path, "CSV")
+
+
+def write_staged(path, write) -> None:
+    """``write(temporary path)`` writes a whole file (a plot); renamed to ``path`` when it
+    returns."""
+    st = Staged(path)
+    try:
+        write(str(st.path))
+    except BaseException:
+        st.abandon(False)
+        raise
+    st.commit()
 
 
 class McapOutput:
@@ -83,8 +175,9 @@ class RosbagsOutput:
         self.writer.close()
 
 
-def open_output(path: Path, encoder, storage: str):
-    """The output bag of ``storage`` ("mcap": the hand-written writer; "sqlite3": rosbags')."""
+def open_output(path: Path, encoder, storage: str) -> StagedSink:
+    """The output bag of ``storage`` ("mcap": the hand-written writer; "sqlite3": rosbags'),
+    through :class:`Staged`."""
     if storage == "mcap":
-        return McapOutput(path, encoder)
-    return RosbagsOutput(path, encoder, storage)
+        return StagedSink(lambda p: McapOutput(p, encoder), path, "output bag", True)
+    return StagedSink(lambda p: RosbagsOutput(p, encoder, storage), path, "output bag", True)
