@@ -32,6 +32,9 @@ INSTALL_HINT = (
     "(or: pip install dask distributed pyarrow)"
 )
 
+FILES = ("bag", "csv", "plot", "report")
+"""What each bag may write: the output bag, the per-sample CSV, the PNG plot, the HTML report."""
+
 COLUMNS = (
     "bag",
     "path",
@@ -118,11 +121,12 @@ def _finish_dir(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def bag_task(path, name, out_dir, opts, robot_name, files=("bag",)) -> dict:
+def bag_task(path, name, out_dir, opts, robot_name, files=("bag", "report")) -> dict:
     """Analyse one bag into ``out_dir/<name>/`` (on a worker); never raises for a bad bag.
 
-    ``files``: which of ``bag`` (``fields/``, the output bag), ``csv`` (``bounds.csv``) and
-    ``plot`` (``jerk.png``) to write besides ``summary.txt`` (or ``error.txt``).  Returns the
+    ``files``: which of ``bag`` (``fields/``, the output bag), ``csv`` (``bounds.csv``),
+    ``plot`` (``jerk.png``) and ``report`` (``report.html``) to write besides ``summary.txt``
+    (or ``error.txt``).  Returns the
     bag's summary rows, samples, status, wall and CPU seconds, and the worker's pid and peak RSS.
     """
     import resource
@@ -135,6 +139,7 @@ def bag_task(path, name, out_dir, opts, robot_name, files=("bag",)) -> dict:
         out=str(tmp / "fields") if "bag" in files else None,
         csv=str(tmp / "bounds.csv") if "csv" in files else None,
         plot=str(tmp / "jerk.png") if "plot" in files else None,
+        report=str(tmp / "report.html") if "report" in files else None,
         progress=False,
         overwrite=True,
     )
@@ -250,7 +255,7 @@ def open_client(scheduler=None, workers=None):
     distributed = _distributed()
     if scheduler:
         try:
-            client = distributed.Client(scheduler, timeout="20s")
+            client = distributed.Client(scheduler, timeout="10s")
         except (OSError, TimeoutError, ValueError, TypeError) as exc:
             raise ValueError(
                 f"cannot connect to the Dask scheduler {scheduler!r}: {exc}"
@@ -261,16 +266,17 @@ def open_client(scheduler=None, workers=None):
     n = (os.cpu_count() or 1) if workers is None else int(workers)
     if n < 1:
         raise ValueError(f"--workers must be >= 1, got {n}")
-    with (
-        distributed.LocalCluster(
+    try:
+        cluster = distributed.LocalCluster(
             n_workers=n,
             threads_per_worker=1,
             processes=True,
             dashboard_address=None,
             silence_logs=logging.ERROR,
-        ) as cluster,
-        distributed.Client(cluster) as client,
-    ):
+        )
+    except (RuntimeError, OSError, TimeoutError) as exc:
+        raise ValueError(f"cannot start a local Dask cluster of {n} workers: {exc}") from None
+    with cluster, distributed.Client(cluster) as client:
         yield client
 
 
@@ -298,9 +304,9 @@ def _checked(opts, files):
     from ..urdf import load_urdf
 
     opts = validated(opts, {})
-    bad = sorted(set(files) - {"bag", "csv", "plot"})
+    bad = sorted(set(files) - set(FILES))
     if bad:
-        raise ValueError(f"unknown fleet output {bad[0]!r} (bag, csv, plot)")
+        raise ValueError(f"unknown fleet output {bad[0]!r} ({', '.join(FILES)})")
     if opts.urdf and Path(opts.urdf).is_file():
         opts = dataclasses.replace(opts, urdf=str(Path(opts.urdf).resolve()))
     robot(opts)  # a broken URDF, unknown links or bad limits: one error before any task
@@ -354,7 +360,7 @@ def run_fleet(
     *,
     scheduler=None,
     workers=None,
-    files=("bag",),
+    files=("bag", "report"),
     overwrite=False,
     progress=True,
     stream=None,
@@ -365,6 +371,7 @@ def run_fleet(
     ``scheduler``: the address of an existing scheduler (else a LocalCluster of ``workers``).
     User mistakes raise ``ValueError`` before any task runs.
     """
+    _distributed()  # not installed: the one line saying how to install it, before anything else
     opts, robot_name = _checked(opts, files)
     out = Path(out).resolve()
     bags = discover_bags(paths, exclude=out)
@@ -381,4 +388,30 @@ def run_fleet(
     result.outputs["csv"] = str(out / "summary.csv")
     if write_summary_parquet(result.rows, out / "summary.parquet"):
         result.outputs["parquet"] = str(out / "summary.parquet")
+    if "report" in files:
+        write_report(out / "report.html", records)
+        result.outputs["report"] = str(out / "report.html")
     return result
+
+
+def write_report(path: Path, records) -> None:
+    """``DIR/report.html``: the bags ranked by time over the limit, linking to their reports."""
+    from .html_report import write_fleet_report
+
+    names = dict(
+        duration_s="duration",
+        t_max_jerk_s="t_max",
+        samples_over_limit="samples_over",
+        seconds_over_limit="seconds_over",
+    )
+    rows = [
+        {names.get(k, k): (None if k == "link" and v == "" else v) for k, v in r.items()}
+        for rec in records
+        for r in rec["rows"]
+    ]
+    reports = {
+        rec["name"]: str(path.parent / rec["name"] / "report.html")
+        for rec in records
+        if (path.parent / rec["name"] / "report.html").is_file()
+    }
+    write_fleet_report(path, rows, reports)

@@ -40,6 +40,9 @@ def register(sub) -> None:
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.add_argument("--csv", action="store_true", help="DIR/<bag>/bounds.csv per sample and link")
     p.add_argument("--plot", action="store_true", help="DIR/<bag>/jerk.png")
+    p.add_argument(
+        "--no-report", action="store_true", help="no HTML reports (DIR/report.html, DIR/<bag>/)"
+    )
     p.add_argument("--causal", action="store_true", help="the node's causal estimator")
     p.add_argument("--window", type=int, default=15, help="estimator window, samples")
     p.add_argument("--degree", type=int, default=0, help="estimator degree (0: the order)")
@@ -76,9 +79,8 @@ def _cmd_fleet(args) -> int:
         write_fields=not args.no_fields,
         links=tuple(args.links or ()),
     )
-    files = [
-        f for f, on in (("bag", not args.no_bag), ("csv", args.csv), ("plot", args.plot)) if on
-    ]
+    wanted = (not args.no_bag, args.csv, args.plot, not args.no_report)
+    files = [f for f, on in zip(("bag", "csv", "plot", "report"), wanted) if on]
     res = run_fleet(
         args.paths,
         args.out,
