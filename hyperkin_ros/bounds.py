@@ -94,6 +94,7 @@ __all__ = [
     "prepare_geometry",
     "check_limits",
     "resolve_limits",
+    "link_jerk_limits",
     "CYLINDER_OVERSHOOT",
     "SPHERE_OVERSHOOT",
     "DEFAULT_CAPSULE_RADIUS",
@@ -572,6 +573,28 @@ def _limit_value(value, what: str) -> float:
     if math.isnan(v) or v < 0:
         raise ValueError(f"{what} must be >= 0 (inf = unlimited), got {value!r}")
     return v
+
+
+def link_jerk_limits(model_or_links, jerk_limit, per_link=None) -> np.ndarray:
+    """(L,) jerk limit per link, m/s³ (inf: none), by the node's parameter rule: ``jerk_limit``
+    for every link (0 or inf: none) unless ``per_link[link]`` overrides it (0: the global one,
+    inf: none).  ``model_or_links``: a model (all its links, in order) or link names.  A
+    per-link limit of a link not among them, a negative, NaN or non-number raises
+    ``ValueError``."""
+    names = tuple(getattr(model_or_links, "link_names", model_or_links))
+    per = dict(per_link or {})
+    unknown = sorted(set(per) - set(names))
+    if unknown:
+        raise ValueError(
+            f"jerk limits for links {unknown} not in the robot model; known: {', '.join(names)}"
+        )
+
+    g = _limit_value(jerk_limit, "jerk limit") or math.inf
+    out = np.full(len(names), g)
+    for i, n in enumerate(names):
+        if n in per:
+            out[i] = _limit_value(per[n], f"jerk limit of link {n!r}") or g
+    return out
 
 
 def _as_limits(limits) -> Limits:

@@ -1,6 +1,7 @@
 """Bad input to the core: broken or hostile URDFs and wrong arrays raise ValueError naming the
 problem."""
 
+import math
 import time
 from pathlib import Path
 
@@ -174,3 +175,27 @@ def test_dh_table_errors():
         KinematicModel.from_dh(a=[0, 0], alpha=[0], d=[0, 0])
     with pytest.raises(ValueError, match="non-finite"):
         KinematicModel.from_dh(a=[0, np.nan], alpha=[0, 0], d=[0, 0])
+
+
+def test_link_jerk_limits_node_rule_and_its_mistakes(iiwa):
+    """The one per-link jerk-limit rule (node parameters, ``hyperkin analyze`` and
+    ``check-trajectory``): global 0 or inf = none, per-link 0 = the global one, inf = none."""
+    from hyperkin_ros.bounds import link_jerk_limits
+
+    inf = math.inf
+    names = iiwa.link_names  # iiwa_link_0 .. iiwa_link_7, iiwa_link_ee
+    per = {"iiwa_link_7": 3.0, "iiwa_link_6": 0.0, "iiwa_link_5": inf, "iiwa_link_ee": 0}
+    expect = [20.0] * 5 + [inf, 20.0, 3.0, 20.0]
+    assert link_jerk_limits(iiwa, 20.0, per).tolist() == expect
+    assert link_jerk_limits(names, 20.0, per).tolist() == expect  # names instead of a model
+    for none in (0.0, inf, "0"):  # no global limit
+        assert link_jerk_limits(iiwa, none, per).tolist() == [inf] * 5 + [inf, inf, 3.0, inf]
+    assert link_jerk_limits(["iiwa_link_7"], 5).tolist() == [5.0]  # per_link optional
+    with pytest.raises(ValueError, match=r"jerk limits for links \['hand'\] not in the robot"):
+        link_jerk_limits(iiwa, 1.0, {"hand": 2.0})
+    with pytest.raises(ValueError, match="jerk limit of link 'iiwa_link_7' must be >= 0"):
+        link_jerk_limits(iiwa, 1.0, {"iiwa_link_7": -1.0})
+    with pytest.raises(ValueError, match="jerk limit of link 'iiwa_link_7' must be >= 0"):
+        link_jerk_limits(iiwa, 1.0, {"iiwa_link_7": math.nan})
+    with pytest.raises(ValueError, match="jerk limit must be a number, got 'x'"):
+        link_jerk_limits(iiwa, "x")

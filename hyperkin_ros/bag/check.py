@@ -10,7 +10,6 @@ import numpy as np
 
 from .msgtypes import TRAJECTORY_TYPE
 from .reading import iter_raw, joint_connection, open_reader
-from .summary import limits_vector
 
 
 @dataclass
@@ -95,7 +94,7 @@ def check_trajectory(
 ) -> TrajectoryCheck:
     """Sample ``traj`` at ``rate`` Hz and evaluate per-link jerk bounds and limits along it (the
     pipeline's)."""
-    from ..bounds import Limits, prepare_geometry
+    from ..bounds import Limits, link_jerk_limits, prepare_geometry
     from ..kinematics import KinematicModel
     from ..pipeline import Workspace, link_outputs
     from ..resources import bundled_urdf
@@ -116,11 +115,8 @@ def check_trajectory(
     bad = [x for x in names if x not in model.link_names]
     if bad:
         raise ValueError(f"links {bad} are not in the robot model")
-    link_jerk = dict(link_jerk or {})
-    bad = sorted(set(link_jerk) - set(model.link_names))
-    if bad:
-        raise ValueError(f"jerk limits for links {bad} not in the robot model")
-    limit = limits_vector(names, jerk_limit, link_jerk)
+    per_link = link_jerk_limits(model, jerk_limit, link_jerk)
+    limit = per_link[[model.link_names.index(n) for n in names]]
     t, q, d = sample(traj, rate, order)
     ws = Workspace(
         model,

@@ -7,8 +7,6 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-from .summary import limits_vector
-
 
 @dataclass
 class AnalyzeOptions:
@@ -61,7 +59,7 @@ def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
 
 def robot(opts: AnalyzeOptions):
     """(model, selected links, their jerk limits, geometry) of the options."""
-    from ..bounds import prepare_geometry
+    from ..bounds import link_jerk_limits, prepare_geometry
     from ..kinematics import KinematicModel
     from ..resources import bundled_urdf
 
@@ -73,9 +71,7 @@ def robot(opts: AnalyzeOptions):
         raise ValueError(
             f"links {unknown} are not in the robot model; known: {', '.join(model.link_names)}"
         )
-    unknown = sorted(set(opts.link_jerk) - set(model.link_names))
-    if unknown:
-        raise ValueError(f"jerk limits for links {unknown} not in the robot model")
-    limits = limits_vector(links, opts.jerk_limit, opts.link_jerk)
+    per_link = link_jerk_limits(model, opts.jerk_limit, opts.link_jerk)
+    limits = per_link[[model.link_names.index(n) for n in links]]
     geometry = prepare_geometry(model, capsule_radius=opts.capsule_radius, missing_mesh="warn")
     return model, links, limits, geometry

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..bounds import link_jerk_limits
 from ..reasons import BAG_REASONS
 
 REASON_TEXT = BAG_REASONS
@@ -15,25 +16,10 @@ REASON_TEXT = BAG_REASONS
 
 
 def limits_vector(link_names, jerk_limit, link_jerk: dict) -> np.ndarray:
-    """Jerk limit per link (m/s³) as the node reads its parameters: global ``jerk_limit`` (0 or
-    inf: none), per-link ``link_jerk`` (0: use the global one, inf: none).  inf = no limit."""
-
-    def num(v, what):
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise ValueError(f"{what} must be a number, got {v!r}") from None
-        if math.isnan(v) or v < 0:
-            raise ValueError(f"{what} must be >= 0 (0 or inf: no limit), got {v}")
-        return v
-
-    g = num(jerk_limit, "jerk limit")
-    g = math.inf if g <= 0 else g
-    out = []
-    for n in link_names:
-        v = num(link_jerk[n], f"jerk limit of link {n!r}") if n in link_jerk else 0.0
-        out.append(g if v == 0 else v)
-    return np.array(out, dtype=float)
+    """Jerk limit of each of ``link_names`` (m/s³, inf: none) as the node reads its parameters:
+    :func:`hyperkin_ros.bounds.link_jerk_limits` (limits of other links are not looked at)."""
+    names = tuple(link_names)
+    return link_jerk_limits(names, jerk_limit, {k: v for k, v in link_jerk.items() if k in names})
 
 
 @dataclass

@@ -9,12 +9,11 @@ objects) and returns an :class:`Output` (all finite) or a :class:`Rejection` wit
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 
 import numpy as np
 
-from ..bounds import Limits, prepare_geometry
+from ..bounds import Limits, link_jerk_limits, prepare_geometry
 from ..estimator import CausalPolyEstimator
 from ..kinematics import KinematicModel
 from ..pipeline import Workspace, link_outputs
@@ -67,10 +66,8 @@ class _ModelState:
     def configure(self, config: HandlerConfig) -> None:
         """The workspace for ``config`` (validated before): link selection, order, jerk limits
         with the node's semantics (0 or inf: no limit; a per-link 0 inherits the global one)."""
-        g = float(config.jerk_limit)
-        g = math.inf if g <= 0 else g
-        per = {k: float(v) for k, v in config.jerk_limits.items() if float(v) > 0}
-        limits = Limits(jerk=g, link_jerk=per)
+        per_link = link_jerk_limits(self.model, config.jerk_limit, config.jerk_limits)
+        limits = Limits(link_jerk=dict(zip(self.model.link_names, per_link)))
         self.workspace = Workspace(
             self.model,
             config.order,
