@@ -171,7 +171,8 @@ def joint_connection(reader, topic: str | None = None, types=JOINT_TYPES):
     if not cands:
         if getattr(reader, "damage", None):
             raise DamagedBag(
-                f"{damage_lines(reader, 0)[0]}; no {' or '.join(types)} topic before the damage"
+                f"{damage_lines(reader, 0)[0]}; nothing to analyse: no {' or '.join(types)} "
+                "topic before the damage"
             )
         raise ValueError(f"the bag has no {' or '.join(types)} topic; topics: {listing}")
     for pref in ("/joint_states", "/joint_jet"):
