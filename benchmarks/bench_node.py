@@ -341,7 +341,8 @@ def main(argv=None):
     dur = 5.0 if args.quick else args.duration
     driver = Driver(fields=not args.no_fields_subscriber)
     py = sys.executable
-    node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
+    node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "use_bundled_model:=true"]
+    node += ["-p", "jerk_limit:=8.0", "-p", "order:=3"]
     for extra in args.params:
         node += ["-p", extra]
     print(

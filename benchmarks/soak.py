@@ -53,6 +53,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 PARAMS = """\
 hyperkin:
   ros__parameters:
+    use_bundled_model: true
     order: 3
     joint_jet_topic: /{ns}/jet
     joint_states_topic: ""

@@ -116,7 +116,8 @@ def main(argv=None) -> int:
     import bench_node as B  # sets the private ROS domain before rclpy loads
 
     out = tempfile.mkdtemp(prefix="hyperkin_trace_")
-    params = ["-p", "jerk_limit:=8.0", "-p", "order:=3", "-p", "executor:=events"]
+    params = ["-p", "use_bundled_model:=true", "-p", "jerk_limit:=8.0", "-p", "order:=3"]
+    params += ["-p", "executor:=events"]
     for p in args.params:
         params += ["-p", p]
     driver = B.Driver()

@@ -9,8 +9,12 @@
     # --- robot model, in this order of precedence (run time: robot_description, urdf_path)
     robot_description: ""          # URDF XML string (as robot_state_publisher takes it)
     urdf_path: ""                  # URDF file path
-    robot_description_topic: ""    # e.g. /robot_description (std_msgs/String, transient local)
-    #                                empty everything: the bundled iiwa 7 (config/urdf/iiwa7.urdf)
+    use_bundled_model: false       # true: the bundled iiwa 7 (config/urdf/iiwa7.urdf); the demo sets it
+    robot_description_topic: robot_description  # else: follow this std_msgs/String topic (transient
+    #                                local, relative to the namespace; a new URDF replaces the model,
+    #                                a bad one is refused); "" = don't subscribe
+    robot_description_timeout: 2.0 # [s] nothing on the topic by then: the bundled iiwa 7 with a WARN
+    #                                (a description arriving later replaces it); 0 = wait forever
     # --- fields
     order: 3                       # derivative order n >= 1 (1 velocity, 2 +acceleration, 3 +jerk, ...)
     links: []                      # run time; links to publish; [] = every URDF link except the root
@@ -38,9 +42,9 @@
     # --- QoS (keep-last)
     qos:                           # (also: qos_overrides.<topic>.subscription/publisher.reliability, depth, ...)
       input_reliability: reliable  # JointJet: reliable | best_effort (JointState is best effort: connects to both)
-      input_depth: 100
+      input_depth: 500             # 0.5 s at 1 kHz: a stall of the node up to that long loses no input
       output_reliability: reliable
-      output_depth: 10
+      output_depth: 500            # a reliable reader may fall 0.5 s behind at 1 kHz
     # --- JointState derivative estimator (causal local polynomial fit on the real stamps)
     estimator:
       window: 15                   # samples in the fit (>= degree + 1)
@@ -51,6 +55,8 @@
     bounds:
       capsule_radius: 0.05         # [m] fallback capsule of links without geometry but with child joints
       point_radius: 0.0            # [m] ball about the origin of links with neither (tool/TCP frames; 0: the point)
+      max_mesh_bytes: 67108864     # 64 MiB: a larger mesh file refuses the model before it is read
+      max_mesh_vertices: 4000000   # more vertices in one mesh refuse the model (binary STL: from its header)
     # --- misc
     max_batch: 10                  # JointJets already queued are computed together, up to this many
     #                                (capped at qos.output_depth: a batch is published as a burst)

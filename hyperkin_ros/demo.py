@@ -129,6 +129,8 @@ def main(argv=None) -> int:
     node_cmd = node_command() + [
         "--ros-args",
         "-p",
+        "use_bundled_model:=true",  # (the default follows robot_description)
+        "-p",
         f"order:={args.order}",
         "-p",
         f"jerk_limit:={args.jerk_limit}",

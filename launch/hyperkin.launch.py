@@ -9,7 +9,9 @@ It runs the same executable as ``ros2 run hyperkin_ros hyperkin_node --ros-args
 (``hyperkin``).  Arguments:
 
 - ``urdf_path``: URDF file of the robot; empty (the default) keeps the params file's
-  ``urdf_path`` (whose default, with ``robot_description`` also empty, is the bundled iiwa 7).
+  ``urdf_path`` (whose default, with ``robot_description`` also empty, is to follow the
+  ``robot_description`` topic, as robot_state_publisher publishes it; ``use_bundled_model:
+  true`` in the params file for the bundled iiwa 7).
 - ``params_file``: the node's parameters; default the installed
   ``share/hyperkin_ros/config/hyperkin.yaml`` (the node's defaults).
 - ``namespace``: ROS namespace of the node (its topics move with it).  A params file keyed

@@ -69,6 +69,7 @@ class Rig:
         N[0] += 1
         self.ctx, self.ns = context, f"/faults{os.getpid()}_{N[0]}"
         over = {
+            "use_bundled_model": True,
             "joint_jet_topic": "jet",
             "joint_states_topic": "js",
             "publish_markers": False,
@@ -384,6 +385,7 @@ def test_invalid_parameter_mid_stream_refused_stream_unaffected(rig):
 PARAMS = """\
 hyperkin:
   ros__parameters:
+    use_bundled_model: true
     order: 2
     links: [iiwa_link_3, iiwa_link_7]
     jerk_limit: 7.5

@@ -687,7 +687,7 @@ def _recorded_node(context, namespace, model_key, order, **params):
 
     from hyperkin_ros.node import HyperkinNode
 
-    params = {"order": order, "warn_throttle": 3600.0, **params}
+    params = {"use_bundled_model": True, "order": order, "warn_throttle": 3600.0, **params}
     if model_key != "iiwa":
         params["urdf_path"] = str(URDF / "prismatic_rpy.urdf")
     node = HyperkinNode(
@@ -908,6 +908,7 @@ def dds(context):
         context=context,
         namespace=ns,
         parameter_overrides=[
+            Parameter("use_bundled_model", value=True),
             Parameter("joint_jet_topic", value="jet"),
             Parameter("joint_states_topic", value="js"),
             Parameter("warn_throttle", value=3600.0),

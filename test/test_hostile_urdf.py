@@ -404,6 +404,7 @@ def node():
         context=ctx,
         namespace=f"/hostile{os.getpid()}",
         parameter_overrides=[
+            Parameter("use_bundled_model", value=True),
             Parameter("joint_jet_topic", value="jet"),
             Parameter("joint_states_topic", value="js"),
         ],

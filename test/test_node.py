@@ -41,6 +41,7 @@ class Harness:
         COUNT[0] += 1
         self.ns = ns or f"/t{COUNT[0]}"  # every harness in its own namespace: no cross-talk
         overrides = [
+            ("use_bundled_model", True),
             ("joint_jet_topic", "joint_jet"),
             ("joint_states_topic", "joint_states"),
         ] + list(overrides)
@@ -448,7 +449,7 @@ def test_joint_state_bad_inputs(make):
 
 
 def test_robot_description_topic_swaps_model_and_refuses_bad_ones(make, context):
-    h = make(robot_description_topic="robot_description")
+    h = make(robot_description_topic="robot_description", use_bundled_model=False)
     latched = QoSProfile(
         depth=1,
         reliability=ReliabilityPolicy.RELIABLE,
@@ -666,6 +667,7 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
             context=context,
             namespace=f"/fastab{order}{k}{(urdf or 'iiwa').split('.')[0]}",
             parameter_overrides=[
+                Parameter("use_bundled_model", value=True),
                 Parameter("order", value=order),
                 Parameter("jerk_limit", value=3.0),
                 Parameter("joint_jet_topic", value="unused_in"),
@@ -741,7 +743,10 @@ def test_marker_subscriber_count_is_asked_once_per_marker_period(context):
     node = HyperkinNode(
         context=context,
         namespace="/markerdue",
-        parameter_overrides=[Parameter("marker_max_rate", value=20.0)],
+        parameter_overrides=[
+            Parameter("use_bundled_model", value=True),
+            Parameter("marker_max_rate", value=20.0),
+        ],
     )
     try:
         subs, asked = [0], [0]

@@ -67,12 +67,19 @@ def _stamp_ns(msg) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
 
 
-def check_outputs(fm, bm, model, q, d, stamp_ns, links=None, limit=0.0):
+def check_outputs(fm, bm, model, q, d, stamp_ns, links=None, limit=0.0, missing_mesh="error"):
     """Every number of one published MotionFieldArray + JerkBoundArray against KinematicModel and
-    hyperkin_ros.bounds (1e-12); ``limit``: the jerk limit in force (0 = none)."""
+    hyperkin_ros.bounds (1e-12); ``limit``: the jerk limit in force (0 = none); ``missing_mesh``
+    "warn": meshes that are not found are the fallback capsules (as the node bounds them)."""
+    import warnings
+
     n = d.shape[0]
     f = model.motion_fields(q, d)
-    b = bounds.field_bounds(model, f, orders=tuple(range(1, min(n, 3) + 1)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        b = bounds.field_bounds(
+            model, f, orders=tuple(range(1, min(n, 3) + 1)), missing_mesh=missing_mesh
+        )
     names = list(links or model.link_names[1:])
     for msg in (fm, bm):
         assert msg.header.frame_id == model.root and _stamp_ns(msg) == stamp_ns
@@ -204,6 +211,7 @@ def rig(context):
     def make(out_qos=RELIABLE, jet_qos=None, connect=True, **params):
         ns = "/" + _name("beh")
         over = {
+            "use_bundled_model": True,
             "joint_jet_topic": "jet",
             "joint_states_topic": "",
             "publish_markers": False,
@@ -231,6 +239,7 @@ class NodeProcess:
 
     def __init__(self, tmp_path, ns, **params):
         over = {
+            "use_bundled_model": "true",
             "joint_jet_topic": "jet",
             "joint_states_topic": "''",
             "publish_markers": "false",
@@ -580,7 +589,10 @@ def test_diagnostics_error_no_robot_model_while_the_topic_is_silent(rig):
     for robot_description on <topic>" (issue 13: ERROR, was WARN), and every JointJet is
     rejected as no_model (counted, nothing published)."""
     p = rig(
-        connect=False, diagnostics_period=0.2, robot_description_topic="robot_description_silent"
+        connect=False,
+        diagnostics_period=0.2,
+        use_bundled_model=False,
+        robot_description_topic="robot_description_silent",
     )
     p.connected()
     for k in range(4):
@@ -731,12 +743,6 @@ def test_urdf_path_at_run_time_swaps_the_model_and_refuses_bad_paths(rig):
     assert len(p.got["f"]) == 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="node: under an input flood above its capacity its /diagnostics "
-    "timer is starved for seconds (the EventsExecutor runs the queued subscription events "
-    "first); measured 3+ s without a status here, 16 s in a 3 kHz soak",
-)
 def test_diagnostics_keep_coming_while_the_node_is_flooded(context, node_process):
     """A JointJet flood far above any node's capacity (as fast as this process can publish, about
     10-20 kHz, for 4 s, every sample valid): the node must keep publishing /diagnostics about once

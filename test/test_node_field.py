@@ -51,7 +51,9 @@ class Rig:
         n = HyperkinNode(
             context=self.ctx,
             namespace=ns,
-            parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+            parameter_overrides=[
+                Parameter(k, value=v) for k, v in {"use_bundled_model": True, **params}.items()
+            ],
         )
         self.ex.add_node(n)
         self.nodes.append(n)

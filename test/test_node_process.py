@@ -23,6 +23,7 @@ from hyperkin_ros.resources import bundled_urdf  # noqa: E402
 PARAMS = """\
 hyperkin:
   ros__parameters:
+    use_bundled_model: true
     order: 4
     links: [iiwa_link_5, iiwa_link_7]
     jerk_limit: 0.5

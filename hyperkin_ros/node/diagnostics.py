@@ -19,7 +19,7 @@ import numpy as np
 
 from .handler import REASONS
 
-__all__ = ["diagnostics_status", "PeriodCounters"]
+__all__ = ["diagnostics_status", "PeriodCounters", "robot_name"]
 
 
 class PeriodCounters:
@@ -33,7 +33,8 @@ class PeriodCounters:
         self.last_input = None  # monotonic time of the last input sample
 
 
-def _robot_name(model) -> str:
+def robot_name(model) -> str:
+    """The robot's name from its URDF (``<robot name=...>``), else the root link's name."""
     urdf = getattr(model, "urdf", None)
     name = getattr(getattr(urdf, "robot", None), "name", None)
     return str(name) if name else model.root
@@ -132,6 +133,7 @@ def diagnostics_status(node):
     )
     values["model"] = h.model_source
     values["models_refused"] = node.models_refused
+    values["model_refused_reason"] = node.model_refusal
     values["order"] = h.config.order
     values["estimator_resets"] = h.estimator_resets
     values["qos_incompatible"] = ",".join(f"{t}:{pol}" for t, pol in node.qos_incompatible.items())
@@ -144,7 +146,7 @@ def diagnostics_status(node):
     nxt.lost_reported, nxt.last_input = lost_total + suspected, last_input
     node.inputs_in_period = 0
     level = int.from_bytes(level, "little") if isinstance(level, bytes) else int(level)
-    hardware = _robot_name(h.model) if h.model is not None else "none"
+    hardware = robot_name(h.model) if h.model is not None else "none"
     return diagnostic_array(
         node.get_clock().now().to_msg(),
         f"{node.get_name()}: motion fields",

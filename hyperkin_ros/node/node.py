@@ -23,10 +23,12 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ..geometry import mesh_limits
 from ..kinematics import KinematicModel
 from ..pipeline import link_outputs
 from . import params as P
-from .diagnostics import PeriodCounters, diagnostics_status
+from ..resources import bundled_urdf
+from .diagnostics import PeriodCounters, robot_name, diagnostics_status
 from .handler import HandlerConfig, InputHandler, Output, Rejection
 from .jet_input import JointJetDecoder, SteadyJetReader
 from .outputs import OutputWriter
@@ -100,22 +102,17 @@ class HyperkinNode(Node):
         self.last_rejection: dict[str, str] = {}  # reason -> detail of its last rejection
         self._time_jumps_logged = 0
         self.handler = InputHandler(None, cfg)  # validates cfg (ValueError → refuse to start)
-        desc, path, topic = p("robot_description"), p("urdf_path"), p("robot_description_topic")
-        if desc.strip():
-            self._load_model(desc, "robot_description parameter")
-        elif path.strip():
-            self._load_model(path, f"urdf_path {path}")
-        elif not topic.strip():
-            from ..resources import bundled_urdf
-
-            self._load_model(str(bundled_urdf()), "bundled iiwa7")
-        self._create_endpoints(
-            topic if topic.strip() and not desc.strip() and not path.strip() else ""
-        )
+        self._diag_period = p("diagnostics_period")
+        self._diag_last, self._diag_late = -math.inf, time.monotonic() + 1.5 * self._diag_period
+        self._description_topic = ""  # resolved name of the robot_description topic followed
+        self._description_wait = None  # the fallback timer while waiting for it
+        self._last_description = None  # the last URDF string taken from the topic
+        self.model_refusal = ""  # why the last model offered on the topic was refused
+        self._start_model_source()
         self._cache = {k: self._p(k) for k in _CACHED}  # read per sample: no get_parameter() then
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
-        self.create_timer(p("diagnostics_period"), self.publish_diagnostics)
+        self.create_timer(self._diag_period, self._on_diagnostics_timer)
         if p(
             "use_sim_time"
         ):  # /clock going back (a bag loop, a simulation reset) is a time jump too
@@ -130,6 +127,56 @@ class HyperkinNode(Node):
                 ),
                 post_callback=self._on_clock_jump,
             )
+
+    def _start_model_source(self) -> None:
+        """The model source rule: the robot_description parameter, else urdf_path, else the
+        bundled iiwa when use_bundled_model, else follow robot_description_topic (the bundled
+        iiwa with a WARN after robot_description_timeout s without a description)."""
+        p = self._p
+        desc, path, topic = p("robot_description"), p("urdf_path"), p("robot_description_topic")
+        follow = ""
+        if desc.strip():
+            self._load_model(desc, "robot_description parameter")
+        elif path.strip():
+            self._load_model(path, f"urdf_path {path}")
+        elif p("use_bundled_model"):
+            self._load_model(str(bundled_urdf()), "bundled iiwa7")
+        elif topic.strip():
+            follow = topic
+        else:
+            self.get_logger().warn(
+                "no robot model: robot_description, urdf_path and robot_description_topic are "
+                "empty and use_bundled_model is false; every sample is rejected (no_model)"
+            )
+        self._create_endpoints(follow)
+        timeout = p("robot_description_timeout")
+        if follow and timeout > 0:
+            from rclpy.clock import Clock, ClockType
+
+            steady = Clock(clock_type=ClockType.STEADY_TIME)  # (use_sim_time: /clock may be off)
+            self._description_wait = self.create_timer(
+                timeout, self._on_description_timeout, clock=steady
+            )
+
+    def _on_description_timeout(self) -> None:
+        """No robot_description within robot_description_timeout: the bundled iiwa, said loudly."""
+        self.destroy_timer(self._description_wait)
+        self._description_wait = None
+        if self.handler.model is not None:
+            return
+        timeout = self._p("robot_description_timeout")
+        label = f"bundled iiwa7 (fallback: no robot_description within {timeout:g} s)"
+        self.get_logger().warn(
+            f"no robot_description on {self._description_topic} within {timeout:g} s "
+            "(robot_description_timeout): using the bundled iiwa7 model instead; a description "
+            "published later replaces it (use_bundled_model: true to ask for it, "
+            "robot_description_timeout: 0 to wait forever)"
+        )
+        try:
+            self._load_model(str(bundled_urdf()), label)
+        except Exception as exc:  # (the bundled file is missing from the install)
+            self.model_refusal = f"the bundled model could not be loaded: {exc}"
+            self.get_logger().error(self.model_refusal)
 
     def _create_endpoints(self, description_topic: str) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -200,7 +247,17 @@ class HyperkinNode(Node):
                     String, description_topic, self._on_robot_description, latched
                 )
             )
-            self.get_logger().info(f"waiting for the robot model on {description_topic}")
+            self._description_topic = self.subs[-1].topic_name
+            timeout = p("robot_description_timeout")
+            self.get_logger().info(
+                f"robot model: following {self._description_topic} (std_msgs/String, transient "
+                "local); "
+                + (
+                    f"the bundled iiwa7 if nothing arrives within {timeout:g} s"
+                    if timeout > 0
+                    else "waiting for it without a fallback (robot_description_timeout 0)"
+                )
+            )
 
     # ------------------------------------------------------------------ parameters
     def _p(self, name):
@@ -258,20 +315,35 @@ class HyperkinNode(Node):
             )
 
     def _load_model(self, source: str, label: str, config: HandlerConfig | None = None) -> None:
-        """Load a URDF (path or XML) and swap it in; ValueError if refused (old model kept)."""
+        """Load a URDF (path or XML) and swap it in; ValueError if refused (old model kept).
+        Meshes are read under the ``bounds.max_mesh_*`` caps; meshes that cannot be found are
+        replaced by the fallback capsule, and the log says for which links."""
+        import warnings
+
         model = KinematicModel.from_urdf(source)
         if model.dof == 0:
             raise ValueError("the URDF has no movable joints")
         cfg = config or self.handler.config
         self.handler.validate_config(replace(cfg, jerk_limits={}), model)
         P.declare_link_limits(self, model)
-        self.handler.set_model(model, label, replace(cfg, jerk_limits=P.link_limits(self, model)))
+        caps = mesh_limits(self._p("bounds.max_mesh_bytes"), self._p("bounds.max_mesh_vertices"))
+        with caps, warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            self.handler.set_model(
+                model, label, replace(cfg, jerk_limits=P.link_limits(self, model))
+            )
         self._reader = None
         self._warm_up()
         self.get_logger().info(
-            f"robot model from {label}: {len(model.link_names)} links, "
-            f"{model.dof} joints, root {model.root!r}"
+            f"robot model from {label}: robot {robot_name(model)!r}, "
+            f"{len(model.link_names)} links, {model.dof} joints, root {model.root!r}"
         )
+        missing = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        if missing:
+            self.get_logger().warn(
+                f"{len(missing)} mesh(es) not found, bounded with the fallback capsule "
+                f"(bounds.capsule_radius) instead: " + "; ".join(missing)[:1500]
+            )
 
     def _warm_up(self):
         """The pipeline and the output writer once on a zero sample (not published, not counted),
@@ -285,13 +357,18 @@ class HyperkinNode(Node):
             self._writer_for(outs[0])
 
     def _on_robot_description(self, msg):
+        """A URDF on the robot_description topic: swapped in between samples (a repeat of the
+        current one is ignored); a bad one is refused and counted, the old model kept."""
+        if msg.data == self._last_description and self.handler.model is not None:
+            return
         try:
-            self._load_model(msg.data, "robot_description topic")
+            self._load_model(msg.data, f"robot_description topic {self._description_topic}")
+            self._last_description = msg.data
         except Exception as exc:  # never let a published string take the node down
             self.models_refused += 1
-            self.get_logger().error(
-                f"robot_description refused, keeping the previous model: {exc}"
-            )
+            self.model_refusal = str(exc)[:300]
+            kept = "keeping the previous model" if self.handler.model else "no model yet"
+            self.get_logger().error(f"robot_description refused, {kept}: {exc}")
 
     def _after_set_parameters(self, params):
         for p in params:
@@ -454,6 +531,8 @@ class HyperkinNode(Node):
             self.get_logger().error(
                 f"internal error on a sample (counted as compute_error): {exc!r}"
             )
+        if time.monotonic() >= self._diag_late:  # the timer is starved: see publish_diagnostics
+            self.publish_diagnostics()
 
     def _finish(self, outs, count: int, t0: float) -> None:
         """Warn about the rejections, publish the outputs, count and time them."""
@@ -561,9 +640,27 @@ class HyperkinNode(Node):
 
     def model_wait_reason(self) -> str:
         """Why there is no model yet, in words (for /diagnostics)."""
-        topic = self._p("robot_description_topic")
-        return f"waiting for robot_description on {topic}" if topic.strip() else "none configured"
+        if not self._description_topic:
+            return "none configured (robot_description, urdf_path, use_bundled_model)"
+        text = f"waiting for robot_description on {self._description_topic}"
+        if self.model_refusal:
+            text += f" (the last one was refused: {self.model_refusal})"
+        elif self._p("robot_description_timeout") == 0:
+            text += " (robot_description_timeout 0: no fallback)"
+        return text
+
+    def _on_diagnostics_timer(self):
+        # (skipped when the input path published one less than half a period ago)
+        if time.monotonic() - self._diag_last >= 0.5 * self._diag_period:
+            self.publish_diagnostics()
 
     def publish_diagnostics(self):
-        """One /diagnostics message for the period since the last one."""
+        """One /diagnostics message for the period since the last one.
+
+        Called by the timer and, when the timer is 1.5 periods late, by the input callbacks:
+        under an input flood the EventsExecutor queues one event per arriving message and runs
+        them in order, the timer's events behind every message event queued before them, so a
+        backlog that grows faster than it drains starves the timer for as long as it lasts."""
+        now = time.monotonic()
+        self._diag_last, self._diag_late = now, now + 1.5 * self._diag_period
         self.pub_diag.publish(diagnostics_status(self))

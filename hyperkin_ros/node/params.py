@@ -76,10 +76,24 @@ PARAMETERS: tuple[Param, ...] = (
     ),
     Param(
         "robot_description_topic",
-        "",
-        "std_msgs/String topic (transient local) with the URDF, e.g. "
-        "/robot_description; used when robot_description and urdf_path are empty; later messages "
-        "replace the model between samples",
+        "robot_description",
+        "std_msgs/String topic (transient local, reliable, depth 1; relative to the node's "
+        "namespace) followed when robot_description, urdf_path and use_bundled_model are unset; "
+        "a new URDF on it replaces the model between samples, a bad one is refused ('' disables)",
+    ),
+    Param(
+        "use_bundled_model",
+        False,
+        "use the bundled iiwa 7 (config/urdf/iiwa7.urdf) and do not follow the topic "
+        "(hyperkin_demo and make demo set it); ignored when robot_description or urdf_path is set",
+    ),
+    Param(
+        "robot_description_timeout",
+        2.0,
+        "seconds to wait for a robot_description on the topic before falling back to the "
+        "bundled iiwa 7 with a WARN (a description arriving later still replaces it); "
+        "0: wait forever",
+        check=_ge(0, "robot_description_timeout"),
     ),
     Param(
         "order",
@@ -145,14 +159,24 @@ PARAMETERS: tuple[Param, ...] = (
         "qos_overrides.<topic>.subscription.reliability)",
         check=_one_of(RELIABILITY, "qos.input_reliability"),
     ),
-    Param("qos.input_depth", 100, "inputs: keep-last depth", check=_ge(1, "qos.input_depth")),
+    Param(
+        "qos.input_depth",
+        500,
+        "inputs: keep-last depth (500: a 0.5 s stall of the node at 1 kHz loses nothing)",
+        check=_ge(1, "qos.input_depth"),
+    ),
     Param(
         "qos.output_reliability",
         "reliable",
         "outputs: reliable | best_effort",
         check=_one_of(RELIABILITY, "qos.output_reliability"),
     ),
-    Param("qos.output_depth", 10, "outputs: keep-last depth", check=_ge(1, "qos.output_depth")),
+    Param(
+        "qos.output_depth",
+        500,
+        "outputs: keep-last depth (500: a reliable reader may fall 0.5 s behind at 1 kHz)",
+        check=_ge(1, "qos.output_depth"),
+    ),
     Param("estimator.window", 15, "JointState estimator: samples in the causal polynomial fit"),
     Param("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)"),
     Param(
@@ -173,6 +197,20 @@ PARAMETERS: tuple[Param, ...] = (
         "radius (m) of the ball bounding links with neither geometry nor child "
         "joints (tool/TCP frames; 0: their origin point)",
         check=_ge(0, "bounds.point_radius"),
+    ),
+    Param(
+        "bounds.max_mesh_bytes",
+        64 * 1024 * 1024,
+        "largest mesh file read (bytes; a robot_description may name any readable file): a "
+        "larger one refuses the model before reading it",
+        check=_ge(1, "bounds.max_mesh_bytes"),
+    ),
+    Param(
+        "bounds.max_mesh_vertices",
+        4_000_000,
+        "most vertices of one mesh (binary STL: checked from its header before reading): "
+        "more refuses the model",
+        check=_ge(1, "bounds.max_mesh_vertices"),
     ),
     Param(
         "max_batch",
