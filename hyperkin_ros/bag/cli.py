@@ -85,6 +85,9 @@ def register(sub) -> None:
     p.add_argument("--csv", help="CSV with one row per sample and link")
     p.add_argument("--plot", help="PNG plot of the per-link jerk bound against time")
     p.add_argument(
+        "--report", help="self-contained HTML report: plots over time and the links ranked"
+    )
+    p.add_argument(
         "--causal",
         action="store_true",
         help="estimate JointState derivatives with the node's causal estimator "
@@ -154,6 +157,7 @@ def _cmd_analyze(args) -> int:
         storage=args.storage,
         csv=args.csv,
         plot=args.plot,
+        report=args.report,
         causal=args.causal,
         window=args.window,
         degree=args.degree or None,
