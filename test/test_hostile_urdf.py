@@ -20,11 +20,15 @@ The worst case over all cases is reported by ``benchmarks/bench_hostile_urdf.py`
 
 from __future__ import annotations
 
+import atexit
 import gc
 import itertools
 import os
 import re
+import shutil
+import struct
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +47,27 @@ MEM_BOUND = 200 * 1024  # kB of extra peak RSS
 MESH = (Path(__file__).parent / "urdf" / "meshes" / "wedge.stl").resolve()
 # worst case seen, read by benchmarks/bench_hostile_urdf.py
 WORST = {"time": (0.0, ""), "mem": (0, "")}
+# mesh files of the hostile cases: sparse (truncate), so nothing big is ever written
+_FILES = Path(tempfile.mkdtemp(prefix="hyperkin_hostile_"))
+atexit.register(shutil.rmtree, _FILES, True)
+
+
+def _sparse_mesh(name: str, size: int, stl_triangles: int | None = None) -> Path:
+    """A file of ``size`` bytes, sparse; with ``stl_triangles``, a binary STL header naming that
+    many triangles (its size then is what that count implies: 84 + 50 n)."""
+    path = _FILES / name
+    if not path.exists():
+        with open(path, "wb") as fh:
+            if stl_triangles is not None:
+                fh.write(b"\0" * 80 + struct.pack("<I", stl_triangles))
+            fh.truncate(size)
+    return path
+
+
+def _mesh_link(path: Path) -> str:
+    return one_link(
+        f'<collision><geometry><mesh filename="file://{path}"/></geometry></collision>'
+    )
 
 
 # ============================================================================ measuring
@@ -317,6 +342,24 @@ CASES = [
         "mesh|passwd",
         "geometry",
     ),
+    (
+        "mesh_3gb_sparse",
+        lambda: _mesh_link(_sparse_mesh("huge.stl", 3 * 2**30)),
+        r"huge\.stl' is 3221225472 bytes \(3072 MiB\), over the cap of 67108864 bytes \(64 MiB\)",
+        "geometry",
+    ),
+    (
+        "mesh_stl_header_4e6_vertices",
+        lambda: _mesh_link(_sparse_mesh("many.stl", 84 + 50 * 1_340_000, 1_340_000)),
+        r"many\.stl' has 4020000 vertices \(1340000 triangles\), over the cap of 4000000",
+        "geometry",
+    ),
+    (
+        "mesh_is_an_archive",
+        lambda: _mesh_link(_sparse_mesh("meshes.zip", 1000)),
+        r"meshes\.zip': type not read",
+        "geometry",
+    ),
     ("not_a_robot", lambda: "<html><body/></html>", "<robot>", "core"),
     ("empty_robot", lambda: "<robot name='r'/>", "no <link>", "core"),
     (
@@ -489,6 +532,7 @@ def test_node_refuses(node, name, build, message, stage):
         "nan_visual_origin",
         "enormous_mesh_scale",
         "mesh_is_etc_passwd",
+        "mesh_3gb_sparse",
     ],
 )
 def test_node_refuses_to_start_in_process(name):
@@ -542,3 +586,46 @@ def test_console_script_refuses_to_start(tmp_path):
     assert "refusing to start" in proc.stderr and "entit" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr and "TOPSECRET" not in proc.stdout + proc.stderr
     assert time.monotonic() - t0 < 30
+
+
+def test_node_mesh_caps_are_its_parameters():
+    """bounds.max_mesh_bytes / bounds.max_mesh_vertices of the node are the caps it reads meshes
+    under: wedge.stl (1112 bytes, ASCII, 24 vertices) loads with the defaults, is refused with a
+    cap of 1000 bytes (the reason naming the file, its size and the cap) and with a cap of 10
+    vertices (checked after reading: it is not a binary STL)."""
+    from rclpy.parameter import Parameter
+
+    from hyperkin_ros.node import HyperkinNode
+
+    xml = _mesh_link(MESH)
+    assert MESH.stat().st_size == 1112
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        n = HyperkinNode(
+            context=ctx,
+            namespace=f"/caps{os.getpid()}",
+            parameter_overrides=[Parameter("robot_description", value=xml)],
+        )
+        assert n.handler.model.link_names == ("a", "b")
+        n.destroy_node()
+        for name, cap, words in (
+            (
+                "bounds.max_mesh_bytes",
+                1000,
+                "is 1112 bytes (0.00106 MiB), over the cap of 1000 bytes",
+            ),
+            ("bounds.max_mesh_vertices", 10, "has 24 vertices, over the cap of 10"),
+        ):
+            with pytest.raises(ValueError) as err:
+                HyperkinNode(
+                    context=ctx,
+                    namespace=f"/caps{os.getpid()}",
+                    parameter_overrides=[
+                        Parameter("robot_description", value=xml),
+                        Parameter(name, value=cap),
+                    ],
+                )
+            assert str(MESH) in str(err.value) and words in str(err.value), str(err.value)
+    finally:
+        rclpy.try_shutdown(context=ctx)
