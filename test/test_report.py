@@ -207,6 +207,27 @@ def read_csv(path):
     return {k: tuple(np.array(x) for x in v) for k, v in out.items()}
 
 
+def csv_speed_acc_maxima(path):
+    """{link: (max speed, max acceleration)} over an analysis CSV."""
+    import csv
+
+    out = {}
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            sp, ac = out.get(r["link"], (0.0, 0.0))
+            out[r["link"]] = (
+                max(sp, float(r["max_speed"])),
+                max(ac, float(r["max_acceleration"])),
+            )
+    return out
+
+
+def runs(ex):
+    """[(first, last)] sample indices of the runs of exceeded samples."""
+    d = np.diff(np.r_[0, ex.astype(int), 0])
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1))
+
+
 def make_bag(path, n, phase=0.0):
     names = list(KinematicModel.from_urdf(bundled_urdf()).joint_names)
     t, q, dq = multisine(n=n)
@@ -222,7 +243,7 @@ def analysed(tmp_path_factory):
     csv, report = d / "run.csv", d / "run.html"
     rc = main(["analyze", str(bag), *LIMITS, "--csv", str(csv), "--report", str(report)])
     assert rc == 0
-    return dict(dir=d, bag=bag, csv=read_csv(csv), report=report)
+    return dict(dir=d, bag=bag, csv=read_csv(csv), maxima=csv_speed_acc_maxima(csv), report=report)
 
 
 def test_bag_report_is_one_self_contained_file(analysed):
@@ -273,6 +294,15 @@ def test_bag_report_renders_in_chromium_as_the_csv_says(analysed, browser):
     assert float(top[2]) == pytest.approx(j.max(), rel=1e-5)
     assert float(top[3]) == pytest.approx((t[np.argmax(j)] - t0) * 1e-9, abs=1e-4)
     assert [int(r[6]) for r in rows] == [int(csv[k][2].sum()) for k in order]
+    for r, k in zip(rows, order):  # ranges and time over (each run + one mean period), maxima
+        t, _, ex = csv[k]
+        period = (t[-1] - t[0]) * 1e-9 / (len(t) - 1)
+        over = sum((t[b] - t[a]) * 1e-9 + period for a, b in runs(ex))
+        assert int(r[5]) == len(runs(ex)) and float(r[7]) == pytest.approx(over, abs=1e-4)
+        assert [float(r[8]), float(r[10])] == pytest.approx(analysed["maxima"][k], rel=1e-5)
+    assert sum(int(r[5]) > 0 for r in rows) >= 3 and any(int(r[5]) > 1 for r in rows)
+    speed_peaks = {tr["name"]: tr for tr in figs["fig-speed"]}["peak speed"]["y"]
+    assert speed_peaks == [analysed["maxima"][k][0] for k in links]
     colours, std = not_blank(png)
     assert colours > 200 and std > 0.05, (colours, std)
     assert not_blank(blank_png)[0] == 1  # the check can fail: a blank page has one colour
