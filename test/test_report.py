@@ -322,6 +322,25 @@ def test_report_path_mistakes_are_one_line(analysed, tmp_path, capsys):
         assert rc == 2 and len(err) == 1 and "cannot write report" in err[0] and why in err[0]
 
 
+def test_a_failed_write_keeps_the_old_report_and_leaves_no_temporary(tmp_path, monkeypatch):
+    from hyperkin_ros.bag import html_report
+
+    path = tmp_path / "report.html"
+    path.write_text("old")
+    rows = [dict(bag="a", link="l", max_jerk=1.0, seconds_over=0.0, status="ok")]
+
+    def refuse(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(html_report.os, "replace", refuse)
+    with pytest.raises(ValueError, match=r"cannot write report .*: No space left on device$"):
+        write_fleet_report(path, rows)
+    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["report.html"]
+    monkeypatch.undo()
+    write_fleet_report(path, rows)
+    assert '<table id="bags">' in path.read_text() and len(list(tmp_path.iterdir())) == 1
+
+
 # --- the fleet report -----------------------------------------------------------------------
 
 
