@@ -178,6 +178,23 @@ class CausalPolyEstimator:
         return out
 
 
+def _checked(stamps_ns, q, dq):
+    """(stamps int64 (N,), q (N, dof), dq or None) of an offline fit, checked."""
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    q = np.asarray(q, dtype=float)
+    if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
+        raise ValueError(f"need stamps (N,) and q (N, dof); got {t.shape} and {q.shape}")
+    if dq is not None:
+        dq = np.asarray(dq, dtype=float)
+        if dq.shape != q.shape:
+            raise ValueError(f"dq must have the shape of q {q.shape}, got {dq.shape}")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("stamps must be strictly increasing")
+    if not (np.all(np.isfinite(q)) and (dq is None or np.all(np.isfinite(dq)))):
+        raise ValueError("q/dq contain non-finite values")
+    return t, q, dq
+
+
 def centered_derivatives(
     stamps_ns,
     q,
@@ -196,18 +213,7 @@ def centered_derivatives(
     boolean ``valid`` (N,) that is False for samples in segments (split at gaps
     longer than ``timeout``) too short for the fit — their rows are zero.
     """
-    t = np.asarray(stamps_ns, dtype=np.int64)
-    q = np.asarray(q, dtype=float)
-    if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
-        raise ValueError(f"need stamps (N,) and q (N, dof); got {t.shape} and {q.shape}")
-    if dq is not None:
-        dq = np.asarray(dq, dtype=float)
-        if dq.shape != q.shape:
-            raise ValueError(f"dq must have the shape of q {q.shape}, got {dq.shape}")
-    if np.any(np.diff(t) <= 0):
-        raise ValueError("stamps must be strictly increasing")
-    if not (np.all(np.isfinite(q)) and (dq is None or np.all(np.isfinite(dq)))):
-        raise ValueError("q/dq contain non-finite values")
+    t, q, dq = _checked(stamps_ns, q, dq)
     degree = order if not degree else int(degree)
     if window < degree + 1:
         raise ValueError(f"window ({window}) must be at least degree + 1 ({degree + 1})")
