@@ -266,13 +266,14 @@ class HyperkinNode(Node):
     def _publisher(self, mtype, topic, qos, overridable):
         from rclpy.event_handler import PublisherEventCallbacks
 
+        name = self.resolve_topic_name(topic)
         return self.create_publisher(
             mtype,
             topic,
             qos,
             qos_overriding_options=overridable,
             event_callbacks=PublisherEventCallbacks(
-                incompatible_qos=lambda info: self._incompatible(topic, info)
+                incompatible_qos=lambda info: self._incompatible(name, info)
             ),
         )
 
