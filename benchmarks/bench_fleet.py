@@ -39,7 +39,7 @@ def one_run(bags: Path, out: Path, workers: int, files, small: Path) -> dict:
             n_workers=workers,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",
             silence_logs=logging.ERROR,
         ) as cluster,
         Client(cluster) as client,

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import shutil
 import threading
 import time
 from collections import Counter
@@ -99,6 +100,9 @@ def fleet_bags(tmp_path_factory):
     t, q, dq = multisine()
     jet = ((t[i] + 5, B.encode_joint_jet(int(t[i]), names, q[i], dq[i])) for i in range(N))
     rosbags_bag(d / "jet_run", StoragePlugin.MCAP, B.JOINT_JET, jet)
+    shutil.copytree(d / "jet_run", d / "cut_run")  # a recording cut short (no footer)
+    cut = next((d / "cut_run").glob("*.mcap"))
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 6 // 10])
     js = ((t[i] + 5, B.encode_joint_state(int(t[i]), names, q[i], dq[i, 0])) for i in range(N))
     (d / "site2").mkdir()
     rosbags_bag(d / "site2" / "state_run", StoragePlugin.SQLITE3, B.JOINT_STATE, js)
@@ -117,15 +121,16 @@ def read_csv(path):
 
 
 def analyze_reference(bag, out_dir):
-    """``hyperkin analyze`` of one bag (CSV and output bag), or its one-line error."""
+    """``hyperkin analyze`` of one bag (CSV and output bag): (its one-line error or None, the
+    salvage report of a damaged bag)."""
     out_dir.mkdir(parents=True)
     try:
-        B.analyze_bag(
+        s = B.analyze_bag(
             bag, jerk_limit=LIMIT, csv=str(out_dir / "bounds.csv"), out=str(out_dir / "fields")
         )
     except ValueError as exc:
-        return str(exc)
-    return None
+        return str(exc), None
+    return None, "; ".join(s.damage)
 
 
 def bag_messages(path):
@@ -156,22 +161,34 @@ def test_fleet_equals_analyze_per_bag_and_summarises_every_bag_once(fleet_bags, 
     rc = main(argv + ["--jerk-limit", str(LIMIT), "--csv", "--no-report"])
     cap = capsys.readouterr()
     found = discover_bags([fleet_bags], exclude=out)
-    assert [b.name for b in found] == ["corrupt", "jet_run", "killed_rec", "foxglove", "state_run"]
+    assert [b.name for b in found] == [
+        "corrupt",
+        "cut_run",
+        "jet_run",
+        "killed_rec",
+        "foxglove",
+        "state_run",
+    ]
     rows = read_csv(out / "summary.csv")
     refs = {b.name: analyze_reference(b.path, tmp_path / "ref" / b.name) for b in found}
-    assert rc == 1 and refs["corrupt"] is not None  # one bag failed: its row, not the fleet
+    assert rc == 1 and refs["corrupt"][0] is not None  # one bag failed: its row, not the fleet
+    assert refs["cut_run"][1] and not refs["jet_run"][1]  # salvaged up to the cut
     progress = [ln for ln in cap.err.splitlines() if ln.startswith("fleet: ")]
-    assert [ln.split(" bags")[0] for ln in progress] == [f"fleet: {k}/5" for k in range(1, 6)]
+    assert [ln.split(" bags")[0] for ln in progress] == [f"fleet: {k}/6" for k in range(1, 7)]
     links = KinematicModel.from_urdf(bundled_urdf()).link_names[1:]
     counts = Counter(r["bag"] for r in rows)
     for b in found:
         mine = [r for r in rows if r["bag"] == b.name]
-        if refs[b.name] is not None:  # analyze refuses it: the fleet's row carries that error
+        error, damage = refs[b.name]
+        if error is not None:  # analyze refuses it: the fleet's row carries that error
             assert counts[b.name] == 1 and mine[0]["status"] == "error"
-            assert mine[0]["error"] == refs[b.name] and "\n" not in mine[0]["error"]
-            assert (out / b.name / "error.txt").read_text() == refs[b.name] + "\n"
+            assert mine[0]["error"] == error and "\n" not in error
+            assert (out / b.name / "error.txt").read_text() == error + "\n"
             continue
-        assert [r["link"] for r in mine] == list(links) and {r["status"] for r in mine} == {"ok"}
+        assert [r["link"] for r in mine] == list(links)
+        assert {(r["status"], r["error"]) for r in mine} == {
+            ("damaged", damage) if damage else ("ok", "")
+        }
         ref = tmp_path / "ref" / b.name
         assert (out / b.name / "bounds.csv").read_bytes() == (ref / "bounds.csv").read_bytes()
         assert bag_messages(out / b.name / "fields") == bag_messages(ref / "fields")
@@ -218,7 +235,7 @@ def test_a_killed_worker_has_its_task_retried_and_each_bag_is_analysed_once(tmp_
     res = {}
     with (
         LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
         ) as cluster,
         Client(cluster) as client,
     ):
@@ -252,7 +269,7 @@ def test_a_killed_worker_has_its_task_retried_and_each_bag_is_analysed_once(tmp_
     assert rerun and all(recs[n]["pid"] != pid for n in rerun), (pid, busy, recs)
     assert sorted(p.name for p in out.iterdir()) == names + ["summary.csv", "summary.parquet"]
     ref = tmp_path / "ref"
-    assert analyze_reference(bags / rerun[0], ref) is None
+    assert analyze_reference(bags / rerun[0], ref) == (None, "")
     assert (out / rerun[0] / "bounds.csv").read_bytes() == (ref / "bounds.csv").read_bytes()
     assert len(bag_messages(out / rerun[0] / "fields")) == 2 * 20_000
 

@@ -51,7 +51,8 @@ COLUMNS = (
     "error",
 )
 """Columns of summary.csv / summary.parquet (times in s since the bag's first sample; jerk in
-m/s³; ``limit`` empty: none)."""
+m/s³; ``limit`` empty: none).  ``status``: ``ok``, ``damaged`` (analysed up to the damage that
+``error`` describes) or ``error`` (nothing analysed; one row with ``link`` empty)."""
 
 
 @dataclass
@@ -79,6 +80,7 @@ def _stats_rows(name, path, robot_name, summary) -> list[dict]:
     duration = 0.0 if t0 is None else (summary.last_stamp - t0) / 1e9
     n = summary.analysed
     period = duration / (n - 1) if n > 1 else 0.0
+    damage = "; ".join(summary.damage)
     rows = []
     for link, s in summary.links.items():
         spans = sum(((b - a) / 1e9 + period for a, b, _, _ in s.violations), 0.0)
@@ -95,8 +97,8 @@ def _stats_rows(name, path, robot_name, summary) -> list[dict]:
                 limit=summary.limits.get(link, math.inf),
                 samples_over_limit=s.exceeded_samples,
                 seconds_over_limit=spans,
-                status="ok",
-                error="",
+                status="damaged" if damage else "ok",
+                error=damage,
             )
         )
     return rows
@@ -153,7 +155,8 @@ def bag_task(path, name, out_dir, opts, robot_name, files=("bag", "report")) -> 
         rows, samples, status = [error_row(name, str(path), robot_name, error)], 0, "error"
     else:
         (tmp / "summary.txt").write_text(summary.table() + "\n")
-        rows, status = _stats_rows(name, str(path), robot_name, summary), "ok"
+        rows = _stats_rows(name, str(path), robot_name, summary)
+        status = rows[0]["status"] if rows else "ok"
         samples = summary.analysed
     _finish_dir(tmp, Path(out_dir) / name)
     return dict(
@@ -228,7 +231,11 @@ class FleetProgress:
         if not self.enabled:
             return
         rate = self.samples / max(time.perf_counter() - self.start, 1e-9)
-        what = "ok" if rec["status"] == "ok" else f"error: {rec['rows'][0]['error']}"
+        what = (
+            rec["status"]
+            if rec["status"] == "ok"
+            else f"{rec['status']}: {rec['rows'][0]['error']}"
+        )
         line = (
             f"fleet: {self.done}/{self.total} bags, {self.samples:,} samples, "
             f"{rate:,.0f} samples/s; {rec['name']} {what}"
@@ -271,7 +278,7 @@ def open_client(scheduler=None, workers=None):
             n_workers=n,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",
             silence_logs=logging.ERROR,
         )
     except (RuntimeError, OSError, TimeoutError) as exc:

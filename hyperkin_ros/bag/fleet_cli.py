@@ -106,7 +106,7 @@ def table(res) -> str:
     )
     lines = [head, "-" * len(head)]
     for b in res.bags:
-        if b["status"] != "ok":
+        if b["status"] == "error":
             lines.append(
                 f"{b['name']:<24}{'':>10}{'':>10}  {'':<16}{'':>10}{'':>10}  error: "
                 + b["rows"][0]["error"]
@@ -118,7 +118,8 @@ def table(res) -> str:
         lines.append(
             f"{b['name']:<24}{b['samples']:>10}{(rows[0]['duration_s'] if rows else 0):>9.2f}s  "
             f"{(top['link'] if top else '-'):<16}{(top['max_jerk'] if top else math.nan):>10.4g}"
-            f"{over:>10.3f}  ok"
+            f"{over:>10.3f}  {b['status']}"
+            + (f": {rows[0]['error']}" if b["status"] == "damaged" else "")
         )
     ok = len(res.bags) - len(res.failed)
     lines.append(
