@@ -6,7 +6,7 @@ an existing scheduler.  Each task runs :func:`~hyperkin_ros.bag.analyze.analyze_
 outputs in a private directory under ``DIR/.partial/`` and renames it to ``DIR/<bag name>/`` when
 done, so a task retried after its worker died leaves one complete result.  A bag that fails is a
 summary row with its error.  The summary (one row per bag and link) goes to ``DIR/summary.csv``
-and, when pyarrow is importable, ``DIR/summary.parquet``, in bag-name order whatever the order
+and, when pyarrow is importable, ``DIR/summary.parquet``, ordered by bag path whatever the order
 of completion.  Dask is imported only here and only when a fleet runs (the ``fleet`` extra).
 """
 
@@ -60,7 +60,7 @@ class FleetResult:
     """What :func:`run_fleet` did: the summary rows, one record per bag, the files written."""
 
     rows: list = field(default_factory=list)
-    bags: list = field(default_factory=list)  # bag_task results, in bag-name order
+    bags: list = field(default_factory=list)  # bag_task results, ordered by bag path
     outputs: dict = field(default_factory=dict)
     seconds: float = 0.0
     workers: int = 0
