@@ -13,7 +13,6 @@ import base64
 import io
 import math
 import os
-import sys
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -21,15 +20,13 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_bag import multisine, write_bag  # noqa: E402  (real bags written with rosbags)
-
-from hyperkin_ros import bag as B  # noqa: E402
-from hyperkin_ros.bag.decimate import MinMaxDecimator, decimate  # noqa: E402
-from hyperkin_ros.bag.html_report import seconds_over, write_fleet_report  # noqa: E402
-from hyperkin_ros.cli import main  # noqa: E402
-from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
-from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+from hyperkin_ros import bag as B
+from hyperkin_ros.bag.decimate import MinMaxDecimator, decimate
+from hyperkin_ros.bag.html_report import seconds_over, write_fleet_report
+from hyperkin_ros.cli import main
+from hyperkin_ros.kinematics import KinematicModel
+from hyperkin_ros.resources import bundled_urdf
+from test_bag import multisine, write_bag  # real bags written with rosbags (test/ is on sys.path)
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = [
