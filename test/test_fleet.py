@@ -366,3 +366,17 @@ def test_without_dask_it_says_how_to_install_it(fleet_bags, tmp_path):
     assert p.returncode == 2 and len(lines) == 1, p.stderr
     assert "pip install 'hyperkin_ros[fleet]'" in lines[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_summary_files_without_pyarrow_only_csv(tmp_path, monkeypatch):
+    from hyperkin_ros.bag.fleet import COLUMNS, error_row, write_summary_csv, write_summary_parquet
+
+    rows = [error_row("b", "/x/b", "iiwa7", "cannot read bag '/x/b': bad, \"quoted\"")]
+    write_summary_csv(rows, tmp_path / "s.csv")
+    back = read_csv(tmp_path / "s.csv")
+    assert list(back[0]) == list(COLUMNS) and back[0]["error"] == rows[0]["error"]
+    assert back[0]["status"] == "error" and back[0]["samples"] == "" and back[0]["link"] == ""
+    assert write_summary_parquet(rows, tmp_path / "s.parquet") is True
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    assert write_summary_parquet(rows, tmp_path / "t.parquet") is False
+    assert not (tmp_path / "t.parquet").exists()
