@@ -88,7 +88,7 @@ def test_shared_stamps_one_instant_when_every_group_arrived_in_any_order():
         first, second = (A, B) if rng.random() < 0.5 else (B, A)
         r1, r2 = add(m, first, t, traj), add(m, second, t, traj)
         d_full = full.update(t, traj.jet(t)[0])
-        if i >= 2:  # (until each group has two stamps its next one is not foreseen)
+        if i >= 1:  # (the first instant: until every joint was seen)
             assert r1 == [] and [s for s, _ in r2] == [t]
         closed += r1 + r2
         t_c, sample = (r1 + r2)[-1]
@@ -142,7 +142,11 @@ def test_slow_group_does_not_hold_back_and_is_waited_for_at_its_own_instants():
             if due:
                 assert r == [] or i < 30  # waits for the gripper
                 r += add(m, grip, t, traj)
-            elif i > 1:
+            elif i == 1:  # the gripper, seen once with the arm, is due the next time
+                assert r == []
+            elif i == 2:  # it was not: a later stamp closes that instant
+                assert [s for s, _ in r] == [t - 10 * MS, t]
+            else:
                 assert [s for s, _ in r] == [t]  # not held back
         outs.update(r)
     assert sorted(outs) == [T0 + i * 10 * MS for i in range(200)]
@@ -258,6 +262,12 @@ def test_handler_gripper_at_a_tenth_of_the_arm_rate_with_a_mimic_joint():
         if i % 10 == 0:
             # the mimic's value in the message is ignored: the model derives it from finger 1
             r += h.handle_joint_state_merged(js(t, [finger, "panda_finger_joint2"], [q[7], 9.0]))
+        if i == 1:  # the gripper, seen once with the arm, is due the next time: waits
+            assert r == []
+            continue
+        if i == 2:  # it was not: a later stamp closes that instant
+            assert r[0].reason == "estimator_warmup"
+            r = r[1:]
         assert len(r) == 1  # one result per instant, from the message that completes it
         if i >= 30:  # (4 samples fill the cubic fit: the gripper's from 30 ms on)
             assert (r[0].stamp_sec, r[0].stamp_nanosec) == divmod(t, 10**9)
@@ -265,7 +275,7 @@ def test_handler_gripper_at_a_tenth_of_the_arm_rate_with_a_mimic_joint():
             assert r[0].reason == "estimator_warmup"
         outs += r
     good = [o for o in outs if isinstance(o, Output)]
-    assert len(good) == 370 == h.accepted
+    assert len(good) == 370 == h.accepted and h.rejected["estimator_warmup"] == 30
     assert h.unknown_joints["panda_finger_joint2"] == 40  # (not a column of q: as today)
     for o in good[200:]:
         t = o.stamp_sec * 10**9 + o.stamp_nanosec

@@ -15,7 +15,8 @@ its latest jet (q and its derivatives at its latest stamp).  For a message of gr
    has arrived at t.  Due: the group's next stamp, predicted from its last period, is less than
    half a period (the shorter of its own and the opening group's) from t: it publishes at that
    instant too, so a slower group (a gripper at a tenth of the arm's rate) is waited for only
-   at its own instants.  Until
+   at its own instants (a group with one stamp so far: if it was at the opening group's
+   previous instant).  Until
    every model joint has been seen once, only a later stamp closes an instant.
 4. One sample per closed instant t: every model joint's value is that of the freshest group
    carrying it, Taylor-extrapolated from that group's jet to t; a joint whose group is more than
@@ -107,7 +108,7 @@ class JointStateMerger:
         done = []
         if self._open is not None and t > self._open:
             done.append(self._close(self._open))
-        gap = None if g.stamp is None else t - g.stamp  # this group's period
+        prev = g.stamp
         jet = g.estimator.update(t, q, dq)
         g.overflow = jet is not None and not np.isfinite(jet).all()
         if g.overflow:
@@ -127,7 +128,7 @@ class JointStateMerger:
             return done
         if self._open is None:  # this message opens instant t: wait for the groups due at t
             self._open = t
-            self._wait = tuple(h for h in self.groups.values() if h is not g and _due(h, t, gap))
+            self._wait = tuple(h for h in self.groups.values() if h is not g and _due(h, t, prev))
         if self._all_seen and all(h.stamp == t for h in self._wait):
             done.append(self._close(t))
         return done
@@ -208,13 +209,16 @@ def _stamp_of(g: _Group) -> int:
     return g.stamp
 
 
-def _due(h: _Group, t: int, gap) -> bool:
-    """Group ``h`` is due at an instant ``t`` opened by a group whose last period is ``gap`` ns
-    (None: unknown): ``h`` has not sent ``t`` yet and its next stamp, predicted from its last
-    period, is within half of the shorter period of ``t``."""
-    if h.before is None or h.stamp >= t:
+def _due(h: _Group, t: int, prev) -> bool:
+    """Group ``h`` is due at an instant ``t`` opened by a group whose previous stamp is ``prev``
+    (ns, None: its first): ``h`` has not sent ``t`` yet and its next stamp, predicted from its
+    last period, is less than half of the shorter period from ``t``; with one stamp so far, it
+    was at the opening group's previous instant."""
+    if h.stamp is None or h.stamp >= t:
         return False
+    if h.before is None:
+        return prev is not None and h.stamp == prev
     period = h.stamp - h.before
-    if gap is not None and gap < period:
-        period = gap
+    if prev is not None and t - prev < period:
+        period = t - prev
     return 2 * abs(h.stamp + (h.stamp - h.before) - t) < period
