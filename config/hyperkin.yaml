@@ -23,6 +23,8 @@
     joint_states_topic: joint_states     # sensor_msgs/JointState (derivatives estimated); "" disables
     frame_prefix: ""               # prefix of every published frame id (as robot_state_publisher's)
     time_jump_reset: 1.0           # [s] a stamp further back than this restarts the stream state (bag loop, sim reset)
+    joint_states:
+      max_age: 0.1                 # [s] joints split over several JointStates: each merged sample needs every joint at most this old
     # --- jerk limits [m/s^3], run time
     jerk_limit: 0.0                # global limit for every link; 0 or .inf = no limit
     jerk_limits:                   # per link; 0 = use jerk_limit, .inf = no limit for this link

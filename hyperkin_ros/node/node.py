@@ -96,6 +96,7 @@ class HyperkinNode(Node):
             point_radius=p("bounds.point_radius"),
             frame_prefix=p("frame_prefix"),
             time_jump_reset=p("time_jump_reset"),
+            joint_states_max_age=p("joint_states.max_age"),
         )
         self.qos_incompatible: dict[str, str] = {}  # topic -> the QoS policy that does not match
         self.period = PeriodCounters()  # what /diagnostics reports per period
@@ -522,7 +523,8 @@ class HyperkinNode(Node):
 
     def _on_joint_state(self, msg):
         t0 = time.perf_counter()
-        self._guarded(lambda m: self._finish([self.handler.handle_joint_state(m)], 1, t0), msg)
+        merged = self.handler.handle_joint_state_merged  # 0, 1 or more results (split joints)
+        self._guarded(lambda m: self._finish(merged(m), 1, t0), msg)
 
     def _guarded(self, fn, arg):
         try:

@@ -125,6 +125,13 @@ PARAMETERS: tuple[Param, ...] = (
         check=_gt(0, "time_jump_reset"),
     ),
     Param(
+        "joint_states.max_age",
+        0.1,
+        "joints split over several JointState messages are merged: each sample uses every "
+        "joint's latest value (extrapolated) if at most this many seconds old, else stale_joint",
+        check=_gt(0, "joint_states.max_age"),
+    ),
+    Param(
         "jerk_limit",
         0.0,
         "global jerk limit of every link, m/s^3 (0 or inf: no limit)",
