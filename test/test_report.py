@@ -390,6 +390,9 @@ def test_fleet_report_ranks_bags_and_links_to_their_pages(tmp_path, browser):
     assert figs["fig-fleet-over"][0]["x"] == expected
     assert figs["fig-fleet-over"][0]["y"][:3] == pytest.approx([over[b] for b in expected[:3]])
     assert [r[1] for r in ranked] == expected and "File end magic" in ranked[-1][-1]
+    assert ranked[-1][6] == ranked[-1][7] == "-"  # the failed bag has no numbers
+    summed = {b: sum(r["samples_over"] for r in rows if r["bag"] == b) for b in expected[:3]}
+    assert [int(r[7]) for r in ranked[:3]] == [summed[b] for b in expected[:3]]
     assert [float(r[6]) for r in ranked[:3]] == pytest.approx(
         [over[b] for b in expected[:3]], abs=1e-4
     )

@@ -326,7 +326,8 @@ def _fleet_facts(ranked) -> str:
 
 def _bag_table(ranked, base: Path) -> str:
     head = ("rank", "bag", "robot", "status", "samples", "duration [s]", "time over [s]",
-            "samples over", "worst link", "max jerk [m/s³]", "at [s]", "error")  # fmt: skip
+            "samples over (all links)", "worst link", "max jerk [m/s³]", "at [s]",
+            "error")  # fmt: skip
     rows = []
     for k, b in enumerate(ranked, 1):
         name = _e(b["bag"])
@@ -335,8 +336,9 @@ def _bag_table(ranked, base: Path) -> str:
             name = f'<a href="{_e(href)}">{name}</a>'
         cells = [
             str(k), name, _e(b["robot"] or "-"), _e(", ".join(sorted(b["status"])) or "-"),
-            str(b["samples"]), _f(b["duration"], ".3f"), f"{b['over']:.4f}",
-            str(b["samples_over"]), _e(b["link"] or "-"),
+            str(b["samples"]), _f(b["duration"], ".3f"),
+            f"{b['over']:.4f}" if b["links"] else "-",
+            str(b["samples_over"]) if b["links"] else "-", _e(b["link"] or "-"),
             _f(b["jerk"] if b["link"] else math.nan, ".6g"), _f(b["t_max"], ".4f"),
             f'<span class="err">{_e("; ".join(b["errors"]))}</span>' if b["errors"] else "",
         ]  # fmt: skip
