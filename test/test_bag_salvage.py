@@ -20,7 +20,7 @@ import pytest
 from mcap.reader import FOOTER_SIZE, make_reader
 from mcap.records import Footer
 from mcap.stream_reader import MAGIC_SIZE, StreamReader
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -92,11 +92,13 @@ def write_rosbags(path, m, idx, plugin=StoragePlugin.MCAP):
     return Path(path)
 
 
-def write_flat(path, m, idx):
-    """An unchunked MCAP by the mcap package's writer (CDR bytes by rosbags' serialiser)."""
+def write_flat(path, m, idx, **kw):
+    """An MCAP by the mcap package's writer (CDR bytes by rosbags' serialiser), unchunked unless
+    ``kw`` say otherwise."""
     msgdef, _ = B.typestore().generate_msgdef(B.JOINT_JET, ros_version=2)
+    kw = {"use_chunking": False, "compression": CompressionType.NONE, **kw}
     with open(path, "wb") as fh:
-        w = McapWriter(fh, use_chunking=False, compression=CompressionType.NONE)
+        w = McapWriter(fh, **kw)
         w.start(profile="ros2", library="test")
         sid = w.register_schema(B.JOINT_JET, "ros2msg", msgdef.encode())
         cid = w.register_channel("/joint_jet", "cdr", sid)
@@ -239,12 +241,24 @@ CORRUPT = re.compile(
 )
 
 
+@pytest.mark.parametrize("index", ["indexed", "no_message_index"])
 @pytest.mark.parametrize("footer", ["intact", "cut"])
-def test_flipped_byte_skips_its_chunk(model, motion, tmp_path, capsys, footer):
+def test_flipped_byte_skips_its_chunk(model, motion, tmp_path, capsys, footer, index):
     """A flipped byte in a zstd chunk: its CRC fails, the chunk is skipped, the others are
-    analysed in order, like a clean file without that chunk's messages (with the summary: the
-    chunk reader; without: the record scan)."""
-    bare = write_ros2(tmp_path / "full.mcap", motion, range(N))
+    analysed in order, like a clean file without that chunk's messages (the chunk reader through
+    the summary or the message indexes; without message indexes, the record scan)."""
+    if index == "indexed":
+        bare = write_ros2(tmp_path / "full.mcap", motion, range(N))
+    else:
+        bare = write_flat(
+            tmp_path / "full.mcap",
+            motion,
+            range(N),
+            use_chunking=True,
+            chunk_size=8000,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.CHUNK,
+        )
     spans = chunk_spans(bare)
     bad = spans[len(spans) // 3]
     raw = bytearray(bare.read_bytes())

@@ -23,11 +23,13 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from .reading import Damage, bag_error
 
 MAGIC = b"\x89MCAP0\r\n"
 _OPS = set(range(0x01, 0x10))  # the record opcodes of the MCAP format
-_CHUNK, _MESSAGE, _SCHEMA, _CHANNEL, _FOOTER = 0x06, 0x05, 0x03, 0x04, 0x02
+_CHUNK, _MESSAGE, _SCHEMA, _CHANNEL, _FOOTER, _INDEX = 0x06, 0x05, 0x03, 0x04, 0x02, 0x07
 
 
 @dataclass
@@ -41,6 +43,21 @@ class Connection:
     msgcount: int = 0
     msgdef: str = ""
     channels: set = field(default_factory=set)  # {(file index, channel id)}
+
+
+@dataclass
+class ChunkInfo:
+    """A chunk found by scanning: the fields of the ``mcap`` package's ChunkIndex that
+    :mod:`.mcap_reader` reads (message index offsets from the MessageIndex records after it)."""
+
+    chunk_start_offset: int
+    chunk_length: int
+    message_start_time: int
+    message_end_time: int
+    uncompressed_size: int
+    compression: str
+    compressed_size: int
+    message_index_offsets: dict = field(default_factory=dict)
 
 
 def natural_key(p: Path):
@@ -92,8 +109,13 @@ def chunk_records(body: bytes, start: int = 0) -> bytes:
     (clen,) = struct.unpack_from("<Q", body, p)
     if p + 8 + clen > len(body):
         raise ValueError("chunk records past the chunk end")
+    return checked_records(body[p + 8 : p + 8 + clen], comp, usize, crc)
+
+
+def checked_records(data: bytes, compression: str, usize: int, crc: int) -> bytes:
+    """A chunk's records ``data`` decompressed, size and CRC (0: none) checked (ValueError)."""
     try:
-        data = _decompress(body[p + 8 : p + 8 + clen], comp, usize)
+        data = _decompress(data, compression, usize)
     except ValueError:
         raise
     except Exception as exc:  # zstandard.ZstdError, lz4's RuntimeError: a corrupt stream
@@ -126,10 +148,12 @@ def _inner(data: bytes, partial: bool = False):
     return (meta, msgs, p) if partial else (meta, msgs)
 
 
-def scan(path: Path):
+def scan(path: Path, lazy: bool = False):
     """Events of one MCAP file in file order: ("schema", body), ("channel", body),
     ("messages", [(log time, channel id, data)]), ("damage", Damage); ("end", None) after an
-    intact footer.  I/O errors raise OSError."""
+    intact footer.  ``lazy``: chunks are not decompressed but given as ("chunk", ChunkInfo) and
+    ("index", (channel id, record offset, messages)) of the MessageIndex records after them, and
+    the messages of a cut chunk as ("tail", messages).  I/O errors raise OSError."""
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(8)
@@ -149,11 +173,28 @@ def scan(path: Path):
                 yield "damage", Damage(str(path), p, size - p, "unreadable")
                 return
             if p + 9 + ln > size:
-                yield from _cut_record(path, f, p, op, size)
+                yield from _cut_record(path, f, p, op, size, "tail" if lazy else "messages")
                 return
+            if lazy and op == _CHUNK:
+                head = f.read(32)
+                n = struct.unpack_from("<I", head, 28)[0]
+                if n > ln - 40:
+                    yield "damage", Damage(str(path), p, size - p, "unreadable")
+                    return
+                comp = f.read(n)
+                (clen,) = struct.unpack("<Q", f.read(8))
+                t0, t1, usize = struct.unpack_from("<QQQ", head, 0)
+                info = ChunkInfo(p, 9 + ln, t0, t1, usize, comp.decode(errors="replace"), clen)
+                f.seek(p + 9 + ln)
+                yield "chunk", info
+                p += 9 + ln
+                continue
             body = f.read(ln)
             try:
-                if op == _CHUNK:
+                if lazy and op == _INDEX and ln >= 6:
+                    cid, alen = struct.unpack_from("<HI", body, 0)
+                    yield "index", (cid, p, alen // 16)
+                elif op == _CHUNK:
                     meta, msgs = _inner(chunk_records(body))
                     for mop, mbody in meta:
                         yield ("schema" if mop == _SCHEMA else "channel"), mbody
@@ -175,7 +216,7 @@ def scan(path: Path):
             p += 9 + ln
 
 
-def _cut_record(path: Path, f, p: int, op: int, size: int):
+def _cut_record(path: Path, f, p: int, op: int, size: int, kind: str):
     """The events of a record cut by the end of the file at ``p``: the complete records of an
     uncompressed chunk (no CRC to check them against), then the damage."""
     end = p
@@ -189,11 +230,24 @@ def _cut_record(path: Path, f, p: int, op: int, size: int):
                 for mop, mbody in meta:
                     yield ("schema" if mop == _SCHEMA else "channel"), mbody
                 if msgs:
-                    yield "messages", msgs
+                    yield kind, msgs
                 end = p + 9 + q + used if used else p
         except (ValueError, struct.error, UnicodeError):
             end = p
     yield "damage", Damage(str(path), end, size - end, "truncated")
+
+
+def _chunk_meta(path: Path, chunk: ChunkInfo) -> list:
+    """The schema and channel records of one chunk (none if it is corrupt: its reading
+    reports it)."""
+    with open(path, "rb") as f:
+        f.seek(chunk.chunk_start_offset)
+        body = f.read(chunk.chunk_length)
+    try:
+        meta, _ = _inner(chunk_records(body, 9))
+    except (ValueError, struct.error, UnicodeError):
+        return []
+    return [("schema" if op == _SCHEMA else "channel", b) for op, b in meta]
 
 
 def _summary(path: Path):
@@ -222,6 +276,14 @@ def _msgtype(name: str, schema_encoding: str, message_encoding: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
+class _DamageLog(list):
+    """The damage found: a list where the same damage found twice is kept once."""
+
+    def append(self, d: Damage) -> None:
+        if d not in self:
+            super().append(d)
+
+
 class McapBag:
     """MCAP files read as one bag (see the module); ``damage``: what could not be read so far."""
 
@@ -229,21 +291,29 @@ class McapBag:
 
     def __init__(self, files, path):
         self.files, self.path = [Path(f) for f in files], path
-        self.damage: list[Damage] = []
+        self.damage = _DamageLog()
         self._topics: dict = {}  # (topic, msgtype) -> Connection
         self._chan: dict = {}  # (file index, channel id) -> Connection
-        self._summaries = []
+        self._summaries, self._chunks, self._tails = [], [], []
         for i, f in enumerate(self.files):
+            chunks, tail = None, []
             try:
                 summ = _summary(f)
                 if summ is not None and summ.statistics is not None:
                     self._add_summary(i, summ)
                 else:
                     summ = None
-                    self._add_scan(i, f)
+                    found = self._indexed_scan(f)
+                    if found is None:
+                        self._add_scan(i, f)
+                    else:
+                        metas, counts, chunks, tail = found
+                        self._add_found(i, metas, counts)
             except (OSError, ValueError, struct.error, UnicodeError) as exc:
                 raise bag_error(f if len(self.files) > 1 else path, exc) from None
             self._summaries.append(summ)
+            self._chunks.append(chunks)
+            self._tails.append(tail)
         self.connections = list(self._topics.values())
 
     def _connection(self, i, cid, topic, msgtype, msgdef) -> Connection:
@@ -270,31 +340,75 @@ class McapBag:
             )
             c.msgcount += int(counts.get(cid, 0))
 
-    def _add_scan(self, i, f: Path) -> None:
-        schemas, pending = {}, {}
-        for kind, value in scan(f):
+    def _add_found(self, i, metas, counts) -> None:
+        """Connections of file i from its schema and channel records, message counts."""
+        schemas = {}
+        for kind, value in metas:
             if kind == "schema":
                 sid, name, enc, data = _schema(value)
                 schemas[sid] = (name, enc, data)
-            elif kind == "channel":
+            else:
                 cid, sid, topic, enc = _channel(value)
                 name, senc, data = schemas.get(sid, ("", "", ""))
                 self._connection(i, cid, topic, _msgtype(name, senc, enc), data)
-            elif kind == "messages":
-                for _, cid, _ in value:
-                    pending[cid] = pending.get(cid, 0) + 1
-            elif kind == "damage":
-                self.damage.append(value)
-        for cid, k in pending.items():  # messages of channels never declared are not read
+        for cid, k in counts.items():  # messages of channels never declared are not read
             if (i, cid) in self._chan:
                 self._chan[(i, cid)].msgcount += k
 
+    def _add_scan(self, i, f: Path) -> None:
+        """Connections and counts of file i from scanning every record."""
+        metas, counts = [], {}
+        for kind, value in scan(f):
+            if kind in ("schema", "channel"):
+                metas.append((kind, value))
+            elif kind == "messages":
+                for _, cid, _ in value:
+                    counts[cid] = counts.get(cid, 0) + 1
+            elif kind == "damage":
+                self.damage.append(value)
+        self._add_found(i, metas, counts)
+
+    def _indexed_scan(self, f: Path):
+        """(schema/channel records, counts, chunks, messages of a cut last chunk) of a chunked
+        file whose chunks all have message indexes, from its records without decompressing
+        the chunks (but those that declare a channel); None for other files."""
+        metas, counts, chunks, tail, known = [], {}, [], [], set()
+        damage = []
+        for kind, value in scan(f, lazy=True):
+            if kind in ("schema", "channel"):
+                metas.append((kind, value))
+                if kind == "channel":
+                    known.add(_channel(value)[0])
+            elif kind == "chunk":
+                chunks.append(value)
+            elif kind == "index" and chunks:
+                cid, off, k = value
+                chunks[-1].message_index_offsets[cid] = off
+                counts[cid] = counts.get(cid, 0) + k
+                if cid not in known:  # declared inside this chunk
+                    for m in _chunk_meta(f, chunks[-1]):
+                        metas.append(m)
+                        if m[0] == "channel":
+                            known.add(_channel(m[1])[0])
+            elif kind == "tail":
+                tail = value
+                for _, cid, _ in value:
+                    counts[cid] = counts.get(cid, 0) + 1
+            elif kind == "damage":
+                damage.append(value)
+            elif kind in ("messages", "index"):  # loose messages / an index without a chunk
+                return None
+        if not chunks or not all(c.message_index_offsets for c in chunks):
+            return None
+        for d in damage:
+            self.damage.append(d)
+        return metas, counts, chunks, tail
+
     def _file_events(self, i):
-        """scan() of file i; damage recorded unless the first scan already did."""
+        """The message lists of scan() of file i, its damage recorded."""
         for kind, value in scan(self.files[i]):
             if kind == "damage":
-                if self._summaries[i] is not None:
-                    self.damage.append(value)
+                self.damage.append(value)
             elif kind == "messages":
                 yield value
 
@@ -324,14 +438,22 @@ class McapBag:
             plan = None
             if chunk_reader and self._summaries[i] is not None:
                 plan = mcap_reader.file_plan(f, self._summaries[i], ids)
-            if plan is not None:
-                yield from mcap_reader.read_plan([plan], f, self.damage)
-            else:
+            elif chunk_reader and self._chunks[i] is not None:
+                chunks = self._chunks[i]
+                plan = (
+                    f,
+                    ids,
+                    [c for c in chunks if any(j in c.message_index_offsets for j in ids)],
+                )
+            if plan is None:
                 yield from self._scanned_batches(i, set(ids), size)
+                continue
+            yield from mcap_reader.read_plan([plan], f, self.damage)
+            tail = [(lt, data) for lt, cid, data in self._tails[i] if cid in ids]
+            if tail:
+                yield np.array([t for t, _ in tail], np.int64), None, [d for _, d in tail]
 
     def _scanned_batches(self, i, ids, size):
-        import numpy as np
-
         times, raws = [], []
         try:
             for msgs in self._file_events(i):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .mcap_files import chunk_records
+from .mcap_files import checked_records
 from .reading import Damage, bag_error
 
 _MSG_HDR = 31  # Message record: opcode, length, channel id, sequence, log time, publish time
@@ -56,8 +56,10 @@ def _storage_files(bag_dir: Path):
 def file_plan(path: Path, summary, ids):
     """(file, channel ids, chunk indexes in file order) of one MCAP file with its summary, or
     None when it has no chunk indexes."""
-    if not summary.chunk_indexes:
-        return None
+    if not summary.chunk_indexes or not all(
+        c.message_index_offsets for c in summary.chunk_indexes
+    ):
+        return None  # unchunked, or chunks without message indexes: read record by record
     chunks = [c for c in summary.chunk_indexes if any(i in c.message_index_offsets for i in ids)]
     chunks.sort(key=lambda c: c.chunk_start_offset)
     return path, ids, chunks
@@ -159,12 +161,15 @@ def _read_at(bio, off: int, n: int) -> bytes:
 
 def _chunk_data(bio, chunk) -> bytes:
     """The decompressed records of a chunk, size and CRC checked (_Corrupt if not)."""
-    body = _read_at(bio, chunk.chunk_start_offset, chunk.chunk_length)
-    if body[0] != 0x06:
+    head_len = 9 + 40 + len(chunk.compression)
+    head = _read_at(bio, chunk.chunk_start_offset, head_len)
+    if head[0] != 0x06:
         raise _Corrupt("chunk index points at no chunk")
+    crc = struct.unpack_from("<I", head, 9 + 24)[0]
+    data = _read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size)
     try:
-        return chunk_records(body, 9)
-    except (ValueError, struct.error, UnicodeError) as exc:
+        return checked_records(data, chunk.compression, chunk.uncompressed_size, crc)
+    except ValueError as exc:
         raise _Corrupt(str(exc)) from None
 
 

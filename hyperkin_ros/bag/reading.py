@@ -257,7 +257,7 @@ def damage_lines(reader, messages: int) -> list[str]:
         by_file.setdefault(d.file, []).append(d)
     lines = []
     for file, ds in by_file.items():
-        first = ds[0]
+        first = min(ds, key=lambda d: d.offset)
         more = f" (and {len(ds) - 1} more damaged places)" if len(ds) > 1 else ""
         skipped = " skipped" if first.what == "corrupt chunk" else ""
         lines.append(
