@@ -1,6 +1,6 @@
 """Benchmark of the hyperkin node over DDS (not a test).
 
-    scripts/env.sh python benchmarks/bench_node.py [--duration 30] [--quick]
+    scripts/env.sh python benchmarks/bench_node.py [--duration 30] [--quick] [--checkout ROOT]
 
 From this process (the driver) JointJet samples are published at 1 kHz to a node
 running in another process, and its outputs are received back:
@@ -313,6 +313,13 @@ def max_rate(
     return best
 
 
+_RUN_NODE = (
+    "import runpy, sys; sys.path.insert(0, {root!r}); import hyperkin_ros; "
+    "assert hyperkin_ros.__file__.startswith({root!r}), hyperkin_ros.__file__; "
+    "runpy.run_module('hyperkin_ros.node', run_name='__main__')"
+)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -330,6 +337,11 @@ def main(argv=None):
         help="do not subscribe to ~/motion_fields (the node then delivers ~/jerk_bounds only)",
     )
     p.add_argument(
+        "--checkout",
+        metavar="ROOT",
+        help="run the node of another checkout (e.g. a git worktree of an older commit)",
+    )
+    p.add_argument(
         "-p",
         dest="params",
         action="append",
@@ -341,11 +353,19 @@ def main(argv=None):
     dur = 5.0 if args.quick else args.duration
     driver = Driver(fields=not args.no_fields_subscriber)
     py = sys.executable
-    node = [py, "-m", "hyperkin_ros.node", "--ros-args", "-p", "use_bundled_model:=true"]
+    node = [py, "-m", "hyperkin_ros.node"]
+    if args.checkout:  # that checkout's hyperkin_ros first on sys.path (python -m of its node)
+        root = os.path.abspath(args.checkout)
+        node = [py, "-c", _RUN_NODE.format(root=root)]
+        # (a checkout from before use_bundled_model: the bundled iiwa by its path)
+        node += ["--ros-args", "-p", f"urdf_path:={root}/config/urdf/iiwa7.urdf"]
+    else:
+        node += ["--ros-args", "-p", "use_bundled_model:=true"]
     node += ["-p", "jerk_limit:=8.0", "-p", "order:=3"]
     for extra in args.params:
         node += ["-p", extra]
     print(
+        f"node of {args.checkout or 'this checkout'}; "
         f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; {os.cpu_count()} CPUs; "
         f"load {os.getloadavg()[0]:.2f}",
         flush=True,

@@ -7,8 +7,10 @@ Each checkout runs in fresh processes (its own ``hyperkin_ros`` first on sys.pat
 ``--rounds`` times: a HyperkinNode (bundled iiwa, order 3, jerk limit set, markers off, no
 subscribers) gets a steady JointJet stream of CDR bytes through its JointJet callback, first
 back to back (hot caches), then with 1 ms pauses (what a 1 kHz robot stream leaves the caches
-like); the script prints the median µs per sample of each checkout and their ratio.  The
-checkout's own ``hyperkin_msgs`` build is not needed: both use this venv's.
+like); the script prints the median µs per sample of each checkout and their ratio, in
+wall-clock time and in the callback thread's CPU time (``time.thread_time``: what a loaded
+machine inflates least).  The checkout's own ``hyperkin_msgs`` build is not needed: both use
+this venv's.
 """
 
 from __future__ import annotations
@@ -33,7 +35,10 @@ from hyperkin_ros.node import HyperkinNode
 from hyperkin_ros.messages import joint_jet
 n_samples = int(sys.argv[2])
 rclpy.init()
-node = HyperkinNode(parameter_overrides=[Parameter("jerk_limit", value=5.0),
+# urdf_path: the bundled iiwa in both checkouts (older ones do not know use_bundled_model)
+urdf = os.path.join(sys.argv[1], "config", "urdf", "iiwa7.urdf")
+node = HyperkinNode(parameter_overrides=[Parameter("urdf_path", value=urdf),
+                                         Parameter("jerk_limit", value=5.0),
                                          Parameter("publish_markers", value=False),
                                          Parameter("joint_jet_topic", value="ab_unused")])
 model = node.handler.model
@@ -45,19 +50,24 @@ raws = [bytes(serialize_message(joint_jet(model.joint_names, 10**9 + i * 10**6,
 cb = node._on_joint_jet
 for r in raws[:50]:
     cb(r)
-t = time.perf_counter()
+cpu = time.thread_time
+t, c = time.perf_counter(), cpu()
 for r in raws[50:50 + n_samples]:
     cb(r)
-hot = (time.perf_counter() - t) / n_samples
-paced = []
+hot, hot_cpu = (time.perf_counter() - t) / n_samples, (cpu() - c) / n_samples
+paced, paced_cpu = [], []
 for r in raws[50 + n_samples:]:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu()
     cb(r)
+    paced_cpu.append(cpu() - c0)
     paced.append(time.perf_counter() - t0)
     while time.perf_counter() - t0 < 1e-3:
         pass
 print(json.dumps({"hot": hot * 1e6, "paced_p50": float(np.percentile(paced, 50)) * 1e6,
                   "paced_p99": float(np.percentile(paced, 99)) * 1e6,
+                  "hot_cpu": hot_cpu * 1e6,
+                  "paced_cpu_p50": float(np.percentile(paced_cpu, 50)) * 1e6,
+                  "paced_cpu_p99": float(np.percentile(paced_cpu, 99)) * 1e6,
                   "accepted": node.handler.accepted}))
 node.destroy_node()
 rclpy.shutdown()
@@ -93,23 +103,24 @@ def main(argv=None) -> int:
         f"per JointJet sample in the node's callback (µs, median of {args.rounds} rounds, "
         f"{args.samples} samples each; {time.strftime('%Y-%m-%d %H:%M')})"
     )
-    print(f"{'':14s} {'hot':>8s} {'1 ms apart p50':>15s} {'p99':>8s}")
+    keys = ("hot", "paced_p50", "paced_p99", "hot_cpu", "paced_cpu_p50", "paced_cpu_p99")
+    print(
+        f"{'':14s} {'hot':>8s} {'1 ms apart p50':>15s} {'p99':>8s} | thread CPU: "
+        f"{'hot':>8s} {'1 ms apart p50':>15s} {'p99':>8s}"
+    )
     med = {}
     for key in ("other", "this"):
         rows = res[key]
-        med[key] = {
-            k: sorted(r[k] for r in rows)[len(rows) // 2]
-            for k in ("hot", "paced_p50", "paced_p99")
-        }
-        m = med[key]
-        print(f"{key:14s} {m['hot']:8.1f} {m['paced_p50']:15.1f} {m['paced_p99']:8.1f}")
-    print(
-        "this / other:  "
-        + "  ".join(
-            f"{k} {med['this'][k] / med['other'][k]:.2f}x"
-            for k in ("hot", "paced_p50", "paced_p99")
+        med[key] = {k: sorted(r[k] for r in rows)[len(rows) // 2] for k in keys}
+        m = [med[key][k] for k in keys]
+        print(
+            f"{key:14s} {m[0]:8.1f} {m[1]:15.1f} {m[2]:8.1f} |             "
+            f"{m[3]:8.1f} {m[4]:15.1f} {m[5]:8.1f}"
         )
+    print(
+        "this / other:  " + "  ".join(f"{k} {med['this'][k] / med['other'][k]:.2f}x" for k in keys)
     )
+    print(f"load average {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -35,9 +35,12 @@ from .bounds import (
     prepare_geometry,
     resolve_limits,
 )
-from .kinematics import MAX_ORDER, KinematicModel
+from .kinematics import MAX_ORDER, KinematicModel, MotionFields
 
-__all__ = ["Workspace", "LinkOutputs", "link_outputs", "reference_pass"]
+__all__ = ["Workspace", "LinkOutputs", "link_outputs", "reference_pass", "SMALL_BATCH"]
+
+SMALL_BATCH = 64
+"""Batches up to this size get their own reused arrays (:meth:`Workspace.reused`)."""
 
 
 @dataclass(eq=False, slots=True)
@@ -175,6 +178,7 @@ class Workspace:
         self._jerk_col = 2 if self.order >= 3 else -1
         self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
         self._reused: dict = {}
+        self._large = None  # (capacity, fields data, buffers) behind the batches > SMALL_BATCH
 
     def _resolve_limits(self, jerk_limits) -> np.ndarray:
         """(S,) jerk limit per selected link, m/s³ (inf: none), validated as check_limits does."""
@@ -193,10 +197,12 @@ class Workspace:
             else np.array(vec[self.links], dtype=float)
         )
 
-    def compiled_pass(self, fields, buf: dict, packed=None) -> None:
-        """The compiled pass on ``fields`` (every model link, batched) into ``buf`` (the arrays of
-        :meth:`buffers`); ``packed``: other arrays of :func:`_link_kernel.pack` (tests)."""
-        _link_kernel.link_pass(
+    def pass_args(self, fields, buf: dict, packed=None) -> tuple:
+        """The arguments of :func:`_link_kernel.link_pass` on ``fields`` (every model link,
+        batched) into ``buf`` (the arrays of :meth:`buffers`); ``packed``: other arrays of
+        :func:`_link_kernel.pack` (tests).  The one place that knows that argument list (the
+        node's steady step passes the same tuple to the same kernel)."""
+        return (
             fields.phi,
             fields.a,
             fields.pose,
@@ -216,14 +222,36 @@ class Workspace:
             buf["finite"],
         )
 
+    def compiled_pass(self, fields, buf: dict, packed=None) -> None:
+        """The compiled pass on ``fields`` into ``buf`` (see :meth:`pass_args`)."""
+        _link_kernel.link_pass(*self.pass_args(fields, buf, packed))
+
     def reused(self, batch: int):
         """(fields data, output buffers, the LinkOutputs over them) owned by the workspace for
-        ``batch`` samples (kept for the last few batch sizes)."""
+        ``batch`` samples: kept per size up to :data:`SMALL_BATCH` samples (the node's batches;
+        the last eight sizes), while larger batches (the bag analysis's chunks) are views of one
+        set of arrays that grows to the largest batch seen (no allocation, no page faults per
+        chunk; a batch above SMALL_BATCH overwrites the result of any other one)."""
         hit = self._reused.get(batch)
         if hit is None:
-            if len(self._reused) >= 8:
+            if len(self._reused) >= 16:
                 self._reused.clear()
-            data, buf = self.model.create_data(self.order, batch), self.buffers(batch)
+            if batch <= SMALL_BATCH:
+                data, buf = self.model.create_data(self.order, batch), self.buffers(batch)
+            else:
+                if self._large is None or self._large[0] < batch:
+                    self._reused = {k: v for k, v in self._reused.items() if k <= SMALL_BATCH}
+                    cap = batch
+                    self._large = (cap, self.model.create_data(self.order, cap), self.buffers(cap))
+                _, whole, big = self._large
+                data = MotionFields(
+                    whole.link_names,
+                    whole.order,
+                    whole.phi[:batch],
+                    whole.a[:batch],
+                    whole.pose[:batch],
+                )
+                buf = {k: v[:batch] for k, v in big.items()}
             result = LinkOutputs(
                 self.link_names,
                 self.order,
@@ -260,7 +288,8 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
     non-finite input (as ``KinematicModel.motion_fields``); overflowing outputs are not an
     error: ``finite`` is False for those samples.  ``reuse``: write into the workspace's own
     arrays for this batch size (no allocation; the result is valid until the next call with
-    ``reuse`` and the same batch size) — for a control loop that consumes each result at once.
+    ``reuse`` and the same batch size, or for batches above :data:`SMALL_BATCH` any size above
+    it) — for a control loop or a chunked analysis that consumes each result at once.
     """
     q = np.asarray(q, dtype=float)
     d = np.asarray(derivatives, dtype=float)

@@ -833,6 +833,8 @@ def node_pairs(context):
                     joint_states_topic="",
                     publish_markers=False,
                     jerk_limit=2.0,
+                    # (no /diagnostics: it resets last_over when a node's period is due)
+                    diagnostics_period=3600.0,
                 )
                 node.use_steady_reader = fast
                 pair.append(node)

@@ -671,6 +671,9 @@ def test_steady_reader_publishes_what_the_general_checks_publish(context, order,
                 Parameter("order", value=order),
                 Parameter("jerk_limit", value=3.0),
                 Parameter("joint_jet_topic", value="unused_in"),
+                # (no /diagnostics in the run: it resets last_over and the period counters
+                # whenever a node's period is due, at different samples for the two nodes)
+                Parameter("diagnostics_period", value=3600.0),
             ]
             + extra,
         )
@@ -764,3 +767,93 @@ def test_marker_subscriber_count_is_asked_once_per_marker_period(context):
         assert first - t0 <= 0.05 + 1e-9  # within one marker period
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    "order, urdf, links",
+    [
+        (3, None, []),
+        (1, None, ["iiwa_link_7", "iiwa_link_2"]),  # not one slice of the model's links
+        (5, None, ["iiwa_link_3", "iiwa_link_4", "iiwa_link_ee"]),
+        (2, "dual_arm.urdf", []),
+        (3, "prismatic_rpy.urdf", ["tool", "l1"]),
+        (4, "primitives.urdf", []),
+    ],
+)
+def test_steady_step_bytes_equal_general_path_bytes(context, order, urdf, links):
+    """The steady step (node.steady: one compiled call per JointJet) and the general path
+    (decode, checks, link_outputs, OutputWriter) publish byte-identical JerkBoundArray and
+    MotionFieldArray messages for the same stream — over and under the jerk limit, permuted
+    names with an unknown joint, a non-contiguous link selection — and both equal the messages
+    built from link_outputs directly; with compiled code on, the steady node used the compiled
+    entry for all but the first sample."""
+    from hyperkin_ros.node.outputs import OutputWriter
+    from hyperkin_ros.pipeline import Workspace, link_outputs
+
+    model = IIWA if urdf is None else KinematicModel.from_urdf(str(URDF / urdf))
+    extra = [] if urdf is None else [Parameter("urdf_path", value=str(URDF / urdf))]
+    if links:
+        extra.append(Parameter("links", Parameter.Type.STRING_ARRAY, links))
+    nodes, got = [], []
+    for k, fast in enumerate((True, False)):
+        node = HyperkinNode(
+            context=context,
+            namespace=f"/stepab{order}{k}{len(links)}{(urdf or 'iiwa').split('.')[0]}",
+            parameter_overrides=[
+                Parameter("use_bundled_model", value=True),
+                Parameter("order", value=order),
+                Parameter("jerk_limit", value=4.0),
+                Parameter("publish_markers", value=False),
+                Parameter("joint_jet_topic", value="unused_in"),
+                Parameter("diagnostics_period", value=3600.0),
+            ]
+            + extra,
+        )
+        node.use_steady_reader = fast
+        sink = []
+        node.pub_bounds.publish = lambda b, s=sink: s.append(("bounds", b))
+        node.pub_fields.publish = lambda b, s=sink: s.append(("fields", b))
+        nodes.append(node)
+        got.append(sink)
+    fast, general = nodes
+    names = list(model.joint_names)
+    rng = np.random.default_rng(order + 10 * len(links))
+    perm = rng.permutation(len(names))
+    ws = Workspace(model, order, links or None, 4.0)
+    writer = OutputWriter(ws.link_names, model.root, order)
+    n_msgs, expected = 40, []
+    try:
+        for i in range(n_msgs):
+            q, d = random_jet(rng, order, model)
+            d = d * (0.05 if i % 3 else 2.0)  # some samples over the limit, most not
+            stamp = 10**9 + i * 10**6
+            raw = _raw(
+                [names[j] for j in perm] + ["gripper"],
+                stamp,
+                np.r_[q[perm], 0.1],
+                np.c_[d[:, perm], np.ones(order)],
+                seq=i + 1,
+            )
+            for node in nodes:
+                node._on_joint_jet(raw)
+            lo = link_outputs(ws, q, d)
+            expected.append(
+                ("bounds", writer.bounds.messages(writer.bounds.encode(lo, [stamp]))[0])
+            )
+            expected.append(
+                ("fields", writer.fields.messages(writer.fields.encode(lo, [stamp], 0))[0])
+            )
+        assert len(got[0]) == len(got[1]) == 2 * n_msgs
+        assert got[0] == got[1]  # byte for byte, sample by sample, bounds first
+        assert got[0] == expected
+        flags = {b[-1] for t, b in got[0] if t == "bounds"}  # any_exceeded of each sample
+        assert flags == ({0, 1} if order >= 3 else {0})  # (no jerk below order 3: no limit)
+        assert fast.steady_samples == n_msgs - 1 and general.steady_samples == 0
+        assert fast.handler.accepted == general.handler.accepted == n_msgs
+        step = fast._reader.step
+        from hyperkin_ros._jit import AVAILABLE
+
+        assert (step._call is not None) == AVAILABLE
+    finally:
+        for node in nodes:
+            node.destroy_node()

@@ -166,6 +166,7 @@ class SteadyJetReader:
             np.ascontiguousarray(x, dtype=np.int64) for x in (self._gather, self._rows)
         )
         self.q, self.jet = np.empty((0, len(cols))), np.empty((0, self.order, len(cols)))
+        self.step = None  # the node's node.steady.SteadyStep of this reader (built on first use)
 
     def reserve(self, batch: int) -> None:
         """Room for ``batch`` samples in ``q`` and ``jet``."""

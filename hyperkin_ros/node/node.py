@@ -25,7 +25,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..geometry import mesh_limits
 from ..kinematics import KinematicModel
-from ..pipeline import link_outputs
 from . import params as P
 from ..resources import bundled_urdf
 from .diagnostics import PeriodCounters, robot_name, diagnostics_status
@@ -450,58 +449,61 @@ class HyperkinNode(Node):
         t0 = time.perf_counter()
         h, reader = self.handler, self._reader
         if reader is not None and reader.state is h._state:
-            stamps, seqs = reader.read_leading(msgs, h.last_jet_stamp)
-            if stamps:
-                self._steady(reader, stamps, seqs, t0)
-                if len(stamps) == len(msgs):
-                    return
-                msgs = msgs[len(stamps) :]
+            done = self._steady(reader, msgs, t0)
+            if done == len(msgs):
+                return
+            msgs = msgs[done:]
         elif reader is not None:
             self._reader = None
         self._finish(self._general_jets(msgs), len(msgs), t0)
 
-    def _steady(self, reader, stamps, seqs, t0: float) -> None:
-        """JointJets the steady reader took (its layout accepted before): one pipeline batch in the
-        workspace's reused arrays, bookkeeping and both outputs straight from it (no Outputs)."""
-        h, k = self.handler, len(stamps)
-        try:
-            lo = link_outputs(h.workspace, reader.q[:k], reader.jet[:k], reuse=True)
-        except ValueError as exc:  # (validated inputs: not expected) every sample gets its reason
-            for _ in stamps:
-                self._warn(h.reject("compute_error", str(exc)[:300]))
-            return
-        h.steady_jets(stamps, seqs, reader.unknown, lo.finite)
-        self.steady_samples += k
-        self.inputs_in_period += k
-        self.batches[min(k, 64)] += 1
-        self.period.last_input = time.monotonic()
-        rows = np.flatnonzero(lo.finite)
-        if len(rows) < k:
-            self._warn(
-                Rejection(
-                    "non_finite_output", "fields or bounds are not finite (inputs too large)"
+    def _steady(self, reader, msgs, t0: float) -> int:
+        """The leading JointJets of ``msgs`` that the steady step takes (their layout accepted
+        before; ``node.steady``: one compiled call each), one after the other: the handler's
+        bookkeeping and both outputs' bytes straight from the step (no Outputs).  Returns how
+        many it took; the rest take the general path."""
+        h, step, ws = self.handler, reader.step, self.handler.workspace
+        if step is None or step.writer is not self._writer or step.ws is not ws:
+            from .steady import SteadyStep
+
+            writer = self._writer
+            if writer is None or not writer.matches(ws.link_names, h.frame_id, ws.order):
+                writer = self._writer = OutputWriter(ws.link_names, h.frame_id, ws.order)
+            step = reader.step = SteadyStep(reader, ws, writer)
+        last, done, published = h.last_jet_stamp, 0, 0
+        markers = self._cache["publish_markers"]
+        for raw in msgs:
+            r = step.step(raw, last) if type(raw) is bytes else None
+            if r is None:
+                break
+            done += 1
+            stamp, seq, code = r
+            h.steady_jets((stamp,), (seq,), reader.unknown, step.finite)
+            if code == step.NOT_FINITE:
+                self._warn(
+                    Rejection(
+                        "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                    )
                 )
-            )
-        if not len(rows):
-            return
-        writer = self._writer
-        if writer is None or not writer.matches(lo.link_names, h.frame_id, lo.order):
-            writer = self._writer = OutputWriter(lo.link_names, h.frame_id, lo.order)
-        stamps_ns = [stamps[i][0] * 1_000_000_000 + stamps[i][1] for i in rows.tolist()]
-        self.published += writer.write_rows(
-            lo, rows if len(rows) < k else None, stamps_ns, 0, self.pub_bounds, self.pub_fields
-        )
-        exceeded = lo.exceeded[rows[-1]]
-        if exceeded.any():
-            self.last_over = [n for n, e in zip(lo.link_names, exceeded.tolist()) if e]
-        # markers: with marker_max_rate 0 for every sample, else at most for the last one
-        if self._cache["publish_markers"]:
-            for b in rows.tolist() if self._cache["marker_max_rate"] <= 0 else [int(rows[-1])]:
-                self._publish_markers(
-                    Output(lo, b, stamps[b], h.frame_id, False, None, None, None)
-                )
-        per = (time.perf_counter() - t0) / len(rows)
-        self.proc_times.extend([per] * len(rows))
+                continue
+            last = stamp
+            self.pub_bounds.publish(step.bounds_bytes)  # the safety signal first
+            self.pub_fields.publish(step.fields_bytes)
+            published += 1
+            if code == step.OVER:
+                self.last_over = step.exceeded_names()
+            if markers and self.markers_due(time.monotonic()):
+                out = Output(step.result, 0, stamp, h.frame_id, False, None, None, None)
+                self._publish_markers(out, checked=True)
+        if done:
+            self.steady_samples += done
+            self.inputs_in_period += done
+            self.batches[min(done, 64)] += 1
+            self.period.last_input = time.monotonic()
+            self.published += published
+        if published:
+            self.proc_times.extend([(time.perf_counter() - t0) / published] * published)
+        return done
 
     def _general_jets(self, msgs) -> list:
         decoded, outs = [], []
@@ -569,6 +571,10 @@ class HyperkinNode(Node):
         w = self._writer
         if w is None or not w.matches(out.link_names, out.frame_id, out.order):
             w = self._writer = OutputWriter(out.link_names, out.frame_id, out.order)
+            if self.use_steady_reader and self.handler.workspace is not None:
+                from .steady import SteadyStep
+
+                SteadyStep.warm(self.handler.workspace, w)  # (compiled before the stream)
         return w
 
     # ------------------------------------------------------------------ markers
