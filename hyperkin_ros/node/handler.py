@@ -17,7 +17,7 @@ from ..bounds import Limits, link_jerk_limits, prepare_geometry
 from ..estimator import CausalPolyEstimator
 from ..kinematics import KinematicModel
 from ..pipeline import Workspace, link_outputs
-from .joint_merge import JointStateMerger
+from .joint_merge import JointStateMerger, handle_merged, merger_for
 from .loss import LossAccount
 from .results import (
     _MATCH_CACHE_CHARS,
@@ -450,75 +450,9 @@ class InputHandler:
         return out
 
     def _merged(self, cols, stamp, pos, vel) -> list:
-        """A JointState through the merger: ``cols`` the match's split tuple, or the message
-        positions of every model joint.  Returns the results of the instants it closed."""
-        dof = self._state.model.dof
-        if type(cols) is tuple:
-            pick, key, model_cols = cols[:3]
-        else:  # every joint, in a stream that also has split messages
-            pick, key, model_cols = cols, tuple(range(dof)), np.arange(dof)
-        q = pos[pick]
-        dq = vel[pick] if vel.size else None
-        if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
-            return [self.reject("non_finite", "position or velocity contains NaN/inf")]
-        m = self._merger_for_model()
-        t = stamp[0] * 1_000_000_000 + stamp[1]
-        if m.newest is not None and (m.newest - t) * 1e-9 > self.config.time_jump_reset:
-            s, ns = divmod(m.newest, 1_000_000_000)
-            self.time_jump(
-                f"joint_states stamp {stamp[0]}.{stamp[1]:09d} is {(m.newest - t) * 1e-9:.3f} s "
-                f"before the newest accepted {s}.{ns:09d}"
-            )
-        last = m.last_stamp(key)
-        if last is not None and t <= last:
-            s, ns = divmod(last, 1_000_000_000)
-            word = "does not increase" if t == last else "goes backwards"
-            return [
-                self.reject(
-                    "stamp_backwards",
-                    f"joint_states stamp {stamp[0]}.{stamp[1]:09d} {word} (last of its joints "
-                    f"{s}.{ns:09d})",
-                )
-            ]
-        out = []
-        for t_c, sample in m.add(key, model_cols, t, q, dq):
-            if isinstance(sample[0], str):
-                out.append(self.reject(*sample))
-                continue
-            qs, ds = sample
-            if not (np.isfinite(qs).all() and np.isfinite(ds).all()):
-                out.append(self.reject("non_finite_output", "merged joint values overflowed"))
-                continue
-            r = self.compute(qs[None], ds[None], [divmod(t_c, 1_000_000_000)], estimated=True)[0]
-            if isinstance(r, Output):
-                self.accepted_by_input["joint_states"] += 1
-            out.append(r)
-        self._last_stamp["joint_states"] = divmod(m.newest, 1_000_000_000)
-        return out
-
-    def _merger_for_model(self) -> JointStateMerger:
         if self._merge is None:
-            cfg = self.config
-            self._merge = JointStateMerger(
-                self._state.model.joint_names,
-                cfg.order,
-                self._group_estimator,
-                cfg.joint_states_max_age,
-            )
-        return self._merge
-
-    def _group_estimator(self, k: int) -> CausalPolyEstimator:
-        """The estimator of one group of ``k`` joints of a split stream (a gap up to max_age is
-        no restart: that old a joint is still merged)."""
-        cfg = self.config
-        return CausalPolyEstimator(
-            k,
-            cfg.order,
-            window=cfg.estimator_window,
-            degree=cfg.estimator_degree or None,
-            timeout=max(cfg.estimator_timeout, cfg.joint_states_max_age),
-            use_velocity=cfg.estimator_use_velocity,
-        )
+            self._merge = merger_for(self._state.model.joint_names, self.config)
+        return handle_merged(self, self._merge, cols, stamp, pos, vel)
 
     def _estimator_for_model(self) -> CausalPolyEstimator:
         if self._estimator is None:

@@ -30,7 +30,10 @@ from math import factorial
 
 import numpy as np
 
-__all__ = ["JointStateMerger", "taylor_shift", "MAX_GROUPS"]
+from ..estimator import CausalPolyEstimator
+from .results import Output
+
+__all__ = ["JointStateMerger", "taylor_shift", "MAX_GROUPS", "merger_for", "handle_merged"]
 
 MAX_GROUPS = 32
 """Distinct joint groups kept (bounded memory); beyond it the least recently updated goes."""
@@ -222,3 +225,69 @@ def _due(h: _Group, t: int, prev) -> bool:
     if prev is not None and t - prev < period:
         period = t - prev
     return 2 * abs(h.stamp + (h.stamp - h.before) - t) < period
+
+
+def merger_for(joint_names, cfg) -> JointStateMerger:
+    """A merger for a model's joints with the estimator settings of HandlerConfig ``cfg``; a
+    group's window restarts after a gap longer than both estimator.timeout and max_age (a joint
+    that old is still merged)."""
+
+    def estimator(k: int) -> CausalPolyEstimator:
+        return CausalPolyEstimator(
+            k,
+            cfg.order,
+            window=cfg.estimator_window,
+            degree=cfg.estimator_degree or None,
+            timeout=max(cfg.estimator_timeout, cfg.joint_states_max_age),
+            use_velocity=cfg.estimator_use_velocity,
+        )
+
+    return JointStateMerger(joint_names, cfg.order, estimator, cfg.joint_states_max_age)
+
+
+def handle_merged(handler, m: JointStateMerger, cols, stamp, pos, vel) -> list:
+    """One validated JointState of ``handler`` (an InputHandler) through merger ``m``: ``cols``
+    the match's split tuple (message positions, key, model columns, unknown names) or the message
+    positions of every model joint; ``stamp`` (sec, nanosec); ``pos``/``vel`` the message arrays.
+    The results (Output / Rejection, counted by the handler) of the instants it closed."""
+    if type(cols) is tuple:
+        pick, key, model_cols = cols[:3]
+    else:  # every joint, in a stream that also has split messages
+        pick, key, model_cols = cols, tuple(range(m.dof)), np.arange(m.dof)
+    q = pos[pick]
+    dq = vel[pick] if vel.size else None
+    if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
+        return [handler.reject("non_finite", "position or velocity contains NaN/inf")]
+    t = stamp[0] * 1_000_000_000 + stamp[1]
+    if m.newest is not None and (m.newest - t) * 1e-9 > handler.config.time_jump_reset:
+        s, ns = divmod(m.newest, 1_000_000_000)
+        handler.time_jump(  # (resets m)
+            f"joint_states stamp {stamp[0]}.{stamp[1]:09d} is {(m.newest - t) * 1e-9:.3f} s "
+            f"before the newest accepted {s}.{ns:09d}"
+        )
+    last = m.last_stamp(key)
+    if last is not None and t <= last:
+        s, ns = divmod(last, 1_000_000_000)
+        word = "does not increase" if t == last else "goes backwards"
+        return [
+            handler.reject(
+                "stamp_backwards",
+                f"joint_states stamp {stamp[0]}.{stamp[1]:09d} {word} (last of its joints "
+                f"{s}.{ns:09d})",
+            )
+        ]
+    out = []
+    for t_c, sample in m.add(key, model_cols, t, q, dq):
+        if isinstance(sample[0], str):
+            out.append(handler.reject(*sample))
+            continue
+        qs, ds = sample
+        if not (np.isfinite(qs).all() and np.isfinite(ds).all()):
+            out.append(handler.reject("non_finite_output", "merged joint values overflowed"))
+            continue
+        r = handler.compute(qs[None], ds[None], [divmod(t_c, 1_000_000_000)], estimated=True)[0]
+        if isinstance(r, Output):
+            handler.accepted_by_input["joint_states"] += 1
+        out.append(r)
+    handler._last_stamp["joint_states"] = divmod(m.newest, 1_000_000_000)
+    return out
