@@ -93,7 +93,12 @@ def register(sub) -> None:
         help="estimate JointState derivatives with the node's causal estimator "
         "(default: the offline centred fit)",
     )
-    p.add_argument("--window", type=int, default=15, help="estimator window, samples (default 15)")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="fixed estimator window, samples (default: self-tuned per joint; --causal: 15)",
+    )
     p.add_argument(
         "--degree", type=int, default=0, help="estimator polynomial degree (0: the order)"
     )
