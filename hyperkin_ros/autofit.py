@@ -38,6 +38,8 @@ TIME_BASES = ("auto", "stamps", "uniform")
 MAX_HALF = 500  # largest half window, samples
 _HALVES = np.unique(np.round(np.geomspace(3, MAX_HALF, 28)).astype(int))
 _MIN_UNIFORM = 32
+_SPECTRUM = 16384  # Welch segment length of the level estimate, samples
+_MAX_BLOCKS = 16  # Welch segments used at most
 
 
 @dataclass(frozen=True)
@@ -84,21 +86,30 @@ def time_base(stamps_ns, mode: str = "auto") -> TimeBase:
 
 def _levels(y, period, mmax, diff=3):
     """(σ, ρ (mmax + 1,)) of one signal: white-noise level and RMS of its derivatives 0..mmax
-    (ρ_m for m < ``diff`` is not estimated: 0).  The periodogram is taken of the ``diff``-th
-    difference (Hann window) and divided by |2 sin(ωP/2)|^(2 diff): strong slow motion then
-    leaks little into the bins that weigh ω^(2m)."""
-    n = len(y) - diff
+    (ρ_m for m < ``diff`` is not estimated: 0).  The periodogram (Welch, Hann segments of up to
+    _SPECTRUM samples) is taken of the ``diff``-th difference and divided by
+    |2 sin(ωP/2)|^(2 diff): strong slow motion then leaks little into the bins that weigh
+    ω^(2m)."""
+    n = min(len(y) - diff, _SPECTRUM)
     if n < 8:
         return 0.0, np.zeros(mmax + 1)
     yd = np.diff(y, diff)
     w = np.hanning(n)
-    s = np.abs(np.fft.rfft(yd * w)) ** 2 / np.sum(w * w)
+    hop = n // 2
+    blocks = np.lib.stride_tricks.sliding_window_view(yd, n)[::hop]  # Welch: 50 % overlap
+    if len(blocks) > _MAX_BLOCKS:  # long recordings: evenly spread segments
+        blocks = blocks[
+            np.unique(np.linspace(0, len(blocks) - 1, _MAX_BLOCKS).round().astype(int))
+        ]
+    s = np.mean(np.abs(np.fft.rfft(blocks * w, axis=1)) ** 2, axis=0) / np.sum(w * w)
+    kk = len(blocks)
+    med = np.log(2) if kk == 1 else 1.0 - 1.0 / (3.0 * kk)  # median / mean of the averages
     k = np.arange(len(s))
     om = 2 * np.pi * k / (n * period)
     gain = np.abs(2 * np.sin(0.5 * om * period)) ** (2 * diff)
     gain[0] = np.inf
     s = s / gain
-    noise = float(np.median(s[len(s) // 2 :]) / np.log(2))
+    noise = float(np.median(s[len(s) // 2 :]) / med)
     keep = s > 30 * noise  # a noise bin exceeds 30 σ² with probability e^-30
     c = np.where(2 * k == n, 1.0, 2.0)
     pw = np.where(keep, (s - noise) * c, 0.0) / n
@@ -197,7 +208,24 @@ def tune(q, dq, period, order, n_max=None) -> Tuning:
             best[better, c] = m[better]
             half[better, c] = halves[e[better]]
             deg[better, c] = p
+        if np.isfinite(svs[c]) and _velocity_negligible(
+            half[:, c], deg[:, c], wq, wv, period, order
+        ):
+            svs[c] = np.inf  # fitting positions only changes no variance by 0.1 %: faster
     return Tuning(half, deg, sqs, svs, np.sqrt(best), rhos)
+
+
+def _velocity_negligible(half, deg, wq, wv, period, order):
+    """The velocity rows lower no derivative's variance by more than 0.1 % at its window."""
+    for j in range(order):
+        h, p = int(half[j]), int(deg[j])
+        su = _sums(np.array([-h]), np.array([h]), np.array([h]), 2 * p + 2)
+        hs = np.array([h * period])
+        v1 = _stats_from_sums(su, hs, wq, wv, p, order, p)[0][0, j]
+        v0 = _stats_from_sums(su, hs, wq, 0.0, p, order, p)[0][0, j]
+        if v0 > 1.001 * v1:
+            return False
+    return True
 
 
 def _joint_levels(y, v, period, mmax):
@@ -230,14 +258,29 @@ def _stats_from_sums(su, hscale, wq, wv, p, order, mmax):
     return var, bias, ginv
 
 
-def _correlate(x, taps):
-    """y[i] = Σ_w taps[w] x[i + w] for i = 0..len(x) − len(taps) (direct or by FFT)."""
-    n, w = len(x), len(taps)
-    if n * w <= 4_000_000:
-        return np.convolve(x, taps[::-1], mode="valid")
-    nfft = 1 << int(np.ceil(np.log2(n + w - 1)))
-    y = np.fft.irfft(np.fft.rfft(x, nfft) * np.fft.rfft(taps[::-1], nfft), nfft)
-    return y[w - 1 : n]
+def _correlate(x, taps, v=None, vtaps=None):
+    """y[i, j] = Σ_w taps[j, w] x[i + w] (+ the same of v, vtaps) for i = 0..len(x) − W, taps
+    (J, W): direct for short products, else overlap-save FFT blocks of ~8 W (the blocks'
+    spectra shared by the J filters)."""
+    n, (nj, w) = len(x), taps.shape
+    if n * w <= 200_000 or n <= 4 * w:
+        y = np.stack([np.convolve(x, t[::-1], mode="valid") for t in taps], axis=1)
+        if v is not None:
+            y += np.stack([np.convolve(v, t[::-1], mode="valid") for t in vtaps], axis=1)
+        return y
+    nfft = 1 << int(np.ceil(np.log2(8 * w)))
+    step = nfft - w + 1
+    nb = -(-(n - w + 1) // step)
+    pad = nb * step + w - 1 - n
+
+    def spectrum(sig, tp):
+        blocks = np.lib.stride_tricks.sliding_window_view(np.r_[sig, np.zeros(pad)], nfft)[::step]
+        xs = np.fft.rfft(blocks, axis=1)  # (nb, F)
+        return xs[None] * np.fft.rfft(tp[:, ::-1], nfft, axis=1)[:, None]  # (J, nb, F)
+
+    f = spectrum(x, taps) if v is None else spectrum(x, taps) + spectrum(v, vtaps)
+    y = np.fft.irfft(f, nfft, axis=2)[:, :, w - 1 :].reshape(nj, -1)[:, : n - w + 1]
+    return y.T
 
 
 @dataclass
@@ -274,12 +317,16 @@ def _fit_values(u, hs, fit, p, ginv, qw, vw, j):
     return c * factorial(j + 1) / hs ** (j + 1)
 
 
-def _edge(qc, vc, fit, h, p, j, e_idx):
+def _edge(qc, vc, fit, h, p, j, e_idx, cache):
     """Derivative j and σ at indices ``e_idx`` (< h) from the start of qc: the one-sided window
-    [0, L) with the least error, L among 2h + 1 and the larger candidates that fit."""
+    [0, L) with the least error, L among 2h + 1 and the larger candidates up to 4h + 1 that
+    fit (``cache``: the errors of one joint's windows, shared by its derivatives)."""
     n = len(qc)
-    lens = [min(2 * h + 1, n)] + [2 * x + 1 for x in _HALVES if h < x and 2 * x + 1 <= n]
-    mse = np.stack([sum(_one_sided(L, e_idx, fit.period, p, fit)[2:4])[:, j] for L in lens])
+    lens = [min(2 * h + 1, n)] + [2 * x + 1 for x in _HALVES if h < x <= 2 * h and 2 * x < n]
+    key = (p, int(e_idx[0]), len(e_idx), tuple(lens))
+    if key not in cache:
+        cache[key] = np.stack([sum(_one_sided(L, e_idx, fit.period, p, fit)[2:4]) for L in lens])
+    mse = cache[key][:, :, j]
     pick = np.argmin(mse, axis=0)
     val = np.zeros(len(e_idx))
     for g in np.unique(pick):
@@ -296,6 +343,10 @@ def _apply_joint(qc, vc, fit, half, degree, emit):
     n, order = len(qc), fit.order
     out, sig = np.zeros((n, order)), np.zeros((n, order))
     mmax = order + 4
+    cache_s, cache_e = {}, {}
+    hmax = int(np.max(half[:order]))
+    with_v = vc is not None and fit.wv > 0
+    taps = np.zeros((2, order, 2 * hmax + 1))  # every derivative's centred taps, one width
     for j in range(order):
         h, p = int(half[j]), int(degree[j])
         u = np.arange(-h, h + 1)[None, :] / h
@@ -303,19 +354,40 @@ def _apply_joint(qc, vc, fit, half, degree, emit):
         su = _sums(np.array([-h]), np.array([h]), np.array([h]), 2 * p + mmax + 2)
         var, bias, ginv = _stats_from_sums(su, hs, fit.wq, fit.wv, p, order, mmax)
         tq, tv = _taps(u, hs, fit.wq, fit.wv, p, order, ginv)
-        lo, hi = max(emit.start, h), min(emit.stop, n - h)
-        if hi > lo:
-            y = _correlate(qc[lo - h : hi + h], tq[0, j])
-            if vc is not None and fit.wv > 0:
-                y = y + _correlate(vc[lo - h : hi + h], tv[0, j])
-            out[lo:hi, j] = y
-            sig[lo:hi, j] = np.sqrt(var[0, j] + np.sum((bias[0, j] * fit.rho) ** 2))
+        taps[0, j, hmax - h : hmax + h + 1], taps[1, j, hmax - h : hmax + h + 1] = (
+            tq[0, j],
+            tv[0, j],
+        )
+        sig[max(h, emit.start) : max(min(n - h, emit.stop), 0), j] = np.sqrt(
+            var[0, j] + np.sum((bias[0, j] * fit.rho) ** 2)
+        )
+    lo, hi = max(emit.start, hmax), min(emit.stop, n - hmax)
+    if hi > lo:
+        vs = vc[lo - hmax : hi + hmax] if with_v else None
+        out[lo:hi] = _correlate(
+            qc[lo - hmax : hi + hmax], taps[0], vs, taps[1] if with_v else None
+        )
+    for j in range(order):  # rows interior to derivative j but within hmax of an end
+        h, p = int(half[j]), int(degree[j])
+        rows = np.r_[
+            np.arange(max(h, emit.start), min(hmax, emit.stop, n - h)),
+            np.arange(max(n - hmax, hmax, h, emit.start), min(n - h, emit.stop)),
+        ]
+        for i in rows:
+            val = taps[0, j, hmax - h : hmax + h + 1] @ qc[i - h : i + h + 1]
+            if with_v:
+                val += taps[1, j, hmax - h : hmax + h + 1] @ vc[i - h : i + h + 1]
+            out[i, j] = val
+    for j in range(order):
+        h, p = int(half[j]), int(degree[j])
         start = np.arange(emit.start, min(h, emit.stop))
         if len(start):
-            out[start, j], sig[start, j] = _edge(qc, vc, fit, h, p, j, start)
+            out[start, j], sig[start, j] = _edge(qc, vc, fit, h, p, j, start, cache_s)
         end = np.arange(max(n - h, emit.start), emit.stop)
         if len(end):  # the end, as the start of the time-reversed joint (odd orders flip)
-            val, sg = _edge(qc[::-1], None if vc is None else -vc[::-1], fit, h, p, j, n - 1 - end)
+            val, sg = _edge(
+                qc[::-1], None if vc is None else -vc[::-1], fit, h, p, j, n - 1 - end, cache_e
+            )
             out[end, j], sig[end, j] = (-1.0) ** (j + 1) * val, sg
     return out, sig
 

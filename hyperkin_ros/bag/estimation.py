@@ -101,6 +101,7 @@ class CausalDerivatives:
         from ..estimator import CausalPolyEstimator
 
         self.dof, self.order = dof, order
+        window = window or 15  # (the node's default)
         self.estimator = CausalPolyEstimator(
             dof, order, window=window, degree=degree, timeout=timeout, use_velocity=use_velocity
         )
@@ -191,6 +192,67 @@ class Centred:
         return [out]
 
 
+class AutoCentred:
+    """Streams :func:`hyperkin_ros.autofit.auto_derivatives` (the self-tuning centred fit) over
+    chunks: samples are taken in blocks of ``BLOCK`` (by their index in the stream), each
+    tuned and fitted with ``CONTEXT`` samples of context on each side, so the results do not
+    depend on how the bag was chunked.  ``push`` returns what :meth:`Centred.push` does."""
+
+    BLOCK = 65536
+    CONTEXT = 1024  # > the largest centred half window (autofit.MAX_HALF)
+
+    def __init__(self, order, timeout, time_base="auto"):
+        self.order, self.timeout, self.time_base = order, timeout, time_base
+        self.ctx = None  # (t, q, v) of the last CONTEXT samples emitted
+        self.pend = []  # [(t, q, v, log times)] not emitted yet
+
+    def push(self, t, q, v, logt, final=False):
+        from ..autofit import auto_derivatives
+
+        if len(t):
+            self.pend.append((t, q, v, logt))
+        total = sum(len(p[0]) for p in self.pend)
+        b, c = self.BLOCK, self.CONTEXT
+        out = []
+        while total >= b + c or (final and total):
+            cat = [np.concatenate([p[i] for p in self.pend]) for i in range(4)]
+            n_emit = min(b, total)
+            ahead = min(total, n_emit + c)
+            nc = 0 if self.ctx is None else len(self.ctx[0])
+            full = [
+                cat[i][:ahead]
+                if self.ctx is None
+                else np.concatenate([self.ctx[i], cat[i][:ahead]])
+                for i in range(3)
+            ]
+            vv = full[2] if np.all(np.isfinite(full[2])) else None
+            est = auto_derivatives(
+                full[0],
+                full[1],
+                self.order,
+                dq=vv,
+                timeout=self.timeout,
+                time_base_mode=self.time_base,
+                emit=slice(nc, nc + n_emit),
+            )
+            rows = slice(nc, nc + n_emit)
+            out.append(
+                (
+                    cat[0][:n_emit],
+                    est.derivs[rows],
+                    est.valid[rows],
+                    cat[1][:n_emit],
+                    cat[3][:n_emit],
+                )
+            )
+            keep = max(0, nc + n_emit - c)
+            self.ctx = tuple(full[i][keep : nc + n_emit] for i in range(3))
+            rest = [x[n_emit:] for x in cat]
+            self.pend = [tuple(rest)] if len(rest[0]) else []
+            total -= n_emit
+        return out
+
+
 class CentredDerivatives:
     """JointState through the offline centred fit (uses future samples); ``use_velocity``: fit
     measured ones."""
@@ -199,6 +261,12 @@ class CentredDerivatives:
         self, dof: int, order: int, window: int, degree, timeout: float, use_velocity: bool
     ):
         self.dof, self.use_velocity = dof, use_velocity
+        if not window:  # the default: the self-tuning fit (a window or degree: a manual override)
+            if degree:
+                raise ValueError("estimator settings: --degree needs --window (a manual fit)")
+            self.centred = AutoCentred(order, timeout)
+            self.description = "self-tuned centred fit (window and degree per joint)"
+            return
         self.centred = Centred(order, window, degree, timeout)
         self.description = f"centred offline fit (window {window})"
         try:  # the estimator's own checks of the settings, before any sample

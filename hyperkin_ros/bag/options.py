@@ -22,7 +22,7 @@ class AnalyzeOptions:
     plot: str | None = None
     report: str | None = None  # self-contained HTML report (bag.html_report)
     causal: bool = False
-    window: int = 15
+    window: int | None = None  # None: the self-tuning fit (a number: a fixed window)
     degree: int | None = None
     timeout: float = 0.1
     use_velocity: bool = True
@@ -48,7 +48,7 @@ def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
     opts = dataclasses.replace(opts, **overrides)
     if not 1 <= int(opts.order) <= 32:
         raise ValueError(f"--order must be between 1 and 32, got {opts.order}")
-    if opts.window < 2:
+    if opts.window is not None and opts.window < 2:
         raise ValueError(f"--window must be >= 2, got {opts.window}")
     if opts.storage not in ("mcap", "sqlite3"):
         raise ValueError(f"--storage must be mcap or sqlite3, got {opts.storage!r}")
