@@ -126,6 +126,18 @@ def register(sub) -> None:
     p.add_argument(
         "--wait-subscribers", type=int, default=0, help="wait for N subscribers before starting"
     )
+    p.add_argument(
+        "--clock",
+        type=float,
+        nargs="?",
+        const=40.0,
+        default=0.0,
+        metavar="HZ",
+        help="publish the bag's time on /clock at HZ (default 40) for nodes with use_sim_time",
+    )
+    p.add_argument(
+        "--loop", action="store_true", help="play the bag again and again (until Ctrl-C)"
+    )
     p.set_defaults(run=_cmd_replay)
 
     p = sub.add_parser(
@@ -191,14 +203,22 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_replay(args) -> int:
+    import signal
+
     from .replay import replay_bag
 
+    def stop(signum, frame):  # SIGTERM ends a --loop replay like Ctrl-C: with its summary
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     replay_bag(
         args.bag,
         topic=args.topic,
         rate=args.rate,
         out_topic=args.remap,
         wait_subscribers=args.wait_subscribers,
+        clock=args.clock,
+        loop=args.loop,
     )
     return 0
 
