@@ -22,6 +22,7 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>hyperkin_msgs</exec_depend>
   <!-- launch/hyperkin.launch.py -->
   <exec_depend>launch</exec_depend>
