@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hyperkin_ros import autofit as A  # noqa: E402
 from hyperkin_ros import estimator as E  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.pipeline import Workspace, link_outputs  # noqa: E402
@@ -132,15 +133,72 @@ def causal_fixed(s, window):
     return out, valid
 
 
+def auto(s, sc, every=5):
+    """The self-tuning fit, with max_jerk σ on every ``every``-th sample (linearisation cost)."""
+    est = A.auto_derivatives(s["stamps"], s["q"], ORDER, dq=s["dq"])
+    return est.derivs, est.valid, est
+
+
+def sigma_of(sc, s, est, rows):
+    out = link_outputs(sc.ws, s["q"][rows], est.derivs[rows])
+    return A.max_jerk_sigma(
+        sc.model, s["q"][rows], est.derivs[rows], est.sigma[rows], out, sc.ws.links
+    )
+
+
+def analyze_bag(s, model, tmp):
+    """``hyperkin analyze`` defaults on the stream written to an MCAP bag: max_jerk (N, S)."""
+    import shutil
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from hyperkin_ros import bag as B
+
+    path, csv = Path(tmp) / "in", Path(tmp) / "b.csv"
+    shutil.rmtree(path, ignore_errors=True)
+    names = list(model.joint_names)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/joint_states", B.JOINT_STATE, typestore=B.typestore())
+        for i, st in enumerate(s["stamps"]):
+            dq = () if s["dq"] is None else s["dq"][i]
+            w.write(c, int(st), B.encode_joint_state(int(st), names, s["q"][i], dq))
+    t = time.process_time()
+    summ = B.analyze_bag(str(path), csv=str(csv), progress=False)
+    cost = time.process_time() - t
+    nl = len(model.link_names) - 1
+    mj = np.loadtxt(csv, delimiter=",", skiprows=1, usecols=4).reshape(-1, nl)
+    return mj, summ, cost
+
+
+def causal_auto(s, delay):
+    """The node's estimator self-tuning (window=None) with ``delay`` s: each estimate is placed
+    at the sample it describes; σ of the derivatives beside."""
+    dof = s["q"].shape[1]
+    est = E.CausalPolyEstimator(dof, ORDER, window=None, delay=delay)
+    n = len(s["stamps"])
+    out, valid = np.zeros((n, ORDER, dof)), np.zeros(n, bool)
+    sig = np.zeros((n, ORDER, dof))
+    dq = s["dq"]
+    for i in range(n):
+        r = est.update(s["stamps"][i], s["q"][i], None if dq is None else dq[i])
+        if r is not None and est.sigma is not None:  # (the fixed-window warm-up is not scored)
+            k = int(np.searchsorted(s["stamps"], est.estimate_stamp))
+            out[k], valid[k], sig[k] = r, True, est.sigma
+    return out, valid, sig
+
+
 def methods(args):
     """name -> f(stream) -> (derivs, valid[, sigma])."""
     m = {
         "analyze, window 15 (old default)": lambda s: offline_fixed(s, 15),
         "analyze, window 101": lambda s: offline_fixed(s, 101),
+        "analyze, self-tuned (new default)": "auto",
     }
     if not args.quick:
         m["node causal, window 15 (old default)"] = lambda s: causal_fixed(s, 15)
         m["node causal, window 101"] = lambda s: causal_fixed(s, 101)
+        m["node causal, self-tuned, delay 0"] = lambda s: causal_auto(s, 0.0)[:2]
+        m["node causal, self-tuned, delay 50 ms"] = lambda s: causal_auto(s, 0.05)[:2]
     return m
 
 
@@ -167,6 +225,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="offline methods, three cases")
+    ap.add_argument("--bag", action="store_true", help="also hyperkin analyze on MCAP bags")
+    ap.add_argument("--speed", type=float, default=0, help="time the fit on a stream of S s")
     args = ap.parse_args()
     model = KinematicModel.from_urdf(bundled_urdf())
     sc = Scorer(model)
@@ -181,8 +241,15 @@ def main():
             errs, covs, ratios, cost = [], [], [], 0.0
             for s, ex in zip(streams, exact):
                 t = time.process_time()
-                r = f(s)
+                r = auto(s, sc) if f == "auto" else f(s)
                 cost += (time.process_time() - t) / len(s["stamps"])
+                if f == "auto":
+                    rows = np.arange(0, len(s["q"]), 5)  # σ on every 5th sample (its cost)
+                    sig = np.zeros_like(ex)
+                    sig[rows] = sigma_of(sc, s, r[2], rows)
+                    keep = np.zeros(len(ex), bool)
+                    keep[rows] = True
+                    r = (r[0], r[1] & keep, sig)
                 e, c, q = sc.error(s, ex, *r)
                 errs.append(e), covs.append(c), ratios.append(q)
             cov = "" if covs[0] is None else f"{min(covs):7.3f}"
@@ -192,6 +259,44 @@ def main():
                 f"{1e6 * cost / len(streams):7.2f}",
                 flush=True,
             )
+    if args.bag:
+        bag_table(model, sc, args)
+    if args.speed:
+        speed(model, args.speed)
+
+
+def bag_table(model, sc, args):
+    """``hyperkin analyze`` (defaults) of the 1 kHz issue streams written to bags."""
+    import tempfile
+
+    for cname, kw in cases(args)[:2]:
+        errs = []
+        for seed in range(args.seeds):
+            s = stream(model, seed, **kw)
+            with tempfile.TemporaryDirectory() as tmp:
+                mj, summ, cost = analyze_bag(s, model, tmp)
+            ex = sc.exact(s)
+            errs.append(np.max(np.sqrt(np.mean((mj - ex) ** 2, 0) / np.mean(ex**2, 0))))
+            desc = summ.estimator if hasattr(summ, "estimator") else ""
+        print(
+            f"{cname:32s} {'hyperkin analyze (bag, defaults)':42s} {100 * np.mean(errs):8.2f}"
+            f"   (worst seed {100 * max(errs):.2f} %; {len(s['q']) / cost:,.0f} samples/s) {desc}"
+        )
+
+
+def speed(model, seconds):
+    s = stream(model, 0, seconds=seconds)
+    n = len(s["q"])
+    t = time.process_time()
+    A.auto_derivatives(s["stamps"], s["q"], ORDER, dq=s["dq"])
+    full = time.process_time() - t
+    t = time.process_time()
+    A.auto_derivatives(s["stamps"], s["q"], ORDER)
+    nov = time.process_time() - t
+    print(
+        f"self-tuned fit, {n} samples x 7 joints: {1e6 * full / n:.2f} µs/sample with "
+        f"velocities, {1e6 * nov / n:.2f} without (process CPU time)"
+    )
 
 
 if __name__ == "__main__":

@@ -69,6 +69,12 @@ class CausalPolyEstimator:
     (warm-up, also right after a reset).  When ``dq`` is given (and
     ``use_velocity``), measured velocities enter the fit as extra rows and the
     first row returned is the measured velocity itself.
+
+    ``window=None``: self-tuning (:mod:`hyperkin_ros.causal_autofit`) on a periodic clock
+    (``time_base`` auto | stamps | uniform); until the first tuning, on true irregular stamps
+    and while a window refills after a reset, the fit over the last 15 samples.  Tuned
+    estimates set ``sigma`` (order, dof) and describe the sample ``delay`` seconds before the
+    newest one (``estimate_stamp``, ns; the newest stamp otherwise).
     """
 
     def __init__(
@@ -76,11 +82,21 @@ class CausalPolyEstimator:
         dof: int,
         order: int,
         *,
-        window: int = 15,
+        window: int | None = 15,
         degree: int | None = None,
         timeout: float = 0.1,
         use_velocity: bool = True,
+        delay: float = 0.0,
+        time_base: str = "auto",
     ):
+        self._tuner = None
+        if window is None:  # self-tuning (causal_autofit), window 15 until tuned / on true stamps
+            if degree:
+                raise ValueError("estimator degree needs a fixed window (window=None tunes both)")
+            from .causal_autofit import CausalTuner
+
+            self._tuner = CausalTuner(int(dof), int(order), delay, time_base)
+            window = 15
         degree = order if not degree else int(degree)
         if dof < 1 or order < 1:
             raise ValueError(
@@ -103,6 +119,8 @@ class CausalPolyEstimator:
         self._n = 0  # valid samples, stored in the last _n rows
         self._has_dq = True  # all samples in the window carry a velocity
         self.resets = 0
+        self.sigma = None  # 1σ (order, dof) of the last estimate (self-tuning mode, else None)
+        self.estimate_stamp = None  # stamp ns the last estimate describes (newest − delay)
         # d^j/dx^j of x^k at x = 1: k!/(k-j)! (k >= j), rows j = 1..degree
         kk = np.arange(self.degree + 1)
         self._endpoint = np.array(
@@ -136,6 +154,8 @@ class CausalPolyEstimator:
             if stamp_ns - last > self.timeout_ns:
                 self.reset()
                 self.resets += 1
+                if self._tuner is not None:
+                    self._tuner.reset()
         use_dq = self.use_velocity and dq is not None
         if self._n and use_dq != self._has_dq:
             # velocity presence changed: keep the window consistent by starting over
@@ -150,6 +170,13 @@ class CausalPolyEstimator:
             self._dq[:-1] = self._dq[1:]
             self._dq[-1] = dq
         self._n = min(self._n + 1, self.window)
+        self.sigma, self.estimate_stamp = None, stamp_ns
+        if self._tuner is not None:
+            self._tuner.push(stamp_ns, q, dq if use_dq else None)
+            tuned = self._tuner.estimate()
+            if tuned is not None:
+                out, self.sigma, self.estimate_stamp = tuned
+                return out
         if self._n < min_samples(self.degree, self._has_dq):
             return None
         m = self._n

@@ -129,3 +129,59 @@ def test_time_base_detection():
     assert A.time_base(walk, "uniform").kind == "uniform"
     with pytest.raises(ValueError, match="time_base must be one of"):
         A.time_base(clock, "periodic")
+
+
+def causal_run(s, **kw):
+    from hyperkin_ros.estimator import CausalPolyEstimator
+
+    est = CausalPolyEstimator(7, 3, **kw)
+    n = len(s["stamps"])
+    out, valid, sig = np.zeros((n, 3, 7)), np.zeros(n, bool), np.zeros((n, 3, 7))
+    back = set()
+    for i in range(n):
+        r = est.update(s["stamps"][i], s["q"][i], s["dq"][i])
+        if r is not None and est.sigma is not None:
+            k = int(np.searchsorted(s["stamps"], est.estimate_stamp))
+            back.add(i - k)
+            out[k], valid[k], sig[k] = r, True, est.sigma
+    return out, valid, sig, back
+
+
+def test_causal_self_tuned_delay_and_sigma(model):
+    ws = Workspace(model, 3)
+    s = BE.stream(model, 13, seconds=6.0)
+    exact = link_outputs(ws, s["q_exact"], s["d_exact"]).max_jerk
+    for delay, bound in ((0.05, 0.03), (0.0, 0.2)):  # measured 0.7 % and 12 %
+        out, valid, sig, back = causal_run(s, window=None, delay=delay)
+        assert back == {round(delay * 1000)} and valid.sum() > 5000
+        mj = link_outputs(ws, s["q"][valid], out[valid]).max_jerk
+        err = np.sqrt(np.mean((mj - exact[valid]) ** 2, 0) / np.mean(exact[valid] ** 2, 0))
+        assert err.max() < bound, (delay, err.max())
+        cover = np.mean(np.abs(out[valid] - s["d_exact"][valid]) <= 2 * sig[valid], axis=0)
+        assert cover.min() >= 0.85
+    old, valid, _, _ = causal_run(s)  # the fixed window 15: no σ, far off
+    assert not valid.any()
+
+
+def test_causal_self_tuned_bad_settings_and_true_stamps():
+    from hyperkin_ros.estimator import CausalPolyEstimator
+
+    for kw, text in (
+        ({"degree": 3}, "degree needs a fixed window"),
+        ({"delay": -0.01}, "delay must be >= 0"),
+        ({"time_base": "clock"}, "time_base must be one of"),
+    ):
+        with pytest.raises(ValueError, match=text):
+            CausalPolyEstimator(7, 3, window=None, **kw)
+    # true irregular stamps: the fixed 15-sample fit, exact for cubics as before
+    rng = np.random.default_rng(2)
+    coef = rng.normal(size=(4, 2))
+    stamps = T0 + np.cumsum(rng.integers(400_000, 1_600_000, 1200))
+    t = (stamps - stamps[0]) * 1e-9 - 0.3
+    est = CausalPolyEstimator(2, 3, window=None)
+    q, v = poly(coef, t), poly(coef, t, 1)
+    for i in range(len(t)):
+        r = est.update(stamps[i], q[i], v[i])
+    assert est.sigma is None and est.estimate_stamp == stamps[-1]
+    exact = np.stack([poly(coef, t[-1:], k)[0] for k in (1, 2, 3)])
+    np.testing.assert_allclose(r, exact, rtol=1e-5, atol=1e-5)

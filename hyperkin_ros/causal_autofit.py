@@ -1,0 +1,153 @@
+"""The self-tuning fit of :mod:`hyperkin_ros.autofit` for a live stream (numpy only).
+
+:class:`CausalTuner` keeps the last ``HISTORY`` samples of a stream; after 64, 256, 1024 and
+then every 2048 samples it re-detects the time base and, on a periodic clock, re-tunes per
+joint and derivative the window length L (2h + 1, h from autofit's candidates, up to the
+history) and degree p ∈ {n, n + 1, n + 2} of a one-sided fit evaluated ``delay`` samples before
+the newest one (least predicted mean squared error, as autofit), and keeps its taps.  An
+estimate is then one dot product of the last L samples per joint and derivative.  On true
+irregular stamps (or before the first tuning) it has no taps and the caller falls back to its
+fixed-window fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import autofit as A
+
+__all__ = ["CausalTuner"]
+
+HISTORY = 4096
+_FIRST = (64, 256, 1024)
+_EVERY = 2048
+
+
+class CausalTuner:
+    """Tuning and taps of the causal self-tuning fit of one stream (``delay``: seconds)."""
+
+    def __init__(self, dof: int, order: int, delay: float = 0.0, time_base: str = "auto"):
+        if not delay >= 0:
+            raise ValueError(f"estimator delay must be >= 0 s, got {delay}")
+        if time_base not in A.TIME_BASES:
+            raise ValueError(
+                f"time_base must be one of {', '.join(A.TIME_BASES)}, got {time_base!r}"
+            )
+        self.dof, self.order, self.delay, self.time_base = dof, order, float(delay), time_base
+        # doubled ring buffers (each sample at i and i + HISTORY): the last m are one slice
+        self._t = np.zeros(2 * HISTORY, np.int64)
+        self._q = np.zeros((2 * HISTORY, dof))
+        self._v = np.full((2 * HISTORY, dof), np.nan)
+        self._n = 0  # samples pushed (total, for the tuning schedule)
+        self._fresh = 0  # samples since the last reset
+        self.taps = None  # (q taps (dof, order, L), v taps or None, σ (order, dof), delay d)
+
+    def reset(self) -> None:
+        """A gap: the window refills (the tuning is kept: the same robot, the same noise)."""
+        self._fresh = 0
+
+    def push(self, stamp_ns: int, q, dq) -> None:
+        i = self._n % HISTORY
+        for k in (i, i + HISTORY):
+            self._t[k], self._q[k] = stamp_ns, q
+            self._v[k] = np.nan if dq is None else dq
+        self._n += 1
+        self._fresh += 1
+        if self._n in _FIRST or (self._n > _FIRST[-1] and self._n % _EVERY == 0):
+            self._retune()
+
+    def _ordered(self, m):
+        """Views of the last m samples (m <= HISTORY), oldest first."""
+        end = (self._n - 1) % HISTORY + HISTORY + 1
+        return self._t[end - m : end], self._q[end - m : end], self._v[end - m : end]
+
+    def _retune(self) -> None:
+        m = min(self._n, HISTORY, self._fresh)
+        t, q, v = self._ordered(m)
+        if m < 32 or np.any(np.diff(t) <= 0):
+            return
+        tb = A.time_base(t, self.time_base)
+        if tb.kind != "uniform":
+            self.taps = None
+            return
+        v = v if np.all(np.isfinite(v)) else None
+        self.taps = _causal_taps(q, v, tb.period, self.order, int(round(self.delay / tb.period)))
+
+    def estimate(self):
+        """(derivs (order, dof), σ (order, dof), stamp ns of the sample d back that they describe)
+        or None (no taps, or fewer samples since a reset than the window needs)."""
+        if self.taps is None:
+            return None
+        tq, tv, sig, d = self.taps
+        L = tq.shape[1]
+        if self._fresh < L:
+            return None
+        t, q, v = self._ordered(L)
+        out = np.einsum("jlc,lc->jc", tq, q)
+        if tv is not None:
+            if not np.all(np.isfinite(v)):
+                return None  # velocities went missing since the tuning: wait for the next one
+            out += np.einsum("jlc,lc->jc", tv, v)
+        return out, sig, int(t[L - 1 - d])
+
+
+def _causal_taps(q, v, period, order, d):
+    """Per joint and derivative the one-sided window (evaluated d samples before its end) and
+    degree of least predicted error: (q taps (dof, order, Lmax) aligned at the newest sample,
+    v taps or None, σ (order, dof), d), or None when no window longer than 2d fits."""
+    m, dof = q.shape
+    mmax = order + 4
+    lens = np.array([2 * h + 1 for h in A._HALVES if 2 * d < 2 * h + 1 <= m])
+    if not len(lens):
+        return None
+    e = lens - 1 - d  # evaluation index in each window
+    hs = np.maximum(np.maximum(e, d), 1)
+    tq = np.zeros((dof, order, int(lens.max())))
+    tv = np.zeros_like(tq) if v is not None else None
+    sig = np.zeros((order, dof))
+    keep_v = False
+    for c in range(dof):
+        sq, sv, rho = A._joint_levels(q[:, c], None if v is None else v[:, c], period, mmax)
+        wq, wv = A._weights(sq, sv)
+        best = np.full(order, np.inf)
+        pick = [None] * order
+        for p in (order, order + 1, order + 2):
+            ok = lens >= p + 2
+            if not ok.any():
+                continue
+            su = A._sums(-e[ok], d + 0 * e[ok], hs[ok], 2 * p + mmax + 2)
+            var, bias, ginv = A._stats_from_sums(su, hs[ok] * period, wq, wv, p, order, mmax)
+            mse = var + np.sum((bias * rho) ** 2, axis=-1)  # (E, order)
+            for j in range(order):
+                k = int(np.argmin(mse[:, j]))
+                if mse[k, j] < best[j]:
+                    best[j], pick[j] = mse[k, j], (p, int(lens[ok][k]), ginv[k])
+        for j in range(order):
+            p, L, gi = pick[j]
+            h = max(L - 1 - d, d, 1)
+            u = (np.arange(L)[None, :] - (L - 1 - d)) / h
+            a, b = A._taps(u, np.array([h * period]), wq, wv, p, order, gi[None])
+            tq[c, j, -L:] = a[0, j]
+            if tv is not None:
+                tv[c, j, -L:] = b[0, j]
+        sig[:, c] = np.sqrt(best)
+        if tv is not None and not A._velocity_negligible(
+            np.array([x[1] // 2 for x in pick]),
+            np.array([x[0] for x in pick]),
+            wq,
+            wv,
+            period,
+            order,
+        ):
+            keep_v = True
+    if tv is not None and not keep_v:
+        tv = None  # the velocities lower no variance by 0.1 %: positions only (faster)
+    nz = np.any(tq != 0, axis=(0, 1))
+    if tv is not None:
+        nz |= np.any(tv != 0, axis=(0, 1))
+    used = tq.shape[2] - int(np.argmax(nz))  # the longest window chosen
+
+    def lay(x):  # (order, L, dof), contiguous: one product with the (L, dof) window
+        return None if x is None else np.ascontiguousarray(x[:, :, -used:].transpose(1, 2, 0))
+
+    return lay(tq), lay(tv), sig, d
