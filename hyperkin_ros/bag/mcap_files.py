@@ -176,16 +176,10 @@ def scan(path: Path, lazy: bool = False):
                 yield from _cut_record(path, f, p, op, size, "tail" if lazy else "messages")
                 return
             if lazy and op == _CHUNK:
-                head = f.read(32)
-                n = struct.unpack_from("<I", head, 28)[0]
-                if n > ln - 40:
+                info = _chunk_info(f, p, ln)
+                if info is None:  # its header does not fit its length: the framing is lost
                     yield "damage", Damage(str(path), p, size - p, "unreadable")
                     return
-                comp = f.read(n)
-                (clen,) = struct.unpack("<Q", f.read(8))
-                t0, t1, usize = struct.unpack_from("<QQQ", head, 0)
-                info = ChunkInfo(p, 9 + ln, t0, t1, usize, comp.decode(errors="replace"), clen)
-                f.seek(p + 9 + ln)
                 yield "chunk", info
                 p += 9 + ln
                 continue
@@ -214,6 +208,20 @@ def scan(path: Path, lazy: bool = False):
             except (ValueError, struct.error, UnicodeError):
                 yield "damage", Damage(str(path), p, 9 + ln, "corrupt chunk")
             p += 9 + ln
+
+
+def _chunk_info(f, p: int, ln: int) -> ChunkInfo | None:
+    """The ChunkInfo of the Chunk record at ``p`` (body length ``ln``, the file just after its
+    opcode and length), the file then after the record; None if the header is malformed."""
+    head = f.read(32)
+    n = struct.unpack_from("<I", head, 28)[0] if len(head) == 32 else ln
+    if n > ln - 40:
+        return None
+    comp = f.read(n)
+    (clen,) = struct.unpack("<Q", f.read(8))
+    t0, t1, usize = struct.unpack_from("<QQQ", head, 0)
+    f.seek(p + 9 + ln)
+    return ChunkInfo(p, 9 + ln, t0, t1, usize, comp.decode(errors="replace"), clen)
 
 
 def _cut_record(path: Path, f, p: int, op: int, size: int, kind: str):

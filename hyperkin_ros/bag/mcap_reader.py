@@ -14,7 +14,10 @@ time, inside a chunk by log time, ties in file order) and so takes only bags
 where that order is the concatenation of the chunks: chunks that do not
 overlap in time, no per-message compression.  :func:`chunk_batches` returns
 None for other bags (the caller then uses the Reader); a chunk whose message
-index cannot be used is read record by record.
+index cannot be used is read record by record.  A chunk whose CRC, size or
+compression is broken is skipped and noted in the caller's damage list.
+:class:`~hyperkin_ros.bag.mcap_files.McapBag` reads bare and truncated files
+through :func:`file_plan` / :func:`read_plan` too (chunks in file order).
 """
 
 from __future__ import annotations
