@@ -246,7 +246,7 @@ def test_a_killed_worker_has_its_task_retried_and_each_bag_is_analysed_once(tmp_
                 out,
                 opts,
                 scheduler=cluster.scheduler_address,
-                files=("bag", "csv"),
+                files=("bag", "csv", "report"),
                 progress=False,
             )
 
@@ -267,7 +267,12 @@ def test_a_killed_worker_has_its_task_retried_and_each_bag_is_analysed_once(tmp_
     rerun = [k.rsplit("-", 1)[1] for k in busy[victim]]
     recs = {b["name"]: b for b in r.bags}
     assert rerun and all(recs[n]["pid"] != pid for n in rerun), (pid, busy, recs)
-    assert sorted(p.name for p in out.iterdir()) == names + ["summary.csv", "summary.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        names + ["report.html", "summary.csv", "summary.parquet"]
+    )
+    page = (out / "report.html").read_text()  # the fleet report links every bag's own report
+    for n in names:
+        assert f'<a href="{n}/report.html">{n}</a>' in page and (out / n / "report.html").is_file()
     ref = tmp_path / "ref"
     assert analyze_reference(bags / rerun[0], ref) == (None, "")
     assert (out / rerun[0] / "bounds.csv").read_bytes() == (ref / "bounds.csv").read_bytes()

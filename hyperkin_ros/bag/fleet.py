@@ -128,10 +128,12 @@ def bag_task(path, name, out_dir, opts, robot_name, files=("bag", "report")) -> 
 
     ``files``: which of ``bag`` (``fields/``, the output bag), ``csv`` (``bounds.csv``),
     ``plot`` (``jerk.png``) and ``report`` (``report.html``) to write besides ``summary.txt``
-    (or ``error.txt``).  Returns the
-    bag's summary rows, samples, status, wall and CPU seconds, and the worker's pid and peak RSS.
+    (or ``error.txt``).  Returns the bag's summary rows, samples, status, wall and CPU seconds,
+    and the worker's pid and peak RSS (bytes).
     """
     import resource
+
+    from .analyze import analyze_bag
 
     start, cpu = time.perf_counter(), time.process_time()
     tmp = Path(out_dir) / ".partial" / f"{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
@@ -145,8 +147,6 @@ def bag_task(path, name, out_dir, opts, robot_name, files=("bag", "report")) -> 
         progress=False,
         overwrite=True,
     )
-    from .analyze import analyze_bag
-
     try:
         summary = analyze_bag(path, run)
     except Exception as exc:  # a bad bag is a row, never a failed fleet
