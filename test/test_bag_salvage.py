@@ -420,3 +420,65 @@ def test_outputs_are_renamed_when_complete_and_kept_after_an_error(
             B.analyze_bag(str(cut), **kw)
         assert {p: p.read_bytes() for p in (csv, png, *out.iterdir())} == now
         assert sorted(x.name for x in tmp_path.iterdir() if "partial" in x.name) == []
+
+
+def test_replay_of_a_cut_bare_file_publishes_the_intact_messages(motion, tmp_path, context):
+    """``hyperkin replay`` of a bare file cut inside a chunk: the intact messages, in order, then
+    the damage line."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from hyperkin_msgs.msg import JointJet
+    from hyperkin_ros.bag.replay import replay_bag
+
+    bare = write_ros2(tmp_path / "full.mcap", motion, range(600))
+    spans = chunk_spans(bare)
+    cut = (spans[10][0] + spans[10][1]) // 2
+    intact = [i for s in spans[:10] for i in in_chunk(motion, s)]
+    f = tmp_path / "cut.mcap"
+    f.write_bytes(bare.read_bytes()[:cut])
+    node = rclpy.create_node("salvage_listener", context=context)
+    got = []
+    qos = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE
+    )
+    node.create_subscription(JointJet, "/salvage_jet", lambda m: got.append(m.seq), qos)
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(node)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            ex.spin_once(timeout_sec=0.05)
+
+    th = threading.Thread(target=spin)
+    th.start()
+    lines = []
+    try:
+        stats = replay_bag(
+            str(f),
+            rate=20.0,
+            out_topic="/salvage_jet",
+            wait_subscribers=1,
+            context=context,
+            log=lines.append,
+        )
+        for _ in range(100):
+            if len(got) >= len(intact):
+                break
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        th.join()
+        ex.shutdown()
+        node.destroy_node()
+    assert stats["published"] == len(intact) and got == [i + 1 for i in intact]
+    assert lines[-1] == (
+        f"warning: cut.mcap: truncated at byte {spans[10][0]}: replayed {len(intact)} messages "
+        f"up to t = {(motion['t'][intact[-1]] - T0) * 1e-9:.6f} s; "
+        f"{cut - spans[10][0]} bytes unreadable"
+    )

@@ -186,8 +186,10 @@ def joint_connection(reader, topic: str | None = None, types=JOINT_TYPES):
 
 
 def iter_raw(reader, conns, path) -> Iterator[tuple[int, bytes]]:
-    """(bag time ns, CDR bytes) of the connections' messages, the Reader's order."""
+    """(bag time ns, CDR bytes) of the connections' messages, the Reader's order (counted in
+    ``reader.read``)."""
     it = reader.messages(connections=conns)
+    st = reader.read = ReadStats()
     while True:
         try:
             _, t, raw = next(it)
@@ -195,6 +197,9 @@ def iter_raw(reader, conns, path) -> Iterator[tuple[int, bytes]]:
             return
         except Exception as exc:  # truncated / corrupt storage
             raise bag_error(path, exc) from None
+        st.count += 1
+        st.first = t if st.first is None else st.first
+        st.last = t
         yield t, raw
 
 
@@ -244,7 +249,7 @@ def message_batches(reader, conns, path, *, size: int = 20000, chunk_reader: boo
     return _counted(reader.batches(conns, size, chunk_reader), reader.read)
 
 
-def damage_lines(reader, messages: int) -> list[str]:
+def damage_lines(reader, messages: int, verb: str = "analysed") -> list[str]:
     """The salvage report of a damaged bag (empty if intact): one line per damaged file,
     "truncated at byte B: analysed N messages up to t = T s; M bytes unreadable"."""
     damage = getattr(reader, "damage", [])
@@ -262,7 +267,7 @@ def damage_lines(reader, messages: int) -> list[str]:
         skipped = " skipped" if first.what == "corrupt chunk" else ""
         lines.append(
             f"{Path(file).name}: {first.what} at byte {first.offset}{skipped}{more}: "
-            f"analysed {messages} messages up to t = {t:.6f} s; "
+            f"{verb} {messages} messages up to t = {t:.6f} s; "
             f"{sum(d.unreadable for d in ds)} bytes unreadable"
         )
     return lines
