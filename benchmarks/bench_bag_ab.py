@@ -8,7 +8,9 @@ older commit: ``git archive COMMIT hyperkin_ros hyperkin_msgs | tar -x -C /tmp/o
 NEW_ROOT defaults to this checkout).  Generates a JointState and a JointJet bag once
 (600 000 samples each at the default), then analyses each with and without ``--out``
 (MCAP) in a fresh process per run (after a 3 s bag of the same kind, which compiles the kernels), A
-and B alternating, and prints samples/s per run and the median per configuration.
+and B alternating, and prints samples/s per run and the median per configuration, per wall
+second and per CPU second (all threads).  JointState bags: the centred fit with window 15 in
+both (the estimator is not what is compared).
 """
 
 import argparse
@@ -27,10 +29,11 @@ import json, resource, sys, time
 from hyperkin_ros import bag as B
 bag, warm, out = sys.argv[1], sys.argv[2], sys.argv[3] or None
 # compiles the kernels
-B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False)
+# window=15: the same centred fit in both checkouts (newer ones default to a self-tuning fit)
+B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False, window=15)
 r0 = resource.getrusage(resource.RUSAGE_SELF)
 t = time.perf_counter()
-s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False)
+s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False, window=15)
 wall = time.perf_counter() - t
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime

@@ -17,10 +17,11 @@ the public path; this measures it.
   ``rosbags``' Reader (the same steps otherwise).
 
     python benchmarks/bench_bag_io.py [SECONDS] [--rounds R]
-        (SECONDS of 1 kHz samples, default 600)
+        (SECONDS of 1 kHz samples, default 600; wall and CPU seconds (all threads), medians)
 """
 
 import argparse
+import os
 import shutil
 import statistics
 import sys
@@ -183,9 +184,10 @@ def analyze_rosbags_reader(bag, out):
 
 
 def timed(fn, *args):
-    t = time.perf_counter()
+    """(wall s, CPU s of the whole process: every thread)."""
+    t, c = time.perf_counter(), time.process_time()
     fn(*args)
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.process_time() - c
 
 
 def main():
@@ -227,14 +229,18 @@ def main():
                 shutil.rmtree(tmp / "a", ignore_errors=True)
                 t.setdefault(name, []).append(timed(fn, tmp / "in", tmp / "a"))
             print(
-                f"round {rnd}: " + ", ".join(f"{k_} {v[-1]:.2f} s" for k_, v in t.items()),
+                f"round {rnd}: "
+                + ", ".join(
+                    f"{k_} {v[-1][0]:.2f} s ({v[-1][1]:.2f} s CPU)" for k_, v in t.items()
+                ),
                 flush=True,
             )
-        med = {k_: statistics.median(v) for k_, v in t.items()}
+        med = {k_: statistics.median(x[0] for x in v) for k_, v in t.items()}
+        cpu = {k_: statistics.median(x[1] for x in v) for k_, v in t.items()}
         print(
             f"\nread: {n} JointJet messages; write: {2 * k} messages ({mb:.0f} MiB); "
             f"analyze: {n} samples "
-            f"(median of {args.rounds} rounds)"
+            f"(median of {args.rounds} rounds; load average {os.getloadavg()[0]:.1f})"
         )
         for group, base in (
             ("read", "read: chunk reader"),
@@ -247,7 +253,8 @@ def main():
                     count = n if group != "write" else 2 * k
                     print(
                         f"  {k_:<32}{v:8.2f} s {count / v:>12,.0f} /s   "
-                        f"{v / med[base]:5.2f}x the hand-written"
+                        f"{v / med[base]:5.2f}x the hand-written  |  CPU {cpu[k_]:7.2f} s "
+                        f"{cpu[k_] / cpu[base]:5.2f}x"
                     )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -211,3 +211,31 @@ def test_reused_arrays_equal_fresh_ones(links):
             a, b = getattr(fresh, f.name), getattr(reused, f.name)
             if isinstance(a, np.ndarray):
                 np.testing.assert_array_equal(a, b, err_msg=f.name)
+
+
+@pytest.mark.parametrize("links", [None, ["iiwa_link_7", "iiwa_link_2"]])
+def test_reused_large_batches_share_one_growing_set_of_arrays(links):
+    """Batches above SMALL_BATCH (the bag analysis's chunks) reuse views of one set of arrays
+    that grows to the largest batch: every size gives what a fresh call gives, a smaller large
+    batch writes into the arrays of the larger one (no new allocation), small batches keep their
+    own arrays."""
+    model = KinematicModel.from_urdf(ROBOTS["iiwa"])
+    ws = pipeline.Workspace(model, 3, links=links, jerk_limits=2.0)
+    from dataclasses import fields
+
+    big = pipeline.SMALL_BATCH + 1
+    seen = {}
+    for seed, batch in enumerate((big, 3 * big, big + 7, 3 * big, 5)):
+        q, d = _sample(model, 3, batch, 40 + seed)
+        fresh = pipeline.link_outputs(ws, q, d)
+        reused = pipeline.link_outputs(ws, q, d, reuse=True)
+        assert reused.bound.shape[0] == batch
+        for f in fields(fresh):
+            a, b = getattr(fresh, f.name), getattr(reused, f.name)
+            if isinstance(a, np.ndarray):
+                np.testing.assert_array_equal(a, b, err_msg=f"{f.name} at batch {batch}")
+        seen[batch] = reused
+    largest = seen[3 * big]
+    assert np.shares_memory(seen[big + 7].bound, largest.bound)
+    assert np.shares_memory(seen[big + 7].finite, largest.finite)
+    assert not np.shares_memory(seen[5].bound, largest.bound)

@@ -5,7 +5,9 @@ numbers agree by construction); :class:`LinkStep` holds two workspaces (large
 batches are evaluated in two halves on two threads: the compiled pass releases
 the GIL; the halves stay two results, in order, so nothing is copied) and keeps the
 samples whose outputs are all finite (``dropped`` counts the others, reason
-``non_finite_output``).
+``non_finite_output``).  The outputs are the workspaces' reused arrays
+(``link_outputs(..., reuse=True)``: no allocation per chunk), valid until the next call: the
+analysis consumes each batch's results (outputs, summary) before it computes the next.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ class LinkStep:
         non-finite outputs)."""
         m = len(t)
         if m < self.SPLIT:
-            parts = [(slice(0, m), link_outputs(self.workspaces[0], q, derivs))]
+            parts = [(slice(0, m), link_outputs(self.workspaces[0], q, derivs, reuse=True))]
         else:
             if self.pool is None:
                 self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
@@ -79,7 +81,9 @@ class LinkStep:
                 zip(
                     spans,
                     self.pool.map(
-                        lambda ws, s: link_outputs(ws, q[s], derivs[s]), self.workspaces, spans
+                        lambda ws, s: link_outputs(ws, q[s], derivs[s], reuse=True),
+                        self.workspaces,
+                        spans,
                     ),
                 )
             )
