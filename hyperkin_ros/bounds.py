@@ -597,30 +597,40 @@ def link_jerk_limits(model_or_links, jerk_limit, per_link=None) -> np.ndarray:
     return out
 
 
+_LIMIT_ALIASES = {
+    "jerk_limit": "jerk",
+    "max_jerk": "jerk",
+    "jerk_limits": "link_jerk",
+    "per_link_jerk": "link_jerk",
+    "per_link": "link_jerk",
+    "velocity": "speed",
+    "speed_limit": "speed",
+    "link_velocity": "link_speed",
+    "acceleration_limit": "acceleration",
+}
+"""Other names :func:`check_limits` accepts for the :class:`Limits` fields (alias -> field)."""
+
+
+def _known_limit_keys() -> str:
+    """'jerk (or jerk_limit, max_jerk), link_jerk (or ...), ...': every accepted key."""
+    out = []
+    for name in Limits.__dataclass_fields__:
+        alias = [a for a, f in _LIMIT_ALIASES.items() if f == name]
+        out.append(f"{name} (or {', '.join(alias)})" if alias else name)
+    return "; ".join(out)
+
+
 def _as_limits(limits) -> Limits:
     if isinstance(limits, Limits):
         return limits
     if isinstance(limits, (int, float)):
         return Limits(jerk=limits)
     if isinstance(limits, Mapping):
-        aliases = {
-            "per_link_jerk": "link_jerk",
-            "per_link": "link_jerk",
-            "jerk_limits": "link_jerk",
-            "jerk_limit": "jerk",
-            "max_jerk": "jerk",
-            "velocity": "speed",
-            "speed_limit": "speed",
-            "link_velocity": "link_speed",
-            "acceleration_limit": "acceleration",
-        }
         kw = {}
         for k, v in limits.items():
-            k2 = aliases.get(k, k)
+            k2 = _LIMIT_ALIASES.get(k, k)
             if k2 not in Limits.__dataclass_fields__:
-                raise ValueError(
-                    f"unknown limit {k!r}; known: {', '.join(Limits.__dataclass_fields__)}"
-                )
+                raise ValueError(f"unknown limit {k!r}; known: {_known_limit_keys()}")
             kw[k2] = v if v is not None else (math.inf if not k2.startswith("link_") else {})
         return Limits(**kw)
     raise ValueError(
@@ -682,7 +692,9 @@ def check_limits(bounds: FieldBounds, limits) -> LimitCheck:
 
     ``limits``: a :class:`Limits`, a mapping with the same keys (``jerk``,
     ``link_jerk``, ``speed``, ``link_speed``, ``acceleration``,
-    ``link_acceleration``), a number (a global jerk limit), or a
+    ``link_acceleration``; aliases ``jerk_limit``/``max_jerk``,
+    ``jerk_limits``/``per_link_jerk``/``per_link``, ``velocity``/``speed_limit``,
+    ``link_velocity``, ``acceleration_limit``), a number (a global jerk limit), or a
     :class:`ResolvedLimits` from :func:`resolve_limits` (fastest).  Orders whose
     limits are all infinite are not checked; a finite limit for an order that
     ``bounds`` does not contain raises ``ValueError``, as do unknown link names

@@ -28,9 +28,20 @@ def _numbers(text: str) -> np.ndarray:
 
 def _higher(text: str) -> tuple[int, np.ndarray]:
     order, sep, values = text.partition("=")
-    if not sep or not order.strip().isdigit() or int(order) < 1:
+    if not sep or not order.strip().lstrip("+-").isdigit():
         raise argparse.ArgumentTypeError(f"expected ORDER=v1,v2,... (e.g. 4=0,0,1), got {text!r}")
+    if int(order) < 1:
+        raise argparse.ArgumentTypeError(
+            f"derivative order must be >= 1 (1 = velocity), got {int(order)} in {text!r}"
+        )
     return int(order), _numbers(values)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage mistakes in one line (``PROG: error: ...``), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _default_urdf() -> str:
@@ -143,7 +154,7 @@ def _cmd_symbolic(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hyperkin", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="hyperkin", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("fields", help="print Φ_j and a_j of every link at one state")
@@ -216,6 +227,9 @@ def main(argv=None) -> int:
         return 2
     except BrokenPipeError:  # e.g. piped into head
         return 0
+    except KeyboardInterrupt:
+        print(f"hyperkin {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

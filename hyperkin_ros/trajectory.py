@@ -38,14 +38,19 @@ class Trajectory:
 
 
 def _duration(v, where: str) -> float:
+    t = math.nan
     if isinstance(v, (int, float)):
-        return float(v)
-    if isinstance(v, dict):
+        t = float(v)
+    elif isinstance(v, dict):
         try:
-            return float(v.get("sec", 0)) + float(v.get("nanosec", v.get("nsec", 0))) * 1e-9
+            t = float(v.get("sec", 0)) + float(v.get("nanosec", v.get("nsec", 0))) * 1e-9
         except (TypeError, ValueError):
             pass
-    raise ValueError(f"{where}: time_from_start must be seconds or {{sec, nanosec}}, got {v!r}")
+    if math.isfinite(t):
+        return t
+    raise ValueError(
+        f"{where}: time_from_start must be finite seconds or {{sec, nanosec}}, got {v!r}"
+    )
 
 
 def from_mapping(d) -> Trajectory:
@@ -110,7 +115,10 @@ def load_trajectory(path) -> Trajectory:
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"trajectory file {str(path)!r} does not exist")
-    text = p.read_text()
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read trajectory file {str(path)!r}: {exc}") from None
     try:
         if p.suffix.lower() == ".json":
             data = json.loads(text)
@@ -120,7 +128,10 @@ def load_trajectory(path) -> Trajectory:
             data = yaml.safe_load(text)
     except Exception as exc:  # yaml/json syntax errors
         raise ValueError(f"cannot parse {str(path)!r}: {str(exc).splitlines()[0]}") from None
-    return from_mapping(data)
+    try:
+        return from_mapping(data)
+    except ValueError as exc:
+        raise ValueError(f"{str(path)!r}: {exc}") from None
 
 
 def _coefficients(T, p0, p1, v0=None, v1=None, a0=None, a1=None) -> np.ndarray:

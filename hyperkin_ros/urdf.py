@@ -58,6 +58,8 @@ def _read(source) -> tuple[bytes, str]:
     text = os.fspath(source)
     if text.lstrip().startswith("<"):
         return text.encode("utf-8"), "<string>"
+    if os.path.isdir(text):
+        raise ValueError(f"URDF path {text!r} is a directory, not a URDF file")
     if not os.path.isfile(text):
         raise ValueError(f"URDF file not found: {text!r} (nor is it an XML string)")
     size = os.path.getsize(text)

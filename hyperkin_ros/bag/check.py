@@ -37,6 +37,8 @@ def trajectory_from_bag(path, topic, index):
     from ..trajectory import from_mapping
     from .msgtypes import typestore
 
+    if index < 0:
+        raise ValueError(f"--index must be >= 0, got {index}")
     reader = open_reader(path)
     try:
         conns = joint_connection(reader, topic, (TRAJECTORY_TYPE,))
@@ -100,8 +102,8 @@ def check_trajectory(
     from ..resources import bundled_urdf
     from ..trajectory import kind, sample
 
-    if order < 3:
-        raise ValueError(f"--order must be >= 3 for jerk bounds, got {order}")
+    if not 3 <= order <= 32:
+        raise ValueError(f"--order must be between 3 (jerk) and 32, got {order}")
     if not (rate > 0 and math.isfinite(rate)):
         raise ValueError(f"--rate must be > 0 Hz, got {rate}")
     model = KinematicModel.from_urdf(urdf or bundled_urdf())

@@ -54,7 +54,30 @@ def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
         raise ValueError(f"--storage must be mcap or sqlite3, got {opts.storage!r}")
     if opts.chunk < 1:
         raise ValueError("chunk must be >= 1")
+    _check_estimator(opts)
+    _check_outputs(opts)
     return dataclasses.replace(opts, order=int(opts.order), link_jerk=dict(opts.link_jerk))
+
+
+def _check_estimator(opts: AnalyzeOptions) -> None:
+    if opts.degree is not None and not opts.degree >= 1:
+        raise ValueError(f"--degree must be >= 1 (0: the order), got {opts.degree}")
+    if not (opts.timeout > 0 and math.isfinite(opts.timeout)):
+        raise ValueError(f"--timeout must be a number of seconds > 0, got {opts.timeout}")
+
+
+def _check_outputs(opts: AnalyzeOptions) -> None:
+    """No output file in place of a directory; an existing --out only with --overwrite."""
+    from pathlib import Path
+
+    for flag, path in (("--csv", opts.csv), ("--plot", opts.plot), ("--report", opts.report)):
+        if path and Path(path).is_dir():
+            raise ValueError(f"{flag} {str(path)!r} is a directory; give a file name")
+    if opts.out and Path(opts.out).exists() and not opts.overwrite:
+        raise ValueError(
+            f"--out {str(opts.out)!r} exists; pass --overwrite to replace it, "
+            "or choose another --out"
+        )
 
 
 def robot(opts: AnalyzeOptions):

@@ -119,11 +119,12 @@ def replay_bag(
     initialised rclpy Context (default: initialise the global one here).
     """
     from .msgtypes import JOINT_TYPES
-    from .reading import damage_lines, iter_raw, joint_connection, open_reader
+    from .reading import iter_raw, joint_connection, open_reader
 
     _check(rate, clock, wait_subscribers, wait_timeout)
     try:
         import rclpy
+        import rclpy.exceptions
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
     except ImportError:
@@ -142,7 +143,10 @@ def replay_bag(
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE
         )
-        pub = node.create_publisher(cls, name, qos)
+        try:
+            pub = node.create_publisher(cls, name, qos)
+        except rclpy.exceptions.InvalidTopicNameException as exc:
+            raise ValueError(f"cannot publish on {name!r}: {str(exc).splitlines()[0]}") from None
         tick = None
         if clock:
             from rosgraph_msgs.msg import Clock
@@ -166,8 +170,6 @@ def replay_bag(
             + (f", /clock at {clock:g} Hz" if clock else "")
             + ")"
         )
-        for line in damage_lines(reader, reader.read.count, "replayed"):
-            log(f"warning: {line}")
         time.sleep(0.2)  # let the middleware flush the last reliable samples
         return dict(stats, topic=name, clock_messages=tick.published if tick else 0)
     finally:
