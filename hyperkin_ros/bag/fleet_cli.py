@@ -124,6 +124,7 @@ def table(res) -> str:
     ok = len(res.bags) - len(res.failed)
     lines.append(
         f"{ok} of {len(res.bags)} bags analysed, {res.samples:,} samples in {res.seconds:.1f} s "
-        f"({res.samples / max(res.seconds, 1e-9):,.0f} samples/s) on {res.workers} workers"
+        f"({res.samples / max(res.seconds, 1e-9):,.0f} samples/s) "
+        f"on {res.workers} worker{'s' if res.workers != 1 else ''}"
     )
     return "\n".join(lines)
