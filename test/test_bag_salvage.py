@@ -482,3 +482,45 @@ def test_replay_of_a_cut_bare_file_publishes_the_intact_messages(motion, tmp_pat
         f"up to t = {(motion['t'][intact[-1]] - T0) * 1e-9:.6f} s; "
         f"{cut - spans[10][0]} bytes unreadable"
     )
+
+
+def test_random_damage_is_salvage_or_one_line(motion, tmp_path):
+    """Random bit flips and cuts of files of four writers (zstd and plain chunks, unchunked,
+    rosbags'): never a traceback; the analysis' batches and the per-message iteration
+    (replay, check-trajectory) read the same messages."""
+    import random
+
+    from hyperkin_ros.bag.decoding import read_joint_samples
+
+    srcs = [
+        write_ros2(tmp_path / "a.mcap", motion, range(400), chunk_size=4000),
+        write_ros2(tmp_path / "c.mcap", motion, range(300), 3000, CompressionType.NONE),
+        write_flat(tmp_path / "b.mcap", motion, range(300)),
+        next(write_rosbags(tmp_path / "rb", motion, range(300)).glob("*.mcap")),
+    ]
+    rng = random.Random(7)
+    outcomes = {"read": 0, "damaged": 0}
+    for _ in range(150):
+        raw = bytearray(rng.choice(srcs).read_bytes())
+        for _ in range(rng.randint(0, 3)):
+            raw[rng.randrange(len(raw))] ^= 1 << rng.randrange(8)
+        if rng.random() < 0.6:
+            raw = raw[: rng.randrange(len(raw))]
+        f = tmp_path / "x.mcap"
+        f.write_bytes(bytes(raw))
+        try:
+            r = B.open_reader(f)
+            try:
+                conns = B.joint_connection(r)
+                chunks = list(read_joint_samples(r, conns, motion["names"], path=f))
+                it = list(B.iter_raw(r, conns, f))
+            finally:
+                r.close()
+        except ValueError as exc:
+            assert "\n" not in str(exc) and str(f.name) in str(exc)
+            outcomes["damaged"] += 1
+            continue
+        lt = np.concatenate([c.log_times for c in chunks]) if chunks else np.zeros(0)
+        assert lt.tolist() == [t for t, _ in it]
+        outcomes["read"] += 1
+    assert outcomes["read"] > 100 and outcomes["damaged"] > 0

@@ -127,9 +127,10 @@ def checked_records(data: bytes, compression: str, usize: int, crc: int) -> byte
     return data
 
 
-def _inner(data: bytes, partial: bool = False):
-    """Schema, channel and message records of a chunk's records, messages by log time;
-    ``partial``: records cut by the end of the file, also the bytes of the complete ones."""
+def _inner(data: bytes, span=None, partial: bool = False):
+    """Schema, channel and message records of a chunk's records, messages by log time (those in
+    the chunk's time ``span`` (start, end), as rosbags' Reader filters them); ``partial``:
+    records cut by the end of the file, also the bytes of the complete ones."""
     p, n, msgs, meta = 0, len(data), [], []
     while p < n:
         op, ln = struct.unpack_from("<BQ", data, p) if p + 9 <= n else (None, n)
@@ -144,6 +145,8 @@ def _inner(data: bytes, partial: bool = False):
         elif op in (_SCHEMA, _CHANNEL):
             meta.append((op, body))
         p += 9 + ln
+    if span is not None:
+        msgs = [m for m in msgs if span[0] <= m[0] <= span[1]]
     msgs.sort(key=lambda m: m[0])
     return (meta, msgs, p) if partial else (meta, msgs)
 
@@ -189,7 +192,7 @@ def scan(path: Path, lazy: bool = False):
                     cid, alen = struct.unpack_from("<HI", body, 0)
                     yield "index", (cid, p, alen // 16)
                 elif op == _CHUNK:
-                    meta, msgs = _inner(chunk_records(body))
+                    meta, msgs = _inner(chunk_records(body), struct.unpack_from("<QQ", body))
                     for mop, mbody in meta:
                         yield ("schema" if mop == _SCHEMA else "channel"), mbody
                     yield "messages", msgs
@@ -234,7 +237,8 @@ def _cut_record(path: Path, f, p: int, op: int, size: int, kind: str):
             comp, q = _str(body, 28)
             q += 8
             if comp == "" and q <= len(body):
-                meta, msgs, used = _inner(body[q:], partial=True)
+                span = struct.unpack_from("<QQ", body)
+                meta, msgs, used = _inner(body[q:], span, partial=True)
                 for mop, mbody in meta:
                     yield ("schema" if mop == _SCHEMA else "channel"), mbody
                 if msgs:
@@ -421,7 +425,15 @@ class McapBag:
                 yield value
 
     def messages(self, connections=None):
-        """(connection, log time ns, CDR bytes) of ``connections`` (default: all), in order."""
+        """(connection, log time ns, CDR bytes) of ``connections`` (default: all), in order; one
+        connection's are :meth:`batches`' (the same messages as the analysis reads)."""
+        if connections is not None and len(connections) == 1:
+            (c,) = connections
+            for lt, stacked, raws in self.batches(connections, 2000):
+                rows = raws if raws is not None else [bytes(r) for r in stacked]
+                for t, raw in zip(lt.tolist(), rows):
+                    yield c, t, raw
+            return
         want = set(id(c) for c in (connections or self.connections))
         for i in range(len(self.files)):
             try:

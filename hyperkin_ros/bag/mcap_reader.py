@@ -165,14 +165,14 @@ def _read_at(bio, off: int, n: int) -> bytes:
 def _chunk_data(bio, chunk) -> bytes:
     """The decompressed records of a chunk, size and CRC checked (_Corrupt if not)."""
     head_len = 9 + 40 + len(chunk.compression)
-    head = _read_at(bio, chunk.chunk_start_offset, head_len)
-    if head[0] != 0x06:
-        raise _Corrupt("chunk index points at no chunk")
-    crc = struct.unpack_from("<I", head, 9 + 24)[0]
-    data = _read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size)
     try:
+        head = _read_at(bio, chunk.chunk_start_offset, head_len)
+        if head[0] != 0x06:
+            raise ValueError("chunk index points at no chunk")
+        crc = struct.unpack_from("<I", head, 9 + 24)[0]
+        data = _read_at(bio, chunk.chunk_start_offset + head_len, chunk.compressed_size)
         return checked_records(data, chunk.compression, chunk.uncompressed_size, crc)
-    except ValueError as exc:
+    except ValueError as exc:  # also a chunk reaching past the end of the file
         raise _Corrupt(str(exc)) from None
 
 
