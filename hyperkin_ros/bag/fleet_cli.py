@@ -44,7 +44,9 @@ def register(sub) -> None:
         "--no-report", action="store_true", help="no HTML reports (DIR/report.html, DIR/<bag>/)"
     )
     p.add_argument("--causal", action="store_true", help="the node's causal estimator")
-    p.add_argument("--window", type=int, default=15, help="estimator window, samples")
+    p.add_argument(
+        "--window", type=int, default=None, help="fixed estimator window (default: self-tuned)"
+    )
     p.add_argument("--degree", type=int, default=0, help="estimator degree (0: the order)")
     p.add_argument("--timeout", type=float, default=0.1, help="stamp gap restarting the fit, s")
     p.add_argument("--no-velocity", action="store_true", help="ignore JointState velocities")
