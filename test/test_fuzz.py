@@ -18,7 +18,9 @@ estimator's warm-up/reset window):
 
 1. no exception escapes;
 2. every output (handler arrays and every float of the built messages) is finite;
-3. a valid message yields exactly one output (per topic, at node level);
+3. a valid message yields exactly one output (per topic, at node level); a JointState naming a
+   part of the model's joints is merged (``merge_oracle.MergeOracle``): it yields one result
+   per instant it closes (none, one or two), each with an outcome the merge rule allows;
 4. an invalid one yields none, and exactly one rejection counted under a named
    reason (a key of ``REASONS``) that truly applies to it.
 
@@ -33,6 +35,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
@@ -61,6 +64,7 @@ from hyperkin_ros.node import (  # noqa: E402
     Rejection,
 )
 from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+from merge_oracle import MergeOracle  # noqa: E402
 
 URDF = Path(__file__).parent / "urdf"
 MODELS = {
@@ -153,6 +157,10 @@ def _names(draw, rng, model, mode):
         extra.append(draw(_text_name))
     if mode == "empty":
         return []
+    if mode == "split":  # one of two halves of the joints (merged with the other half's messages)
+        half = (model.dof + 1) // 2
+        part = list(model.joint_names[:half] if rng.random() < 0.5 else model.joint_names[half:])
+        return [part[i] for i in rng.permutation(len(part))] + extra[: int(rng.integers(0, 2))]
     if mode == "random":
         return extra
     if mode in ("extra", "extra_text"):
@@ -189,8 +197,9 @@ def message(draw, kind, model, order):
     hypothesis-drawn numpy seed, special values placed by hypothesis (so they shrink)."""
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     clean = draw(st.booleans())
-    if clean:  # valid names, in any order, sometimes with unknown extra joints
-        name_mode = "extra" if rng.random() < 0.3 else "ok"
+    if clean:  # valid names, in any order, sometimes with unknown extra joints or split in two
+        u = rng.random()
+        name_mode = "split" if kind == "state" and u < 0.3 else "extra" if u < 0.5 else "ok"
     else:
         name_mode = draw(st.sampled_from(NAME_MODES))
     names = _names(draw, rng, model, name_mode)
@@ -287,6 +296,8 @@ def stream(draw, with_jet=True, with_state=True, length=MSGS_PER_EXAMPLE, fixed=
             if clean
             else draw(_stamp_strategy())
         )
+        if clean and kind == "state" and draw(st.integers(0, 2)) == 0:
+            mode = ("same", 0, 0)  # (joint groups published together share a stamp)
         sec, nsec, prev = _apply_stamp(prev, mode)
         msg.header.stamp = Time(sec=sec, nanosec=nsec)
         msgs.append((kind, msg))
@@ -299,16 +310,20 @@ def _arr(x) -> np.ndarray:
 
 
 class Oracle:
-    """Independent model of the contract: which reasons apply; stamps; the estimator window."""
+    """Independent model of the contract: which reasons apply; stamps; the estimator window;
+    JointStates naming a part of the model's joints are merged (:class:`MergeOracle`, from the
+    first one on: then every JointState goes through the merger)."""
 
     def __init__(self, model: KinematicModel, cfg: HandlerConfig):
         self.model, self.cfg = model, cfg
+        self.merge: MergeOracle | None = None
+        self.present: list = []  # model columns the last message names
         self.last = {"jet": None, "state": None}
         self.win_n, self.win_last, self.win_dq, self.win_huge = 0, None, True, 0
         self.degree = cfg.estimator_degree or cfg.order
         self.timeout_ns = int(round(cfg.estimator_timeout * 1e9))
 
-    def _names(self, msg, reasons):
+    def _names(self, msg, reasons, kind):
         names = list(msg.name)
         if not names:
             reasons.add("empty")
@@ -318,8 +333,9 @@ class Oracle:
             return None
         if len(set(names)) != len(names):
             reasons.add("duplicate_joint")
-        if any(j not in names for j in self.model.joint_names):
-            reasons.add("missing_joint")
+        self.present = [c for c, j in enumerate(self.model.joint_names) if j in names]
+        if not self.present or (kind == "jet" and len(self.present) < self.model.dof):
+            reasons.add("missing_joint")  # (a JointState with a part of them is merged)
         return names
 
     def _time_jump(self, stamp, last) -> bool:
@@ -330,9 +346,14 @@ class Oracle:
         back = (last[0] - stamp[0]) + (last[1] - stamp[1]) * 1e-9
         if back <= self.cfg.time_jump_reset:
             return False
+        self._restart()
+        return True
+
+    def _restart(self):
         self.last = {"jet": None, "state": None}
         self.win_n, self.win_huge = 0, 0
-        return True
+        if self.merge is not None:
+            self.merge.reset()
 
     @staticmethod
     def _stamp(msg, reasons):
@@ -346,7 +367,7 @@ class Oracle:
         """(reasons, outcome): reasons non-empty → must be rejected with one of them; else outcome
         is a set of allowed results among {"accept", "estimator_warmup", "non_finite_output"}."""
         reasons: set[str] = set()
-        names = self._names(msg, reasons)
+        names = self._names(msg, reasons, kind)
         stamp = self._stamp(msg, reasons)
         if names is None:
             return reasons, None
@@ -389,11 +410,15 @@ class Oracle:
         if pos.size != k or vel.size not in (0, k):
             reasons.add("length_mismatch")
         elif not ({"duplicate_joint", "missing_joint"} & reasons):
-            cols = [names.index(j) for j in self.model.joint_names]
+            cols = [names.index(self.model.joint_names[c]) for c in self.present]
             used = np.concatenate([pos[cols], vel[cols] if vel.size else np.zeros(0)])
             if not np.isfinite(used).all():
                 reasons.add("non_finite")
             huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
+            if len(cols) < self.model.dof and self.merge is None and reasons <= {"non_finite"}:
+                self.merge = MergeOracle(self.model.dof, self.cfg)  # (made before that check)
+        if self.merge is not None and not ({"duplicate_joint", "missing_joint"} & reasons):
+            return self._merged(reasons, stamp, vel, huge)
         if not reasons and self._time_jump(stamp, self.last["state"]):
             pass  # a jump back: the stream state restarts, the sample is taken
         elif stamp is not None and self.last["state"] is not None and stamp <= self.last["state"]:
@@ -419,10 +444,34 @@ class Oracle:
             return reasons, {"estimator_warmup"}
         return reasons, {"accept", "non_finite_output"} if self.win_huge else {"accept"}
 
+    def _merged(self, reasons, stamp, vel, huge):
+        """A JointState through the merger: (reasons, None) or (set(), [(stamp, outcomes)])."""
+        if reasons:
+            return reasons, None
+        m, t = self.merge, stamp[0] * 10**9 + stamp[1]
+        if m.newest is not None and (m.newest - t) * 1e-9 > self.cfg.time_jump_reset:
+            self._restart()  # a time jump back from the newest stamp of any group
+        if m.backwards(self.present, t):
+            return {"stamp_backwards"}, None
+        use_dq = self.cfg.estimator_use_velocity and vel.size > 0
+        return set(), m.add(self.present, t, use_dq, huge)
+
+    def expect_all(self, kind, msg):
+        """[(reasons, outcome, stamp)]: one entry per result the message gives (JointJet: one;
+        merged JointStates: one per instant it closes, maybe none), as for :meth:`expect`."""
+        reasons, outcome = self.expect(kind, msg)
+        if reasons or not isinstance(outcome, list):
+            s = msg.header.stamp
+            return [(reasons, outcome, (s.sec, s.nanosec))]
+        return [(set(), outs, divmod(t, 10**9)) for t, outs in outcome]
+
     def observed(self, kind, msg, accepted: bool, reason, handler):
         if accepted and kind == "jet":
             s = msg.header.stamp
             self.last["jet"] = (s.sec, s.nanosec)
+        if self.merge is not None:
+            self.merge.sync(handler)
+            return
         if not accepted and reason == "non_finite_output" and kind == "state":
             est = handler._estimator  # the estimator resets itself after an overflow of its fit
             # (a reset by a time jump keeps the object: its count is 0 then too)
@@ -461,7 +510,7 @@ def _all_finite_msg(fm, bm, markers):
     return bool(np.isfinite(np.asarray(vals, dtype=float)).all())
 
 
-def check_output(out: Output, kind, msg, cfg: HandlerConfig, model: KinematicModel):
+def check_output(out: Output, kind, stamp, cfg: HandlerConfig, model: KinematicModel):
     arrays = [
         out.phi,
         out.a,
@@ -481,8 +530,7 @@ def check_output(out: Output, kind, msg, cfg: HandlerConfig, model: KinematicMod
     for a in arrays:
         assert np.isfinite(a).all(), "non-finite number in an accepted output"
     assert not np.isnan(out.margin).any()
-    s = msg.header.stamp
-    assert (out.stamp_sec, out.stamp_nanosec) == (s.sec, s.nanosec)
+    assert (out.stamp_sec, out.stamp_nanosec) == stamp
     assert out.order == cfg.order and out.estimated == (kind == "state")
     assert out.frame_id == model.root and out.link_names == tuple(model.link_names[1:])
     b = OutputBuilder(out.link_names, out.frame_id)
@@ -495,19 +543,24 @@ def run_stream(model_key, cfg, msgs, stats_key="handler"):
     h = InputHandler(model, cfg)
     oracle = Oracle(model, cfg)
     for kind, msg in msgs:
-        reasons, outcome = oracle.expect(kind, msg)
+        expected = oracle.expect_all(kind, msg)
         before_rej, before_acc = sum(h.rejected.values()), h.accepted
-        result = (h.handle_joint_jet if kind == "jet" else h.handle_joint_state)(
-            msg
-        )  # must not raise
-        oracle.observed(kind, msg, isinstance(result, Output), getattr(result, "reason", None), h)
+        results = (  # must not raise
+            [h.handle_joint_jet(msg)] if kind == "jet" else h.handle_joint_state_merged(msg)
+        )
+        n_acc = sum(isinstance(r, Output) for r in results)
+        last = results[-1] if results else None
+        oracle.observed(kind, msg, isinstance(last, Output), getattr(last, "reason", None), h)
         STATS[f"{stats_key}_cases"] += 1
-        if isinstance(result, Output):
-            STATS[f"{stats_key}_accepted"] = STATS.get(f"{stats_key}_accepted", 0) + 1
-            assert not reasons and "accept" in outcome, (kind, reasons, outcome)
-            assert h.accepted == before_acc + 1 and sum(h.rejected.values()) == before_rej
-            check_output(result, kind, msg, cfg, model)
-        else:
+        assert len(results) == len(expected), (kind, results, expected)
+        assert h.accepted == before_acc + n_acc
+        assert sum(h.rejected.values()) == before_rej + len(results) - n_acc
+        for result, (reasons, outcome, stamp) in zip(results, expected):
+            if isinstance(result, Output):
+                STATS[f"{stats_key}_accepted"] = STATS.get(f"{stats_key}_accepted", 0) + 1
+                assert not reasons and "accept" in outcome, (kind, reasons, outcome)
+                check_output(result, kind, stamp, cfg, model)
+                continue
             assert isinstance(result, Rejection), type(result)
             STATS[f"{stats_key}_rejected"] = STATS.get(f"{stats_key}_rejected", 0) + 1
             STATS["reasons"][result.reason] = STATS["reasons"].get(result.reason, 0) + 1
@@ -520,7 +573,6 @@ def run_stream(model_key, cfg, msgs, stats_key="handler"):
                     result,
                     outcome,
                 )
-            assert sum(h.rejected.values()) == before_rej + 1 and h.accepted == before_acc
     assert h.rejected["compute_error"] == 0
     return h
 
@@ -650,26 +702,37 @@ class Recorder:
 
 
 def node_step(node, oracle, kind, msg, send):
-    """Feed one message through ``send`` (callback or DDS) and check the outcome by the node's
-    counters; returns True if it was accepted."""
+    """Feed one message through ``send(kind, msg, n)`` (callback or DDS; ``n`` results expected)
+    and check the outcomes by the node's counters; returns (accepted count, stamp of the last
+    accepted one or None)."""
     h = node.handler
-    reasons, outcome = oracle.expect(kind, msg)
+    expected = oracle.expect_all(kind, msg)
     before = dict(h.rejected)
     acc0 = h.accepted
-    send(kind, msg)
+    send(kind, msg, len(expected))
     assert h.rejected["compute_error"] == 0, "an exception was caught by the node's guard"
-    grew = [r for r, v in h.rejected.items() if v != before.get(r, 0)]
-    accepted = h.accepted == acc0 + 1
-    assert accepted + len(grew) == 1, (accepted, grew)  # exactly one outcome, counted
-    if grew:
-        assert h.rejected[grew[0]] == before.get(grew[0], 0) + 1
-    reason = grew[0] if grew else None
-    if reasons:
-        assert reason in reasons, (kind, reason, reasons)
-    else:
-        assert (reason or "accept") in outcome, (kind, reason, outcome)
-    oracle.observed(kind, msg, accepted, reason, h)
-    return accepted
+    grew = Counter({r: v - before.get(r, 0) for r, v in h.rejected.items()})
+    grew = +grew
+    accepted = h.accepted - acc0
+    assert accepted + sum(grew.values()) == len(expected), (accepted, grew, expected)
+    last_ok = None
+    for reasons, outcome, stamp in expected:  # each result's reason allowed by some slot
+        if not reasons and "accept" in outcome:
+            last_ok = stamp
+    allowed = set().union(*[r or o for r, o, _ in expected]) if expected else set()
+    assert set(grew) <= allowed, (kind, grew, expected)
+    if accepted:
+        assert any(not r and "accept" in o for r, o, _ in expected), (kind, expected)
+    if len(expected) == 1:  # one result: exactly its slot
+        reasons, outcome, _ = expected[0]
+        reason = next(iter(grew)) if grew else None
+        if reasons:
+            assert reason in reasons, (kind, reason, reasons)
+        else:
+            assert (reason or "accept") in outcome, (kind, reason, outcome)
+    last = "accept" if accepted else (next(iter(grew)) if grew else None)
+    oracle.observed(kind, msg, last == "accept", None if last == "accept" else last, h)
+    return accepted, (last_ok if accepted else None)
 
 
 def _node_cfg(node, cfg):
@@ -738,20 +801,18 @@ def test_fuzz_node_callbacks(nodes, case):
     oracle = Oracle(model, cfg)
     pubs = (node.pub_fields, node.pub_bounds, node.pub_markers)
 
-    def send(kind, msg):
+    def send(kind, msg, _n):
         (node._on_joint_jet if kind == "jet" else node._on_joint_state)(msg)
 
     for kind, msg in msgs:
         counts = [p.count for p in pubs]
-        accepted = node_step(node, oracle, kind, msg, send)
+        accepted, stamp = node_step(node, oracle, kind, msg, send)
         STATS["node_cases"] += 1
-        assert [p.count - c for p, c in zip(pubs, counts)] == (
-            [1, 1, 1] if accepted else [0, 0, 0]
-        )
+        assert [p.count - c for p, c in zip(pubs, counts)] == [accepted] * 3
         if accepted:
             assert _all_finite_msg(*(p.last for p in pubs))
-            assert node.pub_fields.last.header.stamp == msg.header.stamp
-            assert node.pub_bounds.last.header.stamp == msg.header.stamp
+            for p in (node.pub_fields, node.pub_bounds):
+                assert (p.last.header.stamp.sec, p.last.header.stamp.nanosec) == stamp
 
 
 # ====================================================================== the steady JointJet stream
@@ -962,17 +1023,21 @@ def test_fuzz_sample_over_dds(dds, case):
     for v in got.values():
         v.clear()
 
-    def send(kind, msg):
+    def send(kind, msg, n):
         h = node.handler
         total = h.accepted + sum(h.rejected.values())
+        inputs = node.inputs_in_period
         pubs[kind].publish(msg)
         end = time.monotonic() + 5
-        while time.monotonic() < end and h.accepted + sum(h.rejected.values()) == total:
+        while time.monotonic() < end and (
+            h.accepted + sum(h.rejected.values()) < total + n
+            or (n == 0 and node.inputs_in_period == inputs)  # (a message that closes nothing)
+        ):
             ex.spin_once(timeout_sec=0.005)
 
     accepted = 0
     for kind, msg in msgs:
-        accepted += node_step(node, oracle, kind, msg, send)
+        accepted += node_step(node, oracle, kind, msg, send)[0]
         STATS["dds_cases"] += 1
     end = time.monotonic() + 5
     while time.monotonic() < end and min(len(v) for v in got.values()) < accepted:

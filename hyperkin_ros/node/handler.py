@@ -4,7 +4,8 @@ to the model, estimate missing derivatives, and compute the outputs through the 
 :class:`InputHandler` takes any object with the message's attributes (rclpy messages, the
 raw decoder's :class:`~hyperkin_ros.node.jet_input.DecodedJointJet`, duck-typed test
 objects) and returns an :class:`Output` (all finite) or a :class:`Rejection` with a reason of
-:data:`REASONS`.  Unit tests and fuzzers call it directly.
+:data:`REASONS`; JointStates that name a part of the joints are merged (:mod:`.joint_merge`).
+Unit tests and fuzzers call it directly.
 """
 
 from __future__ import annotations
