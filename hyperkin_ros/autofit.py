@@ -19,7 +19,8 @@ Per segment (stamps split at gaps longer than ``timeout``) and per joint:
    use a one-sided window of the length that minimises their own error.
 4. The fit is linear in the data: on a uniform time base a per-joint FIR filter (applied by
    FFT), on true stamps the per-sample fit of :func:`hyperkin_ros.estimator.centered_derivatives`
-   with the tuned window.  σ_j = (Var_j + bias_j²)^½ (the bias at its RMS level).
+   with the tuned window.  σ_j = (Var_j + 2 bias_j²)^½: the bias at a sinusoid's peak (√2 ×
+   its RMS level; the window itself minimises Var + bias²).
 
 The fit reproduces polynomials of degree ≤ p exactly, whatever the tuning; noise-free data get
 the smallest windows.  :func:`auto_derivatives` is the entry point.
@@ -40,6 +41,7 @@ _HALVES = np.unique(np.round(np.geomspace(3, MAX_HALF, 28)).astype(int))
 _MIN_UNIFORM = 32
 _SPECTRUM = 16384  # Welch segment length of the level estimate, samples
 _MAX_BLOCKS = 16  # Welch segments used at most
+_PEAK = 2.0  # σ² = var + 2 bias²: the bias at a sinusoid's peak (√2 × its RMS), not its RMS
 
 
 @dataclass(frozen=True)
@@ -325,8 +327,9 @@ def _edge(qc, vc, fit, h, p, j, e_idx, cache):
     lens = [min(2 * h + 1, n)] + [2 * x + 1 for x in _HALVES if h < x <= 2 * h and 2 * x < n]
     key = (p, int(e_idx[0]), len(e_idx), tuple(lens))
     if key not in cache:
-        cache[key] = np.stack([sum(_one_sided(L, e_idx, fit.period, p, fit)[2:4]) for L in lens])
-    mse = cache[key][:, :, j]
+        st = [_one_sided(L, e_idx, fit.period, p, fit)[2:4] for L in lens]
+        cache[key] = np.stack([v + b for v, b in st]), np.stack([v + _PEAK * b for v, b in st])
+    mse, sig2 = cache[key][0][:, :, j], cache[key][1][:, :, j]
     pick = np.argmin(mse, axis=0)
     val = np.zeros(len(e_idx))
     for g in np.unique(pick):
@@ -334,7 +337,7 @@ def _edge(qc, vc, fit, h, p, j, e_idx, cache):
         L = lens[g]
         u, hs, _, _, ginv = _one_sided(L, e_idx[rows], fit.period, p, fit, want_u=True)
         val[rows] = _fit_values(u, hs, fit, p, ginv, qc[:L], None if vc is None else vc[:L], j)
-    return val, np.sqrt(mse[pick, np.arange(len(e_idx))])
+    return val, np.sqrt(sig2[pick, np.arange(len(e_idx))])
 
 
 def _apply_joint(qc, vc, fit, half, degree, emit):
@@ -359,7 +362,7 @@ def _apply_joint(qc, vc, fit, half, degree, emit):
             tv[0, j],
         )
         sig[max(h, emit.start) : max(min(n - h, emit.stop), 0), j] = np.sqrt(
-            var[0, j] + np.sum((bias[0, j] * fit.rho) ** 2)
+            var[0, j] + _PEAK * np.sum((bias[0, j] * fit.rho) ** 2)
         )
     lo, hi = max(emit.start, hmax), min(emit.stop, n - hmax)
     if hi > lo:

@@ -117,20 +117,22 @@ def _causal_taps(q, v, period, order, d):
                 continue
             su = A._sums(-e[ok], d + 0 * e[ok], hs[ok], 2 * p + mmax + 2)
             var, bias, ginv = A._stats_from_sums(su, hs[ok] * period, wq, wv, p, order, mmax)
-            mse = var + np.sum((bias * rho) ** 2, axis=-1)  # (E, order)
+            b2 = np.sum((bias * rho) ** 2, axis=-1)
+            mse = var + b2  # (E, order)
             for j in range(order):
                 k = int(np.argmin(mse[:, j]))
                 if mse[k, j] < best[j]:
-                    best[j], pick[j] = mse[k, j], (p, int(lens[ok][k]), ginv[k])
+                    best[j] = mse[k, j]
+                    pick[j] = (p, int(lens[ok][k]), ginv[k], var[k, j] + A._PEAK * b2[k, j])
         for j in range(order):
-            p, L, gi = pick[j]
+            p, L, gi, s2 = pick[j]
+            sig[j, c] = np.sqrt(s2)
             h = max(L - 1 - d, d, 1)
             u = (np.arange(L)[None, :] - (L - 1 - d)) / h
             a, b = A._taps(u, np.array([h * period]), wq, wv, p, order, gi[None])
             tq[c, j, -L:] = a[0, j]
             if tv is not None:
                 tv[c, j, -L:] = b[0, j]
-        sig[:, c] = np.sqrt(best)
         if tv is not None and not A._velocity_negligible(
             np.array([x[1] // 2 for x in pick]),
             np.array([x[0] for x in pick]),
