@@ -154,9 +154,9 @@ def _ur5_jet_answered(peer, stamp, count):
 
 def test_description_published_before_the_node_starts(context, publishers):
     """robot_description published (transient local, by another process) before a node with
-    default model parameters (but a long timeout) starts: the node takes it (diagnostics name the topic as the
-    source, hardware_id the URDF's robot name, status name "<node name>: motion fields"), and
-    the UR5's JointJet and JointState streams give outputs with the UR5's links."""
+    default model parameters (but a long timeout) starts: the node takes it (diagnostics name
+    the topic as the source, hardware_id the URDF's robot name, status name "<node name>:
+    motion fields"), and the UR5's JointJet and JointState streams give outputs with its links."""
     ns = "/" + _name("before")
     pub = publishers(f"{ns}/robot_description")
     pub.publish(UR5_PATH)
@@ -278,7 +278,11 @@ def test_timeout_falls_back_to_the_bundled_model_then_a_description_replaces_it(
         _status(peer, lambda st, v: v["model"].startswith("robot_description topic"))
         _ur5_jet_answered(peer, 2 * 10**9, 2)
         log = np_.log()
-        assert "mesh(es) not found, bounded with the fallback capsule" in log, log
+        assert (
+            "6 mesh(es) not found, bounded with the fallback capsule (bounds.capsule_radius) "
+            "instead: base_link (package://ur_description/meshes/ur5/collision/base.stl), "
+            "shoulder_link (" in log
+        ), log
     finally:
         peer.close()
         np_.close()

@@ -54,6 +54,14 @@ def _qos(reliability: str, depth: int) -> QoSProfile:
     )
 
 
+def _missing_mesh(message) -> str:
+    """``link (uri)`` from a missing-mesh warning of :func:`hyperkin_ros.geometry.link_shapes`."""
+    import re
+
+    m = re.match(r"link '([^']*)' \S+ \(mesh\): file '([^']*)'", str(message))
+    return f"{m.group(1)} ({m.group(2)})" if m else str(message)
+
+
 class HyperkinNode(Node):
     """The ``hyperkin`` node (see the package docstring and config/hyperkin.yaml)."""
 
@@ -119,7 +127,7 @@ class HyperkinNode(Node):
             from rclpy.clock import JumpThreshold
             from rclpy.duration import Duration
 
-            self._jump_handle = self.get_clock().create_jump_handler(
+            self._jump_handle = self.get_clock().create_jump_callback(
                 JumpThreshold(
                     min_forward=None,
                     min_backward=Duration(seconds=-p("time_jump_reset")),
@@ -339,11 +347,14 @@ class HyperkinNode(Node):
             f"robot model from {label}: robot {robot_name(model)!r}, "
             f"{len(model.link_names)} links, {model.dof} joints, root {model.root!r}"
         )
-        missing = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        missing = [_missing_mesh(w.message) for w in caught if w.category is RuntimeWarning]
         if missing:
             self.get_logger().warn(
                 f"{len(missing)} mesh(es) not found, bounded with the fallback capsule "
-                f"(bounds.capsule_radius) instead: " + "; ".join(missing)[:1500]
+                "(bounds.capsule_radius) instead: "
+                + ", ".join(missing)[:1500]
+                + " (package:// is looked up in the AMENT_PREFIX_PATH share directories and "
+                "ROS_PACKAGE_PATH)"
             )
 
     def _warm_up(self):
