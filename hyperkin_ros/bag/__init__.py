@@ -1,7 +1,8 @@
 """Recorded robot runs: motion fields and jerk bounds from ROS 2 bags, without a ROS install.
 
 Reads ``sensor_msgs/msg/JointState`` or ``hyperkin_msgs/msg/JointJet`` from a
-rosbag2 bag (MCAP or sqlite3 storage), estimates the missing joint derivatives
+rosbag2 bag (MCAP or sqlite3 storage) or bare MCAP files (truncated ones up to the
+damage), estimates the missing joint derivatives
 (offline centred fit by default, or the node's causal estimator), evaluates the
 per-link outputs in chunks (memory stays bounded however long the bag is) and writes
 
@@ -12,7 +13,8 @@ per-link outputs in chunks (memory stays bounded however long the bag is) and wr
 * a summary (:class:`AnalysisSummary`, printed by the CLI).
 
 The steps, one module each: :mod:`.reading` (open a bag, find the joint
-topic, iterate messages; :mod:`.mcap_reader` reads whole MCAP chunks),
+topic, iterate messages; :mod:`.mcap_reader` reads whole MCAP chunks, :mod:`.mcap_files`
+bare, split and damaged MCAP files),
 :mod:`.decoding` (CDR -> arrays), :mod:`.estimation` (screening and
 derivatives), :mod:`.compute` (the per-link outputs), :mod:`.encoding`
 (outputs -> CDR), :mod:`.writing` (the output bag; :mod:`.mcap_writer`),

@@ -4,15 +4,19 @@ truncated or corrupt ones, read up to the damage.
 :class:`McapBag` has the part of ``rosbags``' Reader interface the bag tools use
 (``connections``, ``messages``, ``close``) plus ``damage``.  Its connections come
 from each file's summary (the ``mcap`` package's public reader) when the file is
-intact, else from a scan of the file record by record (:func:`scan`, the MCAP
-file format: schemas and channels may sit anywhere, also inside chunks).
+intact, else from a scan of the file's records (:func:`scan`, the MCAP file
+format: schemas and channels may sit anywhere, also inside chunks).  Messages are
+read by :mod:`.mcap_reader`'s chunk reader where the chunks have message indexes
+(from the summary, or from the MessageIndex records after each chunk of a file
+without footer), else record by record.
 
 Order: the files by name (numbers in names compared as numbers), in each file the
 chunks and loose messages in file order, a chunk's messages by log time (ties in
 file order), as ``rosbags`` orders one chunk.  Damage: reading stops at a
-truncated record (the file's rest is reported unreadable); a chunk whose CRC,
-size or compression is broken is skipped and reading goes on after it, unless
-what follows is not an MCAP record (then the rest is unreadable).
+truncated record (the file's rest is reported unreadable; of a cut uncompressed
+chunk its complete records are read); a chunk whose CRC, size or compression is
+broken is skipped and reading goes on after it, unless what follows is not an
+MCAP record (then the rest is unreadable).
 """
 
 from __future__ import annotations
@@ -209,7 +213,8 @@ def scan(path: Path, lazy: bool = False):
                     yield "end", None
                     return
             except (ValueError, struct.error, UnicodeError):
-                yield "damage", Damage(str(path), p, 9 + ln, "corrupt chunk")
+                what = "corrupt chunk" if op == _CHUNK else "corrupt record"
+                yield "damage", Damage(str(path), p, 9 + ln, what)
             p += 9 + ln
 
 

@@ -34,7 +34,7 @@ class Damage:
     file: str
     offset: int
     unreadable: int
-    what: str  # "truncated", "corrupt chunk" (skipped) or "unreadable" (the rest of the file)
+    what: str  # "truncated", "corrupt chunk"/"corrupt record" (skipped), "unreadable" (the rest)
 
 
 class DamagedBag(ValueError):
@@ -264,7 +264,7 @@ def damage_lines(reader, messages: int, verb: str = "analysed") -> list[str]:
     for file, ds in by_file.items():
         first = min(ds, key=lambda d: d.offset)
         more = f" (and {len(ds) - 1} more damaged places)" if len(ds) > 1 else ""
-        skipped = " skipped" if first.what == "corrupt chunk" else ""
+        skipped = " skipped" if first.what.startswith("corrupt") else ""
         lines.append(
             f"{Path(file).name}: {first.what} at byte {first.offset}{skipped}{more}: "
             f"{verb} {messages} messages up to t = {t:.6f} s; "
