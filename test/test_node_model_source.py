@@ -286,3 +286,40 @@ def test_timeout_falls_back_to_the_bundled_model_then_a_description_replaces_it(
     finally:
         peer.close()
         np_.close()
+
+
+def test_description_subscription_qos_and_when_there_is_none(context):
+    """In the graph: a default node subscribes <ns>/robot_description reliable and transient
+    local (what robot_state_publisher offers; history and depth are not in DDS discovery data);
+    with use_bundled_model, urdf_path or robot_description_topic "" it does not subscribe."""
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    peer = rclpy.create_node(_name("graph"), context=context)
+    cases = [
+        ({}, 1),
+        ({"use_bundled_model": True}, 0),
+        ({"urdf_path": str(UR5_PATH)}, 0),
+        ({"robot_description_topic": ""}, 0),
+    ]
+    nodes = []
+    try:
+        for params, want in cases:
+            ns = "/" + _name("graph")
+            nodes.append(_node(context, ns, **params))
+            topic = f"{ns}/robot_description"
+            end = time.monotonic() + 10
+            infos = []
+            while time.monotonic() < end:
+                infos = peer.get_subscriptions_info_by_topic(topic)
+                if len(infos) >= want and (want or time.monotonic() > end - 8):
+                    break
+                time.sleep(0.05)
+            assert len(infos) == want, (params, infos)
+            for info in infos:
+                qos = info.qos_profile
+                assert qos.reliability == ReliabilityPolicy.RELIABLE
+                assert qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        peer.destroy_node()
