@@ -9,8 +9,8 @@ from hyperkin_ros.estimator import min_samples
 
 
 class _G:
-    def __init__(self, cols, index):
-        self.cols, self.index = frozenset(cols), index
+    def __init__(self, cols, index, timeout):
+        self.cols, self.index, self.timeout = frozenset(cols), index, timeout
         self.stamp = self.before = None
         self.n, self.dq, self.huge, self.overflow = 0, True, 0, False
 
@@ -34,6 +34,12 @@ class MergeOracle:
         self.wait: list = []
         self.seen: set = set()
 
+    def adopt(self, n, dq, huge, stamp, timeout):
+        """The single-message path's window (every joint; its own timeout) becomes a group."""
+        g = self.groups[frozenset(range(self.dof))] = _G(range(self.dof), 0, timeout)
+        g.n, g.dq, g.huge, g.stamp = n, dq, huge, stamp
+        self.newest, self.seen = stamp, set(range(self.dof))
+
     def backwards(self, cols, t) -> bool:
         g = self.groups.get(frozenset(cols))
         return g is not None and g.stamp is not None and t <= g.stamp
@@ -44,12 +50,12 @@ class MergeOracle:
         key = frozenset(cols)
         g = self.groups.get(key)
         if g is None:
-            g = self.groups[key] = _G(cols, len(self.groups))
+            g = self.groups[key] = _G(cols, len(self.groups), self.timeout)
         done = []
         if self.open is not None and t > self.open:
             done.append(self._close(self.open))
         prev = g.stamp
-        if g.n and t - g.stamp > self.timeout:  # the estimator's gap reset
+        if g.n and t - g.stamp > g.timeout:  # the estimator's gap reset
             g.n = 0
         if g.n and use_dq != g.dq:  # velocity presence changed
             g.n = 0

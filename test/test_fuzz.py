@@ -417,6 +417,15 @@ class Oracle:
             huge = bool(np.any(np.abs(used[np.isfinite(used)]) > HUGE_ABS))
             if len(cols) < self.model.dof and self.merge is None and reasons <= {"non_finite"}:
                 self.merge = MergeOracle(self.model.dof, self.cfg)  # (made before that check)
+                if self.last["state"] is not None:  # it takes over the single-message window
+                    s = self.last["state"]
+                    self.merge.adopt(
+                        self.win_n,
+                        self.win_dq,
+                        self.win_huge,
+                        s[0] * 10**9 + s[1],
+                        self.timeout_ns,
+                    )
         if self.merge is not None and not ({"duplicate_joint", "missing_joint"} & reasons):
             return self._merged(reasons, stamp, vel, huge)
         if not reasons and self._time_jump(stamp, self.last["state"]):

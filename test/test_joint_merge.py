@@ -321,3 +321,30 @@ def test_handler_message_with_no_model_joint_is_still_missing_joint():
     jet.higher = []
     r = h.handle_joint_jet(jet)
     assert r.reason == "missing_joint" and h._merge is None
+
+
+def test_handler_stream_turning_split_keeps_the_window():
+    """A full stream that turns split (one stray partial message): the merger takes over the
+    single-message window, so the full messages after it give outputs at once (no new warm-up),
+    equal to a handler that never saw the stray message (1e-12); the stray one closes its own
+    instant as estimator_warmup (its group has one sample)."""
+    traj = Cubic(7, seed=11)
+    a, b = InputHandler(IIWA), InputHandler(IIWA)
+    names = IIWA.joint_names
+    for i in range(20):
+        t = T0 + i * MS
+        (
+            a.handle_joint_state(js(t, names, traj.jet(t)[0])),
+            b.handle_joint_state(js(t, names, traj.jet(t)[0])),
+        )
+    t = T0 + 20 * MS
+    (r,) = b.handle_joint_state_merged(js(t - MS // 2, names[:6], traj.jet(t - MS // 2)[0][:6]))
+    assert r.reason == "estimator_warmup" and b._estimator is None
+    for i in range(20, 30):
+        t = T0 + i * MS
+        ra = a.handle_joint_state(js(t, names, traj.jet(t)[0]))
+        (rb,) = b.handle_joint_state_merged(js(t, names, traj.jet(t)[0]))
+        assert isinstance(ra, Output) and isinstance(rb, Output)
+        np.testing.assert_allclose(rb.max_jerk, ra.max_jerk, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(rb.derivatives, ra.derivatives, rtol=1e-12, atol=1e-12)
+    assert b.estimator_resets == a.estimator_resets == 0

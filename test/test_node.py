@@ -429,7 +429,7 @@ def test_joint_state_bad_inputs(make):
         ("length_mismatch", js(pos=[0.0] * 5)),
         ("length_mismatch", js(vel=[0.0] * 3)),
         ("non_finite", js(pos=[float("nan")] * 7)),
-        ("missing_joint", js(name=names[1:] + ["x"])),
+        ("missing_joint", js(name=[f"x{i}" for i in range(7)])),  # (a part: merged)
         ("duplicate_joint", js(name=names[:-1] + names[:1])),
         ("empty", JointState()),
         ("stamp_backwards", js(dt=-5 * 10**6)),

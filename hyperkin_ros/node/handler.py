@@ -451,8 +451,14 @@ class InputHandler:
         return out
 
     def _merged(self, cols, stamp, pos, vel) -> list:
-        if self._merge is None:
+        if self._merge is None:  # the first split message: the merger takes over the window
             self._merge = merger_for(self._state.model.joint_names, self.config)
+            last, est = self._last_stamp["joint_states"], self._estimator
+            if est is not None and last is not None:
+                self._merge.adopt(est, last[0] * 1_000_000_000 + last[1])
+            elif est is not None:
+                self._merge.resets_before = est.resets
+            self._estimator = None
         return handle_merged(self, self._merge, cols, stamp, pos, vel)
 
     def _estimator_for_model(self) -> CausalPolyEstimator:

@@ -97,6 +97,14 @@ class JointStateMerger:
         self._seen[:] = False
         self._all_seen = False
 
+    def adopt(self, estimator, stamp: int) -> None:
+        """Take over the estimator of the single-message path (every joint), whose latest sample
+        is at ``stamp`` ns, as the group of every joint: a stream that turns split keeps its
+        window (the group's jet comes with its next message)."""
+        g = self._new_group(tuple(range(self.dof)), np.arange(self.dof), estimator)
+        g.stamp = self.newest = stamp
+        self._seen[:], self._all_seen = True, True
+
     def last_stamp(self, key: tuple):
         """ns of the latest sample of the group ``key`` (its model columns), or None."""
         g = self.groups.get(key)
@@ -136,7 +144,7 @@ class JointStateMerger:
             done.append(self._close(t))
         return done
 
-    def _new_group(self, key: tuple, cols: np.ndarray) -> _Group:
+    def _new_group(self, key: tuple, cols: np.ndarray, estimator=None) -> _Group:
         if len(self.groups) >= MAX_GROUPS:  # drop the least recently updated group
             old = min(self.groups, key=lambda k: self.groups[k].stamp or -(2**63))
             gone = self.groups.pop(old)
@@ -147,7 +155,8 @@ class JointStateMerger:
                 if h.stamp is not None:
                     self._seen[h.cols] = True
             self._all_seen = bool(self._seen.all())
-        g = self.groups[key] = _Group(np.asarray(cols, dtype=np.intp), self._make(len(cols)))
+        est = self._make(len(cols)) if estimator is None else estimator
+        g = self.groups[key] = _Group(np.asarray(cols, dtype=np.intp), est)
         return g
 
     def _close(self, t: int):
