@@ -10,6 +10,9 @@ import argparse
 import math
 
 from .cli import _common, _limits
+from .options import AnalyzeOptions
+
+DEFAULTS = AnalyzeOptions()  # the defaults of analyze_bag, so a fleet analyses as analyze does
 
 __all__ = ["register"]
 
@@ -37,7 +40,7 @@ def register(sub) -> None:
     p.add_argument(
         "--no-fields", action="store_true", help="only the JerkBoundArray topic in the output bag"
     )
-    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default=DEFAULTS.storage)
     p.add_argument("--csv", action="store_true", help="DIR/<bag>/bounds.csv per sample and link")
     p.add_argument("--plot", action="store_true", help="DIR/<bag>/jerk.png")
     p.add_argument(
@@ -45,10 +48,15 @@ def register(sub) -> None:
     )
     p.add_argument("--causal", action="store_true", help="the node's causal estimator")
     p.add_argument(
-        "--window", type=int, default=None, help="fixed estimator window (default: self-tuned)"
+        "--window",
+        type=int,
+        default=DEFAULTS.window,
+        help="fixed estimator window (default: self-tuned)",
     )
     p.add_argument("--degree", type=int, default=0, help="estimator degree (0: the order)")
-    p.add_argument("--timeout", type=float, default=0.1, help="stamp gap restarting the fit, s")
+    p.add_argument(
+        "--timeout", type=float, default=DEFAULTS.timeout, help="stamp gap restarting the fit, s"
+    )
     p.add_argument("--no-velocity", action="store_true", help="ignore JointState velocities")
     p.add_argument("--overwrite", action="store_true", help="replace results of an earlier fleet")
     p.add_argument(
@@ -62,7 +70,6 @@ def register(sub) -> None:
 
 def _cmd_fleet(args) -> int:
     from .fleet import run_fleet
-    from .options import AnalyzeOptions
 
     if args.scheduler and args.workers is not None:
         raise ValueError("--workers starts a local cluster; with --scheduler the cluster is yours")
