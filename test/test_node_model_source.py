@@ -189,6 +189,12 @@ def test_description_published_before_the_node_starts(context, publishers):
         est = peer.got["f"][1:]
         assert all(m.estimated for m in est) and len(est) <= 40
         assert all([lm.link for lm in m.links] == list(UR5.link_names[1:]) for m in est)
+        del peer.got["d"][:]  # the statuses of the period after the stream
+        st, values = _status(peer, lambda st, v: True)
+        assert _level(st) == 0 and st.message.startswith("ok: "), st.message
+        assert values["published"] == str(len(peer.got["f"])) and values["rejected"] == str(
+            int(values["rejected.estimator_warmup"])
+        ), values
     finally:
         peer.close()
 
