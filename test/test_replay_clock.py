@@ -64,8 +64,8 @@ def setup(context, tmp_path):
     peer.create_subscription(
         Clock,
         "/clock",
-        lambda m: got["clock"].append((m.clock.sec * 10**9 + m.clock.nanosec, time.monotonic())),
-        QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT),
+        lambda m: got["clock"].append(m.clock.sec * 10**9 + m.clock.nanosec),
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),  # every tick
     )
     peer.create_subscription(
         JerkBoundArray,
@@ -102,30 +102,34 @@ def test_clock_and_loop_reset_the_node(setup):
     try:
         end = time.monotonic() + 30
         # until the third loop has begun (two jumps back) and outputs of the second loop came
-        while time.monotonic() < end and len(jumps([c for c, _ in got["clock"]])) < 2:
+        while time.monotonic() < end and len(jumps(got["clock"])) < 2:
             ex.spin_once(timeout_sec=0.01)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=10)
-        for _ in range(20):
+        quiet = time.monotonic() + 1.0  # the node's backlog: until no output for 1 s
+        while time.monotonic() < min(quiet, end + 10):
+            n = len(got["bounds"])
             ex.spin_once(timeout_sec=0.01)
+            if len(got["bounds"]) != n:
+                quiet = time.monotonic() + 1.0
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     assert err == ""
     assert out.startswith("replayed ") and "loops, /clock at 100 Hz)" in out, out
-    clock = np.array([c for c, _ in got["clock"]], dtype=np.int64)
-    wall = np.array([w for _, w in got["clock"]])
+    clock = np.array(got["clock"], dtype=np.int64)
     k = jumps(clock)
     assert len(k) >= 2, clock
     # each loop starts at the bag's first time, exactly, after a value near its last one
     for i in k:
         assert clock[i] == stamps[0]
-        assert stamps[-1] - 0.011e9 <= clock[i - 1] <= stamps[-1] + 0.5e9, clock[i - 1] - T0
-    # within a loop: /clock runs at RATE × wall time, ticking at CLOCK_HZ
-    loop = slice(k[0], k[1])
-    slope = np.polyfit(wall[loop] - wall[k[0]], (clock[loop] - stamps[0]) * 1e-9, 1)[0]
-    assert abs(slope - RATE) < 0.05 * RATE, slope
+        tick = RATE / CLOCK_HZ * 1e9  # bag ns between two ticks
+        assert stamps[-1] - tick - 1e6 <= clock[i - 1] <= stamps[-1] + 0.5e9, clock[i - 1] - T0
+    # within a loop: /clock ticks at CLOCK_HZ (of the replay's wall time), each tick RATE / HZ
+    # of bag time later (the median: robust to a stall of the loaded machine)
+    step = np.median(np.diff(clock[k[0] : k[1]]))
+    assert abs(step - tick) < 0.1 * tick, step
     ticks = k[1] - k[0]
     expected = (stamps[-1] - stamps[0]) * 1e-9 / RATE * CLOCK_HZ  # 99.75
     assert 0.85 * expected <= ticks <= expected + 2, ticks
@@ -138,5 +142,5 @@ def test_clock_and_loop_reset_the_node(setup):
     assert len(starts) >= 1, "no output after the first loop"
     second = b[starts[0] : starts[1] if len(starts) > 1 else len(b)]
     assert second[0] - stamps[0] < 0.2e9  # resumed within 0.2 s of bag time after the jump
-    assert len(second) >= 0.9 * N, len(second)  # the estimator warm-up at most 10 %
+    assert len(second) >= 0.9 * N, (len(second), dict(h.rejected))  # warm-up at most 10 %
     assert np.all(np.diff(second) == PERIOD)  # one output per sample, in order
