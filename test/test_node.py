@@ -857,3 +857,42 @@ def test_steady_step_bytes_equal_general_path_bytes(context, order, urdf, links)
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_steady_step_failure_falls_back_to_the_general_path(context, monkeypatch):
+    """A steady step that raises (not expected: an optimisation only) is switched off with one
+    warning; that message and the following ones take the general path, all published, none
+    counted as an error."""
+    from hyperkin_ros.node import steady
+
+    node = HyperkinNode(
+        context=context,
+        namespace="/stepfail",
+        parameter_overrides=[
+            Parameter("use_bundled_model", value=True),
+            Parameter("publish_markers", value=False),
+            Parameter("joint_jet_topic", value="unused_in"),
+            Parameter("diagnostics_period", value=3600.0),
+        ],
+    )
+    sink = []
+    node.pub_bounds.publish = lambda b: sink.append(b)
+    node.pub_fields.publish = lambda b: sink.append(b)
+    calls = [0]
+
+    def broken(self, raw, last):
+        calls[0] += 1
+        raise RuntimeError("broken step")
+
+    monkeypatch.setattr(steady.SteadyStep, "step", broken)
+    rng = np.random.default_rng(5)
+    try:
+        for i in range(5):
+            q, d = random_jet(rng, 3)
+            node._on_joint_jet(_raw(IIWA.joint_names, 10**9 + i * 10**6, q, d, seq=i + 1))
+        assert calls[0] == 1  # tried once, on the 2nd message, then off
+        assert node.handler.accepted == 5 and node.published == 5 and len(sink) == 10
+        assert node.handler.rejected["compute_error"] == 0 and node.steady_samples == 0
+        assert not node.use_steady_reader
+    finally:
+        node.destroy_node()

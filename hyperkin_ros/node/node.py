@@ -480,16 +480,23 @@ class HyperkinNode(Node):
             writer = self._writer
             if writer is None or not writer.matches(ws.link_names, h.frame_id, ws.order):
                 writer = self._writer = OutputWriter(ws.link_names, h.frame_id, ws.order)
-            step = reader.step = SteadyStep(reader, ws, writer)
+            try:
+                step = reader.step = SteadyStep(reader, ws, writer)
+            except Exception as exc:  # an optimisation only: the general path from now on
+                return self._steady_off(exc)
         last, done, published = h.last_jet_stamp, 0, 0
         markers = self._cache["publish_markers"]
         for raw in msgs:
-            r = step.step(raw, last) if type(raw) is bytes else None
+            try:
+                r = step.step(raw, last) if type(raw) is bytes else None
+            except Exception as exc:  # (as above; this message then takes the general path)
+                self._steady_off(exc)
+                r = None
             if r is None:
                 break
             done += 1
             stamp, seq, code = r
-            h.steady_jets((stamp,), (seq,), reader.unknown, step.finite)
+            h.steady_jets((stamp,), (seq,), reader.unknown, step.result.finite)
             if code == step.NOT_FINITE:
                 self._warn(
                     Rejection(
@@ -498,8 +505,8 @@ class HyperkinNode(Node):
                 )
                 continue
             last = stamp
-            self.pub_bounds.publish(step.bounds_bytes)  # the safety signal first
-            self.pub_fields.publish(step.fields_bytes)
+            self.pub_bounds.publish(step.bview.tobytes())  # the safety signal first
+            self.pub_fields.publish(step.fview.tobytes())
             published += 1
             if code == step.OVER:
                 self.last_over = step.exceeded_names()
@@ -515,6 +522,12 @@ class HyperkinNode(Node):
         if published:
             self.proc_times.extend([(time.perf_counter() - t0) / published] * published)
         return done
+
+    def _steady_off(self, exc) -> int:
+        """The steady step failed (not expected): warn once, the general path from now on."""
+        self.use_steady_reader, self._reader = False, None
+        self.get_logger().warn(f"steady JointJet step disabled: {exc!r}")
+        return 0
 
     def _general_jets(self, msgs) -> list:
         decoded, outs = [], []

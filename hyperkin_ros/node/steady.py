@@ -187,8 +187,9 @@ class SteadyStep:
     ``ws`` (the reader's state's): :meth:`step` returns (stamp, seq, code) with code OK / OVER /
     NOT_FINITE, or None when the message must take the general path (another layout, a bad or
     backwards stamp, a non-finite input).  After OK / OVER, :attr:`bounds_bytes` and
-    :attr:`fields_bytes` give the two messages and :attr:`result` the LinkOutputs (batch of
-    one, the workspace's reused arrays: valid until the next step)."""
+    :attr:`fields_bytes` give the two messages (``bview``/``fview``: their uint8 rows) and
+    :attr:`result` the LinkOutputs (batch of one, the workspace's reused arrays, ``finite``
+    its flag: valid until the next step)."""
 
     OK, OVER, NOT_FINITE = OK, OVER, NOT_FINITE
 
@@ -198,8 +199,8 @@ class SteadyStep:
         self.result = None
         self.frows = writer.fields.rows(1)
         self.brows = writer.bounds.rows(1)
-        self._fview = self.frows[0, : writer.fields.size]
-        self._bview = self.brows[0, : writer.bounds.size]
+        self.fview = self.frows[0, : writer.fields.size]
+        self.bview = self.brows[0, : writer.bounds.size]
         self._call = None
         if AVAILABLE:
             self._call = self._bind()
@@ -259,16 +260,11 @@ class SteadyStep:
 
     @property
     def bounds_bytes(self) -> bytes:
-        return self._bview.tobytes()
+        return self.bview.tobytes()
 
     @property
     def fields_bytes(self) -> bytes:
-        return self._fview.tobytes()
-
-    @property
-    def finite(self) -> np.ndarray:
-        """(1,) the last step's finite flag (the workspace's array)."""
-        return self.result.finite
+        return self.fview.tobytes()
 
     def exceeded_names(self) -> list[str]:
         """Links the last step found over their limit."""
