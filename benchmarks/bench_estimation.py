@@ -226,11 +226,12 @@ def main():
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="offline methods, three cases")
     ap.add_argument("--bag", action="store_true", help="also hyperkin analyze on MCAP bags")
+    ap.add_argument("--only", default="", help="methods whose name contains this text")
     ap.add_argument("--speed", type=float, default=0, help="time the fit on a stream of S s")
     args = ap.parse_args()
     model = KinematicModel.from_urdf(bundled_urdf())
     sc = Scorer(model)
-    ms = methods(args)
+    ms = {k: v for k, v in methods(args).items() if args.only in k}
     print(
         f"{'stream':32s} {'method':42s} {'err %':>8s} {'2σ cov':>7s} {'σ/|e|':>6s} {'µs/smp':>7s}"
     )
