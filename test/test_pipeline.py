@@ -234,8 +234,10 @@ def test_reused_large_batches_share_one_growing_set_of_arrays(links):
             a, b = getattr(fresh, f.name), getattr(reused, f.name)
             if isinstance(a, np.ndarray):
                 np.testing.assert_array_equal(a, b, err_msg=f"{f.name} at batch {batch}")
-        seen[batch] = reused
+        seen[batch] = ws.reused(batch)[2]  # (what reuse=True writes into when compiled)
+        assert seen[batch].bound.shape[0] == batch
     largest = seen[3 * big]
     assert np.shares_memory(seen[big + 7].bound, largest.bound)
     assert np.shares_memory(seen[big + 7].finite, largest.finite)
+    assert np.shares_memory(seen[big + 7].phi, largest.phi) == (links is None)  # (a gather: own)
     assert not np.shares_memory(seen[5].bound, largest.bound)
