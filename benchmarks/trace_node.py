@@ -10,12 +10,13 @@ receive times by header stamp:
 
 * in: header stamp (the driver's send time) → the node's callback starts;
 * handler: callback start → publishing starts (decode, validation, the pipeline);
-* publish: both outputs (and markers, when someone subscribes);
+* publish: both outputs (and markers, when someone subscribes); for the steady JointJet step
+  (``node.steady``), from the end of its compiled call to the end of the callback;
 * end-to-end: stamp → ``~/jerk_bounds`` received by the driver;
 
-each as p50/p90/p99 (µs), plus ``InputHandler.compute`` wall and thread-CPU time, the means of
-the slowest 1 % end to end, and the garbage collections since the first sample.  The
-wrappers append one tuple per sample to lists, which is what they cost.
+each as p50/p90/p99 (µs), plus ``InputHandler.compute`` or the steady step's wall and thread-CPU
+time, the means of the slowest 1 % end to end, and the garbage collections since the first
+sample.  The wrappers append one tuple per sample to lists, which is what they cost.
 """
 
 from __future__ import annotations
@@ -35,22 +36,26 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
     import gc
 
     import hyperkin_ros.node as N
-    import hyperkin_ros.node.node as node_module
     from hyperkin_ros.node.node import HyperkinNode
     from hyperkin_ros.node.outputs import OutputWriter
+    from hyperkin_ros.node.steady import SteadyStep
 
     cb, pub, hand, gc_first = [], [], [], []
     on_jet, write, compute = HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute
-    write_rows, link_outputs = OutputWriter.write_rows, node_module.link_outputs
+    step, stepped = SteadyStep.step, {}
 
     def on_jet_timed(self, msg):
         if not gc_first:
             gc_first.append([d["collections"] for d in gc.get_stats()])
         t0 = time.time_ns()
         on_jet(self, msg)
+        t1 = time.time_ns()
         if isinstance(msg, (bytes, bytearray)):
             sec, nsec = np.frombuffer(msg, "<u4", count=2, offset=4)
-            cb.append((int(sec) * 1_000_000_000 + int(nsec), t0, time.time_ns()))
+            s = int(sec) * 1_000_000_000 + int(nsec)
+            cb.append((s, t0, t1))
+            if s in stepped:  # the steady step: publishing (and bookkeeping) until the end
+                pub.append((s, stepped.pop(s), t1))
 
     def write_timed(self, outs, pub_bounds, pub_fields):
         t0 = time.time_ns()
@@ -59,23 +64,19 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
         pub.extend((o.stamp_sec * 1_000_000_000 + o.stamp_nanosec, t0, t1) for o in outs)
         return n
 
-    def write_rows_timed(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields):
-        t0 = time.time_ns()  # (the steady JointJet path publishes through write_rows)
-        n = write_rows(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields)
-        t1 = time.time_ns()
-        pub.extend((s, t0, t1) for s in stamps_ns)
-        return n
-
     def compute_timed(self, q, derivs, stamps, estimated, reuse=False):
         t0, c0 = time.time_ns(), time.thread_time_ns()
         r = compute(self, q, derivs, stamps, estimated, reuse)
         hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
         return r
 
-    def link_outputs_timed(ws, q, derivs, *, reuse=False):  # the steady path's pipeline call
+    def step_timed(self, raw, last):  # the steady JointJet path: one compiled call
         t0, c0 = time.time_ns(), time.thread_time_ns()
-        r = link_outputs(ws, q, derivs, reuse=reuse)
-        hand.append((time.time_ns() - t0, time.thread_time_ns() - c0))
+        r = step(self, raw, last)
+        t1 = time.time_ns()
+        hand.append((t1 - t0, time.thread_time_ns() - c0))
+        if r is not None:
+            stepped[r[0][0] * 1_000_000_000 + r[0][1]] = t1
         return r
 
     HyperkinNode._on_joint_jet, OutputWriter.write, N.InputHandler.compute = (
@@ -83,7 +84,7 @@ def as_node(out_dir: str, ros_args: list[str]) -> int:
         write_timed,
         compute_timed,
     )
-    OutputWriter.write_rows, node_module.link_outputs = write_rows_timed, link_outputs_timed
+    SteadyStep.step = step_timed
 
     def dump():
         gc_now = [d["collections"] for d in gc.get_stats()]
@@ -154,7 +155,8 @@ def main(argv=None) -> int:
     ):
         print(f"{name:34s} {pct(r[:, i])}")
     h = rec["hand"] * 1e-3
-    if len(h) > 10:  # InputHandler.compute: the pipeline call and the Output rows, per callback
+    # InputHandler.compute (the pipeline call and the Output rows) or the steady step, per call
+    if len(h) > 10:
         print(f"{'pipeline call wall':34s} {pct(h[:, 0])}")
         print(f"{'pipeline call thread CPU':34s} {pct(h[:, 1])}")
     tail = r[:, 3] > np.percentile(r[:, 3], 99)
