@@ -338,17 +338,27 @@ def _edge(qc, vc, fit, h, p, j, e_idx, cache):
     n = len(qc)
     lens = [min(2 * h + 1, n)] + [2 * x + 1 for x in _HALVES if h < x <= 2 * h and 2 * x < n]
     key = (p, int(e_idx[0]), len(e_idx), tuple(lens))
-    if key not in cache:
-        st = [_one_sided(L, e_idx, fit.period, p, fit)[2:4] for L in lens]
-        cache[key] = np.stack([v + b for v, b in st]), np.stack([v + _PEAK * b for v, b in st])
-    mse, sig2 = cache[key][0][:, :, j], cache[key][1][:, :, j]
+    ne = len(e_idx)
+    if key not in cache:  # every (window, index) pair in one batch
+        ls, es = np.repeat(lens, ne), np.tile(e_idx, len(lens))
+        _, _, var, b2, ginv = _one_sided(ls, es, fit.period, p, fit)
+        shape = (len(lens), ne, -1)
+        cache[key] = (
+            (var + b2).reshape(shape),
+            (var + _PEAK * b2).reshape(shape),
+            np.maximum(np.maximum(es, ls - 1 - es), 1).reshape(len(lens), ne),  # samples
+            ginv.reshape(len(lens), ne, p + 1, p + 1),
+        )
+    mse, sig2, hs_all, ginv_all = cache[key]
+    mse, sig2 = mse[:, :, j], sig2[:, :, j]
     pick = np.argmin(mse, axis=0)
-    val = np.zeros(len(e_idx))
+    val = np.zeros(ne)
     for g in np.unique(pick):
         rows = np.flatnonzero(pick == g)
-        L = lens[g]
-        u, hs, _, _, ginv = _one_sided(L, e_idx[rows], fit.period, p, fit, want_u=True)
-        val[rows] = _fit_values(u, hs, fit, p, ginv, qc[:L], None if vc is None else vc[:L], j)
+        L, hn = lens[g], hs_all[g, rows]
+        u = (np.arange(L)[None, :] - e_idx[rows, None]) / hn[:, None]
+        vw = None if vc is None else vc[:L]
+        val[rows] = _fit_values(u, hn * fit.period, fit, p, ginv_all[g, rows], qc[:L], vw, j)
     return val, np.sqrt(sig2[pick, np.arange(len(e_idx))])
 
 
