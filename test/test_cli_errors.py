@@ -67,6 +67,10 @@ CASES = [
      E_A + "'adir' is not a bag: no metadata.yaml and no .mcap files in it"),
     (["hyperkin", "analyze", "js", "--out", "full"], 2,
      E_A + "--out 'full' exists; pass --overwrite to replace it, or choose another --out"),
+    (["hyperkin", "analyze", "js", "--out", "js", "--overwrite"], 2,
+     E_A + "--out 'js' would replace the input bag 'js'; choose another --out"),
+    (["hyperkin", "analyze", "js/js.mcap", "--out", ".", "--overwrite"], 2,
+     E_A + "--out '.' would replace the input bag 'js/js.mcap'; choose another --out"),
     (["hyperkin", "analyze", "js", "--csv", "full"], 2,
      E_A + "--csv 'full' is a directory; give a file name"),
     (["hyperkin", "analyze", "js", "--plot", "full"], 2,
@@ -181,10 +185,14 @@ def test_one_line_and_exit_status(results, i):
     assert "Traceback" not in err and (out == "" or argv[0] == "hyperkin_node"), out
 
 
-def test_output_refused_for_a_directory_leaves_it_alone(results, workdir):
+def test_refused_outputs_leave_directories_and_the_input_alone(results, workdir):
     assert all(results[i][0] == 2 for i, c in enumerate(CASES) if "full" in c[0])
     assert sorted(p.name for p in (workdir / "full").iterdir()) == ["keep.txt"]
     assert (workdir / "full" / "keep.txt").read_text() == "keep"
+    from rosbags.rosbag2 import Reader
+
+    with Reader(workdir / "js") as r:  # still the recording, all of it
+        assert [c.topic for c in r.connections] == ["/joint_states"] and r.message_count == N
 
 
 @pytest.mark.parametrize("causal", [False, True])

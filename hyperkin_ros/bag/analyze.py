@@ -45,10 +45,26 @@ class Stage:
             self.pool.shutdown(wait=True)
 
 
+def _not_the_input(bag, out) -> None:
+    """An ``--out`` that is the input bag (or a directory holding it) would replace the
+    recording with the analysis."""
+    from pathlib import Path
+
+    if out:
+        b, o = Path(bag).resolve(), Path(out).resolve()
+        if o == b or o in b.parents:
+            raise ValueError(
+                f"--out {str(out)!r} would replace the input bag {str(bag)!r}; "
+                "choose another --out"
+            )
+
+
 def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> AnalysisSummary:
     """Analyse the joint topic of ``bag`` (see :mod:`hyperkin_ros.bag`).  User mistakes raise
     ``ValueError``."""
-    an = Analysis(bag, validated(opts, overrides))
+    opts = validated(opts, overrides)
+    _not_the_input(bag, opts.out)
+    an = Analysis(bag, opts)
     stage = Stage(an.process, an.threaded)
     ok = False
     try:
