@@ -52,7 +52,7 @@ MAX_HALF = 500  # largest half window, samples
 _HALVES = np.unique(np.round(np.geomspace(3, MAX_HALF, 28)).astype(int))
 _MIN_UNIFORM = 32
 _SPECTRUM = 16384  # Welch segment length of the level estimate, samples
-_MAX_BLOCKS = 16  # Welch segments used at most
+_MAX_BLOCKS = 8  # Welch segments used at most
 _PEAK = 2.0  # σ² = var + 2 bias²: the bias at a sinusoid's peak (√2 × its RMS), not its RMS
 
 
@@ -288,7 +288,9 @@ def _correlate(x, taps, v=None, vtaps=None):
     pad = nb * step + w - 1 - n
 
     def spectrum(sig, tp):
-        blocks = np.lib.stride_tricks.sliding_window_view(np.r_[sig, np.zeros(pad)], nfft)[::step]
+        padded = np.zeros(len(sig) + pad)
+        padded[: len(sig)] = sig
+        blocks = np.lib.stride_tricks.sliding_window_view(padded, nfft)[::step]
         xs = np.fft.rfft(blocks, axis=1)  # (nb, F)
         return xs[None] * np.fft.rfft(tp[:, ::-1], nfft, axis=1)[:, None]  # (J, nb, F)
 
@@ -362,11 +364,11 @@ def _edge(qc, vc, fit, h, p, j, e_idx, cache):
     return val, np.sqrt(sig2[pick, np.arange(len(e_idx))])
 
 
-def _apply_joint(qc, vc, fit, half, degree, emit):
-    """Derivatives and σ (N, order) of one joint on a uniform grid for the rows in ``emit``
-    (slice), each derivative j with its own half window and degree (2 h + 1 <= N)."""
+def _apply_joint(qc, vc, fit, half, degree, emit, out, sig):
+    """Derivatives and σ of one joint on a uniform grid into ``out``, ``sig`` (N, order) for the
+    rows in ``emit`` (slice), each derivative j with its own half window and degree
+    (2 h + 1 <= N)."""
     n, order = len(qc), fit.order
-    out, sig = np.zeros((n, order)), np.zeros((n, order))
     mmax = order + 4
     cache_s, cache_e = {}, {}
     hmax = int(np.max(half[:order]))
@@ -414,7 +416,6 @@ def _apply_joint(qc, vc, fit, half, degree, emit):
                 qc[::-1], None if vc is None else -vc[::-1], fit, h, p, j, n - 1 - end, cache_e
             )
             out[end, j], sig[end, j] = (-1.0) ** (j + 1) * val, sg
-    return out, sig
 
 
 @dataclass
@@ -473,17 +474,15 @@ def auto_derivatives(
             for c in range(dof):
                 wq, wv = _weights(tun.sigma_q[c], tun.sigma_v[c])
                 fit = _Fit(wq, wv, tun.rho[c], tb.period, order)
-                d, s = _apply_joint(
+                _apply_joint(
                     q[seg, c],
                     None if v is None else v[:, c],
                     fit,
                     tun.half[:, c],
                     tun.degree[:, c],
                     slice(lo - s0, hi - s0),
-                )
-                est.derivs[lo:hi, :, c], est.sigma[lo:hi, :, c] = (
-                    d[lo - s0 : hi - s0],
-                    s[lo - s0 : hi - s0],
+                    est.derivs[seg, :, c],
+                    est.sigma[seg, :, c],
                 )
         else:
             _stamps_fit(t[seg], q[seg], v, order, tun, est, s0, slice(lo, hi))
