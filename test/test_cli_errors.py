@@ -100,6 +100,8 @@ CASES = [
     (["hyperkin", "replay", "js", "--remap", "bad topic"], 2,
      E_R + "cannot publish on 'bad topic': Invalid topic name: topic name must not contain "
      "characters other than alphanumerics, '_', '~', '{', or '}':"),
+    (["hyperkin", "replay", "one", "--loop"], 2,
+     E_R + "--loop needs messages at different times; /joint_states has 1 at one time"),
     (["hyperkin", "check-trajectory", "missing.yaml"], 2,
      E_C + "trajectory file 'missing.yaml' does not exist"),
     (["hyperkin", "check-trajectory", "empty.yaml"], 2,
@@ -145,6 +147,9 @@ def workdir(tmp_path_factory):
         for i in range(N):
             t = 1_700_000_000_000_000_000 + i * 10_000_000
             w.write(c, t, B.encode_joint_state(t, names, np.sin(0.1 * i + np.arange(7))))
+    with Writer(d / "one", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/joint_states", B.JOINT_STATE, typestore=B.typestore())
+        w.write(c, 5, B.encode_joint_state(5, names, np.zeros(7)))
     (d / "adir").mkdir()
     (d / "full").mkdir()
     (d / "full" / "keep.txt").write_text("keep")

@@ -71,6 +71,7 @@ def _play_once(pub, messages, rate: float, clock: _Clock | None, stats: dict) ->
         n += 1
         stats["published"] += 1
         stats["duration"] = done + (now - start_wall)
+        stats["span"] = t - start_bag  # bag ns of this loop so far
     return n
 
 
@@ -132,7 +133,7 @@ def replay_bag(
     reader = open_reader(bag)
     own = context is None
     node = None
-    stats = {"published": 0, "duration": 0.0, "loops": 0}
+    stats = {"published": 0, "duration": 0.0, "loops": 0, "span": 0}
     try:
         conns = joint_connection(reader, topic, JOINT_TYPES)
         cls = _message_class(conns[0].msgtype)
@@ -158,6 +159,11 @@ def replay_bag(
             while True:
                 if not _play_once(pub, iter_raw(reader, conns, bag), rate, tick, stats):
                     raise ValueError(f"topic {conns[0].topic} has no messages")
+                if loop and stats["span"] <= 0:  # else an endless loop without any pause
+                    raise ValueError(
+                        f"--loop needs messages at different times; {conns[0].topic} has "
+                        f"{stats['published']} at one time"
+                    )
                 stats["loops"] += 1
                 if not loop:
                     break
