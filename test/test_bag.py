@@ -330,8 +330,13 @@ def test_bad_samples_are_skipped_and_counted(model, tmp_path):
     assert s.analysed == 197
     text = s.table()
     assert "gripper_finger" in text and "stamp_backwards: 1" in text
-    # the causal path counts like the node's handler
+    # the causal path counts like the node's handler.  (The node merges a message naming only
+    # some of the model's joints with the others' recent values, see joint_merge; the bag
+    # tools do not: here the partial message names none of them, which both reject.)
+    rows[120] = (t[120], B.encode_joint_state(int(t[120]), ["gripper_finger"], [0.01], ()))
+    bag = write_bag(tmp_path / "bad2", StoragePlugin.MCAP, B.JOINT_STATE, rows)
     s2 = B.analyze_bag(bag, causal=True)
+    assert s2.skipped["missing_joint"] == 1
     h = node_handler(model)
     node_outputs(h, bag, joint_state=True)
     want = {k: v for k, v in h.rejected.items()}
