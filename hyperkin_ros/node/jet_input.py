@@ -176,20 +176,6 @@ class SteadyJetReader:
                 np.empty((batch,) + self.jet.shape[1:]),
             )
 
-    def read_leading(self, msgs, last) -> tuple[list, list]:
-        """The leading messages of ``msgs`` this reader takes, into rows 0.. of ``q``/``jet``:
-        their (stamps, seqs); the rest (from the first it does not take) is for thechecks."""
-        self.reserve(len(msgs))
-        stamps, seqs = [], []
-        for raw in msgs:
-            r = self.read(raw, last, len(stamps)) if type(raw) is bytes else None
-            if r is None:
-                break
-            stamps.append(r[0])
-            seqs.append(r[1])
-            last = r[0]
-        return stamps, seqs
-
     def read(self, raw, last, i: int = 0):
         lay = self.layout
         if len(raw) != lay.size:

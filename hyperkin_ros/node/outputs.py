@@ -23,17 +23,6 @@ class OutputWriter:
     def matches(self, link_names, frame_id: str, order: int) -> bool:
         return self.key == (tuple(link_names), frame_id, int(order))
 
-    def write_rows(self, lo, rows, stamps_ns, estimated, pub_bounds, pub_fields) -> int:
-        """Publish the samples ``rows`` (None: all) of a LinkOutputs batch, stamps in ns."""
-        sub = lo if rows is None else _rows_of(lo, rows)
-        self._frows = f = self.fields.encode(sub, stamps_ns, estimated, rows=self._frows)
-        self._brows = b = self.bounds.encode(sub, stamps_ns, rows=self._brows)
-        fs, bs = self.fields.size, self.bounds.size
-        for i in range(len(stamps_ns)):
-            pub_bounds.publish(b[i, :bs].tobytes())
-            pub_fields.publish(f[i, :fs].tobytes())
-        return len(stamps_ns)
-
     def write(self, outs, pub_bounds, pub_fields) -> int:
         """Publish the :class:`~hyperkin_ros.node.handler.Output` objects ``outs`` (rows of one
         pipeline batch, or of several); returns how many were published."""
