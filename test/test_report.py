@@ -313,10 +313,14 @@ def test_seconds_over_adds_each_range_and_one_period():
 
 
 def test_report_path_mistakes_are_one_line(analysed, tmp_path, capsys):
-    for target, why in ((tmp_path / "no" / "r.html", "no folder"), (tmp_path, "a directory")):
+    cases = (
+        (tmp_path / "no" / "r.html", "cannot write report", "no folder"),
+        (tmp_path, f"--report {str(tmp_path)!r}", "is a directory; give a file name"),
+    )
+    for target, what, why in cases:
         rc = main(["analyze", str(analysed["bag"]), "--report", str(target)])
         err = capsys.readouterr().err.strip().splitlines()
-        assert rc == 2 and len(err) == 1 and "cannot write report" in err[0] and why in err[0]
+        assert rc == 2 and len(err) == 1 and what in err[0] and why in err[0], err
 
 
 def test_a_failed_write_keeps_the_old_report_and_leaves_no_temporary(tmp_path, monkeypatch):
