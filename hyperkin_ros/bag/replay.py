@@ -120,7 +120,7 @@ def replay_bag(
     initialised rclpy Context (default: initialise the global one here).
     """
     from .msgtypes import JOINT_TYPES
-    from .reading import iter_raw, joint_connection, open_reader
+    from .reading import damage_lines, iter_raw, joint_connection, open_reader
 
     _check(rate, clock, wait_subscribers, wait_timeout)
     try:
@@ -176,6 +176,8 @@ def replay_bag(
             + (f", /clock at {clock:g} Hz" if clock else "")
             + ")"
         )
+        for line in damage_lines(reader, reader.read.count, "replayed"):
+            log(f"warning: {line}")
         time.sleep(0.2)  # let the middleware flush the last reliable samples
         return dict(stats, topic=name, clock_messages=tick.published if tick else 0)
     finally:
