@@ -53,6 +53,69 @@ def _common(p, order_help="derivative order n (default 3)"):
     )
 
 
+def analysis_arguments(p, storage_help: str) -> None:
+    """The options of one bag's analysis, shared by ``analyze`` and ``fleet`` (defaults:
+    :class:`~.options.AnalyzeOptions`'), so a fleet analyses each bag as ``analyze`` does."""
+    from .options import AnalyzeOptions
+
+    defaults = AnalyzeOptions()
+    p.add_argument("--topic", help="JointState / JointJet topic (default: the bag's joint topic)")
+    _common(p)
+    p.add_argument(
+        "--storage", choices=["mcap", "sqlite3"], default=defaults.storage, help=storage_help
+    )
+    p.add_argument(
+        "--no-fields", action="store_true", help="only the JerkBoundArray topic in the output bag"
+    )
+    p.add_argument(
+        "--causal",
+        action="store_true",
+        help="estimate JointState derivatives with the node's causal estimator "
+        "(default: the offline centred fit)",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        default=defaults.window,
+        help="fixed estimator window, samples (default: self-tuned per joint; --causal: 15)",
+    )
+    p.add_argument(
+        "--degree", type=int, default=0, help="estimator polynomial degree (0: the order)"
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=defaults.timeout,
+        help="stamp gap that restarts the estimator, s",
+    )
+    p.add_argument(
+        "--no-velocity", action="store_true", help="ignore JointState velocities in the fit"
+    )
+
+
+def analysis_options(args, **outputs):
+    """:class:`~.options.AnalyzeOptions` from :func:`analysis_arguments`' values plus the
+    caller's output settings (``out``, ``csv``, …)."""
+    from .options import AnalyzeOptions
+
+    return AnalyzeOptions(
+        topic=args.topic,
+        order=args.order,
+        urdf=args.urdf,
+        storage=args.storage,
+        causal=args.causal,
+        window=args.window,
+        degree=args.degree or None,
+        timeout=args.timeout,
+        use_velocity=not args.no_velocity,
+        jerk_limit=args.jerk_limit,
+        link_jerk=_limits(args),
+        write_fields=not args.no_fields,
+        links=tuple(args.links or ()),
+        **outputs,
+    )
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "analyze",
@@ -67,46 +130,15 @@ def register(sub) -> None:
         help="rosbag2 directory (MCAP or sqlite3), a bare .mcap file, or a directory of .mcap "
         "files without metadata.yaml",
     )
-    p.add_argument("--topic", help="JointState / JointJet topic (default: the bag's joint topic)")
-    _common(p)
+    analysis_arguments(p, storage_help="storage of --out (default mcap)")
     p.add_argument(
         "--out", help="write a rosbag2 bag with MotionFieldArray and JerkBoundArray topics"
-    )
-    p.add_argument(
-        "--storage",
-        choices=["mcap", "sqlite3"],
-        default="mcap",
-        help="storage of --out (default mcap)",
-    )
-    p.add_argument(
-        "--no-fields", action="store_true", help="write only the JerkBoundArray topic to --out"
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out bag")
     p.add_argument("--csv", help="CSV with one row per sample and link")
     p.add_argument("--plot", help="PNG plot of the per-link jerk bound against time")
     p.add_argument(
         "--report", help="self-contained HTML report: plots over time and the links ranked"
-    )
-    p.add_argument(
-        "--causal",
-        action="store_true",
-        help="estimate JointState derivatives with the node's causal estimator "
-        "(default: the offline centred fit)",
-    )
-    p.add_argument(
-        "--window",
-        type=int,
-        default=None,
-        help="fixed estimator window, samples (default: self-tuned per joint; --causal: 15)",
-    )
-    p.add_argument(
-        "--degree", type=int, default=0, help="estimator polynomial degree (0: the order)"
-    )
-    p.add_argument(
-        "--timeout", type=float, default=0.1, help="stamp gap that restarts the estimator, s"
-    )
-    p.add_argument(
-        "--no-velocity", action="store_true", help="ignore JointState velocities in the fit"
     )
     p.add_argument(
         "--progress",
@@ -164,26 +196,14 @@ def _limits(args):
 
 
 def _cmd_analyze(args) -> int:
-    from .analyze import AnalyzeOptions, analyze_bag
+    from .analyze import analyze_bag
 
-    opts = AnalyzeOptions(
-        topic=args.topic,
-        order=args.order,
-        urdf=args.urdf,
+    opts = analysis_options(
+        args,
         out=args.out,
-        storage=args.storage,
         csv=args.csv,
         plot=args.plot,
         report=args.report,
-        causal=args.causal,
-        window=args.window,
-        degree=args.degree or None,
-        timeout=args.timeout,
-        use_velocity=not args.no_velocity,
-        jerk_limit=args.jerk_limit,
-        link_jerk=_limits(args),
-        write_fields=not args.no_fields,
-        links=tuple(args.links or ()),
         progress=args.progress,
         overwrite=args.overwrite,
     )

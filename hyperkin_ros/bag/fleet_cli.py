@@ -9,10 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from .cli import _common, _limits
-from .options import AnalyzeOptions
-
-DEFAULTS = AnalyzeOptions()  # the defaults of analyze_bag, so a fleet analyses as analyze does
+from .cli import analysis_arguments, analysis_options
 
 __all__ = ["register"]
 
@@ -34,30 +31,13 @@ def register(sub) -> None:
         type=int,
         help="worker processes of the local cluster (default: one per CPU; not with --scheduler)",
     )
-    p.add_argument("--topic", help="JointState / JointJet topic (default: each bag's joint topic)")
-    _common(p)
+    analysis_arguments(p, storage_help="storage of the output bags (default mcap)")
     p.add_argument("--no-bag", action="store_true", help="no output bag (DIR/<bag>/fields/)")
-    p.add_argument(
-        "--no-fields", action="store_true", help="only the JerkBoundArray topic in the output bag"
-    )
-    p.add_argument("--storage", choices=["mcap", "sqlite3"], default=DEFAULTS.storage)
     p.add_argument("--csv", action="store_true", help="DIR/<bag>/bounds.csv per sample and link")
     p.add_argument("--plot", action="store_true", help="DIR/<bag>/jerk.png")
     p.add_argument(
         "--no-report", action="store_true", help="no HTML reports (DIR/report.html, DIR/<bag>/)"
     )
-    p.add_argument("--causal", action="store_true", help="the node's causal estimator")
-    p.add_argument(
-        "--window",
-        type=int,
-        default=DEFAULTS.window,
-        help="fixed estimator window (default: self-tuned)",
-    )
-    p.add_argument("--degree", type=int, default=0, help="estimator degree (0: the order)")
-    p.add_argument(
-        "--timeout", type=float, default=DEFAULTS.timeout, help="stamp gap restarting the fit, s"
-    )
-    p.add_argument("--no-velocity", action="store_true", help="ignore JointState velocities")
     p.add_argument("--overwrite", action="store_true", help="replace results of an earlier fleet")
     p.add_argument(
         "--progress",
@@ -73,21 +53,7 @@ def _cmd_fleet(args) -> int:
 
     if args.scheduler and args.workers is not None:
         raise ValueError("--workers starts a local cluster; with --scheduler the cluster is yours")
-    opts = AnalyzeOptions(
-        topic=args.topic,
-        order=args.order,
-        urdf=args.urdf,
-        storage=args.storage,
-        causal=args.causal,
-        window=args.window,
-        degree=args.degree or None,
-        timeout=args.timeout,
-        use_velocity=not args.no_velocity,
-        jerk_limit=args.jerk_limit,
-        link_jerk=_limits(args),
-        write_fields=not args.no_fields,
-        links=tuple(args.links or ()),
-    )
+    opts = analysis_options(args)
     wanted = (not args.no_bag, args.csv, args.plot, not args.no_report)
     files = [f for f, on in zip(("bag", "csv", "plot", "report"), wanted) if on]
     res = run_fleet(
