@@ -38,7 +38,7 @@ class MergeOracle:
         """The single-message path's window (every joint; its own timeout) becomes a group."""
         g = self.groups[frozenset(range(self.dof))] = _G(range(self.dof), 0, timeout)
         g.n, g.dq, g.huge, g.stamp = n, dq, huge, stamp
-        self.newest, self.seen = stamp, set(range(self.dof))
+        self.newest, self.last, self.seen = stamp, stamp, set(range(self.dof))
 
     def backwards(self, cols, t) -> bool:
         g = self.groups.get(frozenset(cols))

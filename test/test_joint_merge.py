@@ -348,3 +348,20 @@ def test_handler_stream_turning_split_keeps_the_window():
         np.testing.assert_allclose(rb.max_jerk, ra.max_jerk, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(rb.derivatives, ra.derivatives, rtol=1e-12, atol=1e-12)
     assert b.estimator_resets == a.estimator_resets == 0
+
+
+def test_handler_stream_turning_split_with_an_older_partial_message_only_updates_its_group():
+    """The single-message path answered its last stamp: after adoption that instant counts as
+    closed, so a partial message older than it updates its group only (no output, no
+    rejection; found by the fuzz test: it was answered as a new instant at the older stamp)."""
+    traj = Cubic(7, seed=12)
+    h = InputHandler(IIWA)
+    names = IIWA.joint_names
+    for i in range(20):
+        t = T0 + i * MS
+        assert isinstance(h.handle_joint_state(js(t, names, traj.jet(t)[0])), Output) or i < 4
+    accepted, rejected = h.accepted, sum(h.rejected.values())
+    t_old = T0 + 19 * MS - MS // 2
+    assert h.handle_joint_state_merged(js(t_old, names[:4], traj.jet(t_old)[0][:4])) == []
+    assert (h.accepted, sum(h.rejected.values())) == (accepted, rejected)
+    assert h._merge.last == T0 + 19 * MS

@@ -100,9 +100,11 @@ class JointStateMerger:
     def adopt(self, estimator, stamp: int) -> None:
         """Take over the estimator of the single-message path (every joint), whose latest sample
         is at ``stamp`` ns, as the group of every joint: a stream that turns split keeps its
-        window (the group's jet comes with its next message)."""
+        window (the group's jet comes with its next message).  The single path answered the
+        instant ``stamp`` already: it counts as the last closed one (older messages update their
+        group only)."""
         g = self._new_group(tuple(range(self.dof)), np.arange(self.dof), estimator)
-        g.stamp = self.newest = stamp
+        g.stamp = self.newest = self.last = stamp
         self._seen[:], self._all_seen = True, True
 
     def last_stamp(self, key: tuple):
