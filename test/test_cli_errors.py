@@ -230,3 +230,42 @@ def test_check_limits_names_canonical_keys_and_aliases():
     alias = check_limits(b, {"jerk_limit": 1e9, "jerk_limits": {"iiwa_link_7": limit7}})
     canon = check_limits(b, {"jerk": 1e9, "link_jerk": {"iiwa_link_7": limit7}})
     assert alias.exceeded_links() == canon.exceeded_links() == ["iiwa_link_7"]
+
+
+def test_per_link_limit_of_a_link_a_later_model_lacks_is_named_when_it_loads(workdir):
+    """No model at start-up (waiting for robot_description), so jerk_limits.<link> cannot be
+    checked then; the model that comes later (here the timeout's bundled fallback) is checked
+    when it loads: one WARN naming the parameter, the node keeps running."""
+    import signal
+    import threading
+    import time
+
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    argv = ["hyperkin_node", "--ros-args", "-p", "robot_description_timeout:=0.5"]
+    argv += ["-p", "jerk_limits.nope:=3.0", "-p", "jerk_limits.iiwa_link_7:=4.0"]
+    proc = subprocess.Popen(
+        [shutil.which(argv[0])] + argv[1:],
+        cwd=workdir,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 90
+    try:
+        while not any("has no such link" in x for x in lines) and time.monotonic() < deadline:
+            assert proc.poll() is None, "".join(lines)
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        reader.join(timeout=10)
+    err = "".join(lines)
+    warns = [x for x in err.splitlines() if "has no such link" in x]
+    assert len(warns) == 1 and warns[0].startswith("[WARN]"), err
+    assert "jerk_limits.nope: the robot model from bundled iiwa" in warns[0], warns
+    assert "iiwa_link_7" not in warns[0].partition("(ignored")[0], warns
+    assert proc.returncode == 0 and "Traceback" not in err, err

@@ -91,6 +91,7 @@ def main(args=None) -> int:
         try:
             node = HyperkinNode()
             unknown_link_limits(limits, node.handler.model)
+            node.requested_link_limits = set(limits)  # checked again by each later model
             executor = make_executor(node.get_parameter("executor").value)
         except Exception as exc:
             print(f"hyperkin_node: refusing to start: {_one_line(exc)}", file=sys.stderr)
@@ -101,7 +102,8 @@ def main(args=None) -> int:
         gc.collect()
         gc.freeze()
         node.get_logger().info(
-            f"ready: order {node.handler.config.order}, model {node.handler.model_source}, "
+            f"ready: order {node.handler.config.order}, model "
+            f"{node.handler.model_source if node.handler.model else node.model_wait_reason()}, "
             f"executor {node.get_parameter('executor').value}"
         )
         spin_until(executor, stop)

@@ -78,6 +78,9 @@ class HyperkinNode(Node):
         self.markers_published = 0
         self.batches = Counter()  # how many callbacks processed k samples at once
         self.last_over: list[str] = []
+        # jerk_limits.<link> names given at start-up (-p, --params-file; set by main.py): a
+        # model without such a link is named in a WARN when it loads
+        self.requested_link_limits: set[str] = set()
         self._writer: OutputWriter | None = None
         self._markers = None
         self._last_marker = -math.inf
@@ -347,6 +350,14 @@ class HyperkinNode(Node):
             f"robot model from {label}: robot {robot_name(model)!r}, "
             f"{len(model.link_names)} links, {model.dof} joints, root {model.root!r}"
         )
+        unknown = sorted(  # -p / params-file limits of links this model lacks (main.py's)
+            n for n in self.requested_link_limits if n.partition(".")[2] not in model.link_names
+        )
+        if unknown:
+            self.get_logger().warn(
+                f"{', '.join(unknown)}: the robot model from {label} has no such link "
+                f"(ignored; links: {', '.join(model.link_names)})"
+            )
         missing = [_missing_mesh(w.message) for w in caught if w.category is RuntimeWarning]
         if missing:
             self.get_logger().warn(
