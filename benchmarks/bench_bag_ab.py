@@ -2,6 +2,7 @@
 alternating.
 
     python benchmarks/bench_bag_ab.py OLD_ROOT [NEW_ROOT] [--seconds 600] [--rounds 2]
+        [--kind jet|state|both]
 
 OLD_ROOT / NEW_ROOT: directories holding a ``hyperkin_ros`` package (e.g. an export of an
 older commit: ``git archive COMMIT hyperkin_ros hyperkin_msgs | tar -x -C /tmp/old``;
@@ -71,13 +72,20 @@ def main():
     ap.add_argument("new", type=Path, nargs="?", default=HERE.parent)
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument(
+        "--kind",
+        choices=["jet", "state", "both"],
+        default="both",
+        help="which bags (default both)",
+    )
     args = ap.parse_args()
     sys.path.insert(0, str(HERE))
     from bench_bag import generate
 
     tmp = Path(tempfile.mkdtemp(prefix="hyperkin_ab_"))
     try:
-        bags = {kind: tmp / kind for kind in ("jet", "state")}
+        kinds = ("jet", "state") if args.kind == "both" else (args.kind,)
+        bags = {kind: tmp / kind for kind in kinds}
         warm = {kind: tmp / f"{kind}_warm" for kind in bags}
         for kind, p in bags.items():
             n = generate(p, args.seconds, kind=kind)
