@@ -150,7 +150,9 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     node = rclpy.create_node("hyperkin_demo")
-    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    # 1 s of samples at 1 kHz each way (the node's own depths are 500): a stall of this
+    # process must not drop samples in its own queues and be counted against the node
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     pub = node.create_publisher(JointJet, "/joint_jet", qos)
     received = []  # (recv_ns, stamp_ns, max_jerk (L,), any_exceeded)
     link_names: list[str] = []
