@@ -68,9 +68,14 @@ def read_rosbags(bag, names):
 
 
 def read_mcap(bag, names):
-    from mcap.reader import make_reader
-
     (f,) = Path(bag).glob("*.mcap")
+    return read_mcap_file(f, names)
+
+
+def read_mcap_file(f, names):
+    """JointJet samples of one .mcap file read through the ``mcap`` package's public
+    ``iter_messages`` and decoded as the bag tools do (also used by bench_bag_salvage.py)."""
+    from mcap.reader import make_reader
 
     def batches(it, size=20000):
         times, raws = [], []

@@ -17,15 +17,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from hyperkin_ros import bag as B
-from hyperkin_ros.bag.decoding import Decoder, decode_batches
 from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.resources import bundled_urdf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_bag import generate  # noqa: E402
+from bench_bag_io import read_mcap_file  # noqa: E402
 
 
 def read(path, names, chunk_reader=True):
@@ -42,23 +41,7 @@ def read(path, names, chunk_reader=True):
 
 
 def read_mcap_public(path, names):
-    from mcap.reader import make_reader
-
-    def batches(it, size=20000):
-        times, raws = [], []
-        for _, _, m in it:
-            times.append(m.log_time)
-            raws.append(m.data)
-            if len(raws) >= size:
-                yield np.array(times, np.int64), None, raws
-                times, raws = [], []
-        if raws:
-            yield np.array(times, np.int64), None, raws
-
-    with open(path, "rb") as f:
-        it = make_reader(f).iter_messages(topics=["/joint_jet"], log_time_order=True)
-        dec = Decoder(B.JOINT_JET, names, 3)
-        return sum(len(ch.stamps) for ch in decode_batches(dec, batches(it), 20000)), 0
+    return read_mcap_file(path, names), 0
 
 
 def main():
