@@ -62,7 +62,7 @@ class Harness:
         self.ex = make_executor("events", context=context)
         self.ex.add_node(self.node)
         self.ex.add_node(self.peer)
-        self.spin_until(
+        matched = self.spin_until(  # (discovery can take seconds on a loaded machine)
             lambda: (
                 self.jet.get_subscription_count()
                 and self.js.get_subscription_count()
@@ -70,8 +70,9 @@ class Harness:
                 and self.node.pub_fields.get_subscription_count()
                 and self.node.pub_markers.get_subscription_count()
             ),
-            5,
+            20,
         )
+        assert matched, "the peer and the node did not match within 20 s"
 
     def spin_until(self, pred, timeout=5.0):
         end = time.monotonic() + timeout
@@ -204,6 +205,7 @@ def test_joint_jet_fields_match_model(make, order):
         samples.append((q, d, stamp))
         h.jet.publish(msg)
     h.wait_outputs(4)
+    h.spin_until(lambda: len(h.got["markers"]) >= 4)  # (published after the two outputs)
     h.settle()
     assert len(h.got["fields"]) == len(h.got["bounds"]) == 4  # exactly one output per input
     assert len(h.got["markers"]) == 4
