@@ -67,7 +67,7 @@ class CausalTuner:
         if m < 32 or np.any(np.diff(t) <= 0):
             return
         tb = A.time_base(t, self.time_base)
-        if tb.kind != "uniform":
+        if tb.kind != "uniform" or (self.time_base == "auto" and not _on_clock(t, tb)):
             self.taps = None
             return
         v = v if np.all(np.isfinite(v)) else None
@@ -89,6 +89,14 @@ class CausalTuner:
                 return None  # velocities went missing since the tuning: wait for the next one
             out += np.einsum("jlc,lc->jc", tv, v)
         return out, sig, int(t[L - 1 - d])
+
+
+def _on_clock(t, tb) -> bool:
+    """The stamps stay near the clock's line: 90 % of them within a quarter period (a random
+    walk of true irregular stamps can pass the MAD test of a short history; host jitter of
+    a periodic clock, up to ~15 % of the period, passes this one)."""
+    r = (t - t[0]).astype(float) * 1e-9 - tb.times
+    return float(np.quantile(np.abs(r - np.median(r)), 0.9)) <= 0.25 * tb.period
 
 
 def _causal_taps(q, v, period, order, d):

@@ -1,0 +1,154 @@
+"""StreamEstimator (the node's streaming estimator): exact on polynomials at irregular true
+stamps with and without ``delay``, each sample answered exactly once in stamp order, gaps,
+flush, refusals."""
+
+from math import factorial
+
+import numpy as np
+import pytest
+
+from hyperkin_ros.estimator import StreamEstimator
+
+T0 = 1_700_000_000 * 10**9
+
+
+def poly(coef, t, k=0):
+    """k-th derivative at t (s) of sum_j coef[j] t^j (coef (d+1, dof))."""
+    out = np.zeros(coef.shape[1])
+    for j in range(k, coef.shape[0]):
+        out += coef[j] * t ** (j - k) * factorial(j) / factorial(j - k)
+    return out
+
+
+def run(est, stamps, q, dq=None, flush=True):
+    """Push every sample; {stamp: (q, derivs, sigma)} of the answers (copied), and the order."""
+    got, order = {}, []
+    for i, s in enumerate(stamps):
+        r = est.push(s, q[i], None if dq is None else dq[i])
+        for st, qq, d, sg in zip(*r):
+            assert int(st) not in got, "a sample answered twice"
+            got[int(st)] = (qq.copy(), d.copy(), sg.copy())
+            order.append(int(st))
+    if flush:
+        for st, qq, d, sg in zip(*est.flush()):
+            got[int(st)] = (qq.copy(), d.copy(), sg.copy())
+            order.append(int(st))
+    return got, order
+
+
+@pytest.mark.parametrize("window", [0, 12])
+@pytest.mark.parametrize("delay", [0.0, 0.02])
+@pytest.mark.parametrize("with_v", [False, True])
+def test_exact_for_polynomials_at_irregular_stamps(window, delay, with_v):
+    rng = np.random.default_rng(3 + window)
+    dof = 7
+    coef = rng.normal(size=(4, dof)) * 0.5
+    stamps = T0 + np.cumsum(rng.integers(400_000, 1_600_000, 400))
+    ts = (stamps - T0) * 1e-9 - 0.2
+    q = np.array([poly(coef, t) for t in ts])
+    dq = np.array([poly(coef, t, 1) for t in ts]) if with_v else None
+    est = StreamEstimator(dof, 3, window=window, delay=delay)
+    got, order = run(est, stamps, q, dq)
+    assert order == sorted(order)  # in stamp order
+    assert est.held == 0
+    # every sample answered once, but the first (fewer than the fit needs, delay 0)
+    assert len(got) >= len(stamps) - (0 if delay else 3)
+    worst = 0.0
+    for st, (qq, d, sg) in got.items():
+        i = int(np.searchsorted(stamps, st))
+        if i < 15 and not delay:
+            continue  # warm-up windows of a few ms amplify rounding (exact in exact arithmetic)
+        np.testing.assert_array_equal(qq, q[i])
+        exact = np.array([poly(coef, ts[i], k) for k in (1, 2, 3)])
+        worst = max(worst, float(np.max(np.abs(d - exact) / (1 + np.abs(exact)))))
+        assert np.all(sg >= 0) and np.all(sg < 1e-4)  # σ at the rounding level
+    assert worst < 1e-6, worst
+
+
+def test_delay_holds_the_newest_samples_and_answers_each_once():
+    rng = np.random.default_rng(5)
+    n, period = 300, 1_000_000
+    stamps = T0 + np.arange(n) * period + rng.integers(-20_000, 20_000, n)
+    q = np.cumsum(rng.normal(size=(n, 2)), axis=0) * 1e-3
+    est = StreamEstimator(2, 3, window=9, delay=0.01)
+    seen = []
+    for i in range(n):
+        r = est.push(stamps[i], q[i])
+        assert r.derivs.shape == (len(r), 3, 2) and r.sigma.shape == (len(r), 3, 2)
+        assert r.stamps.dtype == np.int64 and r.q.shape == (len(r), 2)
+        # the answered samples are those delay (10 ms) or more before the newest
+        assert np.all(r.stamps <= stamps[i] - est.delay_ns)
+        seen += r.stamps.tolist()
+        # the held ones are newer than that
+        held = stamps[i + 1 - est.held : i + 1]
+        assert np.all(held > stamps[i] - est.delay_ns)
+        assert est.held in (9, 10, 11) or (i < 12 and est.held == i + 1)
+    last = est.flush()
+    assert est.held == 0 and len(est.flush()) == 0
+    seen += last.stamps.tolist()
+    assert seen == stamps.tolist()  # every sample exactly once, in order, with its own stamp
+
+
+def test_gap_answers_the_held_samples_and_restarts():
+    est = StreamEstimator(1, 1, window=5, degree=1, timeout=0.05, delay=0.003)
+    for i in range(20):
+        r = est.push(T0 + i * 10**6, [2.0 * i * 1e-3])
+    assert est.held == 3 and est.resets == 0
+    r = est.push(T0 + 10**9, [7.0])  # 1 s gap: the 3 held samples come back, one-sided
+    assert r.stamps.tolist() == [T0 + i * 10**6 for i in (17, 18, 19)]
+    np.testing.assert_allclose(r.derivs[:, 0, 0], 2.0, rtol=1e-9)
+    assert est.resets == 1 and est.count == 1 and est.held == 1
+    with pytest.raises(ValueError, match="does not increase"):
+        est.push(T0 + 10**9, [7.0])
+    assert est.count == 1  # refused: the state is untouched
+    for i in range(1, 10):
+        est.push(T0 + 10**9 + i * 10**6, [7.0 + 0.005 * i])
+    r = est.flush()
+    np.testing.assert_allclose(r.derivs[:, 0, 0], 5.0, rtol=1e-9)  # no fit across the gap
+
+
+def test_delay_zero_answers_this_sample_or_says_why_not():
+    est = StreamEstimator(3, 3, window=8)
+    r = est.push(T0, np.zeros(3))
+    assert len(r) == 0 and "warm-up" in est.reason
+    for i in range(1, 4):
+        r = est.push(T0 + i * 10**6, np.full(3, i * 1e-3))
+    assert len(r) == 1 and r.stamps[0] == T0 + 3 * 10**6 and est.reason is None
+    np.testing.assert_allclose(r.derivs[0, 0], 1.0, rtol=1e-9)
+    est.reset()
+    assert est.count == 0 and est.resets == 1 and len(est.push(T0 + 10**10, np.zeros(3))) == 0
+
+
+@pytest.mark.parametrize(
+    "kw,text",
+    [
+        ({"window": -1}, "window must be an integer >= 0"),
+        ({"window": 2.5}, "window must be an integer"),
+        ({"window": 3}, r"window \(3\) must be at least degree \+ 1"),
+        ({"delay": -0.01}, "delay must be a finite number >= 0"),
+        ({"delay": float("nan")}, "delay must be a finite number >= 0"),
+        ({"delay": "soon"}, "delay must be a number"),
+        ({"time_base": "clock"}, "time_base must be one of auto, stamps, uniform"),
+        ({"window": 15, "degree": 2}, r"degree \(2\) must be >= order \(3\)"),
+        ({"degree": 4}, "degree needs a fixed window"),
+        ({"timeout": 0}, "timeout must be a finite number > 0"),
+        ({"timeout": float("inf")}, "timeout must be a finite number > 0"),
+    ],
+)
+def test_bad_parameters_refused_with_one_line(kw, text):
+    with pytest.raises(ValueError, match=text) as info:
+        StreamEstimator(7, 3, **kw)
+    assert "\n" not in str(info.value)
+
+
+def test_bad_samples_refused():
+    est = StreamEstimator(3, 2, window=5)
+    with pytest.raises(ValueError, match="shape"):
+        est.push(T0, np.zeros(4))
+    with pytest.raises(ValueError, match="non-finite"):
+        est.push(T0, [0.0, np.nan, 0.0])
+    with pytest.raises(ValueError, match="dq must have shape"):
+        est.push(T0, np.zeros(3), np.zeros(2))
+    assert est.count == 0
+    with pytest.raises(ValueError, match="dof"):
+        StreamEstimator(0, 3)
