@@ -55,8 +55,9 @@ class LinkOutputs:
     ``bounds.prepare_geometry``'s ``point_radius``, by default the field at its origin);
     ``limit`` (S,) m/s³, the jerk limit applied (inf: none, and for n < 3); ``exceeded``
     (B, S), ``margin`` (B, S) (inf without a limit); ``finite`` (B,): every output of the sample
-    is finite.  The arrays belong to this result (a later call does not touch them) unless
-    ``reuse`` was asked for.
+    is finite; ``max_jerk_sigma`` (B, S) m/s³: 1σ of ``max_jerk`` from the joint derivatives' 1σ
+    (0 for exact input and for n < 3).  The arrays belong to this result (a later call does not
+    touch them) unless ``reuse`` was asked for.
     """
 
     link_names: tuple[str, ...]
@@ -72,6 +73,7 @@ class LinkOutputs:
     exceeded: np.ndarray
     margin: np.ndarray
     finite: np.ndarray
+    max_jerk_sigma: np.ndarray
 
     @property
     def angular_velocity(self) -> np.ndarray:
@@ -276,6 +278,7 @@ class Workspace:
             exceeded=np.empty((batch, s), np.bool_),
             margin=np.empty((batch, s)),
             finite=np.empty(batch, np.bool_),
+            max_jerk_sigma=np.zeros((batch, s)),
         )
 
 

@@ -45,6 +45,7 @@ DBL_MAX = sys.float_info.max
 
 BOUNDS_PER_LINK = (
     "max_jerk",
+    "max_jerk_sigma",
     "point.x",
     "point.y",
     "point.z",
@@ -195,10 +196,23 @@ def _fill_fields(u8, f64, slots, est_at, phi, a, origin, angular, stamps, est):
 
 
 def _fill_bounds(
-    u8, f64, slots, bool_at, bound, point, position, limit, exceeded, margin, stamps, dbl_max
+    u8,
+    f64,
+    slots,
+    bool_at,
+    bound,
+    sigma,
+    point,
+    position,
+    limit,
+    exceeded,
+    margin,
+    stamps,
+    dbl_max,
 ):
-    """The compiled :meth:`JerkBoundArrayLayout.encode`: per sample the stamp, per link the eight
-    doubles of BOUNDS_PER_LINK and ``exceeded``, then ``any_exceeded``."""
+    """The compiled :meth:`JerkBoundArrayLayout.encode`: per sample the stamp, per link the nine
+    doubles of BOUNDS_PER_LINK (``sigma`` (B, S): max_jerk_sigma, m/s³) and ``exceeded``, then
+    ``any_exceeded``."""
     batch, ns, m = bound.shape[0], bound.shape[1], bound.shape[2]
     for b in range(batch):
         _put_stamp(u8, b, stamps[b])
@@ -207,19 +221,21 @@ def _fill_bounds(
             row = slots[i]
             if m >= 3:
                 f64[b, row[0]] = bound[b, i, 2]
-                f64[b, row[1]] = point[b, i, 2, 0]
-                f64[b, row[2]] = point[b, i, 2, 1]
-                f64[b, row[3]] = point[b, i, 2, 2]
+                f64[b, row[1]] = sigma[b, i]
+                f64[b, row[2]] = point[b, i, 2, 0]
+                f64[b, row[3]] = point[b, i, 2, 1]
+                f64[b, row[4]] = point[b, i, 2, 2]
             else:
                 f64[b, row[0]] = 0.0
-                f64[b, row[1]] = position[b, i, 0]
-                f64[b, row[2]] = position[b, i, 1]
-                f64[b, row[3]] = position[b, i, 2]
-            f64[b, row[4]] = limit[i] if np.isfinite(limit[i]) else 0.0
+                f64[b, row[1]] = 0.0
+                f64[b, row[2]] = position[b, i, 0]
+                f64[b, row[3]] = position[b, i, 1]
+                f64[b, row[4]] = position[b, i, 2]
+            f64[b, row[5]] = limit[i] if np.isfinite(limit[i]) else 0.0
             mg = margin[b, i]
-            f64[b, row[5]] = mg if np.isfinite(mg) else (dbl_max if mg > 0 else -dbl_max)
-            f64[b, row[6]] = bound[b, i, 0]
-            f64[b, row[7]] = bound[b, i, 1] if m >= 2 else 0.0
+            f64[b, row[6]] = mg if np.isfinite(mg) else (dbl_max if mg > 0 else -dbl_max)
+            f64[b, row[7]] = bound[b, i, 0]
+            f64[b, row[8]] = bound[b, i, 1] if m >= 2 else 0.0
             x = exceeded[b, i]
             u8[b, bool_at[i]] = 1 if x else 0
             anyx = anyx or x
@@ -302,7 +318,7 @@ class JerkBoundArrayLayout(_Template):
         w.u32(len(self.link_names))
         for name in self.link_names:
             w.string(name)
-            w.f64(5)  # max_jerk, point x y z, limit
+            w.f64(6)  # max_jerk, max_jerk_sigma, point x y z, limit
             w.bool()  # exceeded
             w.f64(3)  # margin, max_speed, max_acceleration
         w.bool()  # any_exceeded
@@ -310,16 +326,17 @@ class JerkBoundArrayLayout(_Template):
 
     @staticmethod
     def values(out) -> np.ndarray:
-        """(B, S, 8) float64 of a LinkOutputs in message order (limit 0 and margin ±DBL_MAX where
-        there is no limit, so that what is published stays finite)."""
+        """(B, S, 9) float64 of a LinkOutputs in message order (limit 0 and margin ±DBL_MAX where
+        there is no limit, so that what is published stays finite; max_jerk_sigma 0 for n < 3)."""
         b, s = out.exceeded.shape
         v = np.empty((b, s, len(BOUNDS_PER_LINK)))
         v[:, :, 0] = out.max_jerk
-        v[:, :, 1:4] = out.jerk_point
-        v[:, :, 4] = np.where(np.isfinite(out.limit), out.limit, 0.0)
-        v[:, :, 5] = np.clip(out.margin, -DBL_MAX, DBL_MAX)
-        v[:, :, 6] = out.max_speed
-        v[:, :, 7] = out.max_acceleration
+        v[:, :, 1] = out.max_jerk_sigma if out.order >= 3 else 0.0
+        v[:, :, 2:5] = out.jerk_point
+        v[:, :, 5] = np.where(np.isfinite(out.limit), out.limit, 0.0)
+        v[:, :, 6] = np.clip(out.margin, -DBL_MAX, DBL_MAX)
+        v[:, :, 7] = out.max_speed
+        v[:, :, 8] = out.max_acceleration
         return v
 
     def encode(self, out, stamps_ns, rows: np.ndarray | None = None) -> np.ndarray:
@@ -332,6 +349,7 @@ class JerkBoundArrayLayout(_Template):
                 self.slots,
                 self.bool_at,
                 out.bound,
+                out.max_jerk_sigma,
                 out.point,
                 out.position,
                 out.limit,

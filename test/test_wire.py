@@ -35,6 +35,7 @@ def test_output_layouts_equal_rclpy(order, links):
     out = pipeline.link_outputs(
         ws, rng.uniform(-1, 1, (3, IIWA.dof)), rng.uniform(-3, 3, (3, order, IIWA.dof))
     )
+    out.max_jerk_sigma[...] = rng.uniform(0.1, 2.0, out.max_jerk_sigma.shape)  # distinct values
     stamps = [1, 10**9 + 5, (2**31 - 1) * 10**9 + 7]  # int32 seconds at most
     fl = wire.MotionFieldArrayLayout(ws.link_names, order, "world")
     bl = wire.JerkBoundArrayLayout(ws.link_names, "world")
@@ -61,6 +62,7 @@ def test_output_layouts_equal_rclpy(order, links):
                 out.angular[i, s, 1].tolist() if order >= 2 else [0.0] * 3
             )
             assert lb.max_jerk == out.max_jerk[i, s] and lb.exceeded == out.exceeded[i, s]
+            assert lb.max_jerk_sigma == (out.max_jerk_sigma[i, s] if order >= 3 else 0.0)
             assert [lb.point.x, lb.point.y, lb.point.z] == out.jerk_point[i, s].tolist()
             lim = out.limit[s]
             assert lb.limit == (lim if np.isfinite(lim) else 0.0)

@@ -7,6 +7,10 @@ string link
 # max over the link geometry of |d^3 p / dt^3| [m/s^3]
 float64 max_jerk
 
+# 1-sigma uncertainty of max_jerk from the derivative estimate (JointState input) [m/s^3];
+# 0 for exact JointJet input
+float64 max_jerk_sigma
+
 # world point where max_jerk is reached [m]
 geometry_msgs/Point point
 

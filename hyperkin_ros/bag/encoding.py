@@ -43,17 +43,18 @@ def _fields_message(ts, link_names, n, frame, sec, nsec, values, estimated):
 
 
 def _bounds_message(ts, link_names, frame, sec, nsec, values, exceeded):
-    """A rosbags JerkBoundArray from wire-ordered doubles (S, 8) and exceeded (S,)."""
+    """A rosbags JerkBoundArray from wire-ordered doubles (S, 9) and exceeded (S,)."""
     links = [
         ts.types["hyperkin_msgs/msg/JerkBound"](
             link=name,
             max_jerk=float(r[0]),
-            point=ts.types["geometry_msgs/msg/Point"](x=float(r[1]), y=float(r[2]), z=float(r[3])),
-            limit=float(r[4]),
+            max_jerk_sigma=float(r[1]),
+            point=ts.types["geometry_msgs/msg/Point"](x=float(r[2]), y=float(r[3]), z=float(r[4])),
+            limit=float(r[5]),
             exceeded=bool(ex),
-            margin=float(r[5]),
-            max_speed=float(r[6]),
-            max_acceleration=float(r[7]),
+            margin=float(r[6]),
+            max_speed=float(r[7]),
+            max_acceleration=float(r[8]),
         )
         for name, r, ex in zip(link_names, values, exceeded)
     ]

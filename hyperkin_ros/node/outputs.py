@@ -84,4 +84,5 @@ def _rows_of(lo, idx):
         exceeded=lo.exceeded[i],
         margin=lo.margin[i],
         finite=lo.finite[i],
+        max_jerk_sigma=lo.max_jerk_sigma[i],
     )

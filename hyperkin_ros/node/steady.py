@@ -87,6 +87,7 @@ def _step(
     bslots,
     bool_at,
     limit,
+    sigma,
 ):
     """One message (``u8``: its bytes, stamped ``stamp_ns``; doubles from byte ``doff``, ``nd``
     of them) through the kernels of the module docstring; 0 when it must take the general path,
@@ -136,6 +137,7 @@ def _step(
         bslots,
         bool_at,
         bound,
+        sigma,
         point,
         position,
         limit,
@@ -155,7 +157,9 @@ if AVAILABLE:  # pragma: no cover - depends on the environment
 
 def _fixed(read, ws, writer, frows, brows) -> tuple:
     """The arguments of :func:`_step` after ``nd``: the reader's (``read``), then the POE
-    kernel's, link_pass's (``Workspace.pass_args``), the gather's and both encoders'."""
+    kernel's, link_pass's (``Workspace.pass_args``), the gather's and both encoders' (the bounds'
+    with its own zero ``max_jerk_sigma``: a JointJet is exact, whatever the workspace's reused
+    arrays last held)."""
     fields, buf, result = ws.reused(1)
     take = (
         np.zeros(0, np.int64)
@@ -170,6 +174,7 @@ def _fixed(read, ws, writer, frows, brows) -> tuple:
         + (take, result.phi, result.a)
         + (frows, f._f64(frows), f.slots, f.estimated_at)
         + (brows, b._f64(brows), b.slots, b.bool_at, result.limit)
+        + (np.zeros((1, len(ws.link_names))),)  # max_jerk_sigma: 0, JointJet input is exact
     )
 
 
