@@ -12,7 +12,12 @@ construction.  Per sample and selected link (world frame, SI units):
 * ω = vee(Φ_1) and ω̇ = vee(skew part of Φ_2) (Φ_2 = ω̇^ + ω̂²);
 * the bounds max |a_j + Φ_j r| over the link's body for j = 1..min(n, 3) and the points
   where they are reached (:mod:`hyperkin_ros.bounds`: the same vertex sets);
-* the jerk-limit test (``exceeded = max_jerk > limit``, ``margin = limit − max_jerk``).
+* the jerk-limit test (``exceeded = max_jerk > limit``, ``margin = limit − max_jerk``);
+* with the 1σ of estimated derivatives (``link_outputs(..., sigma=...)``, e.g. an estimator's
+  ``sigma`` beside its derivatives), the 1σ of each ``max_jerk`` (``max_jerk_sigma``, m/s³;
+  0 for exact input), and the limit test at the workspace's ``limit_confidence`` K:
+  ``exceeded = max_jerk − K·max_jerk_sigma > limit``.  The library API returns σ beside the
+  estimate: ``LinkOutputs.max_jerk`` and ``LinkOutputs.max_jerk_sigma``.
 
 Two implementations: the compiled pass of :mod:`hyperkin_ros._link_kernel` (the default when
 numba is importable) and the numpy reference :func:`reference_pass` (``HYPERKIN_FAST=0``);
@@ -122,7 +127,12 @@ class Workspace:
     jerk limit in m/s³, a :class:`~hyperkin_ros.bounds.Limits` or mapping may set per-link ones;
     only jerk limits are tested here).  ``geometry``: a prepared
     :class:`~hyperkin_ros.bounds.LinkGeometry` (default :func:`prepare_geometry` of the model
-    with ``capsule_radius`` / ``missing_mesh``).  Raises ``ValueError`` naming what is wrong.
+    with ``capsule_radius`` / ``missing_mesh``).  ``limit_confidence`` K (≥ 0, default 0): with
+    a ``sigma`` given to :func:`link_outputs`, a link is ``exceeded`` when
+    ``max_jerk − K·max_jerk_sigma > limit`` (0: ``max_jerk`` itself is compared; 2: exceeded for
+    sure at about 2σ, ~98 % one-sided); exact input (no ``sigma``) compares ``max_jerk``
+    whatever K, and ``margin`` is always ``limit − max_jerk``.  Raises ``ValueError`` naming
+    what is wrong.
     Everything is resolved once here; per call only the output arrays are allocated.
     """
 
@@ -136,6 +146,7 @@ class Workspace:
         geometry: LinkGeometry | None = None,
         capsule_radius: float = DEFAULT_CAPSULE_RADIUS,
         missing_mesh: str = "error",
+        limit_confidence: float = 0.0,
     ):
         if (
             isinstance(order, bool)
@@ -144,6 +155,7 @@ class Workspace:
         ):
             raise ValueError(f"order must be an integer between 1 and {MAX_ORDER}, got {order!r}")
         self.model, self.order = model, int(order)
+        self.limit_confidence = _checked_confidence(limit_confidence)
         self.geometry = (
             geometry
             if geometry is not None
@@ -282,11 +294,16 @@ class Workspace:
         )
 
 
-def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkOutputs:
+def link_outputs(ws: Workspace, q, derivatives, *, sigma=None, reuse: bool = False) -> LinkOutputs:
     """Fields, origins, ω, ω̇, bounds and the limit test of a batch (see the module docstring).
 
     ``q``: (B, dof) or (dof,) joint positions (rad or m, model ``joint_names`` order);
     ``derivatives``: (B, n, dof) or (n, dof), rows q̇, q̈, q⃛, … with n the workspace's order.
+    ``sigma``: None (exact input: ``max_jerk_sigma`` = 0, at no cost) or the 1σ of the
+    derivatives, the shape of ``derivatives`` (rad/s^j or m/s^j, finite, ≥ 0; an estimator's
+    ``sigma``): ``max_jerk_sigma`` is then their linearised propagation to each ``max_jerk``
+    (joints and orders independent; see :mod:`hyperkin_ros.jerk_sigma`) and the limit test uses
+    the workspace's ``limit_confidence``.
     Outputs always carry the batch axis.  Raises ``ValueError`` on wrong shapes or a
     non-finite input (as ``KinematicModel.motion_fields``); overflowing outputs are not an
     error: ``finite`` is False for those samples.  ``reuse``: write into the workspace's own
@@ -296,19 +313,21 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
     """
     q = np.asarray(q, dtype=float)
     d = np.asarray(derivatives, dtype=float)
-    if q.ndim == 1:
+    single = q.ndim == 1
+    if single:
         q, d = q[None], d[None]
     if d.ndim != 3 or d.shape[1] != ws.order:
         raise ValueError(
             f"derivatives must have {ws.order} rows (the workspace's order), got shape {d.shape}"
         )
+    sig = None if sigma is None else _checked_sigma(sigma, d.shape, single)
     if (
         ws._packed is None
     ):  # the numpy reference (overflow is a finite=False sample, not a warning)
         with np.errstate(all="ignore"):
             fields, buf = ws.model.motion_fields(q, d), ws.buffers(q.shape[0])
             reference_pass(ws, fields.phi, fields.a, fields.pose, buf)
-        return LinkOutputs(
+        result = LinkOutputs(
             ws.link_names,
             ws.order,
             fields.phi[:, ws._take],
@@ -316,6 +335,9 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
             limit=ws.applied_limit,
             **buf,
         )
+        if sig is not None:
+            _apply_sigma(ws, q, d, sig, fields, result)
+        return result
     if reuse:
         fields, buf, result = ws.reused(q.shape[0])
         ws.model.motion_fields(q, d, out=fields)
@@ -326,15 +348,62 @@ def link_outputs(ws: Workspace, q, derivatives, *, reuse: bool = False) -> LinkO
         if not isinstance(ws._take, slice):  # (a gather of the selected links: refreshed in place)
             np.take(fields.phi, ws._take, axis=1, out=result.phi)
             np.take(fields.a, ws._take, axis=1, out=result.a)
-        return result
-    return LinkOutputs(
-        ws.link_names,
-        ws.order,
-        fields.phi[:, ws._take],
-        fields.a[:, ws._take],
-        limit=ws.applied_limit,
-        **buf,
-    )
+        if sig is None:
+            result.max_jerk_sigma[...] = 0.0  # (the reused array may hold an earlier σ)
+    else:
+        result = LinkOutputs(
+            ws.link_names,
+            ws.order,
+            fields.phi[:, ws._take],
+            fields.a[:, ws._take],
+            limit=ws.applied_limit,
+            **buf,
+        )
+    if sig is not None:
+        _apply_sigma(ws, q, d, sig, fields, result)
+    return result
+
+
+def _checked_confidence(k) -> float:
+    """``limit_confidence`` as a float, or ValueError (a finite number ≥ 0)."""
+    real = isinstance(k, (int, float, np.integer, np.floating)) and not isinstance(k, bool)
+    value = float(k) if real else math.nan
+    if not math.isfinite(value) or value < 0.0:
+        raise ValueError(f"limit_confidence must be a finite number >= 0, got {k!r}")
+    return value
+
+
+def _checked_sigma(sigma, shape, single: bool) -> np.ndarray:
+    """``sigma`` as a (B, n, dof) float array of the derivatives' shape, or ValueError."""
+    s = np.asarray(sigma, dtype=float)
+    if single:
+        s = s[None]
+    if s.shape != shape:
+        got = s.shape[1:] if single else s.shape
+        want = shape[1:] if single else shape
+        raise ValueError(f"sigma must have the derivatives' shape {want}, got {got}")
+    if not np.isfinite(s).all() or (s < 0).any():
+        raise ValueError("sigma must be finite and >= 0 (1σ of each derivative)")
+    return s
+
+
+def _apply_sigma(ws: Workspace, q, d, sig, fields, out: LinkOutputs) -> None:
+    """``out.max_jerk_sigma`` from the derivatives' 1σ ``sig``, then the limit test with
+    ``ws.limit_confidence`` (exceeded: max_jerk − K·σ > limit; margin stays limit − max_jerk)."""
+    if ws.order < 3:
+        out.max_jerk_sigma[...] = 0.0
+        return
+    from .jerk_sigma import max_jerk_sigma
+
+    with np.errstate(all="ignore"):
+        out.max_jerk_sigma[...] = max_jerk_sigma(ws.model, q, d, sig, out, ws.links)
+    if ws.check and ws.limit_confidence > 0.0:
+        with np.errstate(invalid="ignore"):
+            np.greater(
+                out.max_jerk - ws.limit_confidence * out.max_jerk_sigma,
+                ws.limit,
+                out=out.exceeded,
+            )
 
 
 def reference_pass(ws: Workspace, phi, a, pose, out: dict) -> None:
