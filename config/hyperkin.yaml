@@ -47,12 +47,21 @@
       input_depth: 500             # 0.5 s at 1 kHz: a stall of the node up to that long loses no input
       output_reliability: reliable
       output_depth: 500            # a reliable reader may fall 0.5 s behind at 1 kHz
-    # --- JointState derivative estimator (causal local polynomial fit on the real stamps)
+    # --- JointState derivative estimator (run time: a change answers the held samples first)
     estimator:
-      window: 15                   # samples in the fit (>= degree + 1)
-      degree: 0                    # polynomial degree; 0 = same as order (exact for degree <= it)
-      timeout: 0.1                 # [s] a longer gap between stamps restarts the window
+      window: 0                    # 0 = self-tuned (window, degree and sigma per joint from the data's
+      #                              noise); N >= degree + 1: a fixed causal polynomial fit of N samples
+      degree: 0                    # a fixed window's polynomial degree; 0 = same as order (exact for degree <= it)
+      timeout: 0.1                 # [s] a longer gap between stamps restarts the fit; a pause this long
+      #                              answers the held samples (delay) with the one-sided fit (a timer)
       use_velocity: true           # fit JointState.velocity too (and publish it as the 1st derivative)
+      delay: 0.05                  # [s] self-tuned fit: each sample's outputs wait until samples this much
+      #                              later have arrived (fitted on both sides; stamped with the sample's own
+      #                              stamp); 0 = causal at the newest sample. Measured worst-link max_jerk
+      #                              error on the issue-15 1 kHz noisy streams: ~0.4 % at 0.05, ~7.6 % at 0
+      time_base: auto              # auto | stamps (true sample times) | uniform (periodic clock, jittered stamps)
+    limit_confidence: 0.0          # run time; exceeded when max_jerk - limit_confidence * max_jerk_sigma > limit
+    #                                (0: max_jerk itself; 2: over the limit for sure at ~2 sigma)
     # --- jerk bounds
     bounds:
       capsule_radius: 0.05         # [m] fallback capsule of links without geometry but with child joints

@@ -95,6 +95,7 @@ def bags(tmp_path_factory, model):
 def node_handler(model, limit=LIMIT, **kw):
     from hyperkin_ros.node import HandlerConfig, InputHandler
 
+    kw = {"estimator_window": 15, **kw}  # the bag's --causal fit (the node's default self-tunes)
     return InputHandler(model, HandlerConfig(order=3, jerk_limit=limit, **kw))
 
 

@@ -18,6 +18,7 @@ IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
 PANDA = KinematicModel.from_urdf(Path(__file__).parent / "urdf" / "panda_like.urdf")
 T0 = 50 * 10**9  # ns
 MS = 10**6
+FIXED = {"estimator_window": 15}  # the fixed causal fit (exact for cubics): the merging under test
 
 
 class _Obj:
@@ -216,7 +217,7 @@ def test_handler_split_4_3_equals_the_unsplit_stream():
     """The handler fed 4 + 3 (random order, an unknown joint in each) gives one Output per stamp
     equal to the unsplit stream's to 1e-12 (fields, bounds, inputs), stamps and counters."""
     traj = Cubic(7, seed=7)
-    cfg = HandlerConfig(order=3, jerk_limit=5.0)
+    cfg = HandlerConfig(order=3, jerk_limit=5.0, **FIXED)
     one, split = InputHandler(IIWA, cfg), InputHandler(IIWA, cfg)
     rng = np.random.default_rng(2)
     n_out = 0
@@ -250,7 +251,7 @@ def test_handler_gripper_at_a_tenth_of_the_arm_rate_with_a_mimic_joint():
     extrapolated to the arm's stamps equals the exact polynomial, the mimic finger's fields
     (given 9.0 in the message: ignored) equal the model's for the exact joint values."""
     traj = Cubic(8, seed=9)
-    h = InputHandler(PANDA, HandlerConfig(order=3))
+    h = InputHandler(PANDA, HandlerConfig(order=3, **FIXED))
     arm, finger = list(PANDA.joint_names[:7]), PANDA.joint_names[7]
     outs = []
     for i in range(400):
@@ -291,7 +292,7 @@ def test_handler_stale_joint_stamp_rules_and_time_jump():
     """A wrist silent for more than joint_states.max_age: stale_joint, counted; a group's stamp
     that does not increase: stamp_backwards; a jump back restarts the merger."""
     traj = Cubic(7, seed=10)
-    h = InputHandler(IIWA, HandlerConfig(order=3, joint_states_max_age=0.02))
+    h = InputHandler(IIWA, HandlerConfig(order=3, joint_states_max_age=0.02, **FIXED))
     for i in range(20):
         _stream_4_3(h, traj, T0 + i * MS, True)
     names = IIWA.joint_names
@@ -329,7 +330,7 @@ def test_handler_stream_turning_split_keeps_the_window():
     equal to a handler that never saw the stray message (1e-12); the stray one closes its own
     instant as estimator_warmup (its group has one sample)."""
     traj = Cubic(7, seed=11)
-    a, b = InputHandler(IIWA), InputHandler(IIWA)
+    a, b = InputHandler(IIWA, HandlerConfig(**FIXED)), InputHandler(IIWA, HandlerConfig(**FIXED))
     names = IIWA.joint_names
     for i in range(20):
         t = T0 + i * MS
@@ -355,7 +356,7 @@ def test_handler_stream_turning_split_with_an_older_partial_message_only_updates
     closed, so a partial message older than it updates its group only (no output, no
     rejection; found by the fuzz test: it was answered as a new instant at the older stamp)."""
     traj = Cubic(7, seed=12)
-    h = InputHandler(IIWA)
+    h = InputHandler(IIWA, HandlerConfig(**FIXED))
     names = IIWA.joint_names
     for i in range(20):
         t = T0 + i * MS

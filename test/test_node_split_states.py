@@ -88,7 +88,8 @@ def test_two_joint_state_publishers_best_effort_and_reliable_give_one_output_per
         ), "the publishers never matched the node"
         spin_until(lambda: False, 0.3)
         c = np.random.default_rng(3).uniform(-0.5, 0.5, size=(4, 7))
-        ref = InputHandler(IIWA, HandlerConfig(order=3))  # the unsplit stream, in process
+        # the unsplit stream, in process, at delay 0 (split groups fit at their newest sample)
+        ref = InputHandler(IIWA, HandlerConfig(order=3, estimator_delay=0.0))
         expected = {}
         n = 40
         for i in range(n):

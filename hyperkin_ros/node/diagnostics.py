@@ -136,6 +136,8 @@ def diagnostics_status(node):
     values["model_refused_reason"] = node.model_refusal
     values["order"] = h.config.order
     values["estimator_resets"] = h.estimator_resets
+    values["estimator_held"] = h.held  # JointStates waiting for estimator.delay of later data
+    values["estimator_flushed"] = h.flushed  # held ones answered one-sided (pause, change, jump)
     values["qos_incompatible"] = ",".join(f"{t}:{pol}" for t, pol in node.qos_incompatible.items())
     level, message = _level_and_message(
         node, period, inputs, rejected, published, new_loss, lost_total, suspected, over, now

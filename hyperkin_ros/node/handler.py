@@ -10,15 +10,15 @@ Unit tests and fuzzers call it directly.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 
+from .. import estimator as _est
 from ..bounds import Limits, link_jerk_limits, prepare_geometry
-from ..estimator import CausalPolyEstimator
 from ..kinematics import KinematicModel
 from ..pipeline import Workspace, link_outputs
-from .joint_merge import JointStateMerger, handle_merged, merger_for
+from .joint_merge import JointStateMerger, causal_estimator, handle_merged, merger_for
 from .loss import LossAccount
 from .results import (
     _MATCH_CACHE_CHARS,
@@ -45,6 +45,87 @@ def _as_float_array(value) -> np.ndarray:
         return np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
         return np.full(1, np.nan)
+
+
+def _confidence(config: HandlerConfig) -> dict:
+    """The Workspace's limit_confidence keyword (absent before the pipeline had it)."""
+    return {"limit_confidence": float(config.limit_confidence)} if _WS_CONFIDENCE else {}
+
+
+def _pipeline_keywords():
+    import inspect
+
+    from ..pipeline import Workspace as W
+
+    return (
+        "limit_confidence" in inspect.signature(W.__init__).parameters,
+        "sigma" in inspect.signature(link_outputs).parameters,
+    )
+
+
+_WS_CONFIDENCE, _LO_SIGMA = _pipeline_keywords()
+
+ESTIMATOR_KEYS = (
+    "order",
+    "estimator_window",
+    "estimator_degree",
+    "estimator_timeout",
+    "estimator_use_velocity",
+    "estimator_delay",
+    "estimator_time_base",
+)
+"""HandlerConfig fields whose change restarts the JointState estimators (held samples flushed)."""
+
+
+_EMPTY = (np.zeros(0, dtype=np.int64), None, None, None)
+
+
+class _CausalStream:
+    """The push/flush interface over :class:`~hyperkin_ros.estimator.CausalPolyEstimator`
+    (delay 0: each sample answered at once, or never in the warm-up); ``causal``: the inner
+    estimator (the split-JointState merger continues its window)."""
+
+    def __init__(self, causal):
+        self.causal = causal
+
+    count = property(lambda self: self.causal.count)
+    resets = property(lambda self: self.causal.resets)
+    held = 0  # (every sample answered at once or never)
+
+    def reset(self) -> None:
+        self.causal.reset()
+
+    def push(self, stamp_ns: int, q, dq):
+        c = self.causal
+        d = c.update(stamp_ns, q, dq)
+        if d is None:
+            return _EMPTY
+        sig = c.sigma if c.sigma is not None else np.zeros_like(d)
+        return np.array([stamp_ns], dtype=np.int64), q[None], d[None], sig[None]
+
+    def flush(self):
+        return _EMPTY
+
+
+def stream_estimator(cfg: HandlerConfig, dof: int):
+    """The JointState estimator of the single-message path for ``cfg``: push(stamp_ns, q, dq)
+    -> the held samples now answered (stamps, q, derivs (k, n, dof), σ (k, n, dof)), flush(),
+    reset(), count, resets.  ``estimator.delay`` applies to the self-tuned fit (window 0); a
+    fixed window is the causal fit at the newest sample."""
+    delay = float(cfg.estimator_delay) if cfg.estimator_window == 0 else 0.0
+    make = getattr(_est, "StreamEstimator", None)
+    if make is None or delay == 0.0:
+        return _CausalStream(causal_estimator(cfg, dof, cfg.estimator_timeout))
+    return make(
+        dof,
+        cfg.order,
+        window=cfg.estimator_window,
+        degree=cfg.estimator_degree or None,
+        timeout=cfg.estimator_timeout,
+        use_velocity=cfg.estimator_use_velocity,
+        delay=delay,
+        time_base=cfg.estimator_time_base,
+    )
 
 
 class _ModelState:
@@ -75,6 +156,7 @@ class _ModelState:
             links=config.links or None,
             jerk_limits=limits,
             geometry=self.geometry,
+            **_confidence(config),
         )
         lim = self.workspace.limit
         self.limit_published = (
@@ -104,7 +186,10 @@ class InputHandler:
         self.unknown_joints: Counter = Counter()
         self.loss = LossAccount(self.config.estimator_timeout)
         self._last_stamp = {"joint_jet": None, "joint_states": None}
-        self._estimator: CausalPolyEstimator | None = None
+        self._estimator = None  # the JointState stream estimator (push / flush)
+        self._held: deque = deque()  # stamps (ns) pushed into it and not answered yet
+        self._flushed: list = []  # results of held samples answered outside a message
+        self.flushed = 0  # held samples answered by the one-sided fit (pause, change, jump)
         self._merge: JointStateMerger | None = None  # once a JointState names only some joints
         self.time_jumps = 0
         self.last_time_jump: str | None = None  # what the last jump was, for the node's log
@@ -148,15 +233,11 @@ class InputHandler:
                 st = _ModelState(st.model, st.source, config)
             else:
                 st.configure(config)
+        restart = any(getattr(old, k) != getattr(config, k) for k in ESTIMATOR_KEYS)
+        if restart or st is not self._state:
+            self.flush_joint_states()  # held samples answered with the settings they came with
         self.config, self._state = config, st
-        estimator_keys = (
-            "order",
-            "estimator_window",
-            "estimator_degree",
-            "estimator_timeout",
-            "estimator_use_velocity",
-        )
-        if any(getattr(old, k) != getattr(config, k) for k in estimator_keys):
+        if restart:
             self._estimator = self._merge = None
         elif old.joint_states_max_age != config.joint_states_max_age:
             self._merge = None
@@ -169,6 +250,7 @@ class InputHandler:
         config = self.config if config is None else config
         self.validate_config(config, model)
         state = _ModelState(model, source, config)  # may raise: old model kept
+        self.flush_joint_states()  # samples of the old model: answered with it
         self.config, self._state = config, state
         self._estimator = self._merge = None
 
@@ -282,6 +364,7 @@ class InputHandler:
         """Time went back (a bag loop, a simulation reset, /clock): forget the stream state — last
         stamps, the estimator window, the stamp-gap trackers — and count the jump."""
         self._last_stamp = {"joint_jet": None, "joint_states": None}
+        self.flush_joint_states()
         if self._estimator is not None:
             self._estimator.reset()
         if self._merge is not None:
@@ -432,56 +515,136 @@ class InputHandler:
         dq = vel[cols] if vel.size else None
         if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
             return self.reject("non_finite", "position or velocity contains NaN/inf")
-        bad = self._check_stamp("joint_states", stamp, strict=True)
+        bad = self._check_stamp("joint_states", stamp, strict=True)  # (a jump flushes)
         if bad is not None:
-            return bad
+            return self._with_flushed([bad])
+        t = stamp[0] * 1_000_000_000 + stamp[1]
         est = self._estimator_for_model()
-        derivs = est.update(stamp[0] * 1_000_000_000 + stamp[1], q, dq)
+        held = self._held
+        if held and t - held[-1] > self._timeout_ns:  # a gap: the held ones, one-sided fit
+            self._flush_single()
         self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
-        if derivs is None:
-            return self.reject(
-                "estimator_warmup", f"{est.count} of the samples needed in the estimator window"
-            )
-        if not np.isfinite(derivs).all():
-            est.reset()
-            return self.reject("non_finite_output", "estimated derivatives overflowed")
-        out = self.compute(q[None], derivs[None], [stamp], estimated=True)[0]
-        if isinstance(out, Output):
-            self.accepted_by_input["joint_states"] += 1
+        held.append(t)
+        out = self._answer(est.push(t, q, dq))
+        while len(held) > est.held:  # dropped, not held (warm-up: too few samples for a fit)
+            held.popleft()
+            out.append(self._warmup())
+        return self._with_flushed(out)
+
+    def _with_flushed(self, out: list) -> list:
+        if self._flushed:
+            out, self._flushed = self._flushed + out, []
         return out
 
+    def _answer(self, answered) -> list:
+        """Results of the held samples the estimator answered (stamps (k,), q (k, dof), derivs
+        (k, n, dof), σ (k, n, dof), stamp order): one per sample, stamped with its own stamp; a
+        held sample it skipped (warm-up: too few samples for any fit) is an estimator_warmup
+        rejection.  Each held stamp leaves ``_held`` exactly once."""
+        stamps, q, d, sig = answered
+        held, out = self._held, []
+        k = len(stamps)
+        if k == 0:
+            return out
+        keep = np.ones(k, dtype=bool)
+        for i, t in enumerate(stamps.tolist()):
+            while held and held[0] < t:
+                held.popleft()
+                out.append(self._warmup())
+            if held and held[0] == t:
+                held.popleft()
+            else:  # not held (answered twice): never published twice
+                keep[i] = False
+        ok = keep & np.isfinite(d).all(axis=(1, 2))
+        if not ok.all():
+            if (keep & ~ok).any():
+                self._estimator.reset()
+            for _ in range(int((keep & ~ok).sum())):
+                out.append(self.reject("non_finite_output", "estimated derivatives overflowed"))
+            if not ok.any():
+                return out
+            stamps, q, d, sig = stamps[ok], q[ok], d[ok], sig[ok]
+        # (copies: the estimator's answers are views of its buffers, the Outputs keep q/derivs)
+        q, d = np.array(q, dtype=float), np.array(d, dtype=float)
+        sig = np.where(np.isfinite(sig), sig, 0.0) if sig is not None else None
+        res = self.compute(
+            q, d, [divmod(t, 1_000_000_000) for t in stamps.tolist()], estimated=True, sigma=sig
+        )
+        for r in res:
+            if isinstance(r, Output):
+                self.accepted_by_input["joint_states"] += 1
+        return out + res
+
+    def _warmup(self) -> Rejection:
+        est = self._estimator
+        why = getattr(est, "reason", None)
+        return self.reject(
+            "estimator_warmup",
+            why
+            or f"{0 if est is None else est.count} of the samples needed in the estimator window",
+        )
+
+    def _flush_single(self) -> None:
+        """The single-message path's held samples, answered by the one-sided fit, into
+        ``_flushed`` (those it cannot answer: estimator_warmup)."""
+        if not self._held:
+            return
+        n = len(self._held)
+        out = self._answer(self._estimator.flush()) if self._estimator is not None else []
+        while self._held:
+            self._held.popleft()
+            out.append(self._warmup())
+        self.flushed += n
+        self._flushed.extend(out)
+
+    @property
+    def held(self) -> int:
+        """JointState samples accepted and not answered yet (estimator.delay)."""
+        return len(self._held)
+
+    def flush_joint_states(self) -> list:
+        """Answer every held JointState sample now with the one-sided fit (a pause longer than
+        estimator.timeout, a model or estimator change, a time jump): their results, and those of
+        earlier flushes not returned yet, in stamp order."""
+        self._flush_single()
+        return self._with_flushed([])
+
+    def take_flushed(self) -> list:
+        """The results of held samples answered outside a message (a parameter or model change,
+        a clock jump) not returned yet: the node publishes them at once."""
+        return self._with_flushed([])
+
     def _merged(self, cols, stamp, pos, vel) -> list:
-        if self._merge is None:  # the first split message: the merger takes over the window
+        if self._merge is None:  # the first split message: the merger takes over the stream
             self._merge = merger_for(self._state.model.joint_names, self.config)
             last, est = self._last_stamp["joint_states"], self._estimator
-            if est is not None and last is not None:
-                self._merge.adopt(est, last[0] * 1_000_000_000 + last[1])
+            self._flush_single()  # (delayed samples: answered; the groups fit at their newest)
+            inner = getattr(est, "causal", None)  # a window the merger can continue
+            if inner is not None and last is not None:
+                self._merge.adopt(inner, last[0] * 1_000_000_000 + last[1])
             elif est is not None:
                 self._merge.resets_before = est.resets
             self._estimator = None
-        return handle_merged(self, self._merge, cols, stamp, pos, vel)
+        return self._with_flushed(handle_merged(self, self._merge, cols, stamp, pos, vel))
 
-    def _estimator_for_model(self) -> CausalPolyEstimator:
+    def _estimator_for_model(self):
         if self._estimator is None:
-            cfg = self.config
-            self._estimator = CausalPolyEstimator(
-                self._state.model.dof,
-                cfg.order,
-                window=cfg.estimator_window,
-                degree=cfg.estimator_degree or None,
-                timeout=cfg.estimator_timeout,
-                use_velocity=cfg.estimator_use_velocity,
-            )
+            self._estimator = stream_estimator(self.config, self._state.model.dof)
+            self._timeout_ns = int(round(self.config.estimator_timeout * 1e9))
         return self._estimator
 
     # ------------------------------------------------------------------ compute
-    def compute(self, q, derivs, stamps, estimated: bool, reuse: bool = False) -> list:
+    def compute(self, q, derivs, stamps, estimated: bool, reuse: bool = False, sigma=None) -> list:
         """The pipeline on validated, finite inputs (q (B, dof), derivs (B, n, dof), stamps
-        [(sec, nanosec)]): an Output per sample, or a Rejection where the outputs overflowed.
-        ``reuse``: the workspace's arrays (valid until the next such call: consume at once)."""
+        [(sec, nanosec)], ``sigma`` (B, n, dof) 1σ of derivs or None: exact): an Output per
+        sample, or a Rejection where the outputs overflowed.  ``reuse``: the workspace's arrays
+        (valid until the next such call: consume at once)."""
         st = self._state
         try:
-            lo = link_outputs(st.workspace, q, derivs, reuse=reuse)
+            if sigma is not None and _LO_SIGMA:
+                lo = link_outputs(st.workspace, q, derivs, sigma=sigma, reuse=reuse)
+            else:
+                lo = link_outputs(st.workspace, q, derivs, reuse=reuse)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return [self.reject("compute_error", str(exc)[:300]) for _ in stamps]
         root, lim = self.config.frame_prefix + st.model.root, st.limit_published

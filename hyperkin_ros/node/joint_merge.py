@@ -33,7 +33,14 @@ import numpy as np
 from ..estimator import CausalPolyEstimator
 from .results import Output
 
-__all__ = ["JointStateMerger", "taylor_shift", "MAX_GROUPS", "merger_for", "handle_merged"]
+__all__ = [
+    "JointStateMerger",
+    "taylor_shift",
+    "MAX_GROUPS",
+    "merger_for",
+    "handle_merged",
+    "causal_estimator",
+]
 
 MAX_GROUPS = 32
 """Distinct joint groups kept (bounded memory); beyond it the least recently updated goes."""
@@ -52,13 +59,14 @@ def taylor_shift(jet: np.ndarray, dt: float) -> np.ndarray:
 
 
 class _Group:
-    __slots__ = ("cols", "estimator", "stamp", "before", "q", "jet", "overflow")
+    __slots__ = ("cols", "estimator", "stamp", "before", "q", "jet", "overflow", "sigma")
 
     def __init__(self, cols: np.ndarray, estimator):
         self.cols, self.estimator = cols, estimator
         self.stamp = self.before = None  # ns of the latest sample and of the one before
         self.q = self.jet = None  # latest q (k,) and derivatives (n, k); jet None in warm-up
         self.overflow = False  # the latest fit was not finite (the estimator restarted)
+        self.sigma = None  # 1σ (n, k) of jet (self-tuned fit), None: unknown (taken as 0)
 
 
 class JointStateMerger:
@@ -79,6 +87,7 @@ class JointStateMerger:
         self._seen = np.zeros(self.dof, dtype=bool)
         self._all_seen = False
         self.resets_before = 0  # estimator resets of groups dropped since
+        self.sigma_at: dict[int, np.ndarray] = {}  # closed instant ns -> 1σ (n, dof) of it
 
     @property
     def resets(self) -> int:
@@ -128,6 +137,7 @@ class JointStateMerger:
             g.estimator.reset()
             jet = None
         g.before, g.stamp, g.q, g.jet = g.stamp, t, q, jet
+        g.sigma = getattr(g.estimator, "sigma", None) if jet is not None else None
         if not self._all_seen:
             self._seen[g.cols] = True
             self._all_seen = bool(self._seen.all())
@@ -189,6 +199,13 @@ class JointStateMerger:
                     moved = taylor_shift(np.vstack([g.q[None], g.jet]), age * 1e-9)
                     q[g.cols], d[:, g.cols] = moved[0], moved[1:]
         if (state == 1).all():
+            sig = np.zeros((self.order, self.dof))
+            for g in live:  # (the σ of each group's latest fit, not moved to t)
+                if g.sigma is not None:
+                    sig[:, g.cols] = g.sigma
+            if len(self.sigma_at) > 64:  # (handle_merged takes them; a bare add() does not)
+                self.sigma_at.clear()
+            self.sigma_at[t] = sig
             return q, d
         return self._why(state, age_of, live)
 
@@ -243,17 +260,29 @@ def merger_for(joint_names, cfg) -> JointStateMerger:
     group's window restarts after a gap longer than both estimator.timeout and max_age (a joint
     that old is still merged)."""
 
-    def estimator(k: int) -> CausalPolyEstimator:
-        return CausalPolyEstimator(
-            k,
-            cfg.order,
-            window=cfg.estimator_window,
-            degree=cfg.estimator_degree or None,
-            timeout=max(cfg.estimator_timeout, cfg.joint_states_max_age),
-            use_velocity=cfg.estimator_use_velocity,
-        )
+    timeout = max(cfg.estimator_timeout, cfg.joint_states_max_age)
+    return JointStateMerger(
+        joint_names,
+        cfg.order,
+        lambda k: causal_estimator(cfg, k, timeout),
+        cfg.joint_states_max_age,
+    )
 
-    return JointStateMerger(joint_names, cfg.order, estimator, cfg.joint_states_max_age)
+
+def causal_estimator(cfg, k: int, timeout: float) -> CausalPolyEstimator:
+    """The causal fit at the newest sample for HandlerConfig ``cfg`` and ``k`` joints:
+    ``estimator.window`` samples, or self-tuned (window 0; no delay: a group answers its newest
+    sample), a gap longer than ``timeout`` s restarting it."""
+    return CausalPolyEstimator(
+        k,
+        cfg.order,
+        window=cfg.estimator_window or None,
+        degree=cfg.estimator_degree or None,
+        timeout=timeout,
+        use_velocity=cfg.estimator_use_velocity,
+        delay=0.0,
+        time_base=cfg.estimator_time_base,
+    )
 
 
 def handle_merged(handler, m: JointStateMerger, cols, stamp, pos, vel) -> list:
@@ -296,7 +325,14 @@ def handle_merged(handler, m: JointStateMerger, cols, stamp, pos, vel) -> list:
         if not (np.isfinite(qs).all() and np.isfinite(ds).all()):
             out.append(handler.reject("non_finite_output", "merged joint values overflowed"))
             continue
-        r = handler.compute(qs[None], ds[None], [divmod(t_c, 1_000_000_000)], estimated=True)[0]
+        sig = m.sigma_at.pop(t_c, None)
+        r = handler.compute(
+            qs[None],
+            ds[None],
+            [divmod(t_c, 1_000_000_000)],
+            estimated=True,
+            sigma=None if sig is None else sig[None],
+        )[0]
         if isinstance(r, Output):
             handler.accepted_by_input["joint_states"] += 1
         out.append(r)

@@ -34,6 +34,17 @@ from .outputs import OutputWriter
 
 __all__ = ["HyperkinNode"]
 
+_RUN_TIME_CONFIG = {  # run-time parameter -> HandlerConfig field (besides links and limits)
+    "jerk_limit": "jerk_limit",
+    "limit_confidence": "limit_confidence",
+    "estimator.window": "estimator_window",
+    "estimator.degree": "estimator_degree",
+    "estimator.timeout": "estimator_timeout",
+    "estimator.use_velocity": "estimator_use_velocity",
+    "estimator.delay": "estimator_delay",
+    "estimator.time_base": "estimator_time_base",
+}
+
 _CACHED = (
     "publish_markers",
     "marker_max_rate",
@@ -102,6 +113,9 @@ class HyperkinNode(Node):
             estimator_degree=p("estimator.degree"),
             estimator_timeout=p("estimator.timeout"),
             estimator_use_velocity=p("estimator.use_velocity"),
+            estimator_delay=p("estimator.delay"),
+            estimator_time_base=p("estimator.time_base"),
+            limit_confidence=p("limit_confidence"),
             capsule_radius=p("bounds.capsule_radius"),
             point_radius=p("bounds.point_radius"),
             frame_prefix=p("frame_prefix"),
@@ -124,6 +138,9 @@ class HyperkinNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(self._diag_period, self._on_diagnostics_timer)
+        self._last_state_arrival = -math.inf  # monotonic time of the last JointState
+        self._flush_timer = None
+        self._start_flush_timer()
         if p(
             "use_sim_time"
         ):  # /clock going back (a bag loop, a simulation reset) is a time jump too
@@ -316,6 +333,7 @@ class HyperkinNode(Node):
     def _on_clock_jump(self, jump) -> None:
         self.handler.time_jump(f"the ROS clock jumped by {jump.delta.nanoseconds * 1e-9:.3f} s")
         self._log_time_jump()
+        self._publish_flushed()
 
     def _log_time_jump(self) -> None:
         h = self.handler
@@ -346,6 +364,7 @@ class HyperkinNode(Node):
             )
         self._reader = None
         self._warm_up()
+        self._publish_flushed()  # held samples of the previous model, answered with it
         self.get_logger().info(
             f"robot model from {label}: robot {robot_name(model)!r}, "
             f"{len(model.link_names)} links, {model.dof} joints, root {model.root!r}"
@@ -406,10 +425,11 @@ class HyperkinNode(Node):
         try:
             for name, v in changes.items():
                 P.validate(name, v)
-            if "jerk_limit" in changes:
-                cfg = replace(cfg, jerk_limit=float(changes["jerk_limit"]))
             if "links" in changes:
                 cfg = replace(cfg, links=tuple(changes["links"] or ()))
+            for name, field in _RUN_TIME_CONFIG.items():
+                if name in changes:
+                    cfg = replace(cfg, **{field: changes[name]})
             if (
                 any(n.startswith("jerk_limits.") for n in changes)
                 and self.handler.model is not None
@@ -427,11 +447,43 @@ class HyperkinNode(Node):
                     self._load_model(src, label, cfg)
                     return SetParametersResult(successful=True)
             if cfg is not self.handler.config:
-                self.handler.set_config(cfg)
+                timeout = self.handler.config.estimator_timeout
+                self.handler.set_config(cfg)  # (held JointStates answered: published below)
                 self._reader = None
+                if cfg.estimator_timeout != timeout:
+                    self._start_flush_timer()
         except Exception as exc:
             return SetParametersResult(successful=False, reason=str(exc)[:500])
+        finally:
+            self._publish_flushed()
         return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ held JointStates
+    def _start_flush_timer(self) -> None:
+        """The timer that answers held JointState samples (estimator.delay) once the stream has
+        paused for estimator.timeout: a quarter of it, on the steady clock (not /clock)."""
+        from rclpy.clock import Clock, ClockType
+
+        if self._flush_timer is not None:
+            self.destroy_timer(self._flush_timer)
+        period = 0.25 * self.handler.config.estimator_timeout
+        self._flush_timer = self.create_timer(
+            period, self._on_flush_timer, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+
+    def _on_flush_timer(self) -> None:
+        h = self.handler
+        if h.held and time.monotonic() - self._last_state_arrival > h.config.estimator_timeout:
+            self._guarded(
+                lambda _: self._finish(h.flush_joint_states(), 0, time.perf_counter()), None
+            )
+
+    def _publish_flushed(self) -> None:
+        """Publish the results of held samples answered by a parameter / model change or a
+        clock jump (the handler keeps them until taken)."""
+        outs = self.handler.take_flushed()
+        if outs:
+            self._finish(outs, 0, time.perf_counter())
 
     # ------------------------------------------------------------------ inputs
     def _warn(self, rej: Rejection):
@@ -560,6 +612,7 @@ class HyperkinNode(Node):
 
     def _on_joint_state(self, msg):
         t0 = time.perf_counter()
+        self._last_state_arrival = time.monotonic()
         merged = self.handler.handle_joint_state_merged  # 0, 1 or more results (split joints)
         self._guarded(lambda m: self._finish(merged(m), 1, t0), msg)
 
@@ -578,9 +631,10 @@ class HyperkinNode(Node):
         """Warn about the rejections, publish the outputs, count and time them."""
         if self.handler.time_jumps != self._time_jumps_logged:
             self._log_time_jump()
-        self.inputs_in_period += count
-        self.period.last_input = time.monotonic()
-        self.batches[min(count, 64)] += 1
+        if count:  # (0: held JointStates answered by a flush, counted when they arrived)
+            self.inputs_in_period += count
+            self.period.last_input = time.monotonic()
+            self.batches[min(count, 64)] += 1
         good = []
         for out in outs:
             if isinstance(out, Rejection):

@@ -42,6 +42,30 @@ def _gt(lo: float, what: str) -> Callable:
     return check
 
 
+def _finite_ge(lo: float, what: str) -> Callable:
+    def check(v):
+        if v is None or not math.isfinite(float(v)) or float(v) < lo:
+            raise ValueError(f"{what} must be finite and >= {lo:g}, got {v}")
+
+    return check
+
+
+def _finite_gt(lo: float, what: str) -> Callable:
+    def check(v):
+        if v is None or not math.isfinite(float(v)) or not float(v) > lo:
+            raise ValueError(f"{what} must be finite and > {lo:g}, got {v}")
+
+    return check
+
+
+def _int_ge(lo: int, what: str) -> Callable:
+    def check(v):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{what} must be an integer >= {lo}, got {v!r}")
+
+    return check
+
+
 def _one_of(options, what: str) -> Callable:
     def check(v):
         if v not in options:
@@ -184,14 +208,61 @@ PARAMETERS: tuple[Param, ...] = (
         "outputs: keep-last depth (500: a reliable reader may fall 0.5 s behind at 1 kHz)",
         check=_ge(1, "qos.output_depth"),
     ),
-    Param("estimator.window", 15, "JointState estimator: samples in the causal polynomial fit"),
-    Param("estimator.degree", 0, "JointState estimator: polynomial degree (0: same as order)"),
+    Param(
+        "estimator.window",
+        0,
+        "JointState estimator: samples in a fixed causal polynomial fit; 0 (default): "
+        "self-tuned per joint and derivative from the data's noise (window, degree and sigma)",
+        read_only=False,
+        check=_int_ge(0, "estimator.window"),
+    ),
+    Param(
+        "estimator.degree",
+        0,
+        "JointState estimator: polynomial degree of a fixed window (0: same as order; "
+        "the self-tuned fit picks its own)",
+        read_only=False,
+        check=_int_ge(0, "estimator.degree"),
+    ),
     Param(
         "estimator.timeout",
         0.1,
-        "JointState estimator: a gap longer than this (s) restarts the window",
+        "JointState estimator: a gap longer than this (s) restarts the window; a pause this "
+        "long answers the samples still held (estimator.delay) with the one-sided fit",
+        read_only=False,
+        check=_finite_gt(0, "estimator.timeout"),
     ),
-    Param("estimator.use_velocity", True, "JointState estimator: fit the message velocities too"),
+    Param(
+        "estimator.use_velocity",
+        True,
+        "JointState estimator: fit the message velocities too",
+        read_only=False,
+    ),
+    Param(
+        "estimator.delay",
+        0.05,
+        "JointState estimator (self-tuned): publish each sample's fields once samples this many "
+        "seconds after it have arrived, fitted on both sides, stamped with its own stamp "
+        "(0: causal at the newest sample)",
+        read_only=False,
+        check=_finite_ge(0, "estimator.delay"),
+    ),
+    Param(
+        "estimator.time_base",
+        "auto",
+        "JointState estimator: stamps (true sample times) | uniform (a periodic clock, stamps "
+        "with host jitter) | auto (detected from the stamps)",
+        read_only=False,
+        check=_one_of(("auto", "stamps", "uniform"), "estimator.time_base"),
+    ),
+    Param(
+        "limit_confidence",
+        0.0,
+        "jerk-limit test at this many sigma: a link counts as exceeded when "
+        "max_jerk - limit_confidence * max_jerk_sigma > limit (0: max_jerk itself)",
+        read_only=False,
+        check=_finite_ge(0, "limit_confidence"),
+    ),
     Param(
         "bounds.capsule_radius",
         0.05,

@@ -16,6 +16,9 @@ __all__ = ["HandlerConfig", "Output", "Rejection", "REASONS", "MAX_JOINT_NAMES",
 MAX_UNKNOWN_NAMES = 256
 """Distinct unknown joint names counted by name (more under ``<other>``): bounded memory."""
 
+TIME_BASES = ("auto", "stamps", "uniform")
+"""estimator.time_base: detected, true sample times, or a periodic clock with jittered stamps."""
+
 _MATCH_CACHE_CHARS = 4096
 """Name lists longer than this (total characters) are matched without caching (bounded memory)."""
 
@@ -28,10 +31,13 @@ class HandlerConfig:
     links: tuple[str, ...] = ()  # () = every link except the root
     jerk_limit: float = 0.0  # global, m/s^3; <= 0 or inf: none
     jerk_limits: dict = field(default_factory=dict)  # link -> m/s^3; 0: use jerk_limit; inf: none
-    estimator_window: int = 15
-    estimator_degree: int = 0  # 0: same as order
-    estimator_timeout: float = 0.1  # s
+    estimator_window: int = 0  # samples of a fixed causal fit; 0: self-tuned
+    estimator_degree: int = 0  # 0: same as order (a fixed window only)
+    estimator_timeout: float = 0.1  # s: a longer gap restarts the fit, a pause flushes
     estimator_use_velocity: bool = True
+    estimator_delay: float = 0.05  # s: outputs wait for this much later data (self-tuned only)
+    estimator_time_base: str = "auto"  # auto | stamps | uniform
+    limit_confidence: float = 0.0  # exceeded: max_jerk - this * max_jerk_sigma > limit
     capsule_radius: float = (
         0.05  # m, fallback capsule of links without geometry but with child joints
     )
@@ -53,6 +59,7 @@ _ROW_VIEWS = {  # Output attribute -> its value from (LinkOutputs, row), compute
         lo.angular[b, :, 1] if lo.order >= 2 else None
     ),  # (L, 3) | None
     "max_jerk": lambda lo, b: lo.max_jerk[b],  # (L,) 0 for n < 3
+    "max_jerk_sigma": lambda lo, b: lo.max_jerk_sigma[b],  # (L,) 1σ of max_jerk, 0: exact
     "point": lambda lo, b: lo.jerk_point[b],  # (L, 3) the link origin for n < 3
     "exceeded": lambda lo, b: lo.exceeded[b],  # (L,) bool
     "margin": lambda lo, b: lo.margin[b],  # (L,) inf without a limit (published as DBL_MAX)
@@ -67,8 +74,9 @@ class Output:
     ``margin`` inf where there is no limit, ``max_jerk`` 0 and ``point`` the link origin for
     n < 3, ``angular_acceleration`` None for n < 2.  The per-link arrays (``phi``, ``a``,
     ``origin``, ``pose_origin``, ``angular_velocity``, ``angular_acceleration``, ``max_jerk``,
-    ``point``, ``exceeded``, ``margin``, ``max_speed``, ``max_acceleration``) are views of the
-    batch, made on first access; ``q``/``derivatives`` (model order) are the inputs."""
+    ``max_jerk_sigma``, ``point``, ``exceeded``, ``margin``, ``max_speed``,
+    ``max_acceleration``) are views of the batch, made on first access; ``q``/``derivatives``
+    (model order) are the inputs."""
 
     def __init__(
         self,
@@ -130,17 +138,37 @@ def validate_config(config: HandlerConfig, model: KinematicModel | None) -> None
         raise ValueError(f"links has duplicates: {list(config.links)}")
     if any(not isinstance(x, str) or not x for x in config.links):
         raise ValueError("links entries must be non-empty link names")
-    degree = config.estimator_degree or config.order
-    if config.estimator_degree < 0:
+    window, degree = config.estimator_window, config.estimator_degree
+    if isinstance(window, bool) or not isinstance(window, int) or window < 0:
         raise ValueError(
-            f"estimator.degree must be >= 0 (0: same as order), got {config.estimator_degree}"
+            f"estimator.window must be an integer >= 0 (0: self-tuned), got {window!r}"
         )
-    if config.estimator_window < degree + 1:
+    if isinstance(degree, bool) or not isinstance(degree, int) or degree < 0:
+        raise ValueError(f"estimator.degree must be >= 0 (0: same as order), got {degree!r}")
+    if window == 0 and degree:
         raise ValueError(
-            f"estimator.window ({config.estimator_window}) must be >= degree + 1 ({degree + 1})"
+            f"estimator.degree {degree} needs a fixed estimator.window "
+            "(0, the default, tunes the degree too)"
         )
-    if not config.estimator_timeout > 0:
-        raise ValueError(f"estimator.timeout must be > 0 s, got {config.estimator_timeout}")
+    if window and window < (degree or config.order) + 1:
+        raise ValueError(
+            f"estimator.window ({window}) must be 0 (self-tuned) or >= degree + 1 "
+            f"({(degree or config.order) + 1})"
+        )
+    t = float(config.estimator_timeout)
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"estimator.timeout must be finite and > 0 s, got {t}")
+    d = float(config.estimator_delay)
+    if not (math.isfinite(d) and d >= 0):
+        raise ValueError(f"estimator.delay must be finite and >= 0 s, got {d}")
+    if config.estimator_time_base not in TIME_BASES:
+        raise ValueError(
+            f"estimator.time_base must be one of {', '.join(TIME_BASES)}, "
+            f"got {config.estimator_time_base!r}"
+        )
+    c = float(config.limit_confidence)
+    if not (math.isfinite(c) and c >= 0):
+        raise ValueError(f"limit_confidence must be finite and >= 0 (sigma), got {c}")
     if not config.capsule_radius > 0:
         raise ValueError(f"capsule radius must be > 0, got {config.capsule_radius}")
     if not (math.isfinite(config.point_radius) and config.point_radius >= 0):
