@@ -53,26 +53,33 @@ def _take(out: LinkOutputs, rows) -> LinkOutputs:
 
 class LinkStep:
     """The pipeline's outputs of the links ``links`` (jerk limits ``limits`` (S,) m/s³, inf: none)
-    for batches."""
+    for batches; ``limit_confidence``: the workspaces' (see ``pipeline.Workspace``)."""
 
     SPLIT = 2048  # batches from this size are evaluated in two halves on two threads
 
-    def __init__(self, model, order: int, links, limits: np.ndarray, geometry):
+    def __init__(
+        self, model, order: int, links, limits: np.ndarray, geometry, limit_confidence=0.0
+    ):
         lim = Limits(
             jerk=math.inf,
             link_jerk={n: float(v) for n, v in zip(links, limits) if math.isfinite(v)},
         )
         self.workspaces = [
-            Workspace(model, order, links, lim, geometry=geometry) for _ in range(2)
+            Workspace(
+                model, order, links, lim, geometry=geometry, limit_confidence=limit_confidence
+            )
+            for _ in range(2)
         ]
         self.pool = None
 
-    def __call__(self, t, log_times, q, derivs) -> tuple[list[Results], int]:
+    def __call__(self, t, log_times, q, derivs, sigma=None) -> tuple[list[Results], int]:
         """(results of the finite samples, in order (one or two parts), samples dropped for
-        non-finite outputs)."""
+        non-finite outputs); ``sigma``: the derivatives' 1σ (None: exact), see
+        :func:`~hyperkin_ros.pipeline.link_outputs`."""
         m = len(t)
         if m < self.SPLIT:
-            parts = [(slice(0, m), link_outputs(self.workspaces[0], q, derivs, reuse=True))]
+            out = link_outputs(self.workspaces[0], q, derivs, sigma=sigma, reuse=True)
+            parts = [(slice(0, m), out)]
         else:
             if self.pool is None:
                 self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
@@ -81,7 +88,13 @@ class LinkStep:
                 zip(
                     spans,
                     self.pool.map(
-                        lambda ws, s: link_outputs(ws, q[s], derivs[s], reuse=True),
+                        lambda ws, s: link_outputs(
+                            ws,
+                            q[s],
+                            derivs[s],
+                            sigma=None if sigma is None else sigma[s],
+                            reuse=True,
+                        ),
                         self.workspaces,
                         spans,
                     ),

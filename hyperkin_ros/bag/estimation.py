@@ -3,7 +3,8 @@ derivatives.
 
 :class:`Screen` keeps what the node would accept (decoded, finite, stamps
 increasing); the derivative steps turn accepted samples into batches
-``Batch(t, log_times, q, derivs)`` with ``derivs`` (k, n, dof), through
+``Batch(t, log_times, q, derivs, sigma)`` with ``derivs`` (k, n, dof) and their 1σ ``sigma``
+(k, n, dof; None: exact, or not estimated), through
 :mod:`hyperkin_ros.estimator` as the node does (causal) or with its offline
 centred fit, streamed over chunks with exact results (:class:`Centred`).
 Each step reports what it drops to ``skip(reason, count)``.
@@ -21,12 +22,15 @@ from .decoding import STATUS_REASON, JointChunk
 @dataclass
 class Batch:
     """Accepted samples with derivatives: stamps (k,) ns, bag times (k,) ns, q (k, dof), derivs
-    (k, n, dof)."""
+    (k, n, dof), and ``sigma`` (k, n, dof) the derivatives' 1σ (units/s^j) where the estimator
+    gives one (the self-tuned fits); None: exact (JointJet) or not estimated (fixed windows),
+    so ``max_jerk_sigma`` is 0."""
 
     t: np.ndarray
     log_times: np.ndarray
     q: np.ndarray
     derivs: np.ndarray
+    sigma: np.ndarray | None = None
 
 
 @dataclass
@@ -108,7 +112,7 @@ class CausalDerivatives:
         self.description = f"causal (node's estimator, window {window})"
 
     def feed(self, a: Accepted, skip) -> list[Batch]:
-        keep, rows = [], []
+        keep, rows, sig = [], [], []
         for k in range(len(a.t)):
             d = self.estimator.update(
                 int(a.t[k]), a.q[k], a.velocity[k] if a.has_velocity[k] else None
@@ -116,14 +120,19 @@ class CausalDerivatives:
             if d is not None:
                 keep.append(k)
                 rows.append(d)
+                s = getattr(self.estimator, "sigma", None)  # (the self-tuning mode's 1σ)
+                sig.append(np.zeros((self.order, self.dof)) if s is None else s)
         skip("estimator_warmup", len(a.t) - len(keep))
         kr = np.asarray(keep, dtype=np.intp)
+        shape = (len(kr), self.order, self.dof)
+        sigma = np.asarray(sig, dtype=float).reshape(shape)
         return [
             Batch(
                 a.t[kr],
                 a.log_times[kr],
                 a.q[kr],
-                np.asarray(rows).reshape(len(kr), self.order, self.dof),
+                np.asarray(rows).reshape(shape),
+                sigma if sigma.any() else None,
             )
         ]
 
@@ -138,7 +147,8 @@ class Centred:
     Results equal a single call over the whole recording: the centred window of
     a sample (and its segment clipping) only sees ``window // 2`` neighbours, and
     segments split at gaps are local.  ``push`` returns
-    [(t, derivs, valid, q, log times)] ready to emit.
+    [(t, derivs, valid, q, log times, sigma)] ready to emit (sigma None: a fixed window gives
+    none).
     """
 
     def __init__(self, order, window, degree, timeout):
@@ -184,6 +194,7 @@ class Centred:
             valid[c : c + n_emit],
             cat[1][:n_emit],
             cat[3][:n_emit],
+            None,
         )
         keep_from = max(0, c + n_emit - w)
         self.ctx = tuple(full[i][keep_from : c + n_emit] for i in range(3))
@@ -196,7 +207,8 @@ class AutoCentred:
     """Streams :func:`hyperkin_ros.autofit.auto_derivatives` (the self-tuning centred fit) over
     chunks: samples are taken in blocks of ``BLOCK`` (by their index in the stream), each
     tuned and fitted with ``CONTEXT`` samples of context on each side, so the results do not
-    depend on how the bag was chunked.  ``push`` returns what :meth:`Centred.push` does."""
+    depend on how the bag was chunked.  ``push`` returns what :meth:`Centred.push` does, with
+    the fit's 1σ of every derivative (``autofit.Estimate.sigma``)."""
 
     BLOCK = 65536
     CONTEXT = 1024  # > the largest centred half window (autofit.MAX_HALF)
@@ -243,6 +255,7 @@ class AutoCentred:
                     est.valid[rows],
                     cat[1][:n_emit],
                     cat[3][:n_emit],
+                    est.sigma[rows],
                 )
             )
             keep = max(0, nc + n_emit - c)
@@ -277,9 +290,10 @@ class CentredDerivatives:
     @staticmethod
     def _batches(ready, skip) -> list[Batch]:
         out = []
-        for t, d, valid, q, logt in ready:
+        for t, d, valid, q, logt, sigma in ready:
             skip("segment_too_short", int(np.count_nonzero(~valid)))
-            out.append(Batch(t[valid], logt[valid], q[valid], d[valid]))
+            sig = None if sigma is None else sigma[valid]
+            out.append(Batch(t[valid], logt[valid], q[valid], d[valid], sig))
         return out
 
     def feed(self, a: Accepted, skip) -> list[Batch]:

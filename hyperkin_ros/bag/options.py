@@ -27,6 +27,7 @@ class AnalyzeOptions:
     timeout: float = 0.1
     use_velocity: bool = True
     jerk_limit: float = math.inf
+    limit_confidence: float = 0.0  # K: exceeded when max_jerk − K·max_jerk_sigma > limit
     link_jerk: dict = field(default_factory=dict)
     write_fields: bool = True
     links: tuple = ()  # () = every link except the root (the node's default)
@@ -54,6 +55,9 @@ def validated(opts: AnalyzeOptions | None, overrides: dict) -> AnalyzeOptions:
         raise ValueError(f"--storage must be mcap or sqlite3, got {opts.storage!r}")
     if opts.chunk < 1:
         raise ValueError("chunk must be >= 1")
+    k = opts.limit_confidence
+    if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0 <= k < math.inf:
+        raise ValueError(f"--limit-confidence must be a finite number >= 0, got {k}")
     _check_estimator(opts)
     _check_outputs(opts)
     return dataclasses.replace(opts, order=int(opts.order), link_jerk=dict(opts.link_jerk))

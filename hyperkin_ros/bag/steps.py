@@ -43,7 +43,9 @@ class Analysis:
             self.screen = Screen(jet)
             self.derivatives = derivative_step(jet, model.dof, opts)
             self.summary.estimator = self.derivatives.description
-            self.link_step = LinkStep(model, opts.order, links, limits, geometry)
+            self.link_step = LinkStep(
+                model, opts.order, links, limits, geometry, opts.limit_confidence
+            )
             total = sum(c.msgcount for c in self.conns)
             self.progress = Progress(
                 total,
@@ -101,7 +103,9 @@ class Analysis:
         if not len(batch.t):
             return
         with self.timer("links"):
-            results, dropped = self.link_step(batch.t, batch.log_times, batch.q, batch.derivs)
+            results, dropped = self.link_step(
+                batch.t, batch.log_times, batch.q, batch.derivs, batch.sigma
+            )
         self.summary.skip("non_finite_output", dropped)
         for r in results:
             with self.timer("write"):
