@@ -29,10 +29,11 @@ the smallest windows.  :func:`auto_derivatives` is the entry point.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import factorial
+from math import comb, factorial
 
 import numpy as np
 
+from . import _autofit_kernel as _K
 from .jerk_sigma import max_jerk_sigma
 
 __all__ = [
@@ -193,39 +194,98 @@ def _sums(lo, hi, hs, rmax):
     return s / np.asarray(hs, float)[:, None] ** r
 
 
+_HANN: dict = {}
+
+
+def _hann(n: int):
+    """(Hann window (n,), Σ w²), cached."""
+    w = _HANN.get(n)
+    if w is None:
+        win = np.hanning(n)
+        w = _HANN[n] = (win, float(np.sum(win * win)))
+    return w
+
+
+def _levels_cols(y, period, mmax, diff=3):
+    """:func:`_levels` of every column of y (N, k) at once: (σ (k,), ρ (k, mmax + 1)).  Only
+    the Welch segments used are differenced."""
+    nall, kc = y.shape
+    n = min(nall - diff, _SPECTRUM)
+    if n < 8:
+        return np.zeros(kc), np.zeros((kc, mmax + 1))
+    hop = n // 2
+    count = (nall - diff - n) // hop + 1  # Welch segments at 50 % overlap
+    picks = np.arange(count)
+    if count > _MAX_BLOCKS:  # long recordings: evenly spread segments
+        picks = np.unique(np.linspace(0, count - 1, _MAX_BLOCKS).round().astype(int))
+    w, ww = _hann(n)
+    blocks = np.empty((kc, len(picks), n))
+    for i, b in enumerate(picks * hop):
+        blocks[:, i] = np.diff(y[b : b + n + diff].T, diff, axis=1)
+    blocks *= w
+    f = np.fft.rfft(blocks, axis=2)
+    s = np.mean(f.real**2 + f.imag**2, axis=1) / ww  # (k, F)
+    kk = len(picks)
+    med = np.log(2) if kk == 1 else 1.0 - 1.0 / (3.0 * kk)  # median / mean of the averages
+    k = np.arange(s.shape[1])
+    om = 2 * np.pi * k / (n * period)
+    gain = np.abs(2 * np.sin(0.5 * om * period)) ** (2 * diff)
+    gain[0] = np.inf
+    s = s / gain
+    noise = np.median(s[:, s.shape[1] // 2 :], axis=1) / med
+    keep = s > 30 * noise[:, None]  # a noise bin exceeds 30 σ² with probability e^-30
+    c = np.where(2 * k == n, 1.0, 2.0)
+    pw = np.where(keep, (s - noise[:, None]) * c, 0.0) / n
+    rho = np.zeros((kc, mmax + 1))
+    if mmax >= diff:
+        rho[:, diff:] = pw @ (om[:, None] ** (2 * np.arange(diff, mmax + 1)))
+    return np.sqrt(noise), np.sqrt(rho)
+
+
 def tune(q, dq, period, order, n_max=None) -> Tuning:
     """Choose window and degree per joint and derivative for samples q (N, dof) (and dq or
-    None) on a time base of ``period`` s (module doc, steps 2 and 3)."""
+    None) on a time base of ``period`` s (module doc, steps 2 and 3); every joint at once."""
     n, dof = q.shape
     n_max = n if n_max is None else n_max
     mmax = order + 4
-    cand = []  # (degree, halves, power sums) shared by the joints
-    for p in (order, order + 1, order + 2):
-        ok = (2 * _HALVES + 1 >= p + 3) & (2 * _HALVES + 1 <= n_max)
-        halves = _HALVES[ok] if ok.any() else np.array([max(1, min((n_max - 1) // 2, 3))])
-        cand.append((p, halves, _sums(-halves, halves, halves, 2 * p + mmax + 2)))
+    sqs, rhos = _levels_cols(q, period, mmax)
+    sqs = np.maximum(sqs, 1e-13 * (1.0 + np.maximum(q.max(axis=0), -q.min(axis=0))))
+    svs = np.full(dof, np.inf)
+    if dq is not None:
+        svs = _levels_cols(dq, period, 1)[0]
+        svs = np.maximum(svs, 1e-13 * (1.0 + np.maximum(dq.max(axis=0), -dq.min(axis=0))))
+    wq = 1.0 / sqs**2
+    wv = np.where(np.isfinite(svs), 1.0 / svs**2, 0.0)
     half = np.zeros((order, dof), int)
     deg = np.zeros((order, dof), int)
     best = np.full((order, dof), np.inf)
-    sqs, svs, rhos = np.zeros(dof), np.full(dof, np.inf), np.zeros((dof, mmax + 1))
-    for c in range(dof):
-        sqs[c], svs[c], rhos[c] = _joint_levels(
-            q[:, c], None if dq is None else dq[:, c], period, mmax
-        )
-        wq, wv = _weights(sqs[c], svs[c])
-        for p, halves, su in cand:
-            var, bias, _ = _stats_from_sums(su, halves * period, wq, wv, p, order, mmax)
-            mse = var + np.sum((bias * rhos[c]) ** 2, axis=-1)  # (E, order)
-            e = np.argmin(mse, axis=0)
-            m = mse[e, np.arange(order)]
-            better = m < best[:, c]
-            best[better, c] = m[better]
-            half[better, c] = halves[e[better]]
-            deg[better, c] = p
-        if np.isfinite(svs[c]) and _velocity_negligible(
-            half[:, c], deg[:, c], wq, wv, period, order
-        ):
-            svs[c] = np.inf  # fitting positions only changes no variance by 0.1 %: faster
+    var1, var0 = np.zeros((order, dof)), np.zeros((order, dof))  # chosen: with / without v
+    cols = np.arange(dof)
+    for p in (order, order + 1, order + 2):
+        ok = (2 * _HALVES + 1 >= p + 3) & (2 * _HALVES + 1 <= n_max)
+        halves = _HALVES[ok] if ok.any() else np.array([max(1, min((n_max - 1) // 2, 3))])
+        ne = len(halves)
+        su = _sums(-halves, halves, halves, 2 * p + mmax + 2)
+        hs = halves * period
+        var, bias, _ = _stats_from_sums(
+            np.tile(su, (dof, 1)), np.tile(hs, dof), np.repeat(wq, ne), np.repeat(wv, ne),
+            p, order, mmax,
+        )  # fmt: skip
+        var = var.reshape(dof, ne, order)
+        bias = bias.reshape(dof, ne, order, mmax + 1)
+        mse = var + np.sum((bias * rhos[:, None, None, :]) ** 2, axis=-1)  # (dof, E, order)
+        e = np.argmin(mse, axis=1)  # (dof, order)
+        m = np.take_along_axis(mse, e[:, None, :], axis=1)[:, 0].T  # (order, dof)
+        better = m < best
+        best[better] = m[better]
+        half[better] = halves[e.T[better]]
+        deg[better] = p
+        var1[better] = np.take_along_axis(var, e[:, None, :], axis=1)[:, 0].T[better]
+        if dq is not None:  # positions only: the variance scales with 1 / wq
+            v0 = _stats_from_sums(su, hs, 1.0, 0.0, p, order, p)[0]  # (E, order)
+            var0[better] = (v0[e.T, np.arange(order)[:, None]] / wq[cols])[better]
+    if dq is not None:  # fitting positions only changes no variance by 0.1 %: faster
+        svs[np.all(var0 <= 1.001 * var1, axis=0)] = np.inf
     return Tuning(half, deg, sqs, svs, np.sqrt(best), rhos)
 
 
@@ -253,11 +313,16 @@ def _joint_levels(y, v, period, mmax):
 
 
 def _stats_from_sums(su, hscale, wq, wv, p, order, mmax):
+    """Weighted degree-p fits of windows evaluated at u = 0, from the power sums ``su``
+    (E, R) of u = offset / scale: (var (E, order) of the derivatives j = 1..order (units²/s^2j),
+    bias coefficients (E, order, mmax + 1) on the m-th derivative's level, G⁻¹ (E, p+1, p+1));
+    ``hscale`` (E,) s per unit of u; weights ``wq``, ``wv`` scalars or (E,) per window."""
     k = np.arange(p + 1)
     kk = k[:, None] + k[None, :]
     kl = (k[:, None] * k[None, :]).astype(float)
+    wq = np.broadcast_to(np.asarray(wq, float), hscale.shape)  # per row or one for all
     wvh = wv / hscale**2  # velocity rows: observation q̇·H, noise σ_v·H
-    g = wq * su[:, kk] + (wvh[:, None, None] * kl) * su[:, np.maximum(kk - 2, 0)]
+    g = wq[:, None, None] * su[:, kk] + (wvh[:, None, None] * kl) * su[:, np.maximum(kk - 2, 0)]
     ginv = np.linalg.inv(g)
     top = min(order, p)
     jf = np.array([factorial(j) for j in range(1, top + 1)], dtype=float)
@@ -266,37 +331,58 @@ def _stats_from_sums(su, hscale, wq, wv, p, order, mmax):
     var[:, :top] = dscale**2 * np.diagonal(ginv, axis1=1, axis2=2)[:, 1 : top + 1]
     bias = np.zeros((len(su), order, mmax + 1))
     for m in range(p + 1, mmax + 1):
-        rhs = wq * su[:, k + m] + (wvh[:, None] * (k * m)) * su[:, np.maximum(k + m - 2, 0)]
+        rhs = (
+            wq[:, None] * su[:, k + m] + (wvh[:, None] * (k * m)) * su[:, np.maximum(k + m - 2, 0)]
+        )
         dc = np.einsum("eab,eb->ea", ginv, rhs) * (hscale[:, None] ** m / factorial(m))
         bias[:, :top, m] = dscale * dc[:, 1 : top + 1]
     return var, bias, ginv
 
 
-def _correlate(x, taps, v=None, vtaps=None):
-    """y[i, j] = Σ_w taps[j, w] x[i + w] (+ the same of v, vtaps) for i = 0..len(x) − W, taps
-    (J, W): direct for short products, else overlap-save FFT blocks of ~8 W (the blocks'
-    spectra shared by the J filters)."""
-    n, (nj, w) = len(x), taps.shape
-    if n * w <= 200_000 or n <= 4 * w:
-        y = np.stack([np.convolve(x, t[::-1], mode="valid") for t in taps], axis=1)
-        if v is not None:
-            y += np.stack([np.convolve(v, t[::-1], mode="valid") for t in vtaps], axis=1)
-        return y
-    nfft = 1 << int(np.ceil(np.log2(8 * w)))
+_CHUNK = 1 << 15  # output rows per FFT chunk (its spectra stay in the cache)
+
+
+def _fft_size(w: int) -> int:
+    """Overlap-save FFT length for taps of width ``w``: a power of two ≥ 4 w (≥ 64)."""
+    return max(64, 1 << int(np.ceil(np.log2(4 * w))))
+
+
+def _fir(q, v, tq, tv, lo, hi, out):
+    """out[i, j, c] = Σ_w tq[c, j, w] q[i − H + w, c] (+ the same of tv and v) for rows
+    lo ≤ i < hi, W = 2 H + 1 taps, q and v taken as 0 outside their N rows: overlap-save FFT
+    over chunks of ~_CHUNK rows, every joint and derivative of a chunk in one transform call
+    each way (the spectrum of a joint's block shared by its derivatives).  The positions enter
+    minus the chunk's first row (a derivative's taps sum to zero: rounding only)."""
+    n, dof = q.shape
+    w = tq.shape[2]
+    hw = (w - 1) // 2
+    nfft = _fft_size(w)
     step = nfft - w + 1
-    nb = -(-(n - w + 1) // step)
-    pad = nb * step + w - 1 - n
+    per = max(1, _CHUNK // step) * step
+    tspec = np.fft.rfft(tq[:, :, ::-1], nfft, axis=2)[:, :, None]  # (dof, order, 1, F)
+    vspec = None if v is None else np.fft.rfft(tv[:, :, ::-1], nfft, axis=2)[:, :, None]
+    for r0 in range(lo, hi, per):
+        r1 = min(hi, r0 + per)
+        nb = -(-(r1 - r0) // step)
+        a = r0 - hw  # source row of buf[:, 0]
+        sa, sb = max(a, 0), min(a + nb * step + w - 1, n)
+        ref = q[min(max(r0, 0), n - 1)]
+        y = None
+        for sig, spec, off in ((q, tspec, ref), (v, vspec, None)):
+            if spec is None:
+                continue
+            buf = np.zeros((dof, nb * step + w - 1))
+            buf[:, sa - a : sb - a] = (sig[sa:sb] - off).T if off is not None else sig[sa:sb].T
+            frames = np.lib.stride_tricks.sliding_window_view(buf, nfft, axis=1)[:, ::step]
+            f = np.fft.rfft(frames, axis=2)[:, None] * spec  # (dof, order, nb, F)
+            y = f if y is None else _add(y, f)
+        y = np.fft.irfft(y, nfft, axis=3)[..., w - 1 :]  # (dof, order, nb, step)
+        out[r0:r1] = y.reshape(dof, y.shape[1], -1)[:, :, : r1 - r0].transpose(2, 1, 0)
 
-    def spectrum(sig, tp):
-        padded = np.zeros(len(sig) + pad)
-        padded[: len(sig)] = sig
-        blocks = np.lib.stride_tricks.sliding_window_view(padded, nfft)[::step]
-        xs = np.fft.rfft(blocks, axis=1)  # (nb, F)
-        return xs[None] * np.fft.rfft(tp[:, ::-1], nfft, axis=1)[:, None]  # (J, nb, F)
 
-    f = spectrum(x, taps) if v is None else spectrum(x, taps) + spectrum(v, vtaps)
-    y = np.fft.irfft(f, nfft, axis=2)[:, :, w - 1 :].reshape(nj, -1)[:, : n - w + 1]
-    return y.T
+def _add(a, b):
+    a += b
+    return a
 
 
 @dataclass
@@ -310,112 +396,209 @@ class _Fit:
     order: int
 
 
-def _one_sided(u_len, e_idx, period, p, fit, want_u=False):
-    """Windows [0, L) evaluated at ``e_idx``: (u, hscale s, var, bias², ginv)."""
-    mmax = fit.order + 4
-    hs = np.maximum(np.maximum(e_idx, u_len - 1 - e_idx), 1)
-    su = _sums(-e_idx, u_len - 1 - e_idx, hs, 2 * p + mmax + 2)
-    var, bias, ginv = _stats_from_sums(su, hs * period, fit.wq, fit.wv, p, fit.order, mmax)
-    u = (np.arange(u_len)[None, :] - e_idx[:, None]) / hs[:, None] if want_u else None
-    return u, hs * period, var, np.sum((bias * fit.rho) ** 2, axis=-1), ginv
-
-
-def _fit_values(u, hs, fit, p, ginv, qw, vw, j):
-    """Derivative j (0-based) of the weighted fits of windows u (E, L) to qw (L,) (and vw)."""
-    r = np.zeros((len(u), p + 1))
-    acc, prev = np.ones_like(u), None  # acc = u^k, prev = u^(k-1)
-    for k in range(p + 1):
-        r[:, k] = fit.wq * (acc @ qw)
-        if k and vw is not None and fit.wv > 0:  # velocity rows: weight (σ_v H)^-2, value q̇ H
-            r[:, k] += k * (fit.wv / hs) * (prev @ vw)
-        prev, acc = acc, acc * u
-    c = np.einsum("ek,ek->e", ginv[:, j + 1], r)
-    return c * factorial(j + 1) / hs ** (j + 1)
-
-
-def _edge(qc, vc, fit, h, p, j, e_idx, cache):
-    """Derivative j and σ at indices ``e_idx`` (< h) from the start of qc: the one-sided window
-    [0, L) with the least error, L among 2h + 1 and the larger candidates up to 4h + 1 that
-    fit (``cache``: the errors of one joint's windows, shared by its derivatives)."""
-    n = len(qc)
-    lens = [min(2 * h + 1, n)] + [2 * x + 1 for x in _HALVES if h < x <= 2 * h and 2 * x < n]
-    key = (p, int(e_idx[0]), len(e_idx), tuple(lens))
-    ne = len(e_idx)
-    if key not in cache:  # every (window, index) pair in one batch
-        ls, es = np.repeat(lens, ne), np.tile(e_idx, len(lens))
-        _, _, var, b2, ginv = _one_sided(ls, es, fit.period, p, fit)
-        shape = (len(lens), ne, -1)
-        cache[key] = (
-            (var + b2).reshape(shape),
-            (var + _PEAK * b2).reshape(shape),
-            np.maximum(np.maximum(es, ls - 1 - es), 1).reshape(len(lens), ne),  # samples
-            ginv.reshape(len(lens), ne, p + 1, p + 1),
+def _window_fits(q, v, fits, wins, period, mmax, width):
+    """The one-sided windows ``wins`` {(joint, end, degree p, length L): id} fitted: degree,
+    centre c, scale s (samples), G⁻¹ (Wn, width, width), β (Wn, width) in the basis u^k,
+    u = (o − c) / s, and the power sums S_r of u (Wn, R).  End 1 is the time-reversed joint
+    (velocities negated); positions enter minus the end sample (derivatives unchanged)."""
+    nw = len(wins)
+    rmax = 2 * (width - 1) + mmax + 2
+    keys = sorted(wins, key=wins.get)
+    wp = np.array([k[2] for k in keys], np.int64)
+    lens = np.array([k[3] for k in keys], np.int64)
+    wc = (lens - 1) // 2
+    ws = np.maximum(wc, 1)
+    ginv = np.zeros((nw, width, width))
+    beta = np.zeros((nw, width))
+    su = _sums(-wc, wc, ws, rmax)
+    hs = ws * period
+    for p in np.unique(wp):
+        g_ids = np.flatnonzero(wp == p)
+        k = np.arange(p + 1)
+        kk = k[:, None] + k[None, :]
+        wq = np.array([fits[keys[i][0]].wq for i in g_ids])
+        wvh = np.array([fits[keys[i][0]].wv for i in g_ids]) / hs[g_ids] ** 2
+        s = su[g_ids]
+        g = (
+            wq[:, None, None] * s[:, kk]
+            + (wvh[:, None, None] * (k[:, None] * k[None, :])) * s[:, np.maximum(kk - 2, 0)]
         )
-    mse, sig2, hs_all, ginv_all = cache[key]
-    mse, sig2 = mse[:, :, j], sig2[:, :, j]
-    pick = np.argmin(mse, axis=0)
-    val = np.zeros(ne)
-    for g in np.unique(pick):
-        rows = np.flatnonzero(pick == g)
-        L, hn = lens[g], hs_all[g, rows]
-        u = (np.arange(L)[None, :] - e_idx[rows, None]) / hn[:, None]
-        vw = None if vc is None else vc[:L]
-        val[rows] = _fit_values(u, hn * fit.period, fit, p, ginv_all[g, rows], qc[:L], vw, j)
-    return val, np.sqrt(sig2[pick, np.arange(len(e_idx))])
+        ginv[g_ids, : p + 1, : p + 1] = np.linalg.inv(g)
+    # data moments Σ_o u^k x_o and Σ_o u^k v_o of every window at once (zero beyond its length)
+    lmax = int(lens.max())
+    ce = np.array([2 * k[0] + k[1] for k in keys])
+    x = np.empty((2, lmax, q.shape[1]))
+    x[0], x[1] = q[:lmax] - q[0], q[::-1][:lmax] - q[-1]
+    xw = x.transpose(2, 0, 1).reshape(-1, lmax)[ce]  # (Wn, L)
+    wq = np.array([fits[k[0]].wq for k in keys])
+    wvh = np.array([fits[k[0]].wv for k in keys]) / hs  # velocity rows: weight (σ_v H)^-2
+    if v is not None:
+        y = np.empty_like(x)
+        y[0], y[1] = v[:lmax], -v[::-1][:lmax]
+        vw = y.transpose(2, 0, 1).reshape(-1, lmax)[ce]
+    o = np.arange(lmax)
+    u = (o[None, :] - wc[:, None]) / ws[:, None]
+    upow = (o[None, :] < lens[:, None]).astype(float)  # u^k inside each window
+    r = np.zeros((nw, width))
+    for k in range(width):
+        r[:, k] += wq * np.einsum("wl,wl->w", upow, xw)
+        if v is not None and k + 1 < width:  # value q̇ H on the row of u^(k+1)
+            r[:, k + 1] += (k + 1) * wvh * np.einsum("wl,wl->w", upow, vw)
+        upow *= u
+    beta[:] = np.einsum("wab,wb->wa", ginv, r)  # zero beyond each window's degree
+    return wp, wc, ws, ginv, beta, su
 
 
-def _apply_joint(qc, vc, fit, half, degree, emit, out, sig):
-    """Derivatives and σ of one joint on a uniform grid into ``out``, ``sig`` (N, order) for the
-    rows in ``emit`` (slice), each derivative j with its own half window and degree
-    (2 h + 1 <= N)."""
-    n, order = len(qc), fit.order
+def _edges(q, v, fits, tun, order, emit, out, sig):
+    """The first and last h rows (those in ``emit``) of every joint's derivative j: one-sided
+    fits, the window length per row minimising the predicted error (L among 2h + 1 and the
+    larger candidates up to 4h + 1 that fit); the end as the start of the time-reversed joint
+    (odd orders flip)."""
+    n, dof = q.shape
     mmax = order + 4
-    cache_s, cache_e = {}, {}
-    hmax = int(np.max(half[:order]))
-    with_v = vc is not None and fit.wv > 0
-    taps = np.zeros((2, order, 2 * hmax + 1))  # every derivative's centred taps, one width
-    for j in range(order):
-        h, p = int(half[j]), int(degree[j])
-        u = np.arange(-h, h + 1)[None, :] / h
-        hs = np.array([h * fit.period])
-        su = _sums(np.array([-h]), np.array([h]), np.array([h]), 2 * p + mmax + 2)
-        var, bias, ginv = _stats_from_sums(su, hs, fit.wq, fit.wv, p, order, mmax)
-        tq, tv = _taps(u, hs, fit.wq, fit.wv, p, order, ginv)
-        taps[0, j, hmax - h : hmax + h + 1], taps[1, j, hmax - h : hmax + h + 1] = (
-            tq[0, j],
-            tv[0, j],
+    tasks, wins = [], {}
+    for c in range(dof):
+        for end in (0, 1):
+            for j in range(order):
+                h, p = int(tun.half[j, c]), int(tun.degree[j, c])
+                if end == 0:
+                    e0, e1 = emit.start, min(h, emit.stop)
+                else:
+                    e0, e1 = max(n - emit.stop, 0), min(h, n - emit.start)
+                if e1 <= e0:
+                    continue
+                lens = [min(2 * h + 1, n)]
+                lens += [2 * y + 1 for y in _HALVES if h < y <= 2 * h and 2 * y < n]
+                ids = [wins.setdefault((c, end, p, L), len(wins)) for L in lens]
+                tasks.append((c, end, j, e0, e1, ids))
+    if not tasks:
+        return
+    width = int(np.max(tun.degree)) + 1
+    wp, wc, ws, ginv, beta, su = _window_fits(q, v, fits, wins, fits[0].period, mmax, width)
+    nt = len(tasks)
+    t_j = np.array([t[2] for t in tasks], np.int64)
+    t_f = np.array([t[0] for t in tasks], np.int64)
+    t_e0 = np.array([t[3] for t in tasks], np.int64)
+    t_e1 = np.array([t[4] for t in tasks], np.int64)
+    t_nw = np.array([len(t[5]) for t in tasks], np.int64)
+    t_win = np.zeros((nt, int(t_nw.max())), np.int64)
+    for i, t in enumerate(tasks):
+        t_win[i, : len(t[5])] = t[5]
+    wq = np.array([f.wq for f in fits])
+    wv = np.array([f.wv for f in fits])
+    rho = np.stack([f.rho for f in fits])
+    val = np.zeros((nt, int(np.max(t_e1 - t_e0))))
+    sig2 = np.zeros_like(val)
+    args = (t_j, t_f, t_e0, t_e1, t_win, t_nw, wp, wc, ws, ginv, beta, su, wq, wv, rho)
+    if _K.AVAILABLE:
+        binom = np.array([[comb(a, b) for b in range(su.shape[1])] for a in range(su.shape[1])])
+        _K.edge_eval(*args, fits[0].period, mmax, _PEAK, binom.astype(float), val, sig2)
+    else:
+        _edge_eval_numpy(*args, fits[0].period, mmax, val, sig2)
+    for i, (c, end, j, e0, e1, _) in enumerate(tasks):
+        e = np.arange(e0, e1)
+        rows = e if end == 0 else n - 1 - e
+        sgn = 1.0 if end == 0 else (-1.0) ** (j + 1)
+        out[rows, j, c] = sgn * val[i, : e1 - e0]
+        sig[rows, j, c] = np.sqrt(sig2[i, : e1 - e0])
+
+
+def _edge_eval_numpy(
+    t_j, t_f, t_e0, t_e1, t_win, t_nw, wp, wc, ws, ginv, beta, su, wq, wv, rho, period, mmax,
+    val, sig2,
+):  # fmt: skip
+    """:func:`hyperkin_ros._autofit_kernel.edge_eval` vectorised over the indices (the numpy
+    reference path, same formulas)."""
+    for t in range(len(t_j)):
+        jd, f = int(t_j[t]) + 1, int(t_f[t])
+        e = np.arange(t_e0[t], t_e1[t])
+        ne = len(e)
+        best = np.full(ne, np.inf)
+        for a in range(t_nw[t]):
+            w = int(t_win[t, a])
+            p, s = int(wp[w]), float(ws[w])
+            hs = s * period
+            k = np.arange(p + 1)
+            fall = np.array([factorial(i) / factorial(i - jd) if i >= jd else 0.0 for i in k])
+            ue = (e - wc[w]) / s
+            d = fall * ue[:, None] ** np.maximum(k - jd, 0) / hs**jd  # (E, p+1)
+            dg = d @ ginv[w, : p + 1, : p + 1]
+            var = np.einsum("ek,ek->e", dg, d)
+            b2 = np.zeros(ne)
+            for m in range(p + 1, mmax + 1):  # the fit's response to (t − t_e)^m / m!
+                rhs = wq[f] * hs**m / factorial(m) * _moments(su[w], ue, m, p)
+                mv = np.zeros_like(rhs)
+                mv[:, 1:] = _moments(su[w], ue, m - 1, p)[:, :-1]
+                rhs += wv[f] / hs * hs ** (m - 1) / factorial(m - 1) * k * mv
+                b2 += (np.einsum("ek,ek->e", dg, rhs) * rho[f, m]) ** 2
+            mse = var + b2
+            take = mse < best
+            best[take] = mse[take]
+            val[t, :ne][take] = (d @ beta[w, : p + 1])[take]
+            sig2[t, :ne][take] = (var + _PEAK * b2)[take]
+
+
+def _moments(su, ue, mm, p):
+    """(E, p+1): Σ_o u^k (u − u_e)^mm from the power sums ``su`` (binomial theorem)."""
+    r = np.arange(mm + 1)
+    coef = np.array([comb(mm, i) for i in r]) * (-ue[:, None]) ** (mm - r)  # (E, mm+1)
+    return coef @ su[np.arange(p + 1)[None, :] + r[:, None]]
+
+
+def _centred_taps(fits, tun, order):
+    """Centred FIR taps of every joint and derivative on positions and velocities (dof, order,
+    2 H + 1) each (H the largest half window; zero beyond a derivative's own h), and their σ
+    (order, dof) = (var + _PEAK Σ_m (b_m ρ_m)²)^½; the fits batched per degree."""
+    dof, mmax, period = len(fits), order + 4, fits[0].period
+    hmax = int(np.max(tun.half[:order]))
+    tq = np.zeros((dof, order, 2 * hmax + 1))
+    tv = np.zeros_like(tq)
+    sig_c = np.zeros((order, dof))
+    wq = np.array([f.wq for f in fits])
+    wv = np.array([f.wv for f in fits])
+    rho = np.stack([f.rho for f in fits])
+    o = np.arange(-hmax, hmax + 1)
+    for p in np.unique(tun.degree[:order]):
+        jj, cc = np.nonzero(tun.degree[:order] == p)
+        h = tun.half[jj, cc].astype(int)
+        hs = h * period
+        su = _sums(-h, h, h, 2 * p + mmax + 2)
+        var, bias, ginv = _stats_from_sums(su, hs, wq[cc], wv[cc], p, order, mmax)
+        rows = np.arange(len(h))
+        sig_c[jj, cc] = np.sqrt(
+            var[rows, jj] + _PEAK * np.sum((bias[rows, jj] * rho[cc]) ** 2, axis=-1)
         )
-        sig[max(h, emit.start) : max(min(n - h, emit.stop), 0), j] = np.sqrt(
-            var[0, j] + _PEAK * np.sum((bias[0, j] * fit.rho) ** 2)
-        )
-    lo, hi = max(emit.start, hmax), min(emit.stop, n - hmax)
-    if hi > lo:
-        vs = vc[lo - hmax : hi + hmax] if with_v else None
-        out[lo:hi] = _correlate(
-            qc[lo - hmax : hi + hmax], taps[0], vs, taps[1] if with_v else None
-        )
-    for j in range(order):  # rows interior to derivative j but within hmax of an end
-        h, p = int(half[j]), int(degree[j])
-        rows = np.r_[
-            np.arange(max(h, emit.start), min(hmax, emit.stop, n - h)),
-            np.arange(max(n - hmax, hmax, h, emit.start), min(n - h, emit.stop)),
-        ]
-        for i in rows:
-            val = taps[0, j, hmax - h : hmax + h + 1] @ qc[i - h : i + h + 1]
-            if with_v:
-                val += taps[1, j, hmax - h : hmax + h + 1] @ vc[i - h : i + h + 1]
-            out[i, j] = val
-    for j in range(order):
-        h, p = int(half[j]), int(degree[j])
-        start = np.arange(emit.start, min(h, emit.stop))
-        if len(start):
-            out[start, j], sig[start, j] = _edge(qc, vc, fit, h, p, j, start, cache_s)
-        end = np.arange(max(n - h, emit.start), emit.stop)
-        if len(end):  # the end, as the start of the time-reversed joint (odd orders flip)
-            val, sg = _edge(
-                qc[::-1], None if vc is None else -vc[::-1], fit, h, p, j, n - 1 - end, cache_e
-            )
-            out[end, j], sig[end, j] = (-1.0) ** (j + 1) * val, sg
+        gi = ginv[rows, jj + 1]  # (E, p+1): the row of derivative j
+        dscale = np.array([factorial(j + 1) for j in jj]) / hs ** (jj + 1)
+        u = o[None, :] / h[:, None]
+        upow = (np.abs(o)[None, :] <= h[:, None]).astype(float)  # u^k inside each window
+        aq, av = np.zeros((len(h), len(o))), np.zeros((len(h), len(o)))
+        for k in range(p + 1):
+            aq += gi[:, k, None] * upow
+            if k < p:  # the tap on q̇: Σ_k (G⁻¹)_jk k u^(k−1)
+                av += ((k + 1) * gi[:, k + 1])[:, None] * upow
+            upow *= u
+        tq[cc, jj] = (wq[cc] * dscale)[:, None] * aq
+        # velocity rows: observation q̇·H, weight 1/(σ_v H)²; the tap on q̇ is (G⁻¹ b)_j / (σ_v² H)
+        tv[cc, jj] = (wv[cc] / hs * dscale)[:, None] * av
+    return tq, tv, sig_c
+
+
+def _uniform_fit(q, v, tun, period, order, emit, out, sig):
+    """Derivatives and σ of one segment on a uniform grid (q, v (N, dof), v or None) into
+    ``out``, ``sig`` (N, order, dof) for the rows in ``emit``: each joint's derivative j with
+    its own half window h and degree (2 h + 1 ≤ N); centred FIR taps inside, one-sided fits in
+    the first and last h rows."""
+    dof = q.shape[1]
+    fits = []
+    for c in range(dof):
+        wq, wv = _weights(tun.sigma_q[c], tun.sigma_v[c])
+        fits.append(_Fit(wq, 0.0 if v is None else wv, tun.rho[c], period, order))
+    tq, tv, sig_c = _centred_taps(fits, tun, order)
+    with_v = v is not None and any(f.wv > 0 for f in fits)
+    sig[emit] = sig_c
+    _fir(q, v if with_v else None, tq, tv, emit.start, emit.stop, out)
+    _edges(q, v if with_v else None, fits, tun, order, emit, out, sig)
 
 
 @dataclass
@@ -471,19 +654,16 @@ def auto_derivatives(
         v = None if dq is None else dq[seg]
         tun = tune(q[seg], v, tb.period, order)
         if tb.kind == "uniform":
-            for c in range(dof):
-                wq, wv = _weights(tun.sigma_q[c], tun.sigma_v[c])
-                fit = _Fit(wq, wv, tun.rho[c], tb.period, order)
-                _apply_joint(
-                    q[seg, c],
-                    None if v is None else v[:, c],
-                    fit,
-                    tun.half[:, c],
-                    tun.degree[:, c],
-                    slice(lo - s0, hi - s0),
-                    est.derivs[seg, :, c],
-                    est.sigma[seg, :, c],
-                )
+            _uniform_fit(
+                q[seg],
+                v,
+                tun,
+                tb.period,
+                order,
+                slice(lo - s0, hi - s0),
+                est.derivs[seg],
+                est.sigma[seg],
+            )
         else:
             _stamps_fit(t[seg], q[seg], v, order, tun, est, s0, slice(lo, hi))
         est.valid[lo:hi] = True
