@@ -47,24 +47,6 @@ def _as_float_array(value) -> np.ndarray:
         return np.full(1, np.nan)
 
 
-def _confidence(config: HandlerConfig) -> dict:
-    """The Workspace's limit_confidence keyword (absent before the pipeline had it)."""
-    return {"limit_confidence": float(config.limit_confidence)} if _WS_CONFIDENCE else {}
-
-
-def _pipeline_keywords():
-    import inspect
-
-    from ..pipeline import Workspace as W
-
-    return (
-        "limit_confidence" in inspect.signature(W.__init__).parameters,
-        "sigma" in inspect.signature(link_outputs).parameters,
-    )
-
-
-_WS_CONFIDENCE, _LO_SIGMA = _pipeline_keywords()
-
 ESTIMATOR_KEYS = (
     "order",
     "estimator_window",
@@ -156,7 +138,7 @@ class _ModelState:
             links=config.links or None,
             jerk_limits=limits,
             geometry=self.geometry,
-            **_confidence(config),
+            limit_confidence=float(config.limit_confidence),
         )
         lim = self.workspace.limit
         self.limit_published = (
@@ -235,7 +217,7 @@ class InputHandler:
                 st.configure(config)
         restart = any(getattr(old, k) != getattr(config, k) for k in ESTIMATOR_KEYS)
         if restart or st is not self._state:
-            self.flush_joint_states()  # held samples answered with the settings they came with
+            self._flush_single()  # held samples answered with the settings they came with
         self.config, self._state = config, st
         if restart:
             self._estimator = self._merge = None
@@ -250,7 +232,7 @@ class InputHandler:
         config = self.config if config is None else config
         self.validate_config(config, model)
         state = _ModelState(model, source, config)  # may raise: old model kept
-        self.flush_joint_states()  # samples of the old model: answered with it
+        self._flush_single()  # samples of the old model: answered with it
         self.config, self._state = config, state
         self._estimator = self._merge = None
 
@@ -364,7 +346,7 @@ class InputHandler:
         """Time went back (a bag loop, a simulation reset, /clock): forget the stream state — last
         stamps, the estimator window, the stamp-gap trackers — and count the jump."""
         self._last_stamp = {"joint_jet": None, "joint_states": None}
-        self.flush_joint_states()
+        self._flush_single()
         if self._estimator is not None:
             self._estimator.reset()
         if self._merge is not None:
@@ -641,10 +623,7 @@ class InputHandler:
         (valid until the next such call: consume at once)."""
         st = self._state
         try:
-            if sigma is not None and _LO_SIGMA:
-                lo = link_outputs(st.workspace, q, derivs, sigma=sigma, reuse=reuse)
-            else:
-                lo = link_outputs(st.workspace, q, derivs, reuse=reuse)
+            lo = link_outputs(st.workspace, q, derivs, sigma=sigma, reuse=reuse)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return [self.reject("compute_error", str(exc)[:300]) for _ in stamps]
         root, lim = self.config.frame_prefix + st.model.root, st.limit_published
