@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _link_kernel
+from . import _link_kernel, _sigma_kernel
 from ._jit import AVAILABLE
 from .bounds import (
     DEFAULT_CAPSULE_RADIUS,
@@ -191,6 +191,7 @@ class Workspace:
         self._bound_col = np.array([j if j < m else -1 for j in range(self.order)], dtype=np.int64)
         self._jerk_col = 2 if self.order >= 3 else -1
         self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
+        self._sigma_model = _sigma_kernel.model_arrays(model)
         self._reused: dict = {}
         self._large = None  # (capacity, fields data, buffers) behind the batches > SMALL_BATCH
 
@@ -393,10 +394,23 @@ def _apply_sigma(ws: Workspace, q, d, sig, fields, out: LinkOutputs) -> None:
     if ws.order < 3:
         out.max_jerk_sigma[...] = 0.0
         return
-    from .jerk_sigma import max_jerk_sigma
+    if ws._packed is not None:  # the compiled linearisation (_sigma_kernel)
+        _sigma_kernel.sigma_pass(
+            fields.phi,
+            fields.a,
+            fields.pose,
+            d,
+            sig,
+            out.jerk_point,
+            ws.links,
+            *ws._sigma_model,
+            out.max_jerk_sigma,
+        )
+    else:  # the numpy reference (finite differences of batched motion fields)
+        from .jerk_sigma import max_jerk_sigma
 
-    with np.errstate(all="ignore"):
-        out.max_jerk_sigma[...] = max_jerk_sigma(ws.model, q, d, sig, out, ws.links)
+        with np.errstate(all="ignore"):
+            out.max_jerk_sigma[...] = max_jerk_sigma(ws.model, q, d, sig, out, ws.links)
     if ws.check and ws.limit_confidence > 0.0:
         with np.errstate(invalid="ignore"):
             np.greater(

@@ -23,7 +23,7 @@ ROBOTS = {
     "primitives": str(URDF / "primitives.urdf"),
     "prismatic_rpy": str(URDF / "prismatic_rpy.urdf"),
     "dual_arm": str(URDF / "dual_arm.urdf"),
-    "ur5_like": str(URDF / "ur5_like.urdf"),
+    "panda_like": str(URDF / "panda_like.urdf"),  # (mimic fingers)
 }
 RESOLVER = {"hyperkin_test": str(URDF)}
 
@@ -140,3 +140,26 @@ def test_reference_sigma_matches_differences_of_max_jerk(iiwa):
         dp[:, j, k] += eps
         fd = np.abs(pipeline.link_outputs(ws, q, dp).max_jerk - base.max_jerk) / eps
         np.testing.assert_allclose(lin, fd, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("order", [3, 4, 5])
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_compiled_sigma_equals_the_reference(name, order):
+    """The pipeline's σ (the compiled Lie-bracket recursion, or the reference itself with
+    HYPERKIN_FAST=0) equals the reference's differences of batched motion fields; per order
+    alone too (so an error in one order's term cannot hide behind the others)."""
+    model = _model(name)
+    q, d, sigma = _state(model, order, 24, 7 + order)
+    ws = _ws(model, order, links=list(model.link_names))  # every link, the root too (σ 0)
+    for mask in (None, 0, 1, 2):
+        sg = sigma.copy()
+        if mask is not None:
+            keep = sg[:, mask].copy()
+            sg[:] = 0.0
+            sg[:, mask] = keep
+        out = pipeline.link_outputs(ws, q, d, sigma=sg)
+        ref = jerk_sigma.max_jerk_sigma(model, q, d, sg, out, ws.links)
+        assert (ref[:, 1:] > 0).mean() > 0.9  # (σ really computed)
+        np.testing.assert_allclose(
+            out.max_jerk_sigma, ref, rtol=1e-10, atol=1e-12 * ref.max(), err_msg=f"{mask}"
+        )
