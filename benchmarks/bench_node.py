@@ -14,7 +14,9 @@ running in another process, and its outputs are received back:
 2. the hyperkin node with the SingleThreadedExecutor;
 3. the highest sustained rate with zero loss (steps of a few seconds), for the node with
    either executor (where a step loses samples, the node's /diagnostics ``published`` count
-   says whether they were lost before or after the node) and for the echo node.
+   says whether they were lost before or after the node) and for the echo node;
+4. the same for JointState input (the issue-15 noisy stream, default estimator parameters:
+   self-tuned, delay 0.05 s) beside JointJet (``--states-only``: just this).
 
 Reported: delivered/expected, one-way input→output latency p50/p99 (publish time
 stamped into the header → receipt of ~/jerk_bounds in the driver; ~/motion_fields is
@@ -71,12 +73,18 @@ class Driver:
             t: self.node.create_publisher(JointJet, t, self.qos)
             for t in ("/joint_jet", ECHO_INPUT)
         }
+        from sensor_msgs.msg import JointState
+
+        self.pubs["/joint_states"] = self.node.create_publisher(
+            JointState, "/joint_states", self.qos
+        )
         self.pub = self.pubs["/joint_jet"]
         model = KinematicModel.from_urdf(str(bundled_urdf()))
         rng = np.random.default_rng(0)
         q = rng.uniform(model.lower, model.upper) * 0.5
         d = rng.normal(size=(3, 7)) * [[0.5], [1.0], [3.0]]
         self.template = bytearray(serialize_message(joint_jet(model.joint_names, 0, q, d)))
+        self.states = _state_templates(model, serialize_message)  # cycled; stamps patched
         self.ex = make_executor("events")
         self.ex.add_node(self.node)
         self.recv = []  # (recv_ns, stamp_ns)
@@ -149,7 +157,7 @@ class Driver:
         self.recv.clear()
         sent = [0]
         stop = threading.Event()
-        buf = self.template
+        bufs = self.states if input_topic == "/joint_states" else [self.template]
         pub = self.pubs[input_topic]
 
         def publisher():
@@ -162,6 +170,7 @@ class Driver:
                 if wait > 0:
                     time.sleep(wait)
                 sec, nsec = divmod(time.time_ns(), 1_000_000_000)
+                buf = bufs[k % len(bufs)]
                 buf[4:12] = np.array([sec, nsec], "<u4").tobytes()
                 pub.publish(bytes(buf))
                 k += 1
@@ -180,6 +189,25 @@ class Driver:
     def close(self):
         self.node.destroy_node()
         self.rclpy.try_shutdown()
+
+
+def _state_templates(model, serialize_message, n=2000):
+    """JointState CDR messages of the issue-15 stream (bench_estimation.stream: multi-sine
+    motion, quantised noisy positions, noisy velocities), cycled by the JointState runs; the
+    stamp is the send time (host stamps at the publishing rate)."""
+    from sensor_msgs.msg import JointState
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_estimation import stream
+
+    s = stream(model, 0, seconds=n / 1000.0)
+    out = []
+    for i in range(n):
+        m = JointState()
+        m.name = list(model.joint_names)
+        m.position, m.velocity = s["q"][i].tolist(), s["dq"][i].tolist()
+        out.append(bytearray(serialize_message(m)))
+    return out
 
 
 def start(cmd):
@@ -286,7 +314,8 @@ def max_rate(
         driver.listen(topic, type_name)
         if not driver.wait_matched(topic, input_topic=input_topic):
             return 0
-        driver.run(1000, 1.0, input_topic=input_topic)  # warm-up, not counted
+        # warm-up, not counted (drained: a cold numba cache compiles the estimator's kernels)
+        driver.run(1000, 1.0, drain=120.0, input_topic=input_topic)
         for rate in rates:
             before = driver.node_published() if node else None
             f0 = driver.fields_got[0]
@@ -330,6 +359,11 @@ def main(argv=None):
         "--rounds", type=int, default=10, help="alternating echo/node segments (default 10)"
     )
     p.add_argument("--no-rate", action="store_true", help="skip the max-rate search")
+    p.add_argument(
+        "--states-only",
+        action="store_true",
+        help="only the max-rate search, JointJet and JointState (default estimator parameters)",
+    )
     p.add_argument("--no-single", action="store_true", help="skip the SingleThreadedExecutor runs")
     p.add_argument(
         "--no-fields-subscriber",
@@ -371,6 +405,8 @@ def main(argv=None):
         flush=True,
     )
     try:
+        if args.states_only:
+            return state_rates(driver, node, args.quick)
         seg = dur / args.rounds
         print(
             f"1 kHz, {args.rounds} rounds of {seg:.1f} s echo then {seg:.1f} s hyperkin "
@@ -436,8 +472,33 @@ def main(argv=None):
             node=False,
         )
         print(f"  => {best} Hz", flush=True)
+        state_rates(driver, node, args.quick)
     finally:
         driver.close()
+
+
+def state_rates(driver, node, quick: bool) -> None:
+    """Max zero-loss rate of the JointState path (the issue-15 stream, default estimator: the
+    self-tuned fit, delay 0.05 s; its held tail answered by the pause timer within the drain)
+    beside the JointJet path, EventsExecutor, alternating kinds per rate step."""
+    step = 2.0 if quick else 3.0
+    cmd = node + ["-p", "executor:=events", "-p", "publish_markers:=false"]
+    print(
+        f"max sustained rate, JointJet then JointState (issue-15 stream, default estimator), "
+        f"zero loss over {step:g} s steps, markers off; load {os.getloadavg()[0]:.2f}:",
+        flush=True,
+    )
+    rates = [500, 1000, 1500, 2000, 3000, 4000, 5000, 6000, 8000]
+    best = {}
+    for kind, topic in (("JointJet", "/joint_jet"), ("JointState", "/joint_states")):
+        print(f" {kind}:", flush=True)
+        best[kind] = max_rate(driver, cmd, "/hyperkin/jerk_bounds", rates, step, input_topic=topic)
+        print(f"  => {best[kind]} Hz", flush=True)
+    print(
+        f"JointState {best['JointState']} Hz, JointJet {best['JointJet']} Hz "
+        f"(target JointState >= 3000 Hz); load {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":
