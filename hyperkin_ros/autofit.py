@@ -28,6 +28,7 @@ the smallest windows.  :func:`auto_derivatives` is the entry point.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from math import comb, factorial
 
@@ -66,8 +67,21 @@ class TimeBase:
     period: float
 
 
-def _mad(x) -> float:
-    return float(np.median(np.abs(x - np.median(x)))) if len(x) else 0.0
+def _median(x) -> float:
+    """np.median of a finite 1-D array (the same number), without its NaN pass."""
+    n = len(x)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return float((part[h - 1] + part[h]) / 2)
+
+
+def _mad(x, med=None) -> float:
+    """Median absolute deviation (``med``: the median of x, if known)."""
+    if not len(x):
+        return 0.0
+    return _median(np.abs(x - (_median(x) if med is None else med)))
 
 
 def time_base(stamps_ns, mode: str = "auto") -> TimeBase:
@@ -80,20 +94,20 @@ def time_base(stamps_ns, mode: str = "auto") -> TimeBase:
     if n < 2:
         return TimeBase("stamps", rel, 1.0)
     d = np.diff(rel)
-    period = float(np.median(d))
+    dmed = _median(d)
+    period = dmed
     if mode == "stamps" or n < 3:
         return TimeBase("stamps", rel, period)
     i = np.arange(n, dtype=float)
     h = n // 2
     r = rel - period * i
     if n >= 8:  # a clock slightly off the median difference: slope from the halves' medians
-        period += (np.median(r[h:]) - np.median(r[:h])) / max(
-            np.median(i[h:]) - np.median(i[:h]), 1
-        )
+        # (of the indices h..n-1 and 0..h-1: (n + h - 1) / 2 and (h - 1) / 2)
+        period += (_median(r[h:]) - _median(r[:h])) / max(n / 2, 1)
         r = rel - period * i
-    off = float(np.median(r))
+    off = _median(r)
     if mode == "auto":
-        periodic = n >= _MIN_UNIFORM and _mad(r) <= 1.5 * _mad(d) / np.sqrt(2) + 1e-9
+        periodic = n >= _MIN_UNIFORM and _mad(r, off) <= 1.5 * _mad(d, dmed) / np.sqrt(2) + 1e-9
         if not periodic:
             return TimeBase("stamps", rel, period)
     return TimeBase("uniform", off + period * i, period)
@@ -227,19 +241,47 @@ def _levels_cols(y, period, mmax, diff=3):
     s = np.mean(f.real**2 + f.imag**2, axis=1) / ww  # (k, F)
     kk = len(picks)
     med = np.log(2) if kk == 1 else 1.0 - 1.0 / (3.0 * kk)  # median / mean of the averages
-    k = np.arange(s.shape[1])
-    om = 2 * np.pi * k / (n * period)
-    gain = np.abs(2 * np.sin(0.5 * om * period)) ** (2 * diff)
-    gain[0] = np.inf
-    s = s / gain
-    noise = np.median(s[:, s.shape[1] // 2 :], axis=1) / med
-    keep = s > 30 * noise[:, None]  # a noise bin exceeds 30 σ² with probability e^-30
-    c = np.where(2 * k == n, 1.0, 2.0)
-    pw = np.where(keep, (s - noise[:, None]) * c, 0.0) / n
+    gain, c, omp = _spectrum_tables(n, diff, mmax)
+    s /= gain
+    upper = s[:, s.shape[1] // 2 :]  # its median per row (np.median's number)
+    h = upper.shape[1] // 2
+    part = np.partition(upper, (h - 1, h), axis=1)
+    mid = part[:, h] if upper.shape[1] % 2 else (part[:, h - 1] + part[:, h]) / 2
+    noise = mid / med
     rho = np.zeros((kc, mmax + 1))
     if mmax >= diff:
-        rho[:, diff:] = pw @ (om[:, None] ** (2 * np.arange(diff, mmax + 1)))
+        keep = s > 30 * noise[:, None]  # a noise bin exceeds 30 σ² with probability e^-30
+        pw = np.where(keep, (s - noise[:, None]) * c, 0.0) / n
+        rho[:, diff:] = (pw @ omp) / period ** (2 * np.arange(diff, mmax + 1))
     return np.sqrt(noise), np.sqrt(rho)
+
+
+def _spectrum_tables(n, diff, mmax):
+    """Per Welch length n (cached): the gain |2 sin(ωP/2)|^(2 diff) of the difference (inf at
+    0), the one-sided weights (1 at Nyquist, else 2), and (ωP)^(2m) for m = diff..mmax."""
+    key = (n, diff, mmax)
+    hit = _HANN.get(key)
+    if hit is None:
+        k = np.arange(n // 2 + 1)
+        omp = 2 * np.pi * k / n  # ω P
+        gain = np.abs(2 * np.sin(0.5 * omp)) ** (2 * diff)
+        gain[0] = np.inf
+        c = np.where(2 * k == n, 1.0, 2.0)
+        hit = _HANN[key] = (gain, c, omp[:, None] ** (2 * np.arange(diff, max(mmax, diff) + 1)))
+    return hit
+
+
+def _floored(sig, y):
+    """max(σ_c, 1e-13 (1 + max |y_c|)) per column c: the rounding level (the per-column maxima
+    only where the largest |y| of all columns could raise the floor above σ)."""
+    top = max(float(y.max()), -float(y.min()))
+    low = sig < 1e-13 * (1.0 + top)
+    if low.any():
+        col = np.flatnonzero(low)
+        ymax = np.maximum(y[:, col].max(axis=0), -y[:, col].min(axis=0))
+        sig = sig.copy()
+        sig[col] = np.maximum(sig[col], 1e-13 * (1.0 + ymax))
+    return sig
 
 
 def tune(q, dq, period, order, n_max=None) -> Tuning:
@@ -249,11 +291,10 @@ def tune(q, dq, period, order, n_max=None) -> Tuning:
     n_max = n if n_max is None else n_max
     mmax = order + 4
     sqs, rhos = _levels_cols(q, period, mmax)
-    sqs = np.maximum(sqs, 1e-13 * (1.0 + np.maximum(q.max(axis=0), -q.min(axis=0))))
+    sqs = _floored(sqs, q)
     svs = np.full(dof, np.inf)
     if dq is not None:
-        svs = _levels_cols(dq, period, 1)[0]
-        svs = np.maximum(svs, 1e-13 * (1.0 + np.maximum(dq.max(axis=0), -dq.min(axis=0))))
+        svs = _floored(_levels_cols(dq, period, 1)[0], dq)
     wq = 1.0 / sqs**2
     wv = np.where(np.isfinite(svs), 1.0 / svs**2, 0.0)
     half = np.zeros((order, dof), int)
@@ -359,30 +400,56 @@ def _fir(q, v, tq, tv, lo, hi, out):
     nfft = _fft_size(w)
     step = nfft - w + 1
     per = max(1, _CHUNK // step) * step
-    tspec = np.fft.rfft(tq[:, :, ::-1], nfft, axis=2)[:, :, None]  # (dof, order, 1, F)
-    vspec = None if v is None else np.fft.rfft(tv[:, :, ::-1], nfft, axis=2)[:, :, None]
+    ns = 1 if v is None else 2
+    order = tq.shape[1]
+    tspec = np.fft.rfft(np.stack([tq, tv][:ns])[..., ::-1], nfft, axis=3)
+    nf = tspec.shape[3]
+    kb = per // step
+    buf = _scratch("fir_buf", (ns, dof, per + w - 1))
+    xs = _scratch("fir_xs", (ns, dof, kb, nf), complex)
+    spec = _scratch("fir_spec", (dof, order, kb, nf), complex)
+    y = _scratch("fir_y", (dof, order, kb, nfft))
     for r0 in range(lo, hi, per):
         r1 = min(hi, r0 + per)
         nb = -(-(r1 - r0) // step)
-        a = r0 - hw  # source row of buf[:, 0]
-        sa, sb = max(a, 0), min(a + nb * step + w - 1, n)
-        ref = q[min(max(r0, 0), n - 1)]
-        y = None
-        for sig, spec, off in ((q, tspec, ref), (v, vspec, None)):
-            if spec is None:
-                continue
-            buf = np.zeros((dof, nb * step + w - 1))
-            buf[:, sa - a : sb - a] = (sig[sa:sb] - off).T if off is not None else sig[sa:sb].T
-            frames = np.lib.stride_tricks.sliding_window_view(buf, nfft, axis=1)[:, ::step]
-            f = np.fft.rfft(frames, axis=2)[:, None] * spec  # (dof, order, nb, F)
-            y = f if y is None else _add(y, f)
-        y = np.fft.irfft(y, nfft, axis=3)[..., w - 1 :]  # (dof, order, nb, step)
-        out[r0:r1] = y.reshape(dof, y.shape[1], -1)[:, :, : r1 - r0].transpose(2, 1, 0)
+        a = r0 - hw  # source row of buf[..., 0]
+        top = nb * step + w - 1  # columns used
+        sa, sb = max(a, 0), min(a + top, n)
+        buf[..., : sa - a] = 0.0
+        buf[..., sb - a : top] = 0.0
+        buf[0, :, sa - a : sb - a] = (q[sa:sb] - q[min(max(r0, 0), n - 1)]).T
+        if v is not None:
+            buf[1, :, sa - a : sb - a] = v[sa:sb].T
+        frames = np.lib.stride_tricks.sliding_window_view(buf, nfft, axis=2)[
+            :, :, : nb * step : step
+        ]
+        np.fft.rfft(frames, axis=3, out=xs[:, :, :nb])  # (S, dof, nb, F)
+        if _K.AVAILABLE:
+            _K.spectral_mac(xs[:, :, :nb], tspec, spec[:, :, :nb])
+        else:
+            np.multiply(xs[0][:, None, :nb], tspec[0][:, :, None], out=spec[:, :, :nb])
+            for s in range(1, ns):
+                spec[:, :, :nb] += xs[s][:, None, :nb] * tspec[s][:, :, None]
+        np.fft.irfft(spec[:, :, :nb], nfft, axis=3, out=y[:, :, :nb])  # (dof, order, nb, nfft)
+        if _K.AVAILABLE:
+            _K.scatter_rows(y[:, :, :nb], w - 1, step, r1 - r0, out, r0)
+        else:
+            yv = y[:, :, :nb, w - 1 :].reshape(dof, order, -1)[:, :, : r1 - r0]
+            out[r0:r1] = yv.transpose(2, 1, 0)
 
 
-def _add(a, b):
-    a += b
-    return a
+_LOCAL = threading.local()
+
+
+def _scratch(name, shape, dtype=float):
+    """A reusable array of this thread (contents undefined): the FIR's chunk buffers are not
+    allocated (and page-faulted) again on every call."""
+    bufs = _LOCAL.__dict__.setdefault("bufs", {})
+    size = int(np.prod(shape))
+    b = bufs.get(name)
+    if b is None or b.size < size or b.dtype != np.dtype(dtype):
+        b = bufs[name] = np.empty(size, dtype)
+    return b[:size].reshape(shape)
 
 
 @dataclass
