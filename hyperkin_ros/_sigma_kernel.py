@@ -71,12 +71,36 @@ def _br(x, y):
 _ld, _br = njit(_ld, inline=True), njit(_br, inline=True)
 
 
+def _co(eta, y):
+    """ρ with ρ·S = η·[S, Y] for every twist S: (ω_Y × η_ω + v_Y × η_v, ω_Y × η_v)."""
+    e0, e1, e2, e3, e4, e5 = eta
+    w0, w1, w2, v0, v1, v2 = y
+    return (
+        w1 * e2 - w2 * e1 + v1 * e5 - v2 * e4,
+        w2 * e0 - w0 * e2 + v2 * e3 - v0 * e5,
+        w0 * e1 - w1 * e0 + v0 * e4 - v1 * e3,
+        w1 * e5 - w2 * e4,
+        w2 * e3 - w0 * e5,
+        w0 * e4 - w1 * e3,
+    )
+
+
+_co = njit(_co, inline=True)
+
+
 def sigma_pass(phi, a, pose, d, sig, point, sel, parent, moving, qidx, mult, twist, out):
     """``out`` (B, S) = 1σ of max_jerk of the links ``sel`` (model indices, (S,)) at their bound
     points ``point`` (B, S, 3) m, from fields ``phi`` (B, L, n, 3, 3), ``a`` (B, L, n, 3), poses
     ``pose`` (B, L, 4, 4) of every model link, derivatives ``d`` (B, n, dof) and their 1σ ``sig``
-    (B, n, dof), n ≥ 3; the model as :func:`model_arrays` gives it.  m/s³.  (Flat work arrays,
-    6 doubles per link and a zero row ``nl`` for "no parent" / "inactive"; twists in tuples.)"""
+    (B, n, dof), n ≥ 3; the model as :func:`model_arrays` gives it.  m/s³.
+
+    Per joint k on the path of link s (closed forms of the tangents; W = Σ S_i q̈_i and
+    X = Σ Ṡ_i q̇_i along the path, V_k the twist of joint k's link):
+    ∂V̈_s/∂q⃛_k = S_k;  ∂(V̇, V̈)_s/∂q̈_k = (S_k, 3 Ṡ_k + [S_k, V_s]);
+    ∂(V, V̇, V̈)_s/∂q̇_k = (S_k, 2 Ṡ_k + [S_k, V_s], S̈_k + 2 [S_k, W_s − W_k]
+    + 2 [Ṡ_k, V_s − V_k] + 2 [S_k, X_s − X_k]) (Jacobi's identity removes the double sums).
+    With u·dp⃛ = λ·dV + μ·dV̇ + ν·dV̈ at the bound point, each (k, s) pair is three dot products
+    of per-joint twists with per-link covectors."""
     nb, nl, ns, dof = phi.shape[0], phi.shape[1], sel.shape[0], d.shape[2]
     z = nl  # the zero row
     S = np.zeros(6 * (nl + 1))
@@ -84,16 +108,14 @@ def sigma_pass(phi, a, pose, d, sig, point, sel, parent, moving, qidx, mult, twi
     Vd = np.zeros(6 * (nl + 1))
     Sd = np.zeros(6 * (nl + 1))
     Sdd = np.zeros(6 * (nl + 1))
+    W = np.zeros(6 * (nl + 1))
+    X = np.zeros(6 * (nl + 1))
+    T = np.zeros(6 * nl)  # S̈_k − 2 [S_k, W_k] − 2 [Ṡ_k, V_k] − 2 [S_k, X_k]
     r = np.zeros((nl, 3))  # q̇, q̈, q⃛ of each link's joint
-    tA = np.zeros(18 * (nl + 1))  # q̇ tangents: dV, dV̇, dV̈
-    tB = np.zeros(6 * (nl + 1))  # q̈ tangent dV̈ (its dV̇ is tC's dV̈)
-    tC = np.zeros(6 * (nl + 1))  # q⃛ tangent dV̈
-    act = np.zeros(nl, np.bool_)
     par = np.empty(nl, np.int64)
     for s in range(nl):
         par[s] = parent[s] if parent[s] >= 0 else z
-    Q = np.zeros((ns, 18))  # per bound point: p, u, ṗ, p̈, ω, ω̇
-    var = np.zeros((ns, 3))
+    acc = np.zeros((dof, 3))
     for b in range(nb):
         for s in range(nl):  # world screws and the primal recursion
             o = 6 * s
@@ -129,7 +151,13 @@ def sigma_pass(phi, a, pose, d, sig, point, sel, parent, moving, qidx, mult, twi
                 Sdd[o + x] = u1[x] + u2[x]
                 V[o + x] = vp[x] + sj[x] * r0
                 Vd[o + x] = Vd[po + x] + sj[x] * r1 + sd[x] * r0
-        for i in range(ns):  # the bound points: p, u, ṗ, p̈, ω, ω̇
+                W[o + x] = W[po + x] + sj[x] * r1
+                X[o + x] = X[po + x] + sd[x] * r0
+            if moving[s]:
+                t1, t2, t3 = _br(sj, _ld(W, o)), _br(sd, _ld(V, o)), _br(sj, _ld(X, o))
+                for x in range(6):
+                    T[o + x] = Sdd[o + x] - 2.0 * (t1[x] + t2[x] + t3[x])
+        for i in range(ns):  # per bound point: u·dp⃛ = λ·dV + μ·dV̇ + ν·dV̈
             s = sel[i]
             o = 6 * s
             px, py, pz = point[b, i, 0], point[b, i, 1], point[b, i, 2]
@@ -141,128 +169,95 @@ def sigma_pass(phi, a, pose, d, sig, point, sel, parent, moving, qidx, mult, twi
             uz += phi[b, s, 2, 2, 2] * pz
             nrm = np.sqrt(ux * ux + uy * uy + uz * uz)
             inv = 1.0 / nrm if nrm > 1e-300 else 0.0
+            ux, uy, uz = ux * inv, uy * inv, uz * inv
             wx, wy, wz = V[o], V[o + 1], V[o + 2]
             ax, ay, az = Vd[o], Vd[o + 1], Vd[o + 2]
-            vx = wy * pz - wz * py + V[o + 3]
+            vx = wy * pz - wz * py + V[o + 3]  # ṗ
             vy = wz * px - wx * pz + V[o + 4]
             vz = wx * py - wy * px + V[o + 5]
-            Q[i, 0], Q[i, 1], Q[i, 2] = px, py, pz
-            Q[i, 3], Q[i, 4], Q[i, 5] = ux * inv, uy * inv, uz * inv
-            Q[i, 6], Q[i, 7], Q[i, 8] = vx, vy, vz
-            Q[i, 9] = ay * pz - az * py + Vd[o + 3] + wy * vz - wz * vy
-            Q[i, 10] = az * px - ax * pz + Vd[o + 4] + wz * vx - wx * vz
-            Q[i, 11] = ax * py - ay * px + Vd[o + 5] + wx * vy - wy * vx
-            Q[i, 12], Q[i, 13], Q[i, 14], Q[i, 15], Q[i, 16], Q[i, 17] = wx, wy, wz, ax, ay, az
-            var[i, 0] = var[i, 1] = var[i, 2] = 0.0
-        for c in range(dof):  # one joint column: the three tangents along the tree
-            s0, s1, s2 = sig[b, 0, c], sig[b, 1, c], sig[b, 2, c]
-            if s0 == 0.0 and s1 == 0.0 and s2 == 0.0:
-                continue
-            for s in range(nl):
-                p = parent[s]
-                pa = p >= 0 and act[p]
-                e = mult[s] if moving[s] and qidx[s] == c else 0.0
-                if not pa and e == 0.0:
-                    act[s] = False
-                    continue
-                act[s] = True
-                k = p if pa else z  # the parent's tangents (or zeros)
-                o, sa, ka = 6 * s, 18 * s, 18 * k
-                if not moving[s]:  # a fixed joint: the parent's tangents
-                    for x in range(18):
-                        tA[sa + x] = tA[ka + x]
+            gx = ay * pz - az * py + Vd[o + 3] + wy * vz - wz * vy  # p̈
+            gy = az * px - ax * pz + Vd[o + 4] + wz * vx - wx * vz
+            gz = ax * py - ay * px + Vd[o + 5] + wx * vy - wy * vx
+            # ν = (p × u, u)
+            nu = (py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux, ux, uy, uz)
+            # μ = (2 ṗ × u + p × α, α), α = u × ω
+            hx, hy, hz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+            mu = (
+                2.0 * (vy * uz - vz * uy) + py * hz - pz * hy,
+                2.0 * (vz * ux - vx * uz) + pz * hx - px * hz,
+                2.0 * (vx * uy - vy * ux) + px * hy - py * hx,
+                hx,
+                hy,
+                hz,
+            )
+            # λ = (p̈ × u + ṗ × α + p × ε, ε), ε = 2 u × ω̇ + α × ω
+            ex = 2.0 * (uy * az - uz * ay) + hy * wz - hz * wy
+            ey = 2.0 * (uz * ax - ux * az) + hz * wx - hx * wz
+            ez = 2.0 * (ux * ay - uy * ax) + hx * wy - hy * wx
+            lam = (
+                gy * uz - gz * uy + vy * hz - vz * hy + py * ez - pz * ey,
+                gz * ux - gx * uz + vz * hx - vx * hz + pz * ex - px * ez,
+                gx * uy - gy * ux + vx * hy - vy * hx + px * ey - py * ex,
+                ex,
+                ey,
+                ez,
+            )
+            vs = _ld(V, o)
+            nv = _co(nu, vs)
+            mv = _co(mu, vs)
+            nw = _co(nu, _ld(W, o))
+            nx = _co(nu, _ld(X, o))
+            a0 = (  # on S_k (q̇), Ṡ_k (q̇), S_k (q̈), Ṡ_k (q̈ 3 ν)
+                lam[0] + mv[0] + 2.0 * (nw[0] + nx[0]),
+                lam[1] + mv[1] + 2.0 * (nw[1] + nx[1]),
+                lam[2] + mv[2] + 2.0 * (nw[2] + nx[2]),
+                lam[3] + mv[3] + 2.0 * (nw[3] + nx[3]),
+                lam[4] + mv[4] + 2.0 * (nw[4] + nx[4]),
+                lam[5] + mv[5] + 2.0 * (nw[5] + nx[5]),
+            )
+            b0 = (
+                2.0 * (mu[0] + nv[0]),
+                2.0 * (mu[1] + nv[1]),
+                2.0 * (mu[2] + nv[2]),
+                2.0 * (mu[3] + nv[3]),
+                2.0 * (mu[4] + nv[4]),
+                2.0 * (mu[5] + nv[5]),
+            )
+            a1 = (
+                mu[0] + nv[0],
+                mu[1] + nv[1],
+                mu[2] + nv[2],
+                mu[3] + nv[3],
+                mu[4] + nv[4],
+                mu[5] + nv[5],
+            )
+            k = s
+            touched = False
+            while k != z:  # the joints on the path of s
+                if moving[k]:
+                    ko = 6 * k
+                    sk, sdk, tk = _ld(S, ko), _ld(Sd, ko), _ld(T, ko)
+                    # q̇: S_k·a0 + Ṡ_k·b0 + T_k·ν + ν·[Ṡ_k, V_s]·2 (in b0 via nv)
+                    g0 = g1 = g2 = 0.0
                     for x in range(6):
-                        tB[o + x] = tB[6 * k + x]
-                        tC[o + x] = tC[6 * k + x]
-                    continue
-                sj, sd, sdd = _ld(S, o), _ld(Sd, o), _ld(Sdd, o)
-                dv, dvd = _ld(tA, ka), _ld(tA, ka + 6)
-                # q̇: dṠ = [dV_p, S], dS̈ = [dV̇_p, S] + [dV_p, Ṡ] + [V_p, dṠ]
-                ds = _br(dv, sj)
-                u1, u2, u3 = _br(dvd, sj), _br(dv, sd), _br(_ld(V, 6 * par[s]), ds)
-                # q̈: dS̈ = [dV̇_p, S] with dV̇_p the parent's q⃛ tangent
-                u4 = _br(_ld(tC, 6 * k), sj)
-                r0, r1 = r[s, 0], r[s, 1]
-                for x in range(6):
-                    tA[sa + x] = dv[x] + sj[x] * e
-                    tA[sa + 6 + x] = dvd[x] + ds[x] * r0 + sd[x] * e
-                    tA[sa + 12 + x] = (
-                        tA[ka + 12 + x]
-                        + 2.0 * ds[x] * r1
-                        + (u1[x] + u2[x] + u3[x]) * r0
-                        + sdd[x] * e
-                    )
-                    tB[o + x] = tB[6 * k + x] + 2.0 * sd[x] * e + u4[x] * r0
-                    tC[o + x] = tC[6 * k + x] + sj[x] * e
-            for i in range(ns):
-                s = sel[i]
-                if not act[s]:
-                    continue
-                px, py, pz, ux, uy, uz = Q[i, 0], Q[i, 1], Q[i, 2], Q[i, 3], Q[i, 4], Q[i, 5]
-                vx, vy, vz, gx, gy, gz = Q[i, 6], Q[i, 7], Q[i, 8], Q[i, 9], Q[i, 10], Q[i, 11]
-                wx, wy, wz = Q[i, 12], Q[i, 13], Q[i, 14]
-                ax, ay, az = Q[i, 15], Q[i, 16], Q[i, 17]
-                # q⃛: dp⃛ = dω̈ × p + dv̈
-                o = 6 * s
-                t0, t1, t2, t3, t4, t5 = (
-                    tC[o],
-                    tC[o + 1],
-                    tC[o + 2],
-                    tC[o + 3],
-                    tC[o + 4],
-                    tC[o + 5],
-                )
-                jx = t1 * pz - t2 * py + t3
-                jy = t2 * px - t0 * pz + t4
-                jz = t0 * py - t1 * px + t5
-                g2 = ux * jx + uy * jy + uz * jz
-                # q̈: dp̈ = dω̇ × p + dv̇ (dV̇ = the q⃛ tangent t0..t5);
-                # dp⃛ = dω̈ × p + dv̈ + 2 dω̇ × ṗ + ω × dp̈
-                ex = t1 * pz - t2 * py + t3
-                ey = t2 * px - t0 * pz + t4
-                ez = t0 * py - t1 * px + t5
-                o = 6 * s
-                b0, b1, b2 = tB[o], tB[o + 1], tB[o + 2]
-                jx = b1 * pz - b2 * py + tB[o + 3] + 2.0 * (t1 * vz - t2 * vy)
-                jy = b2 * px - b0 * pz + tB[o + 4] + 2.0 * (t2 * vx - t0 * vz)
-                jz = b0 * py - b1 * px + tB[o + 5] + 2.0 * (t0 * vy - t1 * vx)
-                jx += wy * ez - wz * ey
-                jy += wz * ex - wx * ez
-                jz += wx * ey - wy * ex
-                g1 = ux * jx + uy * jy + uz * jz
-                # q̇: dṗ = dω × p + dv; dp̈ = dω̇ × p + dv̇ + dω × ṗ + ω × dṗ;
-                # dp⃛ = dω̈ × p + dv̈ + 2 (dω̇ × ṗ + ω̇ × dṗ) + dω × p̈ + ω × dp̈
-                o = 18 * s
-                t0, t1, t2, t3, t4, t5 = (
-                    tA[o],
-                    tA[o + 1],
-                    tA[o + 2],
-                    tA[o + 3],
-                    tA[o + 4],
-                    tA[o + 5],
-                )
-                b0, b1, b2 = tA[o + 6], tA[o + 7], tA[o + 8]
-                fx = t1 * pz - t2 * py + t3
-                fy = t2 * px - t0 * pz + t4
-                fz = t0 * py - t1 * px + t5
-                ex = b1 * pz - b2 * py + tA[o + 9] + t1 * vz - t2 * vy + wy * fz - wz * fy
-                ey = b2 * px - b0 * pz + tA[o + 10] + t2 * vx - t0 * vz + wz * fx - wx * fz
-                ez = b0 * py - b1 * px + tA[o + 11] + t0 * vy - t1 * vx + wx * fy - wy * fx
-                jx = tA[o + 13] * pz - tA[o + 14] * py + tA[o + 15]
-                jy = tA[o + 14] * px - tA[o + 12] * pz + tA[o + 16]
-                jz = tA[o + 12] * py - tA[o + 13] * px + tA[o + 17]
-                jx += 2.0 * (b1 * vz - b2 * vy + ay * fz - az * fy)
-                jy += 2.0 * (b2 * vx - b0 * vz + az * fx - ax * fz)
-                jz += 2.0 * (b0 * vy - b1 * vx + ax * fy - ay * fx)
-                jx += t1 * gz - t2 * gy + wy * ez - wz * ey
-                jy += t2 * gx - t0 * gz + wz * ex - wx * ez
-                jz += t0 * gy - t1 * gx + wx * ey - wy * ex
-                g0 = ux * jx + uy * jy + uz * jz
-                var[i, 0] += (g0 * s0) ** 2
-                var[i, 1] += (g1 * s1) ** 2
-                var[i, 2] += (g2 * s2) ** 2
-        for i in range(ns):
-            out[b, i] = np.sqrt(var[i, 0] + var[i, 1] + var[i, 2])
+                        g0 += sk[x] * a0[x] + sdk[x] * b0[x] + tk[x] * nu[x]
+                        g1 += sk[x] * a1[x] + 3.0 * sdk[x] * nu[x]
+                        g2 += sk[x] * nu[x]
+                    m, c = mult[k], qidx[k]
+                    if not touched:
+                        acc[:, :] = 0.0
+                        touched = True
+                    acc[c, 0] += m * g0
+                    acc[c, 1] += m * g1
+                    acc[c, 2] += m * g2
+                k = par[k]
+            v2 = 0.0
+            if touched:
+                for c in range(dof):
+                    v2 += (acc[c, 0] * sig[b, 0, c]) ** 2
+                    v2 += (acc[c, 1] * sig[b, 1, c]) ** 2
+                    v2 += (acc[c, 2] * sig[b, 2, c]) ** 2
+            out[b, i] = np.sqrt(v2)
 
 
 sigma_pass = njit(sigma_pass)
