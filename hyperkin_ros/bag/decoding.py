@@ -2,14 +2,18 @@
 
 The layout of a message is :func:`hyperkin_ros.wire.joint_layout`'s (the node's
 reader).  All messages of one byte layout (same joint names, array lengths,
-frame id — the normal case in a bag) are decoded with numpy views into one
-stacked buffer; messages with an unusual layout are parsed one by one.  The checks are
+frame id — the normal case in a bag) are decoded together: with compiled code one pass per
+layout over the rows where they lie (:mod:`._decode_kernel`, also strided views into an MCAP
+chunk), else numpy views into one stacked buffer; :func:`decode_batches` decodes each batch
+straight into its rows of the chunk.  Messages with an unusual layout are parsed one by one.
+The checks are
 the node's InputHandler's: duplicate / missing joints, array lengths, JointJet
 derivatives filled in order and at least ``order`` of them, nanosec < 1e9.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 from dataclasses import dataclass
 from typing import Iterator
@@ -17,6 +21,8 @@ from typing import Iterator
 import numpy as np
 
 from .. import wire
+from .._jit import AVAILABLE
+from ._decode_kernel import gather_rows, words
 from .msgtypes import JOINT_JET, JOINT_STATE
 
 # sample status codes; the names are the node's rejection reasons (hyperkin_ros.node.REASONS)
@@ -121,6 +127,7 @@ class Decoder:
         self.dof = len(self.joints)
         self.order = order
         self._plans: dict[tuple, tuple] = {}
+        self._recent: dict[int, list] = {}  # message size -> recently used layouts
 
     def plan(self, names):
         """(message column of every model joint, unknown names) or (status, ()) as the node
@@ -158,6 +165,37 @@ class Decoder:
         if any(arrays[j][1] for j in range(given + 1, 4)) or (cnt and given < 3) or cnt % n:
             return None
         return given + cnt // n
+
+    def _layout_plan(self, names, arrays):
+        """What a layout decodes to, as :meth:`_fill` decides it: (status, count its unknown
+        names, gather (R, dof) int64 byte offsets in the message (row 0 q, then the
+        derivatives / velocity) or None, has velocity)."""
+        idx, unk = self.plan(names)
+        n = len(names)
+        if n == 0:
+            return S_EMPTY, False, None, False
+        if isinstance(idx, int):
+            return idx, False, None, False
+        if arrays[0][1] != n:
+            return S_LENGTH, False, None, False
+        rows = [arrays[0][0] + 8 * idx]
+        if not self.jet:
+            cnt = arrays[1][1]
+            if cnt not in (0, n):
+                return S_LENGTH, False, None, False
+            if cnt == n:
+                rows.append(arrays[1][0] + 8 * idx)
+            return S_OK, True, np.array(rows, dtype=np.int64), cnt == n
+        given = self._jet_given(arrays, n)
+        if given is None:
+            return S_LENGTH, False, None, False
+        if given < self.order:
+            return S_MISSING_DERIVS, True, None, False
+        for j in range(1, min(3, self.order) + 1):
+            rows.append(arrays[j][0] + 8 * idx)
+        for e in range(max(self.order - 3, 0)):
+            rows.append(arrays[4][0] + 8 * (e * n + idx))
+        return S_OK, True, np.array(rows, dtype=np.int64), False
 
     def _fill(self, rows, names, arrays, get, out: _Target) -> None:
         """Fill rows of ``out`` from arrays [(offset, count)] read through get(offset, count)
@@ -231,6 +269,8 @@ class Decoder:
 
     def _decode_size(self, rows, buf, out: _Target) -> None:
         """Messages of one byte size: a few layouts in bulk, the rest one by one."""
+        if AVAILABLE:
+            return self._decode_size_compiled(rows, buf, out)
         pending = np.ones(len(rows), dtype=bool)
         for _ in range(4):
             if not pending.any():
@@ -256,12 +296,126 @@ class Decoder:
         for k in np.flatnonzero(pending):
             self._decode_one(int(rows[k]), buf[k].tobytes(), out)
 
-    def decode(self, log_times, raws, stacked=None) -> JointChunk:
-        """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one
-        size)."""
-        m = len(raws) if stacked is None else len(stacked)
+    def _prepared(self, row: np.ndarray, size: int):
+        """The compiled pass's arguments for the layout of the message ``row`` (None: not a
+        message of the type): (status, count unknown names, gather (R, dof) float64 indices
+        from ``doff``, has velocity, the layout bytes as :func:`._decode_kernel.gather_rows`
+        compares them (words, their masks and template values, tail bytes and theirs),
+        ``doff``, ``nd``, Layout); the last few layouts are reused while their bytes match."""
+        for prep in self._recent.get(size, ()):
+            lay = prep[-1]
+            if not np.any((row ^ lay.template) & lay.static_mask):
+                return prep
+        try:
+            lay = make_layout(row.tobytes(), self.msgtype)
+        except _BAD_CDR:
+            return None
+        code, count_unknown, gather, has_vel = self._layout_plan(lay.names, lay.arrays)
+        doff = int(gather.min()) if gather is not None else 0
+        nd = int(gather.max() - doff) // 8 + 1 if gather is not None else 0
+        gather = np.zeros((0, self.dof), np.int64) if gather is None else (gather - doff) // 8
+        static = lay.static_mask.astype(bool)
+        size = len(static)
+        nw = size // 8
+        wm = np.zeros(8 * nw, np.uint8)
+        wm[static[: 8 * nw]] = 0xFF
+        wm = wm.view("<u8")
+        widx = np.flatnonzero(wm).astype(np.int64)
+        tail = np.flatnonzero(static[8 * nw :]).astype(np.int64) + 8 * nw
+        prep = (
+            code,
+            count_unknown,
+            np.ascontiguousarray(gather, dtype=np.int64),
+            has_vel,
+            (
+                widx,
+                np.ascontiguousarray(wm[widx]),
+                np.ascontiguousarray(lay.template[: 8 * nw].copy().view("<u8")[widx]),
+                tail,
+                np.ascontiguousarray(lay.template[tail]),
+            ),
+            doff,
+            nd,
+            lay,
+        )
+        if len(self._recent) > 16:
+            self._recent.clear()
+        recent = self._recent.setdefault(size, [])
+        recent.insert(0, prep)
+        del recent[4:]
+        return prep
+
+    def _decode_size_compiled(self, rows, buf, out: _Target) -> None:
+        """:meth:`_decode_size` with the layout match and the gather in one compiled pass per
+        layout (:func:`._decode_kernel.gather_rows`; ``buf`` may be a strided view)."""
+        k, size = buf.shape
+        stride = buf.strides[0] if k > 1 else size
+        if buf.strides[1] != 1 or stride < size:
+            buf = np.ascontiguousarray(buf)
+            stride = size
+        # the k rows as one 1-D run of bytes from the first (a view)
+        # rows 0 .. k - 2 as one 1-D run of bytes (a view; the 8-byte words of a message may
+        # reach 7 bytes past it), the last one copied with room after it
+        flat = np.lib.stride_tricks.as_strided(buf, ((k - 1) * stride + size,), (1,))
+        wflat, fflat = words(flat)
+        last = np.zeros(size + 16, np.uint8)
+        last[:size] = buf[k - 1]
+        wlast, flast = words(last)
+        pending = np.ones(k, np.uint8)
+        hit = np.empty(k, np.uint8)
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        left = k
+        for _ in range(4):
+            if not left:
+                return
+            first = int(np.argmax(pending))
+            prep = self._prepared(buf[first], size)
+            if prep is None:
+                out.status[rows[first]] = S_MALFORMED
+                pending[first] = 0
+                left -= 1
+                continue
+            code, count_unknown, gather, has_vel, wargs, doff, nd, lay = prep
+            nm = 0
+            d = out.derivs if self.jet else out.velocity[:, None, :]
+            for u8, w64, f64, a, b in (
+                (flat, wflat, fflat, 0, k - 1),
+                (last, wlast, flast, k - 1, k),
+            ):
+                nm += gather_rows(
+                    u8,
+                    w64,
+                    f64,
+                    stride,
+                    b - a,
+                    *wargs,
+                    doff,
+                    gather,
+                    rows[a:b],
+                    out.sec,
+                    out.nsec,
+                    out.q,
+                    d,
+                    pending[a:b],
+                    hit[a:b],
+                )
+            left -= nm
+            if code != S_OK or has_vel:
+                sel = rows if nm == k else rows[hit.view(bool)]
+                if code != S_OK:
+                    out.status[sel] = code
+                if has_vel:
+                    out.has_velocity[sel] = True
+            if count_unknown:
+                for name in self.plan(lay.names)[1]:
+                    out.unknown[name] = out.unknown.get(name, 0) + nm
+        for j in np.flatnonzero(pending):
+            self._decode_one(int(rows[j]), buf[j].tobytes(), out)
+
+    def target(self, m: int) -> _Target:
+        """Empty arrays for m messages (q NaN, status S_OK)."""
         dof = self.dof
-        out = _Target(
+        return _Target(
             np.full((m, dof), np.nan),
             None if self.jet else np.full((m, dof), np.nan),
             np.zeros((m, self.order, dof)) if self.jet else None,
@@ -271,17 +425,34 @@ class Decoder:
             np.zeros(m, dtype=np.int64),
             {},
         )
+
+    def decode_into(self, out: _Target, row0: int, raws, stacked=None) -> None:
+        """Messages ``raws`` or ``stacked`` (k, size) uint8 (any row stride) into rows
+        [row0, row0 + k) of ``out``."""
         if stacked is not None:
-            if m:
-                self._decode_size(np.arange(m), stacked, out)
-        else:
-            lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
-            for size in np.unique(lens):
-                rows = np.flatnonzero(lens == size)
-                buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(
-                    len(rows), int(size)
-                )
-                self._decode_size(rows, buf, out)
+            if len(stacked):
+                self._decode_size(np.arange(row0, row0 + len(stacked)), stacked, out)
+            return
+        m = len(raws)
+        lens = np.fromiter(map(len, raws), dtype=np.int64, count=m)
+        for size in np.unique(lens):
+            rows = np.flatnonzero(lens == size)
+            buf = np.frombuffer(b"".join([raws[i] for i in rows]), np.uint8).reshape(
+                len(rows), int(size)
+            )
+            self._decode_size(rows + row0, buf, out)
+
+    def chunk(self, out: _Target, log_times, m: int | None = None) -> JointChunk:
+        """The JointChunk of the first ``m`` (default all) rows of ``out``."""
+        if m is not None and m != len(out.status):
+            out = dataclasses.replace(
+                out,
+                **{
+                    f: getattr(out, f)[:m]
+                    for f in ("q", "velocity", "derivs", "has_velocity", "status", "sec", "nsec")
+                    if getattr(out, f) is not None
+                },
+            )
         out.status[(out.status == S_OK) & ((out.nsec < 0) | (out.nsec >= 1_000_000_000))] = (
             S_BAD_STAMP
         )
@@ -296,51 +467,36 @@ class Decoder:
             out.unknown,
         )
 
-
-def _take(pieces, k: int):
-    """The first k messages of ``pieces`` [(log times, stacked, raws)], and the rest."""
-    head, rest = [], []
-    for lt, st, rw in pieces:
-        n = len(lt)
-        if k >= n:
-            head.append((lt, st, rw))
-            k -= n
-        elif k > 0:
-            head.append((lt[:k], None if st is None else st[:k], None if rw is None else rw[:k]))
-            rest.append((lt[k:], None if st is None else st[k:], None if rw is None else rw[k:]))
-            k = 0
-        else:
-            rest.append((lt, st, rw))
-    return head, rest
-
-
-def _decode_pieces(dec: Decoder, parts) -> JointChunk:
-    lt = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
-    if parts and all(p[1] is not None for p in parts) and len({p[1].shape[1] for p in parts}) == 1:
-        st = parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts])
-        return dec.decode(lt, None, stacked=st)
-    raws = []
-    for _, st, rw in parts:
-        raws.extend([r.tobytes() for r in st] if st is not None else rw)
-    return dec.decode(lt, raws)
+    def decode(self, log_times, raws, stacked=None) -> JointChunk:
+        """Decode messages given as ``raws`` (bytes each) or ``stacked`` (M, size) uint8 (all one
+        size)."""
+        m = len(raws) if stacked is None else len(stacked)
+        out = self.target(m)
+        self.decode_into(out, 0, raws, stacked)
+        return self.chunk(out, log_times)
 
 
 def decode_batches(dec: Decoder, batches, size: int) -> Iterator[JointChunk]:
     """Regroup message batches (log times, stacked or None, raws or None) into decoded chunks of
-    ``size``."""
-    buf: list = []
-    have = 0
-    for piece in batches:
-        if not len(piece[0]):
-            continue
-        buf.append(piece)
-        have += len(piece[0])
-        while have >= size:
-            parts, buf = _take(buf, size)
-            have -= size
-            yield _decode_pieces(dec, parts)
-    if have:
-        yield _decode_pieces(dec, buf)
+    ``size``: each batch is decoded straight into its rows of the chunk (no stacked copy)."""
+    out, have, times = None, 0, []
+    for lt, st, rw in batches:
+        n, p = len(lt), 0
+        while p < n:
+            if out is None:
+                out, have, times = dec.target(size), 0, []
+            k = min(n - p, size - have)
+            if st is not None:
+                dec.decode_into(out, have, None, st[p : p + k])
+            else:
+                dec.decode_into(out, have, rw[p : p + k])
+            times.append(lt[p : p + k])
+            have, p = have + k, p + k
+            if have == size:
+                yield dec.chunk(out, np.concatenate(times))
+                out = None
+    if out is not None and have:
+        yield dec.chunk(out, np.concatenate(times), have)
 
 
 def read_joint_samples(

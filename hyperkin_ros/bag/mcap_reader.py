@@ -255,7 +255,7 @@ def _indexed_messages(bio, data: bytes, ids, chunk):
         view = np.lib.stride_tricks.as_strided(
             recs[int(start[0]) :], (k, sz), (int(start[1] - start[0]), 1)
         )
-        return lt, view.copy(), None
+        return lt, view, None  # a view into the chunk (read-only; keeps it alive)
     stacked = np.empty((k, sz), np.uint8)
     for s in range(0, k, 2048):
         e = min(k, s + 2048)
