@@ -11,22 +11,24 @@ One kernel, :func:`link_pass`, computes for every sample b, selected link i (mod
 * the jerk-limit test (``exceeded = bound > limit``, ``margin = limit − bound``; equal is not
   exceeded) and ``finite[b]``: every output of the sample finite.
 
-Vertex search.  With M = Φ_j R, |c + M v|² − |c|² = 2 (Mᵀc)·v + vᵀ(MᵀM)v is a quadratic form
-in the vertex features φ(v) = (x, y, z, x², y², z², xy, xz, yz); vertices are grouped in small
-clusters, each with the box [φ̄ − r, φ̄ + r] of its vertices' features, so that form · φ(v) ≤
-form · φ̄ + |form| · r for every vertex of the cluster (one vectorised loop gives every cluster's
-bound).  The search starts from the previous sample's maximum (consecutive samples are close)
-and skips a cluster whose bound cannot beat the best value so far (by more than any rounding:
-the tolerance 1e-9 (|c| + ‖M‖_F rmax)² is orders of magnitude above the rounding of either
-sum).  The result is the exhaustive maximum, ties to
-the lowest vertex index; its value and point are then recomputed the way the numpy reference
-computes them (world vertex first, then Φ_j w + a_j), so both paths agree to rounding
-(test/test_pipeline.py).  A non-finite field gives a NaN bound at the link origin.
+Vertex search.  With M = Φ_j R, |c + M v|² − |c|² = 2 (Mᵀc)·v + vᵀ(MᵀM)v is a linear form in
+the vertex features φ(v) = (x, y, z, x², y², z², xy, xz, yz) (link frame, :func:`pack`).  Every
+vertex of the link is evaluated, for every bounded order in one sweep (three forms per pass over
+the features, rows contiguous: the loop vectorises); the maximum is taken on the order-preserving
+integer keys of the values (an exact, vectorisable max: a float max loop is not without
+fast-math), and its first vertex (the lowest index, numpy's argmax rule) by a second vectorised
+pass.  No pruning and no state between samples: the result is the exhaustive maximum, bit for
+bit what the branch-and-bound search of a539ba7 returned (test/test_kernels.py), and any split of
+a batch gives the same numbers.  The value and point are then recomputed the way the numpy
+reference computes them (world vertex first, then Φ_j w + a_j), so both paths agree to rounding
+(test/test_pipeline.py).  A non-finite field gives a NaN bound at the link origin; values that
+overflow (NaN or inf) take the scalar comparison search (NaN never wins; all NaN: the first
+vertex).
 
 Speed (the bag analysis's largest stage): everything is written out in the one loop nest of
 :func:`link_pass` — a numba helper taking array arguments, inlined or not, costs an atomic
-reference-count increment and decrement per array per call (measured: 15 % of the pass), and
-the indices are unsigned (:data:`_index`).
+reference-count increment and decrement per array per call — and the indices are unsigned
+(:data:`_index`).
 """
 
 from __future__ import annotations
@@ -39,7 +41,10 @@ from . import _jit
 from ._jit import AVAILABLE, njit
 
 CLUSTER_SIZE = 16
-"""Vertices per cluster of the branch-and-bound search."""
+"""Vertices per block of :func:`pack`'s cluster table (not read by the sweep)."""
+
+PARALLEL_MIN = 2048
+"""Batches from this size are split over the threads by :func:`link_pass_parallel`."""
 
 
 _index = _jit.numba.uint64 if AVAILABLE else int
@@ -47,18 +52,55 @@ _index = _jit.numba.uint64 if AVAILABLE else int
 of every access (the vertex loops run about twice as fast)."""
 
 
-def _finite_link(phi, a, pose, b, l):
-    """Every entry of a link's Φ (n, 3, 3), a (n, 3) and pose translation finite."""
-    acc = pose[b, l, 0, 3] + pose[b, l, 1, 3] + pose[b, l, 2, 3]
-    for j in range(a.shape[2]):
-        acc += a[b, l, j, 0] + a[b, l, j, 1] + a[b, l, j, 2]
-        for r in range(3):
-            acc += phi[b, l, j, r, 0] + phi[b, l, j, r, 1] + phi[b, l, j, r, 2]
-    # a sum is finite iff every term is (or it overflowed: not usable either)
-    return np.isfinite(acc)
+_KEY_MIN = -(2**63)
+"""The smallest key (below every double's, NaNs with the sign bit set aside)."""
 
 
-_finite_link = njit(_finite_link)
+def _key_py(x):
+    """The order-preserving int64 key of a double x: its bits i, i ^ ((i >> 63) & (2^63 − 1)) (a
+    negative double's magnitude bits flipped): x < y ⟺ key(x) < key(y) for non-NaN doubles but
+    −0 < +0; a NaN with the sign bit clear is above +inf, one with it set below −inf."""
+    i = int(np.float64(x).view(np.int64))
+    return i ^ ((i >> 63) & (2**63 - 1))
+
+
+def _unkey_py(k):
+    """The double of a key (the inverse of :func:`_key`)."""
+    return float(np.int64(k ^ ((k >> 63) & (2**63 - 1))).view(np.float64))
+
+
+def _key_codegen(to_key: bool):
+    """LLVM of the key (bitcast, shift, and, xor) or its inverse: no memory, so it vectorises."""
+    from llvmlite import ir
+
+    i64 = ir.IntType(64)
+
+    def codegen(context, builder, signature, args):
+        i = builder.bitcast(args[0], i64) if to_key else args[0]
+        i = builder.xor(i, builder.and_(builder.ashr(i, i64(63)), i64(2**63 - 1)))
+        return i if to_key else builder.bitcast(i, ir.DoubleType())
+
+    return codegen
+
+
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _key(typingctx, x):
+        if x != _types.float64:
+            return None
+        return _types.int64(_types.float64), _key_codegen(True)
+
+    @_intrinsic
+    def _unkey(typingctx, k):
+        if k != _types.int64:
+            return None
+        return _types.float64(_types.int64), _key_codegen(False)
+
+else:
+    _key, _unkey = _key_py, _unkey_py
 
 
 def link_pass(
@@ -89,27 +131,52 @@ def link_pass(
     finite,
 ):
     """The pass of the module docstring on batched fields phi (B, L, n, 3, 3), a (B, L, n, 3),
-    pose (B, L, 4, 4); geometry arrays of :func:`pack` indexed by model link; bound_col (n,):
-    output column of each order's bound (−1: not bounded); lim (S,): jerk limit (inf: none),
-    tested when ``check`` on output column ``jerk_col``.  Outputs (B, S, …) written in place;
-    ``angular[b, i, 0]`` is ω, ``angular[b, i, 1]`` ω̇ (left as it is for n < 2)."""
+    pose (B, L, 4, 4); geometry arrays of :func:`pack` indexed by model link (``clu``,
+    ``cl_start``, ``cl_count``, ``vidx``, ``rmax`` are not read: the sweep needs none of them);
+    bound_col (n,): output column of each order's bound (−1: not bounded); lim (S,): jerk limit
+    (inf: none), tested when ``check`` on output column ``jerk_col``.  Outputs (B, S, …) written
+    in place; ``angular[b, i, 0]`` is ω, ``angular[b, i, 1]`` ω̇ (left as it is for n < 2).
+    Each sample is independent of the others (no state carried between samples)."""
     batch, n, ns = a.shape[0], a.shape[2], sel.shape[0]
-    prev = np.full((ns, n), -1, np.int64)
-    ub = np.empty(clu.shape[1])
-    for b in range(batch):
+    nb = 0  # bounded orders, in increasing order: slot s is order ords[s]
+    for j in range(n):
+        if bound_col[j] >= 0:
+            nb += 1
+    ords = np.empty(nb, np.int64)
+    nb = 0
+    for j in range(n):
+        if bound_col[j] >= 0:
+            ords[nb] = j
+            nb += 1
+    kmax = 1
+    for i in range(ns):
+        kmax = max(kmax, count[sel[i]])
+    slots = nb + 2  # (room for a group of three forms starting at any slot)
+    coef = np.zeros((slots, 9))
+    vals = np.zeros(slots * kmax)  # form values: slot s's at [s * kmax, s * kmax + count)
+    tops = np.zeros(slots, np.int64)  # each slot's largest key
+    ph0, ph1, ph2, ph3, ph4 = feats[0], feats[1], feats[2], feats[3], feats[4]
+    ph5, ph6, ph7, ph8 = feats[5], feats[6], feats[7], feats[8]
+    for bb in range(batch):
+        b = _index(bb)
         ok = True
-        for i in range(ns):
-            l = sel[i]
+        for ii in range(ns):
+            i = _index(ii)
+            l = _index(sel[i])
             t0, t1, t2 = pose[b, l, 0, 3], pose[b, l, 1, 3], pose[b, l, 2, 3]
             position[b, i, 0], position[b, i, 1], position[b, i, 2] = t0, t1, t2
             acc = t0 + t1 + t2  # every entry of the link's Φ, a and translation finite:
-            for j in range(n):  # a sum is finite iff every term is (or it overflowed)
+            for jj in range(n):  # a sum is finite iff every term is (or it overflowed)
+                j = _index(jj)
                 acc += a[b, l, j, 0] + a[b, l, j, 1] + a[b, l, j, 2]
                 for r in range(3):
                     acc += phi[b, l, j, r, 0] + phi[b, l, j, r, 1] + phi[b, l, j, r, 2]
             live = np.isfinite(acc)
             ok = ok and live
-            for j in range(n):
+            k = count[l]
+            s0 = _index(start[l])
+            for jj in range(n):
+                j = _index(jj)
                 c0 = (
                     a[b, l, j, 0]
                     + phi[b, l, j, 0, 0] * t0
@@ -130,171 +197,124 @@ def link_pass(
                 )
                 origin[b, i, j, 0], origin[b, i, j, 1], origin[b, i, j, 2] = c0, c1, c2
                 ok = ok and np.isfinite(c0 + c1 + c2)
-                if j < 2:  # ω = vee(Φ_1), ω̇ = vee(skew part of Φ_2)
+                if jj < 2:  # ω = vee(Φ_1), ω̇ = vee(skew part of Φ_2)
                     w0 = 0.5 * (phi[b, l, j, 2, 1] - phi[b, l, j, 1, 2])
                     w1 = 0.5 * (phi[b, l, j, 0, 2] - phi[b, l, j, 2, 0])
                     w2 = 0.5 * (phi[b, l, j, 1, 0] - phi[b, l, j, 0, 1])
                     angular[b, i, j, 0], angular[b, i, j, 1], angular[b, i, j, 2] = w0, w1, w2
-                col = bound_col[j]
-                if col < 0:
-                    continue
-                k = count[l]
-                if k == 0:  # no geometry: 0 at the link origin
-                    val, x0, x1, x2 = 0.0, t0, t1, t2
-                elif not live:
-                    val, x0, x1, x2 = np.nan, t0, t1, t2
-                else:
-                    m00 = (
-                        phi[b, l, j, 0, 0] * pose[b, l, 0, 0]
-                        + phi[b, l, j, 0, 1] * pose[b, l, 1, 0]
-                        + phi[b, l, j, 0, 2] * pose[b, l, 2, 0]
-                    )
-                    m01 = (
-                        phi[b, l, j, 0, 0] * pose[b, l, 0, 1]
-                        + phi[b, l, j, 0, 1] * pose[b, l, 1, 1]
-                        + phi[b, l, j, 0, 2] * pose[b, l, 2, 1]
-                    )
-                    m02 = (
-                        phi[b, l, j, 0, 0] * pose[b, l, 0, 2]
-                        + phi[b, l, j, 0, 1] * pose[b, l, 1, 2]
-                        + phi[b, l, j, 0, 2] * pose[b, l, 2, 2]
-                    )
-                    m10 = (
-                        phi[b, l, j, 1, 0] * pose[b, l, 0, 0]
-                        + phi[b, l, j, 1, 1] * pose[b, l, 1, 0]
-                        + phi[b, l, j, 1, 2] * pose[b, l, 2, 0]
-                    )
-                    m11 = (
-                        phi[b, l, j, 1, 0] * pose[b, l, 0, 1]
-                        + phi[b, l, j, 1, 1] * pose[b, l, 1, 1]
-                        + phi[b, l, j, 1, 2] * pose[b, l, 2, 1]
-                    )
-                    m12 = (
-                        phi[b, l, j, 1, 0] * pose[b, l, 0, 2]
-                        + phi[b, l, j, 1, 1] * pose[b, l, 1, 2]
-                        + phi[b, l, j, 1, 2] * pose[b, l, 2, 2]
-                    )
-                    m20 = (
-                        phi[b, l, j, 2, 0] * pose[b, l, 0, 0]
-                        + phi[b, l, j, 2, 1] * pose[b, l, 1, 0]
-                        + phi[b, l, j, 2, 2] * pose[b, l, 2, 0]
-                    )
-                    m21 = (
-                        phi[b, l, j, 2, 0] * pose[b, l, 0, 1]
-                        + phi[b, l, j, 2, 1] * pose[b, l, 1, 1]
-                        + phi[b, l, j, 2, 2] * pose[b, l, 2, 1]
-                    )
-                    m22 = (
-                        phi[b, l, j, 2, 0] * pose[b, l, 0, 2]
-                        + phi[b, l, j, 2, 1] * pose[b, l, 1, 2]
-                        + phi[b, l, j, 2, 2] * pose[b, l, 2, 2]
-                    )
-                    f0 = 2.0 * (m00 * c0 + m10 * c1 + m20 * c2)
-                    f1 = 2.0 * (m01 * c0 + m11 * c1 + m21 * c2)
-                    f2 = 2.0 * (m02 * c0 + m12 * c1 + m22 * c2)
-                    q00 = m00 * m00 + m10 * m10 + m20 * m20
-                    q11 = m01 * m01 + m11 * m11 + m21 * m21
-                    q22 = m02 * m02 + m12 * m12 + m22 * m22
-                    q01 = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
-                    q02 = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
-                    q12 = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
-                    mf = np.sqrt(
-                        m00 * m00
-                        + m01 * m01
-                        + m02 * m02
-                        + m10 * m10
-                        + m11 * m11
-                        + m12 * m12
-                        + m20 * m20
-                        + m21 * m21
-                        + m22 * m22
-                    )
-                    cn2 = c0 * c0 + c1 * c1 + c2 * c2
-                    sc = np.sqrt(cn2) + mf * rmax[l]
-                    tol = 1e-9 * sc * sc
-                    a0, a1, a2, a3, a4 = abs(f0), abs(f1), abs(f2), abs(q00), abs(q11)
-                    a5, a6, a7, a8 = abs(q22), abs(q01), abs(q02), abs(q12)
-                    for x in range(cl_count[l]):  # every cluster's bound: one vectorised loop
-                        u = _index(cl_start[l] + x)
-                        ub[x] = (
-                            f0 * clu[0, u]
-                            + f1 * clu[1, u]
-                            + f2 * clu[2, u]
-                            + q00 * clu[3, u]
-                            + q11 * clu[4, u]
-                            + q22 * clu[5, u]
-                            + q01 * clu[6, u]
-                            + q02 * clu[7, u]
-                            + q12 * clu[8, u]
-                        ) + (
-                            a0 * clu[9, u]
-                            + a1 * clu[10, u]
-                            + a2 * clu[11, u]
-                            + a3 * clu[12, u]
-                            + a4 * clu[13, u]
-                            + a5 * clu[14, u]
-                            + a6 * clu[15, u]
-                            + a7 * clu[16, u]
-                            + a8 * clu[17, u]
+            if k == 0 or not live or nb == 0:  # no vertex search: no geometry, or non-finite
+                for s in range(nb):
+                    col = _index(bound_col[ords[s]])
+                    val = 0.0 if k == 0 else np.nan  # no geometry: 0 at the link origin
+                    bound[b, i, col] = val
+                    point[b, i, col, 0], point[b, i, col, 1], point[b, i, col, 2] = t0, t1, t2
+                    ok = ok and (k == 0)
+            else:
+                # the forms: |c + M v|² − |c|² = f · (x, y, z) + q · (x², y², z², xy, xz, yz)
+                r00, r01, r02 = pose[b, l, 0, 0], pose[b, l, 0, 1], pose[b, l, 0, 2]
+                r10, r11, r12 = pose[b, l, 1, 0], pose[b, l, 1, 1], pose[b, l, 1, 2]
+                r20, r21, r22 = pose[b, l, 2, 0], pose[b, l, 2, 1], pose[b, l, 2, 2]
+                for s in range(nb):
+                    j = _index(ords[s])
+                    p00, p01, p02 = phi[b, l, j, 0, 0], phi[b, l, j, 0, 1], phi[b, l, j, 0, 2]
+                    p10, p11, p12 = phi[b, l, j, 1, 0], phi[b, l, j, 1, 1], phi[b, l, j, 1, 2]
+                    p20, p21, p22 = phi[b, l, j, 2, 0], phi[b, l, j, 2, 1], phi[b, l, j, 2, 2]
+                    c0, c1, c2 = origin[b, i, j, 0], origin[b, i, j, 1], origin[b, i, j, 2]
+                    m00 = p00 * r00 + p01 * r10 + p02 * r20
+                    m01 = p00 * r01 + p01 * r11 + p02 * r21
+                    m02 = p00 * r02 + p01 * r12 + p02 * r22
+                    m10 = p10 * r00 + p11 * r10 + p12 * r20
+                    m11 = p10 * r01 + p11 * r11 + p12 * r21
+                    m12 = p10 * r02 + p11 * r12 + p12 * r22
+                    m20 = p20 * r00 + p21 * r10 + p22 * r20
+                    m21 = p20 * r01 + p21 * r11 + p22 * r21
+                    m22 = p20 * r02 + p21 * r12 + p22 * r22
+                    u = _index(s)
+                    coef[u, 0] = 2.0 * (m00 * c0 + m10 * c1 + m20 * c2)
+                    coef[u, 1] = 2.0 * (m01 * c0 + m11 * c1 + m21 * c2)
+                    coef[u, 2] = 2.0 * (m02 * c0 + m12 * c1 + m22 * c2)
+                    coef[u, 3] = m00 * m00 + m10 * m10 + m20 * m20
+                    coef[u, 4] = m01 * m01 + m11 * m11 + m21 * m21
+                    coef[u, 5] = m02 * m02 + m12 * m12 + m22 * m22
+                    coef[u, 6] = 2.0 * (m00 * m01 + m10 * m11 + m20 * m21)
+                    coef[u, 7] = 2.0 * (m00 * m02 + m10 * m12 + m20 * m22)
+                    coef[u, 8] = 2.0 * (m01 * m02 + m11 * m12 + m21 * m22)
+                # every vertex's form values, three orders per sweep (features loaded once)
+                for g in range(0, nb, 3):
+                    u = _index(g)
+                    a0, a1, a2 = coef[u, 0], coef[u, 1], coef[u, 2]
+                    a3, a4, a5 = coef[u, 3], coef[u, 4], coef[u, 5]
+                    a6, a7, a8 = coef[u, 6], coef[u, 7], coef[u, 8]
+                    u += 1
+                    b0, b1, b2 = coef[u, 0], coef[u, 1], coef[u, 2]
+                    b3, b4, b5 = coef[u, 3], coef[u, 4], coef[u, 5]
+                    b6, b7, b8 = coef[u, 6], coef[u, 7], coef[u, 8]
+                    u += 1
+                    d0, d1, d2 = coef[u, 0], coef[u, 1], coef[u, 2]
+                    d3, d4, d5 = coef[u, 3], coef[u, 4], coef[u, 5]
+                    d6, d7, d8 = coef[u, 6], coef[u, 7], coef[u, 8]
+                    oa = _index(g * kmax)
+                    ob = oa + _index(kmax)
+                    od = ob + _index(kmax)
+                    ta = tb = td = _KEY_MIN
+                    for yy in range(k):
+                        y = _index(yy)
+                        v = s0 + y
+                        x0, x1, x2, x3, x4 = ph0[v], ph1[v], ph2[v], ph3[v], ph4[v]
+                        x5, x6, x7, x8 = ph5[v], ph6[v], ph7[v], ph8[v]
+                        va = (
+                            a0 * x0
+                            + a1 * x1
+                            + a2 * x2
+                            + a3 * x3
+                            + a4 * x4
+                            + a5 * x5
+                            + a6 * x6
+                            + a7 * x7
+                            + a8 * x8
                         )
-                    best, bi, bpos = -np.inf, -1, -1
-                    if (
-                        prev[i, j] >= 0
-                    ):  # the previous sample's maximum: usually (near) this one's, a strong start
-                        v = _index(prev[i, j])
-                        best = (
-                            f0 * feats[0, v]
-                            + f1 * feats[1, v]
-                            + f2 * feats[2, v]
-                            + q00 * feats[3, v]
-                            + q11 * feats[4, v]
-                            + q22 * feats[5, v]
-                            + q01 * feats[6, v]
-                            + q02 * feats[7, v]
-                            + q12 * feats[8, v]
+                        vb = (
+                            b0 * x0
+                            + b1 * x1
+                            + b2 * x2
+                            + b3 * x3
+                            + b4 * x4
+                            + b5 * x5
+                            + b6 * x6
+                            + b7 * x7
+                            + b8 * x8
                         )
-                        bi, bpos = vidx[v], prev[i, j]
-                    for x in range(cl_count[l]):
-                        if ub[x] < best - tol:
-                            continue
-                        u = _index(cl_start[l] + x)
-                        v0 = int(clu[18, u])
-                        for y in range(int(clu[19, u])):
-                            v = _index(v0 + y)
-                            val = (
-                                f0 * feats[0, v]
-                                + f1 * feats[1, v]
-                                + f2 * feats[2, v]
-                                + q00 * feats[3, v]
-                                + q11 * feats[4, v]
-                                + q22 * feats[5, v]
-                                + q01 * feats[6, v]
-                                + q02 * feats[7, v]
-                                + q12 * feats[8, v]
-                            )
-                            if val > best or (val == best and vidx[v] < bi):
-                                best, bi, bpos = val, vidx[v], v0 + y
-                    if not np.isfinite(
-                        best
-                    ):  # overflow: the exhaustive search, no cluster bound trusted
-                        best, bi, bpos = -np.inf, -1, -1
-                        for v in range(start[l], start[l] + k):
-                            val = (
-                                f0 * feats[0, v]
-                                + f1 * feats[1, v]
-                                + f2 * feats[2, v]
-                                + q00 * feats[3, v]
-                                + q11 * feats[4, v]
-                                + q22 * feats[5, v]
-                                + q01 * feats[6, v]
-                                + q02 * feats[7, v]
-                                + q12 * feats[8, v]
-                            )
-                            if val > best or (val == best and vidx[v] < bi):
-                                best, bi, bpos = val, vidx[v], v
-                        if bpos < 0:
-                            bpos = start[l]
-                    vx, vy, vz = verts[0, bpos], verts[1, bpos], verts[2, bpos]
+                        vd = (
+                            d0 * x0
+                            + d1 * x1
+                            + d2 * x2
+                            + d3 * x3
+                            + d4 * x4
+                            + d5 * x5
+                            + d6 * x6
+                            + d7 * x7
+                            + d8 * x8
+                        )
+                        vals[oa + y], vals[ob + y], vals[od + y] = va, vb, vd
+                        ta, tb, td = max(ta, _key(va)), max(tb, _key(vb)), max(td, _key(vd))
+                    tops[u - 2], tops[u - 1], tops[u] = ta, tb, td
+                for s in range(nb):
+                    o = _index(s * kmax)
+                    best = _unkey(tops[_index(s)])  # the maximum, exact
+                    if np.isfinite(best):  # its first vertex (±0 equal, as the comparison)
+                        y = k
+                        for yy in range(k):
+                            y = min(y, yy if vals[o + _index(yy)] == best else k)
+                    else:  # overflow or NaN: the comparisons of the scalar search
+                        best, y = -np.inf, -1
+                        for yy in range(k):
+                            val = vals[o + _index(yy)]
+                            if val > best:
+                                best, y = val, yy
+                        y = max(y, 0)
+                    v = s0 + _index(y)
+                    j = _index(ords[s])
+                    vx, vy, vz = verts[0, v], verts[1, v], verts[2, v]
                     w0 = pose[b, l, 0, 0] * vx + pose[b, l, 0, 1] * vy + pose[b, l, 0, 2] * vz + t0
                     w1 = pose[b, l, 1, 0] * vx + pose[b, l, 1, 1] * vy + pose[b, l, 1, 2] * vz + t1
                     w2 = pose[b, l, 2, 0] * vx + pose[b, l, 2, 1] * vy + pose[b, l, 2, 2] * vz + t2
@@ -316,11 +336,11 @@ def link_pass(
                         + phi[b, l, j, 2, 2] * w2
                         + a[b, l, j, 2]
                     )
-                    val, x0, x1, x2 = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2), w0, w1, w2
-                    prev[i, j] = bpos
-                bound[b, i, col] = val
-                point[b, i, col, 0], point[b, i, col, 1], point[b, i, col, 2] = x0, x1, x2
-                ok = ok and np.isfinite(val + x0 + x1 + x2)
+                    val = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                    col = _index(bound_col[j])
+                    bound[b, i, col] = val
+                    point[b, i, col, 0], point[b, i, col, 1], point[b, i, col, 2] = w0, w1, w2
+                    ok = ok and np.isfinite(val + w0 + w1 + w2)
             if check and jerk_col >= 0:
                 mj = bound[b, i, jerk_col]
                 exceeded[b, i] = mj > lim[i]
@@ -335,18 +355,100 @@ if AVAILABLE:  # pragma: no cover - depends on the environment
     link_pass = njit(link_pass)
 
 
+def _link_pass_parts(
+    parts,
+    phi,
+    a,
+    pose,
+    sel,
+    verts,
+    feats,
+    start,
+    count,
+    clu,
+    cl_start,
+    cl_count,
+    vidx,
+    rmax,
+    bound_col,
+    lim,
+    check,
+    jerk_col,
+    position,
+    origin,
+    angular,
+    bound,
+    point,
+    exceeded,
+    margin,
+    finite,
+):
+    """:func:`link_pass` on ``parts`` consecutive slices of the batch, in parallel (prange)."""
+    batch = a.shape[0]
+    for p in _prange(parts):
+        b0, b1 = batch * p // parts, batch * (p + 1) // parts
+        link_pass(
+            phi[b0:b1],
+            a[b0:b1],
+            pose[b0:b1],
+            sel,
+            verts,
+            feats,
+            start,
+            count,
+            clu,
+            cl_start,
+            cl_count,
+            vidx,
+            rmax,
+            bound_col,
+            lim,
+            check,
+            jerk_col,
+            position[b0:b1],
+            origin[b0:b1],
+            angular[b0:b1],
+            bound[b0:b1],
+            point[b0:b1],
+            exceeded[b0:b1],
+            margin[b0:b1],
+            finite[b0:b1],
+        )
+
+
+_prange = _jit.numba.prange if AVAILABLE else range
+if AVAILABLE:  # pragma: no cover - depends on the environment
+    _link_pass_parts = njit(_link_pass_parts, parallel=True)
+
+
+def link_pass_parallel(*args) -> None:
+    """:func:`link_pass` (the same arguments, C-contiguous outputs) with the batch split into
+    one part per thread of :func:`hyperkin_ros._jit.parallel_threads` (numba ``prange`` on
+    OpenMP threads; the GIL is released): bit-identical to :func:`link_pass`, whose samples are
+    independent.  Batches under :data:`PARALLEL_MIN` samples, or one thread, run
+    :func:`link_pass` itself.  Safe to call from several Python threads at once."""
+    threads = _jit.parallel_threads()
+    batch = args[1].shape[0]
+    if threads < 2 or batch < PARALLEL_MIN:
+        link_pass(*args)
+    else:
+        _link_pass_parts(min(threads, batch // (PARALLEL_MIN // 2)), *args)
+
+
 # ------------------------------------------------------------------------------ geometry packing
 _PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def pack(geometry, size: int = CLUSTER_SIZE):
     """The kernel's geometry arrays for a prepared :class:`~hyperkin_ros.bounds.LinkGeometry`
-    (cached per geometry object and cluster size): verts (3, V) and feats (9, V) link-frame
-    vertices in cluster order, start/count (L,) per link into V, clusters (20, U) (rows 0–8: the
-    centre φ̄ of the box of the cluster's vertex features, 9–17: its half widths r, 18: first
-    vertex, 19: vertex count), cl_start/cl_count (L,) per link into U, vidx (V,)
-    each vertex's index within its link, rmax (L,) the largest vertex distance from the link
-    origin (m)."""
+    (cached per geometry object and block size): verts (3, V) and feats (9, V) link-frame
+    vertices, each link's in its own order (the order of ``geometry.shapes.vertices``, so that
+    the first maximum is the lowest vertex index, as numpy's argmax), start/count (L,) per link
+    into V; then, not read by :func:`link_pass` (kept for its argument list): clusters (20, U)
+    (consecutive blocks of ``size`` vertices of a link: rows 0–8 the centre φ̄ of the box of
+    their features, 9–17 its half widths r, 18 first vertex, 19 vertex count), cl_start/cl_count
+    (L,) per link into U, vidx (V,) each vertex's index within its link, rmax (L,) the largest
+    vertex distance from the link origin (m)."""
     per_geometry = _PACKED.setdefault(geometry, {})
     hit = per_geometry.get(size)
     if hit is not None:
@@ -359,18 +461,17 @@ def pack(geometry, size: int = CLUSTER_SIZE):
         counts.append(len(pts))
         cls.append(len(cl))
         rmax.append(float(np.sqrt((pts**2).sum(axis=1)).max()) if len(pts) else 0.0)
-        for group in _split(pts, size):
-            f = _features(pts[group])
+        for g0 in range(0, len(pts), size):
+            f = _features(pts[g0 : g0 + size])
             lo, hi = f.min(axis=1), f.max(axis=1)
             centre = 0.5 * lo + 0.5 * hi
-            # half ranges covering [lo, hi] from the rounded centre, with a margin
             half = np.maximum(hi - centre, centre - lo) * (1 + 1e-12)
-            cl.append([*centre, *half, nv, len(group)])
-            vs.append(pts[group])
-            idx.append(group)
-            nv += len(group)
+            cl.append([*centre, *half, nv + g0, f.shape[1]])
+        vs.append(pts)
+        idx.append(np.arange(len(pts)))
+        nv += len(pts)
         clc.append(len(cl) - cls[-1])
-    verts = np.ascontiguousarray(np.concatenate(vs).T) if vs else np.zeros((3, 1))
+    verts = np.ascontiguousarray(np.concatenate(vs).T) if nv else np.zeros((3, 1))
     feats = np.ascontiguousarray(_features(verts.T))
     out = (
         verts,
@@ -380,7 +481,7 @@ def pack(geometry, size: int = CLUSTER_SIZE):
         np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((20, 1)),
         np.array(cls, np.int64),
         np.array(clc, np.int64),
-        np.concatenate(idx).astype(np.int64) if idx else np.zeros(1, np.int64),
+        np.concatenate(idx).astype(np.int64) if nv else np.zeros(1, np.int64),
         np.array(rmax, float),
     )
     per_geometry[size] = out  # (writable arrays: a read-only array is another numba signature)
@@ -391,17 +492,3 @@ def _features(pts):
     """(9, k) vertex features x, y, z, x², y², z², xy, xz, yz of points (k, 3)."""
     x, y, z = np.asarray(pts, float).T
     return np.stack([x, y, z, x * x, y * y, z * z, x * y, x * z, y * z])
-
-
-def _split(pts, size: int):
-    """Index groups of at most ``size`` points: recursive median split along the widest axis."""
-    groups, todo = [], [np.arange(len(pts))] if len(pts) else []
-    while todo:
-        g = todo.pop()
-        if len(g) <= size:
-            groups.append(np.sort(g))
-            continue
-        ax = int(np.argmax(np.ptp(pts[g], axis=0)))
-        o = g[np.argsort(pts[g, ax], kind="stable")]
-        todo += [o[len(o) // 2 :], o[: len(o) // 2]]
-    return groups
