@@ -12,6 +12,8 @@ fixed-window fit.
 
 from __future__ import annotations
 
+from math import factorial
+
 import numpy as np
 
 from . import autofit as A
@@ -91,6 +93,22 @@ class CausalTuner:
         return out, sig, int(t[L - 1 - d])
 
 
+def _smooth_length(n: int) -> int:
+    """The largest 2^a 3^b 5^c <= n (n >= 1): an FFT length pocketfft does fast (4093, a
+    prime, takes ~40x longer than 4050)."""
+    best, p2 = 1, 1
+    while p2 <= n:
+        p3 = p2
+        while p3 <= n:
+            p5 = p3
+            while p5 <= n:
+                best = max(best, p5)
+                p5 *= 5
+            p3 *= 3
+        p2 *= 2
+    return best
+
+
 def _on_clock(t, tb) -> bool:
     """The stamps stay near the clock's line: 90 % of them within a quarter period (a random
     walk of true irregular stamps can pass the MAD test of a short history; host jitter of
@@ -161,3 +179,133 @@ def _causal_taps(q, v, period, order, d):
         return None if x is None else np.ascontiguousarray(x[:, :, -used:].transpose(1, 2, 0))
 
     return lay(tq), lay(tv), sig, d
+
+
+# --------------------------------------------------------------------------- StreamEstimator
+
+
+class TapSet:
+    """The tuned fit of a stream on a periodic clock of ``period`` s, answering a sample ``e``
+    samples before the newest (e = 0..d, d = round(delay / period)) with one dot product of
+    the last ``length`` samples per joint and derivative:
+
+    derivative j of joint c at offset e = Σ_l q[e, j, c, l] q_c(l) + Σ_l v[e, j, c, l] q̇_c(l)
+    (l over the last ``length`` samples, oldest first; ``v`` None: positions only), with 1σ
+    ``sigma[e, j, c]``.  ``half``/``degree`` (order, dof): the window (samples, one-sided:
+    its length) and degree chosen at offset d, shared by the other offsets."""
+
+    __slots__ = ("period", "d", "q", "v", "sigma", "length", "window", "degree")
+
+    def __init__(self, period, d, q, v, sigma, window, degree):
+        self.period, self.d, self.q, self.v, self.sigma = period, d, q, v, sigma
+        self.length, self.window, self.degree = q.shape[-1], window, degree
+
+
+def tune_stream(t, q, v, order: int, delay: float, mode: str = "auto"):
+    """A generator tuning a stream's fit from its recent samples (stamps ``t`` (m,) int ns,
+    ``q`` (m, dof), ``v`` (m, dof) or None; ``delay`` s): it yields after each step of a few
+    ms (time base; per joint: levels, each degree's errors, taps) so that a caller can spread
+    the work over several samples, and returns a :class:`TapSet`, or None (true irregular
+    stamps, or too few samples for a window longer than 2d).  The window and degree per joint
+    and derivative minimise the predicted error at d samples before the newest, as
+    :func:`_causal_taps` (autofit's levels and error model)."""
+    m = _smooth_length(len(t) - 3) + 3  # the spectra's FFT length (m - 3) 5-smooth: fast
+    t, q = t[-m:], q[-m:]
+    v = None if v is None else v[-m:]
+    dof = q.shape[1]
+    if m < 32 or np.any(np.diff(t) <= 0):
+        return None
+    tb = A.time_base(t, mode)
+    if tb.kind != "uniform" or (mode == "auto" and not _on_clock(t, tb)):
+        return None
+    period = tb.period
+    d = int(round(delay / period))
+    yield
+    mmax = order + 4
+    lens = np.array([2 * h + 1 for h in A._HALVES if 2 * d < 2 * h + 1 <= m])
+    if not len(lens):
+        return None
+    ev = lens - 1 - d  # evaluation index in each window
+    hs = np.maximum(np.maximum(ev, d), 1)
+    picks, weights = [], []
+    for c in range(dof):
+        y = q[:, c]
+        sq, rho = A._levels(y, period, mmax)  # as autofit._joint_levels, in two steps
+        sq = max(sq, 1e-13 * (1.0 + float(np.max(np.abs(y)))))
+        sv = np.inf
+        yield
+        if v is not None:
+            sv = max(
+                A._levels(v[:, c], period, 1)[0], 1e-13 * (1.0 + float(np.max(np.abs(v[:, c]))))
+            )
+            yield
+        wq, wv = A._weights(sq, sv)
+        best = np.full(order, np.inf)
+        pick = [None] * order
+        for p in (order, order + 1, order + 2):
+            ok = lens >= p + 2
+            if not ok.any():
+                continue
+            su = A._sums(-ev[ok], d + 0 * ev[ok], hs[ok], 2 * p + mmax + 2)
+            var, bias, _ = A._stats_from_sums(su, hs[ok] * period, wq, wv, p, order, mmax)
+            mse = var + np.sum((bias * rho) ** 2, axis=-1)  # (E, order)
+            for j in range(order):
+                k = int(np.argmin(mse[:, j]))
+                if mse[k, j] < best[j]:
+                    best[j], pick[j] = mse[k, j], (p, int(lens[ok][k]))
+            yield
+        if wv > 0 and A._velocity_negligible(
+            np.array([x[1] // 2 for x in pick]),
+            np.array([x[0] for x in pick]),
+            wq,
+            wv,
+            period,
+            order,
+        ):
+            wv = 0.0  # the velocities lower no variance by 0.1 %: positions only (exact, faster)
+        picks.append(pick)
+        weights.append((wq, wv, rho))
+    length = max(x[1] for pk in picks for x in pk)
+    use_v = any(w[1] > 0 for w in weights)
+    tq = np.zeros((d + 1, order, dof, length))
+    tv = np.zeros_like(tq) if use_v else None
+    sig = np.zeros((d + 1, order, dof))
+    window = np.zeros((order, dof), np.int64)
+    degree = np.zeros((order, dof), np.int64)
+    e = np.arange(d + 1)
+    for c in range(dof):
+        wq, wv, rho = weights[c]
+        for j in range(order):
+            p, L = picks[c][j]
+            window[j, c], degree[j, c] = L, p
+            ei = L - 1 - e  # evaluation index in the window, per offset e
+            h = np.maximum(np.maximum(ei, e), 1)
+            su = A._sums(-ei, e, h, 2 * p + mmax + 2)
+            var, bias, ginv = A._stats_from_sums(su, h * period, wq, wv, p, order, mmax)
+            b2 = np.sum((bias[:, j] * rho) ** 2, axis=-1)
+            sig[:, j, c] = np.sqrt(var[:, j] + A._PEAK * b2)
+            u = (np.arange(L)[None, :] - ei[:, None]) / h[:, None]
+            a, b = _taps_row(u, h * period, wq, wv, p, j, ginv)
+            tq[:, j, c, length - L :] = a
+            if tv is not None:
+                tv[:, j, c, length - L :] = b
+            yield
+    return TapSet(period, d, tq, tv, sig, window, degree)
+
+
+def _taps_row(u, hscale, wq, wv, p, j, ginv):
+    """The taps of derivative j + 1 alone (autofit._taps' row j, powers by products rather
+    than ``**``): on positions and velocities, (E, W) each, for windows u (E, W) (offsets over
+    the half width), ``hscale`` (E,) s, ``ginv`` (E, p + 1, p + 1)."""
+    pw = np.empty(u.shape + (p + 1,))
+    pw[..., 0] = 1.0
+    for k in range(1, p + 1):
+        pw[..., k] = pw[..., k - 1] * u
+    g = ginv[:, j + 1, :]  # (E, p + 1)
+    fac = factorial(j + 1) / hscale ** (j + 1)
+    tq = (wq * fac)[:, None] * (pw @ g[:, :, None])[..., 0]
+    if not wv:
+        return tq, np.zeros_like(tq)
+    gk = g[:, 1:] * np.arange(1, p + 1)  # d/du u^k = k u^(k-1)
+    tv = (wv / hscale * fac)[:, None] * (pw[..., :p] @ gk[:, :, None])[..., 0]
+    return tq, tv

@@ -298,29 +298,32 @@ def centered_derivatives(
 
 _HISTORY = 4096  # samples the stream keeps (tuning history, held samples, fit windows)
 _FALLBACK_WINDOW = 15  # the fixed fit before the first tuning and on true irregular stamps
+_TUNE_AT = (64, 256, 1024, 4096)  # tunings after these many samples, then every
+_RETUNE_S = 30.0  # ... 30 s of samples (at least _HISTORY): ~50-70 ms of CPU each
 
 
 class Answers(tuple):
     """The samples one :meth:`StreamEstimator.push` / :meth:`~StreamEstimator.flush` answered:
     ``stamps`` (k,) int64 ns (each sample's own stamp), ``q`` (k, dof) rad|m, ``derivs``
-    (k, n, dof) q̇ … q⁽ⁿ⁾ (units/s^j), ``sigma`` (k, n, dof) their 1σ.  A 4-tuple; the arrays
-    are views of the estimator's buffers, valid until its next call."""
+    (k, n, dof) q̇ … q⁽ⁿ⁾ (units/s^j), ``sigma`` (k, n, dof) their 1σ.  A 4-tuple; ``len`` is
+    k.  The arrays are views of the estimator's buffers, valid until its next call: copy what
+    you keep."""
 
     __slots__ = ()
 
     def __new__(cls, stamps, q, derivs, sigma):
         return tuple.__new__(cls, (stamps, q, derivs, sigma))
 
-    stamps = property(lambda s: s[0])
-    q = property(lambda s: s[1])
-    derivs = property(lambda s: s[2])
-    sigma = property(lambda s: s[3])
+    stamps = property(lambda s: tuple.__getitem__(s, 0))
+    q = property(lambda s: tuple.__getitem__(s, 1))
+    derivs = property(lambda s: tuple.__getitem__(s, 2))
+    sigma = property(lambda s: tuple.__getitem__(s, 3))
 
     def __len__(self):  # the number of samples answered (k), not 4
-        return len(self[0])
+        return len(tuple.__getitem__(self, 0))
 
     def __iter__(self):
-        return iter((self[0], self[1], self[2], self[3]))
+        return iter(tuple.__iter__(self))
 
 
 def _check_stream_params(dof, order, window, degree, timeout, delay, time_base):
@@ -332,16 +335,19 @@ def _check_stream_params(dof, order, window, degree, timeout, delay, time_base):
         except (TypeError, ValueError):
             raise ValueError(f"estimator {name} must be a number, got {x!r}") from None
 
-    if not (isinstance(dof, (int, np.integer)) and dof >= 1):
+    def integer(x):
+        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+    if not (integer(dof) and dof >= 1):
         raise ValueError(f"estimator dof must be an integer >= 1, got {dof!r}")
-    if not (isinstance(order, (int, np.integer)) and order >= 1):
+    if not (integer(order) and order >= 1):
         raise ValueError(f"estimator order must be an integer >= 1, got {order!r}")
-    if not (isinstance(window, (int, np.integer)) and window >= 0):
+    if not (integer(window) and window >= 0):
         raise ValueError(
             f"estimator window must be an integer >= 0 (0: self-tuned), got {window!r}"
         )
     if degree is not None:
-        if not isinstance(degree, (int, np.integer)):
+        if not integer(degree):
             raise ValueError(f"estimator degree must be an integer or None, got {degree!r}")
         if window == 0:
             raise ValueError("estimator degree needs a fixed window (window 0 tunes the degree)")
@@ -350,16 +356,14 @@ def _check_stream_params(dof, order, window, degree, timeout, delay, time_base):
     deg = order if degree is None else int(degree)
     if window and window < deg + 1:
         raise ValueError(f"estimator window ({window}) must be at least degree + 1 ({deg + 1})")
-    if window > _HISTORY // 2:
-        raise ValueError(f"estimator window ({window}) must be <= {_HISTORY // 2} samples")
+    if window > _HISTORY // 4:
+        raise ValueError(f"estimator window ({window}) must be <= {_HISTORY // 4} samples")
     t = num(timeout, "timeout")
     if not (t > 0 and np.isfinite(t)):
         raise ValueError(f"estimator timeout must be a finite number > 0 s, got {timeout!r}")
     d = num(delay, "delay")
     if not (d >= 0 and np.isfinite(d)):
         raise ValueError(f"estimator delay must be a finite number >= 0 s, got {delay!r}")
-    if d >= t * _HISTORY / 4:
-        raise ValueError(f"estimator delay ({d} s) is too long for its timeout ({t} s)")
     if time_base not in TIME_BASES:
         raise ValueError(
             f"estimator time_base must be one of {', '.join(TIME_BASES)}, got {time_base!r}"
@@ -368,14 +372,14 @@ def _check_stream_params(dof, order, window, degree, timeout, delay, time_base):
 
 
 def _poly_fit_at(dt, q, v, degree, order):
-    """Least-squares polynomial fit of one window, derivatives at dt = 0 and their 1σ.
+    """Least-squares polynomial fit of one window, derivatives at dt = 0 and their 1σ (the
+    reference of the compiled fit).
 
     ``dt`` (m,) s relative to the evaluation instant; ``q`` (m, dof); ``v`` (m, dof) or None
     (velocity rows).  The variable is centred and scaled onto [-1, 1] over the window.  σ is the
     ordinary least-squares one: residual variance (pooled over the window's rows, velocity rows
-    scaled as they enter) × the filter's squared norm.  Returns (derivs, sigma) (order, dof)
-    (zero rows beyond the degree; with velocities the first row is v at dt = 0, σ its rows'
-    residual RMS)."""
+    scaled as they enter) × the filter's squared norm.  Returns (derivs, sigma) (order, dof),
+    degree ≥ order; with velocities the first row is v at dt = 0, σ its rows' residual RMS."""
     m = len(dt)
     c = 0.5 * (dt[0] + dt[-1])
     hw = max(0.5 * (dt[-1] - dt[0]), 1e-300)
@@ -383,32 +387,24 @@ def _poly_fit_at(dt, q, v, degree, order):
     xe = -c / hw  # the evaluation instant
     a = _design(x, degree, v is not None)
     rhs = q if v is None else np.concatenate([q, v * hw], axis=0)
-    coef, _, rank, _ = np.linalg.lstsq(a, rhs, rcond=None)
+    coef = np.linalg.lstsq(a, rhs, rcond=None)[0]
     res = rhs - a @ coef
     dofree = a.shape[0] - (degree + 1)
     s2 = np.sum(res * res, axis=0) / dofree if dofree > 0 else np.zeros(q.shape[1])
     g = np.linalg.pinv(a.T @ a)
     k = np.arange(degree + 1)
-    top = min(order, degree)
-    rows = np.zeros((top, degree + 1))  # d^j/dt^j at xe of x^k, /hw^j
-    for j in range(1, top + 1):
-        ok = k >= j
-        kk = k[ok]
-        rows[j - 1, ok] = (
-            np.array([factorial(int(i)) / factorial(int(i) - j) for i in kk])
-            * xe ** (kk - j)
-            / hw**j
-        )
-    out = np.zeros((order, q.shape[1]))
-    sig = np.zeros_like(out)
-    out[:top] = rows @ coef
-    sig[:top] = np.sqrt(np.einsum("ja,ab,jb->j", rows, g, rows)[:, None] * s2[None])
+    rows = np.zeros((order, degree + 1))  # d^j/dt^j at xe of x^k
+    for j in range(1, order + 1):
+        kk = k[k >= j]
+        fall = np.array([factorial(int(i)) / factorial(int(i) - j) for i in kk])
+        rows[j - 1, kk] = fall * xe ** (kk - j) / hw**j
+    out = rows @ coef
+    sig = np.sqrt(np.einsum("ja,ab,jb->j", rows, g, rows)[:, None] * s2[None])
     if v is not None:
         i0 = int(np.argmin(np.abs(dt)))
-        if dt[i0] == 0:
-            out[0] = v[i0]
-            r = res[m:] / hw
-            sig[0] = np.sqrt(np.mean(r * r, axis=0) * m / max(m - 1, 1))
+        out[0] = v[i0]
+        r = res[m:] / hw
+        sig[0] = np.sqrt(np.sum(r * r, axis=0) / max(m - 1, 1))
     return out, sig
 
 
@@ -416,22 +412,28 @@ class StreamEstimator:
     """Joint derivatives of a live stream of samples, with their 1σ (the node's estimator).
 
     ``StreamEstimator(dof, order, *, window=0, degree=None, timeout=0.1, use_velocity=True,
-    delay=0.0, time_base="auto")``.  ``window`` 0: self-tuned (:mod:`.causal_autofit` on a
-    periodic clock: window and degree per joint and derivative from the data); before the first
-    tuning, and on true irregular stamps, the least-squares polynomial fit over 15 samples.
-    ``window`` ≥ 1: that fixed polynomial fit (``degree`` None = ``order``).  ``timeout`` s: a
-    longer gap between stamps restarts the stream.  ``delay`` s: each sample is answered when
-    the newest stamp is ``delay`` past it (on a periodic clock: round(delay / period) samples
-    later), by a fit over samples on both sides of it; 0 = at once, one-sided.  ``time_base``
-    auto | stamps | uniform (:func:`.autofit.time_base`).
+    delay=0.0, time_base="auto")``.  ``window`` 0: self-tuned on a periodic clock
+    (:func:`.causal_autofit.tune_stream`: window and degree per joint and derivative from the
+    last 4096 samples, after 64, 256, 1024, 4096 samples and then every 30 s of samples, the
+    work — 50–70 ms of CPU — spread over the following ~60 pushes, ≤ ~3 ms each); before the
+    first tuning, and on true irregular stamps, the least-squares polynomial fit over 15
+    samples.  ``window`` ≥ 1: that fixed polynomial
+    fit (``degree`` None = ``order``; ≥ ``order``).  ``timeout`` s: a longer gap between stamps
+    restarts the stream.  ``delay`` s: each sample is answered once the newest stamp is
+    ``delay`` past it (on a tuned clock: round(delay / period) samples later), by a fit over
+    samples on both sides of it; 0 = at once, one-sided.  ``time_base`` auto | stamps | uniform
+    (:func:`.autofit.time_base`).  σ: the tuned fit's predicted error (var + 2 bias²)^½, or the
+    polynomial fit's least-squares σ from its residuals (the noise only).
 
     :meth:`push` ``(stamp_ns, q, dq=None)`` adds one sample and returns the :class:`Answers`
     it released, in stamp order, each sample exactly once (with delay 0: this sample, or none
-    during warm-up — ``reason`` says why).  A gap longer than ``timeout`` first answers the held
-    samples one-sided (returned by the same push) and restarts.  :meth:`flush` answers the held
-    samples one-sided (a pause, a parameter change, shutdown); :meth:`reset` drops them (a time
-    jump: flush first).  A stamp that does not increase, a wrong shape or a non-finite value is
-    refused (``ValueError``) and leaves the state alone.
+    during warm-up — ``reason`` says why).  A gap longer than ``timeout``, or velocities that
+    come or go, first answers the held samples one-sided (returned by the same push) and
+    restarts.  :meth:`flush` answers the held samples one-sided (a pause, a parameter change,
+    shutdown); :meth:`reset` drops them (a time jump: flush first).  A stamp that does not
+    increase, a wrong shape or a non-finite value is refused (``ValueError``) and leaves the
+    state alone.  The per-sample work is compiled (:mod:`._estimator_kernel`; ``HYPERKIN_FAST=0``:
+    the numpy reference path) and allocates nothing.
     """
 
     def __init__(
@@ -445,7 +447,10 @@ class StreamEstimator:
         use_velocity: bool = True,
         delay: float = 0.0,
         time_base: str = "auto",
+        _compiled: bool | None = None,
     ):
+        from . import _estimator_kernel as K
+
         deg, timeout, delay = _check_stream_params(
             dof, order, window, degree, timeout, delay, time_base
         )
@@ -455,160 +460,385 @@ class StreamEstimator:
         self.delay, self.delay_ns = delay, int(round(delay * 1e9))
         self.time_base = time_base
         self.use_velocity = bool(use_velocity)
-        self._fit_window = self.window or _FALLBACK_WINDOW
-        self._tuner = None
-        if self.window == 0:
-            from .causal_autofit import CausalTuner
+        self.tuning = None  # the TapSet in use (window 0, periodic clock), or None
+        h, fitw = _HISTORY, self.window or _FALLBACK_WINDOW
+        self._k = K
+        par, isize, fsize = K.layout(h, self.dof, self.order, fitw, deg)
+        par[[K.P_DELAY, K.P_TIMEOUT, K.P_MAXHELD]] = self.delay_ns, self.timeout_ns, h // 2
+        par[K.P_USEV] = int(self.use_velocity)
+        # two flat buffers (one argument each for the compiled push) and views of them
+        self._ibuf, self._fbuf = np.zeros(isize, np.int64), np.zeros(fsize)
+        self._ibuf[: K.P_SIZE] = par
+        self._par = self._ibuf[: K.P_SIZE]
+        self._st = self._ibuf[K.P_SIZE : K.P_SIZE + K.ST_SIZE]
 
-            self._tuner = CausalTuner(self.dof, self.order, delay, time_base)
-        h = _HISTORY
+        def iv(key, shape):
+            o = int(par[key])
+            return self._ibuf[o : o + int(np.prod(shape))].reshape(shape)
+
+        def fv(key, shape):
+            o = int(par[key])
+            return self._fbuf[o : o + int(np.prod(shape))].reshape(shape)
+
+        n, dof = self.order, self.dof
         # doubled ring buffers (each sample at i and i + H): the last m samples are one slice
-        self._t = np.zeros(2 * h, np.int64)
-        self._q = np.zeros((2 * h, self.dof))
-        self._v = np.zeros((2 * h, self.dof))
-        self._i = 0  # ring slot of the next sample
-        self._seg = 0  # samples since the last reset
-        self._has_v = False  # the segment's samples carry velocities
-        self._held = 0  # newest samples not yet answered
-        self._max_held = h - 2 * self._fit_window - 8
-        self.resets = 0
-        self.reason = None  # why the last call answered fewer samples than it took, or None
-        self._ost = np.zeros(h, np.int64)
-        self._oq = np.zeros((h, self.dof))
-        self._od = np.zeros((h, self.order, self.dof))
-        self._os = np.zeros((h, self.order, self.dof))
+        self._t = iv(K.P_O_TR, (2 * h,))
+        self._ost = iv(K.P_O_OST, (h,))
+        self._tstart = iv(K.P_O_TSTART, (n, dof))
+        self._q, self._v = fv(K.P_O_QR, (dof, 2 * h)), fv(K.P_O_VR, (dof, 2 * h))
+        self._oq, self._od, self._os = (
+            fv(K.P_O_OQ, (h, dof)),
+            fv(K.P_O_OD, (h, n, dof)),
+            fv(K.P_O_OS, (h, n, dof)),
+        )
+        self._nodq = np.zeros(self.dof)
+        self._no_taps()
+        self._pushed = 0  # samples taken (the tuning schedule)
+        self._next_tuning = _TUNE_AT[0] if self.window == 0 else np.inf
+        self._shape = (self.dof,)
+        self._answered = [None] * (h + 1)
+        self._job = None  # the retune under way (a generator), or None
+        fast = K.AVAILABLE if _compiled is None else bool(_compiled)
+        if fast:
+            self._kpush, self._kflush = K.entry_points()
+        else:
+            ref = _RefKernel(self)
+            self._kpush, self._kflush = ref.push, ref.flush
+        self.compiled = fast
 
     # ------------------------------------------------------------------ state
     @property
     def count(self) -> int:
-        """Samples since the last reset (at most the history kept)."""
-        return min(self._seg, _HISTORY)
+        """Samples since the last reset (at most the 4096 kept)."""
+        return int(min(self._st[self._k.ST_SEG], _HISTORY))
+
+    @property
+    def resets(self) -> int:
+        """Restarts so far (gaps, velocities that came or went, :meth:`reset`)."""
+        return int(self._st[self._k.ST_RESETS])
 
     @property
     def held(self) -> int:
         """Samples taken but not answered yet (≈ delay × rate)."""
-        return self._held
+        return int(self._st[self._k.ST_HELD])
 
     @property
     def needed(self) -> int:
-        """Samples a segment needs before its first answer."""
-        return min_samples(self.degree, self.use_velocity and self._has_v)
+        """Samples a segment needs before its first answer (by the polynomial fit)."""
+        return min_samples(self.degree, self.use_velocity and bool(self._st[self._k.ST_HASV]))
+
+    @property
+    def reason(self) -> str | None:
+        """Why the last call answered no sample, or None."""
+        K, st = self._k, self._st
+        r = st[K.ST_REASON]
+        if r == K.R_WARMUP:
+            return f"estimator warm-up: {st[K.ST_ARG]} of the {self.needed} samples needed"
+        if r == K.R_HOLD:
+            return f"holding {self.held} samples for the {self.delay} s delay"
+        return None
 
     def reset(self) -> None:
         """Drop the segment and the held samples (a time jump; :meth:`flush` first)."""
-        self._seg = self._held = 0
-        self.resets += 1
-        if self._tuner is not None:
-            self._tuner.reset()
+        K, st = self._k, self._st
+        st[K.ST_SEG] = st[K.ST_HELD] = 0
+        st[K.ST_RESETS] += 1
+        st[K.ST_REASON] = K.R_NONE
+
+    # ------------------------------------------------------------------ push / flush
+    def push(self, stamp_ns, q, dq=None) -> Answers:
+        """Take one sample (stamp int ns, q (dof,), optional measured dq (dof,)); the samples
+        it answered (see the class doc)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != self._shape:
+            raise ValueError(f"q must have shape ({self.dof},), got {q.shape}")
+        if dq is None:
+            has, dq = 0, self._nodq
+        else:
+            has, dq = 1, np.asarray(dq, dtype=np.float64)
+            if dq.shape != self._shape:
+                raise ValueError(f"dq must have shape ({self.dof},), got {dq.shape}")
+        stamp = int(stamp_ns)
+        try:
+            k = self._kpush(stamp, q, dq, has, self._fbuf, self._ibuf, self._taps)
+        except (TypeError, OverflowError):  # the compiled entry takes C arrays and an int64
+            if not -(2**63) <= stamp < 2**63:
+                raise ValueError(f"stamp {stamp} ns is out of the int64 range") from None
+            q, dq = np.ascontiguousarray(q), np.ascontiguousarray(dq)
+            k = self._kpush(stamp, q, dq, has, self._fbuf, self._ibuf, self._taps)
+        if k < 0:
+            self._refused(k, stamp)
+        self._pushed += 1
+        if self._job is not None:
+            self._step()
+        elif self._pushed >= self._next_tuning:
+            self._start_tuning()
+        a = self._answered[k]
+        if a is None:  # views of the output rows 0..k-1 (the buffers never move)
+            a = self._answered[k] = Answers(
+                self._ost[:k], self._oq[:k], self._od[:k], self._os[:k]
+            )
+        return a
 
     def flush(self) -> Answers:
         """Answer every held sample with the one-sided fit (oldest first)."""
-        k = self._answer_held(0, 0)
-        return self._answers(k)
-
-    # ------------------------------------------------------------------ push
-    def push(self, stamp_ns, q, dq=None) -> Answers:
-        stamp_ns = int(stamp_ns)
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.dof,):
-            raise ValueError(f"q must have shape ({self.dof},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
-            raise ValueError("q contains non-finite values")
-        if dq is not None:
-            dq = np.asarray(dq, dtype=float)
-            if dq.shape != (self.dof,):
-                raise ValueError(f"dq must have shape ({self.dof},), got {dq.shape}")
-            if not np.all(np.isfinite(dq)):
-                raise ValueError("dq contains non-finite values")
-        use_v = self.use_velocity and dq is not None
-        k = 0
-        if self._seg:
-            last = int(self._t[self._i - 1 + _HISTORY])
-            if stamp_ns <= last:
-                raise ValueError(f"stamp {stamp_ns} ns does not increase (last {last} ns)")
-            if stamp_ns - last > self.timeout_ns or use_v != self._has_v:
-                k = self._answer_held(0, 0)
-                self.reset()
-        if self._seg == 0:
-            self._has_v = use_v
-        i = self._i
-        for s in (i, i + _HISTORY):
-            self._t[s], self._q[s] = stamp_ns, q
-            if use_v:
-                self._v[s] = dq
-        self._i = (i + 1) % _HISTORY
-        self._seg += 1
-        self._held += 1
-        if self._tuner is not None:
-            self._tuner.push(stamp_ns, q, dq if use_v else None)
-        k = self._answer_held(self._target_held(), k)
-        return self._answers(k)
-
-    # ------------------------------------------------------------------ internals
-    def _answers(self, k):
+        k = self._kflush(self._fbuf, self._ibuf, self._taps)
         return Answers(self._ost[:k], self._oq[:k], self._od[:k], self._os[:k])
 
-    def _tuned(self):
-        """The tuner's taps when they apply to the current segment, else None."""
-        tu = self._tuner
-        if tu is None or tu.taps is None:
-            return None
-        tq, tv, _, _ = tu.taps
-        if tu._fresh < tq.shape[1] or (tv is not None and not self._has_v):
-            return None
-        return tu.taps
+    # ------------------------------------------------------------------ internals
+    def _refused(self, code, stamp):
+        K = self._k
+        if code == K.E_Q:
+            raise ValueError("q contains non-finite values")
+        if code == K.E_DQ:
+            raise ValueError("dq contains non-finite values")
+        last = int(self._t[self._st[K.ST_SLOT] - 1 + _HISTORY])
+        raise ValueError(f"stamp {stamp} ns does not increase (last {last} ns)")
 
-    def _target_held(self):
-        taps = self._tuned()
-        if taps is not None:
-            return min(taps[3], self._max_held)
-        if not self.delay_ns:
-            return 0
-        end = self._i + _HISTORY
-        t = self._t[end - self._held : end]
-        return min(int(np.count_nonzero(t > t[-1] - self.delay_ns)), self._max_held)
+    def _set_taps(self, e, length, with_v, pm=0):
+        """A flat taps array for ``e`` offsets and its views ``_tq``, ``_tv``, ``_ts`` and the
+        moments' coefficients ``_al``, ``_be`` (e, order, dof, pm)."""
+        n, dof = self.order, self.dof
+        self._taps = np.zeros(self._k.taps_size(e, n, dof, length, with_v, pm))
+        nt = e * n * dof * length
+        self._tq = self._taps[:nt].reshape(e, n, dof, length)
+        self._tv = self._taps[nt : 2 * nt].reshape(self._tq.shape) if with_v else self._tq
+        o = 2 * nt if with_v else nt
+        self._ts = self._taps[o : o + e * n * dof].reshape(e, n, dof)
+        o += e * n * dof
+        self._al = self._taps[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
+        o += e * n * dof * pm
+        self._be = self._taps[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
 
-    def _answer_held(self, target, k):
-        """Answer held samples (oldest first) until ``target`` are held; rows from ``k`` of the
-        output buffers.  Returns the new row count."""
-        self.reason = None
-        while self._held > target:
-            e = self._held - 1  # offset of the oldest held sample from the newest
-            self._held -= 1
-            if self._answer(e, k):
-                k += 1
-        if self._held and k == 0 and self.reason is None:
-            self.reason = f"holding {self._held} samples for the {self.delay} s delay"
-        return k
+    def _no_taps(self):
+        K = self._k
+        self._set_taps(1, 1, False)
+        self._tstart[:] = 0
+        self._par[[K.P_TUNED, K.P_D, K.P_TAPLEN, K.P_TAPV, K.P_MOM, K.P_NSETS, K.P_PM]] = 0
+        self.tuning = None
 
-    def _answer(self, e, k):
-        """Fit for the sample ``e`` before the newest into output row ``k``; False if the
-        segment is too short (``reason`` set)."""
-        end = self._i + _HISTORY
+    def _start_tuning(self):
+        from .causal_autofit import tune_stream
+
+        K, st = self._k, self._st
+        later = [n for n in _TUNE_AT if n > self._pushed]
+        if later:
+            self._next_tuning = later[0]
+        else:
+            period = 1e-3 if self.tuning is None else self.tuning.period
+            self._next_tuning = self._pushed + max(_HISTORY, int(_RETUNE_S / period))
+        m = int(min(st[K.ST_SEG], _HISTORY))
+        end = int(st[K.ST_SLOT]) + _HISTORY
+        t = self._t[end - m : end].copy()
+        q = self._q[:, end - m : end].T.copy()
+        v = self._v[:, end - m : end].T.copy() if st[K.ST_HASV] else None
+        self._job = tune_stream(t, q, v, self.order, self.delay, self.time_base)
+
+    def _step(self):
+        """One step of the retune under way; installs its taps when it is done."""
+        try:
+            next(self._job)
+        except StopIteration as done:
+            self._job = None
+            self._install(done.value)
+
+    def _install(self, taps):
+        K = self._k
+        if taps is None:
+            self._no_taps()
+            return
+        with_v = taps.v is not None
+        sets = {}  # (joint, window length) -> [(derivative, degree)]
+        for j in range(self.order):
+            for c in range(self.dof):
+                sets.setdefault((c, int(taps.window[j, c])), []).append(
+                    (j, int(taps.degree[j, c]))
+                )
+        pm = max(p for mem in sets.values() for _, p in mem) + 1
+        self._set_taps(taps.d + 1, taps.length, with_v, pm)
+        self._par[K.P_PM] = pm
+        self._tq[:], self._ts[:] = taps.q, taps.sigma
+        nz = np.any(taps.q != 0, axis=0)  # (order, dof, L)
+        if with_v:
+            self._tv[:] = taps.v
+            nz |= np.any(taps.v != 0, axis=0)
+        self._tstart[:] = np.where(nz.any(axis=-1), np.argmax(nz, axis=-1), taps.length)
+        self._par[K.P_D], self._par[K.P_TAPLEN] = taps.d, taps.length
+        self._par[K.P_TAPV] = int(with_v)
+        self._par[K.P_MOM] = int(self._moment_sets(sets, taps))
+        self._st[K.ST_MVALID] = 0
+        self._par[K.P_TUNED] = 1
+        self.tuning = taps
+
+    def _moment_sets(self, sets, taps):
+        """The taps of each (derivative, joint) are a polynomial of its degree over its window:
+        as coefficients α, β in the window's discrete orthonormal polynomials B_k (k ≤ the
+        degree) they apply to the window's moments Σ_w B_k(w) y_w, which slide by one sample
+        in O(degree²) (the compiled path; the reference applies the taps themselves).  False
+        (the taps are applied directly) if a set's basis does not reproduce its taps to
+        1e-9."""
+        K, par = self._k, self._par
+        ns, pmax = self.order * self.dof, self.order + 3
+
+        def iv(key, shape):
+            o = int(par[key])
+            return self._ibuf[o : o + int(np.prod(shape))].reshape(shape)
+
+        sidx, seti = iv(K.P_O_SIDX, (self.order, self.dof)), iv(K.P_O_SETI, (ns, 3))
+        o = int(par[K.P_O_SHIFT])
+        shift = self._fbuf[o : o + ns * pmax * pmax].reshape(ns, pmax, pmax)
+        nb = ns * pmax * taps.length
+        bas = self._taps[len(self._taps) - nb :].reshape(ns, pmax, taps.length)
+        ln_all = taps.length
+        shift[:] = 0.0
+        for s, ((c, ln), members) in enumerate(sets.items()):
+            p1 = max(p for _, p in members) + 1
+            half = 0.5 * (ln - 1)
+            x = (np.arange(ln) - half) / half
+            vand = x[:, None] ** np.arange(p1)
+            qb, rb = np.linalg.qr(vand)  # B_k(w) = qb[w, k]: degree k in w, orthonormal
+            back = ((x - 1.0 / half)[:, None] ** np.arange(p1)) @ np.linalg.inv(rb)  # B(w - 1)
+            shift[s, :p1, :p1] = back.T @ qb
+            bas[s, :p1, :ln] = qb.T
+            seti[s] = c, ln, p1
+            for j, _ in members:
+                sidx[j, c] = s
+                for tap, coef in ((self._tq, self._al), (self._tv, self._be)):
+                    if tap is self._tv and taps.v is None:
+                        continue
+                    w = tap[:, j, c, ln_all - ln :]  # (E, ln)
+                    sol = w @ qb  # (E, p1)
+                    if np.max(np.abs(sol @ qb.T - w)) > 1e-9 * max(np.max(np.abs(w)), 1e-300):
+                        return False
+                    if np.any(tap[:, j, c, : ln_all - ln] != 0):
+                        return False
+                    coef[:, j, c, :p1] = sol
+        par[K.P_NSETS] = len(sets)
+        return True
+
+
+class _RefKernel:
+    """The numpy reference of :mod:`._estimator_kernel`'s push and flush (``HYPERKIN_FAST=0``,
+    and the tests' second opinion): the same state arrays, the same rules, numpy fits."""
+
+    def __init__(self, est):
+        self.k, self.est = est._k, est
+
+    def _arrays(self):
+        e = self.est
+        return (
+            e._t,
+            e._q,
+            e._v,
+            e._st,
+            e._par,
+            e._tq,
+            e._tv,
+            e._ts,
+            e._tstart,
+            e._ost,
+            e._oq,
+            e._od,
+            e._os,
+            None,
+        )
+
+    def _tuned_ok(self, st, par):
+        K = self.k
+        return bool(
+            par[K.P_TUNED]
+            and min(st[K.ST_SEG], par[K.P_H]) >= par[K.P_TAPLEN]
+            and (not par[K.P_TAPV] or st[K.ST_HASV])
+        )
+
+    def _answer(self, e, k, a):
+        K = self.k
+        tr, qr, vr, st, par, tq, tv, ts, tstart, ost, oq, od, osg, _ = a
+        h = int(par[K.P_H])
+        end = int(st[K.ST_SLOT]) + h
         idx = end - 1 - e
-        self._ost[k], self._oq[k] = self._t[idx], self._q[idx]
-        taps = self._tuned()
-        if taps is not None and e == taps[3]:
-            tq, tv, sig, _ = taps
-            L = tq.shape[1]
-            out = np.einsum("jlc,lc->jc", tq, self._q[end - L : end])
-            if tv is not None:
-                out += np.einsum("jlc,lc->jc", tv, self._v[end - L : end])
-            self._od[k], self._os[k] = out, sig
+        ost[k], oq[k] = tr[idx], qr[:, idx]
+        if self._tuned_ok(st, par) and e <= par[K.P_D]:
+            ln = int(par[K.P_TAPLEN])
+            out = np.einsum("jcl,cl->jc", tq[e], qr[:, end - ln : end])
+            if par[K.P_TAPV]:
+                out += np.einsum("jcl,cl->jc", tv[e], vr[:, end - ln : end])
+            od[k], osg[k] = out, ts[e]
             return True
-        seg = min(self._seg, _HISTORY)
-        need = self.needed
+        seg = int(min(st[K.ST_SEG], h))
+        hasv = bool(st[K.ST_HASV])
+        need = min_samples(int(par[K.P_DEGREE]), hasv)
         if seg < need:
-            self.reason = f"estimator warm-up: {seg} of the {need} samples needed"
+            st[K.ST_REASON], st[K.ST_ARG] = K.R_WARMUP, seg
             return False
-        m = min(self._fit_window, seg)
-        # the window of m samples centred on the sample, shifted inside the segment's samples
+        m = min(int(par[K.P_FITW]), seg)
         start = min(max(idx - m // 2, end - seg), end - m)
-        stop = start + m
-        t = self._t[start:stop]
-        dt = (t - self._t[idx]).astype(float) * 1e-9
-        v = self._v[start:stop] if self._has_v else None
-        self._od[k], self._os[k] = _poly_fit_at(
-            dt, self._q[start:stop], v, self.degree, self.order
+        dt = (tr[start : start + m] - tr[idx]).astype(float) * 1e-9
+        v = vr[:, start : start + m].T if hasv else None
+        od[k], osg[k] = _poly_fit_at(
+            dt, qr[:, start : start + m].T, v, int(par[K.P_DEGREE]), int(par[K.P_ORDER])
         )
         return True
+
+    def _answer_held(self, target, k, a):
+        st = a[3]
+        K = self.k
+        while st[K.ST_HELD] > target:
+            e = int(st[K.ST_HELD]) - 1
+            st[K.ST_HELD] -= 1
+            if self._answer(e, k, a):
+                k += 1
+        return k
+
+    def _target(self, tr, st, par):
+        K = self.k
+        if self._tuned_ok(st, par):
+            return min(int(par[K.P_D]), int(par[K.P_MAXHELD]))
+        if par[K.P_DELAY] == 0:
+            return 0
+        end = int(st[K.ST_SLOT] + par[K.P_H])
+        held = tr[end - int(st[K.ST_HELD]) : end]
+        newer = held > held[-1] - par[K.P_DELAY]
+        n = int(np.argmin(newer[::-1])) if not newer.all() else len(held)
+        return min(n, int(par[K.P_MAXHELD]))
+
+    def push(self, stamp, q, dq, has_dq, fbuf, ibuf, taps):
+        K = self.k
+        a = self._arrays()
+        tr, qr, vr, st, par = a[:5]
+        h = int(par[K.P_H])
+        if not np.all(np.isfinite(q)):
+            return K.E_Q
+        use_v = bool(has_dq) and bool(par[K.P_USEV])
+        if use_v and not np.all(np.isfinite(dq)):
+            return K.E_DQ
+        k = 0
+        st[K.ST_REASON] = K.R_NONE
+        if st[K.ST_SEG]:
+            last = int(tr[st[K.ST_SLOT] - 1 + h])
+            if stamp <= last:
+                return K.E_STAMP
+            if stamp - last > par[K.P_TIMEOUT] or use_v != bool(st[K.ST_HASV]):
+                k = self._answer_held(0, 0, a)
+                st[K.ST_SEG] = st[K.ST_HELD] = 0
+                st[K.ST_RESETS] += 1
+        if not st[K.ST_SEG]:
+            st[K.ST_HASV] = int(use_v)
+        s = int(st[K.ST_SLOT])
+        tr[[s, s + h]] = stamp
+        qr[:, s] = qr[:, s + h] = q
+        if use_v:
+            vr[:, s] = vr[:, s + h] = dq
+        st[K.ST_SLOT] = (s + 1) % h
+        st[K.ST_SEG] += 1
+        st[K.ST_HELD] += 1
+        k = self._answer_held(self._target(tr, st, par), k, a)
+        if k == 0 and st[K.ST_REASON] == K.R_NONE and st[K.ST_HELD]:
+            st[K.ST_REASON] = K.R_HOLD
+        return k
+
+    def flush(self, fbuf, ibuf, taps):
+        K = self.k
+        a = self._arrays()
+        a[3][K.ST_REASON] = K.R_NONE
+        return self._answer_held(0, 0, a)
