@@ -285,7 +285,9 @@ def test_joint_state_centred_within_tolerance(bags, model, tmp_path):
     np.testing.assert_array_equal(got, got2)
     # CSV: one row per sample and link
     lines = csv.read_text().splitlines()
-    assert lines[0] == "stamp,link,max_speed,max_acceleration,max_jerk,limit,exceeded"
+    assert lines[0] == (
+        "stamp,link,max_speed,max_acceleration,max_jerk,max_jerk_sigma,limit,exceeded"
+    )
     nl = len(model.link_names) - 1
     assert len(lines) == 1 + N * nl
     row = lines[1 + 5 * nl + 6].split(",")
@@ -293,7 +295,8 @@ def test_joint_state_centred_within_tolerance(bags, model, tmp_path):
         row[0] == f"{bags['t'][5] // 10**9}.{bags['t'][5] % 10**9:09d}"
         and row[1] == model.link_names[7]
     )
-    assert float(row[4]) == got[5, 6] and float(row[5]) == LIMIT and row[6] in "01"
+    assert float(row[4]) == got[5, 6] and float(row[6]) == LIMIT and row[7] in "01"
+    assert float(row[5]) > 0  # max_jerk_sigma of the self-tuned fit
 
 
 def test_plot_png(bags, tmp_path):

@@ -91,6 +91,15 @@ def analysis_arguments(p, storage_help: str) -> None:
     p.add_argument(
         "--no-velocity", action="store_true", help="ignore JointState velocities in the fit"
     )
+    p.add_argument(
+        "--limit-confidence",
+        type=float,
+        default=defaults.limit_confidence,
+        metavar="K",
+        help="a link exceeds its jerk limit when max_jerk - K*max_jerk_sigma > limit "
+        "(default 0: max_jerk itself; 2: exceeded for sure at ~2 sigma; exact JointJet input "
+        "has sigma 0)",
+    )
 
 
 def analysis_options(args, **outputs):
@@ -110,6 +119,7 @@ def analysis_options(args, **outputs):
         use_velocity=not args.no_velocity,
         jerk_limit=args.jerk_limit,
         link_jerk=_limits(args),
+        limit_confidence=args.limit_confidence,
         write_fields=not args.no_fields,
         links=tuple(args.links or ()),
         **outputs,

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-CSV_HEADER = "stamp,link,max_speed,max_acceleration,max_jerk,limit,exceeded\n"
+CSV_HEADER = "stamp,link,max_speed,max_acceleration,max_jerk,max_jerk_sigma,limit,exceeded\n"
 
 
 class StageTimer:
@@ -56,8 +56,9 @@ class Progress:
 
 
 class CsvOutput:
-    """The CSV file: stamp (s), link, max speed, acceleration, jerk, limit (empty: none), exceeded
-    (0/1)."""
+    """The CSV file: stamp (s), link, max speed (m/s), acceleration (m/s²), jerk (m/s³), the jerk's
+    1σ ``max_jerk_sigma`` (m/s³; 0 for exact JointJet input and fits without σ), limit (empty:
+    none), exceeded (0/1, at the analysis's limit confidence)."""
 
     def __init__(self, path: str, links, limits):
         try:
@@ -76,18 +77,20 @@ class CsvOutput:
             for a, b in zip((r.t // 1_000_000_000).tolist(), (r.t % 1_000_000_000).tolist())
         ]
         o = r.out
-        sp, ac, je, exc = (
+        sp, ac, je, sg, exc = (
             o.max_speed.tolist(),
             o.max_acceleration.tolist(),
             o.max_jerk.tolist(),
+            o.max_jerk_sigma.tolist(),
             o.exceeded.tolist(),
         )
         rows = []
         for k, st in enumerate(stamps):
-            s_k, a_k, j_k, e_k = sp[k], ac[k], je[k], exc[k]
+            s_k, a_k, j_k, g_k, e_k = sp[k], ac[k], je[k], sg[k], exc[k]
             for i, name in enumerate(self.links):
                 rows.append(
-                    f"{st},{name},{s_k[i]!r},{a_k[i]!r},{j_k[i]!r},{self.lim[i]},{int(e_k[i])}\n"
+                    f"{st},{name},{s_k[i]!r},{a_k[i]!r},{j_k[i]!r},{g_k[i]!r},{self.lim[i]},"
+                    f"{int(e_k[i])}\n"
                 )
         self.f.writelines(rows)
 
