@@ -153,8 +153,7 @@ def accuracy(model, args):
             errs, covs, rmax, rmin, mj = [], [], [], [], []
             for s, ex in zip(streams, exact):
                 if isinstance(make, str):
-                    out, sig, got = BE.causal_auto(s, 0.0 if make == "old0" else 0.05)
-                    got &= np.any(sig != 0, axis=(1, 2)) | (not kw.get("noise", True))
+                    out, got, sig = BE.causal_auto(s, 0.0 if make == "old0" else 0.05)
                 else:
                     out, sig, got = run_stream(s, make())
                 v = got.copy()

@@ -26,7 +26,7 @@ __all__ = ["AVAILABLE", "push", "flush", "entry_points", "ST_SIZE", "P_SIZE"]
 # state
 ST_SLOT, ST_SEG, ST_HELD, ST_HASV, ST_RESETS, ST_REASON, ST_ARG, ST_MVALID, ST_SINCE = range(9)
 ST_SIZE = 9
-REFRESH = 64  # pushes between exact recomputations of one set's sliding moments (at most)
+REFRESH = 64  # slides of a set's moments between exact recomputations: at most, and L / 4
 # parameters
 (
     P_H,
@@ -254,13 +254,14 @@ def _poly(tr, qr, vr, start, stop, idx, hasv, par, od, osg, k, work):
 
 
 @njit
-def _moments(a, exact, fresh):
+def _moments(a, exact, since):
     """The tuned windows' moments M_k = Σ_w B_k(w) y_w (B_k the discrete orthonormal
     polynomials of each set's window w = 0..L-1, y the positions and, with velocity taps, the
     velocities) after the newest sample: slid by one sample (the oldest out, the shift
     B_k(w - 1) = Σ_i S[k, i] B_i(w), the newest in), or recomputed from the ring — all sets
-    when ``exact``, else set ``fresh`` (rounding errors of the slides grow like a power of
-    their count, up to the degree: every set is recomputed after at most REFRESH slides)."""
+    when ``exact``, else each set every min(REFRESH, L / 4) pushes (``since``: pushes since
+    the moments were all exact; the sets staggered).  The slides' rounding errors grow like
+    (slides / L)^degree: a set is recomputed before they exceed a quarter of its window."""
     tr, qr, vr, st, par, tq, tv, ts, tstart, ost, oq, od, osg, work = a[:14]
     sidx, seti, mq, mv, shift, al, be, bas = a[14:]
     end = st[ST_SLOT] + par[P_H]
@@ -268,10 +269,12 @@ def _moments(a, exact, fresh):
     for s in range(par[P_NSETS]):
         c, ln, pm = seti[s, 0], seti[s, 1], seti[s, 2]
         b = bas[s]
+        every = max(1, min(REFRESH, ln // 4))
+        fresh = exact or (since + s) % every == 0
         for which in range(2 if usev else 1):
             y = qr[c] if which == 0 else vr[c]
             m = mq[s] if which == 0 else mv[s]
-            if exact or s == fresh:
+            if fresh:
                 for k in range(pm):
                     m[k] = 0.0
                 for k in range(pm):
@@ -414,11 +417,8 @@ def _push(stamp, q, dq, has_dq, a):
     st[ST_HELD] += 1
     if par[P_MOM] != 0 and _tuned_ok(st, par):
         exact = st[ST_MVALID] == 0
-        ns = par[P_NSETS]
-        stride = max(1, REFRESH // ns)  # one set recomputed every stride pushes
         since = 0 if exact else st[ST_SINCE] + 1
-        fresh = (since // stride) % ns if since % stride == 0 else -1
-        _moments(a, exact, fresh)
+        _moments(a, exact, since)
         st[ST_MVALID] = 1
         st[ST_SINCE] = since
     else:

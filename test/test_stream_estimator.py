@@ -152,3 +152,129 @@ def test_bad_samples_refused():
     assert est.count == 0
     with pytest.raises(ValueError, match="dof"):
         StreamEstimator(0, 3)
+
+
+# ----------------------------------------------------------------- the issue-15 noisy streams
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_estimation as BE  # noqa: E402
+
+from hyperkin_ros import _estimator_kernel as K  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model():
+    from hyperkin_ros.kinematics import KinematicModel
+    from hyperkin_ros.resources import bundled_urdf
+
+    return KinematicModel.from_urdf(bundled_urdf())
+
+
+def stream_run(s, est, skip=0):
+    """derivs, σ (N, n, dof) at each answered sample, and the answered mask (after ``skip``)."""
+    n, dof = s["q"].shape
+    out, sig, got = np.zeros((n, est.order, dof)), np.zeros((n, est.order, dof)), np.zeros(n, bool)
+    for i in range(n):
+        r = est.push(s["stamps"][i], s["q"][i], None if s["dq"] is None else s["dq"][i])
+        k = np.searchsorted(s["stamps"], r.stamps)
+        assert not got[k].any()
+        out[k], sig[k], got[k] = r.derivs, r.sigma, True
+    r = est.flush()
+    k = np.searchsorted(s["stamps"], r.stamps)
+    out[k], sig[k], got[k] = r.derivs, r.sigma, True
+    got[:skip] = False
+    return out, sig, got
+
+
+@pytest.mark.parametrize("delay,bound", [(0.0, 0.08), (0.05, 0.012)])
+def test_noisy_stream_accuracy_and_sigma(model, delay, bound):
+    """Worst link's RMS max_jerk error after the 4096-sample tuning (measured 2-4 % at delay 0,
+    0.2-0.3 % at 50 ms; the old window-15 causal fit is > 1000 % off), and every derivative's
+    σ calibrated: |error| <= 2σ in >= 90 % of samples, median σ <= 3 x median |error|
+    (measured 0.94-1.0 and 1.4-2.1)."""
+    from hyperkin_ros.pipeline import Workspace, link_outputs
+
+    ws = Workspace(model, 3)
+    s = BE.stream(model, 21, seconds=7.0)
+    est = StreamEstimator(7, 3, delay=delay)
+    out, sig, got = stream_run(s, est, skip=4200)
+    assert est.tuning is not None and abs(est.tuning.period - 1e-3) < 1e-6
+    assert est.tuning.d == round(delay * 1000)
+    exact = link_outputs(ws, s["q_exact"][got], s["d_exact"][got]).max_jerk
+    mj = link_outputs(ws, s["q"][got], out[got]).max_jerk
+    err = np.sqrt(np.mean((mj - exact) ** 2, 0) / np.mean(exact**2, 0))
+    assert err.max() < bound, err.max()
+    de = out[got] - s["d_exact"][got]
+    cover = np.mean(np.abs(de) <= 2 * sig[got], axis=0)  # (n, dof)
+    assert cover.min() >= 0.9, cover
+    ratio = np.median(sig[got], 0) / np.median(np.abs(de), 0)
+    assert ratio.max() <= 3.0 and ratio.min() >= 0.5, ratio
+
+
+@pytest.mark.skipif(not K.AVAILABLE, reason="compiled code is off")
+@pytest.mark.parametrize("delay", [0.0, 0.05])
+def test_compiled_push_matches_the_numpy_reference(model, delay):
+    """The compiled push (sliding moments of the tuned taps, Householder fits) against the
+    numpy reference (the taps applied directly, lstsq fits) on a noisy stream with a gap:
+    the same samples answered, σ equal, derivatives to 1e-7 of their scale (tuned: measured
+    < 3e-8)."""
+    s = BE.stream(model, 4, seconds=5.0)
+    s["stamps"][3000:] += 2 * 10**8  # a 0.2 s gap: held samples answered, restart, retuning
+    a = StreamEstimator(7, 3, delay=delay)
+    b = StreamEstimator(7, 3, delay=delay, _compiled=False)
+    assert a.compiled and not b.compiled
+    tuned = 0
+    for i in range(len(s["stamps"])):
+        ra = a.push(s["stamps"][i], s["q"][i], s["dq"][i])
+        rb = b.push(s["stamps"][i], s["q"][i], s["dq"][i])
+        np.testing.assert_array_equal(ra.stamps, rb.stamps)
+        np.testing.assert_array_equal(ra.q, rb.q)
+        np.testing.assert_allclose(ra.sigma, rb.sigma, rtol=1e-6, atol=1e-10)
+        close(ra, rb)
+        tuned += a.tuning is not None and a._par[K.P_MOM] == 1
+        assert a.held == b.held and a.count == b.count and a.reason == b.reason
+    assert tuned > 3000 and a.resets == b.resets == 1
+    ra, rb = a.flush(), b.flush()
+    np.testing.assert_array_equal(ra.stamps, rb.stamps)
+    close(ra, rb)
+
+
+def close(ra, rb):
+    """Derivatives agree to 1e-7 of their scale (|q̇|, |q̈|, |q⃛| <= 2, 20, 200 here) plus 1e-6
+    of their σ (the warm-up fits over a few ms amplify rounding by their σ's order)."""
+    scale = np.array([2.0, 20.0, 200.0])[:, None]
+    tol = 1e-7 * scale + 1e-6 * rb.sigma
+    bad = np.abs(ra.derivs - rb.derivs) > tol
+    assert not bad.any(), (np.abs(ra.derivs - rb.derivs)[bad], tol[bad])
+
+
+def test_tuned_clock_answers_d_samples_back_and_true_stamps_are_not_tuned():
+    rng = np.random.default_rng(8)
+    n, period = 1600, 10**6
+    clock = T0 + np.arange(n) * period + rng.normal(0, 10_000, n).astype(np.int64)  # 1 % jitter
+    ts = (clock - T0) * 1e-9
+    q = np.stack([np.sin(3 * ts), np.cos(2 * ts)], axis=1) + rng.normal(0, 1e-6, (n, 2))
+    est = StreamEstimator(2, 3, delay=0.02)
+    for i in range(n):
+        r = est.push(clock[i], q[i])
+        if i > 1100:  # tuned (after 1024 samples, spread over the following pushes)
+            assert est.tuning is not None and est.held == 20
+            assert r.stamps.tolist() == [clock[i - 20]]  # d = 20 samples back, its own stamp
+    walk = T0 + np.cumsum(rng.integers(400_000, 1_600_000, n))  # true irregular stamps
+    est = StreamEstimator(2, 3)
+    for i in range(n):
+        est.push(walk[i], q[i])
+    assert est.tuning is None and est._job is None
+    est = StreamEstimator(2, 3, time_base="stamps")
+    for i in range(n):
+        est.push(clock[i], q[i])
+    assert est.tuning is None
+    # a tuning job is spread over many pushes, not done in one
+    est = StreamEstimator(2, 3)
+    steps = 0
+    for i in range(1100):
+        est.push(clock[i], q[i])
+        steps += est._job is not None
+    assert steps >= 20
