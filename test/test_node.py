@@ -848,6 +848,17 @@ def test_steady_step_bytes_equal_general_path_bytes(context, order, urdf, links)
         assert len(got[0]) == len(got[1]) == 2 * n_msgs
         assert got[0] == got[1]  # byte for byte, sample by sample, bounds first
         assert got[0] == expected
+        from rclpy.serialization import deserialize_message
+
+        from hyperkin_msgs.msg import JerkBoundArray
+
+        sig = [
+            jb.max_jerk_sigma
+            for t, b in got[0]
+            if t == "bounds"
+            for jb in deserialize_message(b, JerkBoundArray).links
+        ]
+        assert sig and set(sig) == {0.0}  # exact JointJet input: max_jerk_sigma 0
         flags = {b[-1] for t, b in got[0] if t == "bounds"}  # any_exceeded of each sample
         assert flags == ({0, 1} if order >= 3 else {0})  # (no jerk below order 3: no limit)
         assert fast.steady_samples == n_msgs - 1 and general.steady_samples == 0
