@@ -2,7 +2,7 @@
 alternating.
 
     python benchmarks/bench_bag_ab.py OLD_ROOT [NEW_ROOT] [--seconds 600] [--rounds 2]
-        [--kind jet|state|both]
+        [--kind jet|state|both] [--bags DIR]
 
 OLD_ROOT / NEW_ROOT: directories holding a ``hyperkin_ros`` package (e.g. an export of an
 older commit: ``git archive COMMIT hyperkin_ros hyperkin_msgs | tar -x -C /tmp/old``;
@@ -78,18 +78,18 @@ def main():
         default="both",
         help="which bags (default both)",
     )
+    ap.add_argument("--bags", type=Path, help="keep (and reuse) the generated bags here")
     args = ap.parse_args()
     sys.path.insert(0, str(HERE))
-    from bench_bag import generate
+    from bench_bag import bag_pair
 
     tmp = Path(tempfile.mkdtemp(prefix="hyperkin_ab_"))
     try:
         kinds = ("jet", "state") if args.kind == "both" else (args.kind,)
-        bags = {kind: tmp / kind for kind in kinds}
-        warm = {kind: tmp / f"{kind}_warm" for kind in bags}
-        for kind, p in bags.items():
-            n = generate(p, args.seconds, kind=kind)
-            generate(warm[kind], 3.0, kind=kind)
+        bags, warm = {}, {}
+        for kind in kinds:
+            bags[kind], warm[kind] = bag_pair(args.bags or tmp, kind, args.seconds)
+        n = int(args.seconds * 1000)
         print(
             f"{n} samples per bag; old = {args.old}, new = {args.new}; "
             f"load average {os.getloadavg()[0]:.2f}"

@@ -1,9 +1,11 @@
 """``analyze_bag``: the orchestration of the named steps of
 :class:`~hyperkin_ros.bag.steps.Analysis`.
 
-Batches go through the link step and the outputs on a stage thread while the main
-thread reads and estimates the next (one batch in flight, in order), except into
-sqlite3 (one thread per connection).
+Three stages overlap, each on its own thread with one batch in flight, in order: the main
+thread reads and estimates batch i + 2 while the link stage computes batch i + 1 and the
+output stage writes batch i and adds it to the summary (the compiled kernels, numpy's copies
+and the writer's I/O release the GIL, so the stages share both cores).  Into sqlite3
+everything runs on the main thread (one thread per connection).
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
     opts = validated(opts, overrides)
     _not_the_input(bag, opts.out)
     an = Analysis(bag, opts)
-    stage = Stage(an.process, an.threaded)
+    out_stage = Stage(an.outputs, an.threaded)
+    stage = Stage(lambda batch: out_stage.submit(an.link_results(batch)), an.threaded)
     ok = False
     try:
         for ch in an.chunks():
@@ -75,12 +78,14 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
         for batch in an.estimate(None):
             stage.submit(batch)
         stage.wait()
+        out_stage.wait()
         an.summary.damage = damage_lines(an.reader, an.summary.messages)
         if an.summary.damage and not an.summary.analysed:
             raise DamagedBag(f"{an.summary.damage[0]}; nothing could be analysed")
         ok = True
     finally:
         stage.close()
+        out_stage.close()
         an.close(ok)
     an.finish()
     return an.summary

@@ -1,13 +1,14 @@
 """The per-link step of the bag analysis: a batch of joint jets in, per-link outputs out.
 
 The computation is :func:`hyperkin_ros.pipeline.link_outputs` (the node's, so the
-numbers agree by construction); :class:`LinkStep` holds two workspaces (large
+numbers agree by construction); :class:`LinkStep` holds two sets of two workspaces (large
 batches are evaluated in two halves on two threads: the compiled pass releases
 the GIL; the halves stay two results, in order, so nothing is copied) and keeps the
 samples whose outputs are all finite (``dropped`` counts the others, reason
 ``non_finite_output``).  The outputs are the workspaces' reused arrays
-(``link_outputs(..., reuse=True)``: no allocation per chunk), valid until the next call: the
-analysis consumes each batch's results (outputs, summary) before it computes the next.
+(``link_outputs(..., reuse=True)``: no allocation per chunk), the two sets taken in turn: a
+batch's results stay valid during the next call and until the one after it, so the analysis
+writes batch i while it computes batch i + 1 and must be done with i before i + 2.
 """
 
 from __future__ import annotations
@@ -64,12 +65,18 @@ class LinkStep:
             jerk=math.inf,
             link_jerk={n: float(v) for n, v in zip(links, limits) if math.isfinite(v)},
         )
-        self.workspaces = [
-            Workspace(
-                model, order, links, lim, geometry=geometry, limit_confidence=limit_confidence
-            )
+        # two sets of two: a batch's results (the reused arrays of one set) stay valid while the
+        # next batch is computed into the other set (the outputs stage overlaps the link stage)
+        self.sets = [
+            [
+                Workspace(
+                    model, order, links, lim, geometry=geometry, limit_confidence=limit_confidence
+                )
+                for _ in range(2)
+            ]
             for _ in range(2)
         ]
+        self.turn = 0
         self.pool = None
 
     def __call__(self, t, log_times, q, derivs, sigma=None) -> tuple[list[Results], int]:
@@ -77,8 +84,9 @@ class LinkStep:
         non-finite outputs); ``sigma``: the derivatives' 1σ (None: exact), see
         :func:`~hyperkin_ros.pipeline.link_outputs`."""
         m = len(t)
+        workspaces, self.turn = self.sets[self.turn], 1 - self.turn
         if m < self.SPLIT:
-            out = link_outputs(self.workspaces[0], q, derivs, sigma=sigma, reuse=True)
+            out = link_outputs(workspaces[0], q, derivs, sigma=sigma, reuse=True)
             parts = [(slice(0, m), out)]
         else:
             if self.pool is None:
@@ -95,7 +103,7 @@ class LinkStep:
                             sigma=None if sigma is None else sigma[s],
                             reuse=True,
                         ),
-                        self.workspaces,
+                        workspaces,
                         spans,
                     ),
                 )

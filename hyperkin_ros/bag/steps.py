@@ -98,15 +98,20 @@ class Analysis:
             self.summary.add_messages(ch)
             return self.derivatives.feed(self.screen(ch, skip), skip)
 
-    def process(self, batch) -> None:
-        """The link step and the outputs of one batch (on the stage thread)."""
+    def link_results(self, batch) -> list:
+        """The link step of one batch (on the link stage's thread): its Results, valid until the
+        link step's call after the next (:class:`~hyperkin_ros.bag.compute.LinkStep`)."""
         if not len(batch.t):
-            return
+            return []
         with self.timer("links"):
             results, dropped = self.link_step(
                 batch.t, batch.log_times, batch.q, batch.derivs, batch.sigma
             )
         self.summary.skip("non_finite_output", dropped)
+        return results
+
+    def outputs(self, results) -> None:
+        """The outputs and the summary of one batch's Results (on the output stage's thread)."""
         for r in results:
             with self.timer("write"):
                 for sink in self.sinks:
