@@ -16,11 +16,24 @@ seeds (%).  σ columns: the fraction of samples with |error| ≤ 2σ (worst link
 over the median |error| (largest link).
 
     scripts/env.sh python benchmarks/bench_estimation.py [--seconds S] [--seeds K] [--quick]
+    scripts/env.sh python benchmarks/bench_estimation.py --node [--seconds 10] [--seeds 3]
+
+``--node``: the real node over DDS with its default parameters (and with
+``estimator.delay:=0``): a publisher process sends each stream's JointStates (its jittered
+stamps, noisy positions and velocities) at the stream's rate to a ``hyperkin_node`` process
+(bundled iiwa), and this process collects ``~/jerk_bounds``; each output is matched to its
+sample by stamp and scored as above (error of all outputs, and without the first second: the
+fit before the first tuning), with σ = ``max_jerk_sigma``; ``--pace F`` publishes at F × the
+stream's rate (same stamps) when the machine is too loaded for the node to keep up (a sample
+the node's best-effort input drops leaves a hole the estimator does not know of).  Targets
+(issue 15): ≤ 4 % with the default delay, ≤ 15 % with delay 0; |error| ≤ 2σ in ≥ 90 % of
+samples, median σ ≤ 3 × median |error|.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -228,9 +241,19 @@ def main():
     ap.add_argument("--bag", action="store_true", help="also hyperkin analyze on MCAP bags")
     ap.add_argument("--only", default="", help="methods whose name contains this text")
     ap.add_argument("--speed", type=float, default=0, help="time the fit on a stream of S s")
+    ap.add_argument("--node", action="store_true", help="the node over DDS (see above)")
+    ap.add_argument(
+        "--pace",
+        type=float,
+        default=1.0,
+        help="--node: publish at this fraction of the stream's rate (stamps unchanged; < 1 "
+        "when the machine is too loaded for the node to keep up in real time)",
+    )
     args = ap.parse_args()
     model = KinematicModel.from_urdf(bundled_urdf())
     sc = Scorer(model)
+    if args.node:
+        return node_table(model, sc, args)
     ms = {k: v for k, v in methods(args).items() if args.only in k}
     print(
         f"{'stream':32s} {'method':42s} {'err %':>8s} {'2σ cov':>7s} {'σ/|e|':>6s} {'µs/smp':>7s}"
@@ -298,6 +321,184 @@ def speed(model, seconds):
         f"self-tuned fit, {n} samples x 7 joints: {1e6 * full / n:.2f} µs/sample with "
         f"velocities, {1e6 * nov / n:.2f} without (process CPU time)"
     )
+
+
+PUBLISHER = r"""
+import sys, time
+import numpy as np, rclpy
+from builtin_interfaces.msg import Time
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+data = np.load(sys.argv[1])
+names = sys.argv[3].split(",")
+rclpy.init()
+node = rclpy.create_node("bench_estimation_publisher", namespace=sys.argv[2])
+pub = node.create_publisher(
+    JointState, "joint_states", QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+)
+raws = []
+for i, st in enumerate(data["stamps"].tolist()):
+    m = JointState()
+    m.header.stamp = Time(sec=st // 10**9, nanosec=st % 10**9)
+    m.name = names
+    m.position = data["q"][i].tolist()
+    if "dq" in data:
+        m.velocity = data["dq"][i].tolist()
+    raws.append(serialize_message(m))
+end = time.monotonic() + 60
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.05)
+time.sleep(1.0)
+period = 1.0 / (float(data["rate"]) * float(sys.argv[4]))
+t0 = time.monotonic()
+for k, raw in enumerate(raws):
+    wait = t0 + k * period - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    pub.publish(raw)
+time.sleep(1.0)
+print("published", len(raws), flush=True)
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+def node_run(model, s, delay, tmp, tag, pace=1.0):
+    """One stream through a hyperkin_node process over DDS: (index of each output's sample,
+    max_jerk (K, S), max_jerk_sigma (K, S), outputs not matching a sample)."""
+    import os
+    import subprocess
+
+    import rclpy
+    from hyperkin_msgs.msg import JerkBoundArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+
+    from hyperkin_ros.demo import node_command
+    from hyperkin_ros.node import make_executor
+
+    ns = f"/bench_est_{os.getpid()}_{tag}"
+    data = Path(tmp) / f"{tag}.npz"
+    arrays = dict(stamps=s["stamps"], q=s["q"], rate=s["rate"])
+    if s["dq"] is not None:
+        arrays["dq"] = s["dq"]
+    np.savez(data, **arrays)
+    params = ["-p", "use_bundled_model:=true", "-p", "publish_markers:=false"]
+    if delay is not None:
+        params += ["-p", f"estimator.delay:={delay}"]
+    log = open(Path(tmp) / f"{tag}.log", "w")
+    node = subprocess.Popen(
+        node_command() + ["--ros-args", "-r", f"__ns:={ns}"] + params,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    node_ros = rclpy.create_node(f"bench_est_sub_{tag}")
+    raws = []
+    sub = node_ros.create_subscription(
+        JerkBoundArray,
+        f"{ns}/hyperkin/jerk_bounds",
+        raws.append,
+        QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE),
+        raw=True,
+    )
+    ex = make_executor("events")
+    ex.add_node(node_ros)
+    try:
+        end = time.monotonic() + 120
+        while sub.get_publisher_count() < 1 and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        pub = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                PUBLISHER,
+                str(data),
+                ns,
+                ",".join(model.joint_names),
+                str(pace),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        n = len(s["stamps"])
+        while pub.poll() is None:
+            ex.spin_once(timeout_sec=0.01)
+        end = time.monotonic() + 10
+        while len(raws) < n and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+        if pub.returncode:
+            raise SystemExit(f"publisher failed: {pub.stdout.read()}")
+    finally:
+        ex.remove_node(node_ros)
+        node_ros.destroy_node()
+        node.send_signal(2)
+        try:
+            node.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            node.wait()
+            tail = (Path(tmp) / f"{tag}.log").read_text().splitlines()[-5:]
+            print(f"  (node {tag} did not stop within 30 s of SIGINT: killed; log: {tail})")
+        log.close()
+    msgs = [deserialize_message(r, JerkBoundArray) for r in raws]
+    st = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs], np.int64)
+    idx = np.searchsorted(s["stamps"], st)
+    ok = (idx < n) & (s["stamps"][np.minimum(idx, n - 1)] == st)
+    mj = np.array([[jb.max_jerk for jb in m.links] for m in msgs])
+    sg = np.array([[jb.max_jerk_sigma for jb in m.links] for m in msgs])
+    return idx[ok], mj[ok], sg[ok], int((~ok).sum())
+
+
+def node_table(model, sc, args):
+    """--node: the default node (and delay 0) over DDS on the 1 kHz issue streams."""
+    import tempfile
+
+    import rclpy
+
+    rclpy.init()
+    sec = args.seconds if args.seconds != 20.0 else 10.0
+    base = dict(rate=1000.0, seconds=sec, band=(0.1, 2.0))
+    cases = [
+        ("1 kHz noisy (issue)", base),
+        ("1 kHz noisy, no velocity", dict(base, velocity=False)),
+    ]
+    print(
+        f"{'stream':28s} {'node':26s} {'err %':>7s} {'w/o 1st s':>9s} {'2σ cov':>7s} "
+        f"{'σ/|e|':>6s} {'outputs':>13s}  (published at {args.pace:g} x real time; "
+        f"load {os.getloadavg()[0]:.2f})"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for cname, kw in cases:
+            for label, delay in (("defaults (delay 0.05 s)", None), ("estimator.delay:=0", 0.0)):
+                errs, errs1, covs, ratios, got, sent, bad = [], [], [], [], 0, 0, 0
+                for seed in range(args.seeds):
+                    s = stream(model, seed, **kw)
+                    ex = sc.exact(s)
+                    tag = f"{len(errs)}_{seed}_{int(delay is None)}_{int(s['dq'] is None)}"
+                    idx, mj, sg, unmatched = node_run(model, s, delay, tmp, tag, args.pace)
+                    got, sent, bad = got + len(idx), sent + len(s["stamps"]), bad + unmatched
+                    err = mj - ex[idx]
+                    e = ex[idx]
+                    errs.append(np.max(np.sqrt(np.mean(err**2, 0) / np.mean(e**2, 0))))
+                    late = (s["stamps"][idx] - s["stamps"][0]) >= 10**9
+                    errs1.append(
+                        np.max(np.sqrt(np.mean(err[late] ** 2, 0) / np.mean(e[late] ** 2, 0)))
+                    )
+                    covs.append(np.min(np.mean(np.abs(err) <= 2 * sg, 0)))
+                    ratios.append(
+                        np.max(np.median(sg, 0) / np.maximum(np.median(np.abs(err), 0), 1e-300))
+                    )
+                print(
+                    f"{cname:28s} {label:26s} {100 * np.mean(errs):7.2f} "
+                    f"{100 * np.mean(errs1):9.2f} {min(covs):7.3f} {max(ratios):6.2f} "
+                    f"{got:6d}/{sent:<6d}"
+                    + (f" ({bad} unmatched stamps)" if bad else "")
+                    + f"  worst seed {100 * max(errs):.2f} %; load {os.getloadavg()[0]:.2f}",
+                    flush=True,
+                )
+    rclpy.shutdown()
 
 
 if __name__ == "__main__":

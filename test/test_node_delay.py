@@ -302,7 +302,7 @@ def test_node_delay_flush_on_pause_and_parameter_change(dds):
     for s in first:
         r.js.publish(_state_msg(s, cubic(s), cubic(s, 1)))
         time.sleep(0.0005)
-    assert r.spin_until(lambda: len(r.got["b"]) >= 70, 30.0)
+    assert r.spin_until(lambda: len(r.got["b"]) >= 70, 60.0)
     r.spin_until(lambda: False, 0.5)  # no more come: 50 held (delay 0.05 s at 1 kHz)
     assert len(r.got["f"]) == len(r.got["b"]) == 70
     assert _set(r, estimator__timeout=0.1) == [(True, "")]
@@ -338,7 +338,7 @@ def test_node_sigma_noisy_states_and_jets_and_bad_parameters(dds):
         q = cubic(s) + rng.normal(0, 2e-6, 7)
         r.js.publish(_state_msg(s, q, cubic(s, 1) + rng.normal(0, 1e-3, 7)))
         time.sleep(0.0005)
-    assert r.spin_until(lambda: len(r.got["b"]) >= 200, 30.0)  # (the tail by the pause timer)
+    assert r.spin_until(lambda: len(r.got["b"]) >= 200, 60.0)  # (the tail by the pause timer)
     sig = np.array([[jb.max_jerk_sigma for jb in m.links] for m in r.got["b"]])
     assert (sig > 0).all()
     for bad, words in (

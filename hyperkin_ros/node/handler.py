@@ -528,6 +528,16 @@ class InputHandler:
         k = len(stamps)
         if k == 0:
             return out
+        if k == 1 and held and held[0] == stamps[0] and np.isfinite(d).all():  # steady state
+            held.popleft()
+            if sig is not None and not np.isfinite(sig).all():
+                sig = np.where(np.isfinite(sig), sig, 0.0)
+            res = self.compute(
+                q.copy(), d.copy(), [divmod(int(stamps[0]), 1_000_000_000)], True, sigma=sig
+            )
+            if type(res[0]) is Output:
+                self.accepted_by_input["joint_states"] += 1
+            return res
         keep = np.ones(k, dtype=bool)
         for i, t in enumerate(stamps.tolist()):
             while held and held[0] < t:

@@ -394,9 +394,22 @@ class HyperkinNode(Node):
         accepted = h.accepted
         n, dof = h.config.order, h.model.dof
         outs = h.compute(np.zeros((2, dof)), np.zeros((2, n, dof)), [(0, 0), (0, 1)], False)
+        h.compute(  # (σ: its kernel compiled too)
+            np.zeros((1, dof)), np.zeros((1, n, dof)), [(0, 0)], True, sigma=np.zeros((1, n, dof))
+        )
         h.accepted = accepted
         if outs and isinstance(outs[0], Output):
             self._writer_for(outs[0])
+        try:  # a throwaway JointState estimator through warm-up, a tuning and a flush
+            from .handler import stream_estimator
+
+            est = stream_estimator(h.config, dof)
+            rng = np.random.default_rng(0)
+            for i in range(80):
+                est.push(i * 1_000_000, rng.normal(0, 1e-3, dof), rng.normal(0, 1e-3, dof))
+            est.flush()
+        except Exception:  # (an optimisation only)
+            pass
 
     def _on_robot_description(self, msg):
         """A URDF on the robot_description topic: swapped in between samples (a repeat of the
