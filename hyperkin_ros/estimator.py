@@ -595,31 +595,30 @@ class StreamEstimator:
         last = int(self._t[self._st[K.ST_SLOT] - 1 + _HISTORY])
         raise ValueError(f"stamp {stamp} ns does not increase (last {last} ns)")
 
-    def _set_taps(self, e, length, with_v, pm=0):
-        """A flat taps array for ``e`` offsets and its views ``_tq``, ``_tv``, ``_ts`` and the
-        moments' coefficients ``_al``, ``_be`` (e, order, dof, pm)."""
+    def _new_taps(self, e, length, with_v, pm=0):
+        """A flat taps array for ``e`` offsets and its views: (buffer, tq, tv, σ, and the
+        moments' coefficients α, β (e, order, dof, pm))."""
         n, dof = self.order, self.dof
-        self._taps = np.zeros(self._k.taps_size(e, n, dof, length, with_v, pm))
+        buf = np.zeros(self._k.taps_size(e, n, dof, length, with_v, pm))
         nt = e * n * dof * length
-        self._tq = self._taps[:nt].reshape(e, n, dof, length)
-        self._tv = self._taps[nt : 2 * nt].reshape(self._tq.shape) if with_v else self._tq
+        tq = buf[:nt].reshape(e, n, dof, length)
+        tv = buf[nt : 2 * nt].reshape(tq.shape) if with_v else tq
         o = 2 * nt if with_v else nt
-        self._ts = self._taps[o : o + e * n * dof].reshape(e, n, dof)
+        ts = buf[o : o + e * n * dof].reshape(e, n, dof)
         o += e * n * dof
-        self._al = self._taps[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
+        al = buf[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
         o += e * n * dof * pm
-        self._be = self._taps[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
+        be = buf[o : o + e * n * dof * pm].reshape(e, n, dof, pm)
+        return buf, tq, tv, ts, al, be
 
     def _no_taps(self):
         K = self._k
-        self._set_taps(1, 1, False)
+        self._taps, self._tq, self._tv, self._ts, self._al, self._be = self._new_taps(1, 1, False)
         self._tstart[:] = 0
         self._par[[K.P_TUNED, K.P_D, K.P_TAPLEN, K.P_TAPV, K.P_MOM, K.P_NSETS, K.P_PM]] = 0
         self.tuning = None
 
     def _start_tuning(self):
-        from .causal_autofit import tune_stream
-
         K, st = self._k, self._st
         later = [n for n in _TUNE_AT if n > self._pushed]
         if later:
@@ -632,18 +631,23 @@ class StreamEstimator:
         t = self._t[end - m : end].copy()
         q = self._q[:, end - m : end].T.copy()
         v = self._v[:, end - m : end].T.copy() if st[K.ST_HASV] else None
-        self._job = tune_stream(t, q, v, self.order, self.delay, self.time_base)
+        self._job = self._tuning_job(t, q, v)
 
     def _step(self):
-        """One step of the retune under way; installs its taps when it is done."""
+        """One step of the retune under way (the last one puts its taps in use)."""
         try:
             next(self._job)
-        except StopIteration as done:
+        except StopIteration:
             self._job = None
-            self._install(done.value)
 
-    def _install(self, taps):
-        K = self._k
+    def _tuning_job(self, t, q, v):
+        """Tune (:func:`.causal_autofit.tune_stream`), then build the taps' arrays and moment
+        sets off to the side, yielding between steps, and put them in use at the end (a few
+        array assignments)."""
+        from .causal_autofit import tune_stream
+
+        K, par = self._k, self._par
+        taps = yield from tune_stream(t, q, v, self.order, self.delay, self.time_base)
         if taps is None:
             self._no_taps()
             return
@@ -655,42 +659,55 @@ class StreamEstimator:
                     (j, int(taps.degree[j, c]))
                 )
         pm = max(p for mem in sets.values() for _, p in mem) + 1
-        self._set_taps(taps.d + 1, taps.length, with_v, pm)
-        self._par[K.P_PM] = pm
-        self._tq[:], self._ts[:] = taps.q, taps.sigma
-        nz = np.any(taps.q != 0, axis=0)  # (order, dof, L)
-        if with_v:
-            self._tv[:] = taps.v
-            nz |= np.any(taps.v != 0, axis=0)
-        self._tstart[:] = np.where(nz.any(axis=-1), np.argmax(nz, axis=-1), taps.length)
-        self._par[K.P_D], self._par[K.P_TAPLEN] = taps.d, taps.length
-        self._par[K.P_TAPV] = int(with_v)
-        self._par[K.P_MOM] = int(self._moment_sets(sets, taps))
+        new = self._new_taps(taps.d + 1, taps.length, with_v, pm)
+        yield
+        buf, tq, tv, ts, al, be = new
+        ts[:] = taps.sigma
+        for j in range(self.order):  # (E, dof, L) each: a few MB at a 50 ms delay
+            tq[:, j] = taps.q[:, j]
+            yield
+            if with_v:
+                tv[:, j] = taps.v[:, j]
+                yield
+        tstart = taps.length - taps.window  # the taps are zero before their window
+        mom = yield from self._moment_sets(sets, taps, new)
+        # in use from the next push: the arrays, then the parameters that describe them
+        self._taps, self._tq, self._tv, self._ts, self._al, self._be = new
+        self._tstart[:] = tstart
+        if mom is not None:
+            sidx, seti, shift = mom
+            o = int(par[K.P_O_SIDX])
+            self._ibuf[o : o + sidx.size] = sidx.ravel()
+            o = int(par[K.P_O_SETI])
+            self._ibuf[o : o + seti.size] = seti.ravel()
+            o = int(par[K.P_O_SHIFT])
+            self._fbuf[o : o + shift.size] = shift.ravel()
+            par[K.P_NSETS] = len(sets)
+        par[K.P_PM] = pm
+        par[K.P_D], par[K.P_TAPLEN] = taps.d, taps.length
+        par[K.P_TAPV] = int(with_v)
+        par[K.P_MOM] = int(mom is not None)
         self._st[K.ST_MVALID] = 0
-        self._par[K.P_TUNED] = 1
+        par[K.P_TUNED] = 1
         self.tuning = taps
 
-    def _moment_sets(self, sets, taps):
+    def _moment_sets(self, sets, taps, new):
         """The taps of each (derivative, joint) are a polynomial of its degree over its window:
         as coefficients α, β in the window's discrete orthonormal polynomials B_k (k ≤ the
         degree) they apply to the window's moments Σ_w B_k(w) y_w, which slide by one sample
-        in O(degree²) (the compiled path; the reference applies the taps themselves).  False
-        (the taps are applied directly) if a set's basis does not reproduce its taps to
-        1e-9."""
-        K, par = self._k, self._par
+        in O(degree²) (the compiled path; the reference applies the taps themselves).  A
+        generator (one step per set) returning (set of each (derivative, joint), per set
+        (joint, length, degree + 1), shift matrices), and α, β and the bases written into
+        ``new``; or None (apply the taps directly) if a set's basis does not reproduce its
+        taps to 1e-9."""
+        buf, tq, tv, _, al, be = new
         ns, pmax = self.order * self.dof, self.order + 3
-
-        def iv(key, shape):
-            o = int(par[key])
-            return self._ibuf[o : o + int(np.prod(shape))].reshape(shape)
-
-        sidx, seti = iv(K.P_O_SIDX, (self.order, self.dof)), iv(K.P_O_SETI, (ns, 3))
-        o = int(par[K.P_O_SHIFT])
-        shift = self._fbuf[o : o + ns * pmax * pmax].reshape(ns, pmax, pmax)
+        sidx = np.zeros((self.order, self.dof), np.int64)
+        seti = np.zeros((ns, 3), np.int64)
+        shift = np.zeros((ns, pmax, pmax))
         nb = ns * pmax * taps.length
-        bas = self._taps[len(self._taps) - nb :].reshape(ns, pmax, taps.length)
+        bas = buf[len(buf) - nb :].reshape(ns, pmax, taps.length)
         ln_all = taps.length
-        shift[:] = 0.0
         for s, ((c, ln), members) in enumerate(sets.items()):
             p1 = max(p for _, p in members) + 1
             half = 0.5 * (ln - 1)
@@ -703,18 +720,16 @@ class StreamEstimator:
             seti[s] = c, ln, p1
             for j, _ in members:
                 sidx[j, c] = s
-                for tap, coef in ((self._tq, self._al), (self._tv, self._be)):
-                    if tap is self._tv and taps.v is None:
-                        continue
+                for tap, coef in ((tq, al), (tv, be)) if taps.v is not None else ((tq, al),):
                     w = tap[:, j, c, ln_all - ln :]  # (E, ln)
                     sol = w @ qb  # (E, p1)
                     if np.max(np.abs(sol @ qb.T - w)) > 1e-9 * max(np.max(np.abs(w)), 1e-300):
-                        return False
+                        return None
                     if np.any(tap[:, j, c, : ln_all - ln] != 0):
-                        return False
+                        return None
                     coef[:, j, c, :p1] = sol
-        par[K.P_NSETS] = len(sets)
-        return True
+            yield
+        return sidx, seti, shift
 
 
 class _RefKernel:

@@ -214,21 +214,21 @@ def test_noisy_stream_accuracy_and_sigma(model, delay, bound):
 
 
 @pytest.mark.skipif(not K.AVAILABLE, reason="compiled code is off")
-@pytest.mark.parametrize("delay", [0.0, 0.05])
-def test_compiled_push_matches_the_numpy_reference(model, delay):
+@pytest.mark.parametrize("delay,velocity", [(0.0, True), (0.05, True), (0.02, False)])
+def test_compiled_push_matches_the_numpy_reference(model, delay, velocity):
     """The compiled push (sliding moments of the tuned taps, Householder fits) against the
     numpy reference (the taps applied directly, lstsq fits) on a noisy stream with a gap:
     the same samples answered, σ equal, derivatives to 1e-7 of their scale (tuned: measured
     < 3e-8)."""
-    s = BE.stream(model, 4, seconds=5.0)
+    s = BE.stream(model, 4, seconds=5.0, velocity=velocity)
     s["stamps"][3000:] += 2 * 10**8  # a 0.2 s gap: held samples answered, restart, retuning
     a = StreamEstimator(7, 3, delay=delay)
     b = StreamEstimator(7, 3, delay=delay, _compiled=False)
     assert a.compiled and not b.compiled
     tuned = 0
     for i in range(len(s["stamps"])):
-        ra = a.push(s["stamps"][i], s["q"][i], s["dq"][i])
-        rb = b.push(s["stamps"][i], s["q"][i], s["dq"][i])
+        dq = None if s["dq"] is None else s["dq"][i]
+        ra, rb = a.push(s["stamps"][i], s["q"][i], dq), b.push(s["stamps"][i], s["q"][i], dq)
         np.testing.assert_array_equal(ra.stamps, rb.stamps)
         np.testing.assert_array_equal(ra.q, rb.q)
         np.testing.assert_allclose(ra.sigma, rb.sigma, rtol=1e-6, atol=1e-10)
