@@ -87,6 +87,11 @@ def test_delay_holds_the_newest_samples_and_answers_each_once():
     assert est.held == 0 and len(est.flush()) == 0
     seen += last.stamps.tolist()
     assert seen == stamps.tolist()  # every sample exactly once, in order, with its own stamp
+    # on exact 1 ms stamps the sample exactly 10 ms before the newest is due, not held
+    est = StreamEstimator(2, 3, window=9, delay=0.01)
+    for i in range(40):
+        r = est.push(T0 + i * period, q[i])
+    assert est.held == 10 and r.stamps.tolist() == [T0 + 29 * period]
 
 
 def test_gap_answers_the_held_samples_and_restarts():
