@@ -10,6 +10,13 @@ numpy path of the new one with ``--numpy``) on the same arrays, process CPU time
 the medians; ``--stages``: the new code's time base / tuning / FIR / edge split.
 
     scripts/env.sh python benchmarks/bench_autofit.py --old /tmp/old --seconds 600,20
+
+``--bag BAG``: instead, the estimate stage of ``hyperkin analyze`` (default options: the
+self-tuned fit) on a JointState bag, e.g. one kept by ``bench_bag.py --bags DIR``: each round
+runs a fresh process per tree (old, then this one), which decodes the bag's chunks first and
+then times the screen and derivative step over them (process CPU; peak RSS of the process).
+
+    scripts/env.sh python benchmarks/bench_autofit.py --old /tmp/old --bag DIR/state_600/in
 """
 
 from __future__ import annotations
@@ -17,7 +24,10 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
+import json
 import os
+import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -25,15 +35,16 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+if "--child" not in sys.argv:  # (a child imports the tree it measures)
+    sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import bench_estimation as BE  # noqa: E402
+    import bench_estimation as BE
 
-from hyperkin_ros import _autofit_kernel as K  # noqa: E402
-from hyperkin_ros import autofit as A  # noqa: E402
-from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
-from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+    from hyperkin_ros import _autofit_kernel as K
+    from hyperkin_ros import autofit as A
+    from hyperkin_ros.kinematics import KinematicModel
+    from hyperkin_ros.resources import bundled_urdf
 
 
 def load_old(tree: str):
@@ -81,14 +92,81 @@ def stages(s):
     return f"total {1e6 * total / n:.2f}: {parts}"
 
 
+def stage_child(tree, bag):
+    """In a fresh process with ``tree`` first on the path: decode the bag's chunks, then time
+    the screen and derivative step over them; prints a JSON line."""
+    sys.path.insert(0, tree)
+    from hyperkin_ros.bag.options import AnalyzeOptions
+    from hyperkin_ros.bag.steps import Analysis
+
+    an = Analysis(bag, AnalyzeOptions())
+    try:
+        chunks = list(an.chunks())
+        n = sum(len(c.stamps) for c in chunks)
+        skip = an.summary.skip
+        t = time.process_time()
+        rows = 0
+        for ch in chunks:
+            for b in an.derivatives.feed(an.screen(ch, skip), skip):
+                rows += len(b.t)
+        for b in an.derivatives.finish(skip):
+            rows += len(b.t)
+        cpu = time.process_time() - t
+    finally:
+        an.close(ok=True)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(dict(n=n, rows=rows, cpu=cpu, rss=rss, estimator=an.summary.estimator)))
+
+
+def bag_stage(args):
+    trees = ([("old", args.old)] if args.old else []) + [("new", str(ROOT))]
+    res = {k: [] for k, _ in trees}
+    print(f"load average {os.getloadavg()[0]:.2f} (2 cores shared)")
+    for r in range(args.rounds):
+        for name, tree in trees:
+            out = (
+                subprocess.run(
+                    [sys.executable, __file__, "--child", tree, "--bag", args.bag],
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
+                .stdout.strip()
+                .splitlines()[-1]
+            )
+            d = json.loads(out)
+            res[name].append(d)
+            print(
+                f"round {r + 1} {name}: {d['n']} samples, {d['rows']} out, estimate stage "
+                f"{1e6 * d['cpu'] / d['n']:.2f} µs/sample CPU, peak RSS {d['rss']:.0f} MiB "
+                f"({d['estimator']}); load {os.getloadavg()[0]:.2f}",
+                flush=True,
+            )
+    med = {k: float(np.median([1e6 * d["cpu"] / d["n"] for d in v])) for k, v in res.items()}
+    line = ", ".join(f"{k} {v:.2f}" for k, v in med.items())
+    ratio = f"; old/new {med['old'] / med['new']:.2f}x" if "old" in med else ""
+    print(f"median µs/sample CPU: {line}{ratio}")
+
+
 def main():
+    if "--child" in sys.argv:
+        ap = argparse.ArgumentParser()
+        ap.add_argument("--child")
+        ap.add_argument("--bag")
+        a = ap.parse_args()
+        stage_child(a.child, a.bag)
+        return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", help="a tree with the old hyperkin_ros/autofit.py")
     ap.add_argument("--seconds", default="600,20", help="stream lengths, s (comma separated)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--numpy", action="store_true", help="also the new numpy path")
     ap.add_argument("--stages", action="store_true", help="the new code's split")
+    ap.add_argument("--bag", help="time the estimate stage of analyze on this JointState bag")
     args = ap.parse_args()
+    if args.bag:
+        bag_stage(args)
+        return
     old = load_old(args.old) if args.old else None
     model = KinematicModel.from_urdf(bundled_urdf())
     print(

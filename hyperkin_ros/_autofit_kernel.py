@@ -19,7 +19,7 @@ import numpy as np
 
 from ._jit import AVAILABLE, njit
 
-__all__ = ["AVAILABLE", "edge_eval", "spectral_mac", "scatter_rows"]
+__all__ = ["AVAILABLE", "col_absmax", "direct_rows", "edge_eval", "spectral_mac", "scatter_rows"]
 
 
 def edge_eval(
@@ -152,7 +152,37 @@ def scatter_rows(y, w0, step, nrows, out, r0):
                 out[r0 + i, j, c] = y[c, j, b, t]
 
 
+def direct_rows(buf, taps, nrows, y):
+    """y[c, j, i] = Σ_s Σ_k taps[s, c, j, k] buf[s, c, i + k] for i < nrows: the short filters'
+    direct form on the chunk buffer of the overlap-save path (S signals, dof, ≥ nrows + W − 1),
+    vectorised along i."""
+    ns, dof, order, w = taps.shape
+    for c in range(dof):
+        for j in range(order):
+            for i in range(nrows):
+                y[c, j, i] = 0.0
+            for s in range(ns):
+                for k in range(w):
+                    tk = taps[s, c, j, k]
+                    if tk != 0.0:
+                        for i in range(nrows):
+                            y[c, j, i] += tk * buf[s, c, i + k]
+
+
+def col_absmax(y, cols, out):
+    """out[a] = max_i |y[i, cols[a]]| (finite y)."""
+    for a in range(len(cols)):
+        out[a] = 0.0
+    for i in range(y.shape[0]):
+        for a in range(len(cols)):
+            x = abs(y[i, cols[a]])
+            if x > out[a]:
+                out[a] = x
+
+
 if AVAILABLE:  # pragma: no cover - depends on the environment
+    direct_rows = njit(direct_rows)
+    col_absmax = njit(col_absmax)
     edge_eval = njit(edge_eval)
     spectral_mac = njit(spectral_mac)
     scatter_rows = njit(scatter_rows)

@@ -29,7 +29,7 @@ the smallest windows.  :func:`auto_derivatives` is the entry point.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from math import comb, factorial
 
 import numpy as np
@@ -278,7 +278,11 @@ def _floored(sig, y):
     low = sig < 1e-13 * (1.0 + top)
     if low.any():
         col = np.flatnonzero(low)
-        ymax = np.maximum(y[:, col].max(axis=0), -y[:, col].min(axis=0))
+        if _K.AVAILABLE:
+            ymax = np.zeros(len(col))
+            _K.col_absmax(y, col, ymax)
+        else:
+            ymax = np.maximum(y[:, col].max(axis=0), -y[:, col].min(axis=0))
         sig = sig.copy()
         sig[col] = np.maximum(sig[col], 1e-13 * (1.0 + ymax))
     return sig
@@ -381,6 +385,7 @@ def _stats_from_sums(su, hscale, wq, wv, p, order, mmax):
 
 
 _CHUNK = 1 << 15  # output rows per FFT chunk (its spectra stay in the cache)
+_DIRECT_MAX = 17  # longest filter applied in the direct form (compiled) instead of by FFT
 
 
 def _fft_size(w: int) -> int:
@@ -397,29 +402,37 @@ def _fir(q, v, tq, tv, lo, hi, out):
     n, dof = q.shape
     w = tq.shape[2]
     hw = (w - 1) // 2
-    nfft = _fft_size(w)
-    step = nfft - w + 1
-    per = max(1, _CHUNK // step) * step
     ns = 1 if v is None else 2
     order = tq.shape[1]
-    tspec = np.fft.rfft(np.stack([tq, tv][:ns])[..., ::-1], nfft, axis=3)
-    nf = tspec.shape[3]
-    kb = per // step
+    direct = _K.AVAILABLE and w <= _DIRECT_MAX
+    if direct:  # short filters: the direct form (compiled), one "block" per chunk
+        step = nfft = per = _CHUNK
+        taps = np.ascontiguousarray(np.stack([tq, tv][:ns]))
+    else:
+        nfft = _fft_size(w)
+        step = nfft - w + 1
+        per = max(1, _CHUNK // step) * step
+        tspec = np.fft.rfft(np.stack([tq, tv][:ns])[..., ::-1], nfft, axis=3)
+        nf = tspec.shape[3]
+        xs = _scratch("fir_xs", (ns, dof, per // step, nf), complex)
+        spec = _scratch("fir_spec", (dof, order, per // step, nf), complex)
     buf = _scratch("fir_buf", (ns, dof, per + w - 1))
-    xs = _scratch("fir_xs", (ns, dof, kb, nf), complex)
-    spec = _scratch("fir_spec", (dof, order, kb, nf), complex)
-    y = _scratch("fir_y", (dof, order, kb, nfft))
+    y = _scratch("fir_y", (dof, order, per // step, nfft))
     for r0 in range(lo, hi, per):
         r1 = min(hi, r0 + per)
         nb = -(-(r1 - r0) // step)
         a = r0 - hw  # source row of buf[..., 0]
-        top = nb * step + w - 1  # columns used
+        top = (r1 - r0 if direct else nb * step) + w - 1  # columns used
         sa, sb = max(a, 0), min(a + top, n)
         buf[..., : sa - a] = 0.0
         buf[..., sb - a : top] = 0.0
         buf[0, :, sa - a : sb - a] = (q[sa:sb] - q[min(max(r0, 0), n - 1)]).T
         if v is not None:
             buf[1, :, sa - a : sb - a] = v[sa:sb].T
+        if direct:
+            _K.direct_rows(buf, taps, r1 - r0, y.reshape(dof, order, per))
+            _K.scatter_rows(y, 0, step, r1 - r0, out, r0)
+            continue
         frames = np.lib.stride_tricks.sliding_window_view(buf, nfft, axis=2)[
             :, :, : nb * step : step
         ]
@@ -717,39 +730,73 @@ def auto_derivatives(
         if hi <= lo or s1 - s0 < min_segment(order):
             continue
         seg = slice(s0, s1)
-        tb = time_base(t[seg], time_base_mode)
         v = None if dq is None else dq[seg]
-        tun = tune(q[seg], v, tb.period, order)
-        if tb.kind == "uniform":
-            _uniform_fit(
-                q[seg],
-                v,
-                tun,
-                tb.period,
-                order,
-                slice(lo - s0, hi - s0),
-                est.derivs[seg],
-                est.sigma[seg],
-            )
-        else:
-            _stamps_fit(t[seg], q[seg], v, order, tun, est, s0, slice(lo, hi))
+        setup = setup_segment(t[seg], q[seg], order, dq=v, time_base_mode=time_base_mode)
+        fit_rows(
+            setup, t[seg], q[seg], v, slice(lo - s0, hi - s0), est.derivs[seg], est.sigma[seg]
+        )
         est.valid[lo:hi] = True
-        est.segments.append((int(s0), int(s1), tb.kind, tun))
+        est.segments.append((int(s0), int(s1), setup.kind, setup.tuning))
     return est
 
 
-def _stamps_fit(t, q, v, order, tun, est, s0, rows):
+@dataclass
+class SegmentSetup:
+    """One segment's fixed settings: time base ``kind`` ('uniform' or 'stamps'), ``period`` s,
+    the median stamp difference ``dt`` s, the ``tuning`` (and, filled on first use, the centred
+    taps of a uniform grid per use of velocities)."""
+
+    kind: str
+    period: float
+    dt: float
+    tuning: Tuning
+    taps: dict = field(default_factory=dict)
+
+
+def setup_segment(stamps_ns, q, order, *, dq=None, time_base_mode="auto") -> SegmentSetup:
+    """Time base and tuning of one segment from its samples (stamps (N,) int ns increasing, q
+    (N, dof), dq or None): the steps 1–3 of the module doc."""
+    tb = time_base(stamps_ns, time_base_mode)
+    dt = float(_median(np.diff(np.asarray(stamps_ns, np.int64)))) * 1e-9 if len(q) > 1 else 0.0
+    return SegmentSetup(tb.kind, tb.period, dt, tune(q, dq, tb.period, order))
+
+
+def fit_rows(setup: SegmentSetup, stamps_ns, q, dq, emit: slice, out, sig) -> None:
+    """Step 4 of the module doc with a segment's ``setup``: derivatives and σ of the rows
+    ``emit`` of samples (stamps (N,) ns, q (N, dof), dq or None) into ``out``, ``sig``
+    (N, order, dof).  The first and last rows are taken as the segment's ends: the samples may
+    be a stretch of a longer segment, with at least the largest window's half (≤ MAX_HALF)
+    of context beside the emitted rows that are not at its ends."""
+    order = out.shape[1]
+    tun = setup.tuning
+    if setup.kind != "uniform":
+        _stamps_fit(np.asarray(stamps_ns, np.int64), q, dq, order, tun, setup.dt, emit, out, sig)
+        return
+    with_v = dq is not None and bool(np.any(np.isfinite(tun.sigma_v)))
+    taps = setup.taps.get(with_v)
+    if taps is None:
+        fits = []
+        for c in range(q.shape[1]):
+            wq, wv = _weights(tun.sigma_q[c], tun.sigma_v[c])
+            fits.append(_Fit(wq, wv if with_v else 0.0, tun.rho[c], setup.period, order))
+        taps = setup.taps[with_v] = (fits, *_centred_taps(fits, tun, order))
+    fits, tq, tv, sig_c = taps
+    sig[emit] = sig_c
+    _fir(q, dq if with_v else None, tq, tv, emit.start, emit.stop, out)
+    _edges(q, dq if with_v else None, fits, tun, order, emit, out, sig)
+
+
+def _stamps_fit(t, q, v, order, tun, dt, emit, out, sig):
     """True stamps: the per-sample fit of estimator.centered_derivatives with each joint's
     tuned window and degree (of its highest derivative); velocities where they are more
-    informative than the positions; σ at the tuned RMS level."""
+    informative than the positions (``dt`` s the median stamp difference); σ at the tuned RMS
+    level; the rows ``emit`` into ``out``, ``sig`` (N, order, dof)."""
     from .estimator import centered_derivatives
 
     keys = {}
     for c in range(q.shape[1]):
         h, p = int(tun.half[-1, c]), int(tun.degree[-1, c])
-        use_v = (
-            v is not None and tun.sigma_v[c] * h * np.median(np.diff(t)) * 1e-9 <= tun.sigma_q[c]
-        )
+        use_v = v is not None and tun.sigma_v[c] * h * dt <= tun.sigma_q[c]
         keys.setdefault((h, p, use_v), []).append(c)
     for (h, p, use_v), cols in keys.items():
         d, _ = centered_derivatives(
@@ -761,5 +808,5 @@ def _stamps_fit(t, q, v, order, tun, est, s0, rows):
             timeout=1e9,
             dq=v[:, cols] if use_v else None,
         )
-        est.derivs[rows, :, cols] = d[rows.start - s0 : rows.stop - s0]
-    est.sigma[rows] = tun.rms_error[None]
+        out[emit, :, cols] = d[emit]
+    sig[emit] = tun.rms_error[None]

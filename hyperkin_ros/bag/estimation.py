@@ -57,13 +57,17 @@ class Screen:
     def __call__(self, ch: JointChunk, skip) -> Accepted:
         for code, reason in STATUS_REASON.items():
             skip(reason, int(np.count_nonzero(ch.status == code)))
-        finite = np.all(np.isfinite(ch.q), axis=1)
-        if self.jet:
-            finite &= np.all(np.isfinite(ch.derivs), axis=(1, 2))
-        else:  # a velocity is either absent or must be finite, as in the node
-            finite &= ~ch.has_velocity | np.all(np.isfinite(ch.velocity), axis=1)
-        skip("non_finite", int(np.count_nonzero(ch.ok & ~finite)))
-        idx = np.flatnonzero(ch.ok & finite)
+        if self._all_finite(ch):  # (one pass per array; the rows' test only when it fails)
+            finite = np.ones(len(ch.stamps), bool)
+        else:
+            finite = np.all(np.isfinite(ch.q), axis=1)
+            if self.jet:
+                finite &= np.all(np.isfinite(ch.derivs), axis=(1, 2))
+            else:  # a velocity is either absent or must be finite, as in the node
+                finite &= ~ch.has_velocity | np.all(np.isfinite(ch.velocity), axis=1)
+        ok = ch.ok
+        skip("non_finite", int(np.count_nonzero(ok & ~finite)))
+        idx = np.flatnonzero(ok & finite)
         st = ch.stamps[idx]
         run = np.maximum.accumulate(st) if len(st) else st
         first = self.last_stamp if self.last_stamp is not None else np.iinfo(np.int64).min
@@ -81,6 +85,15 @@ class Screen:
             None if ch.has_velocity is None else ch.has_velocity[idx],
             None if ch.derivs is None else ch.derivs[idx],
         )
+
+    def _all_finite(self, ch: JointChunk) -> bool:
+        """Every q (and derivative, or present velocity) finite: their sums are (a sum that
+        overflows only sends the rows through the exact test)."""
+        if not np.isfinite(np.sum(ch.q)):
+            return False
+        if self.jet:
+            return bool(np.isfinite(np.sum(ch.derivs)))
+        return bool(ch.has_velocity.all() and np.isfinite(np.sum(ch.velocity)))
 
 
 class GivenDerivatives:
@@ -204,66 +217,116 @@ class Centred:
 
 
 class AutoCentred:
-    """Streams :func:`hyperkin_ros.autofit.auto_derivatives` (the self-tuning centred fit) over
-    chunks: samples are taken in blocks of ``BLOCK`` (by their index in the stream), each
-    tuned and fitted with ``CONTEXT`` samples of context on each side, so the results do not
-    depend on how the bag was chunked.  ``push`` returns what :meth:`Centred.push` does, with
-    the fit's 1σ of every derivative (``autofit.Estimate.sigma``)."""
+    """Streams the self-tuning centred fit (:mod:`hyperkin_ros.autofit`) over chunks, segment by
+    segment (split at gaps longer than ``timeout``, as ``auto_derivatives`` does).
+
+    A segment's time base and tuning (``autofit.setup_segment``) come from its first ``TUNE``
+    samples (a shorter segment: all of it, so that its result is ``auto_derivatives``' of it);
+    its rows are then fitted (``autofit.fit_rows``) in blocks of ``BLOCK`` (by their index in
+    the segment) with up to ``CONTEXT`` samples on each side within the segment.  So the
+    results depend neither on how the bag was chunked nor on ``BLOCK`` (to rounding), and the
+    segment is tuned once.  Velocities are fitted when every sample of the tuning span has one
+    (and of the block being fitted).  ``push`` returns what :meth:`Centred.push` does, with the
+    fit's 1σ of every derivative."""
 
     BLOCK = 65536
-    CONTEXT = 1024  # > the largest centred half window (autofit.MAX_HALF)
+    CONTEXT = 1024  # > the largest centred half window (autofit.MAX_HALF), and ≥ 2 MAX_HALF + 1
+    TUNE = 131072  # samples of a segment its tuning looks at (8 Welch segments of 16 384)
 
     def __init__(self, order, timeout, time_base="auto"):
         self.order, self.timeout, self.time_base = order, timeout, time_base
-        self.ctx = None  # (t, q, v) of the last CONTEXT samples emitted
+        self.gap = int(round(timeout * 1e9))
         self.pend = []  # [(t, q, v, log times)] not emitted yet
+        self.npend = 0
+        self.cut = None  # index in the pending samples where the next segment starts
+        self.last = None  # stamp of the last sample pushed
+        self.ctx = None  # (t, q, v) of the current segment's last ≤ CONTEXT emitted samples
+        self.setup = None  # autofit.SegmentSetup of the current segment (None: not tuned yet)
+        self.use_v = False
+
+    def _flat(self):
+        """The pending samples as one (t, q, v, log times) (concatenated once)."""
+        if len(self.pend) > 1:
+            self.pend = [tuple(np.concatenate([p[i] for p in self.pend]) for i in range(4))]
+        return self.pend[0]
+
+    def _take(self, k):
+        """The first k pending samples (t, q, v, log times), removed from the pending ones."""
+        cat = self._flat()
+        self.pend = [tuple(x[k:] for x in cat)] if len(cat[0]) > k else []
+        self.npend -= k
+        if self.cut is not None:
+            self.cut -= k
+        return [x[:k] for x in cat]
+
+    def _peek(self, k):
+        return [x[:k] for x in self._flat()]
 
     def push(self, t, q, v, logt, final=False):
-        from ..autofit import auto_derivatives
+        from .. import autofit
 
         if len(t):
+            if self.cut is None:  # the first gap in the pending samples (a segment's end)
+                prev = np.r_[t[0] if self.last is None else self.last, t[:-1]]
+                gaps = np.flatnonzero(t - prev > self.gap)
+                if len(gaps):
+                    self.cut = self.npend + int(gaps[0])
             self.pend.append((t, q, v, logt))
-        total = sum(len(p[0]) for p in self.pend)
-        b, c = self.BLOCK, self.CONTEXT
+            self.npend += len(t)
+            self.last = int(t[-1])
         out = []
-        while total >= b + c or (final and total):
-            cat = [np.concatenate([p[i] for p in self.pend]) for i in range(4)]
-            n_emit = min(b, total)
-            ahead = min(total, n_emit + c)
+        b, c = self.BLOCK, self.CONTEXT
+        while self.npend:
+            ended = self.cut is not None or final
+            seg = self.cut if self.cut is not None else self.npend  # rows of this segment
+            if self.setup is None:  # nothing of the segment emitted yet: tune it first
+                if not ended and seg < self.TUNE:
+                    break
+                if seg < autofit.min_segment(self.order):
+                    st, sq, _, sl = self._take(seg)
+                    dof = sq.shape[1]
+                    z = np.zeros((seg, self.order, dof))
+                    out.append((st, z, np.zeros(seg, bool), sq, sl, z))
+                    self._next_segment()
+                    continue
+                span = min(seg, self.TUNE)
+                st, sq, sv, _ = self._peek(span)
+                self.use_v = bool(np.all(np.isfinite(sv)))
+                self.setup = autofit.setup_segment(
+                    st, sq, self.order, dq=sv if self.use_v else None,
+                    time_base_mode=self.time_base,
+                )  # fmt: skip
+            room = seg if ended else seg - c  # rows that can be fitted now
+            if room < b and not (ended and room > 0):
+                break
+            ne = min(b, room)
+            ahead = min(seg, ne + c)
+            nt, nq, nv, nl = self._peek(ahead)
             nc = 0 if self.ctx is None else len(self.ctx[0])
-            full = [
-                cat[i][:ahead]
-                if self.ctx is None
-                else np.concatenate([self.ctx[i], cat[i][:ahead]])
-                for i in range(3)
-            ]
-            vv = full[2] if np.all(np.isfinite(full[2])) else None
-            est = auto_derivatives(
-                full[0],
-                full[1],
-                self.order,
-                dq=vv,
-                timeout=self.timeout,
-                time_base_mode=self.time_base,
-                emit=slice(nc, nc + n_emit),
-            )
-            rows = slice(nc, nc + n_emit)
-            out.append(
-                (
-                    cat[0][:n_emit],
-                    est.derivs[rows],
-                    est.valid[rows],
-                    cat[1][:n_emit],
-                    cat[3][:n_emit],
-                    est.sigma[rows],
-                )
-            )
-            keep = max(0, nc + n_emit - c)
-            self.ctx = tuple(full[i][keep : nc + n_emit] for i in range(3))
-            rest = [x[n_emit:] for x in cat]
-            self.pend = [tuple(rest)] if len(rest[0]) else []
-            total -= n_emit
+            full = [nt, nq, nv] if self.ctx is None else [
+                np.concatenate([self.ctx[i], x]) for i, x in enumerate((nt, nq, nv))
+            ]  # fmt: skip
+            dq = full[2] if self.use_v and np.all(np.isfinite(full[2])) else None
+            d = np.zeros((len(full[0]), self.order, nq.shape[1]))
+            s = np.zeros_like(d)
+            rows = slice(nc, nc + ne)
+            autofit.fit_rows(self.setup, full[0], full[1], dq, rows, d, s)
+            out.append((nt[:ne], d[rows], np.ones(ne, bool), nq[:ne], nl[:ne], s[rows]))
+            keep = max(0, nc + ne - c)
+            self.ctx = tuple(x[keep : nc + ne] for x in full)
+            self._take(ne)
+            if self.cut == 0 or (final and not self.npend):
+                self._next_segment()
         return out
+
+    def _next_segment(self):
+        """The current segment is done: the pending samples (if any) start the next one."""
+        self.setup, self.ctx = None, None
+        self.cut = None
+        if self.npend:  # a later gap among the pending samples
+            st = self._flat()[0]
+            gaps = np.flatnonzero(np.diff(st) > self.gap)
+            self.cut = int(gaps[0]) + 1 if len(gaps) else None
 
 
 class CentredDerivatives:
@@ -291,9 +354,12 @@ class CentredDerivatives:
     def _batches(ready, skip) -> list[Batch]:
         out = []
         for t, d, valid, q, logt, sigma in ready:
-            skip("segment_too_short", int(np.count_nonzero(~valid)))
-            sig = None if sigma is None else sigma[valid]
-            out.append(Batch(t[valid], logt[valid], q[valid], d[valid], sig))
+            bad = int(np.count_nonzero(~valid))
+            skip("segment_too_short", bad)
+            if bad:
+                t, logt, q, d = t[valid], logt[valid], q[valid], d[valid]
+                sigma = None if sigma is None else sigma[valid]
+            out.append(Batch(t, logt, q, d, sigma))
         return out
 
     def feed(self, a: Accepted, skip) -> list[Batch]:
