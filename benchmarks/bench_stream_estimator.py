@@ -15,16 +15,12 @@ pair, and smallest).  With ``--jerk-sigma`` also max_jerk's σ (autofit.max_jerk
 derivative σ, every 10th sample; slow).
 
     scripts/env.sh python benchmarks/bench_stream_estimator.py [--speed] [--accuracy]
-        [--seconds S] [--seeds K] [--block B] [--checkout DIR]
-
-``--checkout DIR``: also time DIR's StreamEstimator (a ``git worktree`` of an older commit),
-imported in the same process under another name.
+        [--seconds S] [--seeds K] [--block B] [--cases TEXT] [--no-old] [--jerk-sigma]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -48,18 +44,6 @@ ORDER = 3
 SKIP = 1100
 
 
-def _old_module(checkout):
-    """hyperkin_ros.estimator of another checkout, as a separate package in this process."""
-    pkg = Path(checkout) / "hyperkin_ros"
-    spec = importlib.util.spec_from_file_location(
-        "old_hyperkin_ros", pkg / "__init__.py", submodule_search_locations=[str(pkg)]
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["old_hyperkin_ros"] = mod
-    spec.loader.exec_module(mod)
-    return importlib.import_module("old_hyperkin_ros.estimator")
-
-
 def speed(model, args):
     s = BE.stream(model, 0, seconds=args.seconds)
     st, q, dq = s["stamps"], s["q"], s["dq"]
@@ -70,16 +54,12 @@ def speed(model, args):
         "StreamEstimator self-tuned, delay 0": lambda: StreamEstimator(7, ORDER),
         "StreamEstimator self-tuned, delay 50 ms": lambda: StreamEstimator(7, ORDER, delay=0.05),
     }
-    if args.checkout:
-        old = _old_module(args.checkout)
-        makers["checkout StreamEstimator self-tuned, delay 0"] = lambda: old.StreamEstimator(
-            7, ORDER
-        )
     ests = {k: f() for k, f in makers.items()}
     calls = {
         k: (e.update if isinstance(e, CausalPolyEstimator) else e.push) for k, e in ests.items()
     }
     cpu = {k: 0.0 for k in ests}
+    late = {k: 0.0 for k in ests}  # CPU of the blocks past the first 5 000 pushes (4 tunings)
     walls = {k: np.zeros(n) for k in ests}
     for b0 in range(0, n, args.block):
         b1 = min(n, b0 + args.block)
@@ -91,15 +71,24 @@ def speed(model, args):
                 call(int(st[i]), q[i], dq[i])
                 w[i] = time.perf_counter() - t0
             cpu[k] += time.thread_time() - c0
+            if b0 >= 5000:
+                late[k] += time.thread_time() - c0
     ref = cpu["old CausalPolyEstimator window 15"]
     print(f"{n} pushes each, blocks of {args.block}, alternating; load {os.getloadavg()[0]:.1f}")
-    print(f"{'estimator':46s} {'CPU µs/push':>11s} {'old/new':>8s} {'p50 wall':>9s}")
-    print(f"{'':46s} {'':>11s} {'':>8s} {'µs':>9s} {'p99 µs':>8s} {'worst ms':>9s}")
+    print(
+        f"{'estimator':46s} {'CPU µs/push':>11s} {'old/new':>8s} {'p50 wall':>9s} "
+        f"{'':8s} {'':9s} {'':12s} {'CPU after 5000':>15s}"
+    )
+    print(
+        f"{'':46s} {'':>11s} {'':>8s} {'µs':>9s} {'p99 µs':>8s} {'worst ms':>9s} "
+        f"{'(first 10 %)':>12s}"
+    )
     for k in ests:
         w = walls[k][n // 10 :]  # past the warm-up (the first tunings)
         print(
             f"{k:46s} {1e6 * cpu[k] / n:11.2f} {ref / cpu[k]:8.1f} {1e6 * np.median(w):9.2f} "
-            f"{1e6 * np.percentile(w, 99):8.1f} {1e3 * walls[k].max():9.2f}"
+            f"{1e6 * np.percentile(w, 99):8.1f} {1e3 * w.max():9.2f} "
+            f"{1e3 * walls[k][: n // 10].max():12.2f} {1e6 * late[k] / max(n - 5000, 1):15.2f}"
         )
     e = ests["StreamEstimator self-tuned, delay 0"]
     print(f"(self-tuned: compiled={e.compiled}, tuned window length {e.tuning.length} samples)")
@@ -195,7 +184,6 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--block", type=int, default=500)
-    ap.add_argument("--checkout", default="")
     ap.add_argument("--cases", default="", help="comma-separated parts of case names")
     ap.add_argument("--no-old", action="store_true", help="accuracy: skip the old estimator")
     ap.add_argument("--jerk-sigma", action="store_true")

@@ -7,7 +7,13 @@ history) and degree p ∈ {n, n + 1, n + 2} of a one-sided fit evaluated ``delay
 the newest one (least predicted mean squared error, as autofit), and keeps its taps.  An
 estimate is then one dot product of the last L samples per joint and derivative.  On true
 irregular stamps (or before the first tuning) it has no taps and the caller falls back to its
-fixed-window fit.
+fixed-window fit.  (Used by ``CausalPolyEstimator(window=None)``.)
+
+:func:`tune_stream` is the same tuning for :class:`~hyperkin_ros.estimator.StreamEstimator`, as
+a generator of steps of a few ms (so that a retune can be spread over samples), returning a
+:class:`TapSet` with taps for every offset 0..d (held samples answered one-sided on a flush).
+Both refuse a clock whose stamps stray more than a quarter period from its line in 10 % of the
+samples (:func:`_on_clock`).
 """
 
 from __future__ import annotations

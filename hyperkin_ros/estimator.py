@@ -24,6 +24,10 @@ coefficients as its unique solution (at least d + 1 distinct stamps, or
 * :func:`centered_derivatives`: offline, for recorded data (e.g. a bag): the
   window is centred on each sample (shifted at the ends of a segment), with
   the same gap splitting.  Batched with numpy; no per-sample Python fit.
+* :class:`StreamEstimator`: the node's streaming estimator — self-tuned on a
+  periodic clock (:mod:`.causal_autofit`), answering each sample once,
+  ``delay`` s after it with samples on both sides, with a 1σ beside every
+  derivative; compiled per-sample work (:mod:`._estimator_kernel`).
 """
 
 from __future__ import annotations
@@ -32,7 +36,13 @@ from math import factorial
 
 import numpy as np
 
-__all__ = ["CausalPolyEstimator", "centered_derivatives", "min_samples"]
+__all__ = [
+    "Answers",
+    "CausalPolyEstimator",
+    "StreamEstimator",
+    "centered_derivatives",
+    "min_samples",
+]
 
 
 def min_samples(degree: int, with_velocity: bool) -> int:
