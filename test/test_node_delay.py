@@ -292,12 +292,12 @@ def _stamps(msgs):
 
 
 def test_node_delay_flush_on_pause_and_parameter_change(dds):
-    """Defaults but estimator.timeout 2 s: of 120 samples the last 50 stay held (no output)
+    """Defaults but estimator.timeout 30 s: of 120 samples the last 50 stay held (no output)
     until an estimator parameter changes (estimator.timeout:=0.1) answers them; 120 more, then a
     pause: the node's timer answers the held ones without a new message.  Every output stamped
     with its input's stamp, once, in order, describing that instant (the exact cubic's
     max_jerk there to 1e-6), with finite max_jerk_sigma >= 0."""
-    r = dds(**{"estimator.timeout": "2.0"})
+    r = dds(**{"estimator.timeout": "30.0"})  # (no pause flush in phase 1)
     first = T0 + np.arange(120) * MS
     for s in first:
         r.js.publish(_state_msg(s, cubic(s), cubic(s, 1)))

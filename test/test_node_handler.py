@@ -406,6 +406,70 @@ def test_joint_jet_decoder_equals_rclpy():
         assert dec.decode(bad) is None
 
 
+def test_joint_state_decoder_equals_rclpy():
+    """The node's raw JointState subscription reads the fields rclpy's deserialisation gives
+    (names, stamp, frame id, position / velocity / effort of any lengths, NaN kept), through the
+    cached layout after the first message; bytes that are not a JointState give None; and the
+    handler's result from the decoded message equals its result from rclpy's message."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    from hyperkin_ros.node.jet_input import JointStateDecoder
+
+    rng = np.random.default_rng(8)
+    dec = JointStateDecoder()
+    fields = ("position", "velocity", "effort")
+    for names in (list(IIWA.joint_names), ["ä", "", "x" * 33], ["j"]):
+        for lens in ((1, 1, 0), (1, 0, 0), (1, 1, 1), (0, 0, 0)):
+            for k in range(3):
+                msg = JointState()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = k + 5, int(rng.integers(0, 10**9))
+                msg.header.frame_id = "f" * sum(lens)
+                msg.name = names
+                for f, n in zip(fields, lens):
+                    v = rng.normal(size=n * len(names))
+                    if k == 2 and v.size:
+                        v[0] = np.nan
+                    setattr(msg, f, v.tolist())
+                raw = bytes(serialize_message(msg))
+                got, ref = dec.decode(raw), deserialize_message(raw, JointState)
+                assert tuple(got.name) == tuple(ref.name)
+                assert got.header.frame_id == ref.header.frame_id
+                assert (got.header.stamp.sec, got.header.stamp.nanosec) == (
+                    ref.header.stamp.sec,
+                    ref.header.stamp.nanosec,
+                )
+                for f in fields:
+                    np.testing.assert_array_equal(
+                        np.asarray(getattr(got, f), float), np.asarray(getattr(ref, f))
+                    )
+    assert dec.cached > 0 and dec.parsed < dec.cached
+    good = JointState(name=["a"], position=[1.0])
+    good = bytes(serialize_message(good))
+    for bad in (
+        b"",
+        b"\x00\x01\x00\x00",
+        good[: len(good) // 2],
+        b"\x00\x01\x00\x00" + b"\xff" * 40,
+    ):
+        assert dec.decode(bad) is None
+    cfg = HandlerConfig(order=3, estimator_delay=0.0)
+    a, b = InputHandler(IIWA, cfg), InputHandler(IIWA, cfg)
+    for i in range(30):
+        msg = JointState(
+            name=list(IIWA.joint_names), position=(0.01 * i + rng.normal(size=7) * 1e-3).tolist()
+        )
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 1, i * 10**6
+        raw = bytes(serialize_message(msg))
+        ra = a.handle_joint_state(dec.decode(raw))
+        rb = b.handle_joint_state(deserialize_message(raw, JointState))
+        assert type(ra) is type(rb)
+        if isinstance(ra, Output):
+            np.testing.assert_array_equal(ra.max_jerk, rb.max_jerk)
+            np.testing.assert_array_equal(ra.derivatives, rb.derivatives)
+    assert a.accepted == b.accepted > 20
+
+
 class JS:  # duck-typed JointState
     def __init__(self, stamp_ns, q):
         self.header = Header(*divmod(stamp_ns, 10**9))

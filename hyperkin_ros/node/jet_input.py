@@ -17,7 +17,13 @@ import numpy as np
 from .._jit import AVAILABLE, njit
 from ..wire import JOINT_ARRAYS, JointLayout, joint_layout
 
-__all__ = ["DecodedJointJet", "JointJetDecoder", "SteadyJetReader"]
+__all__ = [
+    "DecodedJointJet",
+    "JointJetDecoder",
+    "DecodedJointState",
+    "JointStateDecoder",
+    "SteadyJetReader",
+]
 
 _STAMP = struct.Struct("<iI")
 _SEQ = struct.Struct("<Q")
@@ -102,6 +108,77 @@ class JointJetDecoder:
             and all(
                 np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
                 for f in _ARRAYS
+            )
+        )
+        if not same:
+            return ref
+        self.layout = lay
+        return m
+
+
+class DecodedJointState:
+    """A JointState decoded from CDR: ``header``, ``name`` (the layout's tuple: one object per
+    layout), ``position``/``velocity``/``effort`` read-only float64 views into the bytes."""
+
+    __slots__ = ("header", "name", "position", "velocity", "effort", "layout")
+
+
+_STATE_ARRAYS = JOINT_ARRAYS["JointState"]
+
+
+class JointStateDecoder:
+    """CDR bytes of a ``sensor_msgs/JointState`` → :class:`DecodedJointState` (or rclpy's
+    message where the layout parser disagrees with rclpy), ``None`` for bytes that are not a
+    JointState: the node's raw JointState subscription (rclpy's deserialisation costs ~3x the
+    cached layout's reading)."""
+
+    def __init__(self):
+        self.layout: JointLayout | None = None
+        self.cached = 0
+        self.parsed = 0
+
+    def decode(self, raw):
+        lay = self.layout
+        if lay is not None and lay.matches(raw):
+            self.cached += 1
+            return self._make(raw, lay)
+        return self._parse(raw)
+
+    @staticmethod
+    def _make(raw, lay: JointLayout) -> DecodedJointState:
+        m = DecodedJointState()
+        h = m.header = _Header()
+        st = h.stamp = _Stamp()
+        st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
+        h.frame_id, m.name, m.layout = lay.frame_id, lay.names, lay
+        d = lay.doubles(raw)
+        for name in _STATE_ARRAYS:
+            first, count = lay.arrays[name]
+            setattr(m, name, d[first : first + count])
+        return m
+
+    def _parse(self, raw):
+        from rclpy.serialization import deserialize_message
+        from sensor_msgs.msg import JointState
+
+        self.parsed += 1
+        try:
+            ref = deserialize_message(raw, JointState)
+        except Exception:
+            return None
+        try:
+            lay = joint_layout(bytes(raw), "JointState")
+        except (ValueError, struct.error, UnicodeDecodeError):
+            return ref
+        m = self._make(raw, lay)
+        same = (
+            m.name == tuple(ref.name)
+            and m.header.frame_id == ref.header.frame_id
+            and (m.header.stamp.sec, m.header.stamp.nanosec)
+            == (ref.header.stamp.sec, ref.header.stamp.nanosec)
+            and all(
+                np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
+                for f in _STATE_ARRAYS
             )
         )
         if not same:

@@ -29,7 +29,7 @@ from . import params as P
 from ..resources import bundled_urdf
 from .diagnostics import PeriodCounters, robot_name, diagnostics_status
 from .handler import HandlerConfig, InputHandler, Output, Rejection
-from .jet_input import JointJetDecoder, SteadyJetReader
+from .jet_input import JointJetDecoder, JointStateDecoder, SteadyJetReader
 from .outputs import OutputWriter
 
 __all__ = ["HyperkinNode"]
@@ -96,6 +96,7 @@ class HyperkinNode(Node):
         self._markers = None
         self._last_marker = -math.inf
         self._decoder = JointJetDecoder()
+        self._state_decoder = JointStateDecoder()
         self._reader: SteadyJetReader | None = None
         self.use_steady_reader = (
             True  # False: every JointJet through the handler's general checks (A/B tests)
@@ -256,7 +257,7 @@ class HyperkinNode(Node):
                         in_topic,
                         cb,
                         _qos(reliability, p("qos.input_depth")),
-                        raw=key == "joint_jet",
+                        raw=True,  # CDR bytes, read with numpy (jet_input)
                         event_callbacks=self._input_events(key),
                         qos_overriding_options=overridable,
                     )
@@ -623,11 +624,25 @@ class HyperkinNode(Node):
             self._reader = SteadyJetReader.for_message(self.handler, decoded[-1])
         return outs + res
 
-    def _on_joint_state(self, msg):
+    def _on_joint_state(self, raw):
+        """One JointState (CDR bytes, read through the cached layout; or a message object)."""
         t0 = time.perf_counter()
         self._last_state_arrival = time.monotonic()
-        merged = self.handler.handle_joint_state_merged  # 0, 1 or more results (split joints)
-        self._guarded(lambda m: self._finish(merged(m), 1, t0), msg)
+        self._guarded(self._state, (raw, t0))
+
+    def _state(self, arg):
+        raw, t0 = arg
+        h = self.handler
+        msg = raw
+        if isinstance(raw, (bytes, bytearray, memoryview)):
+            msg = self._state_decoder.decode(raw)
+            if msg is None:
+                rej = h.reject(
+                    "malformed", f"{len(raw)} bytes that do not deserialise as a JointState"
+                )
+                self._finish([rej], 1, t0)
+                return
+        self._finish(h.handle_joint_state_merged(msg), 1, t0)  # 0, 1 or more (split joints)
 
     def _guarded(self, fn, arg):
         try:
