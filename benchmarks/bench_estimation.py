@@ -24,8 +24,9 @@ stamps, noisy positions and velocities) at the stream's rate to a ``hyperkin_nod
 (bundled iiwa), and this process collects ``~/jerk_bounds``; each output is matched to its
 sample by stamp and scored as above (error of all outputs, and without the first second: the
 fit before the first tuning), with σ = ``max_jerk_sigma``; ``--pace F`` publishes at F × the
-stream's rate (same stamps) when the machine is too loaded for the node to keep up (a sample
-the node's best-effort input drops leaves a hole the estimator does not know of).  Targets
+stream's rate (same stamps) when the machine is too loaded for the node to keep up; the
+node's JointState input is made reliable by a QoS override (a sample its best-effort input
+drops leaves a hole the estimator does not know of).  Targets
 (issue 15): ≤ 4 % with the default delay, ≤ 15 % with delay 0; |error| ≤ 2σ in ≥ 90 % of
 samples, median σ ≤ 3 × median |error|.
 """
@@ -385,6 +386,9 @@ def node_run(model, s, delay, tmp, tag, pace=1.0):
         arrays["dq"] = s["dq"]
     np.savez(data, **arrays)
     params = ["-p", "use_bundled_model:=true", "-p", "publish_markers:=false"]
+    # the JointState input reliable (a QoS override, not an estimator parameter): a loaded
+    # machine's best-effort drops would leave holes the uniform time base does not know of
+    params += ["-p", f"qos_overrides.{ns}/joint_states.subscription.reliability:=reliable"]
     if delay is not None:
         params += ["-p", f"estimator.delay:={delay}"]
     log = open(Path(tmp) / f"{tag}.log", "w")
