@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import os
+import shutil
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -27,8 +29,11 @@ from hyperkin_ros.resources import bundled_urdf
 
 
 def load_old(root: str, name: str):
-    """Module ``hyperkin_ros.<name>`` of the checkout ``root``, as ``hyperkin_ros._old_<name>``."""
-    path = os.path.join(root, "hyperkin_ros", name + ".py")
+    """Module ``hyperkin_ros.<name>`` of the checkout ``root``, as ``hyperkin_ros._old<name>``,
+    from a copy in a temporary directory (numba's cache of the copy stays there: a cache written
+    under the other module name would break the checkout's own imports)."""
+    path = os.path.join(tempfile.mkdtemp(prefix="bench_kernels_"), name + ".py")
+    shutil.copy(os.path.join(root, "hyperkin_ros", name + ".py"), path)
     spec = importlib.util.spec_from_file_location(f"hyperkin_ros._old{name}", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
