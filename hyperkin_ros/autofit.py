@@ -1,4 +1,5 @@
-"""Self-tuning local polynomial derivatives of noisy joint samples, with a 1σ (numpy only).
+"""Self-tuning local polynomial derivatives of noisy joint samples, with a 1σ (numpy; the hot
+loops compiled in :mod:`hyperkin_ros._autofit_kernel` when :mod:`hyperkin_ros._jit` allows).
 
 Per segment (stamps split at gaps longer than ``timeout``) and per joint:
 
@@ -17,13 +18,18 @@ Per segment (stamps split at gaps longer than ``timeout``) and per joint:
    1/σ_q², velocity rows 1/σ_v²: the generalised least-squares fit of both; Var and the bias
    coefficients b from the window's power sums).  The first and last W/2 samples of a segment
    use a one-sided window of the length that minimises their own error.
-4. The fit is linear in the data: on a uniform time base a per-joint FIR filter (applied by
-   FFT), on true stamps the per-sample fit of :func:`hyperkin_ros.estimator.centered_derivatives`
-   with the tuned window.  σ_j = (Var_j + 2 bias_j²)^½: the bias at a sinusoid's peak (√2 ×
-   its RMS level; the window itself minimises Var + bias²).
+4. The fit is linear in the data: on a uniform time base a per-joint FIR filter (every joint
+   and derivative of a chunk of ~32 768 rows by one overlap-save FFT each way, short filters
+   of ≤ 17 taps in the direct form), the one-sided end rows from one fit per candidate window
+   evaluated at each row; on true stamps the per-sample fit of
+   :func:`hyperkin_ros.estimator.centered_derivatives` with the tuned window.
+   σ_j = (Var_j + 2 bias_j²)^½: the bias at a sinusoid's peak (√2 × its RMS level; the window
+   itself minimises Var + bias²).
 
 The fit reproduces polynomials of degree ≤ p exactly, whatever the tuning; noise-free data get
-the smallest windows.  :func:`auto_derivatives` is the entry point.
+the smallest windows.  :func:`auto_derivatives` is the entry point; :func:`setup_segment`
+(steps 1–3) and :func:`fit_rows` (step 4) split it for streaming (the bag tools tune a segment
+once and fit it in blocks).
 """
 
 from __future__ import annotations
