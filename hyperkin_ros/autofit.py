@@ -53,6 +53,9 @@ __all__ = [
     "TIME_BASES",
     "Estimate",
     "min_segment",
+    "SegmentSetup",
+    "setup_segment",
+    "fit_rows",
 ]
 
 TIME_BASES = ("auto", "stamps", "uniform")
