@@ -17,8 +17,9 @@ this venv's.
 ``--states``: the JointState path against the JointJet fast path in one process (each checkout
 in its own), blocks of 250 samples alternating, 1 ms apart: a HyperkinNode with the default
 estimator parameters (self-tuned, ``estimator.delay`` 0.05 s) gets the issue-15 noisy 1 kHz
-stream (bench_estimation.stream) through its JointState callback, each message deserialised
-by rclpy first (as the executor does) and timed with it; the JointJets as above.  Printed: the
+stream (bench_estimation.stream) through its JointState callback as CDR bytes (the node's raw
+subscription; a checkout whose subscription is typed gets rclpy's deserialisation first, timed
+with it); the JointJets as above.  Printed: the
 mean and p50/p99 µs per sample (wall and thread CPU) of each path and the difference
 (issue 15's target: JointState ≤ JointJet + 30 µs).
 """
@@ -123,8 +124,11 @@ for i in range(n):
     m.position, m.velocity = s["q"][i].tolist(), s["dq"][i].tolist()
     states.append(bytes(serialize_message(m)))
 on_jet, on_state = node._on_joint_jet, node._on_joint_state
-def state(raw):
-    on_state(deserialize_message(raw, JointState))
+if getattr(node, "_state_decoder", None) is not None:  # a raw JointState subscription
+    state = on_state
+else:  # (rclpy's deserialisation, as the executor does for a typed subscription)
+    def state(raw):
+        on_state(deserialize_message(raw, JointState))
 for i in range(warm):  # (the estimator's first tunings at 64, 256 and 1024 samples)
     on_jet(jets[i]); state(states[i])
 cpu = time.thread_time
@@ -220,7 +224,7 @@ def states(here: str, args) -> int:
     print(
         f"per sample in the node's callbacks, 1 ms apart, alternating blocks of 250 (µs, median "
         f"of {args.rounds} rounds of {args.samples} samples each; "
-        f"{time.strftime('%Y-%m-%d %H:%M')}; JointState: rclpy deserialisation included)"
+        f"{time.strftime('%Y-%m-%d %H:%M')}; JointState: from CDR bytes)"
     )
     print(
         f"{'':22s} {'mean':>8s} {'p50':>8s} {'p99':>8s} | CPU {'mean':>8s} {'p50':>8s} {'p99':>8s}"
