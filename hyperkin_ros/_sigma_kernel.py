@@ -2,25 +2,24 @@
 
 Linearisation at the bound's world point r* (the envelope theorem where the maximising vertex is
 unique): d max_jerk = u·d p⃛(r*), u = p⃛/|p⃛| the jerk's direction at r*, and the variance is
-Σ_{j,k} (u·∂p⃛/∂q_k⁽ʲ⁾ σ_jk)² over the joints k and the orders j = 1, 2, 3 (taken independent,
-as :func:`hyperkin_ros.jerk_sigma.max_jerk_sigma`, the numpy reference and test oracle).
+Σ_{j,k} (u·∂p⃛/∂q_k⁽ʲ⁾ σ_jk)² over the joint columns k and the orders j = 1, 2, 3 (taken
+independent, as :func:`hyperkin_ros.jerk_sigma.max_jerk_sigma`, the numpy reference and test
+oracle).  m/s³.
 
-The derivatives are exact (forward mode, no differences).  World frame, spatial twists
-V = (ω, v) (the velocity of the body point at r is ω × r + v); [X, Y] = (ω_X × ω_Y,
-ω_X × v_Y − ω_Y × v_X).  Per link s with parent p, world joint screw S_s (Ad of the link pose
-applied to the URDF axis; 0 for a fixed joint) and rates q̇_s, q̈_s, q⃛_s (mimic multiplier
-applied), along the tree:
+Exact derivatives (no differences), world frame, spatial twists V = (ω, v) (the velocity of the
+body point at r is ω × r + v), [X, Y] = (ω_X × ω_Y, ω_X × v_Y − ω_Y × v_X).  Per link s with
+parent p, world joint screw S_s (the link pose's Ad of the URDF axis; 0 for a fixed joint) and
+rates q̇_s, q̈_s, q⃛_s (mimic multiplier applied), along the tree:
 
     Ṡ_s = [V_p, S_s]                 S̈_s = [V̇_p, S_s] + [V_p, Ṡ_s]
     V_s = V_p + S_s q̇_s              V̇_s = V̇_p + S_s q̈_s + Ṡ_s q̇_s
     V̈_s = V̈_p + S_s q⃛_s + 2 Ṡ_s q̈_s + S̈_s q̇_s
 
 and at a body point p:  ṗ = ω × p + v,  p̈ = ω̇ × p + v̇ + ω × ṗ,
-p⃛ = ω̈ × p + v̈ + 2 ω̇ × ṗ + ω × p̈.  The tangents of these recursions in one joint column's
-q⃛ (dV̈ = Σ S_k: ∂p⃛/∂q⃛_k is the point Jacobian column ω_k × p + v_k), q̈ (dV̇ = Σ S_k,
-dV̈ = 2 Ṡ_k + Σ_{i after k} [S_k, S_i] q̇_i) and q̇ (all terms) give ∂p⃛/∂q_k⁽ʲ⁾; p⃛ is affine in
-q⃛ and in q̈ (for fixed q, q̇), cubic in q̇.  Cost O(L·dof) brackets per sample, no allocation per
-sample (work arrays per call).
+p⃛ = ω̈ × p + v̈ + 2 ω̇ × ṗ + ω × p̈.  p⃛ is affine in q⃛ (coefficient: the point Jacobian column
+ω_k × r* + v_k of S_k) and in q̈ for fixed (q, q̇), cubic in q̇; :func:`sigma_pass` documents the
+closed form of each joint's derivative.  Cost per sample: O(L) brackets plus three 6-vector dot
+products per (joint, link on its subtree) pair; no allocation per sample.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ import numpy as np
 from ._jit import njit
 
 __all__ = ["sigma_pass", "model_arrays"]
+# (the σ of q̇ matters: without its term σ drops by up to 5.8 % on issue 15's streams)
 
 
 def model_arrays(model) -> tuple:

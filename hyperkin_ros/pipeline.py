@@ -192,6 +192,7 @@ class Workspace:
         self._jerk_col = 2 if self.order >= 3 else -1
         self._packed = _link_kernel.pack(self.geometry) if AVAILABLE else None
         self._sigma_model = _sigma_kernel.model_arrays(model)
+        self._sigma_dirty: set = set()  # ids of reused σ arrays a call with sigma wrote into
         self._reused: dict = {}
         self._large = None  # (capacity, fields data, buffers) behind the batches > SMALL_BATCH
 
@@ -349,8 +350,11 @@ def link_outputs(ws: Workspace, q, derivatives, *, sigma=None, reuse: bool = Fal
         if not isinstance(ws._take, slice):  # (a gather of the selected links: refreshed in place)
             np.take(fields.phi, ws._take, axis=1, out=result.phi)
             np.take(fields.a, ws._take, axis=1, out=result.a)
-        if sig is None:
-            result.max_jerk_sigma[...] = 0.0  # (the reused array may hold an earlier σ)
+        if sig is None and ws._sigma_dirty:  # a reused array may hold an earlier σ
+            base = _owner(result.max_jerk_sigma)
+            if id(base) in ws._sigma_dirty:
+                base[...] = 0.0
+                ws._sigma_dirty.discard(id(base))
     else:
         result = LinkOutputs(
             ws.link_names,
@@ -362,7 +366,14 @@ def link_outputs(ws: Workspace, q, derivatives, *, sigma=None, reuse: bool = Fal
         )
     if sig is not None:
         _apply_sigma(ws, q, d, sig, fields, result)
+        if reuse:
+            ws._sigma_dirty.add(id(_owner(result.max_jerk_sigma)))
     return result
+
+
+def _owner(a: np.ndarray) -> np.ndarray:
+    """The array that owns ``a``'s memory (``a`` itself when it is not a view)."""
+    return a if a.base is None else a.base
 
 
 def _checked_confidence(k) -> float:

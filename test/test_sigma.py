@@ -67,6 +67,21 @@ def test_exact_input_has_zero_sigma_and_reuse_clears_it(iiwa):
         assert again.max_jerk_sigma is got.max_jerk_sigma
 
 
+def test_reused_large_batches_never_show_a_stale_sigma(iiwa):
+    """Batches above SMALL_BATCH share one set of arrays: a σ written by one size is gone for a
+    later exact call of any size."""
+    q, d, sigma = _state(iiwa, 3, 100, 8)
+    ws = _ws(iiwa, 3)
+    assert (pipeline.link_outputs(ws, q, d, sigma=sigma, reuse=True).max_jerk_sigma > 0).all()
+    assert not pipeline.link_outputs(ws, q[:80], d[:80], reuse=True).max_jerk_sigma.any()
+    assert not pipeline.link_outputs(ws, q, d, reuse=True).max_jerk_sigma.any()
+    got = pipeline.link_outputs(ws, q[:90], d[:90], sigma=sigma[:90], reuse=True)
+    np.testing.assert_allclose(
+        got.max_jerk_sigma,
+        pipeline.link_outputs(ws, q[:90], d[:90], sigma=sigma[:90]).max_jerk_sigma,
+    )
+
+
 def test_zero_sigma_gives_zero_and_one_sample_equals_its_batch_row(iiwa):
     q, d, sigma = _state(iiwa, 3, 5, 2)
     ws = _ws(iiwa, 3)
