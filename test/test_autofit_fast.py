@@ -185,3 +185,25 @@ def test_long_segment_tuned_once_blocks_invisible(model):
     d, sig = np.zeros((n, 3, 7)), np.zeros((n, 3, 7))
     A.fit_rows(setup, s["stamps"], s["q"], None, slice(0, n), d, sig)
     assert rel(one[0], d, d) < 1e-11 and np.array_equal(one[2], sig)
+
+
+def test_bag_chunks_split_at_the_gaps(model):
+    """Chunks that end exactly at a gap (and a chunk that is a whole too-short segment): every
+    sample answered once, in order, with auto_derivatives' numbers."""
+    s = BE.stream(model, 3, seconds=6.0)
+    st = s["stamps"].copy()
+    st[3000:] += 10**9
+    st[3006:] += 10**9
+    ref = A.auto_derivatives(st, s["q"], 3, dq=s["dq"])
+    empty = np.zeros((0, 7))
+    for cuts in ([3000, 3006], [2999, 3000, 3006, 3007], [3006]):
+        ac = AutoCentred(3, 0.1)
+        ac.BLOCK = 1024
+        b = [0, *cuts, len(st)]
+        outs = []
+        for lo, hi in zip(b[:-1], b[1:]):
+            outs += ac.push(st[lo:hi], s["q"][lo:hi], s["dq"][lo:hi], st[lo:hi])
+        outs += ac.push(np.zeros(0, np.int64), empty, empty, np.zeros(0, np.int64), final=True)
+        t, d, valid = (np.concatenate([o[i] for o in outs]) for i in (0, 1, 2))
+        assert (t == st).all() and (valid == ref.valid).all()
+        assert rel(d[valid], ref.derivs[valid], ref.derivs[valid]) < 1e-11
