@@ -3,9 +3,11 @@
 
 Three stages overlap, each on its own thread with one batch in flight, in order: the main
 thread reads and estimates batch i + 2 while the link stage computes batch i + 1 and the
-output stage writes batch i and adds it to the summary (the compiled kernels, numpy's copies
-and the writer's I/O release the GIL, so the stages share both cores).  Into sqlite3
-everything runs on the main thread (one thread per connection).
+output stage writes the CSV of batch i and adds it to the summary (the compiled kernels and
+numpy's copies release the GIL, so the stages share both cores).  With an output bag the
+outputs run on the link stage's thread after each batch's link step (the MCAP writer has its
+own fill and I/O threads).  Into sqlite3 everything runs on the main thread (one thread per
+connection).
 """
 
 from __future__ import annotations
@@ -67,7 +69,10 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
     opts = validated(opts, overrides)
     _not_the_input(bag, opts.out)
     an = Analysis(bag, opts)
-    out_stage = Stage(an.outputs, an.threaded)
+    # with an output bag the outputs stay on the link stage's thread: overlapped with the link
+    # pass, the writer's fill threads cost more CPU than they saved (bench_bag_ab: 0.75x per
+    # CPU-second, 0.81x wall, 60 000-sample JointJet bag, 3 rounds)
+    out_stage = Stage(an.outputs, an.threaded and not an.opts.out)
     stage = Stage(lambda batch: out_stage.submit(an.link_results(batch)), an.threaded)
     ok = False
     try:
