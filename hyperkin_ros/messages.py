@@ -160,6 +160,7 @@ class OutputBuilder:
         bm.any_exceeded = bool(out.any_exceeded)
         cols = zip(
             out.max_jerk.tolist(),
+            out.max_jerk_sigma.tolist(),
             out.point.tolist(),
             out.limit.tolist(),
             out.exceeded.tolist(),
@@ -167,8 +168,9 @@ class OutputBuilder:
             out.max_speed.tolist(),
             out.max_acceleration.tolist(),
         )
-        for jb, (mj, (px, py, pz), lim, exc, marg, ms, ma) in zip(bm.links, cols):
+        for jb, (mj, sj, (px, py, pz), lim, exc, marg, ms, ma) in zip(bm.links, cols):
             jb.max_jerk = mj
+            jb.max_jerk_sigma = sj
             p = jb.point
             p.x, p.y, p.z = px, py, pz
             jb.limit = lim

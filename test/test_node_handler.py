@@ -146,6 +146,37 @@ def test_raw_cdr_equals_rclpy_serialisation(order):
     assert fm.estimated and fm.header.stamp.nanosec == 456789
 
 
+def test_estimated_sigma_in_raw_cdr_and_rclpy_messages():
+    """A noisy JointState stream (self-tuned fit, delay flushed): max_jerk_sigma > 0 reaches both
+    the published bytes and OutputBuilder's rclpy messages, equal to the Output's σ."""
+    from hyperkin_msgs.msg import JerkBoundArray
+    from rclpy.serialization import deserialize_message
+
+    class _O:
+        pass
+
+    h = InputHandler(IIWA, HandlerConfig(order=3))
+    rng = np.random.default_rng(7)
+    outs = []
+    for i in range(400):
+        t = 10**9 + i * 10**6
+        m = _O()
+        m.header, m.header.stamp = _O(), _O()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t, 10**9)
+        x = i * 1e-3
+        m.name = tuple(IIWA.joint_names)
+        m.position = list(0.3 * np.sin(2 * x + np.arange(7)) + rng.normal(0, 2e-6, 7))
+        m.velocity = list(0.6 * np.cos(2 * x + np.arange(7)) + rng.normal(0, 1e-3, 7))
+        outs += [o for o in h.handle_joint_state_merged(m) if isinstance(o, Output)]
+    outs += h.flush_joint_states()
+    out = outs[-100]
+    assert out.estimated and np.all(out.max_jerk_sigma > 0)
+    bm = messages.OutputBuilder(out.link_names, out.frame_id).fill(out)[1]
+    sent = deserialize_message(_published_bytes(out)[1], JerkBoundArray)
+    assert sent == bm
+    assert [b.max_jerk_sigma for b in bm.links] == out.max_jerk_sigma.tolist()
+
+
 def _published_bytes(out):
     """The bytes the node publishes for an Output (node.outputs.OutputWriter): fields, bounds."""
     from hyperkin_ros.node.outputs import OutputWriter
