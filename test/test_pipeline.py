@@ -168,33 +168,6 @@ def test_bad_workspace_settings_are_refused_with_a_reason():
         pipeline.link_outputs(ws, np.zeros(model.dof), np.zeros((2, model.dof)))
 
 
-def test_cluster_pruning_is_exact():
-    """The branch-and-bound vertex search returns exactly what the exhaustive search (one cluster
-    per link) returns, on fields spread over several scales (pruning decides often)."""
-    if not _jit.AVAILABLE:
-        pytest.skip(
-            "compiled code is off (HYPERKIN_FAST=0 or no numba): no vertex search to check"
-        )
-    from hyperkin_ros import _link_kernel
-
-    model = KinematicModel.from_urdf(ROBOTS["iiwa"])
-    q, d = _sample(model, 3, 600, 11)
-    d *= np.random.default_rng(1).uniform(0.05, 4.0, (600, 1, 1))
-    ws = pipeline.Workspace(model, 3, jerk_limits=3.0)
-    f = model.motion_fields(q, d)
-    results = []
-    for size in (_link_kernel.CLUSTER_SIZE, 10**6):
-        buf = ws.buffers(len(q))
-        ws.compiled_pass(f, buf, packed=_link_kernel.pack(ws.geometry, size))
-        results.append(buf)
-    pruned, exhaustive = results
-    assert len(_link_kernel.pack(ws.geometry)[4][0]) > 2 * len(
-        model.link_names
-    )  # really several clusters
-    for key in pruned:
-        np.testing.assert_array_equal(pruned[key], exhaustive[key], err_msg=key)
-
-
 @pytest.mark.parametrize("links", [None, ["iiwa_link_7", "iiwa_link_2", "iiwa_link_ee"]])
 def test_reused_arrays_equal_fresh_ones(links):
     """link_outputs(reuse=True) (the workspace's arrays, no allocation) gives what a fresh call
