@@ -1012,9 +1012,10 @@ def dds(context):
     peer.destroy_node()
 
 
-DDS_CFG = (
-    HandlerConfig()
-)  # the node's defaults: iiwa, order 3, window 15, timeout 0.1 s, velocity fitted
+# iiwa, order 3, timeout 0.1 s, velocity fitted: the node's defaults but for the estimator's
+# fixed 15-sample causal window, which the oracle models (the default self-tuned fit with its
+# 0.05 s delay answers samples later; test_node_delay.py checks that path against exact streams)
+DDS_CFG = HandlerConfig(estimator_window=15)
 
 
 @settings(max_examples=40, **NODE_SETTINGS)
