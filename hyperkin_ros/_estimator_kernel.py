@@ -60,8 +60,11 @@ REFRESH = 64  # slides of a set's moments between exact recomputations: at most,
     P_O_MQ,  # fbuf: position moments per set (order * dof, pmax)
     P_O_MV,  # fbuf: velocity moments
     P_O_SHIFT,  # fbuf: per set the moments' shift matrix (order * dof, pmax, pmax)
-) = range(31)
-P_SIZE = 31
+    P_WARM,  # at most this many samples a segment needs before the fit answers (0: its minimum)
+    P_WSPAN,  # ... and at most those within this span (ns), but at least WARM_MIN
+) = range(33)
+P_SIZE = 33
+WARM_MIN = 15
 # reasons (ST_REASON) and refusals (negative returns)
 R_NONE, R_WARMUP, R_HOLD = 0, 1, 2
 E_Q, E_DQ, E_STAMP = -1, -2, -3
@@ -121,6 +124,18 @@ def _min_samples(degree, with_v):
     if with_v:
         return max(2, (degree + 2) // 2)
     return max(2, degree + 1)
+
+
+@njit
+def _warm_len(tr, st, par, seg):
+    """The warm-up fit's length (and the samples it needs): P_WARM, or the samples of the
+    segment's mean period within P_WSPAN if fewer, but at least WARM_MIN."""
+    if seg < 2:
+        return par[P_WARM]
+    end = st[ST_SLOT] + par[P_H]
+    per = (tr[end - 1] - tr[end - seg]) / (seg - 1)
+    n = int(par[P_WSPAN] / max(per, 1.0)) + 1
+    return max(WARM_MIN, min(par[P_WARM], n))
 
 
 @njit
@@ -340,10 +355,13 @@ def _answer(e, k, a):
     seg = min(st[ST_SEG], h)
     hasv = st[ST_HASV] != 0
     need = _min_samples(par[P_DEGREE], hasv)
+    m = min(par[P_FITW], seg)
+    if par[P_WARM] > 0:
+        w = _warm_len(tr, st, par, seg)
+        need, m = max(need, w), min(w, seg)
     if seg < need:
         st[ST_REASON], st[ST_ARG] = R_WARMUP, seg
         return False
-    m = min(par[P_FITW], seg)
     start = min(max(idx - m // 2, end - seg), end - m)
     _poly(tr, qr, vr, start, start + m, idx, hasv, par, od, osg, k, work)
     return True
@@ -361,11 +379,26 @@ def _answer_held(target, k, a):
 
 
 @njit
+def _answer_all(a):
+    """Answer every held sample (a flush, a gap): during the warm-up by the fit over the
+    samples at hand (each held sample answered once, as before the warm-up rule)."""
+    par = a[4]
+    w = par[P_WARM]
+    par[P_WARM] = 0
+    k = _answer_held(0, 0, a)
+    par[P_WARM] = w
+    return k
+
+
+@njit
 def _target(tr, st, par):
     if _tuned_ok(st, par):
         return min(par[P_D], par[P_MAXHELD])
     if par[P_DELAY] == 0:
         return 0
+    seg = min(st[ST_SEG], par[P_H])
+    if par[P_WARM] > 0 and seg < _warm_len(tr, st, par, seg):  # warming up: hold them
+        return min(st[ST_HELD], par[P_MAXHELD])
     end = st[ST_SLOT] + par[P_H]
     newest = tr[end - 1]
     n = 0
@@ -396,7 +429,7 @@ def _push(stamp, q, dq, has_dq, a):
         if stamp <= last:
             return E_STAMP
         if stamp - last > par[P_TIMEOUT] or use_v != (st[ST_HASV] != 0):
-            k = _answer_held(0, 0, a)
+            k = _answer_all(a)
             st[ST_SEG] = 0
             st[ST_HELD] = 0
             st[ST_RESETS] += 1
@@ -520,7 +553,7 @@ def flush(fbuf, ibuf, taps):
     """Answer every held sample (one-sided): the number of output rows."""
     a = _views(fbuf, ibuf, taps)
     a[3][ST_REASON] = R_NONE
-    return _answer_held(0, 0, a)
+    return _answer_all(a)
 
 
 _ENTRY: list = []

@@ -123,6 +123,15 @@ def _on_clock(t, tb) -> bool:
     return float(np.quantile(np.abs(r - np.median(r)), 0.9)) <= 0.25 * tb.period
 
 
+def periodic_clock(t, mode: str = "auto") -> bool:
+    """Whether stamps ``t`` (m,) int ns look like a periodic clock to :func:`tune_stream` (a
+    uniform time base and, for ``auto``, stamps near its line); False for fewer than 32."""
+    if len(t) < 32 or np.any(np.diff(t) <= 0):
+        return False
+    tb = A.time_base(t, mode)
+    return tb.kind == "uniform" and (mode != "auto" or _on_clock(t, tb))
+
+
 def _causal_taps(q, v, period, order, d):
     """Per joint and derivative the one-sided window (evaluated d samples before its end) and
     degree of least predicted error: (q taps (dof, order, Lmax) aligned at the newest sample,

@@ -307,7 +307,10 @@ def centered_derivatives(
 # --------------------------------------------------------------------------- streaming estimator
 
 _HISTORY = 4096  # samples the stream keeps (tuning history, held samples, fit windows)
-_FALLBACK_WINDOW = 15  # the fixed fit before the first tuning and on true irregular stamps
+_FALLBACK_WINDOW = 15  # the fixed fit on true irregular stamps
+_WARMUP = 64  # window 0, periodic clock (or not tuned yet): samples before the first answer
+_WARM_FIT = 64  # ... and the polynomial fit's window until the tuned taps answer
+_WARM_SPAN_NS = 64_000_000  # ... both at most the samples within 64 ms (at least 15)
 _TUNE_AT = (64, 256, 1024, 4096)  # tunings after these many samples, then every
 _RETUNE_S = 30.0  # ... 30 s of samples (at least _HISTORY): ~50-70 ms of CPU each
 
@@ -425,9 +428,11 @@ class StreamEstimator:
     delay=0.0, time_base="auto")``.  ``window`` 0: self-tuned on a periodic clock
     (:func:`.causal_autofit.tune_stream`: window and degree per joint and derivative from the
     last 4096 samples, after 64, 256, 1024, 4096 samples and then every 30 s of samples, the
-    work — 50–70 ms of CPU — spread over the following ~60 pushes, ≤ ~3 ms each); before the
-    first tuning, and on true irregular stamps, the least-squares polynomial fit over 15
-    samples.  ``window`` ≥ 1: that fixed polynomial
+    work — 50–70 ms of CPU — spread over the following ~60 pushes, ≤ ~3 ms each); until the
+    tuned taps answer (before the first tuning, and while a restarted segment refills their
+    window) the least-squares polynomial fit over the last 64 samples, a segment's first 63
+    being warm-up (with a delay: held until the 64th, then answered); on true irregular
+    stamps the fit over 15 samples.  ``window`` ≥ 1: that fixed polynomial
     fit (``degree`` None = ``order``; ≥ ``order``).  ``timeout`` s: a longer gap between stamps
     restarts the stream.  ``delay`` s: each sample is answered once the newest stamp is
     ``delay`` past it (on a tuned clock: round(delay / period) samples later), by a fit over
@@ -471,7 +476,7 @@ class StreamEstimator:
         self.time_base = time_base
         self.use_velocity = bool(use_velocity)
         self.tuning = None  # the TapSet in use (window 0, periodic clock), or None
-        h, fitw = _HISTORY, self.window or _FALLBACK_WINDOW
+        h, fitw = _HISTORY, self.window or max(_WARM_FIT, _FALLBACK_WINDOW)
         self._k = K
         par, isize, fsize = K.layout(h, self.dof, self.order, fitw, deg)
         par[[K.P_DELAY, K.P_TIMEOUT, K.P_MAXHELD]] = self.delay_ns, self.timeout_ns, h // 2
@@ -503,6 +508,7 @@ class StreamEstimator:
         )
         self._nodq = np.zeros(self.dof)
         self._no_taps()
+        self._clock(self.window == 0)
         self._pushed = 0  # samples taken (the tuning schedule)
         self._next_tuning = _TUNE_AT[0] if self.window == 0 else np.inf
         self._shape = (self.dof,)
@@ -535,7 +541,11 @@ class StreamEstimator:
     @property
     def needed(self) -> int:
         """Samples a segment needs before its first answer (by the polynomial fit)."""
-        return min_samples(self.degree, self.use_velocity and bool(self._st[self._k.ST_HASV]))
+        K, st, par = self._k, self._st, self._par
+        need = min_samples(self.degree, self.use_velocity and bool(st[K.ST_HASV]))
+        if par[K.P_WARM] > 0:  # the warm-up (64 samples at 1 kHz, 15 at 100 Hz)
+            need = max(need, _RefKernel._warm_len(self, self._t, st, par, self.count))
+        return need
 
     @property
     def reason(self) -> str | None:
@@ -654,12 +664,13 @@ class StreamEstimator:
         """Tune (:func:`.causal_autofit.tune_stream`), then build the taps' arrays and moment
         sets off to the side, yielding between steps, and put them in use at the end (a few
         array assignments)."""
-        from .causal_autofit import tune_stream
+        from .causal_autofit import periodic_clock, tune_stream
 
         K, par = self._k, self._par
         taps = yield from tune_stream(t, q, v, self.order, self.delay, self.time_base)
-        if taps is None:
+        if taps is None:  # true irregular stamps, or too few samples for the delay's window
             self._no_taps()
+            self._clock(periodic_clock(t, self.time_base))
             return
         with_v = taps.v is not None
         sets = {}  # (joint, window length) -> [(derivative, degree)]
@@ -699,7 +710,19 @@ class StreamEstimator:
         par[K.P_MOM] = int(mom is not None)
         self._st[K.ST_MVALID] = 0
         par[K.P_TUNED] = 1
+        self._clock(True)
         self.tuning = taps
+
+    def _clock(self, periodic):
+        """Window 0: on a periodic clock (or before the first tuning) the polynomial fit
+        answers only once a segment has _WARMUP samples, over up to _WARMUP of them (a 15-sample
+        fit of a noisy stream is ~1 800 % off in jerk); on true irregular stamps the
+        15-sample fit from the polynomial's minimum on."""
+        if self.window == 0:
+            K = self._k
+            self._par[K.P_FITW] = _WARM_FIT if periodic else _FALLBACK_WINDOW
+            self._par[K.P_WARM] = _WARMUP if periodic else 0
+            self._par[K.P_WSPAN] = _WARM_SPAN_NS
 
     def _moment_sets(self, sets, taps, new):
         """The taps of each (derivative, joint) are a polynomial of its degree over its window:
@@ -747,7 +770,7 @@ class _RefKernel:
     and the tests' second opinion): the same state arrays, the same rules, numpy fits."""
 
     def __init__(self, est):
-        self.k, self.est = est._k, est
+        self.k, self._k, self.est = est._k, est._k, est
 
     def _arrays(self):
         e = self.est
@@ -776,6 +799,15 @@ class _RefKernel:
             and (not par[K.P_TAPV] or st[K.ST_HASV])
         )
 
+    def _warm_len(self, tr, st, par, seg):
+        K = self._k
+        if seg < 2:
+            return int(par[K.P_WARM])
+        end = int(st[K.ST_SLOT] + par[K.P_H])
+        per = (int(tr[end - 1]) - int(tr[end - seg])) / (seg - 1)
+        n = int(par[K.P_WSPAN] / max(per, 1.0)) + 1
+        return max(K.WARM_MIN, min(int(par[K.P_WARM]), n))
+
     def _answer(self, e, k, a):
         K = self.k
         tr, qr, vr, st, par, tq, tv, ts, tstart, ost, oq, od, osg, _ = a
@@ -793,10 +825,13 @@ class _RefKernel:
         seg = int(min(st[K.ST_SEG], h))
         hasv = bool(st[K.ST_HASV])
         need = min_samples(int(par[K.P_DEGREE]), hasv)
+        m = min(int(par[K.P_FITW]), seg)
+        if par[K.P_WARM] > 0:
+            w = self._warm_len(tr, st, par, seg)
+            need, m = max(need, w), min(w, seg)
         if seg < need:
             st[K.ST_REASON], st[K.ST_ARG] = K.R_WARMUP, seg
             return False
-        m = min(int(par[K.P_FITW]), seg)
         start = min(max(idx - m // 2, end - seg), end - m)
         dt = (tr[start : start + m] - tr[idx]).astype(float) * 1e-9
         v = vr[:, start : start + m].T if hasv else None
@@ -821,6 +856,9 @@ class _RefKernel:
             return min(int(par[K.P_D]), int(par[K.P_MAXHELD]))
         if par[K.P_DELAY] == 0:
             return 0
+        seg = min(int(st[K.ST_SEG]), int(par[K.P_H]))
+        if par[K.P_WARM] > 0 and seg < self._warm_len(tr, st, par, seg):  # warming up: hold
+            return min(int(st[K.ST_HELD]), int(par[K.P_MAXHELD]))
         end = int(st[K.ST_SLOT] + par[K.P_H])
         held = tr[end - int(st[K.ST_HELD]) : end]
         newer = held > held[-1] - par[K.P_DELAY]
@@ -844,7 +882,7 @@ class _RefKernel:
             if stamp <= last:
                 return K.E_STAMP
             if stamp - last > par[K.P_TIMEOUT] or use_v != bool(st[K.ST_HASV]):
-                k = self._answer_held(0, 0, a)
+                k = self._answer_all(a)
                 st[K.ST_SEG] = st[K.ST_HELD] = 0
                 st[K.ST_RESETS] += 1
         if not st[K.ST_SEG]:
@@ -866,4 +904,12 @@ class _RefKernel:
         K = self.k
         a = self._arrays()
         a[3][K.ST_REASON] = K.R_NONE
-        return self._answer_held(0, 0, a)
+        return self._answer_all(a)
+
+    def _answer_all(self, a):
+        par, K = a[4], self.k
+        w = int(par[K.P_WARM])
+        par[K.P_WARM] = 0
+        k = self._answer_held(0, 0, a)
+        par[K.P_WARM] = w
+        return k

@@ -51,8 +51,9 @@ def test_exact_for_polynomials_at_irregular_stamps(window, delay, with_v):
     got, order = run(est, stamps, q, dq)
     assert order == sorted(order)  # in stamp order
     assert est.held == 0
-    # every sample answered once, but the first (fewer than the fit needs, delay 0)
-    assert len(got) >= len(stamps) - (0 if delay else 3)
+    # every sample answered once, but the first (fewer than the fit needs, delay 0; window 0:
+    # the 64-sample warm-up until the first tuning finds true irregular stamps)
+    assert len(got) >= len(stamps) - (0 if delay else 63 if window == 0 else 3)
     worst = 0.0
     for st, (qq, d, sg) in got.items():
         i = int(np.searchsorted(stamps, st))
@@ -283,3 +284,43 @@ def test_tuned_clock_answers_d_samples_back_and_true_stamps_are_not_tuned():
         est.push(clock[i], q[i])
         steps += est._job is not None
     assert steps >= 20
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05])
+def test_start_up_and_restart_over_all_samples(model, delay):
+    """Issue 15's start-up transient: the worst link's RMS max_jerk error over every answered
+    sample of a 3 s noisy 1 kHz stream with a restart (a 0.2 s gap) at 1.5 s, the warm-ups
+    included, < 30 % (measured 17 % at delay 0, 20 % at 50 ms — the 64-sample cubic fit while
+    the window refills to the taps' 321 samples; the old 15-sample fit before the first tuning
+    and after each restart: 6 180 % at 50 ms, and it answered from the 2nd sample at delay 0).
+    On a periodic clock the polynomial fit answers only from the 64th sample of a segment
+    (delay 0: the first 63 are warm-up, ``reason`` says so; with a delay they are held and all
+    answered), and the tuning is kept across the restart."""
+    from hyperkin_ros.pipeline import Workspace, link_outputs
+
+    ws = Workspace(model, 3)
+    s = BE.stream(model, 22, seconds=3.0)
+    s["stamps"][1500:] += 2 * 10**8  # a gap longer than the timeout: a restart
+    est = StreamEstimator(7, 3, delay=delay)
+    n = len(s["stamps"])
+    out, sig, got = np.zeros((n, 3, 7)), np.zeros((n, 3, 7)), np.zeros(n, bool)
+    for i in range(n):
+        dq = None if s["dq"] is None else s["dq"][i]
+        if i == 1500:
+            assert est.tuning is not None
+        r = est.push(s["stamps"][i], s["q"][i], dq)
+        if i == 1501:
+            assert est.tuning is not None and est.resets == 1  # kept across the restart
+        if delay == 0 and (i < 63 or 1500 <= i < 1563):
+            assert len(r) == 0 and "warm-up" in est.reason and est.needed == 64
+        k = np.searchsorted(s["stamps"], r.stamps)
+        out[k], sig[k], got[k] = r.derivs, r.sigma, True
+    r = est.flush()
+    k = np.searchsorted(s["stamps"], r.stamps)
+    out[k], sig[k], got[k] = r.derivs, r.sigma, True
+    assert got.sum() == (n if delay else n - 2 * 63)
+    exact_all = link_outputs(ws, s["q_exact"], s["d_exact"]).max_jerk
+    mj = link_outputs(ws, s["q"][got], out[got]).max_jerk
+    err = np.sqrt(np.mean((mj - exact_all[got]) ** 2, 0) / np.mean(exact_all**2, 0))
+    assert err.max() < 0.3, err.max()
+    assert np.all(sig[got] > 0)
