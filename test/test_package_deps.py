@@ -53,6 +53,7 @@ ROSDEP_KEYS = {
     "yaml": "python3-yaml",
     "lxml": "python3-lxml",
     "numba": "python3-numba",
+    "llvmlite": "python3-numba",  # numba's code generator: python3-numba depends on it
     "pytest": "python3-pytest",
     "hypothesis": "python3-hypothesis",
     "catkin_pkg": "python3-catkin-pkg",
