@@ -113,6 +113,24 @@ def test_delay_zero_answers_at_once():
             exact_check(r)
 
 
+@pytest.mark.parametrize("change", [{"order": 4}, {"order": 2}])
+def test_held_samples_answered_with_their_own_order_when_the_order_changes(change):
+    """An order change restarts the estimator: the held samples are answered first, with the
+    order (and workspace) they came with — Outputs exact for the cubic, not compute_error."""
+    h = InputHandler(IIWA, HandlerConfig(order=3))
+    stamps = T0 + np.arange(120) * MS
+    outs = [r for _, r in feed(h, stamps)]
+    assert h.held == 50
+    h.set_config(HandlerConfig(**change))
+    outs += h.take_flushed()
+    assert all(isinstance(o, Output) for o in outs), [o for o in outs if not isinstance(o, Output)]
+    assert [stamp_of(o) for o in outs] == stamps.tolist() and h.held == 0
+    for o in outs[-50:]:
+        assert o.order == 3
+        exact_check(o)
+    assert h.rejected["compute_error"] == 0
+
+
 @pytest.mark.parametrize("how", ["config", "model", "time_jump", "gap"])
 def test_held_samples_flushed_on_change_jump_and_gap(how):
     """A parameter change, a model swap, a time jump and a stamp gap longer than

@@ -207,17 +207,16 @@ class InputHandler:
         """Apply new settings (``ValueError`` if invalid; then nothing changes)."""
         self.validate_config(config, self.model)
         old, st = self.config, self._state
-        if st is not None:
-            if (old.capsule_radius, old.point_radius) != (
-                config.capsule_radius,
-                config.point_radius,
-            ):
-                st = _ModelState(st.model, st.source, config)
-            else:
-                st.configure(config)
+        if st is not None and (old.capsule_radius, old.point_radius) != (
+            config.capsule_radius,
+            config.point_radius,
+        ):
+            st = _ModelState(st.model, st.source, config)  # (may raise: nothing changed yet)
         restart = any(getattr(old, k) != getattr(config, k) for k in ESTIMATOR_KEYS)
         if restart or st is not self._state:
             self._flush_single()  # held samples answered with the settings they came with
+        if st is not None and st is self._state:
+            st.configure(config)  # (after the flush: configure changes the workspace in place)
         self.config, self._state = config, st
         if restart:
             self._estimator = self._merge = None
