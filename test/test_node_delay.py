@@ -11,6 +11,7 @@ parameters are refused with their reason.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import subprocess
@@ -217,6 +218,9 @@ def test_bad_estimator_settings_refused_with_a_reason(field, value, words):
 rclpy = pytest.importorskip("rclpy")
 
 
+_NODE_IDS = itertools.count()
+
+
 @pytest.fixture
 def dds(context, tmp_path):
     """A hyperkin_node process (namespace of its own, JointState on ``js``, JointJet on ``jet``)
@@ -232,9 +236,13 @@ def dds(context, tmp_path):
     made = []
 
     def start(**params):
-        ns = f"delay{os.getpid()}_{len(made)}"
+        ns = f"delay{os.getpid()}_{next(_NODE_IDS)}"  # (unique per process: no stale peer)
+        # JointState is best effort by default: under load DDS may drop some of a burst, and
+        # these tests count outputs per input exactly, so the node's subscription is made
+        # reliable through its QoS override (the documented way, README "QoS")
+        params.setdefault(f"qos_overrides./{ns}/js.subscription.reliability", "reliable")
         proc = NodeProcess(tmp_path, ns, joint_states_topic="js", **params)
-        peer = rclpy.create_node(f"delay_peer{len(made)}", namespace="/" + ns, context=context)
+        peer = rclpy.create_node("delay_peer", namespace="/" + ns, context=context)
         rel = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE)
         r = _O()
         r.proc, r.peer, r.got = proc, peer, {"f": [], "b": []}
@@ -271,6 +279,10 @@ def dds(context, tmp_path):
             ),
             30.0,
         ), "the peer never matched the node"
+        infos = [i for i in peer.get_subscriptions_info_by_topic(f"/{ns}/js")]
+        assert len(infos) == 1, infos
+        want = params[f"qos_overrides./{ns}/js.subscription.reliability"]
+        assert infos[0].qos_profile.reliability.name.lower() == want, infos[0].qos_profile
         return r
 
     yield start
