@@ -40,9 +40,6 @@ import numpy as np
 from . import _jit
 from ._jit import AVAILABLE, njit
 
-CLUSTER_SIZE = 16
-"""Vertices per block of :func:`pack`'s cluster table (not read by the sweep)."""
-
 PARALLEL_MIN = 2048
 """Batches from this size are split over the threads by :func:`link_pass_parallel`."""
 
@@ -112,11 +109,6 @@ def link_pass(
     feats,
     start,
     count,
-    clu,
-    cl_start,
-    cl_count,
-    vidx,
-    rmax,
     bound_col,
     lim,
     check,
@@ -131,12 +123,11 @@ def link_pass(
     finite,
 ):
     """The pass of the module docstring on batched fields phi (B, L, n, 3, 3), a (B, L, n, 3),
-    pose (B, L, 4, 4); geometry arrays of :func:`pack` indexed by model link (``clu``,
-    ``cl_start``, ``cl_count``, ``vidx``, ``rmax`` are not read: the sweep needs none of them);
-    bound_col (n,): output column of each order's bound (−1: not bounded); lim (S,): jerk limit
-    (inf: none), tested when ``check`` on output column ``jerk_col``.  Outputs (B, S, …) written
-    in place; ``angular[b, i, 0]`` is ω, ``angular[b, i, 1]`` ω̇ (left as it is for n < 2).
-    Each sample is independent of the others (no state carried between samples)."""
+    pose (B, L, 4, 4); geometry arrays of :func:`pack` (verts, feats; start, count indexed by
+    model link); bound_col (n,): output column of each order's bound (−1: not bounded); lim
+    (S,): jerk limit (inf: none), tested when ``check`` on output column ``jerk_col``.  Outputs
+    (B, S, …) written in place; ``angular[b, i, 0]`` is ω, ``angular[b, i, 1]`` ω̇ (left as it
+    is for n < 2).  Each sample is independent of the others (no state carried between samples)."""
     batch, n, ns = a.shape[0], a.shape[2], sel.shape[0]
     nb = 0  # bounded orders, in increasing order: slot s is order ords[s]
     for j in range(n):
@@ -365,11 +356,6 @@ def _link_pass_parts(
     feats,
     start,
     count,
-    clu,
-    cl_start,
-    cl_count,
-    vidx,
-    rmax,
     bound_col,
     lim,
     check,
@@ -396,11 +382,6 @@ def _link_pass_parts(
             feats,
             start,
             count,
-            clu,
-            cl_start,
-            cl_count,
-            vidx,
-            rmax,
             bound_col,
             lim,
             check,
@@ -439,52 +420,27 @@ def link_pass_parallel(*args) -> None:
 _PACKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def pack(geometry, size: int = CLUSTER_SIZE):
+def pack(geometry):
     """The kernel's geometry arrays for a prepared :class:`~hyperkin_ros.bounds.LinkGeometry`
-    (cached per geometry object and block size): verts (3, V) and feats (9, V) link-frame
-    vertices, each link's in its own order (the order of ``geometry.shapes.vertices``, so that
-    the first maximum is the lowest vertex index, as numpy's argmax), start/count (L,) per link
-    into V; then, not read by :func:`link_pass` (kept for its argument list): clusters (20, U)
-    (consecutive blocks of ``size`` vertices of a link: rows 0–8 the centre φ̄ of the box of
-    their features, 9–17 its half widths r, 18 first vertex, 19 vertex count), cl_start/cl_count
-    (L,) per link into U, vidx (V,) each vertex's index within its link, rmax (L,) the largest
-    vertex distance from the link origin (m)."""
-    per_geometry = _PACKED.setdefault(geometry, {})
-    hit = per_geometry.get(size)
+    (cached per geometry object): verts (3, V) and feats (9, V) link-frame vertices (m, m²),
+    each link's in its own order (the order of ``geometry.shapes.vertices``, so that the first
+    maximum is the lowest vertex index, as numpy's argmax), and start/count (L,) per model link
+    into V."""
+    hit = _PACKED.get(geometry)
     if hit is not None:
         return hit
-    vs, idx, cl, cls, clc, rmax, starts, counts = [], [], [], [], [], [], [], []
+    vs, starts, counts = [], [], []
     nv = 0
     for v in geometry.shapes.vertices:
         pts = np.zeros((0, 3)) if v is None else np.asarray(v, float)
         starts.append(nv)
         counts.append(len(pts))
-        cls.append(len(cl))
-        rmax.append(float(np.sqrt((pts**2).sum(axis=1)).max()) if len(pts) else 0.0)
-        for g0 in range(0, len(pts), size):
-            f = _features(pts[g0 : g0 + size])
-            lo, hi = f.min(axis=1), f.max(axis=1)
-            centre = 0.5 * lo + 0.5 * hi
-            half = np.maximum(hi - centre, centre - lo) * (1 + 1e-12)
-            cl.append([*centre, *half, nv + g0, f.shape[1]])
         vs.append(pts)
-        idx.append(np.arange(len(pts)))
         nv += len(pts)
-        clc.append(len(cl) - cls[-1])
     verts = np.ascontiguousarray(np.concatenate(vs).T) if nv else np.zeros((3, 1))
     feats = np.ascontiguousarray(_features(verts.T))
-    out = (
-        verts,
-        feats,
-        np.array(starts, np.int64),
-        np.array(counts, np.int64),
-        np.ascontiguousarray(np.array(cl, float).T) if cl else np.zeros((20, 1)),
-        np.array(cls, np.int64),
-        np.array(clc, np.int64),
-        np.concatenate(idx).astype(np.int64) if nv else np.zeros(1, np.int64),
-        np.array(rmax, float),
-    )
-    per_geometry[size] = out  # (writable arrays: a read-only array is another numba signature)
+    out = (verts, feats, np.array(starts, np.int64), np.array(counts, np.int64))
+    _PACKED[geometry] = out  # (writable arrays: a read-only array is another numba signature)
     return out
 
 
