@@ -55,9 +55,14 @@ class DecodedJointJet:
     )
 
 
-class JointJetDecoder:
-    """CDR bytes of a ``hyperkin_msgs/JointJet`` → :class:`DecodedJointJet` (or rclpy's message
-    where the layout parser disagrees with rclpy), ``None`` for bytes that are not a JointJet."""
+class _LayoutDecoder:
+    """CDR bytes of one joint message type → its decoded object, read through the layout of the
+    last message that rclpy's deserialisation confirmed (``layout``; reused while the bytes that
+    define it stay the same); rclpy's message where the layout parser disagrees with rclpy,
+    ``None`` for bytes that are not such a message.  Subclasses name the message (``KIND``,
+    ``_rclpy_type``) and fill the decoded object (``_make``)."""
+
+    KIND = ""
 
     def __init__(self):
         self.layout: JointLayout | None = None
@@ -72,48 +77,82 @@ class JointJetDecoder:
         return self._parse(raw)
 
     @staticmethod
-    def _make(raw, lay: JointLayout) -> DecodedJointJet:
-        m = DecodedJointJet()
-        h = m.header = _Header()
-        st = h.stamp = _Stamp()
-        st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
-        h.frame_id, m.name, m.layout = lay.frame_id, lay.names, lay
-        d = lay.doubles(raw)
-        for name in _ARRAYS:
-            first, count = lay.arrays[name]
-            setattr(m, name, d[first : first + count])
-        m.seq = _SEQ.unpack_from(raw, lay.seq_at)[0]
-        return m
+    def _make(raw, lay: JointLayout):
+        raise NotImplementedError
+
+    @staticmethod
+    def _rclpy_type():
+        raise NotImplementedError
+
+    @staticmethod
+    def _same_extra(m, ref) -> bool:
+        """Fields besides header, names and the float64 arrays that must agree with rclpy's."""
+        return True
 
     def _parse(self, raw):
-        from hyperkin_msgs.msg import JointJet
         from rclpy.serialization import deserialize_message
 
         self.parsed += 1
         try:
-            ref = deserialize_message(raw, JointJet)
+            ref = deserialize_message(raw, self._rclpy_type())
         except Exception:
             return None
         try:
-            lay = joint_layout(bytes(raw), "JointJet")
+            lay = joint_layout(bytes(raw), self.KIND)
         except (ValueError, struct.error, UnicodeDecodeError):
             return ref
         m = self._make(raw, lay)
         same = (
             m.name == tuple(ref.name)
             and m.header.frame_id == ref.header.frame_id
-            and m.seq == ref.seq
+            and self._same_extra(m, ref)
             and (m.header.stamp.sec, m.header.stamp.nanosec)
             == (ref.header.stamp.sec, ref.header.stamp.nanosec)
             and all(
                 np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
-                for f in _ARRAYS
+                for f in JOINT_ARRAYS[self.KIND]
             )
         )
         if not same:
             return ref
         self.layout = lay
         return m
+
+
+def _fill(m, raw, lay: JointLayout):
+    """``m``'s header (stamp, frame id), names, layout and float64 array views from ``raw``."""
+    h = m.header = _Header()
+    st = h.stamp = _Stamp()
+    st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
+    h.frame_id, m.name, m.layout = lay.frame_id, lay.names, lay
+    d = lay.doubles(raw)
+    for name in JOINT_ARRAYS[lay.kind]:
+        first, count = lay.arrays[name]
+        setattr(m, name, d[first : first + count])
+    return m
+
+
+class JointJetDecoder(_LayoutDecoder):
+    """CDR bytes of a ``hyperkin_msgs/JointJet`` → :class:`DecodedJointJet` (see
+    :class:`_LayoutDecoder`)."""
+
+    KIND = "JointJet"
+
+    @staticmethod
+    def _rclpy_type():
+        from hyperkin_msgs.msg import JointJet
+
+        return JointJet
+
+    @staticmethod
+    def _make(raw, lay: JointLayout) -> DecodedJointJet:
+        m = _fill(DecodedJointJet(), raw, lay)
+        m.seq = _SEQ.unpack_from(raw, lay.seq_at)[0]
+        return m
+
+    @staticmethod
+    def _same_extra(m, ref) -> bool:
+        return m.seq == ref.seq
 
 
 class DecodedJointState:
@@ -123,68 +162,22 @@ class DecodedJointState:
     __slots__ = ("header", "name", "position", "velocity", "effort", "layout")
 
 
-_STATE_ARRAYS = JOINT_ARRAYS["JointState"]
+class JointStateDecoder(_LayoutDecoder):
+    """CDR bytes of a ``sensor_msgs/JointState`` → :class:`DecodedJointState` (see
+    :class:`_LayoutDecoder`): the node's raw JointState subscription (rclpy's deserialisation
+    costs ~3x the cached layout's reading)."""
 
+    KIND = "JointState"
 
-class JointStateDecoder:
-    """CDR bytes of a ``sensor_msgs/JointState`` → :class:`DecodedJointState` (or rclpy's
-    message where the layout parser disagrees with rclpy), ``None`` for bytes that are not a
-    JointState: the node's raw JointState subscription (rclpy's deserialisation costs ~3x the
-    cached layout's reading)."""
+    @staticmethod
+    def _rclpy_type():
+        from sensor_msgs.msg import JointState
 
-    def __init__(self):
-        self.layout: JointLayout | None = None
-        self.cached = 0
-        self.parsed = 0
-
-    def decode(self, raw):
-        lay = self.layout
-        if lay is not None and lay.matches(raw):
-            self.cached += 1
-            return self._make(raw, lay)
-        return self._parse(raw)
+        return JointState
 
     @staticmethod
     def _make(raw, lay: JointLayout) -> DecodedJointState:
-        m = DecodedJointState()
-        h = m.header = _Header()
-        st = h.stamp = _Stamp()
-        st.sec, st.nanosec = _STAMP.unpack_from(raw, 4)
-        h.frame_id, m.name, m.layout = lay.frame_id, lay.names, lay
-        d = lay.doubles(raw)
-        for name in _STATE_ARRAYS:
-            first, count = lay.arrays[name]
-            setattr(m, name, d[first : first + count])
-        return m
-
-    def _parse(self, raw):
-        from rclpy.serialization import deserialize_message
-        from sensor_msgs.msg import JointState
-
-        self.parsed += 1
-        try:
-            ref = deserialize_message(raw, JointState)
-        except Exception:
-            return None
-        try:
-            lay = joint_layout(bytes(raw), "JointState")
-        except (ValueError, struct.error, UnicodeDecodeError):
-            return ref
-        m = self._make(raw, lay)
-        same = (
-            m.name == tuple(ref.name)
-            and m.header.frame_id == ref.header.frame_id
-            and (m.header.stamp.sec, m.header.stamp.nanosec)
-            == (ref.header.stamp.sec, ref.header.stamp.nanosec)
-            and all(
-                np.array_equal(getattr(m, f), np.asarray(getattr(ref, f), float), equal_nan=True)
-                for f in _STATE_ARRAYS
-            )
-        )
-        if not same:
-            return ref
-        self.layout = lay
-        return m
+        return _fill(DecodedJointState(), raw, lay)
 
 
 def _read_jet(u8, idx, vals, d, rows, gather, q, dq, i):
