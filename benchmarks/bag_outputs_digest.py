@@ -1,4 +1,6 @@
-"""sha256 of everything ``hyperkin analyze`` writes for a bag: CSV, summary table, output MCAP.
+"""sha256 of everything ``hyperkin analyze`` writes for a bag: CSV, summary table, output MCAP
+(its bytes, and its messages — topic, log and publish time, data, in file order — which do not
+depend on how the file is cut into chunks).
 
     python benchmarks/bag_outputs_digest.py BAG OUTDIR [--drop-column NAME]
 
@@ -16,6 +18,18 @@ from pathlib import Path
 
 def _sha(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()[:16]
+
+
+def _messages_sha(path) -> str:
+    from mcap.reader import make_reader
+
+    h, n = hashlib.sha256(), 0
+    with open(path, "rb") as fh:
+        for _, channel, m in make_reader(fh).iter_messages(log_time_order=False):
+            h.update(channel.topic.encode() + m.log_time.to_bytes(8, "little"))
+            h.update(m.publish_time.to_bytes(8, "little") + m.data)
+            n += 1
+    return f"{h.hexdigest()[:16]} {n}"
 
 
 def main():
@@ -45,6 +59,7 @@ def main():
     print("csv    ", _sha(raw), len(raw))
     print("summary", _sha(table.encode()))
     print("mcap   ", _sha(mcap.read_bytes()), mcap.stat().st_size)
+    print("msgs   ", _messages_sha(mcap))
     print("meta   ", _sha((out / "metadata.yaml").read_bytes()))
 
 

@@ -78,10 +78,12 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
     try:
         for ch in an.chunks():
             for batch in an.estimate(ch):
-                stage.submit(batch)
+                for piece in an.link_step.pieces(batch):
+                    stage.submit(piece)
             an.progress.update(len(ch.stamps))
         for batch in an.estimate(None):
-            stage.submit(batch)
+            for piece in an.link_step.pieces(batch):
+                stage.submit(piece)
         stage.wait()
         out_stage.wait()
         an.summary.damage = damage_lines(an.reader, an.summary.messages)

@@ -57,6 +57,9 @@ class LinkStep:
     for batches; ``limit_confidence``: the workspaces' (see ``pipeline.Workspace``)."""
 
     SPLIT = 2048  # batches from this size are evaluated in two halves on two threads
+    MAX_BATCH = 16384
+    """The largest batch a call takes (:meth:`pieces` cuts larger ones): the four workspaces'
+    reused arrays are ~5.5 kB per sample (iiwa, order 3), ~90 MB at this size."""
 
     def __init__(
         self, model, order: int, links, limits: np.ndarray, geometry, limit_confidence=0.0
@@ -115,6 +118,25 @@ class LinkStep:
             if r is not None:
                 results.append(r)
         return results, dropped
+
+    @classmethod
+    def pieces(cls, batch) -> list:
+        """``batch`` (an estimation Batch) cut into consecutive pieces of at most
+        :attr:`MAX_BATCH` samples (views; one piece: the batch itself)."""
+        m = len(batch.t)
+        if m <= cls.MAX_BATCH:
+            return [batch]
+        step = -(-m // -(-m // cls.MAX_BATCH))  # equal pieces
+        out = []
+        for s in range(0, m, step):
+            rows = slice(s, s + step)
+            sig = None if batch.sigma is None else batch.sigma[rows]
+            out.append(
+                type(batch)(
+                    batch.t[rows], batch.log_times[rows], batch.q[rows], batch.derivs[rows], sig
+                )
+            )
+        return out
 
     @staticmethod
     def _kept(t, log_times, out) -> tuple[Results | None, int]:

@@ -228,29 +228,44 @@ class McapBagWriter:
         self.fill_pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-fill")
         self.count = 0
         self.t_min, self.t_max = None, None
+        self.open = None  # the chunk being filled (_Chunk), not complete yet
 
     def write(self, log_times, fill) -> None:
         """k samples, one message per topic each: bag times (k,) ns; ``fill(s, e, views)`` writes
         them.
 
-        The chunks of one call are laid out first, then filled on two threads (numpy releases the
-        GIL while it copies), then indexed and appended in order.
+        Chunks hold :attr:`rows_per_chunk` samples whatever the calls' sizes (the last chunk of
+        the bag fewer): a call first tops up the chunk the previous one left open, then lays out
+        whole chunks, then opens one for its remainder.  The rows of one call are filled on two
+        threads (numpy releases the GIL while it copies) before it returns (the caller may reuse
+        its arrays), then the complete chunks are indexed and appended in order.
         """
         logt = np.asarray(log_times, dtype=np.int64)
-        chunks, r = [], len(self.out.tail)
-        for s in range(0, len(logt), self.rows_per_chunk):
-            chunks.append(self._layout(logt[s : s + self.rows_per_chunk], s, r))
-            r = (
-                r + self._chunk_bytes(chunks[-1].k)
-            ) % _BLOCK  # the tail once this chunk is committed
-        if len(chunks) > 1:
-            list(self.fill_pool.map(lambda c: fill(c.start, c.start + c.k, c.views), chunks))
-        elif chunks:
-            fill(chunks[0].start, chunks[0].start + chunks[0].k, chunks[0].views)
-        for c in chunks:
-            self._index(c)
-        if len(logt):
-            self.count += len(logt)
+        n, rpc = len(logt), self.rows_per_chunk
+        jobs, s = [], 0  # (chunk, first row in it, samples [s, e) of this call, their bag times)
+        c, k = self.open, 0 if self.open is None else self.open.k
+        r = len(self.out.tail)  # when a new chunk is committed (no chunk open: now)
+        while s < n:
+            if c is None:
+                c, k = self._layout(r), 0
+            e = min(n, s + rpc - k)
+            jobs.append((c, k, s, e, logt[s:e]))
+            k, s = k + e - s, e
+            if k == rpc:
+                r, c = (c.r + self._chunk_bytes(rpc)) % _BLOCK, None  # (the tail after it)
+        if len(jobs) > 1:
+            list(self.fill_pool.map(lambda job: self._fill_rows(fill, *job), jobs))
+        elif jobs:
+            self._fill_rows(fill, *jobs[0])
+        # filled (after an error in fill, nothing of this call is kept): complete chunks out
+        for ch, row, s, e, lt in jobs:
+            ch.lts.append(lt)
+            ch.k = row + e - s
+            if ch.k == rpc:
+                self._index(ch)
+        self.open = c
+        if n:
+            self.count += n
             lo, hi = int(logt.min()), int(logt.max())
             self.t_min = lo if self.t_min is None else min(self.t_min, lo)
             self.t_max = hi if self.t_max is None else max(self.t_max, hi)
@@ -260,32 +275,32 @@ class McapBagWriter:
         # (>= 15 bytes after the records)
         return _CHUNK_HDR + k * self.row + len(self.topics) * (15 + 16 * k)
 
-    def _layout(self, lt, start: int, r: int) -> "_Chunk":
-        """A chunk buffer for the samples of bag times ``lt`` (committed when the tail is ``r``
-        bytes long): chunk header, message record headers, views."""
-        k = len(lt)
-        rec_len = k * self.row
-        buf, r = self.out.buffer(self._chunk_bytes(k), r)
-        t0, t1 = int(lt.min()), int(lt.max())
-        buf[r : r + _CHUNK_HDR] = np.frombuffer(
-            struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0, rec_len), np.uint8
-        )
-        r0 = r + _CHUNK_HDR
-        rows = buf[r0 : r0 + rec_len].reshape(k, self.row)
+    def _layout(self, r: int) -> "_Chunk":
+        """A buffer for a chunk of up to :attr:`rows_per_chunk` samples, committed when the tail
+        is ``r`` bytes long (its header is written when it is complete: :meth:`_index`)."""
+        buf, r = self.out.buffer(self._chunk_bytes(self.rows_per_chunk), r)
+        return _Chunk(buf, r, [], 0)
+
+    def _fill_rows(self, fill, c: "_Chunk", row: int, s: int, e: int, lt) -> None:
+        """Message record headers (bag times ``lt``) of the chunk's rows [row, row + e − s) and
+        ``fill(s, e, views)`` of their messages."""
+        k = e - s
+        r0 = c.r + _CHUNK_HDR + row * self.row
+        rows = c.buf[r0 : r0 + k * self.row].reshape(k, self.row)
         ltb = lt.astype("<u8").view(np.uint8).reshape(k, 8)
         views = []
         for (_, _, size, width), col, hdr in zip(self.topics, self.cols, self.headers):
             rows[:, col : col + 15] = hdr
             rows[:, col + 15 : col + 23] = ltb
             rows[:, col + 23 : col + 31] = ltb
-            # (k, width) rows from the message start; the last row reaches into the message index
-            # after them
+            # (k, width) rows from the message start; the last row reaches into the bytes after
+            # them
             views.append(
                 np.lib.stride_tricks.as_strided(
-                    buf[r0 + col + _MSG_HDR :], (k, width), (self.row, 1)
+                    c.buf[r0 + col + _MSG_HDR :], (k, width), (self.row, 1)
                 )
             )
-        return _Chunk(buf, r, lt, start, k, t0, t1, views)
+        fill(s, e, views)
 
     def _index(self, c: "_Chunk") -> None:
         """The message indexes after the chunk, its chunk index entry; the chunk appended to the
@@ -295,6 +310,11 @@ class McapBagWriter:
         idx_len = nt * (15 + 16 * k)
         if len(self.out.tail) != c.r:
             raise RuntimeError("MCAP chunks committed out of order")
+        lt = np.concatenate(c.lts)
+        t0, t1 = int(lt.min()), int(lt.max())
+        buf[c.r : c.r + _CHUNK_HDR] = np.frombuffer(
+            struct.pack("<BQQQQIIQ", 0x06, 40 + rec_len, t0, t1, rec_len, 0, 0, rec_len), np.uint8
+        )
         chunk_off = self.out.position
         q = c.r + _CHUNK_HDR + rec_len
         index_offsets = []
@@ -304,14 +324,14 @@ class McapBagWriter:
                 struct.pack("<BQHI", 0x07, 6 + 16 * k, i, 16 * k), np.uint8
             )
             pairs = np.empty((k, 2), "<u8")
-            pairs[:, 0] = c.lt
+            pairs[:, 0] = lt
             pairs[:, 1] = col + np.arange(k, dtype=np.int64) * self.row
             buf[q + 15 : q + 15 + 16 * k] = pairs.view(np.uint8).reshape(-1)
             q += 15 + 16 * k
         self.chunk_indexes.append(
             _record(
                 0x08,
-                struct.pack("<QQQQI", c.t0, c.t1, chunk_off, _CHUNK_HDR + rec_len, 10 * nt)
+                struct.pack("<QQQQI", t0, t1, chunk_off, _CHUNK_HDR + rec_len, 10 * nt)
                 + b"".join(index_offsets)
                 + struct.pack("<QIQQ", idx_len, 0, rec_len, rec_len),
             )
@@ -360,6 +380,9 @@ class McapBagWriter:
         """Metadata record, data end, summary, footer; then metadata.yaml."""
         import yaml
 
+        if self.open is not None and self.open.k:  # the last chunk (not full)
+            self._index(self.open)
+        self.open = None
         info = self._metadata()
         meta_off = self.out.position
         meta = _record(
@@ -412,14 +435,10 @@ class McapBagWriter:
 
 @dataclass
 class _Chunk:
-    """One chunk being written: its buffer (record from ``r``), bag times, samples
-    [start, start + k)."""
+    """One chunk being written: its buffer (record from ``r``), the bag times of its rows so far
+    (one array per call), its row count ``k``."""
 
     buf: np.ndarray
     r: int
-    lt: np.ndarray
-    start: int
+    lts: list
     k: int
-    t0: int
-    t1: int
-    views: list
