@@ -486,7 +486,7 @@ def test_joint_state_decoder_equals_rclpy():
         assert dec.decode(bad) is None
     cfg = HandlerConfig(order=3, estimator_delay=0.0)
     a, b = InputHandler(IIWA, cfg), InputHandler(IIWA, cfg)
-    for i in range(30):
+    for i in range(90):  # (a 1 kHz clock: the first 63 are the self-tuned fit's warm-up)
         msg = JointState(
             name=list(IIWA.joint_names), position=(0.01 * i + rng.normal(size=7) * 1e-3).tolist()
         )

@@ -4,7 +4,9 @@ The node (``hyperkin_node``, a separate process) subscribes ``js``; this process
 iiwa's joints 1-4 best effort and 5-7 reliable, as two drivers would, at shared stamps, and
 collects ``~/motion_fields`` and ``~/jerk_bounds``.  Expected: one output per instant, only after
 both halves arrived, equal (1e-12) to what an InputHandler computes from the unsplit stream,
-which in turn matches the exact cubic trajectory (its estimator is exact for cubics).
+which in turn matches the exact cubic trajectory (its estimator is exact for cubics).  The
+default self-tuned estimator at ``estimator.delay`` 0: the split groups and the unsplit
+reference both fit at their newest sample with StreamEstimator (before its first tuning).
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def test_two_joint_state_publishers_best_effort_and_reliable_give_one_output_per
         # the unsplit stream, in process, at delay 0 (split groups fit at their newest sample)
         ref = InputHandler(IIWA, HandlerConfig(order=3, estimator_delay=0.0))
         expected = {}
-        n = 40
+        n = 72  # (a 500 Hz clock: the self-tuned fit's first 32 samples, 64 ms, are warm-up)
         for i in range(n):
             t = T0 + i * 2 * MS
             q, v = cubic(t, c)
@@ -113,7 +115,7 @@ def test_two_joint_state_publishers_best_effort_and_reliable_give_one_output_per
         peer.destroy_node()
         proc.close()
     stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got["f"]]
-    assert stamps == sorted(expected) and len(expected) == n - 1  # one per instant, in order
+    assert stamps == sorted(expected) and len(expected) == n - 32  # one per instant, in order
     assert [m.header.stamp for m in got["b"]] == [m.header.stamp for m in got["f"]]
     for fm, bm, t in zip(got["f"], got["b"], stamps):
         o = expected[t]

@@ -10,6 +10,7 @@ Unit tests and fuzzers call it directly.
 
 from __future__ import annotations
 
+import time
 from collections import Counter, deque
 
 import numpy as np
@@ -18,7 +19,13 @@ from .. import estimator as _est
 from ..bounds import Limits, link_jerk_limits, prepare_geometry
 from ..kinematics import KinematicModel
 from ..pipeline import Workspace, link_outputs
-from .joint_merge import JointStateMerger, causal_estimator, handle_merged, merger_for
+from .joint_merge import (
+    JointStateMerger,
+    StreamGroupFit,
+    causal_estimator,
+    handle_merged,
+    merger_for,
+)
 from .loss import LossAccount
 from .results import (
     _MATCH_CACHE_CHARS,
@@ -59,13 +66,14 @@ ESTIMATOR_KEYS = (
 """HandlerConfig fields whose change restarts the JointState estimators (held samples flushed)."""
 
 
-_EMPTY = (np.zeros(0, dtype=np.int64), None, None, None)
+_EMPTY = _est.Answers(np.zeros(0, dtype=np.int64), None, None, None)
 
 
 class _CausalStream:
-    """The push/flush interface over :class:`~hyperkin_ros.estimator.CausalPolyEstimator`
-    (delay 0: each sample answered at once, or never in the warm-up); ``causal``: the inner
-    estimator (the split-JointState merger continues its window)."""
+    """The push/flush interface over a fixed-window
+    :class:`~hyperkin_ros.estimator.CausalPolyEstimator` (each sample answered at once, or
+    never in the warm-up); ``causal``: the inner estimator (the split-JointState merger
+    continues its window)."""
 
     def __init__(self, causal):
         self.causal = causal
@@ -83,7 +91,7 @@ class _CausalStream:
         if d is None:
             return _EMPTY
         sig = c.sigma if c.sigma is not None else np.zeros_like(d)
-        return np.array([stamp_ns], dtype=np.int64), q[None], d[None], sig[None]
+        return _est.Answers(np.array([stamp_ns], dtype=np.int64), q[None], d[None], sig[None])
 
     def flush(self):
         return _EMPTY
@@ -92,22 +100,29 @@ class _CausalStream:
 def stream_estimator(cfg: HandlerConfig, dof: int):
     """The JointState estimator of the single-message path for ``cfg``: push(stamp_ns, q, dq)
     -> the held samples now answered (stamps, q, derivs (k, n, dof), σ (k, n, dof)), flush(),
-    reset(), count, resets.  ``estimator.delay`` applies to the self-tuned fit (window 0); a
-    fixed window is the causal fit at the newest sample."""
-    delay = float(cfg.estimator_delay) if cfg.estimator_window == 0 else 0.0
-    make = getattr(_est, "StreamEstimator", None)
-    if make is None or delay == 0.0:
+    reset(), count, resets, held.  Window 0: the self-tuned
+    :class:`~hyperkin_ros.estimator.StreamEstimator` at ``estimator.delay`` (0: at the newest
+    sample); a fixed window: the causal fit at the newest sample (delay not used)."""
+    if cfg.estimator_window != 0:
         return _CausalStream(causal_estimator(cfg, dof, cfg.estimator_timeout))
-    return make(
+    return _est.StreamEstimator(
         dof,
         cfg.order,
-        window=cfg.estimator_window,
-        degree=cfg.estimator_degree or None,
         timeout=cfg.estimator_timeout,
         use_velocity=cfg.estimator_use_velocity,
-        delay=delay,
+        delay=float(cfg.estimator_delay),
         time_base=cfg.estimator_time_base,
     )
+
+
+def _group_fit(est):
+    """The single-message path's estimator as a fit a merger group can continue (its window
+    kept when the stream turns split), or None (a delay: its held samples are flushed)."""
+    if isinstance(est, _CausalStream):
+        return est.causal
+    if isinstance(est, _est.StreamEstimator) and est.delay_ns == 0:
+        return StreamGroupFit(est)
+    return None
 
 
 class _ModelState:
@@ -123,6 +138,7 @@ class _ModelState:
             missing_mesh="warn",
         )
         self.joint_index = {n: i for i, n in enumerate(model.joint_names)}
+        self.all_columns = np.arange(model.dof)  # (a model-ordered sample's message positions)
         self.match_cache: dict[tuple, object] = {}
         self.last_match = None  # (names tuple, result) of the last cached match
         self.configure(config)
@@ -172,6 +188,7 @@ class InputHandler:
         self._held: deque = deque()  # stamps (ns) pushed into it and not answered yet
         self._flushed: list = []  # results of held samples answered outside a message
         self.flushed = 0  # held samples answered by the one-sided fit (pause, change, jump)
+        self.last_state_arrival = -float("inf")  # time.monotonic() of the last JointState taken
         self._merge: JointStateMerger | None = None  # once a JointState names only some joints
         self.time_jumps = 0
         self.last_time_jump: str | None = None  # what the last jump was, for the node's log
@@ -494,49 +511,104 @@ class InputHandler:
             return self._merged(cols, stamp, pos, vel)
         q = pos[cols]
         dq = vel[cols] if vel.size else None
+        return self._computed(*self._estimate(stamp[0] * 1_000_000_000 + stamp[1], stamp, q, dq))
+
+    def estimate_joint_state(self, stamp_ns: int, q, dq=None, unknown=()):
+        """One JointState sample already decoded and in model order (``q`` float64 (dof,) rad|m,
+        ``dq`` (dof,) rad/s|m/s or None; ``stamp_ns`` its header stamp, int ns; ``unknown``: the
+        message's names not in the model, counted) through the handler's estimator, with the
+        bookkeeping of :meth:`handle_joint_state_merged` (loss tracking, finiteness, stamp order
+        and time jumps, the held samples, gaps and their flushes, the arrival time for the pause
+        timer) but without computing the outputs of the samples it answers:
+
+        returns ``(results, answers)``: ``results`` a list, in order, of what the caller
+        publishes (or warns about) first — Rejections (warm-up, bad stamp, non-finite) and the
+        Outputs of held samples that a gap or time jump answered; ``answers`` None, or the
+        samples this push answered (:class:`~hyperkin_ros.estimator.Answers`: stamps (k,) ns,
+        q (k, dof), derivs (k, n, dof) q̇ … q⁽ⁿ⁾, σ (k, n, dof); all finite, stamp order, each
+        sample once, views valid until the next call) for the caller to compute through the
+        pipeline; it then reports which gave finite outputs with :meth:`joint_states_computed`.
+        A stream whose messages name a part of the joints (merged) answers through the merger:
+        its Outputs in ``results``, ``answers`` None."""
+        st = self._state
+        if st is None:
+            return [self.reject("no_model", REASONS["no_model"])], None
+        t = int(stamp_ns)
+        self.loss.track("joint_states", 0, t)
+        if unknown:
+            self._count_unknown(unknown)
+        dof = st.model.dof
+        if q.shape != (dof,) or (dq is not None and dq.shape != (dof,)):
+            return [
+                self.reject("length_mismatch", f"a sample of {q.shape} for {dof} joints")
+            ], None
+        stamp = divmod(t, 1_000_000_000)
+        if self._merge is not None:
+            vel = np.zeros(0) if dq is None else dq
+            return self._merged(st.all_columns, stamp, q, vel), None
+        return self._estimate(t, stamp, q, dq)
+
+    def joint_states_computed(self, finite) -> None:
+        """The bookkeeping of the answers of :meth:`estimate_joint_state` that the caller
+        computed (``finite``: per answered sample, whether its outputs were finite), exactly as
+        the general path's :meth:`compute`: accepted counters, or a non_finite_output
+        rejection."""
+        for ok in finite:
+            if ok:
+                self.accepted += 1
+                self.accepted_by_input["joint_states"] += 1
+            else:
+                self.reject(
+                    "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                )
+
+    def _estimate(self, t: int, stamp, q, dq):
+        """A model-ordered sample at ``t`` ns == ``stamp`` (sec, nanosec) through the
+        single-message estimator: (results, answers) as :meth:`estimate_joint_state`."""
         if not (np.isfinite(q).all() and (dq is None or np.isfinite(dq).all())):
-            return self.reject("non_finite", "position or velocity contains NaN/inf")
+            return [self.reject("non_finite", "position or velocity contains NaN/inf")], None
         bad = self._check_stamp("joint_states", stamp, strict=True)  # (a jump flushes)
         if bad is not None:
-            return self._with_flushed([bad])
-        t = stamp[0] * 1_000_000_000 + stamp[1]
+            return self._with_flushed([bad]), None
         est = self._estimator_for_model()
         held = self._held
         if held and t - held[-1] > self._timeout_ns:  # a gap: the held ones, one-sided fit
             self._flush_single()
         self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
+        self.last_state_arrival = time.monotonic()
         held.append(t)
-        out = self._answer(est.push(t, q, dq))
+        out, a = self._accept(est.push(t, q, dq))
         while len(held) > est.held:  # dropped, not held (warm-up: too few samples for a fit)
             held.popleft()
             out.append(self._warmup())
-        return self._with_flushed(out)
+        return self._with_flushed(out), a
 
     def _with_flushed(self, out: list) -> list:
         if self._flushed:
             out, self._flushed = self._flushed + out, []
         return out
 
-    def _answer(self, answered) -> list:
-        """Results of the held samples the estimator answered (stamps (k,), q (k, dof), derivs
-        (k, n, dof), σ (k, n, dof), stamp order): one per sample, stamped with its own stamp; a
-        held sample it skipped (warm-up: too few samples for any fit) is an estimator_warmup
-        rejection.  Each held stamp leaves ``_held`` exactly once."""
+    def _accept(self, answered):
+        """The held samples the estimator answered (stamps (k,), q (k, dof), derivs (k, n, dof),
+        σ (k, n, dof), stamp order): (rejections, the finite ones as Answers or None).  A held
+        sample it skipped (warm-up: too few samples for any fit) is an estimator_warmup
+        rejection, overflowed derivatives a non_finite_output one (the estimator restarts);
+        each held stamp leaves ``_held`` exactly once; a non-finite σ is taken as 0."""
         stamps, q, d, sig = answered
-        held, out = self._held, []
+        held = self._held
         k = len(stamps)
         if k == 0:
-            return out
-        if k == 1 and held and held[0] == stamps[0] and np.isfinite(d).all():  # steady state
+            return [], None
+        if (
+            k == 1
+            and held
+            and held[0] == stamps[0]
+            and np.isfinite(d.sum())
+            and np.isfinite(sig.sum())
+        ):  # steady state: the estimator's own views
             held.popleft()
-            if sig is not None and not np.isfinite(sig).all():
-                sig = np.where(np.isfinite(sig), sig, 0.0)
-            res = self.compute(
-                q.copy(), d.copy(), [divmod(int(stamps[0]), 1_000_000_000)], True, sigma=sig
-            )
-            if type(res[0]) is Output:
-                self.accepted_by_input["joint_states"] += 1
-            return res
+            return [], answered
+        out = []
         keep = np.ones(k, dtype=bool)
         for i, t in enumerate(stamps.tolist()):
             while held and held[0] < t:
@@ -547,22 +619,34 @@ class InputHandler:
             else:  # not held (answered twice): never published twice
                 keep[i] = False
         ok = keep & np.isfinite(d).all(axis=(1, 2))
-        if not ok.all():
-            if (keep & ~ok).any():
-                self._estimator.reset()
+        if (keep & ~ok).any():
+            self._estimator.reset()
             for _ in range(int((keep & ~ok).sum())):
                 out.append(self.reject("non_finite_output", "estimated derivatives overflowed"))
-            if not ok.any():
-                return out
-            stamps, q, d, sig = stamps[ok], q[ok], d[ok], sig[ok]
+        if not ok.any():
+            return out, None
+        sig = np.where(np.isfinite(sig[ok]), sig[ok], 0.0)
+        return out, _est.Answers(stamps[ok], q[ok], d[ok], sig)
+
+    def _answer(self, answered) -> list:
+        """Results of the held samples the estimator answered (a flush)."""
+        return self._computed(*self._accept(answered))
+
+    def _computed(self, out: list, a) -> list:
+        """``out`` (rejections), then an Output (or Rejection) per sample of the answers ``a``
+        (or None), stamped with its own stamp."""
+        if a is None:
+            return out
         # (copies: the estimator's answers are views of its buffers, the Outputs keep q/derivs)
-        q, d = np.array(q, dtype=float), np.array(d, dtype=float)
-        sig = np.where(np.isfinite(sig), sig, 0.0) if sig is not None else None
         res = self.compute(
-            q, d, [divmod(t, 1_000_000_000) for t in stamps.tolist()], estimated=True, sigma=sig
+            np.array(a.q),
+            np.array(a.derivs),
+            [divmod(int(t), 1_000_000_000) for t in a.stamps],
+            estimated=True,
+            sigma=a.sigma,
         )
         for r in res:
-            if isinstance(r, Output):
+            if type(r) is Output:
                 self.accepted_by_input["joint_states"] += 1
         return out + res
 
@@ -610,7 +694,7 @@ class InputHandler:
             self._merge = merger_for(self._state.model.joint_names, self.config)
             last, est = self._last_stamp["joint_states"], self._estimator
             self._flush_single()  # (delayed samples: answered; the groups fit at their newest)
-            inner = getattr(est, "causal", None)  # a window the merger can continue
+            inner = _group_fit(est)  # a window the merger can continue
             if inner is not None and last is not None:
                 self._merge.adopt(inner, last[0] * 1_000_000_000 + last[1])
             elif est is not None:

@@ -30,7 +30,7 @@ from math import factorial
 
 import numpy as np
 
-from ..estimator import CausalPolyEstimator
+from ..estimator import CausalPolyEstimator, StreamEstimator
 from .results import Output
 
 __all__ = [
@@ -40,6 +40,7 @@ __all__ = [
     "merger_for",
     "handle_merged",
     "causal_estimator",
+    "StreamGroupFit",
 ]
 
 MAX_GROUPS = 32
@@ -78,7 +79,7 @@ class JointStateMerger:
         self.names = tuple(joint_names)
         self.dof, self.order = len(self.names), int(order)
         self.max_age_ns = int(round(float(max_age_s) * 1e9))
-        self._make = make_estimator  # k joints -> a CausalPolyEstimator of k joints
+        self._make = make_estimator  # k joints -> their fit (causal_estimator's interface)
         self.groups: dict[tuple, _Group] = {}
         self.last = None  # ns of the last closed instant
         self.newest = None  # ns of the newest stamp of any group
@@ -269,18 +270,58 @@ def merger_for(joint_names, cfg) -> JointStateMerger:
     )
 
 
-def causal_estimator(cfg, k: int, timeout: float) -> CausalPolyEstimator:
-    """The causal fit at the newest sample for HandlerConfig ``cfg`` and ``k`` joints:
-    ``estimator.window`` samples, or self-tuned (window 0; no delay: a group answers its newest
-    sample), a gap longer than ``timeout`` s restarting it."""
+class StreamGroupFit:
+    """A group's fit at its newest sample through a
+    :class:`~hyperkin_ros.estimator.StreamEstimator` at delay 0 (the self-tuned fit, as the
+    single-message path): ``update(t_ns, q, dq)`` ->
+    derivatives (n, k) at ``t_ns`` or None (warm-up), ``sigma`` (n, k) their 1σ; ``count``,
+    ``resets``, ``reset()`` of the stream."""
+
+    __slots__ = ("stream", "sigma")
+
+    def __init__(self, stream: StreamEstimator):
+        if stream.delay_ns:
+            raise ValueError("a split JointState group fits at its newest sample: delay 0")
+        self.stream, self.sigma = stream, None
+
+    count = property(lambda self: self.stream.count)
+    resets = property(lambda self: self.stream.resets)
+
+    def reset(self) -> None:
+        self.stream.reset()
+        self.sigma = None
+
+    def update(self, stamp_ns: int, q, dq=None):
+        a = self.stream.push(stamp_ns, q, dq)  # (delay 0: this sample, or none)
+        if not len(a):
+            self.sigma = None
+            return None
+        self.sigma = a.sigma[-1].copy()
+        return a.derivs[-1].copy()
+
+
+def causal_estimator(cfg, k: int, timeout: float):
+    """The fit at the newest sample for HandlerConfig ``cfg`` and ``k`` joints (a merger
+    group's), a gap longer than ``timeout`` s restarting it: window 0 the self-tuned
+    :class:`StreamGroupFit` (delay 0: a group answers its newest sample), else
+    :class:`~hyperkin_ros.estimator.CausalPolyEstimator` over ``estimator.window`` samples."""
+    if cfg.estimator_window == 0:
+        return StreamGroupFit(
+            StreamEstimator(
+                k,
+                cfg.order,
+                timeout=timeout,
+                use_velocity=cfg.estimator_use_velocity,
+                time_base=cfg.estimator_time_base,
+            )
+        )
     return CausalPolyEstimator(
         k,
         cfg.order,
-        window=cfg.estimator_window or None,
+        window=cfg.estimator_window,
         degree=cfg.estimator_degree or None,
         timeout=timeout,
         use_velocity=cfg.estimator_use_velocity,
-        delay=0.0,
         time_base=cfg.estimator_time_base,
     )
 
