@@ -6,7 +6,7 @@ The samples are ``bench_bag.py --kind jet``'s (iiwa, 1 kHz multisine q, q̇, q̈
 (``--old``: a ``git worktree add /tmp/x <commit>``) loaded under other names; old and new run
 alternately, ``--rounds`` times; per sample: the thread's CPU time and wall time, medians, and
 new/old ratios.  Outputs are compared first (bit-identical, else the largest relative
-difference is printed).  Also the parallel variants (``--threads``) against the serial new one.
+difference is printed).
 
     python benchmarks/bench_kernels.py [--old /tmp/c1_old] [--batch 20000] [--rounds 7]
 """
@@ -62,7 +62,6 @@ def main(argv=None) -> int:
     ap.add_argument("--old", default="/tmp/c1_old", help="checkout holding the old kernels")
     ap.add_argument("--batch", type=int, default=20000)
     ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
     old_link = load_old(args.old, "_link_kernel")
     old_poe = load_old(args.old, "_poe_kernel")
@@ -77,22 +76,10 @@ def main(argv=None) -> int:
     lp = {k: ws.pass_args(fields, bufs[k], packs[k]) for k in bufs}
     poe_out = {k: [np.empty_like(x) for x in (fields.phi, fields.a, fields.pose)] for k in bufs}
     poes = {"old": old_poe.batch_kernel, "new": _poe_kernel.batch_kernel}
-    extra = {}
-    par_link = getattr(_link_kernel, "link_pass_parallel", None)
-    if par_link is not None:
-        bufs["par"] = ws.buffers(args.batch)
-        lp["par"] = ws.pass_args(fields, bufs["par"])
-        extra["par"] = par_link
-    par_poe = getattr(_poe_kernel, "batch_kernel_parallel", None)
     for k, fn in passes.items():  # compile, check
-        fn(*lp[k])
-    for k, fn in extra.items():
         fn(*lp[k])
     for k, fn in poes.items():
         assert fn(q, d, ints, floats, *poe_out[k]) == 0
-    if par_poe is not None:
-        poe_out["par"] = [np.empty_like(x) for x in (fields.phi, fields.a, fields.pose)]
-        assert par_poe(q, d, ints, floats, *poe_out["par"]) == 0
     for key in bufs["old"]:
         for k in [x for x in bufs if x != "old"]:
             x, y = bufs["old"][key], bufs[k][key]
@@ -113,15 +100,9 @@ def main(argv=None) -> int:
     for _ in range(args.rounds):
         for k, fn in passes.items():
             runs.setdefault(("link_pass", k), []).append(timed(fn, *lp[k]))
-        for k, fn in extra.items():
-            runs.setdefault(("link_pass", k), []).append(timed(fn, *lp[k]))
         for k, fn in poes.items():
             runs.setdefault(("batch_kernel", k), []).append(
                 timed(fn, q, d, ints, floats, *poe_out[k])
-            )
-        if par_poe is not None:
-            runs.setdefault(("batch_kernel", "par"), []).append(
-                timed(par_poe, q, d, ints, floats, *poe_out["par"])
             )
     med = {k: np.median(np.array(v), axis=0) * 1e6 / args.batch for k, v in runs.items()}
     print(
@@ -131,10 +112,7 @@ def main(argv=None) -> int:
     for (kern, var), (cpu, wall) in med.items():
         oc, ow = med[(kern, "old")]
         print(f"{kern:14} {var:6} {cpu:14.3f} {wall:15.3f} {oc / cpu:13.2f} {ow / wall:14.2f}")
-    print(
-        f"load after: {os.getloadavg()} (CPU = this thread's; a parallel variant's CPU is "
-        "only the calling thread's: compare wall)"
-    )
+    print(f"load after: {os.getloadavg()} (CPU = this thread's)")
     return 0
 
 

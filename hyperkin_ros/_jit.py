@@ -28,10 +28,9 @@ def __getattr__(name):  # ``_jit.numba``: the numba module (imported on first us
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def njit(fn=None, *, inline: bool = False, parallel: bool = False):
+def njit(fn=None, *, inline: bool = False):
     """``numba.njit(cache=True, nogil=True, fastmath=False)`` of ``fn`` (``inline``: inlined into
-    its callers; ``parallel``: ``parallel=True``, its ``prange`` loops on numba's threads, see
-    :func:`parallel_threads`), or ``fn`` itself when compiled code is off."""
+    its callers), or ``fn`` itself when compiled code is off."""
 
     def wrap(f):
         if not AVAILABLE:
@@ -40,36 +39,23 @@ def njit(fn=None, *, inline: bool = False, parallel: bool = False):
 
         if inline:
             return numba.njit(inline="always", cache=True)(f)
-        return numba.njit(cache=True, fastmath=False, nogil=True, parallel=parallel)(f)
+        return numba.njit(cache=True, fastmath=False, nogil=True)(f)
 
     return wrap if fn is None else wrap(fn)
 
 
-_THREADS: list = []
-
-
-def parallel_threads() -> int:
-    """Threads of the ``parallel`` kernels: numba's thread count (``NUMBA_NUM_THREADS``, default
-    the CPU count) when a thread-safe threading layer loads (OpenMP or TBB, chosen here on first
-    use: numba's ``workqueue`` layer aborts the process when two Python threads launch parallel
-    kernels at once), else 1 (the callers then run the serial kernels).  OpenMP threads wait
-    passively between kernels (``OMP_WAIT_POLICY=PASSIVE`` unless the environment sets it: the
-    default spin would take the CPU of the caller's other threads).  GNU OpenMP is not fork-safe:
-    a process that forks after a parallel kernel ran must not use them in the child (Dask's
-    workers are spawned)."""
-    if not _THREADS:
-        n = 1
-        if AVAILABLE:
-            os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-            import numba
-
-            try:  # (the layer loads on the first launch or thread count, once per process)
-                if numba.config.THREADING_LAYER == "default":
-                    numba.config.THREADING_LAYER = "threadsafe"
-                count = numba.get_num_threads()
-                if numba.threading_layer() in ("omp", "tbb"):
-                    n = count
-            except Exception:  # no thread-safe layer here: serial
-                n = 1
-        _THREADS.append(n)
-    return _THREADS[0]
+def worker_threads() -> int:
+    """Python threads a large batch is split over (the bag analysis's link stage; the compiled
+    kernels release the GIL): ``HYPERKIN_THREADS`` (an integer ≥ 1; 1: no split), by default
+    the CPUs this process may run on.  A bad value raises ``ValueError`` naming it."""
+    raw = os.environ.get("HYPERKIN_THREADS", "").strip()
+    if not raw:
+        cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+        return max(1, len(cpus) if cpus is not None else os.cpu_count() or 1)
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"HYPERKIN_THREADS must be an integer >= 1, got {raw!r}")
+    return n

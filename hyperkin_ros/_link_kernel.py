@@ -40,10 +40,6 @@ import numpy as np
 from . import _jit
 from ._jit import AVAILABLE, njit
 
-PARALLEL_MIN = 2048
-"""Batches from this size are split over the threads by :func:`link_pass_parallel`."""
-
-
 _index = _jit.numba.uint64 if AVAILABLE else int
 """Unsigned array indices in the kernel: numba then skips the negative-index wraparound test
 of every access (the vertex loops run about twice as fast)."""
@@ -344,76 +340,6 @@ def link_pass(
 
 if AVAILABLE:  # pragma: no cover - depends on the environment
     link_pass = njit(link_pass)
-
-
-def _link_pass_parts(
-    parts,
-    phi,
-    a,
-    pose,
-    sel,
-    verts,
-    feats,
-    start,
-    count,
-    bound_col,
-    lim,
-    check,
-    jerk_col,
-    position,
-    origin,
-    angular,
-    bound,
-    point,
-    exceeded,
-    margin,
-    finite,
-):
-    """:func:`link_pass` on ``parts`` consecutive slices of the batch, in parallel (prange)."""
-    batch = a.shape[0]
-    for p in _prange(parts):
-        b0, b1 = batch * p // parts, batch * (p + 1) // parts
-        link_pass(
-            phi[b0:b1],
-            a[b0:b1],
-            pose[b0:b1],
-            sel,
-            verts,
-            feats,
-            start,
-            count,
-            bound_col,
-            lim,
-            check,
-            jerk_col,
-            position[b0:b1],
-            origin[b0:b1],
-            angular[b0:b1],
-            bound[b0:b1],
-            point[b0:b1],
-            exceeded[b0:b1],
-            margin[b0:b1],
-            finite[b0:b1],
-        )
-
-
-_prange = _jit.numba.prange if AVAILABLE else range
-if AVAILABLE:  # pragma: no cover - depends on the environment
-    _link_pass_parts = njit(_link_pass_parts, parallel=True)
-
-
-def link_pass_parallel(*args) -> None:
-    """:func:`link_pass` (the same arguments, C-contiguous outputs) with the batch split into
-    one part per thread of :func:`hyperkin_ros._jit.parallel_threads` (numba ``prange`` on
-    OpenMP threads; the GIL is released): bit-identical to :func:`link_pass`, whose samples are
-    independent.  Batches under :data:`PARALLEL_MIN` samples, or one thread, run
-    :func:`link_pass` itself.  Safe to call from several Python threads at once."""
-    threads = _jit.parallel_threads()
-    batch = args[1].shape[0]
-    if threads < 2 or batch < PARALLEL_MIN:
-        link_pass(*args)
-    else:
-        _link_pass_parts(min(threads, batch // (PARALLEL_MIN // 2)), *args)
 
 
 # ------------------------------------------------------------------------------ geometry packing

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _jit
 from ._jit import AVAILABLE, njit, numba
 
 __all__ = [
@@ -40,7 +39,6 @@ __all__ = [
     "NOT_FINITE",
     "BAD_SHAPE",
     "batch_kernel",
-    "batch_kernel_parallel",
     "single_kernel",
     "entry_points",
     "evaluate",
@@ -218,58 +216,6 @@ def batch_kernel(q, dq, ints, floats, phi, a, pose):
         return NOT_FINITE
     _fields(q, dq, ints, floats, phi, a, pose)
     return OK
-
-
-PARALLEL_MIN = 2048
-"""Batches from this size are split over the threads by :func:`batch_kernel_parallel`."""
-
-
-def _fields_parts(parts, q, dq, ints, floats, phi, a, pose):
-    """:func:`_fields` on ``parts`` consecutive slices of the batch, in parallel (prange)."""
-    batch = q.shape[0]
-    for p in _prange(parts):
-        b0, b1 = batch * p // parts, batch * (p + 1) // parts
-        _fields(q[b0:b1], dq[b0:b1], ints, floats, phi[b0:b1], a[b0:b1], pose[b0:b1])
-
-
-_prange = numba.prange if AVAILABLE else range
-if AVAILABLE:  # pragma: no cover - depends on the environment
-    _fields_parts = njit(_fields_parts, parallel=True)
-
-
-@njit
-def _check(q, dq, ints, phi, a, pose):
-    """:func:`batch_kernel`'s checks: OK, NOT_FINITE or BAD_SHAPE."""
-    batch, nl, n = q.shape[0], ints.shape[0], dq.shape[1]
-    if (
-        dq.shape[0] != batch
-        or dq.shape[2] != q.shape[1]
-        or phi.shape != (batch, nl, n, 3, 3)
-        or a.shape != (batch, nl, n, 3)
-        or pose.shape != (batch, nl, 4, 4)
-    ):
-        return BAD_SHAPE
-    if not (_all_finite(q) and _all_finite(dq)):
-        return NOT_FINITE
-    return OK
-
-
-def batch_kernel_parallel(q, dq, ints, floats, phi, a, pose) -> int:
-    """:func:`batch_kernel` (the same arguments and status; C-contiguous float64 arrays) with the
-    batch split into one part per thread of :func:`hyperkin_ros._jit.parallel_threads` (numba
-    ``prange`` on OpenMP threads; the GIL is released): bit-identical to :func:`batch_kernel`
-    (the samples are independent).  Batches under :data:`PARALLEL_MIN` samples, or one thread,
-    run :func:`batch_kernel` itself.  Safe to call from several Python threads at once."""
-    threads = _jit.parallel_threads()
-    batch = q.shape[0]
-    if threads < 2 or batch < PARALLEL_MIN:
-        return batch_kernel(q, dq, ints, floats, phi, a, pose)
-    status = _check(q, dq, ints, phi, a, pose)
-    if status == OK:
-        _fields_parts(
-            min(threads, batch // (PARALLEL_MIN // 2)), q, dq, ints, floats, phi, a, pose
-        )
-    return status
 
 
 @njit

@@ -1,7 +1,8 @@
 """The bag analysis' outputs do not depend on how its samples are batched: the MCAP writer cuts
 chunks of ``rows_per_chunk`` samples whatever the sizes of its write calls (the same file bytes),
 a failed fill keeps nothing of its call, and the link stage's pieces (``LinkStep.MAX_BATCH``)
-and two-thread halves (``LinkStep.SPLIT``) give the same CSV and output bag at any size."""
+and its split over ``HYPERKIN_THREADS`` threads (from ``LinkStep.SPLIT`` samples) give the same
+CSV and output bag at any size and thread count; a bad ``HYPERKIN_THREADS`` is one line."""
 
 import sys
 from pathlib import Path
@@ -107,14 +108,15 @@ def test_link_pieces_and_halves_do_not_change_the_outputs(tmp_path, monkeypatch)
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
     from bench_bag import generate
 
-    sizes = ((LinkStep.MAX_BATCH, LinkStep.SPLIT), (997, 300), (257, 10**9))
+    sizes = ((LinkStep.MAX_BATCH, LinkStep.SPLIT, "2"), (997, 300, "3"), (257, 10, "1"))
     for kind, seconds in (("state", 6.0), ("jet", 4.0)):
         bag = tmp_path / kind
         generate(bag, seconds, kind=kind)
         res = []
-        for max_batch, split in sizes:
+        for max_batch, split, threads in sizes:
             monkeypatch.setattr(LinkStep, "MAX_BATCH", max_batch)
             monkeypatch.setattr(LinkStep, "SPLIT", split)
+            monkeypatch.setenv("HYPERKIN_THREADS", threads)
             run = tmp_path / f"{kind}_{max_batch}"
             out, csv = run / "out", run / "out.csv"  # (the bag name is in its metadata)
             s = B.analyze_bag(bag, out=str(out), csv=str(csv), jerk_limit=5.0, progress=False)
@@ -123,3 +125,26 @@ def test_link_pieces_and_halves_do_not_change_the_outputs(tmp_path, monkeypatch)
             res.append((csv.read_bytes(), f.read_bytes(), table, s.analysed))
         assert res[0][3] == int(seconds * 1000)
         assert res[1] == res[0] and res[2] == res[0], kind
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1", "1.5"])
+def test_bad_thread_count_is_one_line(tmp_path, monkeypatch, value):
+    import subprocess
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from bench_bag import generate
+
+    bag = tmp_path / "jet"
+    generate(bag, 0.2, kind="jet")
+    monkeypatch.setenv("HYPERKIN_THREADS", value)
+    p = subprocess.run(
+        [sys.executable, "-m", "hyperkin_ros.cli", "analyze", str(bag)],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert (
+        p.stderr.strip()
+        .splitlines()[-1]
+        .endswith(f"HYPERKIN_THREADS must be an integer >= 1, got {value!r}")
+    )

@@ -2,8 +2,8 @@
 to the branch-and-bound search it replaced (a frozen copy: test/reference_link_pass.py) and the
 same bounds as an independent numpy brute force over the world vertices, on the bundled iiwa and
 the robots of test/urdf, orders 1–5, arbitrary subsets of bounded orders, fields over many scales,
-exact ties (a robot at rest, zero fields) and overflow; the parallel variants equal the serial
-kernels bit for bit."""
+exact ties (a robot at rest, zero fields) and overflow.  (That any split of a batch over threads
+gives the same outputs: test/test_bag_batching.py.)"""
 
 from __future__ import annotations
 
@@ -216,40 +216,3 @@ def test_the_maximum_at_any_vertex_is_found(robot):
         e = w - 1.5 * v[::-1, None, :]
         expect = np.sqrt((e * e).sum(-1)).max(-1)
         np.testing.assert_allclose(out["bound"][:, 0, 2], expect, rtol=1e-14)
-
-
-def test_parallel_kernels_equal_the_serial_ones_from_two_threads_at_once():
-    """batch_kernel_parallel and link_pass_parallel give the serial kernels' bytes, also when two
-    Python threads launch them at the same time (the threading layer must be thread-safe)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from hyperkin_ros import _link_kernel, _poe_kernel, pipeline
-
-    model = KinematicModel.from_urdf(ROBOTS["iiwa"])
-    ws = pipeline.Workspace(model, 3, jerk_limits=20.0)
-    q, d = _states(model, 3, 5 * _link_kernel.PARALLEL_MIN + 3, 4)
-    serial = model.create_data(3, len(q))
-    ints, floats = model._kernel_args
-    assert _poe_kernel.batch_kernel(q, d, ints, floats, serial.phi, serial.a, serial.pose) == 0
-    expect = ws.buffers(len(q))
-    _link_kernel.link_pass(*ws.pass_args(serial, expect))
-
-    def run(_):
-        f = model.create_data(3, len(q))
-        status = _poe_kernel.batch_kernel_parallel(q, d, ints, floats, f.phi, f.a, f.pose)
-        buf = ws.buffers(len(q))
-        _link_kernel.link_pass_parallel(*ws.pass_args(f, buf))
-        return status, f, buf
-
-    with ThreadPoolExecutor(2) as pool:
-        results = list(pool.map(run, range(4)))
-    for status, f, buf in results:
-        assert status == _poe_kernel.OK
-        for x, y in ((f.phi, serial.phi), (f.a, serial.a), (f.pose, serial.pose)):
-            np.testing.assert_array_equal(x, y)
-        for key in expect:
-            np.testing.assert_array_equal(buf[key], expect[key], err_msg=key)
-    bad = q.copy()
-    bad[-1, 0] = np.nan
-    f = model.create_data(3, len(q))
-    assert _poe_kernel.batch_kernel_parallel(bad, d, ints, floats, f.phi, f.a, f.pose) == 1

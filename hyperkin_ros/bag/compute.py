@@ -1,9 +1,11 @@
 """The per-link step of the bag analysis: a batch of joint jets in, per-link outputs out.
 
 The computation is :func:`hyperkin_ros.pipeline.link_outputs` (the node's, so the
-numbers agree by construction); :class:`LinkStep` holds two sets of two workspaces (large
-batches are evaluated in two halves on two threads: the compiled pass releases
-the GIL; the halves stay two results, in order, so nothing is copied) and keeps the
+numbers agree by construction); :class:`LinkStep` holds two sets of T workspaces (T =
+``_jit.worker_threads()``, ``HYPERKIN_THREADS``): batches of at least ``SPLIT`` samples are
+evaluated in T parts on T threads (the compiled POE, link and σ kernels release the GIL; each
+sample is independent of the others, so the numbers do not depend on the split; the parts stay
+T results, in order, so nothing is copied) and keeps the
 samples whose outputs are all finite (``dropped`` counts the others, reason
 ``non_finite_output``).  The outputs are the workspaces' reused arrays
 (``link_outputs(..., reuse=True)``: no allocation per chunk), the two sets taken in turn: a
@@ -20,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import _jit
 from ..bounds import Limits
 from ..pipeline import LinkOutputs, Workspace, link_outputs
 
@@ -56,10 +59,10 @@ class LinkStep:
     """The pipeline's outputs of the links ``links`` (jerk limits ``limits`` (S,) m/s³, inf: none)
     for batches; ``limit_confidence``: the workspaces' (see ``pipeline.Workspace``)."""
 
-    SPLIT = 2048  # batches from this size are evaluated in two halves on two threads
+    SPLIT = 2048  # batches from this size are split over the threads
     MAX_BATCH = 16384
     """The largest batch a call takes (:meth:`pieces` cuts larger ones): the four workspaces'
-    reused arrays are ~5.5 kB per sample (iiwa, order 3), ~90 MB at this size."""
+    reused arrays are ~5.5 kB per sample (iiwa, order 3): 2 × 90 MB at this size."""
 
     def __init__(
         self, model, order: int, links, limits: np.ndarray, geometry, limit_confidence=0.0
@@ -68,14 +71,15 @@ class LinkStep:
             jerk=math.inf,
             link_jerk={n: float(v) for n, v in zip(links, limits) if math.isfinite(v)},
         )
-        # two sets of two: a batch's results (the reused arrays of one set) stay valid while the
-        # next batch is computed into the other set (the outputs stage overlaps the link stage)
+        self.threads = _jit.worker_threads()
+        # two sets: a batch's results (the reused arrays of one set) stay valid while the next
+        # batch is computed into the other set (the outputs stage overlaps the link stage)
         self.sets = [
             [
                 Workspace(
                     model, order, links, lim, geometry=geometry, limit_confidence=limit_confidence
                 )
-                for _ in range(2)
+                for _ in range(self.threads)
             ]
             for _ in range(2)
         ]
@@ -83,18 +87,21 @@ class LinkStep:
         self.pool = None
 
     def __call__(self, t, log_times, q, derivs, sigma=None) -> tuple[list[Results], int]:
-        """(results of the finite samples, in order (one or two parts), samples dropped for
+        """(results of the finite samples, in order (one part per thread), samples dropped for
         non-finite outputs); ``sigma``: the derivatives' 1σ (None: exact), see
         :func:`~hyperkin_ros.pipeline.link_outputs`."""
         m = len(t)
         workspaces, self.turn = self.sets[self.turn], 1 - self.turn
-        if m < self.SPLIT:
+        if m < self.SPLIT or self.threads < 2:
             out = link_outputs(workspaces[0], q, derivs, sigma=sigma, reuse=True)
             parts = [(slice(0, m), out)]
         else:
             if self.pool is None:
-                self.pool = ThreadPoolExecutor(2, thread_name_prefix="hyperkin-bag-links")
-            spans = (slice(0, m // 2), slice(m // 2, m))
+                self.pool = ThreadPoolExecutor(
+                    self.threads, thread_name_prefix="hyperkin-bag-links"
+                )
+            k = self.threads
+            spans = [slice(m * i // k, m * (i + 1) // k) for i in range(k)]
             parts = list(
                 zip(
                     spans,
