@@ -10,8 +10,9 @@ NEW_ROOT defaults to this checkout).  Generates a JointState and a JointJet bag 
 (600 000 samples each at the default), then analyses each with and without ``--out``
 (MCAP) in a fresh process per run (after a 3 s bag of the same kind, which compiles the kernels), A
 and B alternating, and prints samples/s per run and the median per configuration, per wall
-second and per CPU second (all threads).  JointState bags: the centred fit with window 15 in
-both (the estimator is not what is compared).
+second and per CPU second (all threads), CPU µs per sample and peak RSS.  JointState bags: the
+centred fit with window 15 in both (the estimator is not what is compared), or with
+``--default-estimator`` each checkout's default (the self-tuned fit since 014c15b).
 """
 
 import argparse
@@ -29,28 +30,29 @@ RUN = """
 import json, resource, sys, time
 from hyperkin_ros import bag as B
 bag, warm, out = sys.argv[1], sys.argv[2], sys.argv[3] or None
-# compiles the kernels
 # window=15: the same centred fit in both checkouts (newer ones default to a self-tuning fit)
-B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False, window=15)
+kw = {"window": int(sys.argv[4])} if sys.argv[4] else {}
+# compiles the kernels
+B.analyze_bag(warm, out=out and out + "_warm", jerk_limit=5.0, progress=False, **kw)
 r0 = resource.getrusage(resource.RUSAGE_SELF)
 t = time.perf_counter()
-s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False, window=15)
+s = B.analyze_bag(bag, out=out, jerk_limit=5.0, progress=False, **kw)
 wall = time.perf_counter() - t
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
 print(json.dumps({"file": B.__file__, "analysed": s.analysed, "wall": wall, "cpu": cpu,
-                  "timings": s.timings}))
+                  "timings": s.timings, "rss_mib": r1.ru_maxrss / 1024}))
 """
 
 
-def run(root: Path, bag: Path, warm: Path, out: Path | None) -> dict:
+def run(root: Path, bag: Path, warm: Path, out: Path | None, window: str = "15") -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = f"{root}{os.pathsep}{env.get('PYTHONPATH', '')}"
     if out is not None:
         shutil.rmtree(out, ignore_errors=True)
         shutil.rmtree(f"{out}_warm", ignore_errors=True)
     p = subprocess.run(
-        [sys.executable, "-c", RUN, str(bag), str(warm), str(out or "")],
+        [sys.executable, "-c", RUN, str(bag), str(warm), str(out or ""), window],
         env=env,
         capture_output=True,
         text=True,
@@ -79,7 +81,13 @@ def main():
         help="which bags (default both)",
     )
     ap.add_argument("--bags", type=Path, help="keep (and reuse) the generated bags here")
+    ap.add_argument(
+        "--default-estimator",
+        action="store_true",
+        help="JointState: each checkout's default estimator (not window 15)",
+    )
     args = ap.parse_args()
+    window = "" if args.default_estimator else "15"
     sys.path.insert(0, str(HERE))
     from bench_bag import bag_pair
 
@@ -104,7 +112,7 @@ def main():
                         else (("new", args.new), ("old", args.old))
                     )
                     for name, root in order:
-                        r = run(root, bag, warm[kind], tmp / "out" if with_out else None)
+                        r = run(root, bag, warm[kind], tmp / "out" if with_out else None, window)
                         rate = r["analysed"] / r["wall"]
                         results.setdefault((kind, with_out, name), []).append(rate)
                         results.setdefault((kind, with_out, name, "cpu"), []).append(
@@ -114,7 +122,10 @@ def main():
                         print(
                             f"round {rnd} {kind:<5} {'--out' if with_out else 'no out':<6} "
                             f"{name}: {rate:>9,.0f} samples/s "
-                            f"({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU; {stages})",
+                            f"({r['wall']:.2f} s wall, {r['cpu']:.2f} s CPU = "
+                            f"{r['cpu'] / r['analysed'] * 1e6:.2f} us/sample, "
+                            f"RSS {r['rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.2f}; "
+                            f"{stages})",
                             flush=True,
                         )
         print(
