@@ -98,10 +98,12 @@ class HyperkinNode(Node):
         self._decoder = JointJetDecoder()
         self._state_decoder = JointStateDecoder()
         self._reader: SteadyJetReader | None = None
+        self._state_step = None  # node.steady_states.SteadyStateStep of the JointState layout
         self.use_steady_reader = (
             True  # False: every JointJet through the handler's general checks (A/B tests)
         )
         self.steady_samples = 0  # JointJets read by the steady-stream reader
+        self.steady_state_samples = 0  # JointStates read by the steady JointState step
         self._jet_sub = None
         # a batch is published as a burst: keep it within the output history
         self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
@@ -363,7 +365,7 @@ class HyperkinNode(Node):
             self.handler.set_model(
                 model, label, replace(cfg, jerk_limits=P.link_limits(self, model))
             )
-        self._reader = None
+        self._reader = self._state_step = None
         self._warm_up()
         self._publish_flushed()  # held samples of the previous model, answered with it
         self.get_logger().info(
@@ -463,7 +465,7 @@ class HyperkinNode(Node):
             if cfg is not self.handler.config:
                 timeout = self.handler.config.estimator_timeout
                 self.handler.set_config(cfg)  # (held JointStates answered: published below)
-                self._reader = None
+                self._reader = self._state_step = None
                 if cfg.estimator_timeout != timeout:
                     self._start_flush_timer()
         except Exception as exc:
@@ -601,9 +603,9 @@ class HyperkinNode(Node):
         return done
 
     def _steady_off(self, exc) -> int:
-        """The steady step failed (not expected): warn once, the general path from now on."""
-        self.use_steady_reader, self._reader = False, None
-        self.get_logger().warn(f"steady JointJet step disabled: {exc!r}")
+        """A steady step failed (not expected): warn once, the general path from now on."""
+        self.use_steady_reader, self._reader, self._state_step = False, None, None
+        self.get_logger().warn(f"steady step disabled (the general path from now on): {exc!r}")
         return 0
 
     def _general_jets(self, msgs) -> list:
@@ -632,7 +634,13 @@ class HyperkinNode(Node):
 
     def _state(self, arg):
         raw, t0 = arg
-        h = self.handler
+        h, step = self.handler, self._state_step
+        if step is not None and type(raw) is bytes:
+            if step.state is h._state and step.ws is h.workspace and step.writer is self._writer:
+                if self._steady_state(step, raw, t0):
+                    return
+            else:
+                self._state_step = None
         msg = raw
         if isinstance(raw, (bytes, bytearray, memoryview)):
             msg = self._state_decoder.decode(raw)
@@ -643,6 +651,77 @@ class HyperkinNode(Node):
                 self._finish([rej], 1, t0)
                 return
         self._finish(h.handle_joint_state_merged(msg), 1, t0)  # 0, 1 or more (split joints)
+        if self.use_steady_reader and getattr(msg, "layout", None) is not None:
+            st = msg.header.stamp
+            if h._last_stamp["joint_states"] == (st.sec, st.nanosec):  # taken: the steady step
+                self._state_step = self._new_state_step(msg)
+
+    def _new_state_step(self, msg):
+        """The steady JointState step for the layout of ``msg`` (just taken by the general
+        path), or None (``node.steady_states``: compiled code only)."""
+        from .steady_states import SteadyStateStep
+
+        h, ws = self.handler, self.handler.workspace
+        writer = self._writer
+        if writer is None or not writer.matches(ws.link_names, h.frame_id, ws.order):
+            writer = self._writer = OutputWriter(ws.link_names, h.frame_id, ws.order)
+        try:
+            return SteadyStateStep.for_message(h, writer, msg)
+        except Exception as exc:  # an optimisation only: the general path from now on
+            self._steady_off(exc)
+            return None
+
+    def _steady_state(self, step, raw, t0: float) -> bool:
+        """One JointState of the steady step's layout (``node.steady_states``): decoded in one
+        compiled call, through the handler's estimator, its answer (usually one sample: with
+        estimator.delay the one ``delay`` earlier, stamped with its own stamp) computed and
+        encoded in another, both messages published.  False (nothing done) when the message
+        must take the general path; answers the step does not take (several: a gap's flush)
+        go through the handler's general compute."""
+        stamp = step.read(raw)
+        if stamp is None:
+            return False
+        h = self.handler
+        res, a = h.estimate_joint_state(
+            stamp[0] * 1_000_000_000 + stamp[1], step.q, step.dq_or_none, step.unknown
+        )
+        self._finish(res, 1, t0)  # (warm-up rejections, a gap's or a jump's flushed outputs)
+        self.steady_state_samples += 1
+        if a is None:
+            return True
+        if len(a.stamps) == 1:
+            try:
+                code = step.answer(int(a.stamps[0]), a.q, a.derivs, a.sigma)
+            except Exception as exc:  # (not expected: the general path from now on)
+                self._steady_off(exc)
+                code = 0
+            if code:
+                self._steady_publish(step, code, int(a.stamps[0]), t0)
+                return True
+        self._finish(h._computed([], a), 0, t0)
+        return True
+
+    def _steady_publish(self, step, code: int, stamp_ns: int, t0: float) -> None:
+        """The bookkeeping and publishing of one answer of the steady JointState step."""
+        h = self.handler
+        h.joint_states_computed((code != step.NOT_FINITE,))
+        if code == step.NOT_FINITE:
+            self._warn(
+                Rejection(
+                    "non_finite_output", "fields or bounds are not finite (inputs too large)"
+                )
+            )
+            return
+        self.pub_bounds.publish(step.bview.tobytes())  # the safety signal first
+        self.pub_fields.publish(step.fview.tobytes())
+        self.published += 1
+        if code == step.OVER:
+            self.last_over = step.exceeded_names()
+        if self._cache["publish_markers"] and self.markers_due(time.monotonic()):
+            stamp = divmod(stamp_ns, 1_000_000_000)
+            out = Output(step.result, 0, stamp, h.frame_id, True, None, None, None)
+            self._publish_markers(out, checked=True)
+        self.proc_times.append(time.perf_counter() - t0)
 
     def _guarded(self, fn, arg):
         try:
@@ -690,8 +769,10 @@ class HyperkinNode(Node):
             w = self._writer = OutputWriter(out.link_names, out.frame_id, out.order)
             if self.use_steady_reader and self.handler.workspace is not None:
                 from .steady import SteadyStep
+                from .steady_states import SteadyStateStep
 
                 SteadyStep.warm(self.handler.workspace, w)  # (compiled before the stream)
+                SteadyStateStep.warm(self.handler.workspace, w)
         return w
 
     # ------------------------------------------------------------------ markers

@@ -38,10 +38,11 @@ _OUTS = ("position", "origin", "angular", "bound", "point", "exceeded", "margin"
 _DBL_MAX = wire.DBL_MAX
 
 
-def _read_state(u8, idx, vals, d, gather, q, dq):
+def _read_state(u8, doff, nd, idx, vals, gather, q, dq):
     """The bytes u8[idx] equal vals (the layout) and the doubles d[gather] ((1 or 2) x dof:
-    positions, then velocities, message indices in model order) are finite: then copied into
-    q (dof,) and dq (dof,) and True returned."""
+    positions, then velocities, message indices in model order; d: the ``nd`` doubles from byte
+    ``doff``) are finite: then copied into q (dof,) and dq (dof,) and True returned."""
+    d = u8[doff : doff + 8 * nd].view(np.float64)
     for k in range(idx.shape[0]):
         if u8[idx[k]] != vals[k]:
             return False
@@ -150,6 +151,15 @@ def _entry(args):
     return _answer_step.compile(tuple(numba.typeof(x) for x in args))
 
 
+def _read_entry(args):
+    """The compiled :func:`_read_state` for a message's read-only bytes and these arguments'
+    types."""
+    import numba
+
+    probe = np.frombuffer(bytes(8), np.uint8)  # (read-only, as a received message)
+    return _read_state.compile(tuple(numba.typeof(x) for x in (probe, *args)))
+
+
 class SteadyStateStep:
     """The steady step of one JointState layout (``layout``, message columns ``cols`` of the
     model joints, ``unknown`` names) on the handler state ``state`` (its workspace) into
@@ -179,6 +189,16 @@ class SteadyStateStep:
         dof = len(cols)
         self.q, self.dq = np.empty(dof), np.empty(dof)
         self.dq_or_none = self.dq if hasv else None
+        self._read_args = (
+            int(layout.doff),
+            int(layout.nd),
+            self._idx,
+            self._vals,
+            self._gather,
+            self.q,
+            self.dq,
+        )
+        self._read = _read_entry(self._read_args)
         self.result = ws.reused(1)[2]
         f, b = writer.fields, writer.bounds
         self.frows, self.brows = f.rows(1), b.rows(1)
@@ -218,10 +238,7 @@ class SteadyStateStep:
         stamp = _STAMP.unpack_from(raw, 4)
         if stamp[1] >= 1_000_000_000:
             return None
-        u8 = np.frombuffer(raw, np.uint8)
-        if not _read_state(
-            u8, self._idx, self._vals, lay.doubles(raw), self._gather, self.q, self.dq
-        ):
+        if not self._read(np.frombuffer(raw, np.uint8), *self._read_args):
             return None
         return stamp
 
@@ -247,9 +264,8 @@ class SteadyStateStep:
             (q, d, d, np.zeros(1, np.int64))
             + _fixed(ws, writer, writer.fields.rows(1), writer.bounds.rows(1))
         )
-        u8, d = np.frombuffer(bytes(8), np.uint8), np.frombuffer(bytes(8))  # (read-only)
         i8, g = np.zeros(1, np.int64), np.zeros((1, dof), np.int64)
-        _read_state(u8, i8, np.zeros(1, np.uint8), d, g, np.empty(dof), np.empty(dof))
+        _read_entry((0, 0, i8, np.zeros(1, np.uint8), g, np.empty(dof), np.empty(dof)))
 
     def exceeded_names(self) -> list[str]:
         """Links the last answer found over their limit."""

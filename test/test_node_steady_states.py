@@ -1,0 +1,255 @@
+"""The steady JointState step (node.steady_states) publishes what the general path publishes.
+
+Two in-process nodes get the same JointState CDR bytes through their JointState callback, one
+with the steady steps on and one with them off (``use_steady_reader``); their published bytes
+are compared sample by sample, with the self-tuned estimator at a delay and at delay 0, σ in
+the bounds, a limit confidence, a link selection, permuted names with an unknown joint, and the
+fallbacks in the stream: another name order, NaN, a message without velocities, a gap longer
+than estimator.timeout, a stamp that does not increase, a time jump back, a final flush.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from hyperkin_msgs.msg import JerkBoundArray  # noqa: E402
+from hyperkin_ros._jit import AVAILABLE  # noqa: E402
+from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
+from hyperkin_ros.messages import ns_to_stamp  # noqa: E402
+from hyperkin_ros.node import HyperkinNode  # noqa: E402
+from hyperkin_ros.resources import bundled_urdf  # noqa: E402
+
+IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
+NAMES = list(IIWA.joint_names)
+
+
+def _state(names, stamp_ns, q, dq=None):
+    m = JointState()
+    m.header.stamp = ns_to_stamp(int(stamp_ns))
+    m.name = list(names)
+    m.position = [float(x) for x in q]
+    if dq is not None:
+        m.velocity = [float(x) for x in dq]
+    return bytes(serialize_message(m))
+
+
+def _stream(seed: int, n: int = 700):
+    """(raw bytes, kind) of a noisy 1 kHz stream with the fallbacks of the module docstring;
+    names permuted, with an unknown joint (its value NaN: not a model joint, not checked)."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(7)
+    names = [NAMES[j] for j in perm] + ["gripper"]
+    amp, freq, ph = rng.uniform(0.2, 0.8, 7), rng.uniform(0.3, 2.0, 7), rng.uniform(0, 6, 7)
+    out, t = [], 5 * 10**9
+    for i in range(n):
+        prev = t
+        t += 10**6 + int(rng.integers(-10_000, 10_000))  # 1 % jitter
+        if i == 450:
+            t += 200_000_000  # a gap longer than estimator.timeout: held samples flushed
+        s = (t - 5 * 10**9) * 1e-9
+        q = amp * np.sin(2 * np.pi * freq * s + ph) + rng.normal(0, 2e-6, 7)
+        dq = amp * 2 * np.pi * freq * np.cos(2 * np.pi * freq * s + ph) + rng.normal(0, 1e-3, 7)
+        qm, dm = np.r_[q[perm], np.nan], np.r_[dq[perm], 0.0]
+        kind = "steady"
+        if i in (300, 301):  # another name order (another layout), then back
+            kind = "layout"
+            out.append((_state(NAMES, t, q, dq), kind))
+            continue
+        if i == 320:
+            kind, qm = "nan", qm.copy()
+            qm[2] = np.nan
+        if i == 340:  # no velocities (the estimator restarts without them, then with them)
+            out.append((_state(names, t, qm), "no_velocity"))
+            continue
+        if i == 360:  # the last stamp again: stamp_backwards
+            out.append((_state(names, prev, qm, dm), "backwards"))
+            t = prev
+            continue
+        if i == 600:
+            t -= 3 * 10**9  # a time jump back (time_jump_reset 1 s): the stream restarts
+        out.append((_state(names, t, qm, dm), kind))
+    return out
+
+
+def _nodes(context, tag, params):
+    nodes, sinks = [], []
+    for k, fast in enumerate((True, False)):
+        node = HyperkinNode(
+            context=context,
+            namespace=f"/steadystates{tag}{k}",
+            parameter_overrides=[
+                Parameter("use_bundled_model", value=True),
+                Parameter("jerk_limit", value=0.5),
+                Parameter("publish_markers", value=False),
+                Parameter("joint_jet_topic", value="unused_in"),
+                Parameter("joint_states_topic", value="unused_js"),
+                Parameter("diagnostics_period", value=3600.0),
+            ]
+            + params,
+        )
+        node.use_steady_reader = fast
+        sink = []
+        node.pub_bounds.publish = lambda b, s=sink: s.append(("bounds", b))
+        node.pub_fields.publish = lambda b, s=sink: s.append(("fields", b))
+        nodes.append(node)
+        sinks.append(sink)
+    return nodes, sinks
+
+
+def _counters(node):
+    h = node.handler
+    return (
+        h.accepted,
+        dict(h.accepted_by_input),
+        dict(h.rejected),
+        dict(h.unknown_joints),
+        h.suspected_lost,
+        h.stream_gaps,
+        h.time_jumps,
+        h.flushed,
+        h.held,
+        node.published,
+    )
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="the steady JointState step needs compiled code")
+@pytest.mark.parametrize(
+    "tag, params",
+    [
+        ("delay", []),  # the defaults: self-tuned, estimator.delay 0.05 s
+        ("delay0", [Parameter("estimator.delay", value=0.0)]),
+        (
+            "conf",
+            [
+                Parameter("limit_confidence", value=2.0),
+                Parameter("links", Parameter.Type.STRING_ARRAY, ["iiwa_link_7", "iiwa_link_2"]),
+            ],
+        ),
+        ("window", [Parameter("estimator.window", value=15)]),
+    ],
+)
+def test_steady_state_step_bytes_equal_general_path_bytes(context, tag, params):
+    """Byte-identical JerkBoundArray and MotionFieldArray messages, in the same order, and the
+    same handler counters, with the steady JointState step on and off; the steady node took
+    nearly every message through the step; σ > 0 in the bounds (the self-tuned fit)."""
+    (fast, general), (got_fast, got_general) = _nodes(context, tag, params)
+    stream = _stream(len(tag))
+    try:
+        for raw, _ in stream:
+            for node in (fast, general):
+                node._on_joint_state(raw)
+        for node in (fast, general):  # the held samples: the pause timer's flush
+            node._guarded(
+                lambda _, n=node: n._finish(
+                    n.handler.flush_joint_states(), 0, time.perf_counter()
+                ),
+                None,
+            )
+        assert got_fast == got_general  # byte for byte, sample by sample, bounds first
+        assert _counters(fast) == _counters(general)
+        h = fast.handler
+        assert h.held == 0 and h.rejected["compute_error"] == 0
+        assert h.rejected["non_finite"] == 1 and h.rejected["stamp_backwards"] == 1
+        assert h.time_jumps == 1 and (h.flushed > 0) == (tag != "delay0" and tag != "window")
+        assert fast.published == h.accepted > 500 and len(got_fast) == 2 * fast.published
+        # (the general path: the first message, 300, 302 and 341 (a new layout: the step is
+        # rebuilt after each), 320 (NaN), 340 (no velocities))
+        assert fast.steady_state_samples == len(stream) - 6 and general.steady_state_samples == 0
+        sig = [
+            jb.max_jerk_sigma
+            for t, b in got_fast
+            if t == "bounds"
+            for jb in deserialize_message(b, JerkBoundArray).links
+        ]
+        if tag != "window":  # (a fixed-window fit gives no σ)
+            assert max(sig) > 0.0
+        if tag == "conf":
+            assert {b[-1] for t, b in got_fast if t == "bounds"} == {0, 1}  # over, and not
+    finally:
+        for node in (fast, general):
+            node.destroy_node()
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="the steady JointState step needs compiled code")
+def test_steady_state_step_failure_falls_back_to_the_general_path(context, monkeypatch):
+    """A step that raises (not expected) warns once and hands the stream to the general path:
+    the outputs keep coming, every accepted sample answered once."""
+    from hyperkin_ros.node import steady_states
+
+    (fast, _), (got, _) = _nodes(context, "fail", [Parameter("estimator.delay", value=0.0)])
+    stream = [raw for raw, kind in _stream(3, 200) if kind == "steady"]
+    try:
+        for raw in stream[:100]:
+            fast._on_joint_state(raw)
+        assert fast.steady_state_samples > 30
+        before = fast.published
+
+        def boom(*args):
+            raise RuntimeError("injected")
+
+        monkeypatch.setattr(steady_states.SteadyStateStep, "answer", boom)
+        for raw in stream[100:]:
+            fast._on_joint_state(raw)
+        assert not fast.use_steady_reader and fast._state_step is None
+        assert fast.handler.rejected["compute_error"] == 0
+        assert fast.published == fast.handler.accepted and fast.published > before + 90
+    finally:
+        fast.destroy_node()
+
+
+class _Sink:
+    def __init__(self):
+        self.got = []
+
+    def publish(self, b):
+        self.got.append(bytes(b))
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="the steady JointState step needs compiled code")
+@pytest.mark.parametrize(
+    "order, confidence, links",
+    [(3, 0.0, ()), (3, 2.0, ("iiwa_link_7", "iiwa_link_3")), (2, 0.0, ()), (4, 1.0, ())],
+)
+def test_answer_step_bytes_equal_compute_and_writer(order, confidence, links):
+    """SteadyStateStep.answer on random answers (σ as large as the derivatives, so that the
+    limit test at limit_confidence decides many samples) encodes the bytes that
+    InputHandler.compute + OutputWriter.write publish, over and under the limit."""
+    from hyperkin_ros.node.handler import HandlerConfig, InputHandler
+    from hyperkin_ros.node.outputs import OutputWriter
+    from hyperkin_ros.node.steady_states import SteadyStateStep
+
+    cfg = HandlerConfig(order=order, jerk_limit=8.0, limit_confidence=confidence, links=links)
+    h = InputHandler(IIWA, cfg)
+    ws = h.workspace
+    writer = OutputWriter(ws.link_names, h.frame_id, ws.order)
+
+    class Layout:  # (answer() does not read the layout)
+        arrays = {"position": (0, 7), "velocity": (7, 7)}
+        doff, nd = 0, 14
+        idx, vals = np.zeros(0, np.int64), np.zeros(0, np.uint8)
+
+    step = SteadyStateStep(Layout, np.arange(7), (), True, h._state, writer)
+    rng = np.random.default_rng(order + int(10 * confidence))
+    codes = []
+    for i in range(120):
+        q = rng.uniform(-2, 2, (1, 7))
+        d = rng.normal(0, 2, (1, order, 7))
+        sig = np.abs(rng.normal(0, 1, (1, order, 7)))
+        t = 10**9 + i * 10**6
+        bounds, fields = _Sink(), _Sink()
+        writer.write(
+            h.compute(q.copy(), d.copy(), [divmod(t, 10**9)], True, sigma=sig), bounds, fields
+        )
+        codes.append(step.answer(t, q, d, sig))
+        assert bounds.got == [step.bview.tobytes()] and fields.got == [step.fview.tobytes()]
+    if order >= 3:
+        assert set(codes) == {SteadyStateStep.OK, SteadyStateStep.OVER}
