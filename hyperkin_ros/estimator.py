@@ -427,16 +427,18 @@ class StreamEstimator:
     ``StreamEstimator(dof, order, *, window=0, degree=None, timeout=0.1, use_velocity=True,
     delay=0.0, time_base="auto")``.  ``window`` 0: self-tuned on a periodic clock
     (:func:`.causal_autofit.tune_stream`: window and degree per joint and derivative from the
-    last 4096 samples, after 64, 256, 1024, 4096 samples and then every 30 s of samples, the
+    last 4096 samples, after 64, 256, 1024, 4096 samples and then every 30 s of samples — a
+    retune due right after a gap waits for as many samples of the new segment — the
     work — 50–70 ms of CPU — spread over the following ~60 pushes, ≤ ~3 ms each); until the
     tuned taps answer (before the first tuning, and while a restarted segment refills their
     window) the least-squares polynomial fit over the last 64 samples, a segment's first 63
     being warm-up (with a delay: held until the 64th, then answered); on true irregular
-    stamps the fit over 15 samples.  ``window`` ≥ 1: that fixed polynomial
-    fit (``degree`` None = ``order``; ≥ ``order``).  ``timeout`` s: a longer gap between stamps
-    restarts the stream.  ``delay`` s: each sample is answered once the newest stamp is
-    ``delay`` past it (on a tuned clock: round(delay / period) samples later), by a fit over
-    samples on both sides of it; 0 = at once, one-sided.  ``time_base`` auto | stamps | uniform
+    stamps the fit over 15 samples.  ``window`` ≥ 1: that fixed polynomial fit (``degree`` None =
+    ``order``; ≥ ``order``).  ``timeout`` s: a longer gap between stamps restarts the stream.
+    ``delay`` s: each sample is answered once the newest stamp is ``delay`` past it (on a tuned
+    clock: round(delay / period) samples later), by a fit over samples on both sides of it;
+    0 = at once, one-sided; at most 2048 samples are held (a delay longer than 2048 periods
+    answers each sample 2048 samples later).  ``time_base`` auto | stamps | uniform
     (:func:`.autofit.time_base`).  σ: the tuned fit's predicted error (var + 2 bias²)^½, or the
     polynomial fit's least-squares σ from its residuals (the noise only).
 
@@ -511,6 +513,7 @@ class StreamEstimator:
         self._clock(self.window == 0)
         self._pushed = 0  # samples taken (the tuning schedule)
         self._next_tuning = _TUNE_AT[0] if self.window == 0 else np.inf
+        self._tune_need = _TUNE_AT[0]  # samples of the segment the next retune waits for
         self._shape = (self.dof,)
         self._answered = [None] * (h + 1)
         self._job = None  # the retune under way (a generator), or None
@@ -639,14 +642,19 @@ class StreamEstimator:
         self.tuning = None
 
     def _start_tuning(self):
+        """The retune due, once the segment holds the samples it was scheduled for (after a
+        gap: that many of the new segment; the taps in use answer meanwhile)."""
         K, st = self._k, self._st
+        m = int(min(st[K.ST_SEG], _HISTORY))
+        if m < self._tune_need:
+            return
         later = [n for n in _TUNE_AT if n > self._pushed]
         if later:
-            self._next_tuning = later[0]
+            self._next_tuning = self._tune_need = later[0]
         else:
             period = 1e-3 if self.tuning is None else self.tuning.period
             self._next_tuning = self._pushed + max(_HISTORY, int(_RETUNE_S / period))
-        m = int(min(st[K.ST_SEG], _HISTORY))
+            self._tune_need = _HISTORY
         end = int(st[K.ST_SLOT]) + _HISTORY
         t = self._t[end - m : end].copy()
         q = self._q[:, end - m : end].T.copy()

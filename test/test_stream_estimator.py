@@ -324,3 +324,36 @@ def test_start_up_and_restart_over_all_samples(model, delay):
     err = np.sqrt(np.mean((mj - exact_all[got]) ** 2, 0) / np.mean(exact_all**2, 0))
     assert err.max() < 0.3, err.max()
     assert np.all(sig[got] > 0)
+
+
+def test_retune_right_after_a_gap_keeps_the_taps(model):
+    """A gap 4 samples before the 1024-sample retune: the taps of the 256-sample tuning keep
+    answering (they used to be dropped for the 15-sample fit, ~1 000-1 700 % off in jerk here,
+    until the next retune 30 s later), and the retune waits for 1024 samples of the new
+    segment.  Worst link's RMS max_jerk error: < 50 % on samples 1100-2000 (the 256-sample
+    tuning: measured 22-28 %), < 10 % on 2200-2600 (after the postponed retune)."""
+    from hyperkin_ros.pipeline import Workspace, link_outputs
+
+    s = BE.stream(model, 23, seconds=2.6)
+    s["stamps"][1020:] += 2 * 10**8  # a restart: the retune due at 1024 sees 4 samples
+    est = StreamEstimator(7, 3)
+    n = len(s["stamps"])
+    out, got = np.zeros((n, 3, 7)), np.zeros(n, bool)
+    for i in range(n):
+        r = est.push(s["stamps"][i], s["q"][i], s["dq"][i])
+        k = np.searchsorted(s["stamps"], r.stamps)
+        out[k], got[k] = r.derivs, True
+        if i == 1100:
+            assert est.tuning is not None and est._job is None
+            first = est.tuning
+        if i == 2000:
+            assert est.tuning is first  # (no retune on 980 samples of the new segment)
+    assert est.resets == 1 and est.tuning is not first
+    ws = Workspace(model, 3)
+    for a, b, bound in ((1100, 2000, 0.5), (2200, 2600, 0.1)):
+        sel = got.copy()
+        sel[:a] = sel[b:] = False
+        exact = link_outputs(ws, s["q_exact"][sel], s["d_exact"][sel]).max_jerk
+        mj = link_outputs(ws, s["q"][sel], out[sel]).max_jerk
+        err = np.sqrt(np.mean((mj - exact) ** 2, 0) / np.mean(exact**2, 0))
+        assert err.max() < bound, (a, b, err.max())
