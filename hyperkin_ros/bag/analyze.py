@@ -2,9 +2,10 @@
 :class:`~hyperkin_ros.bag.steps.Analysis`.
 
 Three stages overlap, each on its own thread with one batch in flight, in order: the main
-thread reads and estimates batch i + 2 while the link stage computes batch i + 1 and the
-output stage writes the CSV of batch i and adds it to the summary (the compiled kernels and
-numpy's copies release the GIL, so the stages share both cores).  With an output bag the
+thread reads and estimates batch i + 2 while the link stage computes batch i + 1, piece by
+piece (``LinkStep.pieces``: its reused arrays hold one piece), and the output stage writes the
+CSV of each piece of batch i and adds it to the summary (the compiled kernels and numpy's
+copies release the GIL, so the stages share both cores).  With an output bag the
 outputs run on the link stage's thread after each batch's link step (the MCAP writer has its
 own fill and I/O threads).  Into sqlite3 everything runs on the main thread (one thread per
 connection).
@@ -73,17 +74,20 @@ def analyze_bag(bag, opts: AnalyzeOptions | None = None, **overrides) -> Analysi
     # pass, the writer's fill threads cost more CPU than they saved (bench_bag_ab: 0.75x per
     # CPU-second, 0.81x wall, 60 000-sample JointJet bag, 3 rounds)
     out_stage = Stage(an.outputs, an.threaded and not an.opts.out)
-    stage = Stage(lambda batch: out_stage.submit(an.link_results(batch)), an.threaded)
+
+    def links(batch):  # (on the link stage's thread: the main thread estimates meanwhile)
+        for piece in an.link_step.pieces(batch):
+            out_stage.submit(an.link_results(piece))
+
+    stage = Stage(links, an.threaded)
     ok = False
     try:
         for ch in an.chunks():
             for batch in an.estimate(ch):
-                for piece in an.link_step.pieces(batch):
-                    stage.submit(piece)
+                stage.submit(batch)
             an.progress.update(len(ch.stamps))
         for batch in an.estimate(None):
-            for piece in an.link_step.pieces(batch):
-                stage.submit(piece)
+            stage.submit(batch)
         stage.wait()
         out_stage.wait()
         an.summary.damage = damage_lines(an.reader, an.summary.messages)

@@ -60,9 +60,9 @@ class LinkStep:
     for batches; ``limit_confidence``: the workspaces' (see ``pipeline.Workspace``)."""
 
     SPLIT = 2048  # batches from this size are split over the threads
-    MAX_BATCH = 16384
-    """The largest batch a call takes (:meth:`pieces` cuts larger ones): the four workspaces'
-    reused arrays are ~5.5 kB per sample (iiwa, order 3): 2 × 90 MB at this size."""
+    MAX_BATCH = 20000
+    """The largest batch a call takes (:meth:`pieces` cuts larger ones; the default read chunk):
+    the workspaces' reused arrays are ~5.5 kB per sample (iiwa, order 3), 2 × 110 MB."""
 
     def __init__(
         self, model, order: int, links, limits: np.ndarray, geometry, limit_confidence=0.0
