@@ -388,6 +388,54 @@ def test_node_sigma_noisy_states_and_jets_and_bad_parameters(dds):
     assert all(jb.max_jerk_sigma == 0.0 for jb in r.got["b"][-1].links)
 
 
+def test_node_publishes_held_states_that_a_joint_jet_time_jump_answered(dds):
+    """A JointJet 5 s before the last one is a time jump: the 50 held JointState samples
+    are answered one-sided and published at once (with estimator.timeout 30 s no pause timer
+    would; they used to wait in the handler for the next JointState), before the jet's own
+    output."""
+    from hyperkin_ros.messages import joint_jet
+
+    def jet(t):
+        t = int(t)
+        return joint_jet(IIWA.joint_names, t, cubic(t), np.array([cubic(t, k) for k in (1, 2, 3)]))
+
+    r = dds(**{"estimator.timeout": "30.0"})
+    stamps = T0 + np.arange(120) * MS
+    r.jet.publish(jet(T0 - MS))  # (the JointJet stream's last stamp)
+    assert r.spin_until(lambda: len(r.got["b"]) >= 1, 20.0)
+    for s in stamps:
+        r.js.publish(_state_msg(s, cubic(s), cubic(s, 1)))
+        time.sleep(0.0005)
+    assert r.spin_until(lambda: len(r.got["b"]) >= 71, 60.0)
+    r.spin_until(lambda: False, 0.5)
+    assert len(r.got["b"]) == 71  # 50 held (delay 0.05 s at 1 kHz)
+    r.jet.publish(jet(T0 - 5000 * MS))
+    assert r.spin_until(lambda: len(r.got["b"]) >= 122 and len(r.got["f"]) >= 122, 20.0)
+    r.spin_until(lambda: False, 0.3)
+    want = [T0 - MS] + stamps.tolist() + [T0 - 5000 * MS]
+    assert _stamps(r.got["b"]) == want and _stamps(r.got["f"]) == want
+
+
+def test_node_pause_timer_counts_from_the_last_accepted_state(dds):
+    """Rejected JointStates (NaN positions, every 20 ms) after 120 good ones are no samples:
+    the pause timer answers the 50 held ones 0.1 s (estimator.timeout) after the last good one
+    while the rejected ones keep coming (it used to count from the last message of any kind,
+    so a stream of bad messages held them for as long as it lasted)."""
+    r = dds()
+    stamps = T0 + np.arange(120) * MS
+    for s in stamps:
+        r.js.publish(_state_msg(s, cubic(s), cubic(s, 1)))
+        time.sleep(0.0005)
+    assert r.spin_until(lambda: len(r.got["b"]) >= 70, 60.0)
+    bad = np.full(7, np.nan)
+    end, t = time.monotonic() + 3.0, int(stamps[-1])
+    while time.monotonic() < end and len(r.got["b"]) < 120:
+        t += 20 * MS
+        r.js.publish(_state_msg(t, bad, bad))
+        r.spin_until(lambda: False, 0.02)
+    assert _stamps(r.got["b"]) == stamps.tolist()
+
+
 def test_node_refuses_to_start_with_a_bad_estimator_parameter(tmp_path):
     from hyperkin_ros.demo import node_command
 

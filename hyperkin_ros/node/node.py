@@ -141,7 +141,6 @@ class HyperkinNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self.create_timer(self._diag_period, self._on_diagnostics_timer)
-        self._last_state_arrival = -math.inf  # monotonic time of the last JointState
         self._flush_timer = None
         self._start_flush_timer()
         if p(
@@ -489,7 +488,7 @@ class HyperkinNode(Node):
 
     def _on_flush_timer(self) -> None:
         h = self.handler
-        if h.held and time.monotonic() - self._last_state_arrival > h.config.estimator_timeout:
+        if h.held and time.monotonic() - h.last_state_arrival > h.config.estimator_timeout:
             self._guarded(
                 lambda _: self._finish(h.flush_joint_states(), 0, time.perf_counter()), None
             )
@@ -545,7 +544,8 @@ class HyperkinNode(Node):
             msgs = msgs[done:]
         elif reader is not None:
             self._reader = None
-        self._finish(self._general_jets(msgs), len(msgs), t0)
+        outs = self._general_jets(msgs)  # (a time jump answers the held JointStates: first)
+        self._finish(self.handler.take_flushed() + outs, len(msgs), t0)
 
     def _steady(self, reader, msgs, t0: float) -> int:
         """The leading JointJets of ``msgs`` that the steady step takes (their layout accepted
@@ -629,7 +629,6 @@ class HyperkinNode(Node):
     def _on_joint_state(self, raw):
         """One JointState (CDR bytes, read through the cached layout; or a message object)."""
         t0 = time.perf_counter()
-        self._last_state_arrival = time.monotonic()
         self._guarded(self._state, (raw, t0))
 
     def _state(self, arg):
