@@ -222,10 +222,12 @@ class _Sink:
 def test_answer_step_bytes_equal_compute_and_writer(order, confidence, links):
     """SteadyStateStep.answer on random answers (σ as large as the derivatives, so that the
     limit test at limit_confidence decides many samples) encodes the bytes that
-    InputHandler.compute + OutputWriter.write publish, over and under the limit."""
+    InputHandler.compute + OutputWriter.write publish, over and under the limit; a later
+    link_outputs without σ on the same reused arrays gives σ 0."""
     from hyperkin_ros.node.handler import HandlerConfig, InputHandler
     from hyperkin_ros.node.outputs import OutputWriter
     from hyperkin_ros.node.steady_states import SteadyStateStep
+    from hyperkin_ros.pipeline import link_outputs
 
     cfg = HandlerConfig(order=order, jerk_limit=8.0, limit_confidence=confidence, links=links)
     h = InputHandler(IIWA, cfg)
@@ -253,3 +255,7 @@ def test_answer_step_bytes_equal_compute_and_writer(order, confidence, links):
         assert bounds.got == [step.bview.tobytes()] and fields.got == [step.fview.tobytes()]
     if order >= 3:
         assert set(codes) == {SteadyStateStep.OK, SteadyStateStep.OVER}
+        assert step.result.max_jerk_sigma.max() > 0
+    # the workspace's reused arrays, which the step wrote σ into: zero σ for exact input
+    lo = link_outputs(ws, q, d, reuse=True)
+    assert lo.max_jerk_sigma is step.result.max_jerk_sigma and not lo.max_jerk_sigma.any()

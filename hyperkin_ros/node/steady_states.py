@@ -27,6 +27,7 @@ import numpy as np
 
 from .. import _link_kernel, _poe_kernel, _sigma_kernel, wire
 from .._jit import AVAILABLE, njit
+from ..pipeline import _owner
 
 __all__ = ["SteadyStateStep"]
 
@@ -206,6 +207,9 @@ class SteadyStateStep:
         self.bview = self.brows[0, : b.size]
         self._stamp = np.zeros(1, np.int64)
         self._fixed = _fixed(ws, writer, self.frows, self.brows)
+        # the reused σ array this step writes: marked for link_outputs (it zeroes it before a
+        # reuse without σ)
+        self._sigma_owner = id(_owner(self.result.max_jerk_sigma))
         n, dof = ws.order, ws.model.dof
         self._entry = _entry(
             (np.zeros((1, dof)), np.zeros((1, n, dof)), np.zeros((1, n, dof)), self._stamp)
@@ -245,6 +249,7 @@ class SteadyStateStep:
     def answer(self, stamp_ns: int, q, d, sig) -> int:
         """One answered sample (q (1, dof), d and sig (1, n, dof), C-contiguous float64)."""
         self._stamp[0] = stamp_ns
+        self.ws._sigma_dirty.add(self._sigma_owner)
         args = (q, d, sig, self._stamp) + self._fixed
         try:
             return self._entry(*args)
