@@ -1,13 +1,13 @@
 """The ``hyperkin`` node: rclpy plumbing around :class:`~hyperkin_ros.node.handler.InputHandler`.
 
-Subscriptions (JointJet raw, JointState, robot_description), parameters (declared and
+Subscriptions (JointJet raw, JointState raw, robot_description), parameters (declared and
 validated by :mod:`hyperkin_ros.node.params`), publishers of the two outputs (CDR bytes from
 :mod:`hyperkin_ros.node.outputs`), the lazy ~/markers and /diagnostics
 (:mod:`hyperkin_ros.node.diagnostics`).  Every sample's outputs come from the one pipeline.
 
 (Longer than the ~500-line guide: it is the one class that owns the node's state — endpoints,
-parameter callbacks, the steady JointJet path, markers — and splitting it would scatter that
-state over several objects that all need the node.)
+parameter callbacks, the steady JointJet and JointState paths, markers — and splitting it would
+scatter that state over several objects that all need the node.)
 """
 
 from __future__ import annotations
