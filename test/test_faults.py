@@ -75,6 +75,9 @@ class Rig:
             "publish_markers": False,
             "warn_throttle": 3600.0,
             "diagnostics_period": 0.1,
+            # JointState is best effort by default: the tests count its outputs per input
+            # exactly, so the node's subscription is reliable (its QoS override)
+            f"qos_overrides.{self.ns}/js.subscription.reliability": "reliable",
             **params,
         }
         self.node = HyperkinNode(
@@ -111,6 +114,8 @@ class Rig:
                 and self.sub_f.get_publisher_count()
             )
         )
+        (info,) = self.peer.get_subscriptions_info_by_topic(f"{self.ns}/js")
+        assert info.qos_profile.reliability.name == "RELIABLE", info.qos_profile
 
     def kill_publisher(self):
         self.ex.remove_node(self.peer)

@@ -108,6 +108,9 @@ def _node(context, ns, **params):
         "joint_states_topic": "js",
         "publish_markers": False,
         "diagnostics_period": 0.2,
+        # JointState is best effort by default: under load DDS may drop some of a burst, and
+        # the tests count outputs per input exactly (README "QoS": the override)
+        f"qos_overrides.{ns}/js.subscription.reliability": "reliable",
         **params,
     }
     return HyperkinNode(
@@ -156,7 +159,9 @@ def test_description_published_before_the_node_starts(context, publishers):
     """robot_description published (transient local, by another process) before a node with
     default model parameters (but a long timeout) starts: the node takes it (diagnostics name
     the topic as the source, hardware_id the URDF's robot name, status name "<node name>:
-    motion fields"), and the UR5's JointJet and JointState streams give outputs with its links."""
+    motion fields"), and the UR5's JointJet and JointState streams give outputs with its links:
+    every one of 120 JointStates (past the 64-sample warm-up and the 50 held for the default
+    delay, the last answered by the pause timer) once, in stamp order."""
     ns = "/" + _name("before")
     pub = publishers(f"{ns}/robot_description")
     pub.publish(UR5_PATH)
@@ -171,12 +176,14 @@ def test_description_published_before_the_node_starts(context, publishers):
         assert values["model"] == f"robot_description topic {ns}/robot_description"
         assert st.name == "hyperkin: motion fields" and st.hardware_id == "ur5_like"
         _ur5_jet_answered(peer, 10**9, 1)
-        # JointState: a cubic in time per joint (the estimator is exact for it), best effort
-        js = peer.node.create_publisher(JointState, "js", QoSProfile(depth=100))
+        # JointState: a cubic in time per joint (the estimator is exact for it), reliable
+        js = peer.node.create_publisher(JointState, "js", QoSProfile(depth=200))
         assert peer.spin_until(lambda: js.get_subscription_count() == 1)
+        (info,) = peer.node.get_subscriptions_info_by_topic(f"{ns}/js")
+        assert info.qos_profile.reliability.name == "RELIABLE", info.qos_profile
         rng = np.random.default_rng(5)
         c = rng.normal(size=(4, UR5.dof)) * np.array([[0.5], [0.4], [0.3], [0.2]])
-        for k in range(40):
+        for k in range(120):
             t = k * 1e-3
             q = c[0] + c[1] * t + c[2] * t**2 / 2 + c[3] * t**3 / 6
             v = c[1] + c[2] * t + c[3] * t**2 / 2
@@ -184,10 +191,13 @@ def test_description_published_before_the_node_starts(context, publishers):
             m.header.stamp.sec, m.header.stamp.nanosec = 2, k * 10**6
             js.publish(m)
             peer.settle(0.002)
-        assert peer.spin_until(lambda: len(peer.got["f"]) >= 1 + 20)
+        assert peer.spin_until(lambda: len(peer.got["f"]) >= 1 + 120)
         peer.settle(0.3)
         est = peer.got["f"][1:]
-        assert all(m.estimated for m in est) and len(est) <= 40
+        assert all(m.estimated for m in est)
+        assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in est] == [
+            (2, k * 10**6) for k in range(120)
+        ]
         assert all([lm.link for lm in m.links] == list(UR5.link_names[1:]) for m in est)
         del peer.got["d"][:]  # the statuses of the period after the stream
         st, values = _status(peer, lambda st, v: True)
