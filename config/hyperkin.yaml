@@ -57,8 +57,9 @@
       use_velocity: true           # fit JointState.velocity too (and publish it as the 1st derivative)
       delay: 0.05                  # [s] self-tuned fit: each sample's outputs wait until samples this much
       #                              later have arrived (fitted on both sides; stamped with the sample's own
-      #                              stamp); 0 = causal at the newest sample. Measured worst-link max_jerk
-      #                              error on the issue-15 1 kHz noisy streams: ~0.4 % at 0.05, ~7.6 % at 0
+      #                              stamp); 0 = causal at the newest sample; at most 2048 samples are held.
+      #                              Measured worst-link max_jerk error over DDS on the issue-15 1 kHz noisy
+      #                              streams, all outputs: 1.4 % at 0.05, 8.9 % at 0 (bench_estimation --node)
       time_base: auto              # auto | stamps (true sample times) | uniform (periodic clock, jittered stamps)
     limit_confidence: 0.0          # run time; exceeded when max_jerk - limit_confidence * max_jerk_sigma > limit
     #                                (0: max_jerk itself; 2: over the limit for sure at ~2 sigma)

@@ -243,7 +243,7 @@ PARAMETERS: tuple[Param, ...] = (
         0.05,
         "JointState estimator (self-tuned): publish each sample's fields once samples this many "
         "seconds after it have arrived, fitted on both sides, stamped with its own stamp "
-        "(0: causal at the newest sample)",
+        "(0: causal at the newest sample; at most 2048 samples are held)",
         read_only=False,
         check=_finite_ge(0, "estimator.delay"),
     ),
