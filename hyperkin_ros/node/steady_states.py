@@ -181,7 +181,6 @@ class SteadyStateStep:
             ws,
             writer,
         )
-        self.hasv = bool(hasv)
         cols = np.asarray(cols, dtype=np.int64)
         first = [layout.arrays["position"][0]] + ([layout.arrays["velocity"][0]] if hasv else [])
         self._gather = np.ascontiguousarray(np.array(first, np.int64)[:, None] + cols[None, :])
