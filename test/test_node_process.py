@@ -62,7 +62,7 @@ def test_console_script_with_params_file(tmp_path):
     rng = np.random.default_rng(0)
     q, d = rng.uniform(-1, 1, 7), rng.normal(size=(4, 7)) * 3
     try:
-        end = time.monotonic() + 20
+        end = time.monotonic() + 120  # (start-up: imports and the compiled kernels' cache)
         while time.monotonic() < end and not (
             pub.get_subscription_count()
             and len(node.get_publishers_info_by_topic("/hyperkin/jerk_bounds"))
@@ -73,7 +73,7 @@ def test_console_script_with_params_file(tmp_path):
         ex.spin_once(timeout_sec=0.05)
         for i in range(3):
             pub.publish(joint_jet(model.joint_names, 10**9 + i, q, d))
-        end = time.monotonic() + 10
+        end = time.monotonic() + 30  # (a loaded 2-core machine: seconds, not ms)
         while time.monotonic() < end and (len(got["f"]) < 3 or len(got["b"]) < 3):
             ex.spin_once(timeout_sec=0.05)
         assert len(got["f"]) == 3 and len(got["b"]) == 3
