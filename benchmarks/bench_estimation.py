@@ -240,7 +240,9 @@ def main():
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="offline methods, three cases")
     ap.add_argument("--bag", action="store_true", help="also hyperkin analyze on MCAP bags")
-    ap.add_argument("--only", default="", help="methods whose name contains this text")
+    ap.add_argument(
+        "--only", default="", help="methods (--node: streams) whose name contains this text"
+    )
     ap.add_argument("--speed", type=float, default=0, help="time the fit on a stream of S s")
     ap.add_argument("--node", action="store_true", help="the node over DDS (see above)")
     ap.add_argument(
@@ -468,6 +470,7 @@ def node_table(model, sc, args):
         ("1 kHz noisy (issue)", base),
         ("1 kHz noisy, no velocity", dict(base, velocity=False)),
     ]
+    cases = [c for c in cases if args.only in c[0]]  # (--only: streams whose name has it)
     print(
         f"{'stream':28s} {'node':26s} {'err %':>7s} {'w/o 1st s':>9s} {'2σ cov':>7s} "
         f"{'σ/|e|':>6s} {'outputs':>13s}  (published at {args.pace:g} x real time; "

@@ -311,7 +311,7 @@ _FALLBACK_WINDOW = 15  # the fixed fit on true irregular stamps
 _WARMUP = 64  # window 0, periodic clock (or not tuned yet): samples before the first answer
 _WARM_FIT = 64  # ... and the polynomial fit's window until the tuned taps answer
 _WARM_SPAN_NS = 64_000_000  # ... both at most the samples within 64 ms (at least 15)
-_TUNE_AT = (64, 256, 1024, 4096)  # tunings after these many samples, then every
+_TUNE_AT = (64, 128, 256, 1024, 4096)  # tunings after these many samples, then every
 _RETUNE_S = 30.0  # ... 30 s of samples (at least _HISTORY): ~50-70 ms of CPU each
 
 
@@ -427,7 +427,7 @@ class StreamEstimator:
     ``StreamEstimator(dof, order, *, window=0, degree=None, timeout=0.1, use_velocity=True,
     delay=0.0, time_base="auto")``.  ``window`` 0: self-tuned on a periodic clock
     (:func:`.causal_autofit.tune_stream`: window and degree per joint and derivative from the
-    last 4096 samples, after 64, 256, 1024, 4096 samples and then every 30 s of samples — a
+    last 4096 samples, after 64, 128, 256, 1024, 4096 samples and then every 30 s of samples — a
     retune due right after a gap waits for as many samples of the new segment — the
     work — 50–70 ms of CPU — spread over the following ~60 pushes, ≤ ~3 ms each); until the
     tuned taps answer (before the first tuning, and while a restarted segment refills their

@@ -357,3 +357,23 @@ def test_retune_right_after_a_gap_keeps_the_taps(model):
         mj = link_outputs(ws, s["q"][sel], out[sel]).max_jerk
         err = np.sqrt(np.mean((mj - exact) ** 2, 0) / np.mean(exact**2, 0))
         assert err.max() < bound, (a, b, err.max())
+
+
+def test_delay_tuned_early_without_velocities(model):
+    """At a 50 ms delay the 64-sample tuning has too few samples for a window longer than
+    2 × 50: a tuning after 128 samples gives the taps before the 256th (the polynomial fit of
+    64 samples without velocities answered until then).  Every sample answered by push of a
+    1.1 s stream without velocities (seed 3): worst link's RMS max_jerk error < 10 %
+    (measured 3.1 %; 106.6 % without the 128-sample tuning)."""
+    from hyperkin_ros.pipeline import Workspace, link_outputs
+
+    ws = Workspace(model, 3)
+    s = BE.stream(model, 3, seconds=1.1, velocity=False)
+    est = StreamEstimator(7, 3, delay=0.05)
+    out, _, got = stream_run(s, est)
+    assert got.all()
+    got[-50:] = False  # (held at the end, 50 ms at 1 kHz: answered one-sided by the flush)
+    exact = link_outputs(ws, s["q_exact"][got], s["d_exact"][got]).max_jerk
+    mj = link_outputs(ws, s["q"][got], out[got]).max_jerk
+    err = np.sqrt(np.mean((mj - exact) ** 2, 0) / np.mean(exact**2, 0))
+    assert err.max() < 0.1, err.max()
