@@ -165,7 +165,9 @@ class _ModelState:
 class InputHandler:
     """Validate + compute, without ROS.  ``handle_joint_jet(msg)`` / ``handle_joint_jets(msgs)`` /
     ``handle_joint_state(msg)`` return :class:`Output` or :class:`Rejection` (JointStates split
-    over several messages: ``handle_joint_state_merged(msg)``, a list); counters in
+    over several messages: ``handle_joint_state_merged(msg)``, a list; an already decoded,
+    model-ordered JointState sample: ``estimate_joint_state``, its answers computed by the
+    caller, then ``joint_states_computed``); counters in
     ``accepted``, ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name), losses
     in ``lost_seq``, ``seq_restarts``, ``suspected_lost``, ``stream_gaps``."""
 
