@@ -385,3 +385,31 @@ def test_summary_files_without_pyarrow_only_csv(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     assert write_summary_parquet(rows, tmp_path / "t.parquet") is False
     assert not (tmp_path / "t.parquet").exists()
+
+
+def test_local_workers_share_out_the_link_threads(monkeypatch):
+    """Each LocalCluster worker process gets HYPERKIN_THREADS = the CPUs shared out over the
+    workers, at least 2 (the two-half split), so threads do not grow as workers × CPUs; an
+    explicit HYPERKIN_THREADS is passed through."""
+    from hyperkin_ros import _jit
+    from hyperkin_ros.bag.fleet import link_threads, open_client
+
+    monkeypatch.delenv("HYPERKIN_THREADS", raising=False)
+    cpus = _jit.worker_threads()
+    assert link_threads(1) == max(2, cpus) and link_threads(10_000) == 2
+    assert link_threads(2) == max(2, cpus // 2)
+    monkeypatch.setenv("HYPERKIN_THREADS", "3")
+    assert link_threads(64) == 3
+    monkeypatch.delenv("HYPERKIN_THREADS")
+    with open_client(workers=2) as client:
+        got = client.run(lambda: os.environ.get("HYPERKIN_THREADS"))
+    assert sorted(got.values()) == [str(max(2, cpus // 2))] * 2, got
+
+
+def test_a_bad_thread_count_is_one_line_before_any_cluster(
+    fleet_bags, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setenv("HYPERKIN_THREADS", "0")
+    line = one_line(capsys, ["fleet", str(fleet_bags), "--out", str(tmp_path / "o")])
+    assert "HYPERKIN_THREADS must be an integer >= 1, got '0'" in line
+    assert not (tmp_path / "o").exists()

@@ -1,13 +1,14 @@
 """Many bags on Dask: ``hyperkin fleet`` (:func:`run_fleet`), one ``distributed`` task per bag.
 
 The client finds the bags (:mod:`.discover`), checks the options once, and submits
-:func:`bag_task` for each bag to a ``LocalCluster`` of worker processes (one thread each) or to
-an existing scheduler.  Each task runs :func:`~hyperkin_ros.bag.analyze.analyze_bag` with the
-outputs in a private directory under ``DIR/.partial/`` and renames it to ``DIR/<bag name>/`` when
-done, so a task retried after its worker died leaves one complete result.  A bag that fails is a
-summary row with its error.  The summary (one row per bag and link) goes to ``DIR/summary.csv``
-and, when pyarrow is importable, ``DIR/summary.parquet``, ordered by bag path whatever the order
-of completion.  Dask is imported only here and only when a fleet runs (the ``fleet`` extra).
+:func:`bag_task` for each bag to a ``LocalCluster`` of worker processes (one Dask thread each;
+the link stage's threads: :func:`link_threads`) or to an existing scheduler.  Each task runs
+:func:`~hyperkin_ros.bag.analyze.analyze_bag` with the outputs in a private directory under
+``DIR/.partial/`` and renames it to ``DIR/<bag name>/`` when done, so a task retried after its
+worker died leaves one complete result.  A bag that fails is a summary row with its error.  The
+summary (one row per bag and link) goes to ``DIR/summary.csv`` and, when pyarrow is importable,
+``DIR/summary.parquet``, ordered by bag path whatever the order of completion.  Dask is imported
+only here and only when a fleet runs (the ``fleet`` extra).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .. import _jit
 from .discover import RESERVED, discover_bags
 from .options import AnalyzeOptions, robot, validated
 
@@ -255,10 +257,20 @@ def _distributed():
     return distributed
 
 
+def link_threads(workers: int) -> int:
+    """Link-stage threads of each of ``workers`` local worker processes (``HYPERKIN_THREADS``
+    when set, else the CPUs shared out, at least 2: the analysis's two-half split), so the
+    threads do not grow as workers × CPUs on a large host."""
+    if os.environ.get("HYPERKIN_THREADS", "").strip():
+        return _jit.worker_threads()
+    return max(2, _jit.worker_threads() // max(1, workers))
+
+
 @contextmanager
 def open_client(scheduler=None, workers=None):
     """A ``distributed.Client`` of the scheduler at ``scheduler``, or of a new ``LocalCluster``
-    with ``workers`` processes of one thread (default: one per CPU), closed afterwards."""
+    with ``workers`` processes (default: one per CPU) of one Dask thread, each analysis
+    splitting its link stage over :func:`link_threads` threads; closed afterwards."""
     distributed = _distributed()
     if scheduler:
         try:
@@ -280,6 +292,7 @@ def open_client(scheduler=None, workers=None):
             processes=True,
             dashboard_address=":0",
             silence_logs=logging.ERROR,
+            env={"HYPERKIN_THREADS": str(link_threads(n))},
         )
     except (RuntimeError, OSError, TimeoutError) as exc:
         raise ValueError(f"cannot start a local Dask cluster of {n} workers: {exc}") from None
@@ -311,6 +324,7 @@ def _checked(opts, files):
     from ..urdf import load_urdf
 
     opts = validated(opts, {})
+    _jit.worker_threads()  # a bad HYPERKIN_THREADS: one error before any task
     bad = sorted(set(files) - set(FILES))
     if bad:
         raise ValueError(f"unknown fleet output {bad[0]!r} ({', '.join(FILES)})")
