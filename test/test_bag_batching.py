@@ -101,6 +101,27 @@ def test_a_failed_fill_keeps_nothing_of_its_call(tmp_path, small_chunks):
     assert [m[2] for m in msgs[::2]] == [bytes(rows[0][i]) for i in keep]
 
 
+def test_the_caller_may_reuse_its_log_time_buffer(tmp_path, small_chunks):
+    """write() keeps no view of ``log_times``: calls of 5 samples from one reused buffer, spoilt
+    after each call, give the bag of one call (chunk times and message indexes included)."""
+    lt, rows = _rows(N)
+    ref = _write(tmp_path / "ref" / "bag", [N], lt, rows).read_bytes()
+    w = mcap_writer.McapBagWriter(tmp_path / "reuse" / "bag", TOPICS, B.typestore())
+    buf = np.empty(5, np.int64)
+    for s in range(0, N, 5):
+
+        def fill(a, b, views, s=s):
+            for v, r in zip(views, rows):
+                v[:, : r.shape[1]] = r[s + a : s + b]
+
+        buf[:] = lt[s : s + 5]
+        w.write(buf, fill)
+        buf[:] = -1
+    w.close()
+    (f,) = (tmp_path / "reuse" / "bag").glob("*.mcap")
+    assert f.read_bytes() == ref
+
+
 def test_link_pieces_and_halves_do_not_change_the_outputs(tmp_path, monkeypatch):
     """A JointState bag (the self-tuned fit hands the link stage one batch per 65 536 samples, so
     pieces are cut) and a JointJet bag: CSV, output bag and summary equal whatever

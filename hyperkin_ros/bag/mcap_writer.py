@@ -259,7 +259,7 @@ class McapBagWriter:
             self._fill_rows(fill, *jobs[0])
         # filled (after an error in fill, nothing of this call is kept): complete chunks out
         for ch, row, s, e, lt in jobs:
-            ch.lts.append(lt)
+            ch.lts.append(lt.copy())  # (the caller may reuse log_times)
             ch.k = row + e - s
             if ch.k == rpc:
                 self._index(ch)
