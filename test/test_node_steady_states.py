@@ -253,6 +253,13 @@ def test_answer_step_bytes_equal_compute_and_writer(order, confidence, links):
         )
         codes.append(step.answer(t, q, d, sig))
         assert bounds.got == [step.bview.tobytes()] and fields.got == [step.fview.tobytes()]
+        if i % 40 == 0:  # strided and Fortran-ordered answers: the same bytes
+            wide = np.zeros((1, order, 14))
+            wide[:, :, ::2] = d
+            for args in ((q, wide[:, :, ::2], sig), (q, d, np.asfortranarray(sig))):
+                step.answer(t, *args)
+                assert step.bview.tobytes() == bounds.got[0]
+                assert step.fview.tobytes() == fields.got[0]
     if order >= 3:
         assert set(codes) == {SteadyStateStep.OK, SteadyStateStep.OVER}
         assert step.result.max_jerk_sigma.max() > 0

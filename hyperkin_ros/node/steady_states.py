@@ -144,6 +144,11 @@ def _fixed(ws, writer, frows, brows) -> tuple:
     )
 
 
+def _c_f64(x) -> bool:
+    """``x`` is a C-contiguous float64 array (what the compiled entries are typed for)."""
+    return type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous
+
+
 def _entry(args):
     """The compiled :func:`_answer_step` for exactly these arguments' types (called directly
     it skips numba's per-call type dispatch)."""
@@ -246,15 +251,16 @@ class SteadyStateStep:
         return stamp
 
     def answer(self, stamp_ns: int, q, d, sig) -> int:
-        """One answered sample (q (1, dof), d and sig (1, n, dof), C-contiguous float64)."""
+        """One answered sample: q (1, dof), d and sig (1, n, dof), made C-contiguous float64
+        here when they are not (the compiled entry is typed for exactly that and checks
+        nothing: a strided view would be read as if contiguous); another shape raises."""
+        if not (_c_f64(q) and _c_f64(d) and _c_f64(sig)):
+            q, d, sig = (np.ascontiguousarray(x, dtype=np.float64) for x in (q, d, sig))
+        if q.ndim != 2 or d.ndim != 3 or sig.ndim != 3:
+            raise ValueError(f"answer shapes {q.shape}, {d.shape}, {sig.shape}")
         self._stamp[0] = stamp_ns
         self.ws._sigma_dirty.add(self._sigma_owner)
-        args = (q, d, sig, self._stamp) + self._fixed
-        try:
-            return self._entry(*args)
-        except TypeError:  # answers of other array types (a fixed-window fit's): their entry
-            self._entry = _entry(args)
-            return self._entry(*args)
+        return self._entry(q, d, sig, self._stamp, *self._fixed)
 
     @staticmethod
     def warm(ws, writer) -> None:
