@@ -643,10 +643,14 @@ class StreamEstimator:
 
     def _start_tuning(self):
         """The retune due, once the segment holds the samples it was scheduled for (after a
-        gap: that many of the new segment; the taps in use answer meanwhile)."""
+        gap: that many of the new segment; the taps in use answer meanwhile).  A stream whose
+        segments never grow that long (a gap more often than every ``_HISTORY`` samples) is
+        retuned once the retune is ``_tune_need`` samples overdue, on a segment of at least
+        ``_TUNE_AT[3]`` samples (enough for any window), so it is not left on old taps."""
         K, st = self._k, self._st
         m = int(min(st[K.ST_SEG], _HISTORY))
-        if m < self._tune_need:
+        overdue = self._pushed - self._next_tuning >= self._tune_need
+        if m < self._tune_need and not (overdue and m >= _TUNE_AT[3]):
             return
         later = [n for n in _TUNE_AT if n > self._pushed]
         if later:

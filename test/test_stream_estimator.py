@@ -359,6 +359,26 @@ def test_retune_right_after_a_gap_keeps_the_taps(model):
         assert err.max() < bound, (a, b, err.max())
 
 
+def test_retuned_on_a_stream_with_a_gap_every_3_s():
+    """A 0.2 s pause (> estimator.timeout) every 3 000 samples of a 1 kHz stream: the segments
+    never reach the 4 096 samples a late retune waits for, yet the stream is retuned about every
+    30 s (it was left on the 1 024-sample tuning for good)."""
+    rng = np.random.default_rng(0)
+    est = StreamEstimator(7, 3)
+    t, last, changes = 0, None, []
+    for i in range(120_000):
+        t += 10**6 if i % 3000 else 2 * 10**8
+        x = t * 1e-9
+        q = np.sin(x + np.arange(7)) + 1e-5 * rng.standard_normal(7)
+        est.push(t, q, np.cos(x + np.arange(7)))
+        if est.tuning is not last:
+            last = est.tuning
+            changes.append(i)
+    late = [i for i in changes if i > 4096]
+    assert est.resets == 39 and len(late) >= 3, changes
+    assert all(25_000 <= b - a <= 40_000 for a, b in zip(late, late[1:])), changes
+
+
 def test_delay_tuned_early_without_velocities(model):
     """At a 50 ms delay the 64-sample tuning has too few samples for a window longer than
     2 × 50: a tuning after 128 samples gives the taps before the 256th (the polynomial fit of
