@@ -145,17 +145,21 @@ if AVAILABLE:  # pragma: no cover - depends on the environment
     _step = njit(_step)
 
 
+def link_take(ws) -> np.ndarray:
+    """The model links the compiled gather copies out (int64), or none (empty) when the
+    workspace keeps every link (``ws._take`` a slice: no gather)."""
+    if isinstance(ws._take, slice):
+        return np.zeros(0, np.int64)
+    return np.ascontiguousarray(ws.links, dtype=np.int64)
+
+
 def _fixed(read, ws, writer, frows, brows) -> tuple:
     """The arguments of :func:`_step` after ``nd``: the reader's (``read``), then the POE
     kernel's, link_pass's (``Workspace.pass_args``), the gather's and both encoders' (the bounds'
     with its own zero ``max_jerk_sigma``: a JointJet is exact, whatever the workspace's reused
     arrays last held)."""
     fields, buf, result = ws.reused(1)
-    take = (
-        np.zeros(0, np.int64)
-        if isinstance(ws._take, slice)
-        else np.ascontiguousarray(ws.links, dtype=np.int64)
-    )
+    take = link_take(ws)
     f, b = writer.fields, writer.bounds
     return (
         read

@@ -28,6 +28,7 @@ import numpy as np
 from .. import _link_kernel, _poe_kernel, _sigma_kernel, wire
 from .._jit import AVAILABLE, njit
 from ..pipeline import _owner
+from .steady import link_take
 
 __all__ = ["SteadyStateStep"]
 
@@ -124,11 +125,7 @@ def _fixed(ws, writer, frows, brows) -> tuple:
     """The arguments of :func:`_answer_step` after ``stamp``, on the workspace's reused arrays
     for one sample and the encoders' rows ``frows``/``brows``."""
     fields, buf, r = ws.reused(1)
-    take = (
-        np.zeros(0, np.int64)
-        if isinstance(ws._take, slice)
-        else np.ascontiguousarray(ws.links, dtype=np.int64)
-    )
+    take = link_take(ws)
     f, b = writer.fields, writer.bounds
     return (
         np.ones(1, np.uint8),  # estimated: true
