@@ -513,6 +513,7 @@ class StreamEstimator:
         self._clock(self.window == 0)
         self._pushed = 0  # samples taken (the tuning schedule)
         self._next_tuning = _TUNE_AT[0] if self.window == 0 else np.inf
+        self._check_at = self._next_tuning  # the push that looks at it next (while it waits)
         self._tune_need = _TUNE_AT[0]  # samples of the segment the next retune waits for
         self._shape = (self.dof,)
         self._answered = [None] * (h + 1)
@@ -594,7 +595,7 @@ class StreamEstimator:
         self._pushed += 1
         if self._job is not None:
             self._step()
-        elif self._pushed >= self._next_tuning:
+        elif self._pushed >= self._check_at:
             self._start_tuning()
         a = self._answered[k]
         if a is None:  # views of the output rows 0..k-1 (the buffers never move)
@@ -649,16 +650,21 @@ class StreamEstimator:
         ``_TUNE_AT[3]`` samples (enough for any window), so it is not left on old taps."""
         K, st = self._k, self._st
         m = int(min(st[K.ST_SEG], _HISTORY))
-        overdue = self._pushed - self._next_tuning >= self._tune_need
-        if m < self._tune_need and not (overdue and m >= _TUNE_AT[3]):
+        need, pushed = self._tune_need, self._pushed
+        overdue = pushed - self._next_tuning >= need
+        if m < need and not (overdue and m >= _TUNE_AT[3]):
+            # the first push at which either can hold (a segment grows by one per push)
+            opens = max(self._next_tuning + need - pushed, _TUNE_AT[3] - m)
+            self._check_at = pushed + min(need - m, opens)
             return
-        later = [n for n in _TUNE_AT if n > self._pushed]
+        later = [n for n in _TUNE_AT if n > pushed]
         if later:
             self._next_tuning = self._tune_need = later[0]
         else:
             period = 1e-3 if self.tuning is None else self.tuning.period
-            self._next_tuning = self._pushed + max(_HISTORY, int(_RETUNE_S / period))
+            self._next_tuning = pushed + max(_HISTORY, int(_RETUNE_S / period))
             self._tune_need = _HISTORY
+        self._check_at = self._next_tuning
         end = int(st[K.ST_SLOT]) + _HISTORY
         t = self._t[end - m : end].copy()
         q = self._q[:, end - m : end].T.copy()

@@ -362,9 +362,17 @@ def test_retune_right_after_a_gap_keeps_the_taps(model):
 def test_retuned_on_a_stream_with_a_gap_every_3_s():
     """A 0.2 s pause (> estimator.timeout) every 3 000 samples of a 1 kHz stream: the segments
     never reach the 4 096 samples a late retune waits for, yet the stream is retuned about every
-    30 s (it was left on the 1 024-sample tuning for good)."""
+    30 s (it was left on the 1 024-sample tuning for good); while a retune waits, the pushes
+    do not look at it each time (8 934 looks before, 11 now)."""
     rng = np.random.default_rng(0)
     est = StreamEstimator(7, 3)
+    looks, start = [0], est._start_tuning
+
+    def counted():
+        looks[0] += 1
+        start()
+
+    est._start_tuning = counted
     t, last, changes = 0, None, []
     for i in range(120_000):
         t += 10**6 if i % 3000 else 2 * 10**8
@@ -377,6 +385,7 @@ def test_retuned_on_a_stream_with_a_gap_every_3_s():
     late = [i for i in changes if i > 4096]
     assert est.resets == 39 and len(late) >= 3, changes
     assert all(25_000 <= b - a <= 40_000 for a, b in zip(late, late[1:])), changes
+    assert looks[0] < 40, looks
 
 
 def test_delay_tuned_early_without_velocities(model):
