@@ -7,6 +7,10 @@ its JointJet/JointState streams give outputs with the UR5's links and numbers (K
 and hyperkin_ros.bounds with the fallback capsules); a bad URDF published later is refused and
 the old model kept; ``robot_description_timeout`` falls back to the bundled iiwa with a WARN
 (``0``: waits forever, diagnostics ERROR), and a description arriving later replaces it.
+
+Every node under test has a name of its own: /diagnostics is one global topic on which other
+test nodes of the domain publish "hyperkin..." statuses too, so :func:`_status` takes only
+the status "<that name>: motion fields" (README "Diagnostics").
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
+import test_node_behaviour  # noqa: E402
+from hyperkin_ros.demo import node_command  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.messages import joint_jet  # noqa: E402
 from hyperkin_ros.node import HyperkinNode  # noqa: E402
@@ -102,7 +108,17 @@ def publishers():
         p.close()
 
 
-def _node(context, ns, **params):
+def _named(name: str) -> list[str]:
+    """ROS arguments that name the node ``name`` and keep its outputs where Peer listens
+    (``<ns>/hyperkin/...``: the node's private topics follow its name)."""
+    args = ["--ros-args", "-r", f"__node:={name}"]
+    for topic in ("motion_fields", "jerk_bounds", "markers"):
+        args += ["-r", f"~/{topic}:=hyperkin/{topic}"]
+    return args
+
+
+def _node(context, ns, name, **params):
+    """An in-process node named ``name`` in namespace ``ns``."""
     over = {
         "joint_jet_topic": "jet",
         "joint_states_topic": "js",
@@ -115,19 +131,21 @@ def _node(context, ns, **params):
     }
     return HyperkinNode(
         context=context,
+        cli_args=_named(name),
         namespace=ns,
         parameter_overrides=[Parameter(k, value=v) for k, v in over.items()],
     )
 
 
-def _status(peer, pred, timeout=20.0, proc=None):
-    """The first hyperkin DiagnosticStatus on /diagnostics for which ``pred(status, values)``."""
-    found = []
+def _status(peer, name, pred, timeout=20.0, proc=None):
+    """The first DiagnosticStatus on /diagnostics of the node named ``name`` (status
+    "<name>: motion fields") for which ``pred(status, values)``."""
+    found, want = [], f"{name}: motion fields"
 
     def look():
         for arr in peer.got["d"]:
             for st in arr.status:
-                if st.name.startswith("hyperkin"):
+                if st.name == want:
                     values = {kv.key: kv.value for kv in st.values}
                     if pred(st, values):
                         found.append((st, values))
@@ -166,15 +184,16 @@ def test_description_published_before_the_node_starts(context, publishers):
     pub = publishers(f"{ns}/robot_description")
     pub.publish(UR5_PATH)
     # (the default 2 s fallback would race DDS discovery on a loaded 2-core machine)
-    node = _node(context, ns, robot_description_timeout=60.0)
+    name = _name("hk")
+    node = _node(context, ns, name, robot_description_timeout=60.0)
     peer = Peer(context, ns, node)
     try:
         peer.connected()
         t0 = time.monotonic()
-        st, values = _status(peer, lambda st, v: v["model"] != "none")
+        st, values = _status(peer, name, lambda st, v: v["model"] != "none")
         print(f"\nmodel after {time.monotonic() - t0:.2f} s: {values['model']}")
         assert values["model"] == f"robot_description topic {ns}/robot_description"
-        assert st.name == "hyperkin: motion fields" and st.hardware_id == "ur5_like"
+        assert st.name == f"{name}: motion fields" and st.hardware_id == "ur5_like"
         _ur5_jet_answered(peer, 10**9, 1)
         # JointState: a cubic in time per joint (the estimator is exact for it), reliable
         js = peer.node.create_publisher(JointState, "js", QoSProfile(depth=200))
@@ -200,7 +219,7 @@ def test_description_published_before_the_node_starts(context, publishers):
         ]
         assert all([lm.link for lm in m.links] == list(UR5.link_names[1:]) for m in est)
         del peer.got["d"][:]  # the statuses of the period after the stream
-        st, values = _status(peer, lambda st, v: True)
+        st, values = _status(peer, name, lambda st, v: True)
         assert _level(st) == 0 and st.message.startswith("ok: "), st.message
         assert values["published"] == str(len(peer.got["f"])) and values["rejected"] == str(
             int(values["rejected.estimator_warmup"])
@@ -218,16 +237,17 @@ def test_description_after_start_waits_forever_then_refuses_bad_ones(
     is not a tree and one whose mesh is a (sparse) 3 GB file: both refused (models_refused, the
     reason naming the file and the cap), the UR5 kept and still answered."""
     ns = "/" + _name("after")
-    node = _node(context, ns, robot_description_timeout=0.0)
+    name = _name("hk")
+    node = _node(context, ns, name, robot_description_timeout=0.0)
     peer = Peer(context, ns, node)
     try:
         peer.connected()
         peer.jet.publish(joint_jet(IIWA.joint_names, 10**9, *_sample(np.random.default_rng(1))))
         t0 = time.monotonic()
-        st, values = _status(peer, lambda st, v: v["rejected.no_model"] == "1")
+        st, values = _status(peer, name, lambda st, v: v["rejected.no_model"] == "1")
         peer.settle(max(0.0, 2.5 - (time.monotonic() - t0)))  # past the default 2 s timeout
         n0 = len(peer.got["d"])
-        st, values = _status(peer, lambda st, v: True and len(peer.got["d"]) > n0)
+        st, values = _status(peer, name, lambda st, v: True and len(peer.got["d"]) > n0)
         assert _level(st) == 2 and st.message == (
             f"no robot model: waiting for robot_description on {ns}/robot_description "
             "(robot_description_timeout 0: no fallback)"
@@ -236,10 +256,10 @@ def test_description_after_start_waits_forever_then_refuses_bad_ones(
         assert peer.got["f"] == []
         pub = publishers(f"{ns}/robot_description")
         pub.publish(UR5_PATH)
-        _status(peer, lambda st, v: v["model"] != "none")
+        _status(peer, name, lambda st, v: v["model"] != "none")
         _ur5_jet_answered(peer, 2 * 10**9, 1)
         pub.publish(URDF / "broken_cycle.urdf")
-        st, values = _status(peer, lambda st, v: v["models_refused"] == "1")
+        st, values = _status(peer, name, lambda st, v: v["models_refused"] == "1")
         assert "cycle" in values["model_refused_reason"].lower(), values
         big = tmp_path / "huge.stl"
         with open(big, "wb") as fh:
@@ -251,7 +271,7 @@ def test_description_after_start_waits_forever_then_refuses_bad_ones(
             )
         )
         pub.publish(hostile)
-        st, values = _status(peer, lambda st, v: v["models_refused"] == "2")
+        st, values = _status(peer, name, lambda st, v: v["models_refused"] == "2")
         reason = values["model_refused_reason"]
         assert str(big) in reason and "3221225472 bytes" in reason, reason
         assert "over the cap of 67108864 bytes (64 MiB)" in reason, reason
@@ -262,12 +282,14 @@ def test_description_after_start_waits_forever_then_refuses_bad_ones(
 
 
 def test_timeout_falls_back_to_the_bundled_model_then_a_description_replaces_it(
-    context, publishers, tmp_path
+    context, publishers, tmp_path, monkeypatch
 ):
     """The node process with default model parameters and robot_description_timeout 1 s, no
     description: after ~1 s a WARN in its log says it uses the bundled iiwa7, diagnostics name
     that source, iiwa samples are answered; a UR5 description published later replaces it."""
-    ns = _name("fallback")
+    ns, name = _name("fallback"), _name("hk")
+    # (NodeProcess adds a --ros-args section of its own after these)
+    monkeypatch.setattr(test_node_behaviour, "node_command", lambda: node_command() + _named(name))
     np_ = NodeProcess(
         tmp_path,
         ns,
@@ -279,7 +301,7 @@ def test_timeout_falls_back_to_the_bundled_model_then_a_description_replaces_it(
     try:
         np_.wait_ready()
         peer.connected(proc=np_.proc)
-        st, values = _status(peer, lambda st, v: v["model"] != "none", proc=np_.proc)
+        st, values = _status(peer, name, lambda st, v: v["model"] != "none", proc=np_.proc)
         assert values["model"] == "bundled iiwa7 (fallback: no robot_description within 1 s)"
         assert st.hardware_id == "iiwa7"
         warn = [ln for ln in np_.log().splitlines() if "using the bundled iiwa7" in ln]
@@ -291,7 +313,7 @@ def test_timeout_falls_back_to_the_bundled_model_then_a_description_replaces_it(
         check_outputs(peer.got["f"][0], peer.got["b"][0], IIWA, q, d, 10**9)
         pub = publishers(f"/{ns}/robot_description")
         pub.publish(UR5_PATH)
-        _status(peer, lambda st, v: v["model"].startswith("robot_description topic"))
+        _status(peer, name, lambda st, v: v["model"].startswith("robot_description topic"))
         _ur5_jet_answered(peer, 2 * 10**9, 2)
         log = np_.log()
         assert (
@@ -321,7 +343,7 @@ def test_description_subscription_qos_and_when_there_is_none(context):
     try:
         for params, want in cases:
             ns = "/" + _name("graph")
-            nodes.append(_node(context, ns, **params))
+            nodes.append(_node(context, ns, _name("hk"), **params))
             topic = f"{ns}/robot_description"
             end = time.monotonic() + 10
             infos = []
