@@ -212,7 +212,7 @@ def _extensions():
 
     return [
         import_module(f"{__package__}.{name}").register
-        for name in ("bag.cli", "bag.fleet_cli")
+        for name in ("bag.cli", "bag.fleet_cli", "envelope.cli")
         if find_spec(f"{__package__}.{name}") is not None
     ]
 
