@@ -1,13 +1,13 @@
 """The time-scaling inverse of the envelope: the joint limits that keep a Cartesian budget.
 
-Running every motion s times faster, q_s(t) = q(s·t), multiplies the k-th joint derivative by
-s^k (q_s⁽ᵏ⁾(t) = s^k q⁽ᵏ⁾(s·t)), so the limits (s·v, s²·a, s³·j) admit exactly the states
-(q, s·q̇, s²·q̈, s³·q⃛) of the states the limits (v, a, j) admit. The order-j field is a sum
-of products of joint derivatives whose orders add up to j (paper eq. 53–57: the ε^j
-coefficient of the multidual product), so at the scaled state it is s^j times the field at
-the original one, at every point of every link. The order-j envelope under the scaled limits
-is therefore exactly s^j times the envelope under the original ones (its rigorous ``upper``,
-its witness value ``lower``, for every link); no new search is needed.
+Running every motion s times faster, q_s(t) = q(s·t), moves every body point along the same
+path s times faster: r_s(t) = r(s·t), so its j-th derivative (the order-j field a_j + Φ_j r,
+paper eq. 35–36) is r_s⁽ʲ⁾(t) = s^j r⁽ʲ⁾(s·t), and the joint derivatives are
+q_s⁽ᵏ⁾(t) = s^k q⁽ᵏ⁾(s·t). The limits (s·v, s²·a, s³·j) therefore admit exactly the states
+(q, s·q̇, s²·q̈, s³·q⃛) of the states the limits (v, a, j) admit, and the order-j envelope under
+the scaled limits is exactly s^j times the envelope under the original ones (its maximum,
+its rigorous ``upper``, its witness value ``lower``, for every link and every point); no new
+search is needed. Only float rounding of s^k·limit separates the two.
 """
 
 from __future__ import annotations
