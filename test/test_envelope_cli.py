@@ -132,13 +132,19 @@ def stand_in(model, limits, *, links=None, order=3, gap=0.05, time_limit=None, p
 @pytest.fixture
 def work(tmp_path, monkeypatch):
     (tmp_path / "limits.yaml").write_text(LIMITS_YAML)
+    (tmp_path / "nojerk.yaml").write_text(
+        LIMITS_YAML.replace("has_jerk_limits: true", "has_jerk_limits: false", 1)
+    )
     monkeypatch.setattr(envelope_cli, "_search", lambda: stand_in)
     monkeypatch.chdir(tmp_path)
     return tmp_path
 
 
 def run_main(argv, capsys):
-    rc = main(["envelope", "--urdf", str(PLANAR), "--limits", "limits.yaml"] + argv)
+    try:
+        rc = main(["envelope", "--urdf", str(PLANAR), "--limits", "limits.yaml"] + argv)
+    except SystemExit as exc:  # argparse's mistakes
+        rc = exc.code
     out, err = capsys.readouterr()
     return rc, out, err
 
@@ -329,6 +335,13 @@ def test_budget_scale_library():
         with pytest.raises(ValueError) as exc:
             budget_scale(env, budgets, order=order)
         assert str(exc.value) == message
+    del env.links["tool"][3]  # a search stopped by its time limit before the jerk of tool
+    with pytest.raises(ValueError) as exc:
+        budget_scale(env, 1.0)
+    assert str(exc.value) == (
+        "the envelope has no order-3 bound for link 'tool' (the search stopped before it: "
+        "give it more time)"
+    )
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -369,6 +382,20 @@ IN_PROCESS = [
         E + "--json 'nodir/e.json': directory '{work}/nodir' does not exist",
     ),
     (["--json", "."], E + "--json '.' is a directory"),
+    (
+        ["--limits", "nojerk.yaml"],
+        E + "joint 'joint1' has no jerk limit (max_jerk; the envelope would be infinite)",
+    ),
+    (
+        ["--budget", "1", "--link-budget", "tool=1"],
+        E + "argument --link-budget: not allowed with "
+        "argument --budget (see hyperkin envelope --help)",
+    ),
+    (
+        ["--link-budget", "tool"],
+        E + "argument --link-budget: expected LINK=V (e.g. tool0=20), got "
+        "'tool' (see hyperkin envelope --help)",
+    ),
 ]
 
 
@@ -399,23 +426,6 @@ SUBPROCESS = [
         "limits 'alien.yaml': joint 'gripper' is not in the URDF (its joints: joint1, joint2)",
         E,
     ),
-    (
-        ["--limits", "nojerk.yaml"],
-        "joint 'joint1' has no jerk limit (max_jerk; the envelope would be infinite)",
-        E,
-    ),
-    (
-        ["--limits", "limits.yaml", "--budget", "1", "--link-budget", "tool=1"],
-        "argument --link-budget: not allowed with argument --budget "
-        "(see hyperkin envelope --help)",
-        E,
-    ),
-    (
-        ["--limits", "limits.yaml", "--link-budget", "tool"],
-        "argument --link-budget: expected "
-        "LINK=V (e.g. tool0=20), got 'tool' (see hyperkin envelope --help)",
-        E,
-    ),
 ]
 
 
@@ -432,7 +442,6 @@ def files(tmp_path_factory):
         )
     )
     (d / "alien.yaml").write_text(LIMITS_YAML + "  gripper:\n    max_jerk: 1.0\n")
-    (d / "nojerk.yaml").write_text(_limits_with("has_jerk_limits: true", "has_jerk_limits: false"))
     return d
 
 
@@ -456,3 +465,54 @@ def test_console_script_bad_input_one_line_exit_2(files):
         results = list(pool.map(lambda a: _console(a, files), argvs))
     for (argv, message, prefix), (rc, out, err) in zip(SUBPROCESS, results):
         assert (rc, out, err) == (2, "", prefix + message + "\n"), argv
+
+
+def test_console_script_with_the_real_search(files):
+    """E1's search on the 2R chain, 5 s: the JSON's numbers at the witness through
+    KinematicModel + field_bounds, upper >= lower, s from the rigorous upper, the written
+    limits read back as limits.scaled(s)."""
+    budget = 10.0
+    argv = [
+        "--urdf",
+        "planar_2r.urdf",
+        "--limits",
+        "limits.yaml",
+        "--links",
+        "link2",
+        "tool",
+        "--time-limit",
+        "5",
+        "--budget",
+        str(budget),
+        "--json",
+        "real.json",
+        "--write-limits",
+        "real.yaml",
+    ]
+    rc, out, err = _console(argv, files)
+    assert rc == 0, err
+    data = json.loads((files / "real.json").read_text())
+    assert data["robot"] == "planar_2r" and data["order"] == 3
+    assert data["joint_names"] == ["joint1", "joint2"] and list(data["links"]) == ["link2", "tool"]
+    assert data["stopped"] in ("gap", "time_limit")
+    limits = read_joint_limits(LIMITS_YAML, MODEL)
+    for link, orders in data["links"].items():
+        assert list(orders) == ["speed", "acceleration", "jerk"]
+        for j, name in NAMES.items():
+            o = orders[name]
+            _witness_inside(limits, o["witness"], j)
+            lower = _reevaluate(MODEL, link, j, o["witness"])
+            assert lower == pytest.approx(o["lower"], rel=1e-12) and o["lower"] > 0
+            assert o["upper"] >= o["lower"]
+            assert o["gap"] == pytest.approx((o["upper"] - o["lower"]) / o["upper"], rel=1e-12)
+    uppers = {k: v["jerk"]["upper"] for k, v in data["links"].items()}
+    s, link = data["scale"]["s"], data["scale"]["limiting_link"]
+    assert link == max(uppers, key=uppers.get)
+    assert uppers[link] * s**3 == pytest.approx(budget, rel=1e-12, abs=0)
+    assert uppers[link] * s**3 <= budget < uppers[link] * np.nextafter(s, 2) ** 3
+    written, want = read_joint_limits(files / "real.yaml", MODEL), limits.scaled(s)
+    for name in ("lower", "upper", "velocity", "acceleration", "jerk"):
+        assert np.array_equal(getattr(written, name), getattr(want, name)), name
+    stopped = "the gap" if data["stopped"] == "gap" else "the time limit"
+    assert err.startswith(f"hyperkin envelope: 2 links, order 3, stopped at {stopped} ")
+    assert len(err.splitlines()) == 1 and len(out.splitlines()) == 1 + 2 * 3 + 1

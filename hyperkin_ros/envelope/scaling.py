@@ -79,7 +79,13 @@ def budget_scale(envelope, budgets, order: int = 3) -> tuple[float, str]:
         raise ValueError(f"budget order must be 1..{envelope.order} (the envelope's), got {order}")
     best, limiting = math.inf, None
     for link, budget in _budgets_by_link(envelope, budgets).items():
-        upper = float(envelope.links[link][order].upper)
+        per_order = envelope.links[link]
+        if order not in per_order:
+            raise ValueError(
+                f"the envelope has no order-{order} bound for link {link!r} (the search stopped "
+                "before it: give it more time)"
+            )
+        upper = float(per_order[order].upper)
         if not math.isfinite(upper) or upper < 0:
             raise ValueError(f"envelope upper of link {link!r} is {upper!r}, not a bound")
         if upper == 0.0:
