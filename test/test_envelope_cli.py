@@ -513,6 +513,12 @@ def test_console_script_with_the_real_search(files):
     written, want = read_joint_limits(files / "real.yaml", MODEL), limits.scaled(s)
     for name in ("lower", "upper", "velocity", "acceleration", "jerk"):
         assert np.array_equal(getattr(written, name), getattr(want, name)), name
+    rows = {tuple(r.split()[:2]): r.split() for r in out.splitlines()[1:7]}
+    for link, orders in data["links"].items():
+        for name, o in orders.items():
+            row = rows[(link, name)]
+            assert float(row[2]) == pytest.approx(o["upper"], rel=1e-5)
+            assert row[6] == data["joint_names"][int(np.argmax(o["sensitivity"]))]
     stopped = "the gap" if data["stopped"] == "gap" else "the time limit"
     assert err.startswith(f"hyperkin envelope: 2 links, order 3, stopped at {stopped} ")
     assert len(err.splitlines()) == 1 and len(out.splitlines()) == 1 + 2 * 3 + 1
