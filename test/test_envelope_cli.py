@@ -170,7 +170,7 @@ def _witness_inside(limits, witness, j):
 
 
 def test_table_json_and_witness(work, capsys):
-    rc, out, err = run_main(["--json", "env.json", "--links", "link2,tool"], capsys)
+    rc, out, err = run_main(["--json", "env.json", "--links", "link2,tool", "link2"], capsys)
     assert rc == 0
     data = json.loads((work / "env.json").read_text())
     assert data["robot"] == "planar_2r" and data["order"] == 3 and data["stopped"] == "gap"
@@ -382,6 +382,7 @@ IN_PROCESS = [
         E + "--json 'nodir/e.json': directory '{work}/nodir' does not exist",
     ),
     (["--json", "."], E + "--json '.' is a directory"),
+    (["--links", ","], E + "--links: no link names given"),
     (
         ["--limits", "nojerk.yaml"],
         E + "joint 'joint1' has no jerk limit (max_jerk; the envelope would be infinite)",

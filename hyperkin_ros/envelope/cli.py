@@ -140,7 +140,9 @@ def _selected_links(args, model) -> list[str] | None:
     known = set(model.link_names)
     links = None
     if args.links:
-        links = [name for item in args.links for name in item.split(",") if name]
+        links = list(dict.fromkeys(n for item in args.links for n in item.split(",") if n))
+        if not links:
+            raise ValueError("--links: no link names given")
         for name in links:
             if name not in known:
                 raise ValueError(
