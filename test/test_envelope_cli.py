@@ -169,9 +169,25 @@ def _witness_inside(limits, witness, j):
 # ----------------------------------------------------------------------------- plumbing
 
 
-def test_table_json_and_witness(work, capsys):
+def test_table_json_and_witness(work, capsys, monkeypatch):
+    asked = []
+
+    def recording(model, limits, **kwargs):
+        asked.append(kwargs)
+        return stand_in(model, limits, **kwargs)
+
+    monkeypatch.setattr(envelope_cli, "_search", lambda: recording)
     rc, out, err = run_main(["--json", "env.json", "--links", "link2,tool", "link2"], capsys)
     assert rc == 0
+    assert asked == [
+        dict(
+            links=["link2", "tool"],
+            order=3,
+            gap=0.05,
+            time_limit=None,
+            progress=asked[0]["progress"],
+        )
+    ]
     data = json.loads((work / "env.json").read_text())
     assert data["robot"] == "planar_2r" and data["order"] == 3 and data["stopped"] == "gap"
     assert data["joint_names"] == ["joint1", "joint2"] and list(data["links"]) == ["link2", "tool"]
