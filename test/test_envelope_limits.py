@@ -226,6 +226,13 @@ ERRORS = [
         f"{J1}: has_position_limits is true but min_position and max_position are missing",
     ),
     (
+        _iiwa_yaml().replace(
+            "max_jerk: 50.0", "max_jerk: &a [&b [&c [1, 1, 1, 1, 1, 1, 1, 1, 1]]]", 1
+        ),
+        f"{J1}: max_jerk must be a number, got [[[...]]]",
+    ),
+    (_iiwa_yaml(iiwa_joint_1="7: 3\n"), f"{J1}: unknown key 7 in joint_limits"),
+    (
         "joint_limits:\n  iiwa_joint_1: 5\n",
         "limits <string>: joint 'iiwa_joint_1' must map keys to values",
     ),
@@ -350,3 +357,18 @@ def test_scaled_limits():
     for bad in (0.0, -1.0, math.nan, math.inf, "2"):
         with pytest.raises(ValueError, match="^time scale s must be a finite number > 0"):
             lim.scaled(bad)
+
+
+def test_an_alias_bomb_is_one_short_line():
+    rows = ['a: &a ["x","x","x","x","x","x","x","x","x"]']
+    rows += [
+        f"{c}: &{c} [" + ",".join([f"*{p}"] * 9) + "]" for p, c in zip("abcdefgh", "bcdefghi")
+    ]
+    text = "\n".join(rows) + "\n" + _iiwa_yaml().replace("max_jerk: 50.0", "max_jerk: *i", 1)
+    with pytest.raises(ValueError) as exc:  # 9^9 strings if printed in full
+        read_joint_limits(text, IIWA)
+    assert str(exc.value) == (
+        f"{J1}: max_jerk must be a number, got [[[...], [...], [...], [...], ...], [[...], [...], "
+        "[...], [...], ...], [[...], [...], [...], [...], ...], [[...], [...], [...], [...], ...],"
+        " ...]"
+    )

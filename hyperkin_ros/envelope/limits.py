@@ -40,6 +40,7 @@ import json
 import math
 import os
 import re
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -196,12 +197,20 @@ def _joint_limits_mapping(data, where: str) -> dict:
     return mapping
 
 
+def _short(value) -> str:
+    """repr of a YAML value, cut short (an alias bomb's full repr would not end)."""
+    short = reprlib.Repr()  # Python 3.11: no keyword arguments
+    short.maxlevel, short.maxlist, short.maxdict = 2, 4, 4
+    short.maxstring = short.maxother = 40
+    return short.repr(value)
+
+
 def _flag(entry: dict, key: str, joint: str):
     """A ``has_*`` flag: True, False or None (absent)."""
     value = entry.get(key)
     if value is None or isinstance(value, bool):
         return value
-    raise ValueError(f"joint {joint!r}: {key} must be true or false, got {value!r}")
+    raise ValueError(f"joint {joint!r}: {key} must be true or false, got {_short(value)}")
 
 
 def _number(entry: dict, key: str, joint: str):
@@ -212,7 +221,7 @@ def _number(entry: dict, key: str, joint: str):
     if isinstance(value, str) and _YAML12_FLOAT.match(value.strip()):
         value = float(value)  # 1e3: a float in YAML 1.2 (ros2 params), a str to PyYAML
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"joint {joint!r}: {key} must be a number, got {value!r}")
+        raise ValueError(f"joint {joint!r}: {key} must be a number, got {_short(value)}")
     value = float(value)
     if not math.isfinite(value):
         raise ValueError(f"joint {joint!r}: {key} must be finite, got {value!r}")
@@ -277,9 +286,9 @@ def _position_range(entry, joint, urdf_lo, urdf_hi, kind):
 
 def _joint_row(entry, joint, model, column, kind):
     """(lower, upper, velocity, acceleration, jerk, full_circle) of one joint."""
-    unknown = sorted(set(entry) - _KNOWN_KEYS)
+    unknown = [key for key in entry if key not in _KNOWN_KEYS]
     if unknown:
-        raise ValueError(f"joint {joint!r}: unknown key {unknown[0]!r} in joint_limits")
+        raise ValueError(f"joint {joint!r}: unknown key {_short(unknown[0])} in joint_limits")
     lo, hi, circle = _position_range(
         entry, joint, float(model.lower[column]), float(model.upper[column]), kind
     )
