@@ -231,7 +231,7 @@ ERRORS = [
         ),
         f"{J1}: max_jerk must be a number, got [[[...]]]",
     ),
-    (_iiwa_yaml(iiwa_joint_1="7: 3\n"), f"{J1}: unknown key 7 in joint_limits"),
+    (_iiwa_yaml(iiwa_joint_1="7: 3\nmax_jerk_: 2\n"), f"{J1}: unknown key 7 in joint_limits"),
     (
         "joint_limits:\n  iiwa_joint_1: 5\n",
         "limits <string>: joint 'iiwa_joint_1' must map keys to values",
