@@ -45,8 +45,8 @@ def register(sub) -> None:
         "--links",
         nargs="+",
         metavar="LINK",
-        help="links to bound (space or comma separated; default: every link, or only the "
-        "--link-budget links when those are given)",
+        help="links to bound (space or comma separated; default: every link a joint moves, "
+        "or only the --link-budget links when those are given)",
     )
     p.add_argument("--order", type=int, default=3, help="highest order: 1..3 (default 3, jerk)")
     p.add_argument(
