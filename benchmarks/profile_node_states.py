@@ -111,7 +111,8 @@ def main(argv=None) -> int:
     print(
         f"per sample, thread CPU µs, {args.samples} samples 1 kHz stream; load "
         f"{os.getloadavg()[0]:.2f}; steady JointState step "
-        f"{'on' if step is not None else 'OFF'} ({node.steady_state_samples} samples)"
+        f"{'on' if step is not None else 'OFF'} ({node.steady_state_samples} samples, "
+        f"{node.fused_state_samples} in its one compiled call)"
     )
     print(f"  JointState callback  {t['state'] / 1e3 / args.samples:8.1f}")
     print(f"  JointJet callback    {t['jet'] / 1e3 / args.samples:8.1f}")

@@ -597,8 +597,27 @@ class StreamEstimator:
             self._step()
         elif self._pushed >= self._check_at:
             self._start_tuning()
+        return self.answers(k)  # (views of the output rows 0..k-1: the buffers never move)
+
+    # ------------------------------------------------------------------ a caller's compiled push
+    def kernel_buffers(self):
+        """(fbuf, ibuf, taps): the arrays the compiled push (``_estimator_kernel._push`` on
+        ``_views`` of them) takes, when the next push is that call alone — compiled code, no
+        retune under way or due at it — so a caller's compiled code may do it (then
+        :meth:`pushed_by_caller`); else None.  ``taps`` is replaced by a retune: ask each time."""
+        if self.compiled and self._job is None and self._pushed + 1 < self._check_at:
+            return self._fbuf, self._ibuf, self._taps
+        return None
+
+    def pushed_by_caller(self) -> None:
+        """A push that a caller's compiled code did on :meth:`kernel_buffers` (counted for the
+        tuning schedule, as :meth:`push` counts its own)."""
+        self._pushed += 1
+
+    def answers(self, k: int) -> Answers:
+        """The output rows 0..k-1 of the last push or flush (what :meth:`push` returned)."""
         a = self._answered[k]
-        if a is None:  # views of the output rows 0..k-1 (the buffers never move)
+        if a is None:
             a = self._answered[k] = Answers(
                 self._ost[:k], self._oq[:k], self._od[:k], self._os[:k]
             )

@@ -42,9 +42,10 @@ def _state(names, stamp_ns, q, dq=None):
     return bytes(serialize_message(m))
 
 
-def _stream(seed: int, n: int = 700):
+def _stream(seed: int, n: int = 700, velocity: bool = True):
     """(raw bytes, kind) of a noisy 1 kHz stream with the fallbacks of the module docstring;
-    names permuted, with an unknown joint (its value NaN: not a model joint, not checked)."""
+    names permuted, with an unknown joint (its value NaN: not a model joint, not checked).
+    ``velocity`` False: no message has velocities but the one at 340 (the other layout)."""
     rng = np.random.default_rng(seed)
     perm = rng.permutation(7)
     names = [NAMES[j] for j in perm] + ["gripper"]
@@ -59,6 +60,7 @@ def _stream(seed: int, n: int = 700):
         q = amp * np.sin(2 * np.pi * freq * s + ph) + rng.normal(0, 2e-6, 7)
         dq = amp * 2 * np.pi * freq * np.cos(2 * np.pi * freq * s + ph) + rng.normal(0, 1e-3, 7)
         qm, dm = np.r_[q[perm], np.nan], np.r_[dq[perm], 0.0]
+        dm = dm if velocity else None
         kind = "steady"
         if i in (300, 301):  # another name order (another layout), then back
             kind = "layout"
@@ -67,13 +69,21 @@ def _stream(seed: int, n: int = 700):
         if i == 320:
             kind, qm = "nan", qm.copy()
             qm[2] = np.nan
-        if i == 340:  # no velocities (the estimator restarts without them, then with them)
-            out.append((_state(names, t, qm), "no_velocity"))
+        if i == 340:  # velocities that go (or come): the estimator restarts, then again
+            vel = None if velocity else np.r_[dq[perm], 0.0]
+            out.append((_state(names, t, qm, vel), "no_velocity"))
             continue
         if i == 360:  # the last stamp again: stamp_backwards
             out.append((_state(names, prev, qm, dm), "backwards"))
             t = prev
             continue
+        if i == 370:  # 0.5 ms back (less than time_jump_reset): stamp_backwards
+            out.append((_state(names, prev - 500_000, qm, dm), "backwards"))
+            t = prev
+            continue
+        if i == 380:  # finite but huge: derivatives that overflow, outputs that are not finite
+            kind, qm = "huge", qm.copy()
+            qm[0] = 1e300
         if i == 600:
             t -= 3 * 10**9  # a time jump back (time_jump_reset 1 s): the stream restarts
         out.append((_state(names, t, qm, dm), kind))
@@ -117,7 +127,12 @@ def _counters(node):
         h.time_jumps,
         h.flushed,
         h.held,
+        h.estimator_resets,
+        h._last_stamp,
         node.published,
+        node.inputs_in_period,
+        dict(node.batches),
+        node.last_over,
     )
 
 
@@ -127,6 +142,9 @@ def _counters(node):
     [
         ("delay", []),  # the defaults: self-tuned, estimator.delay 0.05 s
         ("delay0", [Parameter("estimator.delay", value=0.0)]),
+        ("delay20", [Parameter("estimator.delay", value=0.02)]),
+        ("novel", []),  # (no velocities)
+        ("novel0", [Parameter("estimator.delay", value=0.0)]),
         (
             "conf",
             [
@@ -139,14 +157,18 @@ def _counters(node):
 )
 def test_steady_state_step_bytes_equal_general_path_bytes(context, tag, params):
     """Byte-identical JerkBoundArray and MotionFieldArray messages, in the same order, and the
-    same handler counters, with the steady JointState step on and off; the steady node took
-    nearly every message through the step; σ > 0 in the bounds (the self-tuned fit)."""
+    same handler and node counters after every message, with the steady JointState step on
+    and off; the steady node took nearly every message through the step, and with the
+    self-tuned estimator most in its one compiled call (not: a retune under way, warm-up
+    boundaries, the fallbacks); σ > 0 in the bounds (the self-tuned fit)."""
     (fast, general), (got_fast, got_general) = _nodes(context, tag, params)
-    stream = _stream(len(tag))
+    stream = _stream(len(tag), velocity=not tag.startswith("novel"))
     try:
-        for raw, _ in stream:
+        for i, (raw, _) in enumerate(stream):
             for node in (fast, general):
                 node._on_joint_state(raw)
+            assert _counters(fast) == _counters(general), i
+            assert len(got_fast) == len(got_general), i
         for node in (fast, general):  # the held samples: the pause timer's flush
             node._guarded(
                 lambda _, n=node: n._finish(
@@ -158,12 +180,19 @@ def test_steady_state_step_bytes_equal_general_path_bytes(context, tag, params):
         assert _counters(fast) == _counters(general)
         h = fast.handler
         assert h.held == 0 and h.rejected["compute_error"] == 0
-        assert h.rejected["non_finite"] == 1 and h.rejected["stamp_backwards"] == 1
-        assert h.time_jumps == 1 and (h.flushed > 0) == (tag != "delay0" and tag != "window")
-        assert fast.published == h.accepted > 500 and len(got_fast) == 2 * fast.published
+        assert h.rejected["non_finite"] == 1 and h.rejected["stamp_backwards"] == 2
+        assert h.rejected["non_finite_output"] >= 1  # (380: huge)
+        assert h.time_jumps == 1 and (h.flushed > 0) == (tag not in ("delay0", "novel0", "window"))
+        assert fast.published == h.accepted > 450 and len(got_fast) == 2 * fast.published
         # (the general path: the first message, 300, 302 and 341 (a new layout: the step is
-        # rebuilt after each), 320 (NaN), 340 (no velocities))
+        # rebuilt after each), 320 (NaN), 340 (velocities that go or come))
         assert fast.steady_state_samples == len(stream) - 6 and general.steady_state_samples == 0
+        assert general.fused_state_samples == 0
+        if tag == "window":  # (a fixed window: the estimator is not the StreamEstimator)
+            assert fast.fused_state_samples == 0
+        else:
+            print(f"\n{tag}: {fast.fused_state_samples} of {len(stream)} in one compiled call")
+            assert fast.fused_state_samples > 300
         sig = [
             jb.max_jerk_sigma
             for t, b in got_fast
@@ -266,3 +295,91 @@ def test_answer_step_bytes_equal_compute_and_writer(order, confidence, links):
     # the workspace's reused arrays, which the step wrote σ into: zero σ for exact input
     lo = link_outputs(ws, q, d, reuse=True)
     assert lo.max_jerk_sigma is step.result.max_jerk_sigma and not lo.max_jerk_sigma.any()
+
+
+def _outcome(res) -> list:
+    """Results as comparable tuples: (reason) or (stamp, bounds bytes, fields bytes)."""
+    from hyperkin_ros.node import Output
+    from hyperkin_ros.node.outputs import OutputWriter
+
+    out = []
+    for r in res:
+        if isinstance(r, Output):
+            w, b, f = OutputWriter(r.link_names, r.frame_id, r.order), _Sink(), _Sink()
+            w.write([r], b, f)
+            out.append(((r.stamp_sec, r.stamp_nanosec), b.got, f.got))
+        else:
+            out.append(r.reason)
+    return out
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="the fused JointState step needs compiled code")
+@pytest.mark.parametrize(
+    "delay, spoil",
+    [(0.0, "expect"), (0.02, "expect"), (0.0, "nheld"), (0.02, "nheld"), (0.0, "overflow")],
+)
+def test_fused_step_encodes_only_the_expected_finite_answer(delay, spoil):
+    """SteadyStateStep.fused on a handler in its steady state: a wrong expectation of the
+    answered stamp (``expect``) or of the samples held after it (``nheld``), or an answer that
+    is not finite (a finite position of 1.7e308 in the polynomial fit of irregular stamps: its
+    σ overflows), and the last sample is pushed but nothing encoded
+    (code 0, k samples answered); InputHandler.steady_state_pushed then gives what the
+    general path gives for the same sample on a twin handler (outputs, rejections, held,
+    counters); the next sample is taken steady again (code OK / OVER)."""
+    from hyperkin_ros.node.handler import HandlerConfig, InputHandler
+    from hyperkin_ros.node.jet_input import JointStateDecoder
+    from hyperkin_ros.node.outputs import OutputWriter
+    from hyperkin_ros.node.steady_states import SteadyStateStep
+
+    cfg = HandlerConfig(order=3, jerk_limit=0.5, estimator_delay=delay)
+    s, g = InputHandler(IIWA, cfg), InputHandler(IIWA, cfg)
+    dec = JointStateDecoder()
+    rng = np.random.default_rng(int(delay * 100))
+    raws = []
+    for i in range(400):
+        t = 5 * 10**9 + i * 10**6
+        if spoil == "overflow":  # (irregular stamps: no tuning, the 15-sample polynomial fit)
+            t += int(rng.integers(-400_000, 400_000))
+        x = 1e-3 * i
+        q, dq = 0.3 * np.sin(x + np.arange(7)), 0.3 * np.cos(x + np.arange(7))
+        q = q + rng.normal(0, 1e-6, 7)
+        if spoil == "overflow" and i == 399:
+            q[3] = 1.7e308
+        raws.append(_state(NAMES, t, q, dq))
+    for raw in raws[:350]:  # (past the tunings at 64, 128 and 256 samples and their work)
+        s.handle_joint_state_merged(dec.decode(raw))
+        g.handle_joint_state_merged(dec.decode(raw))
+    ws = s.workspace
+    step = SteadyStateStep.for_message(
+        s, OutputWriter(ws.link_names, s.frame_id, ws.order), dec.decode(raws[0])
+    )
+    codes = []
+    for raw in raws[350:]:
+        due = InputHandler.steady_state_due(s)  # (the real one: patched below)
+        assert due is not None
+        last, timeout, expect, nheld, kbuf = due
+        if raw is raws[-1]:
+            if spoil == "expect":
+                due = (last, timeout, expect + 1 if nheld else last, max(nheld, 1), kbuf)
+            elif spoil == "nheld":
+                due = (last, timeout, expect, nheld + 1, kbuf)
+        s.steady_state_due = lambda due=due: due
+        stamp, t, k, code = step.fused(raw, s)
+        codes.append(code)
+        a = s._estimator.answers(k)
+        finite = bool(np.isfinite(a.derivs).all() and np.isfinite(a.sigma).all())
+        taken = s.steady_state_pushed(stamp, t, (), k, (code != 3) if code else None)
+        want = _outcome(g.handle_joint_state_merged(dec.decode(raw)))
+        if code:
+            steady = (divmod(taken, 10**9), [step.bview.tobytes()], [step.fview.tobytes()])
+            assert want == (["non_finite_output"] if code == step.NOT_FINITE else [steady])
+            continue
+        res, a = taken
+        got = _outcome(res + (s._computed([], a) if a is not None else []))
+        assert got == want and (k, len(want)) == (1, 1)
+        assert finite == (spoil != "overflow")
+    ok = {SteadyStateStep.OK, SteadyStateStep.OVER}
+    assert len(codes) == 50 and set(codes[:-1]) <= ok and codes[-1] == 0
+    for attr in ("accepted", "accepted_by_input", "rejected", "held", "estimator_resets"):
+        assert getattr(s, attr) == getattr(g, attr), attr
+    assert s._held == g._held and s._last_stamp == g._last_stamp

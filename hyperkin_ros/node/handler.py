@@ -579,11 +579,70 @@ class InputHandler:
         self._last_stamp["joint_states"] = stamp  # in the window now, even during warm-up
         self.last_state_arrival = time.monotonic()
         held.append(t)
-        out, a = self._accept(est.push(t, q, dq))
+        return self._taken(est, est.push(t, q, dq))
+
+    def _taken(self, est, answered):
+        """(results, answers) of a push that answered ``answered``, as :meth:`_estimate`."""
+        out, a = self._accept(answered)
+        held = self._held
         while len(held) > est.held:  # dropped, not held (warm-up: too few samples for a fit)
             held.popleft()
             out.append(self._warmup())
         return self._with_flushed(out), a
+
+    def steady_state_due(self):
+        """What the node's fused JointState step (``node.steady_states``) needs to take the next
+        sample of a model-ordered stream in one compiled call — ``(last, timeout, expect,
+        nheld, buffers)``: the last accepted stamp and estimator.timeout (ns), the stamp the
+        estimator answers next in its steady state (the oldest held; ``nheld`` held, 0: the
+        sample itself) and ``StreamEstimator.kernel_buffers()`` — or None: no stamp accepted
+        since the start or a time jump, a split stream (merged), results of a flush not
+        returned yet, or an estimator push that is not its compiled kernel alone (a retune
+        under way or due, a fixed window, compiled code off)."""
+        last, est = self._last_stamp["joint_states"], self._estimator
+        if last is None or self._merge is not None or self._flushed:
+            return None
+        if type(est) is not _est.StreamEstimator:
+            return None
+        buffers = est.kernel_buffers()
+        if buffers is None:
+            return None
+        held = self._held
+        return (
+            last[0] * 1_000_000_000 + last[1],
+            self._timeout_ns,
+            held[0] if held else 0,
+            len(held),
+            buffers,
+        )
+
+    def steady_state_pushed(self, stamp, t: int, unknown, answered: int, finite):
+        """The bookkeeping of a JointState sample that the node's fused step took on the state
+        of :meth:`steady_state_due` (``stamp`` (sec, nanosec) == ``t`` ns after the last one
+        within estimator.timeout, position and velocity finite, pushed into the estimator,
+        which answered ``answered`` samples; ``unknown``: the message's names not in the
+        model), as :meth:`estimate_joint_state` does it.  ``finite``: the step computed the one
+        sample answered (the one expected, derivatives and σ finite), its outputs finite or
+        not — then it is counted (:meth:`joint_states_computed`) and its stamp (ns) returned;
+        None: the step computed nothing, and this returns (results, answers) as
+        :meth:`estimate_joint_state`."""
+        self.loss.track("joint_states", 0, t)
+        if unknown:
+            self._count_unknown(unknown)
+        self._last_stamp["joint_states"] = stamp
+        self.last_state_arrival = time.monotonic()
+        est = self._estimator
+        est.pushed_by_caller()
+        held = self._held
+        held.append(t)
+        if finite is None:
+            return self._taken(est, est.answers(answered))
+        if finite:
+            self.accepted += 1
+            self.accepted_by_input["joint_states"] += 1
+        else:
+            self.joint_states_computed((False,))
+        return held.popleft()
 
     def _with_flushed(self, out: list) -> list:
         if self._flushed:

@@ -104,6 +104,7 @@ class HyperkinNode(Node):
         )
         self.steady_samples = 0  # JointJets read by the steady-stream reader
         self.steady_state_samples = 0  # JointStates read by the steady JointState step
+        self.fused_state_samples = 0  # ... of them in its one compiled call (steady estimator)
         self._jet_sub = None
         # a batch is published as a burst: keep it within the output history
         self._max_batch = max(1, min(p("max_batch"), p("qos.output_depth")))
@@ -676,11 +677,32 @@ class HyperkinNode(Node):
         estimator.delay the one ``delay`` earlier, stamped with its own stamp) computed and
         encoded in another, both messages published.  False (nothing done) when the message
         must take the general path; answers the step does not take (several: a gap's flush)
-        go through the handler's general compute."""
+        go through the handler's general compute.  In the estimator's steady state all of it
+        is one compiled call (``SteadyStateStep.fused``) and one handler call."""
+        h = self.handler
+        try:
+            r = step.fused(raw, h)
+        except Exception as exc:  # (not expected: the general path from now on)
+            self._steady_off(exc)
+            return False
+        if r is not None:
+            stamp, t, k, code = r
+            finite = (code != step.NOT_FINITE) if code else None
+            taken = h.steady_state_pushed(stamp, t, step.unknown, k, finite)
+            self.steady_state_samples += 1
+            self.fused_state_samples += 1
+            if type(taken) is int:  # the one answer, encoded
+                self._finish((), 1, t0)
+                self._steady_publish(step, code, taken, t0)
+                return True
+            res, a = taken
+            self._finish(res, 1, t0)  # (warm-up rejections)
+            if a is not None:
+                self._finish(h._computed([], a), 0, t0)
+            return True
         stamp = step.read(raw)
         if stamp is None:
             return False
-        h = self.handler
         res, a = h.estimate_joint_state(
             stamp[0] * 1_000_000_000 + stamp[1], step.q, step.dq_or_none, step.unknown
         )
@@ -695,15 +717,16 @@ class HyperkinNode(Node):
                 self._steady_off(exc)
                 code = 0
             if code:
+                h.joint_states_computed((code != step.NOT_FINITE,))
                 self._steady_publish(step, code, int(a.stamps[0]), t0)
                 return True
         self._finish(h._computed([], a), 0, t0)
         return True
 
     def _steady_publish(self, step, code: int, stamp_ns: int, t0: float) -> None:
-        """The bookkeeping and publishing of one answer of the steady JointState step."""
+        """The publishing of one answer of the steady JointState step (counted by the
+        handler)."""
         h = self.handler
-        h.joint_states_computed((code != step.NOT_FINITE,))
         if code == step.NOT_FINITE:
             self._warn(
                 Rejection(

@@ -15,6 +15,15 @@ takes the general path):
    encoders (``wire._fill_bounds`` / ``_fill_fields``, ``estimated`` true) — the calls of
    ``InputHandler.compute`` + ``OutputWriter.write`` without the Python between them.
 
+In the estimator's steady state (``InputHandler.steady_state_due``: a stamp before, no
+retune under way or due, nothing flushed waiting, a single-message stream) the three are ONE
+compiled call, :func:`_fused_step`: the stamp after the last accepted one within
+estimator.timeout (else the steps above: a rejection, a time jump or a gap's flush), 1., the
+estimator's compiled push (``_estimator_kernel._push``) and, when it answered exactly the
+sample the handler expects (the oldest held, or this one without a delay) with finite
+derivatives and σ, 3. on the estimator's output row; the handler's bookkeeping of the sample
+is then one call (``InputHandler.steady_state_pushed``; any other answer: its general code).
+
 No math lives here.  test/test_node_steady_states.py holds the published bytes equal to the
 general path's.
 """
@@ -25,6 +34,7 @@ import struct
 
 import numpy as np
 
+from .. import _estimator_kernel as _ek
 from .. import _link_kernel, _poe_kernel, _sigma_kernel, wire
 from .._jit import AVAILABLE, njit
 from ..pipeline import _owner
@@ -36,6 +46,7 @@ OK, OVER, NOT_FINITE = 1, 2, 3
 """Answer-step results: outputs encoded, the same with a link over its limit, not finite."""
 
 _STAMP = struct.Struct("<iI")
+_KBUF_PROBE = (np.zeros(1), np.zeros(1, np.int64), np.zeros(1))  # StreamEstimator's buffers
 _OUTS = ("position", "origin", "angular", "bound", "point", "exceeded", "margin", "finite")
 _DBL_MAX = wire.DBL_MAX
 
@@ -117,8 +128,61 @@ def _answer_step(q, d, sig, stamp, est, conf, poe, pargs, outs, sel, smodel, tak
     return OVER if exceeded[0].any() else OK
 
 
+def _finite(x) -> bool:
+    """Every value of ``x`` (1, n, dof) is finite."""
+    for j in range(x.shape[1]):
+        for c in range(x.shape[2]):
+            if not np.isfinite(x[0, j, c]):
+                return False
+    return True
+
+
+def _fused_step(
+    u8,
+    stamp,
+    last,
+    timeout,
+    expect,
+    nheld,
+    doff,
+    nd,
+    idx,
+    vals,
+    gather,
+    q,
+    dq,
+    has_dq,
+    kbuf,
+    fixed,
+):
+    """One message (``u8``, stamped ``stamp`` ns) in the estimator's steady state: -1 (nothing
+    changed) unless its stamp is after ``last`` by at most ``timeout`` ns and
+    :func:`_read_state` takes it; then pushed (``kbuf``: the estimator's fbuf, ibuf, taps) and
+    ``4 k + code``: ``k`` samples answered, ``code`` :func:`_answer_step`'s (``fixed``: its
+    arguments after the stamp) when the one answered is ``expect`` (the oldest of the
+    ``nheld`` held; none held: this sample), the estimator then holding ``nheld``, with
+    finite derivatives and σ — else 0 (the caller takes the answers its general way)."""
+    if stamp <= last or stamp - last > timeout:
+        return -1
+    if not _read_state(u8, doff, nd, idx, vals, gather, q, dq):
+        return -1
+    a = _ek._views(kbuf[0], kbuf[1], kbuf[2])
+    k = _ek._push(stamp, q, dq, has_dq, a)
+    if k < 0:  # (refused, nothing changed: not expected after the checks above)
+        return -1
+    st, ost, oq, od, osg = a[3], a[9], a[10], a[11], a[12]
+    want = expect if nheld > 0 else stamp
+    if k != 1 or ost[0] != want or st[_ek.ST_HELD] != nheld:
+        return 4 * k
+    d, sig = od[:1], osg[:1]
+    if not (_finite(d) and _finite(sig)):
+        return 4 * k
+    return 4 * k + _answer_step(oq[:1], d, sig, ost[:1], *fixed)
+
+
 if AVAILABLE:  # pragma: no cover - depends on the environment
     _read_state, _answer_step = njit(_read_state), njit(_answer_step)
+    _finite, _fused_step = njit(_finite), njit(_fused_step)
 
 
 def _fixed(ws, writer, frows, brows) -> tuple:
@@ -152,6 +216,20 @@ def _entry(args):
     import numba
 
     return _answer_step.compile(tuple(numba.typeof(x) for x in args))
+
+
+def _fused_entry(args):
+    """The compiled :func:`_fused_step` for a message's read-only bytes and these arguments'
+    types (after the bytes)."""
+    import numba
+
+    probe = np.frombuffer(bytes(8), np.uint8)
+    return _fused_step.compile(tuple(numba.typeof(x) for x in (probe, *args)))
+
+
+def _fused_probe(est_buffers, read_args, has: int, fixed) -> tuple:
+    """Arguments of :func:`_fused_step` after the bytes, of the types the step calls it with."""
+    return (0, 0, 0, 0, 0, *read_args, has, est_buffers, fixed)
 
 
 def _read_entry(args):
@@ -216,6 +294,10 @@ class SteadyStateStep:
             (np.zeros((1, dof)), np.zeros((1, n, dof)), np.zeros((1, n, dof)), self._stamp)
             + self._fixed
         )
+        self._has = int(hasv)
+        self._fused = _fused_entry(
+            _fused_probe(_KBUF_PROBE, self._read_args, self._has, self._fixed)
+        )
 
     @staticmethod
     def for_message(handler, writer, msg) -> "SteadyStateStep | None":
@@ -247,6 +329,38 @@ class SteadyStateStep:
             return None
         return stamp
 
+    def fused(self, raw, handler):
+        """``raw`` (bytes) of this layout in ONE compiled call (module docstring) when the
+        handler's estimator is in its steady state: (stamp (sec, nanosec), stamp ns, samples
+        answered, code: OK / OVER / NOT_FINITE with both messages encoded, or 0: the answers
+        are for the handler's general code), the sample pushed; else None (nothing changed)."""
+        if len(raw) != self.layout.size:
+            return None
+        due = handler.steady_state_due()
+        if due is None:
+            return None
+        stamp = _STAMP.unpack_from(raw, 4)
+        if stamp[1] >= 1_000_000_000:
+            return None
+        t = stamp[0] * 1_000_000_000 + stamp[1]
+        last, timeout, expect, nheld, kbuf = due
+        self.ws._sigma_dirty.add(self._sigma_owner)
+        r = self._fused(
+            np.frombuffer(raw, np.uint8),
+            t,
+            last,
+            timeout,
+            expect,
+            nheld,
+            *self._read_args,
+            self._has,
+            kbuf,
+            self._fixed,
+        )
+        if r < 0:
+            return None
+        return stamp, t, r >> 2, r & 3
+
     def answer(self, stamp_ns: int, q, d, sig) -> int:
         """One answered sample: q (1, dof), d and sig (1, n, dof), made C-contiguous float64
         here when they are not (the compiled entry is typed for exactly that and checks
@@ -272,7 +386,10 @@ class SteadyStateStep:
             + _fixed(ws, writer, writer.fields.rows(1), writer.bounds.rows(1))
         )
         i8, g = np.zeros(1, np.int64), np.zeros((1, dof), np.int64)
-        _read_entry((0, 0, i8, np.zeros(1, np.uint8), g, np.empty(dof), np.empty(dof)))
+        read = (0, 0, i8, np.zeros(1, np.uint8), g, np.empty(dof), np.empty(dof))
+        _read_entry(read)
+        fixed = _fixed(ws, writer, writer.fields.rows(1), writer.bounds.rows(1))
+        _fused_entry(_fused_probe(_KBUF_PROBE, read, 1, fixed))
 
     def exceeded_names(self) -> list[str]:
         """Links the last answer found over their limit."""
