@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hyperkin_ros._jit import AVAILABLE
 from hyperkin_ros.kinematics import KinematicModel
 from hyperkin_ros.node import HandlerConfig, InputHandler, Output, Rejection
 from hyperkin_ros.pipeline import link_outputs
@@ -144,3 +145,91 @@ def test_step_interface_refusals_and_the_merged_stream():
         assert a is None
         results += res
     assert sum(isinstance(r, Output) for r in results) == 80 - 63
+
+
+def _cdr(t_ns, q, dq) -> bytes:
+    """The CDR bytes of :class:`JS`'s message (as the node receives them)."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    from hyperkin_ros.messages import ns_to_stamp
+
+    js, m = JS(t_ns, q, dq), JointState()
+    m.header.stamp = ns_to_stamp(int(t_ns))
+    m.name, m.position, m.velocity = js.name, js.position.tolist(), js.velocity.tolist()
+    return bytes(serialize_message(m))
+
+
+def _rows(results) -> list:
+    """Results as comparable rows: ("rej", reason) or ("ans", stamp ns, q, derivatives,
+    max_jerk, σ) (lists)."""
+    out = []
+    for r in results:
+        if isinstance(r, tuple) and r[0] == "out":
+            r = r[1]
+        if isinstance(r, Rejection):
+            out.append(("rej", r.reason))
+        elif isinstance(r, Output):
+            stamp = r.stamp_sec * 10**9 + r.stamp_nanosec
+            out.append(("ans", stamp, r.q, r.derivatives, r.max_jerk, r.max_jerk_sigma))
+        else:
+            out.append(r)
+    return [tuple(x.tolist() if isinstance(x, np.ndarray) else x for x in r) for r in out]
+
+
+def _fused(h, step, raw):
+    """SteadyStateStep.fused + InputHandler.steady_state_pushed, as the node calls them: the
+    results (as :func:`stepped`'s), or None (not taken)."""
+    r = step.fused(raw, h)
+    if r is None:
+        return None
+    stamp, t_ns, k, code = r
+    taken = h.steady_state_pushed(stamp, t_ns, step.unknown, k, (code != 3) if code else None)
+    if type(taken) is not int:
+        res, a = taken
+        return res + (h._computed([], a) if a is not None else [])
+    if code == step.NOT_FINITE:
+        return [("rej", "non_finite_output")]
+    lo, a = step.result, h._estimator.answers(1)
+    return [("ans", taken, a.q[0], a.derivs[0], lo.max_jerk[0], lo.max_jerk_sigma[0])]
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="the fused JointState step needs compiled code")
+@pytest.mark.parametrize("delay", [0.0, 0.02])
+@pytest.mark.parametrize("velocity", [True, False])
+def test_fused_step_bookkeeping_equals_the_general_path(delay, velocity):
+    """The node's order of calls on CDR bytes — SteadyStateStep.fused and
+    InputHandler.steady_state_pushed when the estimator is steady, else the step interface
+    (read, estimate_joint_state), else the general path (a new step once it took a sample)
+    — on the stream above (gap, repeated stamp, NaN, time jump, unknown name, the tunings at
+    64, 128 and 256 samples): the same outputs (stamps, q, derivatives, max_jerk, σ) and
+    rejections as the general path, and the same counters after every sample; most samples
+    taken in the one compiled call."""
+    from hyperkin_ros.node.jet_input import JointStateDecoder
+    from hyperkin_ros.node.outputs import OutputWriter
+    from hyperkin_ros.node.steady_states import SteadyStateStep
+
+    cfg = HandlerConfig(order=3, estimator_delay=delay, jerk_limit=0.5)
+    g, s = InputHandler(IIWA, cfg), InputHandler(IIWA, cfg)
+    writer = OutputWriter(s.workspace.link_names, s.frame_id, s.workspace.order)
+    dec, step, fused = JointStateDecoder(), None, 0
+    t, q, dq = stream(velocity)
+    for i in range(len(t)):
+        d = None if dq is None else dq[i]
+        want = general(g, t[i], q[i], d)
+        raw = _cdr(t[i], q[i], d)
+        got = _fused(s, step, raw) if step is not None else None
+        fused += got is not None
+        if got is None and step is not None and step.read(raw) is not None:
+            got = stepped(s, int(t[i]), step.q, step.dq_or_none)
+        elif got is None:
+            got = s.handle_joint_state_merged(dec.decode(raw))
+            if s._last_stamp["joint_states"] == divmod(int(t[i]), 10**9):  # taken
+                step = SteadyStateStep.for_message(s, writer, dec.decode(raw))
+        assert _rows(got) == _rows(want), i
+        counters = ("held", "_last_stamp", "flushed", "accepted", "rejected", "unknown_joints")
+        assert [getattr(g, k) for k in counters] == [getattr(s, k) for k in counters], i
+    for attr in ("accepted_by_input", "suspected_lost", "stream_gaps", "time_jumps"):
+        assert getattr(g, attr) == getattr(s, attr), attr
+    assert g.estimator_resets == s.estimator_resets
+    assert fused > 300

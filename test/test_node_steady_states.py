@@ -321,7 +321,7 @@ def _outcome(res) -> list:
 def test_fused_step_encodes_only_the_expected_finite_answer(delay, spoil):
     """SteadyStateStep.fused on a handler in its steady state: a wrong expectation of the
     answered stamp (``expect``) or of the samples held after it (``nheld``), or an answer that
-    is not finite (a finite position of 1.7e308 in the polynomial fit of irregular stamps: its
+    is not finite (a finite position of 1e200 in the polynomial fit of irregular stamps: its
     σ overflows), and the last sample is pushed but nothing encoded
     (code 0, k samples answered); InputHandler.steady_state_pushed then gives what the
     general path gives for the same sample on a twin handler (outputs, rejections, held,
@@ -344,7 +344,7 @@ def test_fused_step_encodes_only_the_expected_finite_answer(delay, spoil):
         q, dq = 0.3 * np.sin(x + np.arange(7)), 0.3 * np.cos(x + np.arange(7))
         q = q + rng.normal(0, 1e-6, 7)
         if spoil == "overflow" and i == 399:
-            q[3] = 1.7e308
+            q[3] = 1e200  # (derivatives finite, σ from the squared residuals not)
         raws.append(_state(NAMES, t, q, dq))
     for raw in raws[:350]:  # (past the tunings at 64, 128 and 256 samples and their work)
         s.handle_joint_state_merged(dec.decode(raw))
