@@ -39,7 +39,7 @@ _DBL_MAX = wire.DBL_MAX
 
 def _step(
     u8,
-    stamp_ns,
+    stamps,
     doff,
     nd,
     idx,
@@ -83,11 +83,13 @@ def _step(
     bool_at,
     limit,
     sigma,
+    est,
 ):
-    """One message (``u8``: its bytes, stamped ``stamp_ns``; doubles from byte ``doff``, ``nd``
-    of them) through the kernels of the module docstring; 0 when it must take the general path,
-    else OK, OVER or NOT_FINITE (then nothing is encoded).  Flat arguments: one call.  (Longer
-    than 60 lines: its argument list is the kernels' argument lists, one per line.)"""
+    """One message (``u8``: its bytes, stamped ``stamps[0]`` ns; doubles from byte ``doff``,
+    ``nd`` of them) through the kernels of the module docstring; 0 when it must take the
+    general path, else OK, OVER or NOT_FINITE (then nothing is encoded).  Flat arguments: one
+    call; ``stamps`` (1,) and ``est`` (1,) (estimated: false) are the step's own arrays.
+    (Longer than 60 lines: its argument list is the kernels' argument lists, one per line.)"""
     d = u8[doff : doff + 8 * nd].view(np.float64)
     if not _read_jet(u8, idx, vals, d, rows, gather, q, jet, 0):
         return 0
@@ -120,7 +122,6 @@ def _step(
     for i in range(take.shape[0]):  # a link selection that is not one slice: its gather
         phi_sel[0, i] = phi[0, take[i]]
         a_sel[0, i] = a[0, take[i]]
-    stamps = np.full(1, stamp_ns, np.int64)
     wire._fill_bounds(
         bu8,
         bf64,
@@ -136,7 +137,6 @@ def _step(
         stamps,
         _DBL_MAX,
     )
-    est = np.zeros(1, np.uint8)  # (JointJet outputs are exact: estimated = false)
     wire._fill_fields(fu8, ff64, fslots, est_at, phi_sel, a_sel, origin, angular, stamps, est)
     return OVER if exceeded[0].any() else OK
 
@@ -169,6 +169,7 @@ def _fixed(read, ws, writer, frows, brows) -> tuple:
         + (frows, f._f64(frows), f.slots, f.estimated_at)
         + (brows, b._f64(brows), b.slots, b.bool_at, result.limit)
         + (np.zeros((1, len(ws.link_names))),)  # max_jerk_sigma: 0, JointJet input is exact
+        + (np.zeros(1, np.uint8),)  # estimated: false (JointJet outputs are exact)
     )
 
 
@@ -178,7 +179,8 @@ def _entry(size: int, head: tuple, fixed: tuple):
     import numba
 
     probe = np.frombuffer(bytes(size), np.uint8)  # (read-only, as a received message)
-    return _step.compile(tuple(numba.typeof(x) for x in (probe, 0, *head, *fixed)))
+    stamps = np.zeros(1, np.int64)
+    return _step.compile(tuple(numba.typeof(x) for x in (probe, stamps, *head, *fixed)))
 
 
 class SteadyStep:
@@ -201,6 +203,7 @@ class SteadyStep:
         self.fview = self.frows[0, : writer.fields.size]
         self.bview = self.brows[0, : writer.bounds.size]
         self._call = None
+        self._stamps = np.zeros(1, np.int64)  # the compiled step's stamp (ns), set per message
         if AVAILABLE:
             self._call = self._bind()
 
@@ -237,7 +240,8 @@ class SteadyStep:
             return None
         ns = stamp[0] * 1_000_000_000 + stamp[1]
         if self._call is not None:
-            code = self._call(np.frombuffer(raw, np.uint8), ns, *self._args)
+            self._stamps[0] = ns
+            code = self._call(np.frombuffer(raw, np.uint8), self._stamps, *self._args)
         else:
             code = self._numpy(raw, last, ns)
         if not code:
