@@ -79,19 +79,22 @@ def _read_state(u8, doff, nd, idx, vals, gather, q, dq):
     return True
 
 
-def _answer_step(q, d, sig, stamp, est, conf, poe, pargs, outs, sel, smodel, take, sels, enc):
+def _answer_step(q, d, sig, stamp, est, conf, poe, pargs, outs, smodel, take, sels, enc):
     """One answered sample (``q`` (1, dof), derivatives ``d`` (1, n, dof) and their 1σ ``sig``,
     stamp ``stamp`` (1,) ns) through the kernels of the module docstring into the encoders'
     rows; 0 when it must take the general path, else OK, OVER or NOT_FINITE (nothing encoded).
-    Argument groups (tuples): ``poe`` the POE kernel's model arrays and fields, ``pargs``
-    link_pass's, ``outs`` its output arrays (position, origin, angular, bound, point, exceeded,
-    margin, finite, max_jerk_sigma, limit), ``sel``/``smodel`` the σ pass's links and model,
-    ``take``/``sels`` the link gather, ``enc`` both encoders' rows and slots."""
-    ints, floats, phi, a, pose = poe
+    Argument groups (tuples): ``poe`` the POE kernel's model arrays, ``pargs`` link_pass's
+    (``Workspace.pass_args``: the fields phi, a, pose and the links first, its eight output
+    arrays last — each array passed once, unboxed once per call), ``outs`` (max_jerk_sigma,
+    limit), ``smodel`` the σ pass's model, ``take``/``sels`` the link gather, ``enc`` both
+    encoders' rows and slots."""
+    ints, floats = poe
+    phi, a, pose, sel = pargs[0], pargs[1], pargs[2], pargs[3]
     if _poe_kernel.batch_kernel(q, d, ints, floats, phi, a, pose) != _poe_kernel.OK:
         return 0
     _link_kernel.link_pass(*pargs)
-    position, origin, angular, bound, point, exceeded, margin, finite, msig, limit = outs
+    position, origin, angular, bound, point, exceeded, margin, finite = pargs[-8:]
+    msig, limit = outs
     if not finite[0]:
         return NOT_FINITE
     if d.shape[1] >= 3:
@@ -191,13 +194,16 @@ def _fixed(ws, writer, frows, brows) -> tuple:
     fields, buf, r = ws.reused(1)
     take = link_take(ws)
     f, b = writer.fields, writer.bounds
+    pargs = ws.pass_args(fields, buf)
+    expected = (fields.phi, fields.a, fields.pose, ws.links) + tuple(buf[k] for k in _OUTS)
+    if not all(x is y for x, y in zip(pargs[:4] + pargs[-8:], expected)):
+        raise RuntimeError("Workspace.pass_args is not the list _answer_step reads")
     return (
         np.ones(1, np.uint8),  # estimated: true
         np.concatenate(([ws.limit_confidence, float(ws.check)], ws.limit)),
-        (*ws.model._kernel_args, fields.phi, fields.a, fields.pose),
-        ws.pass_args(fields, buf),
-        tuple(buf[k] for k in _OUTS) + (r.max_jerk_sigma, r.limit),
-        np.ascontiguousarray(ws.links, dtype=np.int64),
+        tuple(ws.model._kernel_args),
+        pargs,
+        (r.max_jerk_sigma, r.limit),
         tuple(ws._sigma_model),
         take,
         (r.phi, r.a),
