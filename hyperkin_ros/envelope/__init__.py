@@ -7,5 +7,14 @@ Cartesian budget), :mod:`.cli` (``hyperkin envelope``).
 
 from .limits import JointLimits, read_joint_limits, write_joint_limits
 from .scaling import budget_scale
+from .search import Envelope, OrderEnvelope, envelope
 
-__all__ = ["JointLimits", "budget_scale", "read_joint_limits", "write_joint_limits"]
+__all__ = [
+    "JointLimits",
+    "budget_scale",
+    "read_joint_limits",
+    "write_joint_limits",
+    "Envelope",
+    "OrderEnvelope",
+    "envelope",
+]
