@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 rclpy = pytest.importorskip("rclpy")
+from conftest import twin_nodes  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from hyperkin_msgs.msg import JerkBoundArray, JointJet, MotionFieldArray  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -796,27 +797,11 @@ def test_steady_step_bytes_equal_general_path_bytes(context, order, urdf, links)
     extra = [] if urdf is None else [Parameter("urdf_path", value=str(URDF / urdf))]
     if links:
         extra.append(Parameter("links", Parameter.Type.STRING_ARRAY, links))
-    nodes, got = [], []
-    for k, fast in enumerate((True, False)):
-        node = HyperkinNode(
-            context=context,
-            namespace=f"/stepab{order}{k}{len(links)}{(urdf or 'iiwa').split('.')[0]}",
-            parameter_overrides=[
-                Parameter("use_bundled_model", value=True),
-                Parameter("order", value=order),
-                Parameter("jerk_limit", value=4.0),
-                Parameter("publish_markers", value=False),
-                Parameter("joint_jet_topic", value="unused_in"),
-                Parameter("diagnostics_period", value=3600.0),
-            ]
-            + extra,
-        )
-        node.use_steady_reader = fast
-        sink = []
-        node.pub_bounds.publish = lambda b, s=sink: s.append(("bounds", b))
-        node.pub_fields.publish = lambda b, s=sink: s.append(("fields", b))
-        nodes.append(node)
-        got.append(sink)
+    nodes, got = twin_nodes(
+        context,
+        f"/stepab{order}{len(links)}{(urdf or 'iiwa').split('.')[0]}",
+        [Parameter("order", value=order), Parameter("jerk_limit", value=4.0)] + extra,
+    )
     fast, general = nodes
     names = list(model.joint_names)
     rng = np.random.default_rng(order + 10 * len(links))

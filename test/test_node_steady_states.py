@@ -21,11 +21,11 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
+from conftest import twin_nodes  # noqa: E402
 from hyperkin_msgs.msg import JerkBoundArray  # noqa: E402
 from hyperkin_ros._jit import AVAILABLE  # noqa: E402
 from hyperkin_ros.kinematics import KinematicModel  # noqa: E402
 from hyperkin_ros.messages import ns_to_stamp  # noqa: E402
-from hyperkin_ros.node import HyperkinNode  # noqa: E402
 from hyperkin_ros.resources import bundled_urdf  # noqa: E402
 
 IIWA = KinematicModel.from_urdf(str(bundled_urdf()))
@@ -91,28 +91,9 @@ def _stream(seed: int, n: int = 700, velocity: bool = True):
 
 
 def _nodes(context, tag, params):
-    nodes, sinks = [], []
-    for k, fast in enumerate((True, False)):
-        node = HyperkinNode(
-            context=context,
-            namespace=f"/steadystates{tag}{k}",
-            parameter_overrides=[
-                Parameter("use_bundled_model", value=True),
-                Parameter("jerk_limit", value=0.5),
-                Parameter("publish_markers", value=False),
-                Parameter("joint_jet_topic", value="unused_in"),
-                Parameter("joint_states_topic", value="unused_js"),
-                Parameter("diagnostics_period", value=3600.0),
-            ]
-            + params,
-        )
-        node.use_steady_reader = fast
-        sink = []
-        node.pub_bounds.publish = lambda b, s=sink: s.append(("bounds", b))
-        node.pub_fields.publish = lambda b, s=sink: s.append(("fields", b))
-        nodes.append(node)
-        sinks.append(sink)
-    return nodes, sinks
+    return twin_nodes(
+        context, f"/steadystates{tag}", [Parameter("jerk_limit", value=0.5)] + list(params)
+    )
 
 
 def _counters(node):
