@@ -11,6 +11,8 @@
 # limits: full speed in 0.2 s).
 # Jerks: KUKA publishes none either; 10/s x the acceleration (full acceleration in 0.1 s),
 # a planner's limit for smooth motion, well below what the drives can do.
+# (benchmarks/bench_envelope.py uses two other sets: Franka's published Panda limits, and a
+# flat 5 rad/s², 50 rad/s³; this file is the iiwa's own measured accelerations.)
 joint_limits:
   iiwa_joint_1:
     has_position_limits: true
