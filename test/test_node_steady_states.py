@@ -190,12 +190,16 @@ def test_steady_state_step_bytes_equal_general_path_bytes(context, tag, params):
 
 
 @pytest.mark.skipif(not AVAILABLE, reason="the steady JointState step needs compiled code")
-def test_steady_state_step_failure_falls_back_to_the_general_path(context, monkeypatch):
-    """A step that raises (not expected) warns once and hands the stream to the general path:
-    the outputs keep coming, every accepted sample answered once."""
+@pytest.mark.parametrize("method", ["answer", "fused"])
+def test_steady_state_step_failure_falls_back_to_the_general_path(context, monkeypatch, method):
+    """A step that raises (not expected: its one compiled call, or the answer of its
+    three-call form) warns once and hands the stream to the general path: the outputs keep
+    coming, every accepted sample answered once."""
     from hyperkin_ros.node import steady_states
 
-    (fast, _), (got, _) = _nodes(context, "fail", [Parameter("estimator.delay", value=0.0)])
+    (fast, _), (got, _) = _nodes(
+        context, f"fail{method}", [Parameter("estimator.delay", value=0.0)]
+    )
     stream = [raw for raw, kind in _stream(3, 200) if kind == "steady"]
     try:
         for raw in stream[:100]:
@@ -206,7 +210,7 @@ def test_steady_state_step_failure_falls_back_to_the_general_path(context, monke
         def boom(*args):
             raise RuntimeError("injected")
 
-        monkeypatch.setattr(steady_states.SteadyStateStep, "answer", boom)
+        monkeypatch.setattr(steady_states.SteadyStateStep, method, boom)
         for raw in stream[100:]:
             fast._on_joint_state(raw)
         assert not fast.use_steady_reader and fast._state_step is None
