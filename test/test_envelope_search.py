@@ -7,6 +7,7 @@ Every reference here goes through ``KinematicModel.motion_fields`` + ``field_bou
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 
@@ -108,7 +109,7 @@ def _paper_chain(joints):
 
 
 SMALL = [  # (name, model, gap asked)
-    ("planar_2r", lambda: _planar_2r(), 0.08, None),
+    ("planar_2r", lambda: _planar_2r(), 0.05, ["link1", "tool"]),
     ("paper_2", lambda: _paper_chain(2), 0.02, None),
     ("paper_3", lambda: _paper_chain(3), 0.2, ["link_3"]),
 ]
@@ -381,3 +382,111 @@ def test_order_two_does_not_need_a_jerk_limit(r2):
     env = envelope(r2, jl, order=2, gap=0.1, time_limit=10)
     assert set(env.links["link2"]) == {1, 2}
     assert env.links["tool"][2].upper >= env.links["tool"][2].lower > 0
+
+
+def _box_samples(rng, lo, hi, count):
+    """Uniform points of a box plus its corners (at most 64 of them)."""
+    pts = rng.uniform(lo, hi, (count, len(lo)))
+    free = np.flatnonzero(hi > lo)[:6]
+    corners = np.repeat(((lo + hi) / 2)[None], 2 ** len(free), 0)
+    for k, bits in enumerate(itertools.product([0, 1], repeat=len(free))):
+        corners[k, free] = np.where(np.array(bits) == 1, hi[free], lo[free])
+    return np.concatenate([pts, corners])
+
+
+@pytest.mark.parametrize("name", ["paper_3", "iiwa_link_3"])
+def test_node_bound_encloses_every_state_of_the_box(name):
+    """The enclosure alone: for boxes of (q, q̇) from large to small, the bound of a node is at
+    least the field at every sampled state of the box (the inner derivatives at every vertex
+    of their boxes, the first joint anywhere in its range)."""
+    if name == "paper_3":
+        model, li = _paper_chain(3), 3
+        lim = _limits(model, -2.0, 2.0, [1.5, 2.0, 1.0], [6.0, 4.0, 5.0], [40.0, 30.0, 50.0])
+    else:
+        model = KinematicModel.from_urdf(bundled_urdf())
+        li = model.link_names.index(name)
+        lim = _limits(model, model.lower, model.upper, model.velocity_limit, 5.0, 50.0)
+    geo = prepare_geometry(model)
+    chain = enclosure.link_chain(model, li, geo.shapes.vertices[li], lim.lower, lim.upper)
+    cols, n = chain.cols, model.dof
+    rng = np.random.default_rng(23)
+    for order in (1, 2, 3):
+        const = enclosure.order_constants(
+            chain, order, lim.velocity[cols], lim.acceleration[cols], lim.jerk[cols]
+        )
+        # the centred form alone (not its minimum with the global first-order bound)
+        const = dataclasses.replace(const, f_grad=np.full_like(const.f_grad, 1e300))
+        const = dataclasses.replace(const, f_max=1e300)
+        # (position size, velocity size, centre velocity): the last is a box of velocities only
+        # about q̇ = 0, where the field grows quadratically (only the remainder covers it)
+        for size, vsize, still in ((0.5, 0.5, 0), (0.15, 0.15, 0), (0.04, 0.04, 0), (0, 1, 1)):
+            q0 = rng.uniform(lim.lower, lim.upper)
+            qd0 = 0.0 * lim.velocity if still else rng.uniform(-lim.velocity, lim.velocity)
+            hq = size * (lim.upper - lim.lower)[cols] / 2
+            hv = vsize * lim.velocity[cols] if order > 1 else np.zeros(len(cols))
+            node = {"q": q0[None], "qd": qd0[None], "hq": hq[None], "hv": hv[None]}
+            upper = enclosure.node_bounds(model, chain, const, node)["upper"][0]
+            lo = np.r_[lim.lower, -lim.velocity]
+            hi = np.r_[lim.upper, lim.velocity]
+            blo, bhi = lo.copy(), hi.copy()
+            blo[cols], bhi[cols] = q0[cols] - hq, q0[cols] + hq
+            blo[n + cols], bhi[n + cols] = qd0[cols] - hv, qd0[cols] + hv
+            other = np.setdiff1d(np.arange(n), cols)
+            blo[n + other] = bhi[n + other] = 0.0
+            x = np.clip(_box_samples(rng, blo, bhi, 60), lo, hi)
+            qd = x[:, n:] if order > 1 else np.zeros((len(x), n))
+            qq, d = _inner_states_cols(model, x[:, :n], qd, lim, order, cols)
+            worst = _values(model, qq, d, order, li).max()
+            assert worst <= upper * (1 + ROUND), (order, size, worst, upper)
+
+
+def _inner_states_cols(model, q, qd, lim, order, cols):
+    """_inner_states over the columns ``cols`` only (the others' inner derivatives 0)."""
+    n, nc = model.dof, len(cols)
+    nin = nc if order < 3 else 2 * nc
+    signs = np.array(list(itertools.product([-1.0, 1.0], repeat=nin)))
+    d = np.zeros((len(q) * len(signs), order, n))
+    sg = np.tile(signs, (len(q), 1))
+    if order == 1:
+        d[:, 0][:, cols] = sg * lim.velocity[cols]
+    else:
+        d[:, 0] = np.repeat(qd, len(signs), 0)
+        if order == 2:
+            d[:, 1][:, cols] = sg * lim.acceleration[cols]
+        else:
+            d[:, 1][:, cols] = sg[:, :nc] * lim.acceleration[cols]
+            d[:, 2][:, cols] = sg[:, nc:] * lim.jerk[cols]
+    return np.repeat(q, len(signs), 0), d
+
+
+MIMIC_2R = """<?xml version="1.0"?>
+<robot name="mimic_2r">
+  <link name="base"/><link name="a"/><link name="b"/><link name="c"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
+    <origin xyz="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" velocity="1" effort="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0.5 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" velocity="1" effort="1"/>
+    <mimic joint="j1" multiplier="1.5" offset="1.0"/>
+  </joint>
+  <joint name="tool" type="fixed"><parent link="b"/><child link="c"/>
+    <origin xyz="0.3 0 0"/></joint>
+</robot>"""
+
+
+def test_first_joint_symmetry_needs_its_column_alone_on_the_path():
+    """j2 mimics j1: the first joint's position does change the norms of the tool c (the elbow
+    angle is 1.5 q1 + 1, straight at q1 = -2/3), so it must not be fixed; the envelope still
+    encloses the dense maximum."""
+    model = KinematicModel.from_urdf(MIMIC_2R)
+    geo = prepare_geometry(model)
+    li = model.link_names.index("c")
+    chain = enclosure.link_chain(model, li, geo.shapes.vertices[li], [-1.0], [1.0])
+    assert chain.symmetric == -1
+    lim = _limits(model, -1.0, 1.0, 1.0, 3.0, 20.0)
+    env = envelope(model, lim, links=["c"], order=3, gap=0.05, time_limit=30)
+    assert env.stopped == "gap"
+    for j, e in env.links["c"].items():
+        dense = _dense_max(model, lim, j, li, grid=21)
+        assert e.lower <= dense * (1 + 1e-9) and dense <= e.upper * (1 + ROUND), (j, dense)

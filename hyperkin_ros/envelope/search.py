@@ -16,7 +16,7 @@ joint of the path), joints off the path do not move the link, and time reversal
 evaluated in batches, the one with the largest bound first; nodes whose bound is at most
 lower / (1 − gap) are dropped (their largest bound is kept for ``upper``).  The witness is
 the best node centre improved by a pattern search over (q, q̇) with the inner maximum.
-All searches share ``time_limit``; the one with the largest gap runs next.
+All searches share ``time_limit`` and take turns (one batch of splits each).
 """
 
 from __future__ import annotations
@@ -229,6 +229,7 @@ class _Search:
         else:
             self.vlo = self.vhi = np.zeros(nc)
         self.heap: list = []
+        self.turns = 0
         self.count = 0
         self.boxes = 0
         self.pruned_max = 0.0
@@ -448,6 +449,7 @@ def envelope(
                 break
     last = time.monotonic()
     stopped = "gap"
+    rounds = 0
     while True:
         open_ = [s for s in searches if not s.done]
         if not open_:
@@ -455,13 +457,18 @@ def envelope(
         if time.monotonic() > deadline:
             stopped = "time_limit"
             break
-        s = max(open_, key=lambda x: x.current_gap)
+        # the searches take turns (each split batch a turn), the largest gap first in a round:
+        # one slow, high-dimensional search must not starve the others
+        rounds += 1
+        s = sorted(open_, key=lambda x: (x.turns, -x.current_gap))[0]
+        s.turns += 1
         s.step()
         if s.best > s.ascended_at * 1.0001 and s.boxes % 480 < 2 * _BATCH:
             s.ascend()
         now = time.monotonic()
         if progress is not None and now - last >= _PROGRESS_S:
             last = now
+            worst = max(searches, key=lambda x: x.current_gap)
             progress(
                 {
                     "link": s.chain.name,
@@ -471,6 +478,8 @@ def envelope(
                     "gap": s.current_gap,
                     "boxes": s.boxes,
                     "elapsed": now - start,
+                    "worst_gap": worst.current_gap,
+                    "worst": f"{worst.chain.name} order {worst.order}",
                 }
             )
     if len(searches) < len([i for i in idx if i in moving]) * order:
