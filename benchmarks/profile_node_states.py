@@ -6,7 +6,8 @@ A HyperkinNode (bundled iiwa, order 3, jerk limit 5, markers off, default estima
 self-tuned, ``estimator.delay`` 0.05 s) gets the issue-15 noisy 1 kHz stream
 (bench_estimation.stream) as CDR bytes through its JointState callback, 1 200 samples of
 warm-up (the estimator's first tunings) and then ``--samples`` timed ones; printed: the thread
-CPU µs per sample of the whole callback, and of the steady JointState step's parts called one
+CPU µs per sample of the whole callback (how many samples took the step's one compiled call,
+``SteadyStateStep.fused``), and of the step's three-call form's parts called one
 by one on a second node fed the same stream (``SteadyStateStep.read``,
 ``InputHandler.estimate_joint_state`` — of which ``StreamEstimator.push`` and its compiled
 kernel are timed on a twin estimator —, ``SteadyStateStep.answer``, the two publishes) beside
