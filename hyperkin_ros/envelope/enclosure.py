@@ -518,7 +518,26 @@ def _cell_bound(y, jy, gt, beta, big, hq, extra):
     bound = cand[np.arange(len(y)), i] + s_small
     ranks = np.argsort(order, axis=1)
     active = big & (ranks < i[:, None])
-    return bound, active, jr, jt, ny, tan
+    return bound, active, jr, jt, ny, tan, theta
+
+
+def _cell_bound_best(y, jy, s, gt, jg, beta, big, hq, extra):
+    """:func:`_cell_bound`, and again with the big generators whose flip band reaches ŷ
+    (θ'_k = 0: the penalty 2β_k always on) moved to the small ones (|u·g_k(x)| bounded
+    directly, removed from y_s); both are bounds, the smaller is returned (same outputs)."""
+    first = _cell_bound(y, jy, gt, beta, big, hq, extra)
+    move = big & (first[6] == 0.0)
+    if not move.any():
+        return first[:6]
+    sm = np.where(move, s, 0.0)
+    y2 = y - np.einsum("sn,snx->sx", sm, gt)
+    jy2 = jy - np.einsum("sn,snxi->sxi", sm, jg)
+    second = _cell_bound(y2, jy2, gt, beta, big & ~move, hq, extra)
+    pick = second[0] < first[0]
+    return tuple(
+        np.where(pick.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+        for a, b in zip(first[:6], second[:6])
+    )
 
 
 def _big_generators(gnorm: np.ndarray, share: float = 0.04) -> np.ndarray:
@@ -611,8 +630,8 @@ def node_bounds(
         s = np.where(bg, pats[rows, slot], 0.0)  # (S, N): big generators' signs
         y = c[nb, nvv] + np.einsum("sn,snx->sx", s, gt[nb, nvv])
         jy = jc[nb, nvv] + np.einsum("sn,snxi->sxi", s, jg[nb, nvv])
-        bound, active, jr, jt, ny, tan = _cell_bound(
-            y, jy, gt[nb, nvv], beta[nb, nvv], bg, hq[nb], extra[nb]
+        bound, active, jr, jt, ny, tan = _cell_bound_best(
+            y, jy, s, gt[nb, nvv], jg[nb, nvv], beta[nb, nvv], bg, hq[nb], extra[nb]
         )
         bound = bound + slack[nb, nvv]
         # the other patterns of each vertex: |y| + first-order change + every flip
