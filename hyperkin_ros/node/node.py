@@ -686,19 +686,7 @@ class HyperkinNode(Node):
             self._steady_off(exc)
             return False
         if r is not None:
-            stamp, t, k, code = r
-            finite = (code != step.NOT_FINITE) if code else None
-            taken = h.steady_state_pushed(stamp, t, step.unknown, k, finite)
-            self.steady_state_samples += 1
-            self.fused_state_samples += 1
-            if type(taken) is int:  # the one answer, encoded
-                self._finish((), 1, t0)
-                self._steady_publish(step, code, taken, t0)
-                return True
-            res, a = taken
-            self._finish(res, 1, t0)  # (warm-up rejections)
-            if a is not None:
-                self._finish(h._computed([], a), 0, t0)
+            self._fused_state(step, r, t0)
             return True
         stamp = step.read(raw)
         if stamp is None:
@@ -722,6 +710,24 @@ class HyperkinNode(Node):
                 return True
         self._finish(h._computed([], a), 0, t0)
         return True
+
+    def _fused_state(self, step, r, t0: float) -> None:
+        """The handler's bookkeeping and the publishing of a JointState that the steady step
+        took in its one compiled call (``r``: ``SteadyStateStep.fused``'s result)."""
+        h = self.handler
+        stamp, t, k, code = r
+        finite = (code != step.NOT_FINITE) if code else None
+        taken = h.steady_state_pushed(stamp, t, step.unknown, k, finite)
+        self.steady_state_samples += 1
+        self.fused_state_samples += 1
+        if type(taken) is int:  # the one answer, encoded: its stamp
+            self._finish((), 1, t0)
+            self._steady_publish(step, code, taken, t0)
+            return
+        res, a = taken
+        self._finish(res, 1, t0)  # (warm-up rejections)
+        if a is not None:
+            self._finish(h._computed([], a), 0, t0)
 
     def _steady_publish(self, step, code: int, stamp_ns: int, t0: float) -> None:
         """The publishing of one answer of the steady JointState step (counted by the
