@@ -237,7 +237,7 @@ class _Search:
         self.best_state = None  # (q cols, qd cols, signs)
         self.ascended_at = -2.0
         self._push(np.r_[self.qlo, self.qhi, self.vlo, self.vhi][None])
-        self.ascend()
+        self.ascend(iterations=8)
 
     # node rows: [qlo (nc), qhi, vlo, vhi]
     def _nodes(self, rows):
@@ -484,8 +484,9 @@ def envelope(
             )
     if len(searches) < len([i for i in idx if i in moving]) * order:
         stopped = "time_limit"
-    for s in searches:
-        s.ascend()
+    for s in searches:  # a last ascent where the search found a better state since the last
+        if s.best > s.ascended_at * 1.0001 or s.ascended_at < 0:
+            s.ascend()
     out: dict = {}
     for s in searches:
         out.setdefault(s.chain.name, {})[s.order] = s.result(geometry)
