@@ -167,7 +167,8 @@ class InputHandler:
     ``handle_joint_state(msg)`` return :class:`Output` or :class:`Rejection` (JointStates split
     over several messages: ``handle_joint_state_merged(msg)``, a list; an already decoded,
     model-ordered JointState sample: ``estimate_joint_state``, its answers computed by the
-    caller, then ``joint_states_computed``); counters in
+    caller, then ``joint_states_computed``; the node's fused step: ``steady_state_due``, its
+    compiled call, ``steady_state_pushed``); counters in
     ``accepted``, ``rejected`` (Counter by reason), ``unknown_joints`` (Counter by name), losses
     in ``lost_seq``, ``seq_restarts``, ``suspected_lost``, ``stream_gaps``."""
 
