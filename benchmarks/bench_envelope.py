@@ -15,6 +15,9 @@ Limits (position and velocity from the URDF; acceleration and jerk chosen here):
   of the same size class and similar velocity limits (1.71-3.14 against 2.18-2.61 rad/s).
 - ``planner``: a stricter, planner-style set (MoveIt / Ruckig-like): 5 rad/s², 50 rad/s³ on
   every joint (finger 1 m/s², 10 m/s³).
+- ``--limits-yaml FILE``: a joint_limits.yaml (read_joint_limits), e.g. the iiwa's own
+  config/iiwa7_joint_limits.yaml (measured accelerations 8.57-15.72 rad/s², Larsen 2019 as in
+  Drake's iiwa_description; jerk 10/s x those).
 """
 
 from __future__ import annotations
@@ -74,13 +77,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="iiwa", help="iiwa (bundled) or panda (panda_like)")
     ap.add_argument("--limits", default="franka", help="franka or planner (see the docstring)")
+    ap.add_argument("--limits-yaml", default=None, help="a joint_limits.yaml instead")
     ap.add_argument("--time-limit", type=float, default=600.0, help="s (default 600)")
     ap.add_argument("--gap", type=float, default=0.10, help="relative gap to stop at")
     ap.add_argument("--order", type=int, default=3)
     ap.add_argument("--links", default=None, help="comma-separated links (default: all moving)")
     args = ap.parse_args(argv)
     model = robot_model(args.robot)
-    limits = robot_limits(model, args.limits)
+    if args.limits_yaml:
+        from hyperkin_ros.envelope import read_joint_limits
+
+        limits = read_joint_limits(args.limits_yaml, model)
+        args.limits = args.limits_yaml
+    else:
+        limits = robot_limits(model, args.limits)
     print(f"robot {args.robot} ({model.dof} dof), limits {args.limits}: q̈ {limits.acceleration}")
     print(f"  q⃛ {limits.jerk}; gap {args.gap}, time limit {args.time_limit} s")
     marks = [t for t in CHECKPOINTS if t <= args.time_limit]
