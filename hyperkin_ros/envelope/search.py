@@ -486,7 +486,7 @@ def envelope(
         stopped = "time_limit"
     for s in searches:  # a last ascent where the search found a better state since the last
         if s.best > s.ascended_at * 1.0001 or s.ascended_at < 0:
-            s.ascend()
+            s.ascend(iterations=12)
     out: dict = {}
     for s in searches:
         out.setdefault(s.chain.name, {})[s.order] = s.result(geometry)
