@@ -100,7 +100,10 @@ def main(argv=None) -> int:
         while marks and d["elapsed"] >= marks[0]:
             t = marks.pop(0)
             rows.append((t, d["worst_gap"], d["worst"]))
-            print(f"  t = {t:4d} s  worst gap {100 * d['worst_gap']:6.2f} %  ({d['worst']})")
+            print(
+                f"  t = {t:4d} s  worst gap {100 * d['worst_gap']:6.2f} %  ({d['worst']}); "
+                f"{d['within_gap']} of {d['searches']} (link, order) within the gap"
+            )
             sys.stdout.flush()
 
     links = args.links.split(",") if args.links else None

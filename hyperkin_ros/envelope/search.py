@@ -480,6 +480,8 @@ def envelope(
                     "elapsed": now - start,
                     "worst_gap": worst.current_gap,
                     "worst": f"{worst.chain.name} order {worst.order}",
+                    "within_gap": sum(x.current_gap <= gap for x in searches),
+                    "searches": len(searches),
                 }
             )
     if len(searches) < len([i for i in idx if i in moving]) * order:
