@@ -157,7 +157,7 @@ def iiwa():
         np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]),
     )
     links = ["iiwa_link_3", "iiwa_link_ee"]
-    env = envelope(model, lim, links=links, order=3, gap=0.3, time_limit=12)
+    env = envelope(model, lim, links=links, order=3, gap=0.3, time_limit=8)
     return model, lim, env
 
 
