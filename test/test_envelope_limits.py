@@ -372,3 +372,54 @@ def test_an_alias_bomb_is_one_short_line():
         "[...], [...], ...], [[...], [...], [...], [...], ...], [[...], [...], [...], [...], ...],"
         " ...]"
     )
+
+
+_FOLLOWER_URDF = """<?xml version="1.0"?>
+<robot name="cont_follower">
+  <link name="base"/><link name="l1"/><link name="l2"/><link name="tip"/>
+  <joint name="j1" type="continuous">
+    <parent link="base"/><child link="l1"/><axis xyz="0 0 1"/><limit velocity="1.0" effort="1"/>
+  </joint>
+  <joint name="j2" type="{kind}">
+    <parent link="l1"/><child link="l2"/><origin xyz="0.3 0 0"/><axis xyz="{axis}"/>
+    <limit lower="-10" upper="10" velocity="1.0" effort="1"/>
+    <mimic joint="j1" multiplier="{multiplier}" offset="3.141592653589793"/>
+  </joint>
+  <joint name="tipj" type="fixed">
+    <parent link="l2"/><child link="tip"/><origin xyz="0.3 0 0"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.mark.parametrize(
+    "kind, axis, multiplier, refused",
+    [
+        ("continuous", "0 0 1", "0.5", True),  # j2 = q/2 + π: the next turn of j1 is a new pose
+        ("prismatic", "1 0 0", "1", True),  # a slide driven by the angle: no period at all
+        ("continuous", "0 0 1", "-2", False),  # whole multiples keep the period 2π
+        ("revolute", "0 0 1", "1", False),
+    ],
+)
+def test_full_circle_refused_when_a_follower_breaks_its_period(
+    tmp_path, kind, axis, multiplier, refused
+):
+    """The reviewer's counterexample (j2 mimics continuous j1 with multiplier 0.5): the tip
+    speed at q1 = −2π is 38 % above an envelope taken over (−π, π]."""
+    urdf = tmp_path / "follower.urdf"
+    urdf.write_text(_FOLLOWER_URDF.format(kind=kind, axis=axis, multiplier=multiplier))
+    model = KinematicModel.from_urdf(str(urdf))
+    text = "joint_limits:\n  j1: {max_acceleration: 1.0, max_jerk: 1.0}\n"
+    if not refused:
+        assert read_joint_limits(text, model).full_circle == (True,)
+        return
+    with pytest.raises(ValueError) as exc:
+        read_joint_limits(text, model)
+    assert str(exc.value) == (
+        "joint 'j1' has no position limits (the full circle is assumed), but joint 'j2' "
+        f"follows it with multiplier {float(multiplier)!r}"
+        f"{'' if kind != 'prismatic' else ' (prismatic)'}, so (−π, π] is not every "
+        "configuration: give min_position and max_position"
+    )
+    ranged = text.replace("{", "{min_position: -6.5, max_position: 6.5, ")
+    assert read_joint_limits(ranged, model).full_circle == (False,)

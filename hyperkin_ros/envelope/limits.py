@@ -23,12 +23,13 @@ Rules (MoveIt's ``RobotModelLoader``; ros2_control agrees on every file it reads
 on. ``max_deceleration`` (ros2_control), when on, widens the acceleration bound to
 max(acceleration, deceleration): the envelope bounds |q̈| whichever way it points.
 Position and velocity default to the URDF's. A joint without a position range (a
-``continuous`` joint, or a revolute URDF joint without limits) spans the full circle
-(−π, π]: its fields depend on q only through sin q, cos q, so that range is every
-configuration, not an assumption. A position range wider than the URDF's by more than
-:data:`POSITION_SLACK` is an error (the robot cannot go there, so a witness there would be
-no motion of the robot); a velocity above the URDF's is accepted (a time-scaled file with
-s > 1 has one). Top-level keys other than ``joint_limits`` (MoveIt's
+``continuous`` joint, or a revolute URDF joint without limits) spans the full circle (−π,
+π]: its fields depend on q only through sin q, cos q, so that range is every configuration,
+not an assumption — unless a mimic follows it with a multiplier that is not a whole number,
+or a prismatic mimic does (then the file must give the range). A position range wider than
+the URDF's by more than :data:`POSITION_SLACK` is an error (the robot cannot go there, so a
+witness there would be no motion of the robot); a velocity above the URDF's is accepted (a
+time-scaled file with s > 1 has one). Top-level keys other than ``joint_limits`` (MoveIt's
 ``default_velocity_scaling_factor``, …) are ignored, as are entries for URDF joints that are
 not columns of q (fixed or mimic joints); ``<node>: ros__parameters: joint_limits:`` and
 ``robot_description_planning: joint_limits:`` are accepted too.
@@ -317,6 +318,28 @@ def _joint_row(entry, joint, model, column, kind):
     return lo, hi, velocity, acceleration, jerk, circle
 
 
+def _check_full_circle_followers(model, circle) -> None:
+    """(−π, π] covers every configuration of a full-circle joint only if every joint it
+    drives (itself and its mimics) turns by a whole multiple of it: a mimic with multiplier
+    0.5, or a prismatic mimic, reaches new poses on the next turn — refused, naming both."""
+    from ..kinematics import FIXED, REVOLUTE
+
+    names = model.link_joint_names
+    for link in np.flatnonzero(np.asarray(model.kind) != FIXED):
+        column = int(model.q_index[link])
+        if not circle[column]:
+            continue
+        m = float(model.multiplier[link])
+        if model.kind[link] == REVOLUTE and m == round(m):
+            continue
+        raise ValueError(
+            f"joint {model.joint_names[column]!r} has no position limits (the full circle is "
+            f"assumed), but joint {names[link]!r} follows it with multiplier {m!r}"
+            f"{'' if model.kind[link] == REVOLUTE else ' (prismatic)'}, so (−π, π] is not "
+            "every configuration: give min_position and max_position"
+        )
+
+
 def read_joint_limits(path_or_text, model) -> JointLimits:
     """JointLimits of ``model`` (a :class:`~hyperkin_ros.kinematics.KinematicModel`) from a
     ros2_control / MoveIt ``joint_limits.yaml`` (a path, or YAML text containing a newline).
@@ -347,6 +370,7 @@ def read_joint_limits(path_or_text, model) -> JointLimits:
         for c, name in enumerate(model.joint_names)
     ]
     lo, hi, vel, acc, jerk, circle = zip(*rows)
+    _check_full_circle_followers(model, circle)
     return JointLimits(
         tuple(model.joint_names),
         np.array(lo, dtype=float),
