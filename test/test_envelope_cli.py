@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hyperkin_ros.bounds import prepare_geometry
 from hyperkin_ros.cli import main
 from hyperkin_ros.envelope import cli as envelope_cli
 from hyperkin_ros.envelope.limits import read_joint_limits
@@ -94,7 +95,9 @@ class Envelope:
         }
 
 
-def stand_in(model, limits, *, links=None, order=3, gap=0.05, time_limit=None, progress=None):
+def stand_in(
+    model, limits, *, links=None, order=3, gap=0.05, time_limit=None, progress=None, geometry=None
+):
     """Best of 64 sampled states (derivatives at ±limit) as lower and witness, upper = 1.25 x
     lower: the interface of the real search, none of its rigour."""
     rng = np.random.default_rng(5)
@@ -186,8 +189,13 @@ def test_table_json_and_witness(work, capsys, monkeypatch):
             gap=0.05,
             time_limit=None,
             progress=asked[0]["progress"],
+            geometry=asked[0]["geometry"],
         )
     ]
+    # the default --missing-mesh error: the model's own vertex sets, the same as field_bounds'
+    got, ref = asked[0]["geometry"], prepare_geometry(MODEL)
+    assert got.link_names == ref.link_names
+    assert all(np.array_equal(a, b) for a, b in zip(got.shapes.vertices, ref.shapes.vertices))
     data = json.loads((work / "env.json").read_text())
     assert data["robot"] == "planar_2r" and data["order"] == 3 and data["stopped"] == "gap"
     assert data["joint_names"] == ["joint1", "joint2"] and list(data["links"]) == ["link2", "tool"]
@@ -539,3 +547,43 @@ def test_console_script_with_the_real_search(files):
     stopped = "the gap" if data["stopped"] == "gap" else "the time limit"
     assert err.startswith(f"hyperkin envelope: 2 links, order 3, stopped at {stopped} ")
     assert len(err.splitlines()) == 1 and len(out.splitlines()) == 1 + 2 * 3 + 1
+
+
+_MESH_URDF = """<?xml version="1.0"?>
+<robot name="mesh_1r">
+  <link name="base"/>
+  <link name="arm">
+    <collision><geometry><mesh filename="package://no_such_pkg/meshes/arm.stl"/></geometry>
+    </collision>
+  </link>
+  <joint name="j1" type="revolute">
+    <parent link="base"/><child link="arm"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" velocity="1.0" effort="1"/>
+  </joint>
+</robot>
+"""
+
+
+def test_missing_mesh_is_one_line_or_the_fallback_capsule(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "r.urdf").write_text(_MESH_URDF)
+    (tmp_path / "l.yaml").write_text(
+        "joint_limits:\n  j1: {max_acceleration: 2.0, max_jerk: 3.0}\n"
+    )
+    argv = ["--urdf", "r.urdf", "--limits", "l.yaml", "--order", "1", "--json", "e.json"]
+    rc, out, err = run_main(argv, capsys)
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "no_such_pkg" in err and "--missing-mesh" not in out
+    with pytest.warns(RuntimeWarning, match="fallback capsule"):
+        rc, out, err = run_main(argv + ["--missing-mesh", "warn", "--gap", "1e-6"], capsys)
+    assert rc == 0
+    arm = json.loads((tmp_path / "e.json").read_text())["links"]["arm"]["speed"]
+    # one revolute joint: the bound over the capsule's polytope is exact to rounding, and it is
+    # the capsule's (radius DEFAULT_CAPSULE_RADIUS about the link's origin), not zero
+    model = KinematicModel.from_urdf(str(tmp_path / "r.urdf"))
+    with pytest.warns(RuntimeWarning):
+        geometry = prepare_geometry(model, missing_mesh="warn")
+    li = model.link_names.index("arm")
+    radius = np.max(np.linalg.norm(geometry.shapes.vertices[li][:, :2], axis=1))
+    assert radius > 0 and arm["upper"] == pytest.approx(radius * 1.0, rel=1e-9)
+    assert arm["lower"] == pytest.approx(arm["upper"], rel=1e-6)

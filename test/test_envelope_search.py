@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import os
 
 import numpy as np
@@ -490,3 +491,21 @@ def test_first_joint_symmetry_needs_its_column_alone_on_the_path():
     for j, e in env.links["c"].items():
         dense = _dense_max(model, lim, j, li, grid=21)
         assert e.lower <= dense * (1 + 1e-9) and dense <= e.upper * (1 + ROUND), (j, dense)
+
+
+def test_a_time_limit_that_ends_at_once_still_bounds_every_link_and_order(r2):
+    """The review's case: a deadline passed while the searches were built dropped orders 2 and
+    3 of every link after the first (exit 0, a JSON without 'jerk').  Every (link, order) has
+    its root-box bound, rigorous however short the search."""
+    jl, _ = _bad(r2)
+    env = envelope(r2, jl, links=["link2", "tool", "link2"], order=3, gap=1e-9, time_limit=1e-9)
+    assert env.stopped == "time_limit" and list(env.links) == ["link2", "tool"]
+    full = envelope(r2, jl, links=["tool"], order=3, gap=0.02, time_limit=20)
+    for link, orders in env.links.items():
+        assert sorted(orders) == [1, 2, 3], link
+        for j, e in orders.items():
+            assert math.isfinite(e.upper) and e.upper >= e.lower > 0
+            assert e.gap == pytest.approx((e.upper - e.lower) / e.upper)
+            if link == "tool":  # the quick bound is looser, never below the long search's value
+                assert e.upper >= full.links["tool"][j].lower
+    assert set(env.as_json()["links"]["tool"]) == {"speed", "acceleration", "jerk"}

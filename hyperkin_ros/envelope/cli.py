@@ -56,6 +56,14 @@ def register(sub) -> None:
         help="stop when every (upper - lower) / upper is at most this (default 0.05)",
     )
     p.add_argument("--time-limit", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument(
+        "--missing-mesh",
+        choices=("error", "warn"),
+        default="error",
+        help="a mesh file that cannot be found: 'error' (default) or 'warn' (bound over the "
+        "link's fallback capsule instead, not over the mesh; package:// URIs are looked up "
+        "in AMENT_PREFIX_PATH and ROS_PACKAGE_PATH)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the envelope as JSON to OUT")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument(
@@ -247,11 +255,10 @@ def _write_json(path: str, data: dict) -> None:
 
 
 def _search():
-    """The envelope search (E1's :func:`hyperkin_ros.envelope.search.envelope`)."""
-    try:
-        from .search import envelope
-    except ImportError as exc:
-        raise ValueError(f"the envelope search is not available ({exc})") from None
+    """The envelope search, :func:`hyperkin_ros.envelope.search.envelope` (a function, so the
+    tests can put a stand-in in its place)."""
+    from .search import envelope
+
     return envelope
 
 
@@ -296,6 +303,7 @@ def _note_velocity_above_urdf(scaled, model) -> None:
 
 
 def _cmd_envelope(args) -> int:
+    from ..bounds import prepare_geometry
     from ..kinematics import KinematicModel
     from ..resources import bundled_urdf
     from .limits import read_joint_limits, write_joint_limits
@@ -304,6 +312,7 @@ def _cmd_envelope(args) -> int:
     model = KinematicModel.from_urdf(args.urdf or str(bundled_urdf()))
     limits = read_joint_limits(args.limits, model)
     links = _selected_links(args, model)
+    geometry = prepare_geometry(model, missing_mesh=args.missing_mesh)
     search = _search()
     progress = _Progress()
     start = time.monotonic()
@@ -316,6 +325,7 @@ def _cmd_envelope(args) -> int:
             gap=args.gap,
             time_limit=args.time_limit,
             progress=progress,
+            geometry=geometry,
         )
     finally:
         progress.close()

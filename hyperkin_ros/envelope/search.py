@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..bounds import field_bounds, prepare_geometry
+from ..bounds import LinkGeometry, field_bounds, prepare_geometry
 from ..kinematics import FIXED
 from .enclosure import ROUNDING, inner_max, link_chain, node_bounds, order_constants
 from .limits import JointLimits
@@ -193,7 +193,9 @@ def _check_args(model, limits, links, order, gap, time_limit, progress):
     for name in links:
         if name not in model.link_names:
             raise ValueError(f"unknown link {name!r}; known: {', '.join(model.link_names)}")
-        out.append(model.link_names.index(name))
+        index = model.link_names.index(name)
+        if index not in out:  # a name given twice is searched once
+            out.append(index)
     return out
 
 
@@ -418,6 +420,7 @@ def envelope(
     gap: float = 0.05,
     time_limit: float | None = None,
     progress: Callable[[dict], None] | None = None,
+    geometry: LinkGeometry | None = None,
 ) -> Envelope:
     """Worst-case envelope of every moving link (or ``links``: names) for orders 1..``order``.
 
@@ -425,15 +428,20 @@ def envelope(
     only the derivatives up to ``order`` are needed).  Stops when every (link, order) has
     (upper − lower)/upper ≤ ``gap`` (``stopped`` "gap") or after ``time_limit`` s
     ("time_limit").  ``progress(dict)`` is called about every 0.5 s with link, order, upper,
-    lower, gap, boxes, elapsed.  Links fixed to the root are left out (their fields are 0); a
-    named one is reported with upper = lower = 0.  Raises ``ValueError`` (one line) on bad
+    lower, gap, boxes, elapsed.  ``geometry``: the vertex sets to bound over
+    (:func:`~hyperkin_ros.bounds.prepare_geometry` of ``model``, whose defaults are used when
+    None; pass one built with a mesh ``resolver`` or ``missing_mesh="warn"``).  Links fixed
+    to the root are left out (their fields are 0); a named one is reported with upper =
+    lower = 0.  Raises ``ValueError`` (one line) on bad
     input.
     """
     idx = _check_args(model, limits, links, order, gap, time_limit, progress)
     order, gap = int(order), float(gap)
     start = time.monotonic()
     deadline = math.inf if time_limit is None else start + float(time_limit)
-    geometry = prepare_geometry(model)
+    geometry = prepare_geometry(model) if geometry is None else geometry
+    if tuple(geometry.link_names) != tuple(model.link_names):
+        raise ValueError("geometry was prepared for another model (its links differ)")
     moving = set(_moving_links(model))
     searches: list[_Search] = []
     zero: dict = {}
@@ -443,10 +451,8 @@ def envelope(
             zero[name] = li
             continue
         chain = link_chain(model, li, geometry.shapes.vertices[li], limits.lower, limits.upper)
-        for j in range(1, order + 1):
-            searches.append(_Search(model, chain, j, limits, gap))
-            if time.monotonic() > deadline:
-                break
+        for j in range(1, order + 1):  # every (link, order) gets its search and an upper bound,
+            searches.append(_Search(model, chain, j, limits, gap))  # however short time_limit
     last = time.monotonic()
     stopped = "gap"
     rounds = 0
@@ -484,8 +490,6 @@ def envelope(
                     "searches": len(searches),
                 }
             )
-    if len(searches) < len([i for i in idx if i in moving]) * order:
-        stopped = "time_limit"
     for s in searches:  # a last ascent where the search found a better state since the last
         if s.best > s.ascended_at * 1.0001 or s.ascended_at < 0:
             s.ascend(iterations=12)
