@@ -638,11 +638,7 @@ class InputHandler:
         held.append(t)
         if finite is None:
             return self._taken(est, est.answers(answered))
-        if finite:
-            self.accepted += 1
-            self.accepted_by_input["joint_states"] += 1
-        else:
-            self.joint_states_computed((False,))
+        self.joint_states_computed((finite,))
         return held.popleft()
 
     def _with_flushed(self, out: list) -> list:

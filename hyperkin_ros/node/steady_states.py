@@ -350,7 +350,6 @@ class SteadyStateStep:
             return None
         t = stamp[0] * 1_000_000_000 + stamp[1]
         last, timeout, expect, nheld, kbuf = due
-        self.ws._sigma_dirty.add(self._sigma_owner)
         r = self._fused(
             np.frombuffer(raw, np.uint8),
             t,
@@ -363,8 +362,9 @@ class SteadyStateStep:
             kbuf,
             self._fixed,
         )
-        if r < 0:
+        if r < 0:  # (nothing read, pushed or computed)
             return None
+        self.ws._sigma_dirty.add(self._sigma_owner)  # the answer step may have written σ
         return stamp, t, r >> 2, r & 3
 
     def answer(self, stamp_ns: int, q, d, sig) -> int:
